@@ -55,11 +55,11 @@ def main() -> None:
     ap.add_argument("--seconds", type=float, default=600.0, help="simulated session length")
     args = ap.parse_args()
 
-    from drivers.dvl_can import DvlCanCodec, DvlCanEncoder
-    from drivers.gga import GgaCodec, encode_gga
-    from drivers.ping360 import Ping360Codec, encode_device_data
-    from drivers.usbl import UsblCodec, encode_psonlld
-    from drivers.vectornav import VectorNavCodec, encode_vnymr
+    from drivers.codecs.dvl_can import DvlCanCodec, DvlCanEncoder
+    from drivers.codecs.gga import GgaCodec, encode_gga
+    from drivers.codecs.ping360 import Ping360Codec, encode_device_data
+    from drivers.codecs.usbl import UsblCodec, encode_psonlld
+    from drivers.codecs.vectornav import VectorNavCodec, encode_vnymr
 
     print("codec decode throughput (one core):")
     ins = b"".join(

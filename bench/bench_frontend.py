@@ -22,11 +22,11 @@ import math
 import time
 from collections.abc import Callable
 
-from drivers.dvl_can import DvlCanEncoder
+from drivers.codecs.dvl_can import DvlCanEncoder
+from drivers.codecs.usbl import encode_psonlld
+from drivers.codecs.vectornav import encode_vnymr
 from drivers.frames import DvlFrame, InsFrame, Rejection, UsblFix
 from drivers.frontend import Frontend, Received
-from drivers.usbl import encode_psonlld
-from drivers.vectornav import encode_vnymr
 
 SOURCES = {"ins": {"codec": "vectornav"}, "dvl": {"codec": "dvl_can"}, "usbl": {"codec": "usbl"}}
 MIX_HZ = {"ins": 20.0, "dvl": 20.0, "usbl": 1.0}  # samples per second of session

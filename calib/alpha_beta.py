@@ -36,8 +36,8 @@ from typing import Any
 import numpy as np
 from scipy.optimize import differential_evolution
 
-from companion.errors import ConfigError, EstimatorError
 from companion.fusion import FixSchedule, FusionOptions, FusionParams, Trajectory
+from drivers.errors import ConfigError, EstimatorError
 from models.base import FloatArray, Prediction
 
 CALIBRATION_FORMAT = "companion-calibration"

@@ -17,9 +17,9 @@ from pathlib import Path
 from typing import IO, Any
 
 from companion.config import EngineConfig
-from companion.errors import ConfigError
 from companion.fusion import FusionOptions, FusionParams, Health
 from companion.nav import NavCore, NavSettings
+from drivers.errors import ConfigError
 from drivers.frames import Frame, Rejection, frame_kind
 from drivers.frontend import Frontend, Received
 from models.base import PropagationModel

@@ -15,7 +15,6 @@ import argparse
 import sys
 
 from calib.alpha_beta import save_calibration
-from companion.errors import ConfigError
 from companion.pipeline import (
     CALIBRATION_METHODS,
     LEARNED_KINDS,
@@ -27,6 +26,7 @@ from companion.pipeline import (
     read_dataset,
 )
 from companion.train_cmd import parse_depths, read_training_record
+from drivers.errors import ConfigError
 from models.base import DEPTH_FEATURE
 
 

@@ -1,7 +1,7 @@
 """The ``companion`` command: one entry point, one subcommand per job.
 
 Every expected failure (bad config, unreadable session, dead port) is a
-:class:`~companion.errors.CompanionError`: it is printed as one line on stderr and the command
+:class:`~drivers.errors.CompanionError`: it is printed as one line on stderr and the command
 exits 2, with no traceback. Anything else is a bug and keeps its traceback.
 """
 
@@ -18,8 +18,8 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 
 from companion import __version__
-from companion.errors import CompanionError
 from companion.signals import install_stop_signals
+from drivers.errors import CompanionError
 
 Handler = Callable[[argparse.Namespace], int]
 

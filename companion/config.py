@@ -16,10 +16,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
-from companion.errors import ConfigError
 from companion.session import SourceSpec
+from drivers.codecs.registry import codec_info
+from drivers.errors import ConfigError
 from drivers.geodesy import GeoPoint
-from drivers.registry import codec_info
 from drivers.transports import validate_transport
 
 CONFIG_VERSION = 1

@@ -14,7 +14,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from companion.errors import ConfigError
+from drivers.errors import ConfigError
 
 #: Calibration of the default engine (dead reckoning + Algorithm 1), fitted with
 #: ``companion calibrate`` on the simulator's paper preset; see docs/evaluation.md.

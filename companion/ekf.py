@@ -42,8 +42,8 @@ import numpy as np
 from scipy.optimize import differential_evolution
 
 from calib.alpha_beta import Fold, kfold_trajectories
-from companion.errors import ConfigError, EstimatorError
 from companion.fusion import FixKind, FixReason, Trajectory, has_fix
+from drivers.errors import ConfigError, EstimatorError
 from models.base import FloatArray
 from models.dead_reckoning import DeadReckoning, DeadReckoningSettings
 

@@ -41,7 +41,6 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from calib.alpha_beta import CalibrationResult, calibration_to_dict
-from companion.errors import ConfigError
 from companion.fusion import FixKind, FusionEngine, FusionOptions, FusionParams, Trajectory
 from companion.pipeline import (
     PROTOCOLS,
@@ -63,6 +62,7 @@ from companion.pipeline import (
     train_fold_models,
     warm_tables,
 )
+from drivers.errors import ConfigError
 from models.base import FloatArray, Prediction, PropagationModel, feature_names
 from models.dead_reckoning import DeadReckoning
 

@@ -55,7 +55,7 @@ import numpy as np
 import numpy.typing as npt
 from scipy.signal import lfilter
 
-from companion.errors import ConfigError, EstimatorError
+from drivers.errors import ConfigError, EstimatorError
 from models.base import FloatArray, Prediction, Stepper
 
 BoolArray = npt.NDArray[np.bool_]

@@ -46,7 +46,6 @@ from calib.alpha_beta import (
     kfold_trajectories,
     load_calibration,
 )
-from companion.errors import ConfigError, EstimatorError
 from companion.fusion import (
     FusionOptions,
     FusionParams,
@@ -58,6 +57,7 @@ from companion.fusion import (
     rmse,
 )
 from companion.sim.dataset import load_dataset
+from drivers.errors import ConfigError, EstimatorError
 from models.base import DEPTH_FEATURE, FloatArray, Prediction, PropagationModel, feature_names
 from models.dead_reckoning import DeadReckoning
 
@@ -175,8 +175,8 @@ def without_depth(traj: Trajectory) -> Trajectory:
 def _load_one(entry: DatasetEntry, depth_aware: bool) -> Trajectory:
     """One table, decoded once: the depth-aware table is cached and the plain one derived from
     it (a session without depth frames falls back to its own plain table)."""
-    from companion.errors import SessionError
     from companion.table import cached_table
+    from drivers.errors import SessionError
 
     try:
         traj, _ = cached_table(

@@ -50,8 +50,8 @@ from pathlib import Path
 from types import FrameType, TracebackType
 from typing import Any, Literal, Protocol
 
-from companion.errors import ConfigError, TransportError
 from companion.session import ByteRecord, CanRecord, Record, SessionReader
+from drivers.errors import ConfigError, TransportError
 from drivers.transports import PythonCanTransport, SerialTransport, UdpTransport
 
 log = logging.getLogger(__name__)
@@ -940,7 +940,7 @@ def run(args: argparse.Namespace) -> int:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """``python -m companion.play`` (same as ``companion play``)."""
-    from companion.errors import CompanionError
+    from drivers.errors import CompanionError
 
     parser = argparse.ArgumentParser(prog="companion play")
     add_arguments(parser)

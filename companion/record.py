@@ -19,9 +19,9 @@ from pathlib import Path
 from typing import Any
 
 from companion.config import Config, SourceConfig
-from companion.errors import CompanionError, TransportError
 from companion.session import SessionWriter
-from drivers.dvl_can import default_dbc_path, frame_bytes
+from drivers.codecs.dvl_can import default_dbc_path, frame_bytes
+from drivers.errors import CompanionError, TransportError
 from drivers.frontend import Received
 from drivers.transports import open_byte_transport, open_can_transport
 

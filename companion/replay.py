@@ -36,7 +36,7 @@ def to_received(rec: Record) -> Received:
         channel=rec.channel,
         check=False,
     )
-    from drivers.dvl_can import frame_bytes
+    from drivers.codecs.dvl_can import frame_bytes
 
     return Received(rec.source, rec.t_host_s, frame_bytes(msg), can=msg)
 

@@ -27,12 +27,12 @@ from typing import Any
 
 from companion.bridge import Bridge, load_engine, nav_settings, write_status_file
 from companion.config import Config
-from companion.errors import ConfigError
 from companion.nav import NavCore
 from companion.record import Recorder
 from companion.replay import frontend_for, to_received
 from companion.sdnotify import Notifier, WatchdogPinger
 from companion.session import SessionReader
+from drivers.errors import ConfigError
 from drivers.frontend import Frontend
 
 log = logging.getLogger(__name__)

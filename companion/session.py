@@ -31,7 +31,7 @@ from types import TracebackType
 from typing import Any, Literal
 
 from companion import __version__
-from companion.errors import SessionError
+from drivers.errors import SessionError
 
 SESSION_FORMAT = "companion-session"
 SESSION_VERSION = 1

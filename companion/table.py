@@ -32,9 +32,9 @@ from typing import Any
 import numpy as np
 
 from companion import __version__
-from companion.errors import EstimatorError, SessionError
 from companion.fusion import Trajectory
 from companion.replay import SessionDecoder
+from drivers.errors import EstimatorError, SessionError
 from drivers.frames import DepthFrame, DvlFrame, InsFrame, ReferenceFix, SonarFix, UsblFix
 from models.base import FloatArray, feature_names
 

@@ -19,7 +19,6 @@ import time
 from pathlib import Path
 from typing import Any
 
-from companion.errors import ConfigError
 from companion.pipeline import (
     PROPAGATION_KINDS,
     TrainedModel,
@@ -29,6 +28,7 @@ from companion.pipeline import (
     read_dataset,
     train_final,
 )
+from drivers.errors import ConfigError
 
 TRAINING_FORMAT = "companion-training"
 TRAINING_VERSION = 1

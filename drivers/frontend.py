@@ -19,9 +19,10 @@ from dataclasses import dataclass, field
 from operator import attrgetter
 from typing import Any
 
-from companion.errors import ConfigError
 from drivers.clock import ClockConfig, ClockEvent, ClockStats, ClockSync, UtcDayMapper
-from drivers.codec import ByteCodec, CanCodec
+from drivers.codecs.base import ByteCodec, CanCodec
+from drivers.codecs.registry import codec_info, make_codec
+from drivers.errors import ConfigError
 from drivers.frames import (
     FRAME_KINDS,
     DepthFrame,
@@ -34,7 +35,6 @@ from drivers.frames import (
     UsblFix,
 )
 from drivers.geodesy import GeoPoint, LocalFrame
-from drivers.registry import codec_info, make_codec
 
 
 class _Rebuild:

@@ -40,7 +40,7 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
-from companion.errors import ConfigError
+from drivers.errors import ConfigError
 from drivers.frames import Rejection, RejectReason, SonarFix, SonarPing
 
 _TWO_PI = 2.0 * math.pi

@@ -11,8 +11,8 @@ import socket
 from collections.abc import Callable, Mapping
 from typing import Any, Protocol
 
-from companion.errors import ConfigError, TransportClosed, TransportError, TransportTimeout
-from drivers.codec import check_options
+from drivers.codecs.base import check_options
+from drivers.errors import ConfigError, TransportClosed, TransportError, TransportTimeout
 
 
 class ByteTransport(Protocol):

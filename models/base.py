@@ -20,7 +20,7 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 import numpy.typing as npt
 
-from companion.errors import EstimatorError
+from drivers.errors import EstimatorError
 
 FloatArray = npt.NDArray[np.float64]
 

@@ -63,7 +63,7 @@ Numpy only: training and inference (``psi`` is computed here, ``ln Gamma`` by :m
 experts' forward/backward passes in training run in float32 (speed); weights, Adam, all VB algebra,
 the ELBO and inference are float64. Model files hold arrays only (no pickle).
 
-Raises :class:`companion.errors.EstimatorError` on inputs of the wrong shape, width or with
+Raises :class:`drivers.errors.EstimatorError` on inputs of the wrong shape, width or with
 non-finite values, and on invalid settings or model files.
 """
 
@@ -78,7 +78,7 @@ from typing import Any, TypeVar
 import numpy as np
 import numpy.typing as npt
 
-from companion.errors import EstimatorError
+from drivers.errors import EstimatorError
 from models.base import FloatArray, Prediction, Standardizer, write_model_file
 
 #: An array of any float dtype (the float32 training passes).

@@ -43,7 +43,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from companion.errors import EstimatorError
+from drivers.errors import EstimatorError
 from models.base import BASE_FEATURES, FloatArray, Prediction, write_model_file
 
 KIND = "dead_reckoning"

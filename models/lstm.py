@@ -31,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from companion.errors import EstimatorError
+from drivers.errors import EstimatorError
 from models.base import FloatArray, Prediction, Standardizer, write_model_file
 from models.dnn import (
     TrainingHistory,

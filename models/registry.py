@@ -5,7 +5,7 @@ from __future__ import annotations
 import importlib
 from pathlib import Path
 
-from companion.errors import EstimatorError
+from drivers.errors import EstimatorError
 from models.base import PropagationModel, read_model_file
 
 #: kind -> "module:function"; the function takes (meta, arrays) and returns the model.

@@ -29,7 +29,7 @@ import torch
 from torch import nn
 from tqdm import tqdm
 
-from companion.errors import EstimatorError
+from drivers.errors import EstimatorError
 from models.base import FloatArray, Standardizer
 from models.dnn import PAPER_HIDDEN_UNITS, DnnModel, TrainingHistory
 from models.lstm import PAPER_HIDDEN_UNITS as LSTM_HIDDEN_UNITS

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from scipy import special, stats
 
-from companion.errors import EstimatorError
+from drivers.errors import EstimatorError
 from models import bsmslnn as bs
 from models.base import PropagationModel, Stepper
 from models.registry import load_model

@@ -21,7 +21,6 @@ from calib.alpha_beta import (
     load_calibration,
     save_calibration,
 )
-from companion.errors import ConfigError
 from companion.fusion import (
     FusionOptions,
     Trajectory,
@@ -29,6 +28,7 @@ from companion.fusion import (
     rmse_pooled,
     run_trajectory,
 )
+from drivers.errors import ConfigError
 from models.base import Prediction
 
 

@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 
 from companion.config import load_config
-from companion.errors import ConfigError
+from drivers.errors import ConfigError
 
 GOOD = """\
 version = 1

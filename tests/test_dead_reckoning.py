@@ -10,7 +10,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from companion.errors import EstimatorError
+from drivers.errors import EstimatorError
 from models.base import BASE_FEATURES, PropagationModel, Stepper, feature_names
 from models.dead_reckoning import (
     DT_FEATURE,

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from companion.errors import EstimatorError
+from drivers.errors import EstimatorError
 from models import dnn, lstm
 from models.base import PropagationModel, Standardizer, Stepper, feature_names, read_model_file
 from models.dnn import DnnModel

@@ -1,4 +1,4 @@
-"""DVL-over-CAN codec (drivers/dvl_can.py): default DBC, pairing, captures, user DBC, bus."""
+"""DVL-over-CAN codec (drivers/codecs/dvl_can.py): default DBC, pairing, captures, user DBC, bus."""
 
 from __future__ import annotations
 
@@ -14,9 +14,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from companion.errors import ConfigError
-from drivers.codec import CanCodec
-from drivers.dvl_can import (
+from drivers.codecs.base import CanCodec
+from drivers.codecs.dvl_can import (
     DEFAULT_MAPPING,
     STANDARD_GRAVITY_MPS2,
     DvlCanCodec,
@@ -25,6 +24,7 @@ from drivers.dvl_can import (
     frame_bytes,
     load_dbc,
 )
+from drivers.errors import ConfigError
 from drivers.frames import DepthFrame, DvlFrame, Frame, Rejection, RejectReason
 
 DATA = Path(__file__).parent / "data" / "dvl_can"

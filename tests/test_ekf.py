@@ -25,8 +25,8 @@ from companion.ekf import (
     tune_ekf,
     update,
 )
-from companion.errors import ConfigError, EstimatorError
 from companion.fusion import FixKind, FixReason, FusionParams, Trajectory, rmse, run_trajectory
+from drivers.errors import ConfigError, EstimatorError
 from models.base import BASE_FEATURES
 from models.dead_reckoning import DeadReckoning
 

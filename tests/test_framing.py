@@ -5,8 +5,8 @@ from __future__ import annotations
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from drivers.codecs.framing import Discard, Line, LineFramer, crc16_xmodem, nmea_xor
 from drivers.frames import RejectReason
-from drivers.framing import Discard, Line, LineFramer, crc8_07, crc16_xmodem, nmea_xor
 
 GOOD = b"$VNYMR,+100.949,-007.330,+000.715,-00.0049,-00.2449,+00.5397,-01.258,-00.100,-09.701,-00.000018,+00.001122,-00.000551*69"
 
@@ -22,8 +22,6 @@ def _run(chunks: list[bytes]) -> list[Line | Discard]:
 
 def test_checksums_match_checked_examples() -> None:
     assert nmea_xor(GOOD[1 : GOOD.index(b"*")]) == 0x69
-    wrz = b"wrz,0.120,-0.400,2.000,y,1.30,1.855,1e-07;0;1.4;0;1.2;0;0.2;0;1e+09,7,14,123.00,1"
-    assert crc8_07(wrz) == 0x50
     assert crc16_xmodem(b"123456789") == 0x31C3  # the CRC-16/XMODEM check value
 
 

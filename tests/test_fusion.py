@@ -10,7 +10,6 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from companion.errors import ConfigError, EstimatorError
 from companion.fusion import (
     EstimateSource,
     FixKind,
@@ -30,6 +29,7 @@ from companion.fusion import (
     rmse,
     run_trajectory,
 )
+from drivers.errors import ConfigError, EstimatorError
 from models.base import Prediction
 
 NAN2 = (math.nan, math.nan)

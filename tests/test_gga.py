@@ -1,4 +1,4 @@
-"""Tests for the NMEA GGA reference codec (drivers.gga)."""
+"""Tests for the NMEA GGA reference codec (drivers.codecs.gga)."""
 
 from __future__ import annotations
 
@@ -10,7 +10,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from companion.errors import (
+from drivers.codecs.base import ByteCodec
+from drivers.codecs.gga import FixQuality, GgaCodec, encode_gga, parse_gga
+from drivers.codecs.nmea import build_sentence
+from drivers.errors import (
     ChecksumError,
     ConfigError,
     InvalidMeasurementError,
@@ -18,10 +21,7 @@ from companion.errors import (
     TruncatedError,
     UnsupportedError,
 )
-from drivers.codec import ByteCodec
 from drivers.frames import Frame, ReferenceFix, Rejection, RejectReason
-from drivers.gga import FixQuality, GgaCodec, encode_gga, parse_gga
-from drivers.nmea import build_sentence
 
 DATA = Path(__file__).parent / "data" / "gga"
 SHARED = Path(__file__).resolve().parent / "data" / "testvectors"

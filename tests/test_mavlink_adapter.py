@@ -23,7 +23,6 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from pymavlink.dialects.v20 import ardupilotmega as mav2
 
-from companion.errors import ConfigError
 from companion.mavlink import (
     Acceptance,
     EventKind,
@@ -38,6 +37,7 @@ from companion.mavlink import (
 from companion.mavlink.geo import ardupilot_ne, ardupilot_offset
 from companion.mavlink.gpstime import gps_week_time
 from companion.mavlink.link import parse_connection
+from drivers.errors import ConfigError
 from drivers.geodesy import GeoPoint, LocalFrame
 
 OURS = GeoPoint(45.0, 10.0, 0.0)

@@ -9,7 +9,6 @@ import tty
 
 import pytest
 
-from companion.errors import ConfigError
 from companion.mavlink.link import (
     Endpoint,
     LinkKind,
@@ -19,6 +18,7 @@ from companion.mavlink.link import (
     open_link,
     parse_connection,
 )
+from drivers.errors import ConfigError
 
 
 @pytest.mark.parametrize(

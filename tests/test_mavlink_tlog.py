@@ -12,10 +12,10 @@ from pathlib import Path
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mav2
 
-from companion.errors import TransportError
 from companion.mavlink.geo import VehicleFrame
 from companion.mavlink.messages import NavSolution, build_heartbeat, build_vision_position_estimate
 from companion.mavlink.tlog import TlogWriter, iter_tlog_records
+from drivers.errors import TransportError
 from drivers.geodesy import GeoPoint, LocalFrame
 
 T0 = 1_700_000_000.0

@@ -1,4 +1,4 @@
-"""Tests for the shared NMEA-0183 helpers (drivers.nmea)."""
+"""Tests for the shared NMEA-0183 helpers (drivers.codecs.nmea)."""
 
 from __future__ import annotations
 
@@ -9,15 +9,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from companion.errors import (
-    ChecksumError,
-    InvalidMeasurementError,
-    ParseError,
-    TruncatedError,
-)
-from drivers.frames import ReferenceFix, Rejection, RejectReason
-from drivers.framing import Discard, Line, nmea_xor
-from drivers.nmea import (
+from drivers.codecs.framing import Discard, Line, nmea_xor
+from drivers.codecs.nmea import (
     build_sentence,
     decode_lines,
     hhmmss_to_seconds,
@@ -27,6 +20,13 @@ from drivers.nmea import (
     split_checksum,
     split_sentence,
 )
+from drivers.errors import (
+    ChecksumError,
+    InvalidMeasurementError,
+    ParseError,
+    TruncatedError,
+)
+from drivers.frames import ReferenceFix, Rejection, RejectReason
 
 SHARED = Path(__file__).resolve().parent / "data" / "testvectors"
 GGA_EXAMPLE = b"$GPGGA,123519.00,3042.3461,N,11421.1523,E,4,12,0.6,21.3,M,-12.5,M,1.0,0000*52"

@@ -11,7 +11,15 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from companion.errors import (
+from drivers.codecs.base import ByteCodec
+from drivers.codecs.ping360 import (
+    MAX_PAYLOAD_BYTES,
+    Ping360Codec,
+    decode_message,
+    encode_device_data,
+)
+from drivers.codecs.registry import make_codec
+from drivers.errors import (
     ChecksumError,
     ConfigError,
     InvalidMeasurementError,
@@ -19,15 +27,7 @@ from companion.errors import (
     TruncatedError,
     UnsupportedError,
 )
-from drivers.codec import ByteCodec
 from drivers.frames import Rejection, RejectReason, SonarPing
-from drivers.ping360 import (
-    MAX_PAYLOAD_BYTES,
-    Ping360Codec,
-    decode_message,
-    encode_device_data,
-)
-from drivers.registry import make_codec
 
 DATA = Path(__file__).parent / "data" / "ping360"
 EXAMPLE = bytes.fromhex(

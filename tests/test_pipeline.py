@@ -22,10 +22,10 @@ import models.bsmslnn
 import models.train_torch
 from calib.alpha_beta import load_calibration
 from companion import calibrate_cmd, evaluate, train_cmd
-from companion.errors import ConfigError, EstimatorError
 from companion.fusion import Trajectory
 from companion.sim.dataset import build_dataset, paper_specs
 from companion.table import cached_table
+from drivers.errors import ConfigError, EstimatorError
 from models.base import feature_names
 
 FAST = pipeline.TrainSettings(folds=2, max_epochs=3, patience=2, bsmslnn_max_iter=10)

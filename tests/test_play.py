@@ -25,7 +25,6 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from companion import play
-from companion.errors import ConfigError
 from companion.play import (
     LatenessStats,
     OutputSpec,
@@ -37,6 +36,7 @@ from companion.play import (
     slcan_encode,
 )
 from companion.session import SessionWriter, SourceSpec
+from drivers.errors import ConfigError
 
 ROOT = Path(__file__).resolve().parent.parent
 

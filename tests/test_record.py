@@ -51,7 +51,7 @@ flush_interval_s = 0.2
 def test_record_pty_and_virtual_can_then_replay_exactly(
     tmp_path: Path, pty_pair: tuple[int, str]
 ) -> None:
-    from drivers.dvl_can import DvlCanEncoder
+    from drivers.codecs.dvl_can import DvlCanEncoder
 
     master, port = pty_pair
     channel = f"rec-{uuid.uuid4().hex}"

@@ -15,7 +15,6 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from companion.errors import SessionError
 from companion.session import (
     SessionReader,
     SessionWriter,
@@ -23,6 +22,7 @@ from companion.session import (
     format_can_line,
     parse_can_line,
 )
+from drivers.errors import SessionError
 
 SOURCES = {"ins": SourceSpec("bytes", "vectornav"), "dvl": SourceSpec("can", "dvl_can")}
 

@@ -9,7 +9,6 @@ from pathlib import Path
 
 import pytest
 
-from companion.errors import ConfigError
 from companion.sim import cli
 from companion.sim.dataset import (
     MANIFEST,
@@ -19,6 +18,7 @@ from companion.sim.dataset import (
     paper_specs,
 )
 from companion.sim.plot import plot_session
+from drivers.errors import ConfigError
 
 
 def test_paper_preset_is_sized_for_the_paper_pipeline() -> None:

@@ -7,11 +7,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from companion.errors import ConfigError
 from companion.sim.processes import gauss_markov
 from companion.sim.rng import STREAMS, Streams
 from companion.sim.session_out import write_session
 from companion.sim.simulator import SimConfig, simulate, with_overrides
+from drivers.errors import ConfigError
 
 
 def _files(d: Path) -> dict[str, bytes]:

@@ -10,9 +10,9 @@ from typing import Any
 import numpy as np
 import pytest
 
-from companion.errors import ConfigError
+from drivers.codecs.ping360 import Ping360Codec, encode_device_data
+from drivers.errors import ConfigError
 from drivers.frames import Rejection, RejectReason, SonarFix, SonarPing
-from drivers.ping360 import Ping360Codec, encode_device_data
 from drivers.sonar import SonarFixConfig, SonarFixer
 
 C_MPS = 1500.0

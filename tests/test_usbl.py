@@ -13,12 +13,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from companion.errors import ConfigError, InvalidMeasurementError, ParseError, UnsupportedError
-from drivers.codec import ByteCodec
-from drivers.frames import Rejection, RejectReason, UsblFix
-from drivers.geodesy import GeoPoint, LocalFrame, UtmZone
-from drivers.nmea import build_sentence
-from drivers.usbl import (
+from drivers.codecs.base import ByteCodec
+from drivers.codecs.nmea import build_sentence
+from drivers.codecs.usbl import (
     MAX_RANGE_M,
     UsblCodec,
     encode_psimssb,
@@ -26,6 +23,9 @@ from drivers.usbl import (
     parse_psimssb,
     parse_psonlld,
 )
+from drivers.errors import ConfigError, InvalidMeasurementError, ParseError, UnsupportedError
+from drivers.frames import Rejection, RejectReason, UsblFix
+from drivers.geodesy import GeoPoint, LocalFrame, UtmZone
 
 DATA = Path(__file__).parent / "data" / "usbl"
 VECTORS = Path(__file__).resolve().parent / "data" / "testvectors"

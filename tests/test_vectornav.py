@@ -1,4 +1,4 @@
-"""Tests for the VectorNav $VNYMR codec (drivers.vectornav)."""
+"""Tests for the VectorNav $VNYMR codec (drivers.codecs.vectornav)."""
 
 from __future__ import annotations
 
@@ -10,7 +10,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from companion.errors import (
+from drivers.codecs.base import ByteCodec
+from drivers.codecs.framing import crc16_xmodem, nmea_xor
+from drivers.codecs.vectornav import ChecksumKind, VectorNavCodec, encode_vnymr, parse_vnymr
+from drivers.errors import (
     ChecksumError,
     ConfigError,
     InvalidMeasurementError,
@@ -18,10 +21,7 @@ from companion.errors import (
     TruncatedError,
     UnsupportedError,
 )
-from drivers.codec import ByteCodec
 from drivers.frames import Frame, InsFrame, Rejection, RejectReason
-from drivers.framing import crc16_xmodem, nmea_xor
-from drivers.vectornav import ChecksumKind, VectorNavCodec, encode_vnymr, parse_vnymr
 
 DATA = Path(__file__).parent / "data" / "vectornav"
 SHARED = Path(__file__).resolve().parent / "data" / "testvectors"

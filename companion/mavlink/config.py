@@ -1,6 +1,6 @@
 """The MAVLink adapter's settings: one frozen, validated dataclass.
 
-Every bad value raises :class:`~companion.errors.ConfigError` naming the key
+Every bad value raises :class:`~drivers.errors.ConfigError` naming the key
 (``mavlink.rates_hz.gps_input: ...``), so a typo in the field config is never silently ignored.
 :meth:`MavlinkConfig.from_mapping` builds one from a TOML table and rejects unknown keys.
 """
@@ -19,8 +19,8 @@ from typing import Any
 
 from pymavlink.dialects.v20 import ardupilotmega as mav2
 
-from companion.errors import ConfigError
 from companion.mavlink.link import parse_connection
+from drivers.errors import ConfigError
 
 
 class Output(enum.Enum):

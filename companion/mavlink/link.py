@@ -27,7 +27,7 @@ import time
 from dataclasses import dataclass
 from typing import Any, Protocol
 
-from companion.errors import ConfigError
+from drivers.errors import ConfigError
 
 _DEFAULT_BAUD = 115200
 _READ_SIZE = 65535

@@ -15,7 +15,7 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import BinaryIO
 
-from companion.errors import TransportError
+from drivers.errors import TransportError
 
 _STAMP = struct.Struct(">Q")
 

@@ -18,8 +18,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from companion.errors import ConfigError
 from companion.sim.scenarios import SCENARIOS
+from drivers.errors import ConfigError
 
 _SINGLE_DEFAULTS = {"scenario": "s1", "depth": 0.3, "duration": 180.0, "seed": 0, "speed": 1.0}
 

@@ -26,8 +26,8 @@ from typing import Any
 
 import numpy as np
 
-from companion.errors import ConfigError
 from companion.sim.simulator import SIMULATOR_VERSION, SimConfig, simulate, with_overrides
+from drivers.errors import ConfigError
 
 DATASET_FORMAT = "companion-dataset"
 DATASET_VERSION = 1

@@ -33,13 +33,13 @@ from companion.sim.rng import Streams
 from companion.sim.simulator import SIMULATOR_VERSION, SimResult, wrap_sod
 from companion.sim.sonar import GRAD, SAMPLE_TICK_S
 from companion.sim.timing import apply_wire_faults, serial_chunks
-from drivers.dvl_can import DvlCanEncoder, default_dbc_path
+from drivers.codecs.dvl_can import DvlCanEncoder, default_dbc_path
+from drivers.codecs.gga import encode_gga
+from drivers.codecs.ping360 import encode_device_data
+from drivers.codecs.usbl import encode_psimssb, encode_psonlld
+from drivers.codecs.vectornav import ChecksumKind, encode_vnymr
 from drivers.frames import DepthFrame, DvlFrame, InsFrame, ReferenceFix, SonarPing, UsblFix
 from drivers.geodesy import GeoPoint, LocalFrame
-from drivers.gga import encode_gga
-from drivers.ping360 import encode_device_data
-from drivers.usbl import encode_psimssb, encode_psonlld
-from drivers.vectornav import ChecksumKind, encode_vnymr
 
 FloatArray = npt.NDArray[np.floating[Any]]
 

@@ -15,7 +15,6 @@ from typing import Any
 
 import numpy as np
 
-from companion.errors import ConfigError
 from companion.sim.environment import CurrentConfig, Seabed, SeabedConfig, current_series
 from companion.sim.rng import Streams
 from companion.sim.scenarios import SCENARIOS, Plan, make_plan
@@ -40,6 +39,7 @@ from companion.sim.sonar import Landmark, SonarConfig, SonarSamples, place_landm
 from companion.sim.timing import HostConfig, TimeBase, WireConfig
 from companion.sim.vehicle import Trajectory, VehicleConfig, simulate_trajectory
 from companion.sim.waves import WaveConfig, WaveField
+from drivers.errors import ConfigError
 
 SIMULATOR_VERSION = 1
 

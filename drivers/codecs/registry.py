@@ -10,8 +10,8 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any, Literal
 
-from companion.errors import ConfigError
-from drivers.codec import ByteCodec, CanCodec
+from drivers.codecs.base import ByteCodec, CanCodec
+from drivers.errors import ConfigError
 
 SECONDS_PER_DAY = 86400.0
 
@@ -28,31 +28,31 @@ class CodecInfo:
 
 CODECS: dict[str, CodecInfo] = {
     "vectornav": CodecInfo(
-        "drivers.vectornav:VectorNavCodec",
+        "drivers.codecs.vectornav:VectorNavCodec",
         "bytes",
         None,
         "VectorNav ASCII $VNYMR (INS/AHRS) over serial",
     ),
     "gga": CodecInfo(
-        "drivers.gga:GgaCodec",
+        "drivers.codecs.gga:GgaCodec",
         "bytes",
         SECONDS_PER_DAY,
         "NMEA GGA reference (RTK GPS), UTC time of day",
     ),
     "usbl": CodecInfo(
-        "drivers.usbl:UsblCodec",
+        "drivers.codecs.usbl:UsblCodec",
         "bytes",
         SECONDS_PER_DAY,
         "USBL fixes $PSONLLD / $PSIMSSB over serial or UDP, UTC time of day",
     ),
     "ping360": CodecInfo(
-        "drivers.ping360:Ping360Codec",
+        "drivers.codecs.ping360:Ping360Codec",
         "bytes",
         None,
         "Blue Robotics Ping360 scanning sonar (Ping protocol)",
     ),
     "dvl_can": CodecInfo(
-        "drivers.dvl_can:DvlCanCodec",
+        "drivers.codecs.dvl_can:DvlCanCodec",
         "can",
         float(2**32) / 1000.0,
         "DVL (and depth) over CAN, decoded with a DBC",

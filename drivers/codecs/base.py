@@ -8,11 +8,10 @@ pseudo-terminal in a test and on a recorded session.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Iterator, Mapping
 from typing import Any, Protocol, runtime_checkable
 
-from companion.errors import ConfigError, ParseError
+from drivers.errors import ConfigError, ParseError
 from drivers.frames import Frame, Rejection, RejectReason
 
 
@@ -75,15 +74,3 @@ def check_options(codec: str, options: Mapping[str, Any], allowed: set[str]) -> 
             f"codec {codec!r}: unknown option(s) {', '.join(unknown)}; "
             f"known: {', '.join(sorted(allowed)) or '(none)'}"
         )
-
-
-def parse_float(text: bytes | str, name: str, raw: bytes) -> float:
-    """Parse a numeric field strictly: empty, non-numeric or non-finite is a ParseError."""
-    s = text.decode("ascii", "replace") if isinstance(text, bytes) else text
-    try:
-        v = float(s)
-    except ValueError:
-        raise ParseError(f"field {name}: not a number: {s!r}", raw=raw) from None
-    if not math.isfinite(v):
-        raise ParseError(f"field {name}: not finite: {s!r}", raw=raw, reason="not_finite")
-    return v

@@ -6,8 +6,6 @@ tell our own, expected failures (bad bytes, bad config, a transport that went aw
 
 from __future__ import annotations
 
-import enum
-
 
 class CompanionError(Exception):
     """Root of every error raised on purpose by this project."""
@@ -76,15 +74,3 @@ class SessionError(CompanionError):
 
 class EstimatorError(CompanionError):
     """An estimator was given inputs it cannot use (wrong shape, wrong order, untrained)."""
-
-
-class ErrorPolicy(enum.Enum):
-    """What a stream does with a frame that fails to decode.
-
-    RAISE stops at the first bad frame (tests, strict tools); LOG counts it and writes a log
-    line; YIELD counts it and hands the rejection to the caller (replay dumps, inspect).
-    """
-
-    RAISE = "raise"
-    LOG = "log"
-    YIELD = "yield"

@@ -24,17 +24,9 @@ import re
 from collections.abc import Iterator, Mapping
 from typing import Any
 
-from companion.errors import (
-    ConfigError,
-    InvalidMeasurementError,
-    ParseError,
-    TruncatedError,
-    UnsupportedError,
-)
-from drivers.codec import check_options
-from drivers.frames import Frame, ReferenceFix, Rejection
-from drivers.framing import LineFramer
-from drivers.nmea import (
+from drivers.codecs.base import check_options
+from drivers.codecs.framing import LineFramer
+from drivers.codecs.nmea import (
     build_sentence,
     decode_lines,
     hhmmss_to_seconds,
@@ -42,6 +34,14 @@ from drivers.nmea import (
     seconds_to_hhmmss,
     split_sentence,
 )
+from drivers.errors import (
+    ConfigError,
+    InvalidMeasurementError,
+    ParseError,
+    TruncatedError,
+    UnsupportedError,
+)
+from drivers.frames import Frame, ReferenceFix, Rejection
 
 N_FIELDS = 14
 MINUTE_DECIMALS = 7

@@ -41,7 +41,8 @@ from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 from typing import Any
 
-from companion.errors import (
+from drivers.codecs.base import check_options, rejection_from
+from drivers.errors import (
     ChecksumError,
     ConfigError,
     InvalidMeasurementError,
@@ -49,7 +50,6 @@ from companion.errors import (
     TruncatedError,
     UnsupportedError,
 )
-from drivers.codec import check_options, rejection_from
 from drivers.frames import Rejection, RejectReason, SonarPing
 
 SYNC = b"BR"
@@ -273,7 +273,7 @@ def encode_device_data(ping: SonarPing, src_device_id: int = 2, dst_device_id: i
 
 
 class Ping360Codec:
-    """Byte-stream parser for Ping360 messages (implements :class:`drivers.codec.ByteCodec`).
+    """Byte-stream parser for Ping360 messages (implements :class:`drivers.codecs.base.ByteCodec`).
 
     Every byte fed ends up in exactly one output, in order: the ``raw`` of a SonarPing or of a
     Rejection (so joining all ``raw`` gives back the stream). Resynchronisation:

@@ -226,13 +226,3 @@ def crc16_xmodem(payload: bytes) -> int:
         for _ in range(8):
             crc = ((crc << 1) ^ 0x1021) & 0xFFFF if crc & 0x8000 else (crc << 1) & 0xFFFF
     return crc
-
-
-def crc8_07(payload: bytes) -> int:
-    """CRC-8 (poly 0x07, init 0): Water Linked DVL serial sentences."""
-    crc = 0
-    for b in payload:
-        crc ^= b
-        for _ in range(8):
-            crc = ((crc << 1) ^ 0x07) & 0xFF if crc & 0x80 else (crc << 1) & 0xFF
-    return crc

@@ -30,18 +30,9 @@ import re
 from collections.abc import Iterator, Mapping, Sequence
 from typing import Any
 
-from companion.errors import (
-    ConfigError,
-    InvalidMeasurementError,
-    ParseError,
-    TruncatedError,
-    UnsupportedError,
-)
-from drivers.codec import check_options
-from drivers.frames import Frame, Rejection, UsblFix
-from drivers.framing import LineFramer
-from drivers.geodesy import GeoPoint, LocalFrame, UtmZone
-from drivers.nmea import (
+from drivers.codecs.base import check_options
+from drivers.codecs.framing import LineFramer
+from drivers.codecs.nmea import (
     build_sentence,
     decode_lines,
     hhmmss_to_seconds,
@@ -49,6 +40,15 @@ from drivers.nmea import (
     seconds_to_hhmmss,
     split_sentence,
 )
+from drivers.errors import (
+    ConfigError,
+    InvalidMeasurementError,
+    ParseError,
+    TruncatedError,
+    UnsupportedError,
+)
+from drivers.frames import Frame, Rejection, UsblFix
+from drivers.geodesy import GeoPoint, LocalFrame, UtmZone
 
 SENTENCES = ("PSONLLD", "PSIMSSB")
 

@@ -1,7 +1,7 @@
 """NMEA-0183 sentence helpers shared by the line-oriented codecs (GGA, VectorNav, USBL).
 
 A sentence is ``$<address>,<f1>,<f2>,...*HH`` where ``HH`` is the 8-bit XOR of every byte
-between ``$`` and ``*`` as two hex digits. The framer (:class:`drivers.framing.LineFramer`)
+between ``$`` and ``*`` as two hex digits. The framer (:class:`drivers.codecs.framing.LineFramer`)
 has already removed the line ending; these helpers take one line without it.
 
 Public API (kept small on purpose, other codecs import it):
@@ -14,7 +14,7 @@ Public API (kept small on purpose, other codecs import it):
 * :func:`hhmmss_to_seconds` / :func:`seconds_to_hhmmss` -- UTC time of day fields.
 * :func:`decode_lines` -- turn framer output into frames and counted rejections.
 
-Every parse function raises only :class:`companion.errors.ParseError` subclasses, each with
+Every parse function raises only :class:`drivers.errors.ParseError` subclasses, each with
 ``raw`` set to the whole line so a rejection keeps the exact bytes.
 
 Why our own helpers rather than pynmea2: the sentences we need are mostly proprietary
@@ -30,15 +30,15 @@ import math
 import re
 from collections.abc import Callable, Iterable, Iterator
 
-from companion.errors import (
+from drivers.codecs.base import rejection_from
+from drivers.codecs.framing import Discard, Line, nmea_xor
+from drivers.errors import (
     ChecksumError,
     InvalidMeasurementError,
     ParseError,
     TruncatedError,
 )
-from drivers.codec import rejection_from
 from drivers.frames import Frame, Rejection, RejectReason
-from drivers.framing import Discard, Line, nmea_xor
 
 _HEX = frozenset(b"0123456789abcdefABCDEF")
 _HEX_BYTES = b"0123456789abcdefABCDEF"

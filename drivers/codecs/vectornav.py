@@ -22,17 +22,17 @@ import math
 from collections.abc import Iterator, Mapping
 from typing import Any, Literal
 
-from companion.errors import (
+from drivers.codecs.base import check_options
+from drivers.codecs.framing import Line, LineFramer, crc16_xmodem, nmea_xor
+from drivers.codecs.nmea import decode_lines, is_hex, parse_decimal, split_body, split_checksum
+from drivers.errors import (
     ChecksumError,
     ConfigError,
     ParseError,
     TruncatedError,
     UnsupportedError,
 )
-from drivers.codec import check_options
 from drivers.frames import Frame, InsFrame, Rejection
-from drivers.framing import Line, LineFramer, crc16_xmodem, nmea_xor
-from drivers.nmea import decode_lines, is_hex, parse_decimal, split_body, split_checksum
 
 ADDRESS = "VNYMR"
 TAU = 2.0 * math.pi

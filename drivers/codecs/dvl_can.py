@@ -5,11 +5,11 @@ serial/Ethernet DVL, and a DBC file describes the frames that gateway sends. Thi
 those frames into :class:`~drivers.frames.DvlFrame` / :class:`~drivers.frames.DepthFrame`
 records and back (docs/dvl_can.md describes the default layout).
 
-* :func:`load_dbc` reads a DBC (``None``: the packaged ``drivers/dbc/dvl_default.dbc``).
+* :func:`load_dbc` reads a DBC (``None``: the packaged ``drivers/codecs/dbc/dvl_default.dbc``).
 * A *mapping* ties our field names (:data:`FIELDS`) to ``"Message.Signal"`` names of that DBC,
   so another gateway's DBC works without code changes. Units come from the DBC's unit strings
   and are converted to SI here, once.
-* :class:`DvlCanCodec` (a :class:`~drivers.codec.CanCodec`) pairs the frames of one DVL sample
+* :class:`DvlCanCodec` (a :class:`~drivers.codecs.base.CanCodec`) pairs the frames of one DVL sample
   by their rolling counter; :class:`DvlCanEncoder` writes frames for the simulator and tests.
 
 ``raw`` of every frame and rejection is the CAN frame as bytes (:func:`frame_bytes`): a 4-byte
@@ -35,8 +35,8 @@ from cantools.database.can import Message as DbcMessage
 from cantools.database.can import Signal as DbcSignal
 from cantools.database.errors import DecodeError, EncodeError
 
-from companion.errors import ConfigError, InvalidMeasurementError, ParseError
-from drivers.codec import CanMessageLike, check_options, rejection_from
+from drivers.codecs.base import CanMessageLike, check_options, rejection_from
+from drivers.errors import ConfigError, InvalidMeasurementError, ParseError
 from drivers.frames import DepthFrame, DvlFrame, Frame, Rejection, RejectReason
 
 __all__ = [
@@ -140,7 +140,7 @@ _Decoded = dict[str, float | None]
 
 
 def default_dbc_path() -> Path:
-    """Path of the packaged default DBC (``drivers/dbc/dvl_default.dbc``)."""
+    """Path of the packaged default DBC (``drivers/codecs/dbc/dvl_default.dbc``)."""
     return Path(__file__).with_name("dbc") / DEFAULT_DBC_NAME
 
 
