@@ -37,11 +37,11 @@ def _proc_mem_mib(pid: int) -> tuple[float, float]:
 def _train_bsmslnn(tmp: Path) -> Path:
     from threadpoolctl import threadpool_limits
 
-    from companion.fusion import reference_increments
     from companion.sim.session_out import write_session
     from companion.sim.simulator import SimConfig, simulate
     from companion.table import build_table
     from models.bsmslnn import train_bsmslnn
+    from models.trajectory import reference_increments
 
     s = tmp / "train_session"
     write_session(simulate(SimConfig(scenario="s2", duration_s=180.0, seed=99)), s)

@@ -19,7 +19,7 @@ not see them. Test trajectories are never passed in: this module only ever sees 
 (same names, K and seed give the same folds), so the two are compared like for like.
 
 One evaluation costs O(number of fixes), not O(rows), thanks to
-:class:`companion.fusion.FixSchedule`; see docs/fusion.md for the measured times.
+:class:`calib.algorithm1.FixSchedule`; see docs/fusion.md for the measured times.
 """
 
 from __future__ import annotations
@@ -34,11 +34,14 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from scipy.optimize import differential_evolution
 
-from companion.fusion import FixSchedule, FusionOptions, FusionParams, Trajectory
+from calib.algorithm1 import FixSchedule
+from calib.blend import FusionOptions, FusionParams
+from calib.folds import Fold, kfold_trajectories
+from calib.search import run_de
 from drivers.errors import ConfigError, EstimatorError
 from models.base import FloatArray, Prediction
+from models.trajectory import Trajectory
 
 CALIBRATION_FORMAT = "companion-calibration"
 CALIBRATION_VERSION = 1
@@ -47,43 +50,6 @@ CALIBRATION_VERSION = 1
 TrajectoryData = tuple[Trajectory, Prediction | FloatArray]
 #: ``increments_for_fold(fold, trajectory)``: predictions for a held-out trajectory of ``fold``.
 IncrementsForFold = Callable[["Fold", Trajectory], Prediction | FloatArray]
-
-
-@dataclass(frozen=True)
-class Fold:
-    """One cross-validation fold: trajectories to fit on and trajectories held out."""
-
-    index: int
-    fit: tuple[str, ...]
-    validation: tuple[str, ...]
-
-
-def kfold_trajectories(names: Sequence[str], k: int, seed: int) -> tuple[Fold, ...]:
-    """Split trajectory names into ``k`` folds; a trajectory is never split across folds.
-
-    Every name is in exactly one fold's ``validation`` and in the ``fit`` of every other fold.
-    The split depends only on (names, k, seed). Raises ConfigError if names repeat or
-    ``not 2 <= k <= len(names)``.
-    """
-    names = list(names)
-    if len(set(names)) != len(names):
-        raise ConfigError("kfold_trajectories: trajectory names must be unique")
-    if not 2 <= k <= len(names):
-        raise ConfigError(
-            f"kfold_trajectories: need 2 <= k <= {len(names)} trajectories, got k={k}"
-        )
-    order = np.random.default_rng(seed).permutation(len(names))
-    folds = []
-    for i, chunk in enumerate(np.array_split(order, k)):
-        held = set(chunk.tolist())
-        folds.append(
-            Fold(
-                index=i,
-                fit=tuple(n for j, n in enumerate(names) if j not in held),
-                validation=tuple(names[j] for j in sorted(held)),
-            )
-        )
-    return tuple(folds)
 
 
 @dataclass(frozen=True)
@@ -157,20 +123,6 @@ class _FoldSchedules:
         return out
 
 
-def _run_de(
-    objective: Callable[[FloatArray], float],
-    bounds: Sequence[tuple[float, float]],
-    seed: int,
-    maxiter: int,
-    popsize: int,
-    tol: float,
-) -> tuple[FloatArray, int]:
-    res = differential_evolution(
-        objective, bounds, rng=seed, maxiter=maxiter, popsize=popsize, tol=tol, polish=True
-    )
-    return np.asarray(res.x, dtype=np.float64), int(res.nfev)
-
-
 def fit_alpha_beta(
     trajectories_increments: Sequence[TrajectoryData],
     folds: int = 5,
@@ -198,7 +150,10 @@ def fit_alpha_beta(
     def objective(theta: FloatArray) -> float:
         return float(np.mean(fold_scores(theta)))
 
-    best, n_evals = _run_de(objective, [(0.0, 1.0), (0.0, 1.0)], seed, maxiter, popsize, tol)
+    found = run_de(
+        objective, [(0.0, 1.0), (0.0, 1.0)], seed=seed, maxiter=maxiter, popsize=popsize, tol=tol
+    )
+    best, n_evals = found.x, found.n_evals
     best = np.clip(best, 0.0, 1.0)
     scores = fold_scores(best)
     baseline = float(np.mean(fold_scores(np.array([1.0, 0.5]))))
@@ -272,7 +227,8 @@ def fit_adaptive(
     bounds = [log10_process_scale_bounds, log10_sonar_scale_bounds]
     if fit_beta:
         bounds.append((0.0, 1.0))
-    best, n_evals = _run_de(objective, bounds, seed, maxiter, popsize, tol)
+    found = run_de(objective, bounds, seed=seed, maxiter=maxiter, popsize=popsize, tol=tol)
+    best, n_evals = found.x, found.n_evals
     params, opts = unpack(best)
     scores = fold_scores(best)
     baseline = float(np.mean(fs.scores(lambda s: s.offsets_algorithm1(1.0, 0.5))))

@@ -16,8 +16,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any
 
+from calib.blend import FusionOptions, FusionParams
 from companion.config import EngineConfig
-from companion.fusion import FusionOptions, FusionParams, Health
+from companion.fusion.engine import Health
 from companion.nav import NavCore, NavSettings
 from drivers.errors import ConfigError
 from drivers.frames import Frame, Rejection, frame_kind

@@ -308,7 +308,7 @@ def load_config(
 def _engine(ctx: _Ctx, t: Mapping[str, Any], path: Path) -> EngineConfig:
     from dataclasses import fields as dc_fields
 
-    from companion.fusion import FusionOptions
+    from calib.blend import FusionOptions
 
     option_keys = {f.name for f in dc_fields(FusionOptions)}
     base = {"model", "fusion", "alpha", "beta", "dvl_hold_s", "max_sigma_m"}

@@ -41,7 +41,8 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from calib.alpha_beta import CalibrationResult, calibration_to_dict
-from companion.fusion import FixKind, FusionEngine, FusionOptions, FusionParams, Trajectory
+from calib.blend import FixKind, FusionOptions, FusionParams
+from companion.fusion.engine import FusionEngine
 from companion.pipeline import (
     PROTOCOLS,
     Audit,
@@ -65,6 +66,7 @@ from companion.pipeline import (
 from drivers.errors import ConfigError
 from models.base import FloatArray, Prediction, PropagationModel, feature_names
 from models.dead_reckoning import DeadReckoning
+from models.trajectory import Trajectory
 
 REPORT_FORMAT = "companion-evaluation"
 REPORT_VERSION = 1
@@ -190,7 +192,7 @@ def _run_job(job: _Job) -> dict[str, Any]:
         models[job.fold].save(path)
         out["path"] = str(path)
     elif job.task == "ekf":
-        from companion.ekf import tune_ekf
+        from companion.fusion.ekf import tune_ekf
 
         audit.record("tune:ekf", trajs)
         with threadpool_limits(1):
@@ -359,7 +361,7 @@ def _cal_summary(c: CalibrationResult) -> dict[str, Any]:
 
 
 def _ekf_params(d: dict[str, Any]) -> Any:
-    from companion.ekf import EkfParams
+    from companion.fusion.ekf import EkfParams
 
     return EkfParams(**d)
 
@@ -604,7 +606,7 @@ def fix_quality(trajs: Sequence[Trajectory]) -> dict[str, Any]:
 
 def _test_stage(run: _Run, ts: _TestSets) -> tuple[dict[str, Any], Positions]:
     """Tables 3, 4, 6, 7 and the improvements, on the test trajectories only."""
-    from companion.ekf import run_ekf
+    from companion.fusion.ekf import run_ekf
 
     ekf_params = _ekf_params(run.ekf["params"])
     scen = ts.scenarios
@@ -698,7 +700,7 @@ def _test_stage(run: _Run, ts: _TestSets) -> tuple[dict[str, Any], Positions]:
 
 def _timing_stage(run: _Run, ts: _TestSets) -> dict[str, Any]:
     """Table 5: per-step inference time of every model, measured now, on one thread."""
-    from companion.ekf import run_ekf
+    from companion.fusion.ekf import run_ekf
 
     first = ts.scenarios[0]
     plain = max(ts.by_scenario[first], key=lambda t: t.n_steps)

@@ -1,7 +1,7 @@
 """The navigation core of the service: frames in, navigation solutions out. No I/O.
 
 It turns the frontend's frames into the model's 20 Hz input rows, runs the
-:class:`~companion.fusion.FusionEngine`, and produces :class:`NavSolution` records for the
+:class:`~companion.fusion.engine.FusionEngine`, and produces :class:`NavSolution` records for the
 MAVLink adapter. The rules are those of the training table (:mod:`companion.table`), so the
 service sees what the model was trained on:
 
@@ -29,19 +29,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from companion.fusion import (
-    Estimate,
-    FixDecision,
-    FixKind,
-    FusionEngine,
-    FusionOptions,
-    FusionParams,
-    Health,
-)
-from companion.mavlink.messages import NavSolution
-from companion.table import fix_variance_m2, ins_features
+from calib.blend import FixKind, FusionOptions, FusionParams
+from companion.fusion.engine import Estimate, FixDecision, FusionEngine, Health
+from companion.fusion.solution import NavSolution
 from drivers.frames import DepthFrame, DvlFrame, Frame, InsFrame, SonarFix, UsblFix
 from models.base import DEPTH_FEATURE, FloatArray, PropagationModel, Stepper
+from models.features import fix_variance_m2, ins_features
 
 
 @dataclass(frozen=True)

@@ -38,28 +38,17 @@ from typing import Any
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from calib.alpha_beta import (
-    CalibrationResult,
-    Fold,
-    fit_adaptive,
-    fit_alpha_beta,
-    kfold_trajectories,
-    load_calibration,
-)
-from companion.fusion import (
-    FusionOptions,
-    FusionParams,
-    Trajectory,
-    algorithm1_vectorized,
-    r2,
-    reference_increments,
-    replay_trajectory,
-    rmse,
-)
+from calib.algorithm1 import algorithm1_vectorized
+from calib.alpha_beta import CalibrationResult, fit_adaptive, fit_alpha_beta, load_calibration
+from calib.blend import FusionOptions, FusionParams
+from calib.folds import Fold, kfold_trajectories
+from calib.metrics import r2, rmse
+from companion.fusion.engine import replay_trajectory
 from companion.sim.dataset import load_dataset
 from drivers.errors import ConfigError, EstimatorError
 from models.base import DEPTH_FEATURE, FloatArray, Prediction, PropagationModel, feature_names
 from models.dead_reckoning import DeadReckoning
+from models.trajectory import Trajectory, reference_increments
 
 #: Learned propagation models (``companion train --model``).
 LEARNED_KINDS: tuple[str, ...] = ("dnn", "lstm", "bsmslnn")
@@ -660,8 +649,8 @@ def score(runs: Sequence[tuple[Trajectory, FloatArray]]) -> dict[str, Any]:
 
     Pooled RMSE: ``sqrt(sum of squared 2-D errors / rows)`` over all reference rows. Pooled
     R^2: ``1 - sum SS_res / sum SS_tot``, each trajectory's ``SS_tot`` about its own mean (so
-    trajectories far apart do not inflate it); per trajectory it is :func:`companion.fusion.r2`.
-    Raises EstimatorError as :func:`companion.fusion.rmse` does.
+    trajectories far apart do not inflate it); per trajectory it is :func:`calib.metrics.r2`.
+    Raises EstimatorError as :func:`calib.metrics.rmse` does.
     """
     if not runs:
         raise EstimatorError("score: no trajectories")

@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from companion.fusion import Trajectory
+from models.trajectory import Trajectory
 
 NAMES = {
     "dead_reckoning": "Dead reckoning",

@@ -32,11 +32,12 @@ from typing import Any
 import numpy as np
 
 from companion import __version__
-from companion.fusion import Trajectory
 from companion.replay import SessionDecoder
 from drivers.errors import EstimatorError, SessionError
 from drivers.frames import DepthFrame, DvlFrame, InsFrame, ReferenceFix, SonarFix, UsblFix
 from models.base import FloatArray, feature_names
+from models.features import fix_variance_m2, ins_features
+from models.trajectory import Trajectory
 
 TABLE_VERSION = 1
 
@@ -52,26 +53,6 @@ class TableStats:
     rows_without_reference: int
     usbl_fixes: int
     sonar_fixes: int
-
-
-def ins_features(f: InsFrame) -> tuple[float, ...]:
-    """The 9 INS columns of x_h: heading, pitch, roll, body rates, body specific force.
-
-    Shared with the live service (:mod:`companion.nav`), so both build the same rows.
-    """
-    return (
-        f.heading_rad,
-        f.pitch_rad,
-        f.roll_rad,
-        *f.angular_rate_body_radps,
-        *f.specific_force_body_mps2,
-    )
-
-
-def fix_variance_m2(fix: UsblFix | SonarFix) -> float:
-    """Per-axis variance of a fix from its 1-sigma radial (DRMS) accuracy; NaN if unknown."""
-    acc = fix.horizontal_accuracy_m
-    return acc * acc / 2.0 if acc is not None and acc > 0 else math.nan
 
 
 def _interp(t: FloatArray, ts: FloatArray, vs: FloatArray, gap_s: float) -> FloatArray:

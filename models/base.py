@@ -85,6 +85,24 @@ class Prediction:
     variance_m2: FloatArray | None
 
 
+def as_prediction(predictions: Prediction | FloatArray, n: int) -> Prediction:
+    """Accept a Prediction or bare increments (N, 2); raise EstimatorError on a wrong length."""
+    p = (
+        predictions
+        if isinstance(predictions, Prediction)
+        else Prediction(np.asarray(predictions, dtype=np.float64), None)
+    )
+    if p.increment_m.shape != (n, 2):
+        raise EstimatorError(
+            f"predictions have shape {p.increment_m.shape}, trajectory needs ({n}, 2)"
+        )
+    if p.variance_m2 is not None and np.shape(p.variance_m2) != (n, 2):
+        raise EstimatorError(
+            f"prediction variances have shape {np.shape(p.variance_m2)}, need ({n}, 2)"
+        )
+    return p
+
+
 @runtime_checkable
 class Stepper(Protocol):
     """Online use of a model at 20 Hz: one input row in, one increment out."""

@@ -27,7 +27,7 @@ age ``a`` of the oldest held value::
 ``sigma_v`` is the DVL velocity noise and ``accel_sigma`` how fast the true velocity may drift
 away from the held one. Past ``hold_s`` (and before the first valid row) the model does not
 know: the increment is NaN and its variance +inf. The fusion engine treats such a step as "no
-propagation" and flags it (see :mod:`companion.fusion`).
+propagation" and flags it (see :mod:`companion.fusion.engine`).
 
 The model has no trained weights; its file stores only the settings and feature names.
 """

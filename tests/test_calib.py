@@ -11,25 +11,22 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from calib.algorithm1 import algorithm1
 from calib.alpha_beta import (
     CALIBRATION_VERSION,
-    Fold,
     calibration_to_dict,
     fit_adaptive,
     fit_alpha_beta,
-    kfold_trajectories,
     load_calibration,
     save_calibration,
 )
-from companion.fusion import (
-    FusionOptions,
-    Trajectory,
-    algorithm1,
-    rmse_pooled,
-    run_trajectory,
-)
+from calib.blend import FusionOptions
+from calib.folds import Fold, kfold_trajectories
+from calib.metrics import rmse_pooled
+from companion.fusion.engine import run_trajectory
 from drivers.errors import ConfigError
 from models.base import Prediction
+from models.trajectory import Trajectory
 
 
 def make_traj(

@@ -6,10 +6,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
-from hypothesis import strategies as st
-
-from companion.ekf import (
+from companion.fusion.ekf import (
     DvlStep,
     EkfInputs,
     EkfParams,
@@ -25,10 +22,16 @@ from companion.ekf import (
     tune_ekf,
     update,
 )
-from companion.fusion import FixKind, FixReason, FusionParams, Trajectory, rmse, run_trajectory
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from calib.blend import FixKind, FixReason, FusionParams
+from calib.metrics import rmse
+from companion.fusion.engine import run_trajectory
 from drivers.errors import ConfigError, EstimatorError
 from models.base import BASE_FEATURES
 from models.dead_reckoning import DeadReckoning
+from models.trajectory import Trajectory
 
 COL = {n: i for i, n in enumerate(BASE_FEATURES)}
 

@@ -10,27 +10,20 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from companion.fusion import (
+from calib.algorithm1 import FixSchedule, algorithm1, algorithm1_vectorized
+from calib.blend import FixKind, FixReason, FusionOptions, FusionParams
+from calib.metrics import r2, rmse
+from companion.fusion.engine import (
     EstimateSource,
-    FixKind,
-    FixReason,
-    FixSchedule,
     FusionEngine,
-    FusionOptions,
-    FusionParams,
     Health,
     ReplayStepper,
-    Trajectory,
-    algorithm1,
-    algorithm1_vectorized,
-    r2,
-    reference_increments,
     replay_trajectory,
-    rmse,
     run_trajectory,
 )
 from drivers.errors import ConfigError, EstimatorError
 from models.base import Prediction
+from models.trajectory import Trajectory, reference_increments
 
 NAN2 = (math.nan, math.nan)
 

@@ -23,12 +23,12 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from pymavlink.dialects.v20 import ardupilotmega as mav2
 
+from companion.fusion.solution import NavSolution
 from companion.mavlink import (
     Acceptance,
     EventKind,
     MavlinkAdapter,
     MavlinkConfig,
-    NavSolution,
     OriginPhase,
     Output,
     StalePolicy,

@@ -12,6 +12,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from pymavlink.dialects.v20 import ardupilotmega as mav2
 
+from companion.fusion.solution import NavSolution
 from companion.mavlink.geo import (
     ARDUPILOT_SCALING_M_PER_E7,
     VehicleFrame,
@@ -24,7 +25,6 @@ from companion.mavlink.messages import (
     HDOP_MAX,
     YAW_VARIANCE_UNKNOWN_RAD2,
     GpsQualityMap,
-    NavSolution,
     build_gps_input,
     build_heartbeat,
     build_request_message,

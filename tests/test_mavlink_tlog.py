@@ -12,8 +12,9 @@ from pathlib import Path
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mav2
 
+from companion.fusion.solution import NavSolution
 from companion.mavlink.geo import VehicleFrame
-from companion.mavlink.messages import NavSolution, build_heartbeat, build_vision_position_estimate
+from companion.mavlink.messages import build_heartbeat, build_vision_position_estimate
 from companion.mavlink.tlog import TlogWriter, iter_tlog_records
 from drivers.errors import TransportError
 from drivers.geodesy import GeoPoint, LocalFrame

@@ -13,20 +13,20 @@ import math
 from pathlib import Path
 from typing import Any
 
+import companion.fusion.ekf
 import numpy as np
 import pytest
 
-import companion.ekf
 import companion.pipeline as pipeline
 import models.bsmslnn
 import models.train_torch
 from calib.alpha_beta import load_calibration
 from companion import calibrate_cmd, evaluate, train_cmd
-from companion.fusion import Trajectory
 from companion.sim.dataset import build_dataset, paper_specs
 from companion.table import cached_table
 from drivers.errors import ConfigError, EstimatorError
 from models.base import feature_names
+from models.trajectory import Trajectory
 
 FAST = pipeline.TrainSettings(folds=2, max_epochs=3, patience=2, bsmslnn_max_iter=10)
 
@@ -117,7 +117,7 @@ def evaluated(data_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> dict[
         mp.setattr(models.bsmslnn, "train_bsmslnn", wrap_bsm(models.bsmslnn.train_bsmslnn))
         mp.setattr(pipeline, "fit_alpha_beta", wrap_fit("fit_alpha_beta", pipeline.fit_alpha_beta))
         mp.setattr(pipeline, "fit_adaptive", wrap_fit("fit_adaptive", pipeline.fit_adaptive))
-        mp.setattr(companion.ekf, "tune_ekf", wrap_ekf(companion.ekf.tune_ekf))
+        mp.setattr(companion.fusion.ekf, "tune_ekf", wrap_ekf(companion.fusion.ekf.tune_ekf))
         result = evaluate.run_evaluation(data_dir, report, cfg)
     return {"result": result, "report": report, "seen": seen}
 

@@ -17,7 +17,7 @@ from companion.mavlink.autopilot import Acceptance, AutopilotState, StatusText
 from companion.mavlink.config import MavlinkConfig, Output, StalePolicy, load_signing_key
 from companion.mavlink.gpstime import gps_week_time
 from companion.mavlink.link import Endpoint, LinkKind, open_link, parse_connection
-from companion.mavlink.messages import GpsQualityMap, NavSolution
+from companion.mavlink.messages import GpsQualityMap
 from companion.mavlink.origin import OriginPhase, OriginStatus
 from companion.mavlink.tlog import TlogWriter, iter_tlog_records
 
@@ -32,7 +32,6 @@ __all__ = [
     "MavlinkConfig",
     "MavlinkEvent",
     "MavlinkStatus",
-    "NavSolution",
     "OriginPhase",
     "OriginStatus",
     "Output",

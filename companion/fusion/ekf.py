@@ -39,13 +39,14 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.optimize import differential_evolution
 
-from calib.alpha_beta import Fold, kfold_trajectories
-from companion.fusion import FixKind, FixReason, Trajectory, has_fix
+from calib.blend import FixGateSettings, FixKind, FixReason, Gate
+from calib.folds import Fold, kfold_trajectories
+from calib.search import run_de
 from drivers.errors import ConfigError, EstimatorError
 from models.base import FloatArray
 from models.dead_reckoning import DeadReckoning, DeadReckoningSettings
+from models.trajectory import Trajectory, has_fix
 
 STATE_NAMES: tuple[str, ...] = ("north_m", "east_m", "dvl_scale", "heading_bias_rad")
 _H = np.hstack([np.eye(2), np.zeros((2, 2))])
@@ -71,7 +72,7 @@ def angle_residual(a: FloatArray, b: FloatArray) -> FloatArray:
 
 
 @dataclass(frozen=True)
-class EkfParams:
+class EkfParams(FixGateSettings):
     """Noise and gating settings of the EKF (per axis; units in the names).
 
     ``q_position_m2ps``: position random walk (unmodelled motion); ``dvl_sigma_mps``: DVL noise;
@@ -116,15 +117,6 @@ class EkfParams:
             )
         if self.gate_max_rejections < 0:
             raise ConfigError("EkfParams.gate_max_rejections must be >= 0")
-
-    @property
-    def gate_d2(self) -> float:
-        """Chi-square quantile (2 dof) of ``gate_probability``."""
-        return -2.0 * math.log1p(-self.gate_probability)
-
-    def var_scale(self, kind: FixKind) -> float:
-        """Variance multiplier of one fix kind."""
-        return self.usbl_var_scale if kind is FixKind.USBL else self.sonar_var_scale
 
 
 @dataclass(frozen=True)
@@ -236,11 +228,6 @@ def process_noise(mean: FloatArray, u: DvlStep, params: EkfParams) -> FloatArray
     else:
         qp = params.lost_process_var_m2ps * u.dt_s
     return np.diag([qp, qp, params.q_scale_1ps * u.dt_s, params.q_bias_rad2ps * u.dt_s])
-
-
-def measurement_jacobian() -> FloatArray:
-    """H (2, 4): a fix observes the position directly."""
-    return np.array(_H)
 
 
 # --------------------------------------------------------------------------------------------
@@ -411,9 +398,7 @@ def run_ekf(traj: Trajectory | EkfInputs, params: EkfParams | None = None) -> Ek
     p33 = float(c0[3, 3])
     qpos, sig2 = prm.q_position_m2ps, prm.dvl_sigma_mps**2
     qs, qb, qlost = prm.q_scale_1ps, prm.q_bias_rad2ps, prm.lost_process_var_m2ps
-    gate = prm.gate_d2 if prm.gating else math.inf
-    max_rej = prm.gate_max_rejections
-    in_row = 0
+    gate = Gate(prm.gating, prm.gate_d2, prm.gate_max_rejections)
     fix_rows = inp.has_usbl | inp.has_sonar
     cos, sin = math.cos, math.sin
     rows = zip(
@@ -465,16 +450,13 @@ def run_ekf(traj: Trajectory | EkfInputs, params: EkfParams | None = None) -> Ek
                 y = np.array(fx.ne) - mean[:2]
                 sm = cov[:2, :2] + r * np.eye(2)
                 d2 = float(y @ np.linalg.solve(sm, y))
-                reason = FixReason.ACCEPTED
-                if not d2 <= gate:
-                    if not (max_rej and in_row >= max_rej):
-                        in_row += 1
-                        counts[f"{fx.kind.value}_{FixReason.GATED.value}"] += 1
-                        continue
-                    reason = FixReason.REACQUIRED
+                reason = gate.decide(d2)
+                if reason is FixReason.GATED:
+                    counts[f"{fx.kind.value}_{reason.value}"] += 1
+                    continue
+                if reason is FixReason.REACQUIRED:
                     cov[0, 0] += y[0] ** 2
                     cov[1, 1] += y[1] ** 2
-                in_row = 0
                 counts[f"{fx.kind.value}_{reason.value}"] += 1
                 mean, cov = _joseph(mean, cov, y, r)
             pn, pe, sc, bi = (float(v) for v in mean)
@@ -583,24 +565,17 @@ def tune_ekf(
     if len(b) != len(TUNED):
         raise ConfigError(f"tune_ekf: need {len(TUNED)} bounds ({', '.join(n for n, _ in TUNED)})")
     objective = _EkfObjective(fold_inputs, prm)
-    res = differential_evolution(
-        objective,
-        b,
-        rng=seed,
-        maxiter=maxiter,
-        popsize=popsize,
-        tol=1e-3,
-        polish=False,
+    found = run_de(
+        objective, b, seed=seed, maxiter=maxiter, popsize=popsize, tol=1e-3, polish=False,
         workers=workers,
-        updating="deferred" if workers != 1 else "immediate",
-    )
-    best = np.asarray(res.x, dtype=np.float64)
+    )  # fmt: skip
+    best = found.x
     scores = objective.fold_scores(best)
     return EkfTuneResult(
         params=_params_from(best, prm),
         fold_scores=tuple(scores),
         mean_val_rmse=float(np.mean(scores)),
-        n_evals=int(res.nfev),
+        n_evals=found.n_evals,
         seconds=time.perf_counter() - started,
         seed=seed,
         folds=split,

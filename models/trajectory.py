@@ -1,0 +1,110 @@
+"""One run at the 20 Hz base rate as arrays: model inputs, reference track and fixes.
+
+The table every offline step works on (training labels, calibration, evaluation): built from a
+recorded session by :mod:`companion.research.table`, consumed by the models' training, by
+:mod:`calib` and by the estimators' whole-run entry points.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+from drivers.errors import EstimatorError
+from models.base import FloatArray
+
+BoolArray = npt.NDArray[np.bool_]
+
+
+def _frozen_array(a: object, shape: tuple[int | None, ...], what: str) -> FloatArray:
+    arr = np.array(a, dtype=np.float64)  # a copy, so the caller's array may change freely
+    if arr.ndim != len(shape) or any(
+        s is not None and s != n for s, n in zip(shape, arr.shape, strict=True)
+    ):
+        raise EstimatorError(f"Trajectory.{what} has shape {arr.shape}, expected {shape}")
+    arr.setflags(write=False)
+    return arr
+
+
+@dataclass(frozen=True, eq=False)
+class Trajectory:
+    """One run at the 20 Hz base rate, N steps, in the local metric frame [north, east] (m).
+
+    ``x`` (N, d): model inputs, columns ``feature_names``. ``dt_s`` (N,): step durations.
+    ``truth_ne`` (N, 2): reference (RTK) position after step i, NaN where missing; evaluation
+    only. ``p0_ne`` (2,): position before step 0. ``usbl_ne``/``sonar_ne`` (N, 2): fix available
+    at step i (NaN where none); ``usbl_var_m2``/``sonar_var_m2`` (N,): its per-axis variance (NaN
+    where none or unknown). ``usbl_latency_s``/``sonar_latency_s`` (N,) or None: how long before
+    its arrival the fix was valid (for latency compensation; None = no latency information).
+    ``depth_m``: the run's nominal immersion depth (the per-row depth is the ``depth_m`` column
+    of ``x`` when present). Arrays are stored as read-only float64 copies.
+
+    Raises EstimatorError if a shape does not match.
+    """
+
+    x: FloatArray
+    feature_names: tuple[str, ...]
+    dt_s: FloatArray
+    truth_ne: FloatArray
+    p0_ne: FloatArray
+    usbl_ne: FloatArray
+    sonar_ne: FloatArray
+    usbl_var_m2: FloatArray
+    sonar_var_m2: FloatArray
+    name: str
+    depth_m: float = math.nan
+    usbl_latency_s: FloatArray | None = None
+    sonar_latency_s: FloatArray | None = None
+
+    def __post_init__(self) -> None:
+        x = _frozen_array(self.x, (None, None), "x")
+        n = x.shape[0]
+        object.__setattr__(self, "x", x)
+        object.__setattr__(self, "feature_names", tuple(self.feature_names))
+        if len(self.feature_names) != x.shape[1]:
+            raise EstimatorError(
+                f"Trajectory {self.name}: {len(self.feature_names)} feature names for {x.shape[1]} columns"
+            )
+        for name, shape in (
+            ("dt_s", (n,)),
+            ("truth_ne", (n, 2)),
+            ("p0_ne", (2,)),
+            ("usbl_ne", (n, 2)),
+            ("sonar_ne", (n, 2)),
+            ("usbl_var_m2", (n,)),
+            ("sonar_var_m2", (n,)),
+        ):
+            object.__setattr__(self, name, _frozen_array(getattr(self, name), shape, name))
+        for name in ("usbl_latency_s", "sonar_latency_s"):
+            if getattr(self, name) is not None:
+                object.__setattr__(self, name, _frozen_array(getattr(self, name), (n,), name))
+        if not np.all(np.isfinite(self.dt_s) & (self.dt_s > 0)):
+            raise EstimatorError(f"Trajectory {self.name}: dt_s must be finite and > 0")
+        if not np.all(np.isfinite(self.p0_ne)):
+            raise EstimatorError(f"Trajectory {self.name}: p0_ne must be finite")
+        object.__setattr__(self, "depth_m", float(self.depth_m))
+
+    @property
+    def n_steps(self) -> int:
+        """Number of 20 Hz steps N."""
+        return int(self.x.shape[0])
+
+    @property
+    def t_s(self) -> FloatArray:
+        """Time at the end of each step (s), from 0 before step 0."""
+        return np.cumsum(self.dt_s)
+
+
+def has_fix(ne: FloatArray) -> BoolArray:
+    """True at the rows (N, 2) where a fix exists (both coordinates finite)."""
+    return np.asarray(np.all(np.isfinite(ne), axis=-1))
+
+
+def reference_increments(truth_ne: FloatArray, p0_ne: FloatArray) -> FloatArray:
+    """Increments (N, 2) that reproduce ``truth_ne`` from ``p0_ne`` (the oracle model)."""
+    truth = np.asarray(truth_ne, dtype=np.float64)
+    prev = np.vstack([np.asarray(p0_ne, dtype=np.float64)[None, :], truth[:-1]])
+    return truth - prev
