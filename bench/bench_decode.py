@@ -136,7 +136,7 @@ def main() -> None:
         f"  {'dvl_can':<10} {n / dt:>10,.0f} frames/s  {len(msgs) * n / run_can() / dt:>10,.0f} CAN msgs/s"
     )
 
-    from companion.replay import SessionDecoder
+    from companion.session.replay import SessionDecoder
     from companion.sim.session_out import write_session
     from companion.sim.simulator import SimConfig, simulate
 

@@ -37,9 +37,9 @@ def _proc_mem_mib(pid: int) -> tuple[float, float]:
 def _train_bsmslnn(tmp: Path) -> Path:
     from threadpoolctl import threadpool_limits
 
+    from companion.research.table import build_table
     from companion.sim.session_out import write_session
     from companion.sim.simulator import SimConfig, simulate
-    from companion.table import build_table
     from models.bsmslnn import train_bsmslnn
     from models.trajectory import reference_increments
 
@@ -61,7 +61,7 @@ def run_one(tmp: Path, session: Path, model: str, seconds: float) -> dict[str, f
     import socket
 
     from companion.mavlink.bench_autopilot import BenchAutopilot
-    from companion.play import play_session
+    from companion.session.play import play_session
 
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind(("127.0.0.1", 0))

@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
-from companion.session import SourceSpec
+from companion.session.format import SourceSpec
 from drivers.codecs.registry import codec_info
 from drivers.errors import ConfigError
 from drivers.geodesy import GeoPoint

@@ -6,7 +6,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from companion.inspect import inspect_session
+from companion.session.inspect import inspect_session
 
 EXAMPLE = Path(__file__).resolve().parent.parent / "docs" / "examples" / "write_session.py"
 

@@ -6,6 +6,11 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from calib.blend import FixKind, FixReason, FusionParams
+from calib.metrics import rmse
 from companion.fusion.ekf import (
     DvlStep,
     EkfInputs,
@@ -22,11 +27,6 @@ from companion.fusion.ekf import (
     tune_ekf,
     update,
 )
-from hypothesis import given, settings
-from hypothesis import strategies as st
-
-from calib.blend import FixKind, FixReason, FusionParams
-from calib.metrics import rmse
 from companion.fusion.engine import run_trajectory
 from drivers.errors import ConfigError, EstimatorError
 from models.base import BASE_FEATURES

@@ -13,17 +13,19 @@ import math
 from pathlib import Path
 from typing import Any
 
-import companion.fusion.ekf
 import numpy as np
 import pytest
 
-import companion.pipeline as pipeline
+import companion.fusion.ekf
+import companion.research.pipeline as pipeline
 import models.bsmslnn
 import models.train_torch
 from calib.alpha_beta import load_calibration
-from companion import calibrate_cmd, evaluate, train_cmd
+from companion.research import calibrate as calibrate_cmd
+from companion.research import evaluate
+from companion.research import train as train_cmd
+from companion.research.table import cached_table
 from companion.sim.dataset import build_dataset, paper_specs
-from companion.table import cached_table
 from drivers.errors import ConfigError, EstimatorError
 from models.base import feature_names
 from models.trajectory import Trajectory

@@ -24,8 +24,9 @@ import serial
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from companion import play
-from companion.play import (
+from companion.session import play
+from companion.session.format import SessionWriter, SourceSpec
+from companion.session.play import (
     LatenessStats,
     OutputSpec,
     Player,
@@ -35,7 +36,6 @@ from companion.play import (
     play_session,
     slcan_encode,
 )
-from companion.session import SessionWriter, SourceSpec
 from drivers.errors import ConfigError
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -561,7 +561,7 @@ def test_sigterm_stops_cleanly(tmp_path: Path) -> None:
         [
             sys.executable,
             "-m",
-            "companion.play",
+            "companion.session.play",
             str(path),
             "--map",
             "ins=pty",

@@ -13,10 +13,10 @@ import can
 import pytest
 
 from companion.config import load_config
-from companion.inspect import inspect_session
-from companion.record import Recorder
-from companion.replay import SessionDecoder
-from companion.session import SessionReader
+from companion.session.format import SessionReader
+from companion.session.inspect import inspect_session
+from companion.session.record import Recorder
+from companion.session.replay import SessionDecoder
 from drivers.frames import DvlFrame, InsFrame, Rejection
 
 VNYMR = b"$VNYMR,+100.949,-007.330,+000.715,-00.0049,-00.2449,+00.5397,-01.258,-00.100,-09.701,-00.000018,+00.001122,-00.000551*69\r\n"

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from companion.sdnotify import Notifier, WatchdogPinger
+from companion.service.sdnotify import Notifier, WatchdogPinger
 
 
 @pytest.fixture
@@ -94,7 +94,7 @@ def test_no_socket_is_a_noop() -> None:
 
 
 def test_relative_path_is_refused_with_a_warning(caplog: pytest.LogCaptureFixture) -> None:
-    with caplog.at_level(logging.WARNING, logger="companion.sdnotify"):
+    with caplog.at_level(logging.WARNING, logger="companion.service.sdnotify"):
         n = Notifier.from_env({"NOTIFY_SOCKET": "relative/notify.sock"})
     assert not n.enabled
     assert not n.ready()
@@ -103,7 +103,7 @@ def test_relative_path_is_refused_with_a_warning(caplog: pytest.LogCaptureFixtur
 
 def test_send_error_is_logged_not_raised(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
     n = Notifier(str(tmp_path / "nobody-listens.sock"))
-    with caplog.at_level(logging.WARNING, logger="companion.sdnotify"):
+    with caplog.at_level(logging.WARNING, logger="companion.service.sdnotify"):
         assert n.enabled
         assert not n.ready()
         assert not n.watchdog()

@@ -29,8 +29,8 @@ import pytest
 from companion.config import EngineConfig, load_config
 from companion.mavlink.bench_autopilot import BenchAutopilot
 from companion.mavlink.geo import ardupilot_ne
-from companion.service import replay_to_mavlink, run_service
-from companion.session import SessionReader
+from companion.service.run import replay_to_mavlink, run_service
+from companion.session.format import SessionReader
 from companion.sim.session_out import write_session
 from companion.sim.simulator import SimConfig, simulate
 from drivers.geodesy import GeoPoint, LocalFrame
@@ -200,7 +200,7 @@ def _free_udp_port() -> int:
 def test_play_feeds_pty_virtual_can_and_udp_and_run_reads_them(
     session: Path, tmp_path: Path
 ) -> None:
-    from companion.play import play_session
+    from companion.session.play import play_session
 
     link = tmp_path / "ins-pty"
     channel = f"bench-{uuid.uuid4().hex}"

@@ -15,7 +15,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from companion.session import (
+from companion.session.format import (
     SessionReader,
     SessionWriter,
     SourceSpec,
@@ -151,7 +151,7 @@ def test_existing_session_is_not_overwritten(tmp_path: Path) -> None:
 
 WRITER = """
 import sys, time
-from companion.session import SessionWriter, SourceSpec
+from companion.session.format import SessionWriter, SourceSpec
 w = SessionWriter(sys.argv[1], {"ins": SourceSpec("bytes", "vectornav")}, flush_interval_s=0.2)
 i = 0
 while True:

@@ -14,9 +14,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from companion.inspect import inspect_session
-from companion.replay import decode_session
-from companion.session import SessionReader
+from companion.session.format import SessionReader
+from companion.session.inspect import inspect_session
+from companion.session.replay import decode_session
 from companion.sim.session_out import TRUTH_COLUMNS, write_session
 from companion.sim.simulator import SimConfig, SimResult, simulate, with_overrides
 from drivers.frames import DvlFrame, Frame, Rejection, SonarFix, UsblFix, frame_kind

@@ -1,6 +1,6 @@
 """PNG plot of a session: the track with its RTK reference, USBL fixes and sonar fixes.
 
-The session is decoded through the real drivers (:func:`companion.replay.decode_session`),
+The session is decoded through the real drivers (:func:`companion.session.replay.decode_session`),
 so the plot shows what the bridge sees; for a simulated session the exact track
 (``truth.csv``) is drawn too and the fixes' errors are plotted against time. Works on recorded
 field sessions as well (without the truth panel). Uses matplotlib's Agg backend (no display).
@@ -37,7 +37,7 @@ def _read_truth(path: Path) -> dict[str, FloatArray] | None:
 
 
 def _collect(session: Path) -> dict[str, list[Any]]:
-    from companion.replay import decode_session
+    from companion.session.replay import decode_session
 
     out: dict[str, list[Any]] = {"rtk": [], "usbl": [], "sonar": []}
     for item in decode_session(session):

@@ -28,7 +28,7 @@ import can
 import numpy as np
 import numpy.typing as npt
 
-from companion.session import SessionWriter, SourceSpec
+from companion.session.format import SessionWriter, SourceSpec
 from companion.sim.rng import Streams
 from companion.sim.simulator import SIMULATOR_VERSION, SimResult, wrap_sod
 from companion.sim.sonar import GRAD, SAMPLE_TICK_S

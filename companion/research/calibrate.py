@@ -15,7 +15,7 @@ import argparse
 import sys
 
 from calib.alpha_beta import save_calibration
-from companion.pipeline import (
+from companion.research.pipeline import (
     CALIBRATION_METHODS,
     LEARNED_KINDS,
     TrainSettings,
@@ -25,7 +25,7 @@ from companion.pipeline import (
     load_tables,
     read_dataset,
 )
-from companion.train_cmd import parse_depths, read_training_record
+from companion.research.train import parse_depths, read_training_record
 from drivers.errors import ConfigError
 from models.base import DEPTH_FEATURE
 

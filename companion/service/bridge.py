@@ -19,7 +19,7 @@ from typing import IO, Any
 from calib.blend import FusionOptions, FusionParams
 from companion.config import EngineConfig
 from companion.fusion.engine import Health
-from companion.nav import NavCore, NavSettings
+from companion.service.nav import NavCore, NavSettings
 from drivers.errors import ConfigError
 from drivers.frames import Frame, Rejection, frame_kind
 from drivers.frontend import Frontend, Received

@@ -2,7 +2,7 @@
 
 One reader thread per source blocks on its transport (with a timeout, no busy polling) and
 stamps each read with ``time.monotonic()`` the moment it returns; a single writer thread owns
-the :class:`~companion.session.SessionWriter`. A transport that fails is closed, counted and
+the :class:`~companion.session.format.SessionWriter`. A transport that fails is closed, counted and
 reopened after a back-off, so an unplugged sensor never ends the recording.
 """
 
@@ -19,7 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from companion.config import Config, SourceConfig
-from companion.session import SessionWriter
+from companion.session.format import SessionWriter
 from drivers.codecs.dvl_can import default_dbc_path, frame_bytes
 from drivers.errors import CompanionError, TransportError
 from drivers.frontend import Received

@@ -1,6 +1,6 @@
 """The aligned 20 Hz table of a session: model inputs, reference increments and fixes.
 
-Built through :class:`companion.replay.SessionDecoder`, i.e. the very drivers, clock and local
+Built through :class:`companion.session.replay.SessionDecoder`, i.e. the very drivers, clock and local
 frame the bridge runs, so a model is trained on what it will see in the water.
 
 Alignment (all times are times of *validity* on the host clock, ``t_valid_s``):
@@ -32,7 +32,7 @@ from typing import Any
 import numpy as np
 
 from companion import __version__
-from companion.replay import SessionDecoder
+from companion.session.replay import SessionDecoder
 from drivers.errors import EstimatorError, SessionError
 from drivers.frames import DepthFrame, DvlFrame, InsFrame, ReferenceFix, SonarFix, UsblFix
 from models.base import FloatArray, feature_names

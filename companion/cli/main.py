@@ -18,14 +18,14 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 
 from companion import __version__
-from companion.signals import install_stop_signals
+from companion.service.signals import install_stop_signals
 from drivers.errors import CompanionError
 
 Handler = Callable[[argparse.Namespace], int]
 
 
 def _cmd_inspect(args: argparse.Namespace) -> int:
-    from companion.inspect import format_report, inspect_session
+    from companion.session.inspect import format_report, inspect_session
 
     rep = inspect_session(args.session)
     if args.json:
@@ -36,8 +36,8 @@ def _cmd_inspect(args: argparse.Namespace) -> int:
 
 
 def _cmd_replay(args: argparse.Namespace) -> int:
-    from companion.inspect import FrameTimes, build_report, format_report
-    from companion.replay import SessionDecoder, write_dump_line
+    from companion.session.inspect import FrameTimes, build_report, format_report
+    from companion.session.replay import SessionDecoder, write_dump_line
 
     if args.mavlink:
         return _replay_mavlink(args)
@@ -66,7 +66,7 @@ def _cmd_replay(args: argparse.Namespace) -> int:
 
 def _replay_mavlink(args: argparse.Namespace) -> int:
     from companion.config import EngineConfig
-    from companion.service import replay_to_mavlink
+    from companion.service.run import replay_to_mavlink
 
     engine = EngineConfig(model=args.model or "dead_reckoning", fusion=args.fusion)
     stop = threading.Event()
@@ -89,7 +89,7 @@ def _replay_mavlink(args: argparse.Namespace) -> int:
 
 
 def _replay_model(args: argparse.Namespace) -> int:
-    from companion.pipeline import replay_with_model
+    from companion.research.pipeline import replay_with_model
 
     if not args.fusion:
         print(
@@ -119,7 +119,7 @@ def _replay_model(args: argparse.Namespace) -> int:
 
 def _cmd_run(args: argparse.Namespace) -> int:
     from companion.config import load_config
-    from companion.service import run_service
+    from companion.service.run import run_service
 
     cfg = load_config(args.config)
     stop = threading.Event()
@@ -131,7 +131,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
 
 def _cmd_status(args: argparse.Namespace) -> int:
-    from companion.service import read_status
+    from companion.service.run import read_status
 
     path = args.file
     if path is None and args.config is not None:
@@ -169,7 +169,7 @@ def _cmd_status(args: argparse.Namespace) -> int:
 
 def _cmd_record(args: argparse.Namespace) -> int:
     from companion.config import load_config
-    from companion.record import RecordStats, record
+    from companion.session.record import RecordStats, record
 
     overrides: dict[str, dict[str, float]] = {}
     if args.max_file_mib is not None:
@@ -196,7 +196,7 @@ def _cmd_record(args: argparse.Namespace) -> int:
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
-    from companion.demo import run_demo
+    from companion.cli.demo import run_demo
 
     return run_demo(Path(args.out), quiet=args.quiet)
 
@@ -274,10 +274,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     for name, module in (
         ("simulate", "companion.sim.cli"),
-        ("play", "companion.play"),
-        ("train", "companion.train_cmd"),
-        ("calibrate", "companion.calibrate_cmd"),
-        ("evaluate", "companion.evaluate"),
+        ("play", "companion.session.play"),
+        ("train", "companion.research.train"),
+        ("calibrate", "companion.research.calibrate"),
+        ("evaluate", "companion.research.evaluate"),
     ):
         mod = importlib.import_module(module)
         summary = (mod.__doc__ or name).strip().splitlines()[0]

@@ -38,7 +38,7 @@ def _fresh_dir(path: Path) -> None:
 
 def run_demo(out: Path, *, quiet: bool = False) -> int:
     """Simulate the default session into ``out/session``, replay it, report, plot."""
-    from companion.inspect import format_report, inspect_session
+    from companion.session.inspect import format_report, inspect_session
     from companion.sim.plot import plot_session
     from companion.sim.session_out import write_session
     from companion.sim.simulator import SimConfig, simulate
@@ -114,8 +114,8 @@ def bridge_to_autopilot(session: Path, out: Path) -> dict[str, Any]:
     from companion.config import EngineConfig
     from companion.mavlink.bench_autopilot import BenchAutopilot
     from companion.mavlink.geo import ardupilot_offset
-    from companion.service import replay_to_mavlink
-    from companion.session import SessionReader
+    from companion.service.run import replay_to_mavlink
+    from companion.session.format import SessionReader
     from drivers.frames import ReferenceFix
     from drivers.geodesy import GeoPoint, LocalFrame
 

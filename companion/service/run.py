@@ -1,8 +1,8 @@
 """``companion run``: the bridge as a service, and ``replay --mavlink`` through the same code.
 
-Live: one reader thread per source (:class:`~companion.record.Recorder`) stamps every read with
+Live: one reader thread per source (:class:`~companion.session.record.Recorder`) stamps every read with
 host monotonic time and queues it; the main thread writes it to the field log, decodes it
-(:class:`~companion.bridge.Bridge`), sends MAVLink, pings the systemd watchdog every loop and
+(:class:`~companion.service.bridge.Bridge`), sends MAVLink, pings the systemd watchdog every loop and
 writes the status. Nothing blocks longer than ``drain_timeout_s`` (20 ms) without data.
 
 Field log per run: ``<logging.dir>/<UTC start>/`` holds the raw session (as ``record``),
@@ -25,13 +25,13 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from companion.bridge import Bridge, load_engine, nav_settings, write_status_file
 from companion.config import Config
-from companion.nav import NavCore
-from companion.record import Recorder
-from companion.replay import frontend_for, to_received
-from companion.sdnotify import Notifier, WatchdogPinger
-from companion.session import SessionReader
+from companion.service.bridge import Bridge, load_engine, nav_settings, write_status_file
+from companion.service.nav import NavCore
+from companion.service.sdnotify import Notifier, WatchdogPinger
+from companion.session.format import SessionReader
+from companion.session.record import Recorder
+from companion.session.replay import frontend_for, to_received
 from drivers.errors import ConfigError
 from drivers.frontend import Frontend
 

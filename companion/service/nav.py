@@ -2,7 +2,7 @@
 
 It turns the frontend's frames into the model's 20 Hz input rows, runs the
 :class:`~companion.fusion.engine.FusionEngine`, and produces :class:`NavSolution` records for the
-MAVLink adapter. The rules are those of the training table (:mod:`companion.table`), so the
+MAVLink adapter. The rules are those of the training table (:mod:`companion.research.table`), so the
 service sees what the model was trained on:
 
 * one engine step per INS frame (the 20 Hz base rate), ``dt`` = interval between INS frames;

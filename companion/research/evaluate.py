@@ -8,7 +8,7 @@ and writes ``REPORT/report.md``, ``REPORT/report.json`` (every number) and PNG f
 Protocol (docs/evaluation.md has the reasons):
 
 * split: the manifest's trajectory-level train/test split; test trajectories are loaded for
-  scoring only. An :class:`companion.pipeline.Audit` records what every step received and
+  scoring only. An :class:`companion.research.pipeline.Audit` records what every step received and
   the run stops if a test name reached a training, calibration or tuning step;
 * folds: ``kfold_trajectories(training names, K, seed)``; fold 0 is the early-stopping fold
   of DNN/LSTM; alpha/beta (and our adaptive weight's scales) by differential evolution on the
@@ -43,7 +43,7 @@ from threadpoolctl import threadpool_limits
 from calib.alpha_beta import CalibrationResult, calibration_to_dict
 from calib.blend import FixKind, FusionOptions, FusionParams
 from companion.fusion.engine import FusionEngine
-from companion.pipeline import (
+from companion.research.pipeline import (
     PROTOCOLS,
     Audit,
     DatasetEntry,
@@ -852,7 +852,7 @@ def run_evaluation(
         },
         "paper": PAPER,
     }
-    from companion.report import orderings, write_figures, write_markdown
+    from companion.research.report import orderings, write_figures, write_markdown
 
     result["orderings"] = orderings(result)
     t0 = time.perf_counter()

@@ -1,7 +1,7 @@
 """Building blocks of the paper pipeline: split, tables, training, calibration, scoring, replay.
 
-Used by ``companion train`` / ``calibrate`` / ``evaluate`` (:mod:`companion.train_cmd`,
-:mod:`companion.calibrate_cmd`, :mod:`companion.evaluate`) and by the replay command
+Used by ``companion train`` / ``calibrate`` / ``evaluate`` (:mod:`companion.research.train`,
+:mod:`companion.research.calibrate`, :mod:`companion.research.evaluate`) and by the replay command
 (:func:`replay_with_model`). docs/evaluation.md describes the protocol.
 
 The split is the data set's (``dataset.json``, trajectory level). Every function here that
@@ -155,7 +155,7 @@ def default_training_entries(
 
 def without_depth(traj: Trajectory) -> Trajectory:
     """The plain table from a depth-aware one (the depth column is the last; rows are the same:
-    :func:`companion.table.build_table` appends it after choosing the rows)."""
+    :func:`companion.research.table.build_table` appends it after choosing the rows)."""
     if tuple(traj.feature_names) != feature_names(True):
         raise EstimatorError(f"{traj.name}: not a depth-aware table")
     return dataclasses.replace(traj, x=traj.x[:, :-1], feature_names=feature_names(False))
@@ -164,7 +164,7 @@ def without_depth(traj: Trajectory) -> Trajectory:
 def _load_one(entry: DatasetEntry, depth_aware: bool) -> Trajectory:
     """One table, decoded once: the depth-aware table is cached and the plain one derived from
     it (a session without depth frames falls back to its own plain table)."""
-    from companion.table import cached_table
+    from companion.research.table import cached_table
     from drivers.errors import SessionError
 
     try:
@@ -704,7 +704,7 @@ def replay_with_model(
 ) -> dict[str, Any]:
     """Run a recorded session through a model and the fusion engine; score it if it can be.
 
-    The session is decoded through the drivers (:func:`companion.table.build_table`, not
+    The session is decoded through the drivers (:func:`companion.research.table.build_table`, not
     cached: a recorded session is never written to), the model's increments are fused with the
     calibration file's weights and options (what the bridge would have sent, fixes at their
     arrival), and, when the session has an RTK reference, RMSE (m) and R^2 are returned for the
@@ -712,7 +712,7 @@ def replay_with_model(
     ``has_reference``; ``rmse_m``/``r2`` are None without one. Raises SessionError,
     EstimatorError or ConfigError from the pieces (unreadable session, model or fusion file).
     """
-    from companion.table import build_table
+    from companion.research.table import build_table
     from models.registry import load_model
 
     model = load_model(model_path)

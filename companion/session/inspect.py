@@ -12,7 +12,7 @@ from collections import defaultdict
 from pathlib import Path
 from typing import Any
 
-from companion.replay import SessionDecoder
+from companion.session.replay import SessionDecoder
 from drivers.frames import Frame, Rejection, frame_kind
 
 INSPECT_SCHEMA = 1

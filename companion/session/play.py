@@ -50,7 +50,7 @@ from pathlib import Path
 from types import FrameType, TracebackType
 from typing import Any, Literal, Protocol
 
-from companion.session import ByteRecord, CanRecord, Record, SessionReader
+from companion.session.format import ByteRecord, CanRecord, Record, SessionReader
 from drivers.errors import ConfigError, TransportError
 from drivers.transports import PythonCanTransport, SerialTransport, UdpTransport
 
@@ -939,7 +939,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m companion.play`` (same as ``companion play``)."""
+    """``python -m companion.session.play`` (same as ``companion play``)."""
     from drivers.errors import CompanionError
 
     parser = argparse.ArgumentParser(prog="companion play")

@@ -1,6 +1,6 @@
 """The evaluation report: the paper's orderings checked on our numbers, figures and Markdown.
 
-Input is the JSON-ready dict built by :func:`companion.evaluate.run_evaluation`; nothing here
+Input is the JSON-ready dict built by :func:`companion.research.evaluate.run_evaluation`; nothing here
 computes a metric, it only arranges and plots what the run measured. Figures are drawn with
 matplotlib's object API (``Figure`` + Agg canvas), so no pyplot global state is touched.
 """

@@ -13,7 +13,7 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import IO, Any
 
-from companion.session import ByteRecord, Record, SessionReader
+from companion.session.format import ByteRecord, Record, SessionReader
 from drivers.frames import Frame, Rejection, RejectReason, to_record
 from drivers.frontend import Frontend, Received
 from drivers.geodesy import GeoPoint

@@ -19,7 +19,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from companion.pipeline import (
+from companion.research.pipeline import (
     PROPAGATION_KINDS,
     TrainedModel,
     TrainSettings,
