@@ -1,100 +1,119 @@
-"""The one typed, versioned settings model, loaded once at start-up and passed down.
+"""The one settings model: loaded once at start-up, validated whole, passed down.
 
-Precedence is written here and nowhere else: command-line options > environment
-(``COMPANION_<SECTION>_<KEY>``, e.g. ``COMPANION_RECORD_MAX_FILE_MIB``) > the TOML file >
-defaults. Unknown keys are errors that name the key and its line in the file, because a typo
-in a field config must never be silently ignored.
+Every section is a frozen dataclass checked by :func:`drivers.options.parse_table` (the same
+code checks each transport's and codec's options): an unknown key, a wrong type, an out-of-range
+or non-finite number is a :class:`~drivers.errors.ConfigError` naming the key and its line in
+the file, because a typo in a field config must never be silently ignored.
+
+Precedence, decided here and nowhere else (lowest first):
+
+1. the defaults of each dataclass;
+2. for the engine: the calibration file named by ``engine.fusion`` (its alpha, beta and
+   options), see :func:`resolve_engine`;
+3. the TOML file;
+4. the environment: ``COMPANION_<SECTION>_<KEY>`` for every scalar key of ``[origin]``,
+   ``[record]``, ``[engine]``, ``[mavlink]``, ``[service]`` and ``[logging]``
+   (``COMPANION_MAVLINK_CONNECTION=udpout:127.0.0.1:14550``; lists comma-separated; tables and
+   the per-source ``[sources.NAME]`` tables cannot be set this way);
+5. command-line options (``overrides`` by section).
+
+An ``[engine]`` key that differs from the calibration file's value wins, and says so: a logged
+warning and a line in :attr:`EngineSetup.notes` (shown in the service status), never silently.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import logging
 import os
 import re
 import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
-from companion.session.format import SourceSpec
-from drivers.codecs.registry import codec_info
-from drivers.errors import ConfigError
+from calib.blend import FusionOptions, FusionParams
+from companion.mavlink.config import MavlinkConfig
+from drivers.clock import ClockConfig
+from drivers.codecs.registry import codec_info, make_codec
+from drivers.errors import ConfigError, SessionError
 from drivers.geodesy import GeoPoint
-from drivers.transports import validate_transport
+from drivers.options import opt, parse_table, parse_text, scalar_fields
+from drivers.source import NAME_RE, SourceSpec
+from drivers.transports.registry import parse_transport
+
+log = logging.getLogger(__name__)
 
 CONFIG_VERSION = 1
-_SOURCE_KEYS = {"codec", "codec_options", "transport", "clock", "latency_s", "extra", "enabled"}
+SECTIONS = ("version", "origin", "sources", "record", "engine", "mavlink", "service", "logging")
+_SOURCE_KEYS = ("codec", "codec_options", "transport", "clock", "latency_s", "extra", "enabled")
+#: The model name that needs no model file.
+DEAD_RECKONING = "dead_reckoning"
+#: The calibration shipped with the package (dead reckoning + our adaptive gated weight, fitted
+#: with ``companion calibrate`` on the simulator's paper preset; ``companion/data/README.md``).
+BUNDLED_FUSION = Path(__file__).resolve().parent / "data" / "default_fusion.json"
 
 
+# --------------------------------------------------------------------------------------------
+# Sections
+# --------------------------------------------------------------------------------------------
 @dataclass(frozen=True)
-class SourceConfig:
-    """One sensor: its codec (by name), the transport to read it from, its clock settings."""
+class OriginConfig:
+    """``[origin]``: the local frame's origin (else the first geodetic fix)."""
 
-    name: str
-    codec: str
-    kind: str
-    transport: Mapping[str, Any]
-    codec_options: Mapping[str, Any] = field(default_factory=dict)
-    clock: Mapping[str, Any] = field(default_factory=dict)
-    latency_s: float = 0.0
-    extra: Mapping[str, Any] = field(default_factory=dict)
+    latitude_deg: float = opt(lo=-90.0, hi=90.0)
+    longitude_deg: float = opt(lo=-180.0, hi=180.0)
+    altitude_m: float = opt(0.0, lo=-12_000.0, hi=10_000.0)
 
-    def spec(self) -> SourceSpec:
-        """This source as a session's source spec (what ``record`` writes to the manifest)."""
-        kind: Literal["bytes", "can"] = "can" if self.kind == "can" else "bytes"
-        return SourceSpec(
-            kind,
-            self.codec,
-            self.codec_options,
-            self.transport,
-            self.clock,
-            self.latency_s,
-            self.extra,
-        )
-
-    def spec_json(self) -> dict[str, Any]:
-        """This source as a session-manifest entry."""
-        return self.spec().to_json()
+    def point(self) -> GeoPoint:
+        return GeoPoint(self.latitude_deg, self.longitude_deg, self.altitude_m)
 
 
 @dataclass(frozen=True)
 class RecordConfig:
-    """Field-recording settings."""
+    """``[record]``: field recording (``companion record``)."""
 
-    max_file_mib: float = 64.0
-    flush_interval_s: float = 1.0
+    max_file_mib: float = opt(64.0, lo=0.0, lo_open=True)
+    flush_interval_s: float = opt(1.0, lo=0.0, lo_open=True, hi=1.0)
 
 
 @dataclass(frozen=True)
 class EngineConfig:
-    """The navigation engine: which model, which fusion weights, which of our options."""
+    """``[engine]``: which model and fusion the service runs.
 
-    model: str = "dead_reckoning"
+    ``model``: ``"dead_reckoning"`` or a model file; ``fusion``: a calibration file (from
+    ``companion calibrate``); ``alpha``/``beta`` and ``options`` (any
+    :class:`~calib.blend.FusionOptions` key, written flat in ``[engine]``) are the values given
+    explicitly, which win over the calibration file (:func:`resolve_engine`).
+    """
+
+    model: str = DEAD_RECKONING
     fusion: str | None = None
-    alpha: float | None = None
-    beta: float | None = None
+    alpha: float | None = opt(None, lo=0.0, hi=1.0)
+    beta: float | None = opt(None, lo=0.0, hi=1.0)
     options: Mapping[str, Any] = field(default_factory=dict)
-    dvl_hold_s: float = 1.0
-    max_sigma_m: float = 50.0
+    dvl_hold_s: float = opt(1.0, lo=0.0, lo_open=True)
+    max_sigma_m: float = opt(50.0, lo=0.0, lo_open=True)
 
 
 @dataclass(frozen=True)
 class ServiceConfig:
-    """The running service: status output and per-source staleness limits."""
+    """``[service]``: status output and per-source staleness limits (seconds)."""
 
-    status_interval_s: float = 1.0
+    status_interval_s: float = opt(1.0, lo=0.0, lo_open=True)
     status_file: str | None = None
-    stale_after_s: Mapping[str, float] = field(default_factory=dict)
+    stale_after_s: Mapping[str, float] = opt(lo=0.0, lo_open=True, default_factory=dict)
 
 
 @dataclass(frozen=True)
 class LoggingConfig:
-    """Field logging while running: raw session + tlog + estimates, with a disk guard."""
+    """``[logging]``: field logging while running (raw session + tlog + estimates)."""
 
     enabled: bool = True
     dir: str = "logs"
-    max_file_mib: float = 64.0
-    min_free_mib: float = 200.0
+    max_file_mib: float = opt(64.0, lo=0.0, lo_open=True)
+    min_free_mib: float = opt(200.0, lo=0.0)
 
 
 @dataclass(frozen=True)
@@ -102,32 +121,103 @@ class Config:
     """The whole validated configuration."""
 
     path: str
-    sources: Mapping[str, SourceConfig]
+    sources: Mapping[str, SourceSpec]
     origin: GeoPoint | None = None
     record: RecordConfig = RecordConfig()
     engine: EngineConfig = EngineConfig()
-    mavlink: Any = None  # companion.mavlink.MavlinkConfig (None: no MAVLink output)
+    mavlink: MavlinkConfig | None = None
     service: ServiceConfig = ServiceConfig()
     logging: LoggingConfig = LoggingConfig()
-    raw: Mapping[str, Any] = field(default_factory=dict)
 
 
+# --------------------------------------------------------------------------------------------
+# Engine precedence
+# --------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class EngineSetup:
+    """What the engine runs, resolved: model, weights, options, where they came from.
+
+    ``method``: the calibration's method (``algorithm1``/``adaptive``), or ``"config"`` when no
+    calibration file is used. ``notes``: every ``[engine]`` value that overrode the file's.
+    """
+
+    model: str
+    params: FusionParams
+    options: FusionOptions
+    fusion: str | None
+    method: str
+    notes: tuple[str, ...] = ()
+
+
+def resolve_engine(cfg: EngineConfig) -> EngineSetup:
+    """Apply the precedence of the module docstring to the engine settings.
+
+    Raises ConfigError for a missing or malformed calibration file, or options that do not
+    combine (a FusionOptions rule).
+    """
+    from calib.alpha_beta import load_calibration
+
+    params = FusionParams()
+    base = FusionOptions()
+    method = "config"
+    notes: list[str] = []
+    if cfg.fusion is not None:
+        if not Path(cfg.fusion).is_file():
+            raise ConfigError(f"engine.fusion: no calibration file {cfg.fusion}")
+        cal = load_calibration(cfg.fusion)
+        params, base, method = cal.params, cal.options, cal.method
+    given = {"alpha": cfg.alpha, "beta": cfg.beta}
+    weights = {"alpha": params.alpha, "beta": params.beta}
+    for key, value in given.items():
+        if value is None:
+            continue
+        if cfg.fusion is not None and value != weights[key]:
+            notes.append(
+                f"engine.{key} = {value:g} overrides {weights[key]:g} of {Path(cfg.fusion).name}"
+            )
+        weights[key] = value
+    changes: dict[str, Any] = {}
+    for key, value in cfg.options.items():
+        before = getattr(base, key)
+        if cfg.fusion is not None and value != before:
+            notes.append(
+                f"engine.{key} = {value!r} overrides {before!r} of {Path(cfg.fusion).name}"
+            )
+        changes[key] = value
+    try:
+        options = dataclasses.replace(base, **changes)
+        params = FusionParams(weights["alpha"], weights["beta"])
+    except ConfigError as e:
+        raise ConfigError(f"engine: {e}") from None
+    for note in notes:
+        log.warning("%s", note)
+    return EngineSetup(cfg.model, params, options, cfg.fusion, method, tuple(notes))
+
+
+# --------------------------------------------------------------------------------------------
+# Loading
+# --------------------------------------------------------------------------------------------
 def line_of(text: str, dotted: str) -> int | None:
     """Best-effort line number of ``a.b.key`` in a TOML text (for error messages)."""
     parts = dotted.split(".")
-    key = parts[-1]
-    section = ".".join(parts[:-1])
+    key = re.sub(r"\[\d+\]$", "", parts[-1])
     lines = text.splitlines()
-    start = 0
-    if section:
+    for depth in range(len(parts) - 1, 0, -1):
+        section = ".".join(parts[:depth])
         hdr = re.compile(r"^\s*\[\s*" + re.escape(section) + r"\s*\]\s*(#.*)?$")
-        for i, ln in enumerate(lines):
-            if hdr.match(ln):
-                start = i + 1
+        start = next((i + 1 for i, ln in enumerate(lines) if hdr.match(ln)), None)
+        if start is None:
+            continue
+        pat = re.compile(r"^\s*" + re.escape(key) + r"\s*=|[{,]\s*" + re.escape(key) + r"\s*=")
+        for i in range(start, len(lines)):
+            if lines[i].lstrip().startswith("["):
                 break
-    pat = re.compile(r"^\s*" + re.escape(key) + r"\s*=|[{,]\s*" + re.escape(key) + r"\s*=")
-    for i in range(start, len(lines)):
-        if pat.search(lines[i]):
+            if pat.search(lines[i]):
+                return i + 1
+        if depth == len(parts) - 1:
+            return start
+    for i, ln in enumerate(lines):
+        if re.search(r"(?<![\w.])" + re.escape(key) + r"\s*=", ln):
             return i + 1
     for i, ln in enumerate(lines):
         if re.search(r"\b" + re.escape(key) + r"\b", ln):
@@ -135,42 +225,134 @@ def line_of(text: str, dotted: str) -> int | None:
     return None
 
 
-class _Ctx:
+_KEY_AT_START = re.compile(r"^([A-Za-z_][A-Za-z0-9_.\[\]-]*): ")
+
+
+class _Located:
+    """Turns a ConfigError that starts with a dotted key into ``FILE:LINE: key: message``."""
+
     def __init__(self, path: str, text: str) -> None:
         self.path = path
         self.text = text
 
-    def error(self, dotted: str, msg: str) -> ConfigError:
-        ln = line_of(self.text, dotted)
-        where = f"{self.path}:{ln}" if ln else self.path
-        return ConfigError(f"{where}: {dotted}: {msg}")
-
-    def check_keys(self, table: Mapping[str, Any], allowed: set[str], prefix: str) -> None:
-        for k in table:
-            if k not in allowed:
-                dotted = f"{prefix}.{k}" if prefix else k
-                raise self.error(dotted, f"unknown key; known here: {', '.join(sorted(allowed))}")
-
-    def number(self, table: Mapping[str, Any], key: str, prefix: str, default: float) -> float:
-        v = table.get(key, default)
-        if isinstance(v, bool) or not isinstance(v, int | float):
-            raise self.error(f"{prefix}.{key}", f"must be a number, got {v!r}")
-        return float(v)
-
-    def table(self, table: Mapping[str, Any], key: str, prefix: str) -> dict[str, Any]:
-        v = table.get(key, {})
-        if not isinstance(v, Mapping):
-            raise self.error(f"{prefix}.{key}", "must be a table")
-        return dict(v)
+    def error(self, e: ConfigError | str) -> ConfigError:
+        msg = str(e)
+        m = _KEY_AT_START.match(msg)
+        ln = line_of(self.text, m.group(1)) if m else None
+        return ConfigError(f"{self.path}:{ln}: {msg}" if ln else f"{self.path}: {msg}")
 
 
-def _env_overrides(env: Mapping[str, str]) -> dict[str, dict[str, str]]:
-    out: dict[str, dict[str, str]] = {}
-    for k, v in env.items():
-        m = re.match(r"^COMPANION_(RECORD)_([A-Z0-9_]+)$", k)
-        if m:
-            out.setdefault(m.group(1).lower(), {})[m.group(2).lower()] = v
+def _env_for(section: str, classes: tuple[type, ...], env: Mapping[str, str]) -> dict[str, Any]:
+    """``COMPANION_<SECTION>_<KEY>`` values of one section, parsed by the field's type."""
+    fields: dict[str, Any] = {}
+    for cls in classes:
+        fields.update(scalar_fields(cls))
+    prefix = f"COMPANION_{section.upper()}_"
+    out: dict[str, Any] = {}
+    for var, text in env.items():
+        if not var.startswith(prefix):
+            continue
+        key = var[len(prefix) :].lower()
+        if key not in fields:
+            raise ConfigError(
+                f"environment: {var}: unknown setting; known: "
+                + ", ".join(f"{prefix}{k.upper()}" for k in sorted(fields))
+            )
+        out[key] = parse_text(f"environment: {var}", text, fields[key])
     return out
+
+
+def _merged(
+    section: str,
+    table: Mapping[str, Any],
+    classes: tuple[type, ...],
+    env: Mapping[str, str],
+    overrides: Mapping[str, Mapping[str, Any]],
+) -> dict[str, Any]:
+    """The section's table from the file, then the environment, then the command line."""
+    out = dict(table)
+    out.update(_env_for(section, classes, env))
+    out.update(overrides.get(section, {}))
+    return out
+
+
+def _path_relative_to(base: Path, value: str) -> str:
+    return value if Path(value).is_absolute() else str((base / value).resolve())
+
+
+def _source(name: str, table: Any, base: Path) -> SourceSpec | None:
+    prefix = f"sources.{name}"
+    if not isinstance(table, Mapping):
+        raise ConfigError(f"{prefix}: must be a table")
+    if not NAME_RE.match(name):
+        raise ConfigError(f"{prefix}: source names use letters, digits, '_' or '-'")
+    for k in table:
+        if k not in _SOURCE_KEYS:
+            raise ConfigError(f"{prefix}.{k}: unknown key; known here: {', '.join(_SOURCE_KEYS)}")
+    enabled = table.get("enabled", True)
+    if not isinstance(enabled, bool):
+        raise ConfigError(f"{prefix}.enabled: must be true or false")
+    if not enabled:
+        return None
+    codec = table.get("codec")
+    if not isinstance(codec, str):
+        raise ConfigError(f"{prefix}.codec: is required (a codec name)")
+    try:
+        info = codec_info(codec)
+    except ConfigError as e:
+        raise ConfigError(f"{prefix}.codec: {e}") from None
+    for key in ("codec_options", "transport", "clock", "extra"):
+        if not isinstance(table.get(key, {}), Mapping):
+            raise ConfigError(f"{prefix}.{key}: must be a table")
+    transport = dict(table.get("transport", {}))
+    if not transport:
+        raise ConfigError(f"{prefix}.transport: is required")
+    parse_transport(info.kind, transport, f"{prefix}.transport")
+    codec_options = dict(table.get("codec_options", {}))
+    if isinstance(codec_options.get("dbc"), str):
+        codec_options["dbc"] = _path_relative_to(base, codec_options["dbc"])
+    try:  # the codec checks its own options (a DBC file and its mapped signals, ...)
+        make_codec(codec, name, codec_options)
+    except ConfigError as e:
+        raise ConfigError(f"{prefix}.codec_options: {e}") from None
+    clock = dict(table.get("clock", {}))
+    parse_table(ClockConfig, clock, f"{prefix}.clock")
+    latency = table.get("latency_s", 0.0)
+    if isinstance(latency, bool) or not isinstance(latency, int | float) or not latency >= 0:
+        raise ConfigError(f"{prefix}.latency_s: must be a number >= 0, got {latency!r}")
+    extra = dict(table.get("extra", {}))
+    if "sonar_fix" in extra:
+        from drivers.sonar import SonarFixConfig
+
+        parse_table(SonarFixConfig, extra["sonar_fix"], f"{prefix}.extra.sonar_fix")
+    try:
+        return SourceSpec(
+            kind=info.kind,
+            codec=codec,
+            codec_options=codec_options,
+            transport=transport,
+            clock=clock,
+            latency_s=float(latency),
+            extra=extra,
+        )
+    except SessionError as e:
+        raise ConfigError(f"{prefix}: {e}") from None
+
+
+def _engine(t: Mapping[str, Any], base: Path) -> EngineConfig:
+    option_keys = {f.name for f in dataclasses.fields(FusionOptions)}
+    plain = {k: v for k, v in t.items() if k not in option_keys}
+    given = {k: v for k, v in t.items() if k in option_keys}
+    if "options" in plain:
+        raise ConfigError("engine.options: write the fusion options flat in [engine]")
+    cfg = parse_table(EngineConfig, plain, "engine")
+    checked = parse_table(FusionOptions, given, "engine")  # types and each option's rule
+    options = {k: getattr(checked, k) for k in given}
+    model = cfg.model
+    if model != DEAD_RECKONING:
+        model = _path_relative_to(base, model)
+    fusion = None if cfg.fusion is None else _path_relative_to(base, cfg.fusion)
+    return dataclasses.replace(cfg, model=model, fusion=fusion, options=options)
 
 
 def load_config(
@@ -179,119 +361,89 @@ def load_config(
     env: Mapping[str, str] | None = None,
     overrides: Mapping[str, Mapping[str, Any]] | None = None,
 ) -> Config:
-    """Load and validate a TOML config. ``overrides`` are command-line values by section."""
+    """Load and validate a TOML config. ``overrides`` are command-line values by section.
+
+    Raises ConfigError naming the file, the line and the key for anything wrong.
+    """
     p = Path(path)
     try:
         text = p.read_text(encoding="utf-8")
-    except OSError as e:
-        raise ConfigError(f"{p}: cannot read config: {e.strerror or e}") from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise ConfigError(f"{p}: cannot read config: {getattr(e, 'strerror', None) or e}") from None
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(f"{p}: not valid TOML: {e}") from None
-    ctx = _Ctx(str(p), text)
-    ctx.check_keys(
-        data,
-        {"version", "origin", "sources", "record", "mavlink", "engine", "service", "logging"},
-        "",
-    )
-    version = data.get("version")
-    if version != CONFIG_VERSION:
-        raise ctx.error(
-            "version", f"must be {CONFIG_VERSION} (this software's config version), got {version!r}"
+    except RecursionError:
+        raise ConfigError(f"{p}: not valid TOML: nested too deeply") from None
+    loc = _Located(str(p), text)
+    try:
+        return _load(p, data, os.environ if env is None else env, overrides or {})
+    except ConfigError as e:
+        if str(e).startswith(("environment:", f"{p}:")):
+            raise
+        raise loc.error(e) from None
+
+
+def _load(
+    p: Path,
+    data: Mapping[str, Any],
+    env: Mapping[str, str],
+    overrides: Mapping[str, Mapping[str, Any]],
+) -> Config:
+    for k in data:
+        if k not in SECTIONS:
+            raise ConfigError(f"{k}: unknown key; known here: {', '.join(SECTIONS)}")
+    if data.get("version") != CONFIG_VERSION:
+        raise ConfigError(
+            f"version: must be {CONFIG_VERSION} (this software's config version), "
+            f"got {data.get('version')!r}"
         )
+    for section in SECTIONS[1:]:
+        if section in data and not isinstance(data[section], Mapping):
+            raise ConfigError(f"{section}: must be a table")
+    base = p.parent
 
     origin = None
-    if "origin" in data:
-        o = ctx.table(data, "origin", "")
-        ctx.check_keys(o, {"latitude_deg", "longitude_deg", "altitude_m"}, "origin")
-        for k in ("latitude_deg", "longitude_deg"):
-            if k not in o:
-                raise ctx.error(f"origin.{k}", "is required when [origin] is given")
-        lat = ctx.number(o, "latitude_deg", "origin", 0.0)
-        lon = ctx.number(o, "longitude_deg", "origin", 0.0)
-        if not (-90 <= lat <= 90 and -180 <= lon <= 180):
-            raise ctx.error("origin.latitude_deg", "latitude/longitude out of range")
-        origin = GeoPoint(lat, lon, ctx.number(o, "altitude_m", "origin", 0.0))
+    origin_t = _merged("origin", data.get("origin", {}), (OriginConfig,), env, overrides)
+    if origin_t:
+        origin = parse_table(OriginConfig, origin_t, "origin").point()
 
-    src_tables = ctx.table(data, "sources", "")
+    src_tables = data.get("sources", {})
     if not src_tables:
-        raise ctx.error("sources", "at least one [sources.NAME] table is required")
-    sources: dict[str, SourceConfig] = {}
+        raise ConfigError("sources: at least one [sources.NAME] table is required")
+    sources: dict[str, SourceSpec] = {}
     for name, st in src_tables.items():
-        prefix = f"sources.{name}"
-        if not isinstance(st, Mapping):
-            raise ctx.error(prefix, "must be a table")
-        if not re.match(r"^[A-Za-z][A-Za-z0-9_-]{0,63}$", name):
-            raise ctx.error(prefix, "source names use letters, digits, '_' or '-'")
-        ctx.check_keys(st, _SOURCE_KEYS, prefix)
-        if st.get("enabled", True) is False:
-            continue
-        codec = st.get("codec")
-        if not isinstance(codec, str):
-            raise ctx.error(f"{prefix}.codec", "is required (a codec name)")
-        try:
-            info = codec_info(codec)
-        except ConfigError as e:
-            raise ctx.error(f"{prefix}.codec", str(e)) from None
-        transport = ctx.table(st, "transport", prefix)
-        if not transport:
-            raise ctx.error(f"{prefix}.transport", "is required")
-        try:
-            validate_transport(info.kind, transport)
-        except ConfigError as e:
-            raise ctx.error(f"{prefix}.transport", str(e)) from None
-        codec_options = ctx.table(st, "codec_options", prefix)
-        if "dbc" in codec_options and not Path(str(codec_options["dbc"])).is_absolute():
-            codec_options["dbc"] = str((p.parent / str(codec_options["dbc"])).resolve())
-        latency = ctx.number(st, "latency_s", prefix, 0.0)
-        if latency < 0:
-            raise ctx.error(f"{prefix}.latency_s", "must be >= 0")
-        sources[name] = SourceConfig(
-            name=name,
-            codec=codec,
-            kind=info.kind,
-            transport=transport,
-            codec_options=codec_options,
-            clock=ctx.table(st, "clock", prefix),
-            latency_s=latency,
-            extra=ctx.table(st, "extra", prefix),
-        )
+        spec = _source(name, st, base)
+        if spec is not None:
+            sources[name] = spec
     if not sources:
-        raise ctx.error("sources", "every source is disabled")
+        raise ConfigError("sources: every source is disabled")
 
-    rec_t = ctx.table(data, "record", "")
-    ctx.check_keys(rec_t, {"max_file_mib", "flush_interval_s"}, "record")
-    merged: dict[str, Any] = dict(rec_t)
-    for k, v in _env_overrides(os.environ if env is None else env).get("record", {}).items():
-        if k not in {"max_file_mib", "flush_interval_s"}:
-            raise ConfigError(f"environment: COMPANION_RECORD_{k.upper()}: unknown setting")
-        try:
-            merged[k] = float(v)
-        except ValueError:
-            raise ConfigError(f"environment: COMPANION_RECORD_{k.upper()}: not a number") from None
-    merged.update((overrides or {}).get("record", {}))
-    record = RecordConfig(
-        max_file_mib=ctx.number(merged, "max_file_mib", "record", 64.0),
-        flush_interval_s=ctx.number(merged, "flush_interval_s", "record", 1.0),
+    record = parse_table(
+        RecordConfig, _merged("record", data.get("record", {}), (RecordConfig,), env, overrides),
+        "record",
+    )  # fmt: skip
+    engine_t = _merged(
+        "engine", data.get("engine", {}), (EngineConfig, FusionOptions), env, overrides
     )
-    if record.max_file_mib <= 0 or not 0 < record.flush_interval_s <= 1.0:
-        raise ctx.error(
-            "record.flush_interval_s", "need max_file_mib > 0 and 0 < flush_interval_s <= 1"
-        )
-    engine = _engine(ctx, ctx.table(data, "engine", ""), p)
+    engine = _engine(engine_t, base)
     mavlink = None
-    if "mavlink" in data:
-        from companion.mavlink import MavlinkConfig
-
-        try:
-            mavlink = MavlinkConfig.from_mapping(ctx.table(data, "mavlink", ""))
-        except ConfigError as e:
-            m = re.search(r"(mavlink\.[A-Za-z0-9_.]+)", str(e))
-            ln = line_of(text, m.group(1)) if m else line_of(text, "mavlink")
-            raise ConfigError(f"{p}:{ln}: {e}" if ln else f"{p}: {e}") from None
-    service = _service(ctx, ctx.table(data, "service", ""), sources)
-    logging_cfg = _logging(ctx, ctx.table(data, "logging", ""), p)
+    if "mavlink" in data or overrides.get("mavlink"):
+        mav_t = _merged("mavlink", data.get("mavlink", {}), (MavlinkConfig,), env, overrides)
+        mavlink = MavlinkConfig.from_mapping(mav_t)
+    service = parse_table(
+        ServiceConfig, _merged("service", data.get("service", {}), (ServiceConfig,), env, overrides),
+        "service",
+    )  # fmt: skip
+    for name in service.stale_after_s:
+        if name not in sources:
+            raise ConfigError(f"service.stale_after_s.{name}: no source named {name!r}")
+    logging_cfg = parse_table(
+        LoggingConfig, _merged("logging", data.get("logging", {}), (LoggingConfig,), env, overrides),
+        "logging",
+    )  # fmt: skip
+    logging_cfg = dataclasses.replace(logging_cfg, dir=_path_relative_to(base, logging_cfg.dir))
     return Config(
         path=str(p),
         sources=sources,
@@ -301,85 +453,4 @@ def load_config(
         mavlink=mavlink,
         service=service,
         logging=logging_cfg,
-        raw=data,
     )
-
-
-def _engine(ctx: _Ctx, t: Mapping[str, Any], path: Path) -> EngineConfig:
-    from dataclasses import fields as dc_fields
-
-    from calib.blend import FusionOptions
-
-    option_keys = {f.name for f in dc_fields(FusionOptions)}
-    base = {"model", "fusion", "alpha", "beta", "dvl_hold_s", "max_sigma_m"}
-    ctx.check_keys(t, base | option_keys, "engine")
-    model = t.get("model", "dead_reckoning")
-    if not isinstance(model, str) or not model:
-        raise ctx.error("engine.model", "must be 'dead_reckoning' or a model file path")
-    if model != "dead_reckoning" and not Path(model).is_absolute():
-        model = str((path.parent / model).resolve())
-    fusion = t.get("fusion")
-    if fusion is not None:
-        if not isinstance(fusion, str):
-            raise ctx.error("engine.fusion", "must be a calibration file path")
-        if not Path(fusion).is_absolute():
-            fusion = str((path.parent / fusion).resolve())
-    weights: dict[str, float | None] = {}
-    for k in ("alpha", "beta"):
-        if k in t:
-            v = ctx.number(t, k, "engine", 0.0)
-            if not 0.0 <= v <= 1.0:
-                raise ctx.error(f"engine.{k}", "must be in [0, 1]")
-            weights[k] = v
-    options = {k: v for k, v in t.items() if k in option_keys}
-    try:
-        FusionOptions(**options)
-    except (ConfigError, TypeError) as e:
-        raise ctx.error("engine." + next(iter(options), "options"), str(e)) from None
-    hold = ctx.number(t, "dvl_hold_s", "engine", 1.0)
-    sigma = ctx.number(t, "max_sigma_m", "engine", 50.0)
-    if hold <= 0 or sigma <= 0:
-        raise ctx.error("engine.dvl_hold_s", "dvl_hold_s and max_sigma_m must be > 0")
-    return EngineConfig(
-        model=model,
-        fusion=fusion,
-        alpha=weights.get("alpha"),
-        beta=weights.get("beta"),
-        options=options,
-        dvl_hold_s=hold,
-        max_sigma_m=sigma,
-    )
-
-
-def _service(ctx: _Ctx, t: Mapping[str, Any], sources: Mapping[str, SourceConfig]) -> ServiceConfig:
-    ctx.check_keys(t, {"status_interval_s", "status_file", "stale_after_s"}, "service")
-    interval = ctx.number(t, "status_interval_s", "service", 1.0)
-    if interval <= 0:
-        raise ctx.error("service.status_interval_s", "must be > 0")
-    status_file = t.get("status_file")
-    if status_file is not None and not isinstance(status_file, str):
-        raise ctx.error("service.status_file", "must be a path")
-    stale = ctx.table(t, "stale_after_s", "service")
-    for name, v in stale.items():
-        if name not in sources:
-            raise ctx.error(f"service.stale_after_s.{name}", f"no source named {name!r}")
-        if isinstance(v, bool) or not isinstance(v, int | float) or v <= 0:
-            raise ctx.error(f"service.stale_after_s.{name}", "must be a number > 0")
-    return ServiceConfig(interval, status_file, {k: float(v) for k, v in stale.items()})
-
-
-def _logging(ctx: _Ctx, t: Mapping[str, Any], path: Path) -> LoggingConfig:
-    ctx.check_keys(t, {"enabled", "dir", "max_file_mib", "min_free_mib"}, "logging")
-    enabled = t.get("enabled", True)
-    if not isinstance(enabled, bool):
-        raise ctx.error("logging.enabled", "must be true or false")
-    d = t.get("dir", "logs")
-    if not isinstance(d, str) or not d:
-        raise ctx.error("logging.dir", "must be a directory path")
-    if not Path(d).is_absolute():
-        d = str((path.parent / d).resolve())
-    mx = ctx.number(t, "max_file_mib", "logging", 64.0)
-    mn = ctx.number(t, "min_free_mib", "logging", 200.0)
-    if mx <= 0 or mn < 0:
-        raise ctx.error("logging.max_file_mib", "need max_file_mib > 0 and min_free_mib >= 0")
-    return LoggingConfig(enabled, d, mx, mn)

@@ -19,6 +19,7 @@ from __future__ import annotations
 import dataclasses
 import enum
 import math
+import struct
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -208,6 +209,58 @@ class RejectReason(enum.Enum):
     DUPLICATE = "duplicate"
     NO_FIX = "no_fix"
     TORN_LINE = "torn_line"
+
+
+@dataclass(frozen=True, slots=True)
+class CanFrame:
+    """One classic CAN frame as received or recorded (the fields of python-can's ``Message``
+    that a codec reads, so codecs take either). ``timestamp`` is host monotonic seconds."""
+
+    timestamp: float
+    arbitration_id: int
+    is_extended_id: bool = False
+    is_remote_frame: bool = False
+    is_error_frame: bool = False
+    dlc: int = 0
+    data: bytes = b""
+    channel: str | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class Received:
+    """One record as a transport delivers it and a session stores it: a chunk of bytes (byte
+    sources) or one CAN frame (``can``; ``data`` is then empty), stamped with the host
+    monotonic time ``t_host_s`` at which the read returned."""
+
+    source: str
+    t_host_s: float
+    data: bytes
+    can: CanFrame | None = None
+
+
+_ID_EXTENDED = 0x8000_0000
+_ID_REMOTE = 0x4000_0000
+_ID_ERROR = 0x2000_0000
+_ID_MASK = 0x1FFF_FFFF
+_ID_WORD = struct.Struct(">I").pack
+
+
+def frame_bytes(msg: Any) -> bytes:
+    """A CAN frame as bytes: 4-byte big-endian SocketCAN-style ``can_id`` word + data.
+
+    Bits 0-28 the identifier, bit 31 extended, bit 30 remote, bit 29 error frame; this is the
+    ``raw`` of every frame and rejection a CAN codec makes. ``msg`` is a :class:`CanFrame` or a
+    python-can ``Message``.
+    """
+    word = msg.arbitration_id & _ID_MASK
+    if msg.is_extended_id:
+        word |= _ID_EXTENDED
+    if msg.is_remote_frame:
+        word |= _ID_REMOTE
+    if msg.is_error_frame:
+        word |= _ID_ERROR
+    data = bytes(msg.data) if msg.data is not None else b""
+    return _ID_WORD(word) + data
 
 
 @dataclass(frozen=True, slots=True)

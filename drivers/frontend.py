@@ -28,6 +28,7 @@ from drivers.frames import (
     DepthFrame,
     Frame,
     InsFrame,
+    Received,
     ReferenceFix,
     Rejection,
     RejectReason,
@@ -35,6 +36,7 @@ from drivers.frames import (
     UsblFix,
 )
 from drivers.geodesy import GeoPoint, LocalFrame
+from drivers.source import SourceSpec
 
 
 class _Rebuild:
@@ -92,16 +94,6 @@ def _with_t_valid(item: Frame, t_valid_s: float) -> Frame:
         return dataclasses.replace(item, t_valid_s=t_valid_s)
     frame: Frame = rebuild.one(item, t_valid_s)
     return frame
-
-
-@dataclass(frozen=True, slots=True)
-class Received:
-    """A record as it enters a pipeline: bytes or one CAN frame, with its host time."""
-
-    source: str
-    t_host_s: float
-    data: bytes
-    can: Any = None  # a python-can Message for CAN sources
 
 
 @dataclass
@@ -228,11 +220,11 @@ class Frontend:
 
     def __init__(
         self,
-        sources: Mapping[str, Mapping[str, Any]],
+        sources: Mapping[str, SourceSpec],
         origin: GeoPoint | None = None,
         utc_anchor: tuple[float, float] | None = None,
     ) -> None:
-        """``sources``: name -> {codec, codec_options, clock, latency_s, extra} (as the manifest).
+        """``sources``: name -> how it is read (from the config or a session's manifest).
 
         ``utc_anchor`` = (Unix UTC seconds, host monotonic seconds) read together, for sources
         whose clock reference is UTC.
@@ -241,14 +233,9 @@ class Frontend:
         self._fixers: dict[str, Any] = {}
         for name, spec in sources.items():
             self.pipelines[name] = SourcePipeline(
-                name,
-                str(spec["codec"]),
-                spec.get("codec_options", {}),
-                spec.get("clock", {}),
-                float(spec.get("latency_s", 0.0)),
-                utc_anchor,
+                name, spec.codec, spec.codec_options, spec.clock, spec.latency_s, utc_anchor
             )
-            extra = spec.get("extra", {}) or {}
+            extra = spec.extra or {}
             if "sonar_fix" in extra:
                 from drivers.sonar import SonarFixConfig, SonarFixer
 

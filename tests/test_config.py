@@ -51,7 +51,7 @@ def test_precedence_cli_over_env_over_file(tmp_path: Path) -> None:
         p, env={"COMPANION_RECORD_MAX_FILE_MIB": "8"}, overrides={"record": {"max_file_mib": 4}}
     )
     assert cfg.record.max_file_mib == 4
-    with pytest.raises(ConfigError, match="COMPANION_RECORD_MAX_FILE_MIB: not a number"):
+    with pytest.raises(ConfigError, match="COMPANION_RECORD_MAX_FILE_MIB: must be a number"):
         load_config(p, env={"COMPANION_RECORD_MAX_FILE_MIB": "big"})
 
 
@@ -60,7 +60,7 @@ def test_precedence_cli_over_env_over_file(tmp_path: Path) -> None:
     [
         (
             ("baudrate = 115200", "baudrat = 115200"),
-            r"bridge.toml:9: sources.ins.transport: .*unknown option\(s\) baudrat",
+            r"bridge.toml:9: sources.ins.transport.baudrat: unknown key",
         ),
         (
             ('interface = "virtual"', 'interface = "udp_multicast"'),

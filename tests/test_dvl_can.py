@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import math
 import uuid
@@ -21,11 +22,18 @@ from drivers.codecs.dvl_can import (
     DvlCanCodec,
     DvlCanEncoder,
     default_dbc_path,
-    frame_bytes,
     load_dbc,
 )
 from drivers.errors import ConfigError
-from drivers.frames import DepthFrame, DvlFrame, Frame, Rejection, RejectReason
+from drivers.frames import (
+    CanFrame,
+    DepthFrame,
+    DvlFrame,
+    Frame,
+    Rejection,
+    RejectReason,
+    frame_bytes,
+)
 
 DATA = Path(__file__).parent / "data" / "dvl_can"
 USER_DBC = DATA / "user_gateway.dbc"
@@ -205,6 +213,18 @@ def test_reencode_recorded_bytes(codec: DvlCanCodec, enc: DvlCanEncoder, name: s
             assert frame_bytes(enc.encode_depth(f)) == f.raw
 
 
+def as_message(f: CanFrame) -> can.Message:
+    """A python-can Message of one of our frames (to send on a real bus)."""
+    return can.Message(
+        timestamp=f.timestamp,
+        arbitration_id=f.arbitration_id,
+        is_extended_id=f.is_extended_id,
+        dlc=f.dlc,
+        data=f.data,
+        channel=f.channel,
+    )
+
+
 # -- pairing ------------------------------------------------------------------------------
 
 
@@ -214,7 +234,7 @@ def test_pairing_in_any_order(enc: DvlCanEncoder, order: Sequence[int]) -> None:
     msgs = sample_msgs(enc, 3)
     outs = []
     for k, i in enumerate(order):
-        msgs[i].timestamp = 10.0 + k
+        msgs[i] = dataclasses.replace(msgs[i], timestamp=10.0 + k)
         outs.append(list(codec.feed_message(msgs[i])))
     assert outs[0] == [] and outs[1] == []
     (f,) = outs[2]
@@ -502,8 +522,8 @@ def test_through_virtual_bus(enc: DvlCanEncoder) -> None:
     try:
         for f in frames:
             for sent_msg in enc.encode_dvl(f, f.counter or 0, channel=channel):
-                tx.send(sent_msg)
-        tx.send(enc.encode_depth(d_sent))
+                tx.send(as_message(sent_msg))
+        tx.send(as_message(enc.encode_depth(d_sent)))
         received: list[can.Message] = []
         while (got_msg := rx.recv(timeout=1.0)) is not None:
             received.append(got_msg)

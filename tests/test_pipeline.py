@@ -21,7 +21,8 @@ import companion.research.pipeline as pipeline
 import models.bsmslnn
 import models.train_torch
 from calib.alpha_beta import load_calibration
-from companion.research import calibrate as calibrate_cmd
+from companion.cli import research_cmds
+from companion.cli.main import build_parser
 from companion.research import evaluate
 from companion.research import train as train_cmd
 from companion.research.table import cached_table
@@ -222,10 +223,8 @@ def test_holdout_calibrates_on_what_the_model_did_not_fit(
 # --------------------------------------------------------------------------------------------
 # commands
 # --------------------------------------------------------------------------------------------
-def _args(module: Any, argv: list[str]) -> argparse.Namespace:
-    p = argparse.ArgumentParser()
-    module.add_arguments(p)
-    return p.parse_args(argv)
+def _args(command: str, argv: list[str]) -> argparse.Namespace:
+    return build_parser().parse_args([command, *argv])
 
 
 @pytest.fixture(scope="module")
@@ -235,9 +234,9 @@ def trained_files(data_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> d
     fusion = out / "fusion.json"
     argv = ["--data", str(data_dir), "--model", "bsmslnn", "--depth-aware", "--out", str(model)]
     argv += ["--folds", "3", "--bsmslnn-max-iter", "5", "--quiet"]
-    assert train_cmd.run(_args(train_cmd, argv)) == 0
+    assert research_cmds.run_train(_args("train", argv)) == 0
     argv = ["--data", str(data_dir), "--model", str(model), "--folds", "3", "--out", str(fusion)]
-    assert calibrate_cmd.run(_args(calibrate_cmd, argv)) == 0
+    assert research_cmds.run_calibrate(_args("calibrate", argv)) == 0
     return {"model": model, "fusion": fusion, "record": train_cmd.sidecar_path(model)}
 
 
@@ -264,7 +263,7 @@ def test_dnn_train_command_early_stops_on_the_held_out_fold(
     out = tmp_path / "dnn.npz"
     argv = ["--data", str(data_dir), "--model", "dnn", "--depth-aware", "--out", str(out)]
     argv += ["--folds", "3", "--max-epochs", "2", "--quiet"]
-    assert train_cmd.run(_args(train_cmd, argv)) == 0
+    assert research_cmds.run_train(_args("train", argv)) == 0
     rec = json.loads(train_cmd.sidecar_path(out).read_text())
     assert set(rec["early_stopping"]) == set(rec["held_out"]) and rec["early_stopping"]
     assert "trained dnn" in capsys.readouterr().out
@@ -280,7 +279,7 @@ def test_calibrate_refuses_a_record_naming_unknown_trajectories(
     train_cmd.sidecar_path(model).write_text(json.dumps(rec))
     argv = ["--data", str(data_dir), "--model", str(model), "--out", str(tmp_path / "f.json")]
     with pytest.raises(ConfigError, match="no_such_session"):
-        calibrate_cmd.run(_args(calibrate_cmd, argv))
+        research_cmds.run_calibrate(_args("calibrate", argv))
 
 
 def test_replay_with_model_scores_a_session_with_reference(
@@ -376,7 +375,7 @@ def test_evaluate_command_prints_the_headline(
     evaluated: dict[str, Any], monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:
     monkeypatch.setattr(evaluate, "run_evaluation", lambda *a, **k: evaluated["result"])
-    args = _args(evaluate, ["--data", "x", "--report", str(evaluated["report"]), "--quiet"])
-    assert evaluate.run(args) == 0
+    args = _args("evaluate", ["--data", "x", "--report", str(evaluated["report"]), "--quiet"])
+    assert research_cmds.run_evaluate(args) == 0
     out = capsys.readouterr().out
     assert "s1: RMSE" in out and "report ->" in out

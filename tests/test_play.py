@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import argparse
 import os
 import random
 import signal
@@ -24,19 +23,21 @@ import serial
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from companion.session import play
-from companion.session.format import SessionWriter, SourceSpec
+from companion.cli.main import main as companion_main
+from companion.session.format import SessionWriter
 from companion.session.play import (
     LatenessStats,
     OutputSpec,
     Player,
-    PtyLine,
     parse_mapping,
     parse_output,
     play_session,
-    slcan_encode,
 )
+from drivers.codecs.slcan import SlcanDevice, slcan_encode, slcan_reply
 from drivers.errors import ConfigError
+from drivers.frames import CanFrame
+from drivers.source import SourceSpec
+from drivers.transports.pty import PtyOptions, PtyTransport
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -257,7 +258,7 @@ def test_slcan_encoding_parses_back_in_python_can(
     ident = ident if ext else ident & 0x7FF
     dlc = rdlc if remote else len(data)
     line = slcan_encode(
-        ident, is_extended_id=ext, is_remote_frame=remote, dlc=dlc, data=b"" if remote else data
+        CanFrame(0.0, ident, ext, remote, False, dlc, b"" if remote else data)
     )
     slcan_loop.serialPortOrig.write(line)  # type: ignore[attr-defined]
     msg = slcan_loop.recv(timeout=1.0)
@@ -292,21 +293,23 @@ def slcan_loop() -> Iterator[can.BusABC]:
 def test_slcan_encode_refuses_what_slcan_cannot_carry(kwargs: dict[str, Any], match: str) -> None:
     with pytest.raises(ValueError, match=match):
         slcan_encode(
-            kwargs.get("ident", 0x100),
-            is_extended_id=kwargs.get("ext", False),
-            is_remote_frame=False,
-            dlc=kwargs["dlc"],
-            data=kwargs["data"],
+            CanFrame(
+                0.0, kwargs.get("ident", 0x100), kwargs.get("ext", False), False, False,
+                kwargs["dlc"], kwargs["data"],
+            )  # fmt: skip
         )
 
 
 def test_slcan_replies() -> None:
-    assert play.slcan_reply(b"O") == b"\r"
-    assert play.slcan_reply(b"S6") == b"\r"
-    assert play.slcan_reply(b"V").startswith(b"V") and play.slcan_reply(b"V").endswith(b"\r")
-    assert play.slcan_reply(b"?") == b"\a"
-    assert play.slcan_reply(b"t1230") == b"z\r" and play.slcan_reply(b"T000001230") == b"Z\r"
-    assert play.slcan_reply(b"") == b""
+    assert slcan_reply(b"O") == b"\r"
+    assert slcan_reply(b"S6") == b"\r"
+    assert slcan_reply(b"V").startswith(b"V") and slcan_reply(b"V").endswith(b"\r")
+    assert slcan_reply(b"?") == b"\a"
+    assert slcan_reply(b"t1230") == b"z\r" and slcan_reply(b"T000001230") == b"Z\r"
+    assert slcan_reply(b"") == b""
+    dev = SlcanDevice()
+    assert dev.feed(b"C\rS6") == b"\r"  # a command split across reads waits for its CR
+    assert dev.feed(b"\rO\r") == b"\r\r"
 
 
 # ---------------------------------------------------------------------------------------------
@@ -388,41 +391,62 @@ def test_wait_ready_gives_time_and_reports_outputs(bench: Bench, udp_rx: socket.
 @pytest.mark.parametrize(
     ("text", "want"),
     [
-        ("pty", OutputSpec("pty", text="pty")),
-        ("pty:/tmp/ins", OutputSpec("pty", target="/tmp/ins", text="pty:/tmp/ins")),
-        ("slcan-pty", OutputSpec("slcan-pty", text="slcan-pty")),
-        ("/dev/pts/5", OutputSpec("serial", target="/dev/pts/5", text="/dev/pts/5")),
+        ("pty", OutputSpec("pty", {"type": "pty", "link": None}, "pty")),
+        ("pty:/tmp/ins", OutputSpec("pty", {"type": "pty", "link": "/tmp/ins"}, "pty:/tmp/ins")),
+        ("slcan-pty", OutputSpec("slcan-pty", {"type": "pty", "link": None}, "slcan-pty")),
+        ("/dev/pts/5", OutputSpec("serial", {"type": "serial", "port": "/dev/pts/5"}, "/dev/pts/5")),
         (
             "serial:/dev/ttyUSB0,115200,rtscts=true",
             OutputSpec(
                 "serial",
-                target="/dev/ttyUSB0",
-                options={"baudrate": 115200, "rtscts": True},
-                text="serial:/dev/ttyUSB0,115200,rtscts=true",
+                {"type": "serial", "port": "/dev/ttyUSB0", "baudrate": 115200, "rtscts": True},
+                "serial:/dev/ttyUSB0,115200,rtscts=true",
             ),
         ),
         (
             "slcan:/dev/ttyACM0,921600",
             OutputSpec(
                 "slcan",
-                target="/dev/ttyACM0",
-                options={"baudrate": 921600},
-                text="slcan:/dev/ttyACM0,921600",
+                {"type": "serial", "port": "/dev/ttyACM0", "baudrate": 921600},
+                "slcan:/dev/ttyACM0,921600",
             ),
         ),
-        ("udp:127.0.0.1:14550", OutputSpec("udp", "127.0.0.1", 14550, text="udp:127.0.0.1:14550")),
-        ("udp:[::1]:9000", OutputSpec("udp", "::1", 9000, text="udp:[::1]:9000")),
+        (
+            "udp:127.0.0.1:14550",
+            OutputSpec(
+                "udp",
+                {
+                    "type": "udp",
+                    "host": "127.0.0.1",
+                    "port": 0,
+                    "send_to_host": "127.0.0.1",
+                    "send_to_port": 14550,
+                },
+                "udp:127.0.0.1:14550",
+            ),
+        ),
+        (
+            "udp:[::1]:9000",
+            OutputSpec(
+                "udp",
+                {"type": "udp", "host": "::1", "port": 0, "send_to_host": "::1", "send_to_port": 9000},
+                "udp:[::1]:9000",
+            ),
+        ),
         (
             "can:socketcan:can0",
-            OutputSpec("can", "socketcan", options={"channel": "can0"}, text="can:socketcan:can0"),
+            OutputSpec(
+                "can",
+                {"type": "can", "interface": "socketcan", "channel": "can0"},
+                "can:socketcan:can0",
+            ),
         ),
         (
             "can:pcan:PCAN_USBBUS1,bitrate=500000",
             OutputSpec(
                 "can",
-                "pcan",
-                options={"channel": "PCAN_USBBUS1", "bitrate": 500000},
-                text="can:pcan:PCAN_USBBUS1,bitrate=500000",
+                {"type": "can", "interface": "pcan", "channel": "PCAN_USBBUS1", "bitrate": 500000},
+                "can:pcan:PCAN_USBBUS1,bitrate=500000",
             ),
         ),
     ],
@@ -487,7 +511,8 @@ def test_player_refuses_bad_mappings(
 
 
 def test_pty_without_reader_drops_instead_of_stalling() -> None:
-    line = PtyLine(grace_s=0.05)
+    line = PtyTransport("ins", PtyOptions(grace_s=0.05))
+    line.open()
     try:
         t = time.monotonic()
         dropped = line.write(bytes(1 << 20))
@@ -499,14 +524,15 @@ def test_pty_without_reader_drops_instead_of_stalling() -> None:
 
 def test_pty_link_is_made_and_removed(tmp_path: Path) -> None:
     link = tmp_path / "ins"
-    line = PtyLine(str(link))
+    line = PtyTransport("ins", PtyOptions(link=str(link)))
+    line.open()
     assert os.readlink(link) == line.path
     line.close()
     assert not link.exists() and not link.is_symlink()
     regular = tmp_path / "file"
     regular.write_text("x")
     with pytest.raises(ConfigError, match="not a symlink"):
-        PtyLine(str(regular))
+        PtyTransport("ins", PtyOptions(link=str(regular))).open()
     assert regular.read_text() == "x"
 
 
@@ -530,17 +556,13 @@ def test_lateness_quantiles_and_bounded_sample() -> None:
 # Command line
 
 
-def _args(*argv: str) -> argparse.Namespace:
-    parser = argparse.ArgumentParser()
-    play.add_arguments(parser)
-    return parser.parse_args(list(argv))
-
-
 def test_run_prints_mapping_and_summary(
     bench: Bench, udp_rx: socket.socket, capsys: pytest.CaptureFixture[str]
 ) -> None:
     port = udp_rx.getsockname()[1]
-    rc = play.run(_args(str(bench.path), "--map", f"ins=udp:127.0.0.1:{port}", "--speed", "10"))
+    rc = companion_main(
+        ["play", str(bench.path), "--map", f"ins=udp:127.0.0.1:{port}", "--speed", "10"]
+    )
     out = capsys.readouterr().out
     assert rc == 0
     assert f"ins -> udp 127.0.0.1:{port}" in out
@@ -561,7 +583,8 @@ def test_sigterm_stops_cleanly(tmp_path: Path) -> None:
         [
             sys.executable,
             "-m",
-            "companion.session.play",
+            "companion",
+            "play",
             str(path),
             "--map",
             "ins=pty",

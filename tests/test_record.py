@@ -13,9 +13,10 @@ import can
 import pytest
 
 from companion.config import load_config
+from companion.session.acquire import Acquisition
 from companion.session.format import SessionReader
 from companion.session.inspect import inspect_session
-from companion.session.record import Recorder
+from companion.session.record import open_transports, session_writer, stats_of
 from companion.session.replay import SessionDecoder
 from drivers.frames import DvlFrame, InsFrame, Rejection
 
@@ -56,11 +57,18 @@ def test_record_pty_and_virtual_can_then_replay_exactly(
     master, port = pty_pair
     channel = f"rec-{uuid.uuid4().hex}"
     cfg = load_config(_config(tmp_path, port, channel), env={})
-    rec = Recorder(cfg, tmp_path / "session")
-    rec.start()
-    assert rec.wait_ready(5.0)
+    writer_ = session_writer(cfg, tmp_path / "session", monotonic_anchor_s=time.monotonic())
+    acq = Acquisition(open_transports(cfg), writer=writer_)
+    acq.start()
+    assert acq.wait_ready(5.0)
     done = threading.Event()
-    writer = threading.Thread(target=rec.run_until, args=(done.is_set,))
+
+    def consume() -> None:
+        while not done.is_set():
+            acq.poll(0.05)
+        acq.stop()
+
+    writer = threading.Thread(target=consume)
     writer.start()
 
     enc = DvlCanEncoder()
@@ -82,7 +90,10 @@ def test_record_pty_and_virtual_can_then_replay_exactly(
                 0.004,
                 t_sensor_s=10.0 + i * 0.05,
             )
-            for m in enc.encode_dvl(frame, counter=i % 16):
+            for f in enc.encode_dvl(frame, counter=i % 16):
+                m = can.Message(
+                    arbitration_id=f.arbitration_id, data=f.data, is_extended_id=f.is_extended_id
+                )
                 bus.send(m)
                 sent_can.append(m)
             time.sleep(0.01)
@@ -94,7 +105,7 @@ def test_record_pty_and_virtual_can_then_replay_exactly(
     got_bytes = b"".join(r.data for r in reader.iter_source("ins"))
     assert got_bytes == bytes(written)  # lossless: every byte, in order
     got_can = list(reader.iter_source("dvl"))
-    assert [(r.arbitration_id, r.data) for r in got_can] == [
+    assert [(r.can.arbitration_id, r.can.data) for r in got_can if r.can] == [
         (m.arbitration_id, bytes(m.data)) for m in sent_can
     ]
     times = [r.t_host_s for r in reader.iter_merged()]
@@ -122,9 +133,12 @@ codec = "vectornav"
 transport = { type = "serial", port = "/dev/does-not-exist-companion", baudrate = 115200 }
 """)
     cfg = load_config(cfg_path, env={})
-    rec = Recorder(cfg, tmp_path / "s", reconnect_s=0.05)
-    rec.start()
-    t_end = time.monotonic() + 0.5
-    rec.run_until(lambda: time.monotonic() > t_end)
-    assert rec.stats.transport_errors["ins"] >= 2
-    assert rec.stats.reconnects["ins"] >= 1
+    acq = Acquisition(open_transports(cfg))
+    acq.start()
+    t_end = time.monotonic() + 1.0
+    while time.monotonic() < t_end:
+        acq.poll(0.05)
+    acq.stop()
+    stats = stats_of(acq)
+    assert stats.transport_errors["ins"] >= 2
+    assert stats.reconnects["ins"] >= 1

@@ -49,8 +49,9 @@ def test_roundtrip_and_merge_order(tmp_path: Path) -> None:
     merged = list(r.iter_merged())
     assert [m.t_host_s for m in merged] == sorted(m.t_host_s for m in merged)
     cans = list(r.iter_source("dvl"))
-    assert cans[-3].is_extended_id and cans[-3].arbitration_id == 0x1ABCDEF
-    assert cans[-2].is_error_frame and cans[-1].is_remote_frame and cans[-1].dlc == 4
+    frames = [c.can for c in cans if c.can is not None]
+    assert frames[-3].is_extended_id and frames[-3].arbitration_id == 0x1ABCDEF
+    assert frames[-2].is_error_frame and frames[-1].is_remote_frame and frames[-1].dlc == 4
     assert r.torn == []
 
 
@@ -72,7 +73,9 @@ def test_we_read_python_can_written_logs(tmp_path: Path) -> None:
         for i in range(5):
             wr.on_message_received(_msg(10.0 + i, 0x211, bytes([i, i]), is_extended_id=False))
     recs = [parse_can_line("dvl", ln.rstrip("\n")) for ln in path.read_text().splitlines(True)]
-    assert [(r.arbitration_id, r.data) for r in recs] == [(0x211, bytes([i, i])) for i in range(5)]
+    assert [(r.can.arbitration_id, r.can.data) for r in recs if r.can] == [
+        (0x211, bytes([i, i])) for i in range(5)
+    ]
 
 
 @settings(max_examples=200, deadline=None)
@@ -93,7 +96,8 @@ def test_can_line_roundtrip(t: float, ident: int, data: bytes) -> None:
         data=data,
     )
     rec = parse_can_line("x", line.rstrip("\n"))
-    assert (rec.t_host_s, rec.arbitration_id, rec.data) == (t, ident, data)
+    assert rec.can is not None
+    assert (rec.t_host_s, rec.can.arbitration_id, rec.can.data) == (t, ident, data)
 
 
 def test_torn_and_bad_lines_are_reported_not_fatal(tmp_path: Path) -> None:
@@ -151,7 +155,8 @@ def test_existing_session_is_not_overwritten(tmp_path: Path) -> None:
 
 WRITER = """
 import sys, time
-from companion.session.format import SessionWriter, SourceSpec
+from companion.session.format import SessionWriter
+from drivers.source import SourceSpec
 w = SessionWriter(sys.argv[1], {"ins": SourceSpec("bytes", "vectornav")}, flush_interval_s=0.2)
 i = 0
 while True:

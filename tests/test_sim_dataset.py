@@ -9,7 +9,8 @@ from pathlib import Path
 
 import pytest
 
-from companion.sim import cli
+from companion.cli import simulate as cli
+from companion.cli.main import build_parser
 from companion.sim.dataset import (
     MANIFEST,
     TrajectorySpec,
@@ -63,9 +64,7 @@ def test_build_dataset_writes_sessions_and_the_manifest(tmp_path: Path) -> None:
 
 
 def _args(**kw: object) -> argparse.Namespace:
-    p = argparse.ArgumentParser()
-    cli.add_arguments(p)
-    argv: list[str] = []
+    argv: list[str] = ["simulate"]
     for k, v in kw.items():
         flag = "--" + k.replace("_", "-")
         if v is True:
@@ -75,7 +74,7 @@ def _args(**kw: object) -> argparse.Namespace:
                 argv += [flag, str(item)]
         else:
             argv += [flag, str(v)]
-    return p.parse_args(argv)
+    return build_parser().parse_args(argv)
 
 
 def test_simulate_command_writes_a_session_and_its_plot(

@@ -16,9 +16,6 @@ from typing import Any
 
 from drivers.errors import ConfigError
 
-#: Calibration of the default engine (dead reckoning + Algorithm 1), fitted with
-#: ``companion calibrate`` on the simulator's paper preset; see docs/evaluation.md.
-DEFAULT_FUSION = Path(__file__).resolve().parent / "data" / "default_fusion.json"
 
 DEMO_SCENARIO = "s1"
 DEMO_DEPTH_M = 0.3
@@ -111,7 +108,7 @@ def bridge_to_autopilot(session: Path, out: Path) -> dict[str, Any]:
     """Replay ``session`` through the bridge into a :class:`BenchAutopilot`; measure errors."""
     import numpy as np
 
-    from companion.config import EngineConfig
+    from companion.config import BUNDLED_FUSION, EngineConfig
     from companion.mavlink.bench_autopilot import BenchAutopilot
     from companion.mavlink.geo import ardupilot_offset
     from companion.service.run import replay_to_mavlink
@@ -122,7 +119,7 @@ def bridge_to_autopilot(session: Path, out: Path) -> dict[str, Any]:
     reader = SessionReader(session)
     anchor = reader.utc_anchor
     assert anchor is not None
-    engine = EngineConfig(fusion=str(DEFAULT_FUSION) if DEFAULT_FUSION.is_file() else None)
+    engine = EngineConfig(fusion=str(BUNDLED_FUSION))
     ref: list[tuple[float, float, float]] = []
 
     def on_frame(item: Any) -> None:

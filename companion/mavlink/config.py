@@ -1,8 +1,9 @@
-"""The MAVLink adapter's settings: one frozen, validated dataclass.
+"""The ``[mavlink]`` section: the MAVLink adapter's settings, one frozen, validated dataclass.
 
-Every bad value raises :class:`~drivers.errors.ConfigError` naming the key
-(``mavlink.rates_hz.gps_input: ...``), so a typo in the field config is never silently ignored.
-:meth:`MavlinkConfig.from_mapping` builds one from a TOML table and rejects unknown keys.
+Checked in the style of every settings table (:mod:`drivers.options`; the loader is
+:mod:`companion.config`): every bad value raises :class:`~drivers.errors.ConfigError` naming
+the key (``mavlink.rates_hz.gps_input: ...``), so a typo in the field config is never silently
+ignored. :meth:`MavlinkConfig.from_mapping` builds one from a TOML table.
 """
 
 from __future__ import annotations
@@ -12,7 +13,7 @@ import hashlib
 import math
 import string
 from collections.abc import Mapping
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass
 from pathlib import Path
 from types import MappingProxyType
 from typing import Any
@@ -21,6 +22,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mav2
 
 from companion.mavlink.link import parse_connection
 from drivers.errors import ConfigError
+from drivers.options import check_instance, opt, parse_table
 
 
 class Output(enum.Enum):
@@ -82,63 +84,60 @@ class MavlinkConfig:
     """Settings of one MAVLink link to ArduSub (see ``docs/mavlink.md`` for each key).
 
     Units are in the names: ``*_s`` seconds, ``*_hz`` hertz, ``*_m`` metres, ``*_mps`` metres
-    per second, ``*_hpa`` hectopascal. Raises ConfigError naming the offending key.
+    per second, ``*_hpa`` hectopascal. Each field's type and range is checked by
+    :func:`drivers.options.parse_table` (:meth:`from_mapping`); the rules that tie fields
+    together are in ``__post_init__``. Raises ConfigError naming the offending key.
     """
 
     connection: str = "udpout:127.0.0.1:14550"
     outputs: tuple[Output, ...] = (Output.VISION_POSITION_ESTIMATE,)
-    rates_hz: Mapping[Output, float] = field(default_factory=_default_rates)
-    system_id: int = 1
-    component_id: int = mav2.MAV_COMP_ID_VISUAL_INERTIAL_ODOMETRY
-    autopilot_system_id: int = 1
-    autopilot_component_id: int = mav2.MAV_COMP_ID_AUTOPILOT1
-    heartbeat_rate_hz: float = 1.0
-    heartbeat_timeout_s: float = 3.0
-    origin_timeout_s: float = 1.0
-    origin_retries: int = 3
-    origin_tolerance_m: float = 0.05
+    rates_hz: Mapping[Output, float] = opt(
+        lo=0.0, lo_open=True, hi=MAX_OUTPUT_RATE_HZ, default_factory=_default_rates
+    )
+    system_id: int = opt(1, lo=1, hi=255)
+    component_id: int = opt(mav2.MAV_COMP_ID_VISUAL_INERTIAL_ODOMETRY, lo=1, hi=255)
+    autopilot_system_id: int = opt(1, lo=1, hi=255)
+    autopilot_component_id: int = opt(mav2.MAV_COMP_ID_AUTOPILOT1, lo=1, hi=255)
+    heartbeat_rate_hz: float = opt(1.0, lo=0.0, lo_open=True, hi=10.0)
+    heartbeat_timeout_s: float = opt(3.0, lo=0.0, lo_open=True)
+    origin_timeout_s: float = opt(1.0, lo=0.0, lo_open=True)
+    origin_retries: int = opt(3, lo=1, hi=100)
+    origin_tolerance_m: float = opt(0.05, lo=0.0)
     set_origin: bool = True
-    stale_after_s: float = 0.5
+    stale_after_s: float = opt(0.5, lo=0.0, lo_open=True)
     stale_policy: StalePolicy = StalePolicy.STOP
-    stale_growth_mps: float = 0.5
-    stale_max_sigma_m: float = 100.0
+    stale_growth_mps: float = opt(0.5, lo=0.0)
+    stale_max_sigma_m: float = opt(100.0, lo=0.0, lo_open=True)
     signing_key_file: str | None = None
-    signing_link_id: int = 0
+    signing_link_id: int = opt(0, lo=0, hi=255)
     signing_accept_unsigned: bool = False
-    gps_id: int = 0
-    gps_accuracy_ok_m: float = 2.5
-    gps_hdop_uere_m: float = 1.0
-    gps_satellites_ok: int = 10
-    gps_satellites_poor: int = 4
+    gps_id: int = opt(0, lo=0, hi=255)
+    gps_accuracy_ok_m: float = opt(2.5, lo=0.0, lo_open=True)
+    gps_hdop_uere_m: float = opt(1.0, lo=0.0, lo_open=True)
+    gps_satellites_ok: int = opt(10, lo=6, hi=255)
+    gps_satellites_poor: int = opt(4, lo=0, hi=5)
     gps_send_yaw: bool = False
-    attitude_yaw_variance_rad2: float = math.radians(3.0) ** 2
-    autopilot_depth_variance_m2: float = 0.01
-    request_rates_hz: Mapping[str, float] = field(default_factory=_default_requests)
-    command_timeout_s: float = 1.0
-    command_retries: int = 3
-    water_density_kg_m3: float = 1025.0
-    surface_pressure_hpa: float = 1013.25
-    tlog_max_bytes: int = 64 * 1024 * 1024
+    attitude_yaw_variance_rad2: float = opt(math.radians(3.0) ** 2, lo=0.0)
+    autopilot_depth_variance_m2: float = opt(0.01, lo=0.0)
+    request_rates_hz: Mapping[str, float] = opt(lo=0.0, default_factory=_default_requests)
+    command_timeout_s: float = opt(1.0, lo=0.0, lo_open=True)
+    command_retries: int = opt(3, lo=1, hi=100)
+    water_density_kg_m3: float = opt(1025.0, lo=0.0, lo_open=True)
+    surface_pressure_hpa: float = opt(1013.25, lo=0.0, lo_open=True)
+    tlog_max_bytes: int = opt(64 * 1024 * 1024, lo=4096, hi=2**40)
 
     def __post_init__(self) -> None:
+        # Direct construction (tests, replay) gets the same checks as a config table.
+        check_instance(self, "mavlink")
         parse_connection(self.connection)  # ConfigError naming 'connection'
         outs = tuple(self.outputs)
-        for o in outs:
-            if not isinstance(o, Output):
-                raise ConfigError(f"mavlink.outputs: {o!r} is not an Output")
         if len(set(outs)) != len(outs):
             raise ConfigError("mavlink.outputs: an output is listed twice")
+        if not outs:
+            raise ConfigError("mavlink.outputs: name at least one output")
         object.__setattr__(self, "outputs", outs)
-        rates = dict(_default_rates())
-        for k, v in dict(self.rates_hz).items():
-            if not isinstance(k, Output):
-                raise ConfigError(f"mavlink.rates_hz: {k!r} is not an output")
-            rates[k] = v
-        for k, v in rates.items():
-            _positive(f"rates_hz.{k.value}", v, upper=MAX_OUTPUT_RATE_HZ)
+        rates = {**_default_rates(), **dict(self.rates_hz)}
         object.__setattr__(self, "rates_hz", MappingProxyType(rates))
-        for key in ("system_id", "component_id", "autopilot_system_id", "autopilot_component_id"):
-            _int_range(key, getattr(self, key), 1, 255)
         if self.system_id == 255:
             raise ConfigError(
                 "mavlink.system_id: 255 is the ground station's id; ArduPilot would take the "
@@ -149,40 +148,6 @@ class MavlinkConfig:
             self.autopilot_component_id,
         ):
             raise ConfigError("mavlink.component_id: same system/component ids as the autopilot")
-        _positive("heartbeat_rate_hz", self.heartbeat_rate_hz, upper=10.0)
-        for key in (
-            "heartbeat_timeout_s",
-            "origin_timeout_s",
-            "stale_after_s",
-            "command_timeout_s",
-            "gps_accuracy_ok_m",
-            "gps_hdop_uere_m",
-            "stale_max_sigma_m",
-            "water_density_kg_m3",
-            "surface_pressure_hpa",
-        ):
-            _positive(key, getattr(self, key))
-        for key in (
-            "origin_tolerance_m",
-            "stale_growth_mps",
-            "attitude_yaw_variance_rad2",
-            "autopilot_depth_variance_m2",
-        ):
-            _non_negative(key, getattr(self, key))
-        _int_range("origin_retries", self.origin_retries, 1, 100)
-        _int_range("command_retries", self.command_retries, 1, 100)
-        _int_range("signing_link_id", self.signing_link_id, 0, 255)
-        _int_range("gps_id", self.gps_id, 0, 255)
-        _int_range("gps_satellites_ok", self.gps_satellites_ok, 6, 255)
-        _int_range("gps_satellites_poor", self.gps_satellites_poor, 0, 5)
-        _int_range("tlog_max_bytes", self.tlog_max_bytes, 4096, 2**40)
-        if not isinstance(self.stale_policy, StalePolicy):
-            raise ConfigError(f"mavlink.stale_policy: {self.stale_policy!r} is not a StalePolicy")
-        for key in ("set_origin", "signing_accept_unsigned", "gps_send_yaw"):
-            if not isinstance(getattr(self, key), bool):
-                raise ConfigError(f"mavlink.{key}: must be true or false")
-        if self.signing_key_file is not None and not isinstance(self.signing_key_file, str):
-            raise ConfigError("mavlink.signing_key_file: must be a path")
         requests: dict[str, float] = {}
         for name, rate in dict(self.request_rates_hz).items():
             try:
@@ -191,7 +156,6 @@ class MavlinkConfig:
                 raise ConfigError(
                     f"mavlink.request_rates_hz.{name}: not a MAVLink message name"
                 ) from None
-            _non_negative(f"request_rates_hz.{name}", rate)
             requests[str(name)] = float(rate)
         object.__setattr__(self, "request_rates_hz", MappingProxyType(requests))
 
@@ -202,32 +166,7 @@ class MavlinkConfig:
     @classmethod
     def from_mapping(cls, table: Mapping[str, Any], prefix: str = "mavlink") -> MavlinkConfig:
         """Build from a TOML-like table; unknown keys raise ConfigError naming them."""
-        known = {f.name for f in fields(cls)}
-        kwargs: dict[str, Any] = {}
-        for key, value in table.items():
-            if key not in known:
-                raise ConfigError(f"{prefix}.{key}: unknown key; known: {', '.join(sorted(known))}")
-            kwargs[key] = value
-        if "outputs" in kwargs:
-            kwargs["outputs"] = tuple(
-                _enum(Output, v, f"{prefix}.outputs") for v in _list(kwargs["outputs"], prefix)
-            )
-        if "rates_hz" in kwargs:
-            rates = _table(kwargs["rates_hz"], f"{prefix}.rates_hz")
-            kwargs["rates_hz"] = {
-                _enum(Output, k, f"{prefix}.rates_hz"): _number(v, f"{prefix}.rates_hz.{k}")
-                for k, v in rates.items()
-            }
-        if "request_rates_hz" in kwargs:
-            req = _table(kwargs["request_rates_hz"], f"{prefix}.request_rates_hz")
-            kwargs["request_rates_hz"] = {
-                str(k): _number(v, f"{prefix}.request_rates_hz.{k}") for k, v in req.items()
-            }
-        if "stale_policy" in kwargs:
-            kwargs["stale_policy"] = _enum(
-                StalePolicy, kwargs["stale_policy"], f"{prefix}.stale_policy"
-            )
-        return cls(**kwargs)
+        return parse_table(cls, table, prefix)
 
 
 def load_signing_key(path: str | Path) -> bytes:
@@ -257,50 +196,3 @@ def _is_text(raw: bytes) -> bool:
     except UnicodeDecodeError:
         return False
     return all(32 <= b < 127 or b in (9, 10, 13) for b in raw)
-
-
-def _number(value: Any, key: str) -> float:
-    if isinstance(value, bool) or not isinstance(value, int | float):
-        raise ConfigError(f"{key}: must be a number, got {value!r}")
-    return float(value)
-
-
-def _positive(key: str, value: Any, *, upper: float | None = None) -> None:
-    v = _number(value, f"mavlink.{key}")
-    if not (math.isfinite(v) and v > 0.0):
-        raise ConfigError(f"mavlink.{key}: must be > 0, got {value!r}")
-    if upper is not None and v > upper:
-        raise ConfigError(f"mavlink.{key}: must be <= {upper:g}, got {value!r}")
-
-
-def _non_negative(key: str, value: Any) -> None:
-    v = _number(value, f"mavlink.{key}")
-    if not (math.isfinite(v) and v >= 0.0):
-        raise ConfigError(f"mavlink.{key}: must be >= 0, got {value!r}")
-
-
-def _int_range(key: str, value: Any, low: int, high: int) -> None:
-    if isinstance(value, bool) or not isinstance(value, int) or not low <= value <= high:
-        raise ConfigError(f"mavlink.{key}: must be an integer in [{low}, {high}], got {value!r}")
-
-
-def _enum(kind: type[enum.Enum], value: Any, key: str) -> Any:
-    if isinstance(value, kind):
-        return value
-    try:
-        return kind(value)
-    except ValueError:
-        choices = ", ".join(str(m.value) for m in kind)
-        raise ConfigError(f"{key}: {value!r} is not one of {choices}") from None
-
-
-def _list(value: Any, prefix: str) -> list[Any]:
-    if isinstance(value, str) or not isinstance(value, list | tuple):
-        raise ConfigError(f"{prefix}.outputs: must be a list, got {value!r}")
-    return list(value)
-
-
-def _table(value: Any, key: str) -> Mapping[Any, Any]:
-    if not isinstance(value, Mapping):
-        raise ConfigError(f"{key}: must be a table, got {value!r}")
-    return value

@@ -22,7 +22,6 @@ Protocol (docs/evaluation.md has the reasons):
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import datetime as dt
 import json
@@ -44,10 +43,8 @@ from calib.alpha_beta import CalibrationResult, calibration_to_dict
 from calib.blend import FixKind, FusionOptions, FusionParams
 from companion.fusion.engine import FusionEngine
 from companion.research.pipeline import (
-    PROTOCOLS,
     Audit,
     DatasetEntry,
-    TrainSettings,
     calibrate,
     calibration_trajectories,
     default_training_entries,
@@ -63,6 +60,7 @@ from companion.research.pipeline import (
     train_fold_models,
     warm_tables,
 )
+from companion.research.settings import EvalConfig, TrainSettings
 from drivers.errors import ConfigError
 from models.base import FloatArray, Prediction, PropagationModel, feature_names
 from models.dead_reckoning import DeadReckoning
@@ -109,29 +107,6 @@ VARIANTS: tuple[tuple[str, str, bool], ...] = (
     ("adaptive+gating", "adaptive_gated", False),
     ("adaptive+gating+latency", "adaptive_gated", True),
 )
-
-
-@dataclass(frozen=True)
-class EvalConfig:
-    """Everything that shapes a run (defaults: the committed report's settings)."""
-
-    train: TrainSettings = field(default_factory=TrainSettings)
-    protocol: str = "holdout"
-    workers: int = 2
-    ekf_maxiter: int = 8
-    ekf_popsize: int = 4
-    timing_steps: int = 2000
-    depth_control: bool = True
-    figures: bool = True
-    progress: bool = True
-
-    def __post_init__(self) -> None:
-        if self.protocol not in PROTOCOLS:
-            raise ConfigError(f"protocol must be one of {PROTOCOLS}, got {self.protocol!r}")
-        if self.workers < 1 or self.ekf_maxiter < 1 or self.ekf_popsize < 1:
-            raise ConfigError("workers, ekf_maxiter and ekf_popsize must be >= 1")
-        if self.timing_steps < 40:
-            raise ConfigError("timing_steps must be >= 40")
 
 
 # --------------------------------------------------------------------------------------------
@@ -886,82 +861,3 @@ def _jsonable(o: Any) -> Any:
 # --------------------------------------------------------------------------------------------
 # CLI
 # --------------------------------------------------------------------------------------------
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """Options of ``companion evaluate``."""
-    parser.description = __doc__
-    parser.formatter_class = argparse.RawDescriptionHelpFormatter
-    d = EvalConfig()
-    t = d.train
-    parser.add_argument("--data", required=True, metavar="DIR", help="data set (dataset.json)")
-    parser.add_argument("--report", required=True, metavar="DIR", help="where the report goes")
-    parser.add_argument(
-        "--work", default=None, metavar="DIR", help="model files (default REPORT/models)"
-    )
-    parser.add_argument("--folds", type=int, default=t.folds, help=f"K (default {t.folds})")
-    parser.add_argument("--seed", type=int, default=t.seed, help=f"seed (default {t.seed})")
-    parser.add_argument(
-        "--max-epochs", type=int, default=t.max_epochs, help=f"DNN/LSTM (default {t.max_epochs})"
-    )
-    parser.add_argument(
-        "--patience", type=int, default=t.patience, help=f"early stopping (default {t.patience})"
-    )
-    parser.add_argument(
-        "--bsmslnn-max-iter",
-        type=int,
-        default=t.bsmslnn_max_iter,
-        help=f"BSsMSLNN iterations (default {t.bsmslnn_max_iter})",
-    )
-    parser.add_argument(
-        "--protocol", choices=PROTOCOLS, default=d.protocol, help="see above (default holdout)"
-    )
-    parser.add_argument(
-        "--workers", type=int, default=d.workers, help=f"processes (default {d.workers})"
-    )
-    parser.add_argument("--ekf-maxiter", type=int, default=d.ekf_maxiter)
-    parser.add_argument("--ekf-popsize", type=int, default=d.ekf_popsize)
-    parser.add_argument("--timing-steps", type=int, default=d.timing_steps)
-    parser.add_argument(
-        "--no-depth-control",
-        action="store_true",
-        help="skip the plain multi-depth BSsMSLNN (the control of Table 7)",
-    )
-    parser.add_argument("--no-figures", action="store_true")
-    parser.add_argument("--quiet", action="store_true", help="no progress bars")
-
-
-def config_from_args(args: argparse.Namespace) -> EvalConfig:
-    """The :class:`EvalConfig` of parsed arguments."""
-    train = TrainSettings(
-        folds=args.folds,
-        seed=args.seed,
-        max_epochs=args.max_epochs,
-        patience=args.patience,
-        bsmslnn_max_iter=args.bsmslnn_max_iter,
-    )
-    return EvalConfig(
-        train=train,
-        protocol=args.protocol,
-        workers=args.workers,
-        ekf_maxiter=args.ekf_maxiter,
-        ekf_popsize=args.ekf_popsize,
-        timing_steps=args.timing_steps,
-        depth_control=not args.no_depth_control,
-        figures=not args.no_figures,
-        progress=not args.quiet,
-    )
-
-
-def run(args: argparse.Namespace) -> int:
-    """``companion evaluate``: run, write the report, print where it is and the headline."""
-    result = run_evaluation(args.data, args.report, config_from_args(args), work_dir=args.work)
-    t4 = result["tables"]["table4"]
-    t3 = result["tables"]["table3"]
-    for sc in result["scenarios"]:
-        parts = [f"{m} {t3[m][sc]['rmse_m']:.2f}->{t4[m][sc]['rmse_m']:.2f}" for m in COMPARED]
-        print(
-            f"{sc}: RMSE m (alpha=1 -> corrected): "
-            + ", ".join(parts)
-            + f"; ekf {t4['ekf'][sc]['rmse_m']:.2f}"
-        )
-    print(f"report -> {Path(args.report) / 'report.md'} ({result['wall_time_s']:.0f} s)")
-    return 0

@@ -44,26 +44,23 @@ from calib.blend import FusionOptions, FusionParams
 from calib.folds import Fold, kfold_trajectories
 from calib.metrics import r2, rmse
 from companion.fusion.engine import replay_trajectory
+from companion.research.settings import (
+    CALIBRATION_METHODS,
+    LEARNED_KINDS,
+    PROPAGATION_KINDS,
+    PROTOCOLS,
+    TrainSettings,
+)
 from companion.sim.dataset import load_dataset
 from drivers.errors import ConfigError, EstimatorError
 from models.base import DEPTH_FEATURE, FloatArray, Prediction, PropagationModel, feature_names
 from models.dead_reckoning import DeadReckoning
 from models.trajectory import Trajectory, reference_increments
 
-#: Learned propagation models (``companion train --model``).
-LEARNED_KINDS: tuple[str, ...] = ("dnn", "lstm", "bsmslnn")
-#: Every propagation model the evaluation compares (dead reckoning needs no training).
-PROPAGATION_KINDS: tuple[str, ...] = ("dead_reckoning", *LEARNED_KINDS)
-#: Calibration methods: the paper's alpha/beta, and our adaptive weight (with gating).
-CALIBRATION_METHODS: tuple[str, ...] = ("algorithm1", "adaptive", "adaptive_gated")
 #: log10 bounds of the sonar variance scale fitted by the adaptive methods. Wider than
 #: calib's default (-2, 2): the simulated sonar fixes report ~0.2 m but are ~1 m off (0.8 s
 #: latency), and the fit sat at the default upper bound.
 SONAR_SCALE_BOUNDS: tuple[float, float] = (-2.0, 4.0)
-#: Selection protocols (docs/evaluation.md): fusion weights of a learned model fitted on the
-#: training trajectories it was not fitted on, or on every training trajectory with one model per
-#: fold (strict, K times the training cost).
-PROTOCOLS: tuple[str, ...] = ("holdout", "kfold")
 
 
 # --------------------------------------------------------------------------------------------
@@ -251,37 +248,6 @@ def _audit(audit: Audit | None, stage: str, trajectories: Iterable[Trajectory | 
 # --------------------------------------------------------------------------------------------
 # Training
 # --------------------------------------------------------------------------------------------
-@dataclass(frozen=True)
-class TrainSettings:
-    """Training and selection settings (paper values by default; see docs/evaluation.md).
-
-    ``folds``/``seed``: the K-fold split of the training trajectory names (fold 0 is the
-    selection fold, :func:`selection_fold`). DNN/LSTM: Adam ``lr``, ``batch_size``, at most ``max_epochs`` with
-    early stopping after ``patience`` epochs without a better validation RMSE. BSsMSLNN: at
-    most ``bsmslnn_max_iter`` iterations, relative ELBO tolerance ``bsmslnn_tol``, weight
-    ``lambda_u`` of unlabelled rows. Raises ConfigError on a bad value.
-    """
-
-    folds: int = 5
-    seed: int = 0
-    max_epochs: int = 300
-    patience: int = 20
-    batch_size: int = 64
-    lr: float = 1e-3
-    bsmslnn_max_iter: int = 300
-    bsmslnn_tol: float = 1e-6
-    lambda_u: float = 0.5
-
-    def __post_init__(self) -> None:
-        if self.folds < 2:
-            raise ConfigError(f"folds must be >= 2, got {self.folds}")
-        for name in ("max_epochs", "patience", "batch_size", "bsmslnn_max_iter"):
-            if getattr(self, name) < 1:
-                raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
-        if not self.lr > 0:
-            raise ConfigError(f"lr must be > 0, got {self.lr}")
-
-
 def labelled_runs(traj: Trajectory) -> tuple[list[FloatArray], list[FloatArray], FloatArray]:
     """Contiguous runs of labelled rows (inputs, reference increments) and the unlabelled rows.
 

@@ -1,4 +1,4 @@
-"""Train one propagation model on a data set's training trajectories.
+"""Train one propagation model on a data set's training trajectories (``companion train``).
 
 ``companion train --data DIR --model {dnn,lstm,bsmslnn} [--depth-aware] --out FILE`` reads the
 data set's manifest (``companion simulate --preset paper``), takes its training trajectories
@@ -11,23 +11,21 @@ early stopping and held out. Test trajectories are never read.
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
-import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from companion.research.pipeline import (
-    PROPAGATION_KINDS,
     TrainedModel,
-    TrainSettings,
     default_training_entries,
     load_tables,
     read_dataset,
     train_final,
 )
+from companion.research.settings import TrainSettings
 from drivers.errors import ConfigError
 
 TRAINING_FORMAT = "companion-training"
@@ -95,63 +93,42 @@ def read_training_record(model_path: str | Path) -> dict[str, Any] | None:
     return d
 
 
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """Options of ``companion train``."""
-    parser.description = __doc__
-    parser.formatter_class = argparse.RawDescriptionHelpFormatter
-    d = TrainSettings()
-    parser.add_argument("--data", required=True, metavar="DIR", help="data set (dataset.json)")
-    parser.add_argument("--model", required=True, choices=PROPAGATION_KINDS)
-    parser.add_argument("--depth-aware", action="store_true", help="depth as a model input")
-    parser.add_argument("--out", required=True, metavar="FILE", help="model file (.npz)")
-    parser.add_argument(
-        "--depths", default=None, metavar="M,M", help="train on these depths' training sets"
-    )
-    parser.add_argument("--folds", type=int, default=d.folds, help=f"K (default {d.folds})")
-    parser.add_argument("--seed", type=int, default=d.seed)
-    parser.add_argument("--max-epochs", type=int, default=d.max_epochs)
-    parser.add_argument("--patience", type=int, default=d.patience)
-    parser.add_argument("--bsmslnn-max-iter", type=int, default=d.bsmslnn_max_iter)
-    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+@dataclass(frozen=True)
+class TrainOutcome:
+    """What :func:`train_to_file` did: the trained model, its record, and the time it took."""
+
+    trained: TrainedModel
+    record: dict[str, Any]
+    seconds: float
 
 
-def run(args: argparse.Namespace) -> int:
-    """``companion train``: fit, write the model and its training record, print a summary."""
-    settings = TrainSettings(
-        folds=args.folds,
-        seed=args.seed,
-        max_epochs=args.max_epochs,
-        patience=args.patience,
-        bsmslnn_max_iter=args.bsmslnn_max_iter,
-    )
-    _, entries = read_dataset(args.data)
-    chosen = default_training_entries(entries, args.depth_aware, parse_depths(args.depths))
+def train_to_file(
+    data: str | Path,
+    kind: str,
+    out: str | Path,
+    settings: TrainSettings,
+    *,
+    depth_aware: bool = False,
+    depths: list[float] | None = None,
+    progress: bool = False,
+) -> TrainOutcome:
+    """``companion train``: fit on the data set's training trajectories, write the model file
+    and its training record. Raises ConfigError for a data set that cannot make the folds."""
+    _, entries = read_dataset(data)
+    chosen = default_training_entries(entries, depth_aware, depths)
     if len(chosen) < settings.folds:
         raise ConfigError(
             f"{len(chosen)} training trajectories cannot make {settings.folds} folds; "
             "use fewer --folds"
         )
     t0 = time.perf_counter()
-    trajs = load_tables(chosen, depth_aware=args.depth_aware)
+    trajs = load_tables(chosen, depth_aware=depth_aware)
     trained = train_final(
-        args.model,
-        trajs,
-        settings,
-        protocol="holdout",
-        depth_aware=args.depth_aware,
-        progress=not args.quiet,
+        kind, trajs, settings, protocol="holdout", depth_aware=depth_aware, progress=progress
     )
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    trained.model.save(out)
-    record = training_record(
-        args.data, trained, [e.session for e in chosen], settings, args.depth_aware
-    )
-    sidecar_path(out).write_text(json.dumps(record, indent=2, sort_keys=True) + "\n")
-    print(
-        f"trained {args.model}{' (depth-aware)' if args.depth_aware else ''} on "
-        f"{len(trained.fit_names)} trajectories ({trained.info['fit_rows']} rows), "
-        f"{len(record['held_out'])} held out, in {time.perf_counter() - t0:.1f} s -> {out}",
-        file=sys.stdout,
-    )
-    return 0
+    path = Path(out)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    trained.model.save(path)
+    record = training_record(data, trained, [e.session for e in chosen], settings, depth_aware)
+    sidecar_path(path).write_text(json.dumps(record, indent=2, sort_keys=True) + "\n")
+    return TrainOutcome(trained, record, time.perf_counter() - t0)

@@ -17,11 +17,11 @@ from pathlib import Path
 from typing import IO, Any
 
 from calib.blend import FusionOptions, FusionParams
-from companion.config import EngineConfig
+from companion.config import DEAD_RECKONING, EngineConfig, resolve_engine
 from companion.fusion.engine import Health
 from companion.service.nav import NavCore, NavSettings
 from drivers.errors import ConfigError
-from drivers.frames import Frame, Rejection, frame_kind
+from drivers.frames import Frame, Rejection
 from drivers.frontend import Frontend, Received
 from models.base import PropagationModel
 
@@ -48,34 +48,34 @@ class SourceState(enum.Enum):
     REJECTING = "rejecting"  # most of its recent input was rejected
 
 
-def load_engine(cfg: EngineConfig) -> tuple[PropagationModel, FusionParams, FusionOptions]:
-    """Model, weights and options the config names (numpy only: no torch at run time)."""
+@dataclass(frozen=True)
+class Engine:
+    """The engine the service runs: the model loaded, and the resolved settings."""
+
+    model: PropagationModel
+    params: FusionParams
+    options: FusionOptions
+    notes: tuple[str, ...]
+
+
+def load_engine(cfg: EngineConfig) -> Engine:
+    """Model, weights and options the config names (numpy only: no torch at run time).
+
+    The precedence between a calibration file and ``[engine]`` keys is
+    :func:`companion.config.resolve_engine`'s.
+    """
     from models.registry import load_model
 
-    if cfg.model == "dead_reckoning":
+    setup = resolve_engine(cfg)
+    if setup.model == DEAD_RECKONING:
         from models.dead_reckoning import DeadReckoning
 
         model: PropagationModel = DeadReckoning()
     else:
-        if not Path(cfg.model).is_file():
-            raise ConfigError(f"engine.model: no model file {cfg.model}")
-        model = load_model(cfg.model)
-    params = FusionParams()
-    options = FusionOptions(**cfg.options)
-    if cfg.fusion is not None:
-        from calib.alpha_beta import load_calibration
-
-        if not Path(cfg.fusion).is_file():
-            raise ConfigError(f"engine.fusion: no calibration file {cfg.fusion}")
-        cal = load_calibration(cfg.fusion)
-        params = cal.params
-        if cal.method == "adaptive":
-            options = cal.options
-    params = FusionParams(
-        cfg.alpha if cfg.alpha is not None else params.alpha,
-        cfg.beta if cfg.beta is not None else params.beta,
-    )
-    return model, params, options
+        if not Path(setup.model).is_file():
+            raise ConfigError(f"engine.model: no model file {setup.model}")
+        model = load_model(setup.model)
+    return Engine(model, setup.params, setup.options, setup.notes)
 
 
 @dataclass(frozen=True)
@@ -101,8 +101,10 @@ class Bridge:
         estimates: IO[str] | None = None,
         on_frame: Callable[[Frame | Rejection], None] | None = None,
         on_solution: Callable[[Any], None] | None = None,
+        engine_notes: tuple[str, ...] = (),
     ) -> None:
         self.frontend = frontend
+        self.engine_notes = engine_notes
         self._on_solution = on_solution
         self.nav = nav
         self.adapter = adapter
@@ -261,6 +263,7 @@ class Bridge:
                 "north_m": None if est is None else round(est.north_m, 3),
                 "east_m": None if est is None else round(est.east_m, 3),
                 "sigma_m": None if est is None else round(math.sqrt(max(est.variance_ne_m2)), 3),
+                "overrides": list(self.engine_notes),
             },
             "solutions": self.solutions,
         }
@@ -301,15 +304,6 @@ class Bridge:
             m = s["mavlink"]
             mav = f" mavlink={'up' if m['link_up'] else 'down'} accepted={m['position_accepted']}"
         return f"{src} engine={eng['state']}{pos}{mav}"
-
-
-def frame_counts(items: list[Frame | Rejection]) -> dict[str, int]:
-    """Count items by kind (tests and summaries)."""
-    out: dict[str, int] = {}
-    for i in items:
-        k = "rejection" if isinstance(i, Rejection) else frame_kind(i)
-        out[k] = out.get(k, 0) + 1
-    return out
 
 
 def write_status_file(path: str | Path, status: Mapping[str, Any]) -> None:

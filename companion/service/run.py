@@ -1,9 +1,10 @@
 """``companion run``: the bridge as a service, and ``replay --mavlink`` through the same code.
 
-Live: one reader thread per source (:class:`~companion.session.record.Recorder`) stamps every read with
-host monotonic time and queues it; the main thread writes it to the field log, decodes it
-(:class:`~companion.service.bridge.Bridge`), sends MAVLink, pings the systemd watchdog every loop and
-writes the status. Nothing blocks longer than ``drain_timeout_s`` (20 ms) without data.
+Live: the acquisition loop (:class:`~companion.session.acquire.Acquisition`, one reader thread
+per source) stamps every read with host monotonic time and queues it; the main thread writes it
+to the field log, decodes it (:class:`~companion.service.bridge.Bridge`), sends MAVLink, pings
+the systemd watchdog every loop and writes the status. Nothing blocks longer than ``POLL_S``
+(20 ms) without data. ``replay --mavlink`` is the same loop over a recorded session.
 
 Field log per run: ``<logging.dir>/<UTC start>/`` holds the raw session (as ``record``),
 ``mavlink.tlog`` (every message sent and received) and ``estimates.csv``. When the disk's free
@@ -14,7 +15,6 @@ vehicle) and navigation goes on.
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import datetime as _dt
 import json
 import logging
@@ -25,23 +25,22 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from companion.config import Config
+from companion.config import Config, EngineConfig
 from companion.service.bridge import Bridge, load_engine, nav_settings, write_status_file
 from companion.service.nav import NavCore
 from companion.service.sdnotify import Notifier, WatchdogPinger
+from companion.session.acquire import Acquisition
 from companion.session.format import SessionReader
-from companion.session.record import Recorder
-from companion.session.replay import frontend_for, to_received
+from companion.session.record import open_transports, session_writer
+from companion.session.replay import SessionTransport, frontend_for
 from drivers.errors import ConfigError
 from drivers.frontend import Frontend
 
 log = logging.getLogger(__name__)
 
-
-def _frontend_for_config(cfg: Config, utc_anchor: tuple[float, float]) -> Frontend:
-    return Frontend(
-        {n: s.spec_json() for n, s in cfg.sources.items()}, cfg.origin, utc_anchor=utc_anchor
-    )
+#: How long the service loop waits for records before it does its idle work (watchdog,
+#: health, status): nothing blocks longer than this without data.
+POLL_S = 0.02
 
 
 def _free_mib(path: Path) -> float:
@@ -63,7 +62,7 @@ def run_service(
     stop = stop or threading.Event()
     notifier = notifier or Notifier.from_env()
     pinger = WatchdogPinger(notifier, clock=clock)
-    model, params, options = load_engine(cfg.engine)
+    engine = load_engine(cfg.engine)
     anchor = (time.time(), clock())
 
     log_dir: Path | None = None
@@ -84,25 +83,22 @@ def run_service(
     if cfg.mavlink is not None:
         from companion.mavlink import MavlinkAdapter
 
-        adapter = MavlinkAdapter(
-            cfg.mavlink, cfg.origin, clock=clock, tlog_dir=log_dir if log_dir is not None else None
-        )
-    frontend = _frontend_for_config(cfg, anchor)
-    nav = NavCore(model, params, options, nav_settings(cfg.engine))
-    estimates = None
-    bridge_box: list[Bridge] = []
-
-    def on_record(rec: Any) -> None:
-        bridge_box[0].push(rec)
-
+        adapter = MavlinkAdapter(cfg.mavlink, cfg.origin, clock=clock, tlog_dir=log_dir)
+    frontend = Frontend(cfg.sources, cfg.origin, utc_anchor=anchor)
+    nav = NavCore(engine.model, engine.params, engine.options, nav_settings(cfg.engine))
     # The field log rotates at logging.max_file_mib (record's own setting is for `record`).
-    log_cfg = dataclasses.replace(
-        cfg, record=dataclasses.replace(cfg.record, max_file_mib=cfg.logging.max_file_mib)
+    writer = (
+        None
+        if log_dir is None
+        else session_writer(
+            cfg, log_dir, monotonic_anchor_s=clock(), max_file_mib=cfg.logging.max_file_mib
+        )
     )
-    recorder = Recorder(log_cfg, log_dir, clock=clock, on_record=on_record, drain_timeout_s=0.02)
-    if log_dir is not None and recorder.path is not None:
+    acq = Acquisition(open_transports(cfg, clock), writer=writer)
+    estimates = None
+    if writer is not None:
         # Closed in the finally below, after the loop that writes it.
-        estimates = open(recorder.path / "estimates.csv", "w", encoding="utf-8", newline="\n")  # noqa: SIM115
+        estimates = open(writer.path / "estimates.csv", "w", encoding="utf-8", newline="\n")  # noqa: SIM115
     bridge = Bridge(
         frontend,
         nav,
@@ -111,10 +107,10 @@ def run_service(
         codecs={n: s.codec for n, s in cfg.sources.items()},
         clock=clock,
         estimates=estimates,
+        engine_notes=engine.notes,
     )
-    bridge_box.append(bridge)
-    recorder.start()
-    recorder.wait_ready(5.0)
+    acq.start()
+    acq.wait_ready(5.0)
     notifier.ready(
         f"running: {', '.join(cfg.sources)}" + (f", log {log_dir}" if log_dir is not None else "")
     )
@@ -133,7 +129,7 @@ def run_service(
             next_status = now + cfg.service.status_interval_s
             status = bridge.status()
             status["logging"] = {
-                "dir": None if recorder.path is None else str(recorder.path),
+                "dir": None if writer is None else str(writer.path),
                 "paused": logging_paused,
             }
             status["t_monotonic_s"] = now
@@ -143,12 +139,12 @@ def run_service(
                 with contextlib.suppress(OSError):
                     write_status_file(cfg.service.status_file, status)
             if (
-                recorder.path is not None
+                writer is not None
                 and not logging_paused
-                and _free_mib(recorder.path) < cfg.logging.min_free_mib
+                and _free_mib(writer.path) < cfg.logging.min_free_mib
             ):
                 logging_paused = True
-                recorder.stop_logging()
+                acq.stop_logging()
                 if adapter is not None:
                     adapter.announce(4, "companion: disk nearly full, field log stopped")
                 log.warning("disk guard: field log stopped")
@@ -156,10 +152,13 @@ def run_service(
                 estimates.flush()
 
     try:
-        recorder.run_until(stop.is_set, on_idle=on_idle)
+        while not stop.is_set():
+            for rec in acq.poll(POLL_S):
+                bridge.push(rec)
+            on_idle()
     finally:
         notifier.stopping("stopping")
-        recorder.stop()
+        acq.stop()
         if estimates is not None:
             estimates.close()
         if adapter is not None:
@@ -178,7 +177,7 @@ def replay_to_mavlink(
     *,
     realtime: bool = False,
     speed: float = 1.0,
-    engine_cfg: Any = None,
+    engine_cfg: EngineConfig | None = None,
     mavlink_overrides: dict[str, Any] | None = None,
     tlog_dir: str | Path | None = None,
     stop: threading.Event | None = None,
@@ -188,19 +187,20 @@ def replay_to_mavlink(
 ) -> Bridge:
     """Drive a recorded session through the whole bridge into a MAVLink endpoint.
 
-    With ``realtime`` the records are paced as recorded; otherwise as fast as possible, on a
+    The session is read by the acquisition loop of ``run`` (as a
+    :class:`~companion.session.replay.SessionTransport`) and decoded by the same bridge. With
+    ``realtime`` the records are paced as recorded; otherwise as fast as possible, on a
     virtual clock that follows the recording, so output rates are the configured ones in
     session time, and message times (``time_usec``) are the session's UTC. ``on_record`` is
     called with the session time after each record (a bench peer pumps its socket there).
     """
-    from companion.config import EngineConfig
     from companion.mavlink import MavlinkAdapter, MavlinkConfig
 
     reader = SessionReader(session)
     frontend = frontend_for(reader)
-    model, params, options = load_engine(engine_cfg or EngineConfig())
-    table = {"connection": connection, **(mavlink_overrides or {})}
-    mcfg = MavlinkConfig.from_mapping(table)
+    ecfg = engine_cfg or EngineConfig()
+    engine = load_engine(ecfg)
+    mcfg = MavlinkConfig.from_mapping({"connection": connection, **(mavlink_overrides or {})})
     t_rec = [0.0]
     wall0 = time.monotonic()
     first: list[float] = []
@@ -218,7 +218,7 @@ def replay_to_mavlink(
     adapter = MavlinkAdapter(
         mcfg, frontend.origin, clock=session_clock, tlog_dir=tlog_dir, wall_clock=session_wall
     )
-    nav = NavCore(model, params, options, nav_settings(engine_cfg or EngineConfig()))
+    nav = NavCore(engine.model, engine.params, engine.options, nav_settings(ecfg))
     bridge = Bridge(
         frontend,
         nav,
@@ -227,32 +227,31 @@ def replay_to_mavlink(
         clock=session_clock,
         on_frame=on_frame,
         on_solution=on_solution,
+        engine_notes=engine.notes,
     )
+    acq = Acquisition([SessionTransport(reader, realtime=realtime, speed=speed)], threaded=False)
     try:
-        for rec in reader.iter_merged():
-            if stop is not None and stop.is_set():
-                break
-            if not first:
-                first.append(rec.t_host_s)
-                wall0 = time.monotonic()
-            if realtime:
-                due = wall0 + (rec.t_host_s - first[0]) / speed
-                while True:
-                    wait = due - time.monotonic()
-                    if wait <= 0:
-                        break
-                    adapter.poll(min(wait, 0.02))
-            t_rec[0] = rec.t_host_s
-            bridge.push(to_received(rec))
-            bridge.tick(0.0)
-            if on_record is not None:
-                on_record(t_rec[0])
+        while not acq.finished and not (stop is not None and stop.is_set()):
+            recs = acq.poll(POLL_S)
+            if not recs:
+                adapter.poll(0.0)  # a paced replay waits for its next record: serve the link
+                continue
+            for rec in recs:
+                if not first:
+                    first.append(rec.t_host_s)
+                    wall0 = time.monotonic()
+                t_rec[0] = rec.t_host_s
+                bridge.push(rec)
+                bridge.tick(0.0)
+                if on_record is not None:
+                    on_record(t_rec[0])
         bridge.finish(t_rec[0])
         for _ in range(3):
             bridge.tick(0.01)
             if on_record is not None:
                 on_record(t_rec[0])
     finally:
+        acq.stop()
         adapter.close()
     return bridge
 

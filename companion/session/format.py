@@ -17,7 +17,6 @@ is detected and skipped on reading instead of corrupting the rest.
 
 from __future__ import annotations
 
-import dataclasses
 import datetime as _dt
 import heapq
 import json
@@ -25,104 +24,24 @@ import os
 import re
 import time
 from collections.abc import Iterator, Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
-from typing import Any, Literal
+from typing import Any
 
 from companion import __version__
 from drivers.errors import SessionError
+from drivers.frames import CanFrame, Received
+from drivers.source import NAME_RE, SourceSpec
 
 SESSION_FORMAT = "companion-session"
 SESSION_VERSION = 1
 MANIFEST = "manifest.json"
-SourceKind = Literal["bytes", "can"]
 _SUFFIX: dict[str, str] = {"bytes": "chunks", "can": "log"}
-_NAME_RE = re.compile(r"^[A-Za-z][A-Za-z0-9_-]{0,63}$")
 
 
-@dataclass(frozen=True)
-class SourceSpec:
-    """How one source was (or is to be) read: codec, transport, clock settings."""
-
-    kind: SourceKind
-    codec: str
-    codec_options: Mapping[str, Any] = field(default_factory=dict)
-    transport: Mapping[str, Any] = field(default_factory=dict)
-    clock: Mapping[str, Any] = field(default_factory=dict)
-    latency_s: float = 0.0
-    extra: Mapping[str, Any] = field(default_factory=dict)
-
-    def to_json(self) -> dict[str, Any]:
-        """The manifest entry of this source."""
-        return {
-            "kind": self.kind,
-            "codec": self.codec,
-            "codec_options": dict(self.codec_options),
-            "transport": dict(self.transport),
-            "clock": dict(self.clock),
-            "latency_s": self.latency_s,
-            "extra": dict(self.extra),
-        }
-
-    @classmethod
-    def from_json(cls, name: str, d: Mapping[str, Any]) -> SourceSpec:
-        """Parse a manifest entry; raise SessionError naming the source and key."""
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - known)
-        if unknown:
-            raise SessionError(f"manifest: source {name!r}: unknown key(s) {', '.join(unknown)}")
-        kind = d.get("kind")
-        if kind not in _SUFFIX:
-            raise SessionError(
-                f"manifest: source {name!r}: kind must be 'bytes' or 'can', got {kind!r}"
-            )
-        codec = d.get("codec")
-        if not isinstance(codec, str) or not codec:
-            raise SessionError(f"manifest: source {name!r}: 'codec' must be a non-empty string")
-        try:
-            latency = float(d.get("latency_s", 0.0))
-        except (TypeError, ValueError):
-            raise SessionError(f"manifest: source {name!r}: latency_s must be a number") from None
-        for key in ("codec_options", "transport", "clock", "extra"):
-            if not isinstance(d.get(key, {}), Mapping):
-                raise SessionError(f"manifest: source {name!r}: {key!r} must be an object")
-        return cls(
-            kind=kind,
-            codec=codec,
-            codec_options=dict(d.get("codec_options", {})),
-            transport=dict(d.get("transport", {})),
-            clock=dict(d.get("clock", {})),
-            latency_s=latency,
-            extra=dict(d.get("extra", {})),
-        )
-
-
-@dataclass(frozen=True, slots=True)
-class ByteRecord:
-    """One chunk of bytes received by a byte source at host time ``t_host_s``."""
-
-    source: str
-    t_host_s: float
-    data: bytes
-
-
-@dataclass(frozen=True, slots=True)
-class CanRecord:
-    """One CAN frame received at host time ``t_host_s`` (candump semantics)."""
-
-    source: str
-    t_host_s: float
-    channel: str
-    arbitration_id: int
-    is_extended_id: bool
-    is_error_frame: bool
-    is_remote_frame: bool
-    dlc: int
-    data: bytes
-
-
-Record = ByteRecord | CanRecord
+#: What a session stores and yields: one received chunk or CAN frame with its host time.
+Record = Received
 
 
 @dataclass(frozen=True, slots=True)
@@ -175,7 +94,7 @@ _CAN_LINE = re.compile(
 _CHUNK_LINE = re.compile(r"^(?P<t>-?\d+(?:\.\d+)?) (?P<hex>(?:[0-9a-fA-F]{2})+)$")
 
 
-def parse_can_line(source: str, line: str) -> CanRecord:
+def parse_can_line(source: str, line: str) -> Received:
     """Parse one candump log line; ValueError if it is not one."""
     m = _CAN_LINE.match(line)
     if m is None:
@@ -197,9 +116,9 @@ def parse_can_line(source: str, line: str) -> CanRecord:
         remote = False
     if len(data) > 8:
         raise ValueError("classic CAN carries at most 8 bytes")
-    return CanRecord(
-        source, float(m["t"]), m["ch"], ident & 0x1FFFFFFF, is_ext, is_error, remote, dlc, data
-    )
+    t = float(m["t"])
+    frame = CanFrame(t, ident & 0x1FFFFFFF, is_ext, remote, is_error, dlc, data, m["ch"])
+    return Received(source, t, b"", frame)
 
 
 class _RotatingFile:
@@ -263,7 +182,7 @@ class SessionWriter:
         if (self.path / MANIFEST).exists():
             raise SessionError(f"{self.path}: a session already exists here")
         for name in sources:
-            if not _NAME_RE.match(name):
+            if not NAME_RE.match(name):
                 raise SessionError(f"source name {name!r}: use letters, digits, '_' or '-'")
         self.path.mkdir(parents=True, exist_ok=True)
         self._sources = dict(sources)
@@ -310,8 +229,16 @@ class SessionWriter:
         self.counts[source] += 1
         self.tick()
 
+    def write(self, rec: Received) -> None:
+        """Record one received record (a chunk, or a CAN frame when ``rec.can`` is set)."""
+        if rec.can is not None:
+            self.write_can(rec.source, rec.can)
+        else:
+            self.write_bytes(rec.source, rec.t_host_s, rec.data)
+
     def write_can(self, source: str, msg: Any) -> None:
-        """Record one python-can Message (``msg.timestamp`` = host monotonic receive time)."""
+        """Record one CAN frame (a :class:`~drivers.frames.CanFrame` or python-can Message;
+        ``msg.timestamp`` = host monotonic receive time)."""
         f = self._spec(source, "can")
         f.write(
             format_can_line(
@@ -437,7 +364,7 @@ class SessionReader:
                             m = _CHUNK_LINE.match(text)
                             if m is None:
                                 raise ValueError("not '<t_host_s> <hex>'")
-                            yield ByteRecord(source, float(m["t"]), bytes.fromhex(m["hex"]))
+                            yield Received(source, float(m["t"]), bytes.fromhex(m["hex"]))
                         else:
                             yield parse_can_line(source, text)
                     except ValueError:

@@ -1,55 +1,102 @@
-"""Replay a recorded session through the very drivers and clock the bridge runs live.
+"""Replay a recorded session through the very acquisition loop, drivers and clock of a dive.
 
-``decode_session`` is the one path from a session directory to frames: ``replay``, ``inspect``,
-the training-table builder and the simulator's tests all use it, so what they see is what the
-service would have seen in the water.
+A session is read as a transport (:class:`SessionTransport`: every source's records merged by
+host time, optionally paced at the recording's own speed) by the same
+:class:`~companion.session.acquire.Acquisition` that reads live ports, and decoded by the same
+:class:`~drivers.frontend.Frontend`. ``decode_session`` is the one path from a session
+directory to frames: ``replay``, ``inspect``, the training table and the simulator's tests all
+use it, so what they see is what the service would have seen in the water.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import IO, Any
+from typing import IO
 
-from companion.session.format import ByteRecord, Record, SessionReader
-from drivers.frames import Frame, Rejection, RejectReason, to_record
-from drivers.frontend import Frontend, Received
+from companion.session.acquire import Acquisition
+from companion.session.format import SessionReader
+from drivers.errors import TransportClosed
+from drivers.frames import Frame, Received, Rejection, RejectReason, to_record
+from drivers.frontend import Frontend
 from drivers.geodesy import GeoPoint
+from drivers.source import SourceSpec
+from drivers.transports.base import Transport
 
 
-def to_received(rec: Record) -> Received:
-    """A session record as the frontend receives it live."""
-    if isinstance(rec, ByteRecord):
-        return Received(rec.source, rec.t_host_s, rec.data)
-    import can
+class SessionTransport(Transport):
+    """A recorded session as one transport: all its sources, merged by host time.
 
-    msg = can.Message(
-        timestamp=rec.t_host_s,
-        arbitration_id=rec.arbitration_id,
-        is_extended_id=rec.is_extended_id,
-        is_error_frame=rec.is_error_frame,
-        is_remote_frame=rec.is_remote_frame,
-        dlc=rec.dlc,
-        data=rec.data,
-        channel=rec.channel,
-        check=False,
-    )
-    from drivers.codecs.dvl_can import frame_bytes
+    ``realtime`` paces the records at the recording's own speed (``speed`` times faster),
+    relative to the first record read; otherwise they come as fast as they are asked for.
+    Every error is fatal (a reopen would replay the stream from its start); the end of the
+    files is :class:`~drivers.errors.TransportClosed`.
+    """
 
-    return Received(rec.source, rec.t_host_s, frame_bytes(msg), can=msg)
+    kind = "bytes"
+    FATAL = (Exception,)
+
+    def __init__(
+        self,
+        reader: SessionReader,
+        *,
+        realtime: bool = False,
+        speed: float = 1.0,
+        clock: Callable[[], float] = time.monotonic,
+        sleep: Callable[[float], None] = time.sleep,
+    ) -> None:
+        super().__init__(reader.path.name, clock=clock)
+        self.reader = reader
+        self.realtime = realtime
+        self.speed = speed
+        self._sleep = sleep
+        self._it: Iterator[Received] | None = None
+        self._next: Received | None = None
+        self._t0: tuple[float, float] | None = None  # (first record's t_host_s, wall clock)
+
+    def describe(self) -> str:
+        return f"session {self.reader.path}"
+
+    def _open(self) -> None:
+        self._it = self.reader.iter_merged()
+
+    def _read(self, timeout_s: float) -> Received | None:
+        assert self._it is not None
+        rec = self._next
+        if rec is None:
+            rec = next(self._it, None)
+            if rec is None:
+                raise TransportClosed(f"{self.describe()}: end of the recording")
+        if self.realtime:
+            if self._t0 is None:
+                self._t0 = (rec.t_host_s, self.clock())
+            due = self._t0[1] + (rec.t_host_s - self._t0[0]) / self.speed
+            wait = due - self.clock()
+            if wait > timeout_s:
+                self._next = rec
+                if timeout_s > 0:
+                    self._sleep(timeout_s)
+                return None
+            if wait > 0:
+                self._sleep(wait)
+        self._next = None
+        return rec
+
+    def _close(self) -> None:
+        self._it = None
 
 
 def frontend_for(reader: SessionReader) -> Frontend:
     """The frontend a session's manifest describes (DBC paths resolved inside the session)."""
-    sources: dict[str, dict[str, Any]] = {}
+    sources: dict[str, SourceSpec] = {}
     for name, spec in reader.sources.items():
-        d = spec.to_json()
         dbc = reader.dbc_path(name)
         if dbc is not None:
-            d["codec_options"] = {**d["codec_options"], "dbc": str(dbc)}
-        sources[name] = d
+            spec = dataclasses.replace(spec, codec_options={**spec.codec_options, "dbc": str(dbc)})
+        sources[name] = spec
     o = reader.origin
     origin = (
         GeoPoint(
@@ -80,49 +127,42 @@ class SessionDecoder:
     ) -> None:
         self.reader = SessionReader(path)
         self.frontend = frontend_for(self.reader)
-        self.realtime = realtime
-        self.speed = speed
-        self._sleep = sleep
-        self._clock = clock
+        self.transport = SessionTransport(
+            self.reader, realtime=realtime, speed=speed, clock=clock, sleep=sleep
+        )
+        # One record per poll: a torn line is reported just before the first record read
+        # after it, exactly where the reader met it.
+        self.acquisition = Acquisition([self.transport], threaded=False, batch=1)
         self.last_t_host_s: float | None = None
+        self._torn_seen = 0
 
-    def __iter__(self) -> Iterator[Frame | Rejection]:
-        t0_rec: float | None = None
-        t0_wall = 0.0
-        torn_seen = 0
-        for rec in self.reader.iter_merged():
-            if self.realtime:
-                if t0_rec is None:
-                    t0_rec, t0_wall = rec.t_host_s, self._clock()
-                due = t0_wall + (rec.t_host_s - t0_rec) / self.speed
-                wait = due - self._clock()
-                if wait > 0:
-                    self._sleep(wait)
-            self.last_t_host_s = rec.t_host_s
-            while torn_seen < len(self.reader.torn):
-                t = self.reader.torn[torn_seen]
-                torn_seen += 1
-                rej = Rejection(
-                    t.source,
-                    rec.t_host_s,
-                    RejectReason.TORN_LINE,
-                    f"{t.file}:{t.line_no}: unreadable line",
-                    t.text.encode(),
-                )
-                self.frontend.pipelines[t.source].stats.count(rej)
-                yield rej
-            yield from self.frontend.push(to_received(rec))
-        end = self.last_t_host_s if self.last_t_host_s is not None else 0.0
-        for t in self.reader.torn[torn_seen:]:
+    def _torn(self, t_host_s: float) -> Iterator[Rejection]:
+        torn = self.reader.torn
+        while self._torn_seen < len(torn):
+            t = torn[self._torn_seen]
+            self._torn_seen += 1
             rej = Rejection(
                 t.source,
-                end,
+                t_host_s,
                 RejectReason.TORN_LINE,
                 f"{t.file}:{t.line_no}: unreadable line",
                 t.text.encode(),
             )
             self.frontend.pipelines[t.source].stats.count(rej)
             yield rej
+
+    def __iter__(self) -> Iterator[Frame | Rejection]:
+        acq = self.acquisition
+        push = self.frontend.push
+        while not acq.finished:
+            for rec in acq.poll(0.05):
+                self.last_t_host_s = rec.t_host_s
+                if self._torn_seen < len(self.reader.torn):
+                    yield from self._torn(rec.t_host_s)
+                yield from push(rec)
+        acq.stop()
+        end = self.last_t_host_s if self.last_t_host_s is not None else 0.0
+        yield from self._torn(end)
         yield from self.frontend.finish(end)
 
 
@@ -134,3 +174,4 @@ def decode_session(path: str | Path) -> Iterator[Frame | Rejection]:
 def write_dump_line(fh: IO[str], item: Frame | Rejection) -> None:
     """One JSON line per frame or rejection (stable key order: byte-identical across runs)."""
     fh.write(json.dumps(to_record(item), separators=(",", ":")) + "\n")
+

@@ -5,7 +5,7 @@
   ``companion record`` writes one, plus ``truth.csv`` / ``usbl_pings.csv`` / ``sim.json``);
 * :mod:`companion.sim.dataset` -- presets (``paper``) and the ``dataset.json`` manifest;
 * :mod:`companion.sim.plot` -- a PNG of a session's track and fixes;
-* :mod:`companion.sim.cli` -- ``companion simulate``.
+* :mod:`companion.cli.simulate` -- ``companion simulate``.
 
 Models: :mod:`~companion.sim.vehicle` (dynamics), :mod:`~companion.sim.scenarios` (tracks),
 :mod:`~companion.sim.waves`, :mod:`~companion.sim.environment` (current, seabed),

@@ -25,11 +25,11 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from companion.sim.catalog import MAX_SPEED_MPS, MIN_SPEED_MPS, SCENARIOS
+
 FloatArray = npt.NDArray[np.floating[Any]]
 
-SCENARIOS: tuple[str, ...] = ("s1", "s2", "lawnmower", "random")
-MIN_SPEED_MPS = 0.3
-MAX_SPEED_MPS = 2.0
+__all__ = ["MAX_SPEED_MPS", "MIN_SPEED_MPS", "SCENARIOS", "Plan", "make_plan"]
 
 
 @dataclass(frozen=True)

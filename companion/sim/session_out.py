@@ -18,17 +18,17 @@ the counts of every injected error).
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from collections.abc import Iterable
 from pathlib import Path
 from typing import Any, cast
 
-import can
 import numpy as np
 import numpy.typing as npt
 
-from companion.session.format import SessionWriter, SourceSpec
+from companion.session.format import SessionWriter
 from companion.sim.rng import Streams
 from companion.sim.simulator import SIMULATOR_VERSION, SimResult, wrap_sod
 from companion.sim.sonar import GRAD, SAMPLE_TICK_S
@@ -38,8 +38,17 @@ from drivers.codecs.gga import encode_gga
 from drivers.codecs.ping360 import encode_device_data
 from drivers.codecs.usbl import encode_psimssb, encode_psonlld
 from drivers.codecs.vectornav import ChecksumKind, encode_vnymr
-from drivers.frames import DepthFrame, DvlFrame, InsFrame, ReferenceFix, SonarPing, UsblFix
+from drivers.frames import (
+    CanFrame,
+    DepthFrame,
+    DvlFrame,
+    InsFrame,
+    ReferenceFix,
+    SonarPing,
+    UsblFix,
+)
 from drivers.geodesy import GeoPoint, LocalFrame
+from drivers.source import SourceSpec
 
 FloatArray = npt.NDArray[np.floating[Any]]
 
@@ -176,14 +185,14 @@ def _sonar_messages(res: SimResult) -> list[bytes]:
 
 def _can_messages(
     res: SimResult, encoder: DvlCanEncoder, rng: np.random.Generator
-) -> tuple[list[can.Message], int]:
+) -> tuple[list[CanFrame], int]:
     """DVL and depth frames on one bus, serialised (one frame at a time), in time order."""
     d, p = res.dvl, res.pressure
     cfg = res.config.dvl
     frame_s = _CAN_FRAME_S / cfg.can_bitrate
     shuffle = rng.random(d.t_valid_s.size) < cfg.frame_shuffle_prob
     perm = rng.permutation(3)
-    items: list[tuple[float, int, can.Message]] = []
+    items: list[tuple[float, int, CanFrame]] = []
     seq = 0
     for i in range(d.t_valid_s.size):
         v = d.velocity_mps[i]
@@ -214,13 +223,12 @@ def _can_messages(
         items.append((float(p.t_ready_s[i]), seq, encoder.encode_depth(fr_d, channel="can0")))
         seq += 1
     items.sort(key=lambda it: (it[0], it[1]))
-    out: list[can.Message] = []
+    out: list[CanFrame] = []
     last = -math.inf
     for t, _, m in items:
         t = max(t, last + frame_s)
-        m.timestamp = round(t, 6)
         last = t
-        out.append(m)
+        out.append(dataclasses.replace(m, timestamp=round(t, 6)))
     return out, int(shuffle.sum())
 
 

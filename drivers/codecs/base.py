@@ -31,15 +31,23 @@ class ByteCodec(Protocol):
 
 
 class CanMessageLike(Protocol):
-    """The parts of ``can.Message`` a CAN codec reads (``timestamp`` is host monotonic seconds)."""
+    """The parts of a CAN frame a CAN codec reads: a :class:`~drivers.frames.CanFrame` or a
+    python-can ``Message`` (``timestamp`` is host monotonic seconds)."""
 
-    timestamp: float
-    arbitration_id: int
-    is_extended_id: bool
-    is_error_frame: bool
-    is_remote_frame: bool
-    dlc: int
-    data: bytearray
+    @property
+    def timestamp(self) -> float: ...
+    @property
+    def arbitration_id(self) -> int: ...
+    @property
+    def is_extended_id(self) -> bool: ...
+    @property
+    def is_error_frame(self) -> bool: ...
+    @property
+    def is_remote_frame(self) -> bool: ...
+    @property
+    def dlc(self) -> int: ...
+    @property
+    def data(self) -> bytes | bytearray: ...
 
 
 @runtime_checkable

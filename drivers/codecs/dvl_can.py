@@ -21,14 +21,12 @@ is the raws of its frames in the DBC's message order (by identifier), not in arr
 from __future__ import annotations
 
 import math
-import struct
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from types import MappingProxyType
 from typing import Any, Literal
 
-import can
 import cantools
 from cantools.database.can import Database
 from cantools.database.can import Message as DbcMessage
@@ -37,7 +35,15 @@ from cantools.database.errors import DecodeError, EncodeError
 
 from drivers.codecs.base import CanMessageLike, check_options, rejection_from
 from drivers.errors import ConfigError, InvalidMeasurementError, ParseError
-from drivers.frames import DepthFrame, DvlFrame, Frame, Rejection, RejectReason
+from drivers.frames import (
+    CanFrame,
+    DepthFrame,
+    DvlFrame,
+    Frame,
+    Rejection,
+    RejectReason,
+    frame_bytes,
+)
 
 __all__ = [
     "DEFAULT_DBC_NAME",
@@ -50,7 +56,6 @@ __all__ = [
     "DvlCanEncoder",
     "DvlCanLayout",
     "default_dbc_path",
-    "frame_bytes",
     "load_dbc",
 ]
 
@@ -93,9 +98,6 @@ DEFAULT_MAPPING: Mapping[str, str] = MappingProxyType(
 #: Value-description names (case-insensitive) that mark a signal's "no value" raw value.
 INVALID_CHOICE_NAMES = frozenset({"invalid", "notavailable", "not_available", "n/a", "na"})
 
-_ID_EXTENDED = 0x8000_0000
-_ID_REMOTE = 0x4000_0000
-_ID_ERROR = 0x2000_0000
 _ID_MASK = 0x1FFF_FFFF
 _FLOAT32_MAX = 3.4028234663852886e38
 
@@ -162,22 +164,6 @@ def load_dbc(path: str | Path | None = None) -> Database:
     if not db.messages:
         raise ConfigError(f"DBC file {p}: defines no message")
     return db
-
-
-def frame_bytes(msg: CanMessageLike) -> bytes:
-    """The CAN frame as bytes: 4-byte big-endian SocketCAN-style ``can_id`` word + data."""
-    word = msg.arbitration_id & _ID_MASK
-    if msg.is_extended_id:
-        word |= _ID_EXTENDED
-    if msg.is_remote_frame:
-        word |= _ID_REMOTE
-    if msg.is_error_frame:
-        word |= _ID_ERROR
-    data = bytes(msg.data) if msg.data is not None else b""
-    return _ID_WORD(word) + data
-
-
-_ID_WORD = struct.Struct(">I").pack
 
 
 @dataclass(frozen=True, slots=True)
@@ -1073,7 +1059,7 @@ class DvlCanEncoder:
 
     def encode_dvl(
         self, frame: DvlFrame, counter: int, channel: str | None = None
-    ) -> list[can.Message]:
+    ) -> list[CanFrame]:
         """One DVL sample -> its CAN frames in DBC message order (``counter`` mod the range)."""
         if not self.layout.dvl_messages:
             raise ConfigError(f"{self.layout.dbc_name}: the mapping has no DVL message")
@@ -1099,7 +1085,7 @@ class DvlCanEncoder:
             for m in self.layout.dvl_messages
         ]
 
-    def encode_depth(self, frame: DepthFrame, channel: str | None = None) -> can.Message:
+    def encode_depth(self, frame: DepthFrame, channel: str | None = None) -> CanFrame:
         """One depth reading -> its CAN frame. Pressure is derived from depth when absent."""
         ml = self.layout.depth_message
         if ml is None:
@@ -1116,13 +1102,13 @@ class DvlCanEncoder:
     @staticmethod
     def _message(
         ml: _MessageLayout, data: bytes, t_host_s: float, channel: str | None
-    ) -> can.Message:
+    ) -> CanFrame:
         frame_id, extended = ml.key
-        return can.Message(
+        return CanFrame(
             timestamp=t_host_s,
             arbitration_id=frame_id,
             is_extended_id=extended,
             dlc=len(data),
-            data=data,
+            data=bytes(data),
             channel=channel,
         )

@@ -18,16 +18,20 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from companion.sim.scenarios import SCENARIOS
+from companion.sim.catalog import SCENARIOS
 from drivers.errors import ConfigError
 
 _SINGLE_DEFAULTS = {"scenario": "s1", "depth": 0.3, "duration": 180.0, "seed": 0, "speed": 1.0}
 
 
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """Options of ``companion simulate``."""
-    parser.description = __doc__
-    parser.formatter_class = argparse.RawDescriptionHelpFormatter
+def add_simulate(sub: Any) -> None:
+    """The ``companion simulate`` subcommand and its options."""
+    parser = sub.add_parser(
+        "simulate",
+        help="simulate wire-level sensor sessions, or a whole data set (--preset paper)",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     parser.add_argument("--scenario", choices=SCENARIOS, default=None, help="track (default s1)")
     parser.add_argument(
         "--depth", type=float, default=None, metavar="M", help="immersion depth in m (default 0.3)"
@@ -78,6 +82,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="with --preset: parallel processes (default: CPU count, at most 4)",
     )
     parser.add_argument("--quiet", action="store_true", help="no progress display")
+    parser.set_defaults(func=run)
 
 
 def _parse_overrides(items: list[str]) -> dict[str, Any]:

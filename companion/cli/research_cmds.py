@@ -1,0 +1,253 @@
+"""``train``, ``calibrate`` and ``evaluate``: the paper's study (offline)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import Any
+
+from companion.research.settings import (
+    CALIBRATION_METHODS,
+    PROPAGATION_KINDS,
+    PROTOCOLS,
+    EvalConfig,
+    TrainSettings,
+)
+from drivers.errors import ConfigError
+
+TRAIN_DESCRIPTION = """\
+Train one propagation model on a data set's training trajectories.
+
+companion train --data DIR --model {dnn,lstm,bsmslnn} [--depth-aware] --out FILE reads the data
+set's manifest (companion simulate --preset paper), takes its training trajectories (the
+model-comparison ones; with --depth-aware every depth, as in the paper's Table 7; --depths
+chooses), holds fold 0 of a K-fold split of their names out of fitting (DNN/LSTM early-stop on
+it; companion calibrate fits the fusion weights on it), trains, and writes the model file FILE
+plus FILE.train.json saying which trajectories were fitted, used for early stopping and held
+out. Test trajectories are never read.
+"""
+
+CALIBRATE_DESCRIPTION = """\
+Fit the fusion weights of a trained model by K-fold cross-validation over training trajectories.
+
+companion calibrate --data DIR --model FILE --folds K --out FILE fits Algorithm 1's alpha and beta
+(--method algorithm1, the paper) or our adaptive weight's noise scales (adaptive,
+adaptive_gated) by differential evolution, minimising the mean validation RMSE over K folds.
+For a learned model the folds are made of the training trajectories it was not fitted on (read
+from FILE.train.json written by companion train), so every score comes from increments the
+model predicts out of sample; dead reckoning uses every training trajectory. Test trajectories
+are never read. The output is the fusion file of companion replay and companion run.
+"""
+
+EVALUATE_DESCRIPTION = """\
+Run the paper's evaluation end to end on a data set and write its report (Tables 3-7).
+
+companion evaluate --data DIR --report DIR reads the data set's manifest (companion simulate
+--preset paper), trains every model on training trajectories only, selects every weight by
+K-fold cross-validation over training trajectories, scores on the test trajectories and writes
+REPORT/report.md, REPORT/report.json (every number) and PNG figures. docs/evaluation.md
+describes the protocol: --protocol holdout (default) fits each learned model on folds 1..K-1
+and its fusion weights on fold 0, which it never saw; --protocol kfold trains one model per
+fold as well (K times the training cost).
+"""
+
+
+def _parse_depths(text: str | None) -> list[float] | None:
+    from companion.research.train import parse_depths
+
+    return parse_depths(text)
+
+
+def add_train(sub: Any) -> None:
+    sp = sub.add_parser(
+        "train",
+        help="train one propagation model on a data set's training trajectories",
+        description=TRAIN_DESCRIPTION,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    d = TrainSettings()
+    sp.add_argument("--data", required=True, metavar="DIR", help="data set (dataset.json)")
+    sp.add_argument("--model", required=True, choices=PROPAGATION_KINDS)
+    sp.add_argument("--depth-aware", action="store_true", help="depth as a model input")
+    sp.add_argument("--out", required=True, metavar="FILE", help="model file (.npz)")
+    sp.add_argument(
+        "--depths", default=None, metavar="M,M", help="train on these depths' training sets"
+    )
+    sp.add_argument("--folds", type=int, default=d.folds, help=f"K (default {d.folds})")
+    sp.add_argument("--seed", type=int, default=d.seed)
+    sp.add_argument("--max-epochs", type=int, default=d.max_epochs)
+    sp.add_argument("--patience", type=int, default=d.patience)
+    sp.add_argument("--bsmslnn-max-iter", type=int, default=d.bsmslnn_max_iter)
+    sp.add_argument("--quiet", action="store_true", help="no progress bar")
+    sp.set_defaults(func=run_train)
+
+
+def run_train(args: argparse.Namespace) -> int:
+    """``companion train``: fit, write the model and its training record, print a summary."""
+    from companion.research.train import train_to_file
+
+    settings = TrainSettings(
+        folds=args.folds,
+        seed=args.seed,
+        max_epochs=args.max_epochs,
+        patience=args.patience,
+        bsmslnn_max_iter=args.bsmslnn_max_iter,
+    )
+    done = train_to_file(
+        args.data,
+        args.model,
+        args.out,
+        settings,
+        depth_aware=args.depth_aware,
+        depths=_parse_depths(args.depths),
+        progress=not args.quiet,
+    )
+    print(
+        f"trained {args.model}{' (depth-aware)' if args.depth_aware else ''} on "
+        f"{len(done.trained.fit_names)} trajectories ({done.trained.info['fit_rows']} rows), "
+        f"{len(done.record['held_out'])} held out, in {done.seconds:.1f} s -> {args.out}"
+    )
+    return 0
+
+
+def add_calibrate(sub: Any) -> None:
+    sp = sub.add_parser(
+        "calibrate",
+        help="fit the fusion weights of a trained model by K-fold CV on training trajectories",
+        description=CALIBRATE_DESCRIPTION,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    sp.add_argument("--data", required=True, metavar="DIR", help="data set (dataset.json)")
+    sp.add_argument("--model", required=True, metavar="FILE", help="model file")
+    sp.add_argument("--folds", type=int, default=5, metavar="K", help="folds (default 5)")
+    sp.add_argument("--out", required=True, metavar="FILE", help="fusion file (.json)")
+    sp.add_argument("--method", choices=CALIBRATION_METHODS, default="algorithm1")
+    sp.add_argument("--seed", type=int, default=0)
+    sp.add_argument(
+        "--depths",
+        default=None,
+        metavar="M,M",
+        help="training depths (without FILE.train.json; default as companion train)",
+    )
+    sp.set_defaults(func=run_calibrate)
+
+
+def run_calibrate(args: argparse.Namespace) -> int:
+    """``companion calibrate``: fit, write the fusion file, print the weights and fold scores."""
+    from companion.research.calibrate import calibrate_to_file
+
+    done = calibrate_to_file(
+        args.data,
+        args.model,
+        args.out,
+        folds=args.folds,
+        seed=args.seed,
+        method=args.method,
+        depths=_parse_depths(args.depths),
+    )
+    result = done.result
+    scores = ", ".join(f"{v:.3f}" for v in result.fold_scores)
+    weights = (
+        f"alpha {result.alpha:.4f}, beta {result.beta:.4f}"
+        if args.method == "algorithm1"
+        else f"process_noise_scale {result.options.process_noise_scale:.4g}, "
+        f"sonar_var_scale {result.options.sonar_var_scale:.4g}"
+    )
+    print(
+        f"{args.method} on {done.trajectories} trajectories, {done.folds} folds: {weights}; "
+        f"CV RMSE {result.mean_val_rmse:.3f} m (alpha = 1: {result.propagation_only_val_rmse:.3f} m); "
+        f"fold scores {scores} m -> {args.out}"
+    )
+    return 0
+
+
+def add_evaluate(sub: Any) -> None:
+    sp = sub.add_parser(
+        "evaluate",
+        help="the paper's protocol on a data set: Tables 3-7, figures, report",
+        description=EVALUATE_DESCRIPTION,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    d = EvalConfig()
+    t = d.train
+    sp.add_argument("--data", required=True, metavar="DIR", help="data set (dataset.json)")
+    sp.add_argument("--report", required=True, metavar="DIR", help="where the report goes")
+    sp.add_argument(
+        "--work", default=None, metavar="DIR", help="model files (default REPORT/models)"
+    )
+    sp.add_argument("--folds", type=int, default=t.folds, help=f"K (default {t.folds})")
+    sp.add_argument("--seed", type=int, default=t.seed, help=f"seed (default {t.seed})")
+    sp.add_argument(
+        "--max-epochs", type=int, default=t.max_epochs, help=f"DNN/LSTM (default {t.max_epochs})"
+    )
+    sp.add_argument(
+        "--patience", type=int, default=t.patience, help=f"early stopping (default {t.patience})"
+    )
+    sp.add_argument(
+        "--bsmslnn-max-iter",
+        type=int,
+        default=t.bsmslnn_max_iter,
+        help=f"BSsMSLNN iterations (default {t.bsmslnn_max_iter})",
+    )
+    sp.add_argument(
+        "--protocol", choices=PROTOCOLS, default=d.protocol, help="see above (default holdout)"
+    )
+    sp.add_argument(
+        "--workers", type=int, default=d.workers, help=f"processes (default {d.workers})"
+    )
+    sp.add_argument("--ekf-maxiter", type=int, default=d.ekf_maxiter)
+    sp.add_argument("--ekf-popsize", type=int, default=d.ekf_popsize)
+    sp.add_argument("--timing-steps", type=int, default=d.timing_steps)
+    sp.add_argument(
+        "--no-depth-control",
+        action="store_true",
+        help="skip the plain multi-depth BSsMSLNN (the control of Table 7)",
+    )
+    sp.add_argument("--no-figures", action="store_true")
+    sp.add_argument("--quiet", action="store_true", help="no progress bars")
+    sp.set_defaults(func=run_evaluate)
+
+
+def eval_config_from_args(args: argparse.Namespace) -> EvalConfig:
+    """The :class:`EvalConfig` of parsed arguments (ConfigError on a bad combination)."""
+    try:
+        train = TrainSettings(
+            folds=args.folds,
+            seed=args.seed,
+            max_epochs=args.max_epochs,
+            patience=args.patience,
+            bsmslnn_max_iter=args.bsmslnn_max_iter,
+        )
+    except ConfigError as e:
+        raise ConfigError(f"evaluate: {e}") from None
+    return EvalConfig(
+        train=train,
+        protocol=args.protocol,
+        workers=args.workers,
+        ekf_maxiter=args.ekf_maxiter,
+        ekf_popsize=args.ekf_popsize,
+        timing_steps=args.timing_steps,
+        depth_control=not args.no_depth_control,
+        figures=not args.no_figures,
+        progress=not args.quiet,
+    )
+
+
+def run_evaluate(args: argparse.Namespace) -> int:
+    """``companion evaluate``: run, write the report, print where it is and the headline."""
+    from companion.research.evaluate import COMPARED, run_evaluation
+
+    result = run_evaluation(
+        args.data, args.report, eval_config_from_args(args), work_dir=args.work
+    )
+    t4 = result["tables"]["table4"]
+    t3 = result["tables"]["table3"]
+    for sc in result["scenarios"]:
+        parts = [f"{m} {t3[m][sc]['rmse_m']:.2f}->{t4[m][sc]['rmse_m']:.2f}" for m in COMPARED]
+        print(
+            f"{sc}: RMSE m (alpha=1 -> corrected): "
+            + ", ".join(parts)
+            + f"; ekf {t4['ekf'][sc]['rmse_m']:.2f}"
+        )
+    print(f"report -> {Path(args.report) / 'report.md'} ({result['wall_time_s']:.0f} s)")
+    return 0

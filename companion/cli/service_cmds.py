@@ -1,0 +1,77 @@
+"""``run`` and ``status``: the bridge as a service."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import threading
+from typing import Any
+
+from companion.service.signals import stop_on_signals
+
+
+def add_run(sub: Any) -> None:
+    sp = sub.add_parser("run", help="run the bridge service (sensors -> fusion -> MAVLink)")
+    sp.add_argument("--config", required=True, help="TOML config file")
+    sp.set_defaults(func=run_run)
+
+
+def run_run(args: argparse.Namespace) -> int:
+    from companion.config import load_config
+    from companion.service.run import run_service
+
+    cfg = load_config(args.config)
+    stop = threading.Event()
+    # The service is this process: hand the GIL over sooner than CPython's 5 ms default, so a
+    # reader thread's read never waits behind the main loop (and vice versa) for a whole slice.
+    sys.setswitchinterval(0.0005)
+    with stop_on_signals(stop):
+        return run_service(cfg, stop=stop)
+
+
+def add_status(sub: Any) -> None:
+    sp = sub.add_parser("status", help="health of a running bridge (from its status file)")
+    sp.add_argument("--config", default=None, help="the service's config (to find its status file)")
+    sp.add_argument("--file", default=None, help="the status file itself")
+    sp.add_argument("--json", action="store_true")
+    sp.set_defaults(func=run_status)
+
+
+def run_status(args: argparse.Namespace) -> int:
+    from companion.service.run import read_status
+
+    path = args.file
+    if path is None and args.config is not None:
+        from companion.config import load_config
+
+        path = load_config(args.config).service.status_file
+    if path is None:
+        print(
+            "companion status: give --file or --config (with service.status_file)", file=sys.stderr
+        )
+        return 2
+    st = read_status(path)
+    if args.json:
+        print(json.dumps(st, indent=2, sort_keys=True))
+        return 0
+    print(f"updated {st.get('updated_utc', '?')}" + ("  (stopped)" if st.get("stopped") else ""))
+    for name, src in st.get("sources", {}).items():
+        print(
+            f"  {name:<8} {src['state']:<10} decoded {src['decoded']:>8}  rejected {src['rejected']:>6}"
+            + (f"  age {src['age_s']:.2f} s" if src.get("age_s") is not None else "")
+        )
+    e = st.get("engine", {})
+    print(
+        f"  engine   {e.get('state')}  model {e.get('model')}  steps {e.get('steps')}  "
+        f"sigma {e.get('sigma_m')} m  fixes {e.get('fixes')}"
+    )
+    for note in e.get("overrides") or []:
+        print(f"           {note}")
+    m = st.get("mavlink")
+    if m:
+        print(
+            f"  mavlink  {m['connection']}  link {'up' if m['link_up'] else 'down'}  origin "
+            f"{m['origin']}  accepted {m['position_accepted']}  sent {m['sent']}"
+        )
+    return 0

@@ -1,0 +1,295 @@
+"""``record``, ``inspect``, ``replay`` and ``play``: the session commands."""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import sys
+import threading
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+from companion.service.signals import stop_on_signals
+
+
+def add_record(sub: Any) -> None:
+    sp = sub.add_parser("record", help="record every configured sensor into a session directory")
+    sp.add_argument("--config", required=True, help="TOML config file (sources, transports)")
+    sp.add_argument("--out", required=True, help="new session directory")
+    sp.add_argument(
+        "--duration",
+        type=float,
+        default=None,
+        help="stop after S seconds (default: until Ctrl-C / SIGTERM)",
+    )
+    sp.add_argument(
+        "--max-file-mib", type=float, default=None, help="rotate data files at this size"
+    )
+    sp.add_argument("--quiet", action="store_true", help="no progress lines")
+    sp.set_defaults(func=run_record)
+
+
+def run_record(args: argparse.Namespace) -> int:
+    from companion.config import load_config
+    from companion.session.record import RecordStats, record
+
+    overrides: dict[str, dict[str, float]] = {}
+    if args.max_file_mib is not None:
+        overrides["record"] = {"max_file_mib": args.max_file_mib}
+    cfg = load_config(args.config, overrides=overrides)
+    stop = threading.Event()
+
+    def progress(st: RecordStats) -> None:
+        if not args.quiet:
+            parts = [f"{n} {st.records[n]}" for n in cfg.sources]
+            print("recording: " + ", ".join(parts), file=sys.stderr, flush=True)
+
+    with stop_on_signals(stop):
+        stats = record(
+            cfg, args.out, duration_s=args.duration, stop_event=stop, on_progress=progress
+        )
+    total = sum(stats.records.values())
+    print(
+        f"recorded {total} records into {args.out}: "
+        + ", ".join(f"{n} {stats.records[n]}" for n in cfg.sources)
+    )
+    errs = {n: c for n, c in stats.transport_errors.items() if c}
+    if errs:
+        print("transport errors: " + ", ".join(f"{n} {c}" for n, c in errs.items()))
+    return 0
+
+
+def add_inspect(sub: Any) -> None:
+    sp = sub.add_parser(
+        "inspect", help="per source: frames, rejections by reason, rates, gaps, clock"
+    )
+    sp.add_argument("session")
+    sp.add_argument("--json", action="store_true", help="stable machine-readable output")
+    sp.set_defaults(func=run_inspect)
+
+
+def run_inspect(args: argparse.Namespace) -> int:
+    from companion.session.inspect import format_report, inspect_session
+
+    rep = inspect_session(args.session)
+    if args.json:
+        print(json.dumps(rep, indent=2, sort_keys=True))
+    else:
+        print(format_report(rep))
+    return 0
+
+
+def add_replay(sub: Any) -> None:
+    sp = sub.add_parser("replay", help="run a recorded session through the drivers and clock")
+    sp.add_argument("session")
+    sp.add_argument("--realtime", action="store_true", help="pace at the recording's own speed")
+    sp.add_argument(
+        "--speed", type=float, default=1.0, help="with --realtime: this many times faster"
+    )
+    sp.add_argument("--dump", default=None, help="write every frame and rejection as JSON lines")
+    sp.add_argument("--quiet", action="store_true", help="no per-source report")
+    sp.add_argument(
+        "--mavlink",
+        default=None,
+        metavar="URL",
+        help="drive the whole bridge into this MAVLink endpoint (udpout:127.0.0.1:14550, tcp:..., serial)",
+    )
+    sp.add_argument(
+        "--model", default=None, help="model file for the engine (default dead reckoning)"
+    )
+    sp.add_argument("--fusion", default=None, help="calibration file (alpha, beta) for the engine")
+    sp.set_defaults(func=run_replay)
+
+
+def run_replay(args: argparse.Namespace) -> int:
+    if args.mavlink:
+        return _replay_mavlink(args)
+    if args.model:
+        return _replay_model(args)
+    from companion.session.inspect import FrameTimes, build_report, format_report
+    from companion.session.replay import SessionDecoder, write_dump_line
+
+    dec = SessionDecoder(args.session, realtime=args.realtime, speed=args.speed)
+    times = FrameTimes()
+    with contextlib.ExitStack() as stack:
+        dump = (
+            stack.enter_context(open(args.dump, "w", encoding="utf-8", newline="\n"))
+            if args.dump
+            else None
+        )
+        for item in dec:
+            times.observe(item)
+            if dump is not None:
+                write_dump_line(dump, item)
+    print(
+        f"replayed {args.session}: {times.frames} frames, {times.rejections} rejections"
+        + (f" -> {args.dump}" if args.dump else "")
+    )
+    if not args.quiet:
+        print(format_report(build_report(dec, times)))
+    return 0
+
+
+def _replay_mavlink(args: argparse.Namespace) -> int:
+    from companion.config import EngineConfig
+    from companion.service.run import replay_to_mavlink
+
+    engine = EngineConfig(model=args.model or "dead_reckoning", fusion=args.fusion)
+    stop = threading.Event()
+    with stop_on_signals(stop):
+        bridge = replay_to_mavlink(
+            args.session,
+            args.mavlink,
+            realtime=args.realtime,
+            speed=args.speed,
+            engine_cfg=engine,
+            stop=stop,
+        )
+    st = bridge.status()
+    m = st.get("mavlink", {})
+    print(
+        f"replayed {args.session} into {args.mavlink}: {st['solutions']} solutions; "
+        f"sent {m.get('sent')}; origin {m.get('origin')}; link {'up' if m.get('link_up') else 'down'}"
+    )
+    return 0
+
+
+def _replay_model(args: argparse.Namespace) -> int:
+    from companion.research.pipeline import replay_with_model
+
+    if not args.fusion:
+        print(
+            "companion replay: --model needs --fusion (a file from companion calibrate)",
+            file=sys.stderr,
+        )
+        return 2
+    r = replay_with_model(args.session, args.model, args.fusion)
+    print(
+        f"replayed {args.session} through {r['model_kind']} ({r['method']}, alpha "
+        f"{r['alpha']:.3f}, beta {r['beta']:.3f}): {r['steps']} steps, {r['usbl_fixes']} USBL "
+        f"and {r['sonar_fixes']} sonar fixes; decisions {r['fix_decisions']}"
+    )
+    if r["rmse_m"] is None:
+        print("no RTK reference in this session: no RMSE / R^2")
+    else:
+        a1 = r.get("rmse_alpha1_m")
+        print(
+            f"against the reference ({r['reference_rows']} rows): RMSE {r['rmse_m']:.3f} m, "
+            f"R^2 {r['r2']:.4f}" + (f"  (alpha = 1: RMSE {a1:.3f} m)" if a1 is not None else "")
+        )
+    if args.dump:
+        with open(args.dump, "w", encoding="utf-8") as fh:
+            json.dump(r, fh, indent=2, sort_keys=True, default=str)
+    return 0
+
+
+PLAY_DESCRIPTION = (
+    "Write a recorded session back onto real transports with its original timing, "
+    "so a reader (companion run) is tested exactly as against the sensors."
+)
+
+
+def add_play(sub: Any) -> None:
+    sp = sub.add_parser(
+        "play",
+        help="write a recorded session back onto ptys, serial, UDP or CAN with its timing",
+        description=PLAY_DESCRIPTION,
+    )
+    sp.add_argument("session", help="session directory (written by record, run or simulate)")
+    sp.add_argument(
+        "--map",
+        dest="maps",
+        action="append",
+        default=[],
+        metavar="SOURCE=TRANSPORT",
+        help=(
+            "where a source goes: pty[:LINK], serial:PATH[,BAUD], /dev/PATH, udp:HOST:PORT, "
+            "can:INTERFACE:CHANNEL, slcan:PATH[,BAUD], slcan-pty[:LINK] (repeat per source; "
+            "unmapped sources are skipped)"
+        ),
+    )
+    sp.add_argument(
+        "--speed", type=float, default=1.0, help="this many times faster (0.5: half speed)"
+    )
+    sp.add_argument("--loop", action="store_true", help="start over at the end, until stopped")
+    sp.add_argument(
+        "--start", type=float, default=None, metavar="S", help="skip the first S seconds"
+    )
+    sp.add_argument(
+        "--end", type=float, default=None, metavar="S", help="stop S seconds into the session"
+    )
+    sp.add_argument(
+        "--wait-ready",
+        type=float,
+        default=0.0,
+        metavar="S",
+        help="pause S seconds after opening (time to start a reader on a new pty)",
+    )
+    sp.add_argument("--quiet", action="store_true", help="print only the summary")
+    sp.set_defaults(func=run_play)
+
+
+def format_play_summary(stats: Any, sources: Sequence[str]) -> str:
+    """The end-of-playback report: per source counts, then the timing error."""
+    lines = []
+    for n in sources:
+        parts = [f"{stats.sent[n]} records", f"{stats.bytes_sent[n]} bytes"]
+        for label, counter in (
+            ("dropped bytes", stats.dropped_bytes),
+            ("error frames skipped", stats.skipped_error_frames),
+            ("unencodable skipped", stats.skipped_unencodable),
+            ("transport errors", stats.transport_errors),
+        ):
+            if counter[n]:
+                parts.append(f"{counter[n]} {label}")
+        lines.append(f"  {n}: " + ", ".join(parts))
+    for n, c in sorted(stats.skipped_unmapped.items()):
+        lines.append(f"  {n}: not mapped, {c} records skipped")
+    lat = stats.lateness
+    lines.append(
+        f"timing error |actual - due| over {lat.count} writes: p50 {lat.p50_s * 1e3:.3f} ms, "
+        f"p99 {lat.p99_s * 1e3:.3f} ms, max {lat.max_s * 1e3:.3f} ms"
+    )
+    head = (
+        f"played {sum(stats.sent.values())} records in {stats.duration_s:.2f} s, "
+        f"{stats.passes} pass{'es' if stats.passes != 1 else ''}"
+        + (" (stopped)" if stats.stopped else "")
+    )
+    if stats.torn_lines:
+        head += f", {stats.torn_lines} torn lines skipped"
+    return "\n".join([head, *lines])
+
+
+def run_play(args: argparse.Namespace) -> int:
+    """``companion play``: returns 0 (also when stopped by SIGINT/SIGTERM)."""
+    from companion.session.format import SessionReader
+    from companion.session.play import parse_mapping, play_session
+
+    mapping = parse_mapping(args.maps)
+    stop = threading.Event()
+    sources = list(SessionReader(args.session).sources)
+
+    def on_open(opened: Mapping[str, str]) -> None:
+        for name, desc in opened.items():
+            print(f"{name} -> {desc}", flush=True)
+        skipped = [n for n in sources if n not in opened]
+        if skipped and not args.quiet:
+            print(f"not mapped (skipped): {', '.join(skipped)}", flush=True)
+        if args.wait_ready > 0 and not args.quiet:
+            print(f"waiting {args.wait_ready:g} s for readers ...", flush=True)
+
+    with stop_on_signals(stop):
+        stats = play_session(
+            args.session,
+            mapping,
+            speed=args.speed,
+            loop=args.loop,
+            start_s=args.start,
+            end_s=args.end,
+            wait_ready_s=args.wait_ready,
+            stop_event=stop,
+            on_open=on_open,
+        )
+    print(format_play_summary(stats, [n for n in sources if n in mapping]), flush=True)
+    return 0

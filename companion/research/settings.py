@@ -1,0 +1,76 @@
+"""The settings of training, calibration and evaluation, and the names they accept.
+
+Light on purpose (no numpy): the command line reads its defaults and choices from here without
+paying for the modules that do the work.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from drivers.errors import ConfigError
+
+#: Learned propagation models (``companion train --model``).
+LEARNED_KINDS: tuple[str, ...] = ("dnn", "lstm", "bsmslnn")
+#: Every propagation model the evaluation compares (dead reckoning needs no training).
+PROPAGATION_KINDS: tuple[str, ...] = ("dead_reckoning", *LEARNED_KINDS)
+#: Calibration methods: the paper's alpha/beta, and our adaptive weight (with gating).
+CALIBRATION_METHODS: tuple[str, ...] = ("algorithm1", "adaptive", "adaptive_gated")
+#: Selection protocols (docs/evaluation.md): fusion weights of a learned model fitted on the
+#: training trajectories it was not fitted on, or on every training trajectory with one model per
+#: fold (strict, K times the training cost).
+PROTOCOLS: tuple[str, ...] = ("holdout", "kfold")
+
+
+@dataclass(frozen=True)
+class TrainSettings:
+    """Training and selection settings (paper values by default; see docs/evaluation.md).
+
+    ``folds``/``seed``: the K-fold split of the training trajectory names (fold 0 is the
+    selection fold, :func:`selection_fold`). DNN/LSTM: Adam ``lr``, ``batch_size``, at most ``max_epochs`` with
+    early stopping after ``patience`` epochs without a better validation RMSE. BSsMSLNN: at
+    most ``bsmslnn_max_iter`` iterations, relative ELBO tolerance ``bsmslnn_tol``, weight
+    ``lambda_u`` of unlabelled rows. Raises ConfigError on a bad value.
+    """
+
+    folds: int = 5
+    seed: int = 0
+    max_epochs: int = 300
+    patience: int = 20
+    batch_size: int = 64
+    lr: float = 1e-3
+    bsmslnn_max_iter: int = 300
+    bsmslnn_tol: float = 1e-6
+    lambda_u: float = 0.5
+
+    def __post_init__(self) -> None:
+        if self.folds < 2:
+            raise ConfigError(f"folds must be >= 2, got {self.folds}")
+        for name in ("max_epochs", "patience", "batch_size", "bsmslnn_max_iter"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if not self.lr > 0:
+            raise ConfigError(f"lr must be > 0, got {self.lr}")
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """Everything that shapes a run (defaults: the committed report's settings)."""
+
+    train: TrainSettings = field(default_factory=TrainSettings)
+    protocol: str = "holdout"
+    workers: int = 2
+    ekf_maxiter: int = 8
+    ekf_popsize: int = 4
+    timing_steps: int = 2000
+    depth_control: bool = True
+    figures: bool = True
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        if self.protocol not in PROTOCOLS:
+            raise ConfigError(f"protocol must be one of {PROTOCOLS}, got {self.protocol!r}")
+        if self.workers < 1 or self.ekf_maxiter < 1 or self.ekf_popsize < 1:
+            raise ConfigError("workers, ekf_maxiter and ekf_popsize must be >= 1")
+        if self.timing_steps < 40:
+            raise ConfigError("timing_steps must be >= 40")
