@@ -11,6 +11,7 @@ from collections.abc import Iterable, Sequence
 from pathlib import Path
 
 import can
+import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -24,7 +25,7 @@ from drivers.codecs.dvl_can import (
     default_dbc_path,
     load_dbc,
 )
-from drivers.errors import ConfigError
+from drivers.errors import ConfigError, ParseError
 from drivers.frames import (
     CanFrame,
     DepthFrame,
@@ -782,3 +783,32 @@ def test_fuzz_wrong_length_only_rejections(ident: int, data: bytes) -> None:
     out = run(fresh(SHARED_CODEC), [msg(ident, data)])
     assert [o.reason for o in out if isinstance(o, Rejection)] == [RejectReason.BAD_DLC]
     assert len(out) == 1
+
+
+# -- the decode plan (public cantools API only) ---------------------------------------------
+
+
+@pytest.mark.parametrize(("dbc", "mapping"), [(None, None), (USER_DBC, USER_MAPPING)])
+def test_decode_plan_is_used_and_agrees_with_cantools(
+    dbc: Path | None, mapping: dict[str, str] | None
+) -> None:
+    from drivers.codecs.dbc_layout import DvlCanLayout
+    from drivers.codecs.dbc_plan import DecodePlan
+
+    layout = DvlCanLayout(dbc, mapping)
+    rng = np.random.default_rng(5)
+    for ml in layout.by_key.values():
+        plan = DecodePlan(ml, False)
+        # Little- and big-endian integers and IEEE floats all take the fast path.
+        assert plan.usable, ml.name
+        n = plan.length
+        for _ in range(300):
+            data = rng.integers(0, 256, n, dtype=np.uint8).tobytes()
+            fast = plan.decode(data)
+            try:
+                full = ml.decode(data, b"")
+            except ParseError:
+                assert fast is None  # out of range / not finite: the full decode names it
+                continue
+            if fast is not None:
+                assert fast == pytest.approx(full, nan_ok=True), ml.name
