@@ -22,6 +22,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from typing import Any, TypeVar
 
 import numpy as np
@@ -300,6 +301,58 @@ def _run(
     return net, result
 
 
+@dataclass(frozen=True)
+class _Schedule:
+    """How one network is trained (the same for DNN and LSTM)."""
+
+    max_epochs: int
+    patience: int
+    batch_size: int
+    lr: float
+    seed: int
+    threads: int | None
+    progress: bool
+
+
+def _train(
+    name: str,
+    build: Callable[[], NetT],
+    batch_inputs: Callable[[torch.Tensor, bool], torch.Tensor],
+    data: _Prepared,
+    schedule: _Schedule,
+    extra_settings: dict[str, Any],
+    t0: float,
+) -> tuple[NetT, TrainingHistory]:
+    """Build and fit one network with early stopping; its training history."""
+    sc = schedule
+
+    def fit(net: nn.Module, gen: torch.Generator) -> tuple[list[float], list[float], int, bool]:
+        return _fit(
+            net,
+            batch_inputs,
+            data.y_train,
+            data.y_val,
+            data.y_std,
+            name=name,
+            max_epochs=sc.max_epochs,
+            patience=sc.patience,
+            batch_size=sc.batch_size,
+            lr=sc.lr,
+            generator=gen,
+            progress=sc.progress,
+        )
+
+    net, (loss, rmse, best, stopped) = _run(build, fit, sc.seed, sc.threads)
+    settings = data.settings() | _settings(
+        sc.max_epochs, sc.patience, sc.batch_size, sc.lr, sc.seed, sc.threads
+    )
+    settings |= {**extra_settings, "wall_time_s": time.perf_counter() - t0}
+    history = TrainingHistory(
+        tuple(loss), tuple(rmse), best, stopped, data.baseline_rmse_m, settings
+    )
+    return net, history
+
+
 def train_dnn(
     train_x: list[FloatArray],
     train_y: list[FloatArray],
@@ -329,29 +382,15 @@ def train_dnn(
     def batch_inputs(idx: torch.Tensor, train: bool) -> torch.Tensor:
         return (data.x_train if train else data.x_val)[idx]
 
-    def fit(net: nn.Module, gen: torch.Generator) -> tuple[list[float], list[float], int, bool]:
-        return _fit(
-            net,
-            batch_inputs,
-            data.y_train,
-            data.y_val,
-            data.y_std,
-            name="dnn",
-            max_epochs=max_epochs,
-            patience=patience,
-            batch_size=batch_size,
-            lr=lr,
-            generator=gen,
-            progress=progress,
-        )
-
-    net, (loss, rmse, best, stopped) = _run(
-        lambda: DnnNet(len(feature_names), hidden_units), fit, seed, threads
-    )
-    settings = data.settings() | _settings(max_epochs, patience, batch_size, lr, seed, threads)
-    settings |= {"hidden_units": list(hidden_units), "wall_time_s": time.perf_counter() - t0}
-    history = TrainingHistory(
-        tuple(loss), tuple(rmse), best, stopped, data.baseline_rmse_m, settings
+    schedule = _Schedule(max_epochs, patience, batch_size, lr, seed, threads, progress)
+    net, history = _train(
+        "dnn",
+        lambda: DnnNet(len(feature_names), hidden_units),
+        batch_inputs,
+        data,
+        schedule,
+        {"hidden_units": list(hidden_units)},
+        t0,
     )
     return dnn_from_torch(net, feature_names, data.x_scaler, data.y_scaler, history)
 
@@ -392,33 +431,15 @@ def train_lstm(
             return data.x_train[train_windows[idx]]
         return data.x_val[val_windows[idx]]
 
-    def fit(net: nn.Module, gen: torch.Generator) -> tuple[list[float], list[float], int, bool]:
-        return _fit(
-            net,
-            batch_inputs,
-            data.y_train,
-            data.y_val,
-            data.y_std,
-            name="lstm",
-            max_epochs=max_epochs,
-            patience=patience,
-            batch_size=batch_size,
-            lr=lr,
-            generator=gen,
-            progress=progress,
-        )
-
-    net, (loss, rmse, best, stopped) = _run(
-        lambda: LstmNet(len(feature_names), hidden_units), fit, seed, threads
-    )
-    settings = data.settings() | _settings(max_epochs, patience, batch_size, lr, seed, threads)
-    settings |= {
-        "window": window,
-        "hidden_units": hidden_units,
-        "wall_time_s": time.perf_counter() - t0,
-    }
-    history = TrainingHistory(
-        tuple(loss), tuple(rmse), best, stopped, data.baseline_rmse_m, settings
+    schedule = _Schedule(max_epochs, patience, batch_size, lr, seed, threads, progress)
+    net, history = _train(
+        "lstm",
+        lambda: LstmNet(len(feature_names), hidden_units),
+        batch_inputs,
+        data,
+        schedule,
+        {"window": window, "hidden_units": hidden_units},
+        t0,
     )
     return lstm_from_torch(net, feature_names, data.x_scaler, data.y_scaler, window, history)
 

@@ -10,7 +10,6 @@ from __future__ import annotations
 import calendar
 import json
 import math
-import socket
 import subprocess
 import sys
 import time
@@ -34,6 +33,7 @@ from companion.mavlink import (
     StalePolicy,
     signing_timestamp,
 )
+from companion.mavlink.bench_autopilot import BenchAutopilot
 from companion.mavlink.geo import ardupilot_ne, ardupilot_offset
 from companion.mavlink.gpstime import gps_week_time
 from companion.mavlink.link import parse_connection
@@ -55,162 +55,16 @@ class FakeClock:
         return self.t
 
 
-class Peer:
-    """A minimal ArduSub: heartbeats, an EKF origin settable once per boot, COMMAND_ACKs."""
-
-    def __init__(
-        self,
-        origin: GeoPoint | None = None,
-        *,
-        sysid: int = 1,
-        compid: int = 1,
-        answer_origin: bool = True,
-        ack_commands: bool = True,
-        signing_key: bytes | None = None,
-        sign: bool = True,
-        signing_unix_s: float = WALL0,
-        dest: Any = None,
-    ) -> None:
-        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.sock.bind(("127.0.0.1", 0))
-        self.addr = dest
-        self.mav = mav2.MAVLink(self, srcSystem=sysid, srcComponent=compid)
-        self.mav.robust_parsing = True
-        if signing_key is not None:
-            self.mav.signing.secret_key = signing_key
-            self.mav.signing.sign_outgoing = sign
-            self.mav.signing.timestamp = signing_timestamp(signing_unix_s)
-        self.origin = (
-            None
-            if origin is None
-            else (
-                round(origin.latitude_deg * 1e7),
-                round(origin.longitude_deg * 1e7),
-                round(origin.altitude_m * 1000),
-            )
-        )
-        self.answer_origin = answer_origin
-        self.ack_commands = ack_commands
-        self.received: list[Any] = []
-        self.recv_times: list[float] = []
-        self.bad = 0
-        self.boot_ms = 10_000
-
-    @property
-    def port(self) -> int:
-        return int(self.sock.getsockname()[1])
-
-    def write(self, buf: bytes) -> None:  # pymavlink's "file"
-        if self.addr is not None:
-            self.sock.sendto(bytes(buf), self.addr)
-
-    def send(self, msg: Any) -> None:
-        self.mav.send(msg)
-
-    def heartbeat(self, autopilot: int = mav2.MAV_AUTOPILOT_ARDUPILOTMEGA) -> None:
-        self.send(mav2.MAVLink_heartbeat_message(mav2.MAV_TYPE_SUBMARINE, autopilot, 0, 0, 4, 3))
-
-    def pump(self, timeout: float = 0.002) -> None:
-        self.sock.settimeout(timeout)
-        while True:
-            try:
-                data, addr = self.sock.recvfrom(65535)
-            except (TimeoutError, BlockingIOError):
-                return
-            self.sock.settimeout(0.0)
-            if self.addr is None:
-                self.addr = addr
-            for m in self.mav.parse_buffer(data) or []:
-                if m.get_type() == "BAD_DATA":
-                    self.bad += 1
-                    continue
-                self.received.append(m)
-                self.recv_times.append(time.monotonic())
-                self._handle(m)
-
-    def _handle(self, m: Any) -> None:
-        kind = m.get_type()
-        if kind == "COMMAND_LONG":
-            wants_origin = m.command == mav2.MAV_CMD_REQUEST_MESSAGE and int(m.param1) == 49
-            if wants_origin and self.origin is not None and self.answer_origin:
-                self.send(mav2.MAVLink_gps_global_origin_message(*self.origin, time_usec=0))
-            if self.ack_commands:
-                self.send(
-                    mav2.MAVLink_command_ack_message(
-                        m.command,
-                        mav2.MAV_RESULT_ACCEPTED,
-                        0,
-                        0,
-                        m.get_srcSystem(),
-                        m.get_srcComponent(),
-                    )
-                )
-        elif kind == "SET_GPS_GLOBAL_ORIGIN" and self.origin is None:
-            self.origin = (m.latitude, m.longitude, m.altitude)  # accepted once per boot
-
-    def of(self, kind: str) -> list[Any]:
-        return [m for m in self.received if m.get_type() == kind]
-
-    def close(self) -> None:
-        self.sock.close()
+def autopilot(
+    origin: GeoPoint | None = None, *, signing_unix_s: float = WALL0, **kw: Any
+) -> BenchAutopilot:
+    """The bench ArduSub, signing (when given a key) on the tests' wall clock."""
+    if kw.get("signing_key") is not None:
+        kw["signing_timestamp"] = signing_timestamp(signing_unix_s)
+    return BenchAutopilot(origin, **kw)
 
 
-class TcpPeer(Peer):
-    """The same ArduSub stand-in as a TCP server (like SITL's tcp:5760)."""
-
-    def __init__(self, origin: GeoPoint | None = None) -> None:
-        super().__init__(origin)
-        self.sock.close()
-        self.server = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
-        self.server.bind(("127.0.0.1", 0))
-        self.server.listen(2)
-        self.server.setblocking(False)
-        self.conn: socket.socket | None = None
-        self.accepted = 0
-
-    @property
-    def port(self) -> int:
-        return int(self.server.getsockname()[1])
-
-    def write(self, buf: bytes) -> None:
-        if self.conn is not None:
-            self.conn.sendall(bytes(buf))
-
-    def drop(self) -> None:
-        if self.conn is not None:
-            self.conn.close()
-        self.conn = None
-        self.addr = None
-
-    def pump(self, timeout: float = 0.002) -> None:
-        try:
-            conn, addr = self.server.accept()
-        except BlockingIOError:
-            pass
-        else:
-            self.drop()
-            self.conn, self.addr = conn, addr
-            self.accepted += 1
-            self.mav = mav2.MAVLink(self, srcSystem=1, srcComponent=1)
-        if self.conn is None:
-            time.sleep(timeout)
-            return
-        self.conn.settimeout(timeout)
-        try:
-            data = self.conn.recv(65535)
-        except TimeoutError:
-            return
-        for m in self.mav.parse_buffer(data) or []:
-            if m.get_type() != "BAD_DATA":
-                self.received.append(m)
-                self._handle(m)
-
-    def close(self) -> None:
-        self.drop()
-        self.server.close()
-
-
-def config(peer: Peer | None = None, **kw: Any) -> MavlinkConfig:
+def config(peer: BenchAutopilot | None = None, **kw: Any) -> MavlinkConfig:
     base: dict[str, Any] = {
         "connection": f"udpout:127.0.0.1:{peer.port}" if peer else "udpin:127.0.0.1:0",
         "outputs": (Output.GPS_INPUT, Output.VISION_POSITION_ESTIMATE),
@@ -227,7 +81,7 @@ class Session:
 
     def __init__(
         self,
-        peer: Peer,
+        peer: BenchAutopilot,
         cfg: MavlinkConfig,
         origin: GeoPoint | LocalFrame | None = FRAME,
         tlog_dir: Path | None = None,
@@ -263,7 +117,7 @@ class Session:
                 if s is not None:
                     self.adapter.submit(s)
             self.events += self.adapter.poll(0.002)
-            self.peer.pump()
+            self.peer.pump(timeout_s=0.002)
 
     def kinds(self) -> list[EventKind]:
         return [e.kind for e in self.events]
@@ -292,7 +146,7 @@ def moving(t: float) -> NavSolution:
 def session_factory() -> Any:
     made: list[Session] = []
 
-    def make(peer: Peer, cfg: MavlinkConfig | None = None, **kw: Any) -> Session:
+    def make(peer: BenchAutopilot, cfg: MavlinkConfig | None = None, **kw: Any) -> Session:
         s = Session(peer, cfg or config(peer), **kw)
         made.append(s)
         return s
@@ -306,7 +160,7 @@ def session_factory() -> Any:
 
 
 def test_vehicle_with_origin_is_used_and_never_overwritten(session_factory: Any) -> None:
-    s = session_factory(Peer(origin=THEIRS))
+    s = session_factory(autopilot(origin=THEIRS))
     s.run(5.0, moving)
     st = s.adapter.status()
     assert st.link_up
@@ -327,7 +181,7 @@ def test_vehicle_with_origin_is_used_and_never_overwritten(session_factory: Any)
 
 
 def test_vehicle_without_origin_gets_ours_and_it_is_read_back(session_factory: Any) -> None:
-    s = session_factory(Peer(origin=None))
+    s = session_factory(autopilot(origin=None))
     s.run(1.2, moving)
     assert s.peer.of("SET_GPS_GLOBAL_ORIGIN") == []  # still asking (3 x 0.5 s)
     s.run(3.0, moving)
@@ -344,7 +198,7 @@ def test_vehicle_without_origin_gets_ours_and_it_is_read_back(session_factory: A
 
 
 def test_no_readback_means_no_vision_and_no_second_origin(session_factory: Any) -> None:
-    s = session_factory(Peer(origin=None, answer_origin=False))
+    s = session_factory(autopilot(origin=None, answer_origin=False))
     s.run(8.0, moving)
     st = s.adapter.status()
     assert st.origin.phase is OriginPhase.FAILED
@@ -365,7 +219,7 @@ def test_no_readback_means_no_vision_and_no_second_origin(session_factory: Any) 
 
 
 def test_decoded_messages_match_the_solution(session_factory: Any) -> None:
-    peer = Peer(origin=OURS)
+    peer = autopilot(origin=OURS)
     cfg = config(
         peer,
         outputs=(Output.GPS_INPUT, Output.VISION_POSITION_ESTIMATE, Output.VISION_SPEED_ESTIMATE),
@@ -434,7 +288,7 @@ def test_decoded_messages_match_the_solution(session_factory: Any) -> None:
 
 
 def test_missing_depth_uses_the_autopilots(session_factory: Any) -> None:
-    peer = Peer(origin=OURS)
+    peer = autopilot(origin=OURS)
     s = session_factory(peer)
     s.run(1.0)
     nan_z = ((0.25, 0.0, math.nan), (0.0, 0.25, math.nan), (math.nan, math.nan, math.nan))
@@ -458,7 +312,7 @@ def test_missing_depth_uses_the_autopilots(session_factory: Any) -> None:
 
 
 def test_rates_follow_config_with_a_fast_estimator(session_factory: Any) -> None:
-    peer = Peer(origin=OURS)
+    peer = autopilot(origin=OURS)
     cfg = config(
         peer,
         outputs=(Output.GPS_INPUT, Output.VISION_POSITION_ESTIMATE, Output.VISION_SPEED_ESTIMATE),
@@ -483,7 +337,7 @@ def test_rates_follow_config_with_a_fast_estimator(session_factory: Any) -> None
 
 
 def test_never_faster_than_the_estimator(session_factory: Any) -> None:
-    peer = Peer(origin=OURS)
+    peer = autopilot(origin=OURS)
     cfg = config(peer, rates_hz={Output.VISION_POSITION_ESTIMATE: 10.0, Output.GPS_INPUT: 10.0})
     s = session_factory(peer, cfg)
     s.run(1.0)
@@ -497,7 +351,7 @@ def test_never_faster_than_the_estimator(session_factory: Any) -> None:
 
 def test_real_time_rate(tmp_path: Path) -> None:
     """One short check on the real clock: 10 Hz from a 20 Hz loop."""
-    peer = Peer(origin=OURS)
+    peer = autopilot(origin=OURS)
     cfg = config(peer, outputs=(Output.VISION_POSITION_ESTIMATE,))
     adapter = MavlinkAdapter(cfg, FRAME)
     try:
@@ -513,7 +367,7 @@ def test_real_time_rate(tmp_path: Path) -> None:
                 adapter.submit(moving(now))
                 next_sol += 0.05
             adapter.poll(max(0.0, min(0.01, next_sol - time.monotonic())))
-            peer.pump(0.0)
+            peer.pump(timeout_s=0.0)
         times = [
             t
             for m, t in zip(peer.received, peer.recv_times, strict=True)
@@ -528,7 +382,7 @@ def test_real_time_rate(tmp_path: Path) -> None:
 
 
 def test_tcp_link_reopens_after_loss(session_factory: Any) -> None:
-    peer = TcpPeer(origin=OURS)
+    peer = autopilot(origin=OURS, tcp=True)
     s = session_factory(peer, config(peer, connection=f"tcp:127.0.0.1:{peer.port}"))
     s.run(2.0, moving)
     assert s.adapter.status().link_up and peer.accepted == 1
@@ -548,7 +402,7 @@ def test_tcp_link_reopens_after_loss(session_factory: Any) -> None:
 
 
 def test_heartbeat_type_and_ids(session_factory: Any) -> None:
-    s = session_factory(Peer(origin=OURS))
+    s = session_factory(autopilot(origin=OURS))
     s.run(3.0)
     hbs = s.peer.of("HEARTBEAT")
     assert len(hbs) == pytest.approx(3, abs=1)
@@ -562,7 +416,7 @@ def test_heartbeat_type_and_ids(session_factory: Any) -> None:
 
 
 def test_link_loss_and_return(session_factory: Any) -> None:
-    s = session_factory(Peer(origin=OURS))
+    s = session_factory(autopilot(origin=OURS))
     s.run(2.0, moving)
     assert s.adapter.status().link_up
     n_vpe = len(s.peer.of("VISION_POSITION_ESTIMATE"))
@@ -589,7 +443,7 @@ def test_link_loss_and_return(session_factory: Any) -> None:
 
 
 def test_foreign_systems_are_ignored(session_factory: Any) -> None:
-    real = Peer(origin=OURS)
+    real = autopilot(origin=OURS)
     s = session_factory(real)
     # A router forwards every system over one endpoint: other senders share the peer's socket.
     intruder = mav2.MAVLink(real, srcSystem=7, srcComponent=1)
@@ -614,7 +468,7 @@ def test_foreign_systems_are_ignored(session_factory: Any) -> None:
 
 
 def test_a_gcs_heartbeat_at_the_autopilot_ids_is_not_an_autopilot(session_factory: Any) -> None:
-    s = session_factory(Peer(origin=OURS))
+    s = session_factory(autopilot(origin=OURS))
     s.peer_heartbeats = False
     for _ in range(10):
         s.clock.t += 0.1
@@ -627,7 +481,7 @@ def test_a_gcs_heartbeat_at_the_autopilot_ids_is_not_an_autopilot(session_factor
 
 
 def test_stale_input_stops(session_factory: Any) -> None:
-    peer = Peer(origin=OURS)
+    peer = autopilot(origin=OURS)
     cfg = config(peer, stale_after_s=0.5, stale_policy=StalePolicy.STOP)
     s = session_factory(peer, cfg)
     s.run(1.0, moving)
@@ -645,7 +499,7 @@ def test_stale_input_stops(session_factory: Any) -> None:
 
 
 def test_stale_input_inflates_honestly_then_stops(session_factory: Any) -> None:
-    peer = Peer(origin=OURS)
+    peer = autopilot(origin=OURS)
     cfg = config(
         peer,
         outputs=(Output.GPS_INPUT, Output.VISION_POSITION_ESTIMATE, Output.VISION_SPEED_ESTIMATE),
@@ -686,7 +540,7 @@ def test_stale_input_inflates_honestly_then_stops(session_factory: Any) -> None:
 
 
 def test_invalid_fix_is_never_sent(session_factory: Any) -> None:
-    s = session_factory(Peer(origin=OURS))
+    s = session_factory(autopilot(origin=OURS))
     s.run(1.0)
     bad = lambda t: NavSolution.from_variances(t, 1.0, 1.0, 1.0, (1.0, 1.0, 0.1), fix_valid=False)  # noqa: E731
     s.run(2.0, bad)
@@ -695,7 +549,7 @@ def test_invalid_fix_is_never_sent(session_factory: Any) -> None:
 
 
 def test_no_local_origin_until_set(session_factory: Any) -> None:
-    s = session_factory(Peer(origin=THEIRS), origin=None)
+    s = session_factory(autopilot(origin=THEIRS), origin=None)
     s.run(2.0, moving)
     assert s.peer.of("GPS_INPUT") == [] and s.peer.of("VISION_POSITION_ESTIMATE") == []
     st = s.adapter.status()
@@ -710,7 +564,7 @@ def test_no_local_origin_until_set(session_factory: Any) -> None:
 
 
 def test_submit_rejects_old_and_wrong_input(session_factory: Any) -> None:
-    s = session_factory(Peer(origin=OURS))
+    s = session_factory(autopilot(origin=OURS))
     s.adapter.submit(moving(1001.0))
     s.adapter.submit(moving(1000.5))
     assert s.adapter.status().skipped["submit:not_newer"] == 1
@@ -722,7 +576,7 @@ def test_submit_rejects_old_and_wrong_input(session_factory: Any) -> None:
 
 
 def test_message_intervals_in_microseconds(session_factory: Any) -> None:
-    peer = Peer(origin=OURS)
+    peer = autopilot(origin=OURS)
     cfg = config(
         peer, request_rates_hz={"ATTITUDE": 10.0, "EKF_STATUS_REPORT": 2.0, "VFR_HUD": 0.0}
     )
@@ -743,7 +597,7 @@ def test_message_intervals_in_microseconds(session_factory: Any) -> None:
 
 
 def test_unacknowledged_commands_are_retried_with_confirmation(session_factory: Any) -> None:
-    peer = Peer(origin=OURS, ack_commands=False)
+    peer = autopilot(origin=OURS, ack_commands=False)
     cfg = config(peer, request_rates_hz={"ATTITUDE": 5.0}, command_timeout_s=0.3, command_retries=3)
     s = session_factory(peer, cfg)
     s.run(2.0)
@@ -753,7 +607,7 @@ def test_unacknowledged_commands_are_retried_with_confirmation(session_factory: 
 
 
 def test_autopilot_state_and_acceptance(session_factory: Any) -> None:
-    peer = Peer(origin=OURS)
+    peer = autopilot(origin=OURS)
     s = session_factory(peer)
     s.run(1.0, moving)
     peer.send(mav2.MAVLink_attitude_message(12_000, 0.01, -0.02, 1.2, 0, 0, 0))
@@ -790,7 +644,7 @@ def test_autopilot_state_and_acceptance(session_factory: Any) -> None:
 
 
 def test_statustext_both_ways(session_factory: Any) -> None:
-    peer = Peer(origin=OURS)
+    peer = autopilot(origin=OURS)
     s = session_factory(peer)
     s.run(1.0)
     s.adapter.announce(mav2.MAV_SEVERITY_WARNING, "DVL lost bottom lock")
@@ -813,7 +667,7 @@ def test_statustext_both_ways(session_factory: Any) -> None:
 
 
 def test_udpin_replies_to_the_autopilot(session_factory: Any) -> None:
-    peer = Peer(origin=OURS)
+    peer = autopilot(origin=OURS)
     s = session_factory(peer, config(None))  # udpin:127.0.0.1:0
     peer.addr = s.adapter.link.local_address
     s.run(2.0, moving)
@@ -827,7 +681,7 @@ def test_udpin_replies_to_the_autopilot(session_factory: Any) -> None:
 def test_tlog_holds_every_message_and_pymavlink_reads_it(
     tmp_path: Path, session_factory: Any
 ) -> None:
-    s = session_factory(Peer(origin=None), tlog_dir=tmp_path)
+    s = session_factory(autopilot(origin=None), tlog_dir=tmp_path)
     s.run(4.0, moving)
     st = s.adapter.status()
     s.adapter.close()
@@ -856,7 +710,7 @@ def test_tlog_holds_every_message_and_pymavlink_reads_it(
 def test_signing_with_a_signed_peer(tmp_path: Path, session_factory: Any) -> None:
     key_file = tmp_path / "key"
     key_file.write_text(KEY.hex())
-    peer = Peer(origin=OURS, signing_key=KEY)  # verifies ours, rejects unsigned
+    peer = autopilot(origin=OURS, signing_key=KEY)  # verifies ours, rejects unsigned
     s = session_factory(peer, config(peer, signing_key_file=str(key_file)))
     s.run(2.0, moving)
     st = s.adapter.status()
@@ -871,7 +725,7 @@ def test_signing_rejects_unsigned_and_wrongly_signed(
 ) -> None:
     key_file = tmp_path / "key"
     key_file.write_bytes(KEY)
-    peer = Peer(origin=OURS, signing_key=peer_key, sign=sign)
+    peer = autopilot(origin=OURS, signing_key=peer_key, sign=sign)
     s = session_factory(peer, config(peer, signing_key_file=str(key_file)))
     s.run(2.0, moving)
     st = s.adapter.status()
@@ -884,13 +738,13 @@ def test_signing_accept_unsigned_still_rejects_bad_signatures(
 ) -> None:
     key_file = tmp_path / "key"
     key_file.write_text("a passphrase")  # MAVProxy style: key = sha256(passphrase)
-    unsigned = Peer(origin=OURS)
+    unsigned = autopilot(origin=OURS)
     s = session_factory(
         unsigned, config(unsigned, signing_key_file=str(key_file), signing_accept_unsigned=True)
     )
     s.run(2.0, moving)
     assert s.adapter.status().link_up
-    wrong = Peer(origin=OURS, signing_key=bytes(32))
+    wrong = autopilot(origin=OURS, signing_key=bytes(32))
     w = session_factory(
         wrong, config(wrong, signing_key_file=str(key_file), signing_accept_unsigned=True)
     )

@@ -87,14 +87,14 @@ def test_origin_not_set_we_send_ours_and_messages_match_the_estimate(session: Pa
     assert anchor is not None
     by_t = _by_time(sols, anchor)
     frame = LocalFrame(origin)
-    gps = ap.of("GPS_INPUT")
+    gps = ap.timed("GPS_INPUT")
     assert len(gps) > 100
     for _, m in gps:
         s = min(by_t.items(), key=lambda kv: abs(kv[0] - m.time_usec))[1]
         lat, lon = frame.to_geodetic(s.north_m, s.east_m)
         assert abs(m.lat / 1e7 - lat) <= 1e-7 and abs(m.lon / 1e7 - lon) <= 1e-7
     vehicle = GeoPoint(ap.origin[0] / 1e7, ap.origin[1] / 1e7, ap.origin[2] / 1e3)
-    vpe = ap.of("VISION_POSITION_ESTIMATE")
+    vpe = ap.timed("VISION_POSITION_ESTIMATE")
     for _, m in vpe:
         s = by_t[m.usec]
         n, e = ardupilot_ne(vehicle, *frame.to_geodetic(s.north_m, s.east_m))
@@ -120,7 +120,7 @@ def test_vehicle_origin_already_set_is_used_never_overwritten(session: Path) -> 
     by_t = _by_time(sols, anchor)
     frame = LocalFrame(_bridge.frontend.origin)
     vehicle = GeoPoint(ap.origin[0] / 1e7, ap.origin[1] / 1e7, ap.origin[2] / 1e3)
-    vpe = ap.of("VISION_POSITION_ESTIMATE")
+    vpe = ap.timed("VISION_POSITION_ESTIMATE")
     assert vpe
     for _, m in vpe:
         s = by_t[m.usec]
@@ -169,7 +169,7 @@ def test_stale_dvl_turns_into_growing_uncertainty_not_zero_deltas(
     assert all(s.velocity_ned_mps is None for s in inside)
     after = [s for s in sols if s.t_valid_s > gap[1] + 5.0]
     assert math.sqrt(after[-1].covariance_ned_m2[0][0]) < sig.max()  # recovers with the DVL
-    texts = [m.text for _, m in ap.of("STATUSTEXT")]
+    texts = [m.text for _, m in ap.timed("STATUSTEXT")]
     assert any("dvl_stale" in t for t in texts), texts
 
 

@@ -16,7 +16,6 @@ from typing import Any
 
 from drivers.errors import ConfigError
 
-
 DEMO_SCENARIO = "s1"
 DEMO_DEPTH_M = 0.3
 DEMO_DURATION_S = 120.0
@@ -149,7 +148,7 @@ def bridge_to_autopilot(session: Path, out: Path) -> dict[str, Any]:
     errors: dict[str, dict[str, float]] = {}
     for kind in ("GPS_INPUT", "VISION_POSITION_ESTIMATE"):
         rows = []
-        for _, m in ap.of(kind):
+        for _, m in ap.timed(kind):
             usec = m.time_usec if kind == "GPS_INPUT" else m.usec
             t_mono = anchor[1] + usec / 1e6 - anchor[0]
             if kind == "GPS_INPUT":
