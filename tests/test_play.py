@@ -292,12 +292,14 @@ def slcan_loop() -> Iterator[can.BusABC]:
 )
 def test_slcan_encode_refuses_what_slcan_cannot_carry(kwargs: dict[str, Any], match: str) -> None:
     with pytest.raises(ValueError, match=match):
-        slcan_encode(
-            CanFrame(
-                0.0, kwargs.get("ident", 0x100), kwargs.get("ext", False), False, False,
-                kwargs["dlc"], kwargs["data"],
-            )  # fmt: skip
+        frame = CanFrame(
+            0.0,
+            kwargs.get("ident", 0x100),
+            kwargs.get("ext", False),
+            dlc=kwargs["dlc"],
+            data=kwargs["data"],
         )
+        slcan_encode(frame)
 
 
 def test_slcan_replies() -> None:
