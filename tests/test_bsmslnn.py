@@ -250,6 +250,7 @@ def test_mixture_beats_one_expert_and_gates_follow_clusters(
     np.testing.assert_allclose(mixture.gates(np.vstack(data[0])).sum(axis=1), 1.0, rtol=1e-12)
 
 
+@pytest.mark.slow
 def test_unneeded_experts_are_pruned() -> None:
     """K=3 on one Gaussian cluster with one linear map: the small Dirichlet a0 lets two die."""
     rng = np.random.default_rng(100)

@@ -192,6 +192,7 @@ def test_calibration_file_round_trip(
 # --------------------------------------------------------------------------------------------
 # Adaptive mode, same split
 # --------------------------------------------------------------------------------------------
+@pytest.mark.slow
 def test_fit_adaptive_same_split_and_beats_fixed_alpha(
     data: list[tuple[Trajectory, np.ndarray]],
 ) -> None:

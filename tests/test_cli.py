@@ -9,6 +9,9 @@ from pathlib import Path
 
 import pytest
 
+#: The command as a user runs it, in subprocesses (slow lane).
+pytestmark = pytest.mark.slow
+
 EXAMPLE = Path(__file__).resolve().parent.parent / "docs" / "examples" / "write_session.py"
 
 

@@ -287,6 +287,7 @@ def synthetic() -> tuple[list[np.ndarray], ...]:
 
 
 @pytest.mark.parametrize(("trainer", "epochs"), [(train_dnn, 20), (train_lstm, 10)])
+@pytest.mark.slow
 def test_training_beats_the_trivial_predictor(
     trainer: Callable[..., DnnModel | LstmModel],
     epochs: int,
@@ -313,6 +314,7 @@ def test_training_beats_the_trivial_predictor(
     assert loaded.history == h
 
 
+@pytest.mark.slow
 def test_early_stopping_keeps_the_best_epoch(synthetic: tuple[list[np.ndarray], ...]) -> None:
     tx, ty, vx, _ = synthetic
     rng = np.random.default_rng(3)

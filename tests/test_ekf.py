@@ -220,6 +220,7 @@ def test_ekf_beats_dead_reckoning_and_learns_scale_and_bias() -> None:
     assert run.states[-1, 3] == pytest.approx(math.radians(3.0), abs=math.radians(1.0))
 
 
+@pytest.mark.slow
 def test_tune_ekf_on_folds() -> None:
     rng = np.random.default_rng(4)
     trajs = [make_vehicle(rng, 800, name=f"v{i}") for i in range(3)]

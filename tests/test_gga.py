@@ -24,7 +24,7 @@ from drivers.errors import (
 from drivers.frames import Frame, ReferenceFix, Rejection, RejectReason
 
 DATA = Path(__file__).parent / "data" / "gga"
-SHARED = Path(__file__).resolve().parent / "data" / "testvectors"
+VECTORS = Path(__file__).resolve().parent / "data" / "testvectors"
 EXAMPLE = b"$GPGGA,123519.00,3042.3461,N,11421.1523,E,4,12,0.6,21.3,M,-12.5,M,1.0,0000*52"
 FIELDS = EXAMPLE[1 : EXAMPLE.index(b"*")].decode().split(",")
 Item = Frame | Rejection
@@ -54,9 +54,7 @@ def _kinds(items: list[Item]) -> list[str]:
 
 
 def test_example_matches_shared_vector() -> None:
-    if not (SHARED / "gga.txt").exists():
-        pytest.skip("shared test vectors not checked out")
-    assert (SHARED / "gga.txt").read_bytes().strip() == EXAMPLE
+    assert (VECTORS / "gga.txt").read_bytes().strip() == EXAMPLE
 
 
 def test_example_decodes() -> None:

@@ -349,6 +349,7 @@ def test_never_faster_than_the_estimator(session_factory: Any) -> None:
     assert len(peer.of("GPS_INPUT")) == len(vpes)
 
 
+@pytest.mark.slow
 def test_real_time_rate(tmp_path: Path) -> None:
     """One short check on the real clock: 10 Hz from a 20 Hz loop."""
     peer = autopilot(origin=OURS)
@@ -381,6 +382,7 @@ def test_real_time_rate(tmp_path: Path) -> None:
         peer.close()
 
 
+@pytest.mark.slow
 def test_tcp_link_reopens_after_loss(session_factory: Any) -> None:
     peer = autopilot(origin=OURS, tcp=True)
     s = session_factory(peer, config(peer, connection=f"tcp:127.0.0.1:{peer.port}"))
@@ -415,6 +417,7 @@ def test_heartbeat_type_and_ids(session_factory: Any) -> None:
     assert s.peer.of("HEARTBEAT")[-1].system_status == mav2.MAV_STATE_ACTIVE
 
 
+@pytest.mark.slow
 def test_link_loss_and_return(session_factory: Any) -> None:
     s = session_factory(autopilot(origin=OURS))
     s.run(2.0, moving)

@@ -28,14 +28,12 @@ from drivers.errors import (
 )
 from drivers.frames import ReferenceFix, Rejection, RejectReason
 
-SHARED = Path(__file__).resolve().parent / "data" / "testvectors"
+VECTORS = Path(__file__).resolve().parent / "data" / "testvectors"
 GGA_EXAMPLE = b"$GPGGA,123519.00,3042.3461,N,11421.1523,E,4,12,0.6,21.3,M,-12.5,M,1.0,0000*52"
 
 
 def test_example_matches_shared_vector() -> None:
-    if not (SHARED / "gga.txt").exists():
-        pytest.skip("shared test vectors not checked out")
-    assert (SHARED / "gga.txt").read_bytes().strip() == GGA_EXAMPLE
+    assert (VECTORS / "gga.txt").read_bytes().strip() == GGA_EXAMPLE
 
 
 def test_split_sentence_example() -> None:

@@ -31,6 +31,9 @@ from drivers.errors import ConfigError, EstimatorError
 from models.base import feature_names
 from models.trajectory import Trajectory
 
+#: End to end: training, calibration and evaluation on a small data set (slow lane).
+pytestmark = pytest.mark.slow
+
 FAST = pipeline.TrainSettings(folds=2, max_epochs=3, patience=2, bsmslnn_max_iter=10)
 
 

@@ -142,6 +142,7 @@ def _timing_errors(due_rel: list[float], arrived: list[float]) -> list[float]:
 # (a) bytes onto a new pty, read by pyserial
 
 
+@pytest.mark.slow
 def test_pty_delivers_every_byte_in_order_with_recorded_timing(bench: Bench) -> None:
     with Player(bench.path, {"ins": "pty"}) as player:
         opened = player.open()
@@ -182,6 +183,7 @@ def test_pty_delivers_every_byte_in_order_with_recorded_timing(bench: Bench) -> 
 # (b) CAN onto a python-can virtual bus, received by a second Bus
 
 
+@pytest.mark.slow
 def test_virtual_can_frames_arrive_intact_at_double_speed(bench: Bench) -> None:
     channel = f"bench-{uuid.uuid4().hex}"
     rx = can.Bus(interface="virtual", channel=channel)
@@ -215,6 +217,7 @@ def test_virtual_can_frames_arrive_intact_at_double_speed(bench: Bench) -> None:
 # (c) CAN as SLCAN over a new pty, read by python-can's slcan interface
 
 
+@pytest.mark.slow
 def test_slcan_pty_read_by_python_can_slcan(bench: Bench) -> None:
     with Player(bench.path, {"dvl": "slcan-pty"}) as player:
         player.open()
@@ -331,6 +334,7 @@ def _recv_all(sock: socket.socket, n: int) -> list[bytes]:
     return [sock.recv(65535) for _ in range(n)]
 
 
+@pytest.mark.slow
 def test_udp_one_datagram_per_chunk(bench: Bench, udp_rx: socket.socket) -> None:
     port = udp_rx.getsockname()[1]
     stats = play_session(bench.path, {"ins": f"udp:127.0.0.1:{port}"}, speed=4.0)
@@ -338,6 +342,7 @@ def test_udp_one_datagram_per_chunk(bench: Bench, udp_rx: socket.socket) -> None
     assert stats.sent["ins"] == 30 and stats.transport_errors["ins"] == 0
 
 
+@pytest.mark.slow
 def test_start_end_window(bench: Bench, udp_rx: socket.socket) -> None:
     port = udp_rx.getsockname()[1]
     t0 = bench.chunks[0][0]
@@ -353,6 +358,7 @@ def test_start_end_window(bench: Bench, udp_rx: socket.socket) -> None:
     assert stats.sent["ins"] == len(want)
 
 
+@pytest.mark.slow
 def test_loop_repeats_until_stopped(bench: Bench, udp_rx: socket.socket) -> None:
     port = udp_rx.getsockname()[1]
     stop = threading.Event()
@@ -371,6 +377,7 @@ def test_loop_repeats_until_stopped(bench: Bench, udp_rx: socket.socket) -> None
     assert stats.lateness.p99_s < 0.02
 
 
+@pytest.mark.slow
 def test_wait_ready_gives_time_and_reports_outputs(bench: Bench, udp_rx: socket.socket) -> None:
     port = udp_rx.getsockname()[1]
     seen: dict[str, str] = {}
@@ -558,6 +565,7 @@ def test_lateness_quantiles_and_bounded_sample() -> None:
 # Command line
 
 
+@pytest.mark.slow
 def test_run_prints_mapping_and_summary(
     bench: Bench, udp_rx: socket.socket, capsys: pytest.CaptureFixture[str]
 ) -> None:
@@ -575,6 +583,7 @@ def test_run_prints_mapping_and_summary(
     assert len(_recv_all(udp_rx, 30)) == 30
 
 
+@pytest.mark.slow
 def test_sigterm_stops_cleanly(tmp_path: Path) -> None:
     # 10 s; the first chunk and the first CAN frame share a time stamp (a merge tie).
     chunks = [(100.0 + i * 0.1, f"line {i}\n".encode()) for i in range(100)]

@@ -49,6 +49,7 @@ flush_interval_s = 0.2
     return p
 
 
+@pytest.mark.slow
 def test_record_pty_and_virtual_can_then_replay_exactly(
     tmp_path: Path, pty_pair: tuple[int, str]
 ) -> None:
@@ -124,6 +125,7 @@ def test_record_pty_and_virtual_can_then_replay_exactly(
     assert (tmp_path / "session" / "dvl.dbc").is_file()  # the DBC travels with the session
 
 
+@pytest.mark.slow
 def test_unplugged_serial_port_is_retried_not_fatal(tmp_path: Path) -> None:
     cfg_path = tmp_path / "rec.toml"
     cfg_path.write_text("""

@@ -35,6 +35,9 @@ from companion.sim.session_out import write_session
 from companion.sim.simulator import SimConfig, simulate
 from drivers.geodesy import GeoPoint, LocalFrame
 
+#: End to end: the service as a process over ptys, SLCAN and UDP (slow lane).
+pytestmark = pytest.mark.slow
+
 DURATION_S = 40.0
 OUTPUTS = {
     "outputs": ["gps_input", "vision_position_estimate"],

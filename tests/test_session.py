@@ -168,6 +168,7 @@ while True:
 """
 
 
+@pytest.mark.slow
 def test_kill_9_loses_at_most_the_last_flush_interval(tmp_path: Path) -> None:
     d = tmp_path / "s"
     proc = subprocess.Popen(

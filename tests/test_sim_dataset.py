@@ -77,6 +77,7 @@ def _args(**kw: object) -> argparse.Namespace:
     return build_parser().parse_args(argv)
 
 
+@pytest.mark.slow
 def test_simulate_command_writes_a_session_and_its_plot(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:

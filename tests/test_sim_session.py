@@ -168,6 +168,7 @@ def test_truth_file_and_manifest(session: tuple[SimResult, Path, list[Frame | Re
     speed=st.floats(0.3, 2.0),
     seed=st.integers(0, 2**31),
 )
+@pytest.mark.slow
 def test_any_configuration_writes_a_session_that_decodes_cleanly(
     scenario: str, depth: float, speed: float, seed: int
 ) -> None:

@@ -24,7 +24,7 @@ from drivers.errors import (
 from drivers.frames import Frame, InsFrame, Rejection, RejectReason
 
 DATA = Path(__file__).parent / "data" / "vectornav"
-SHARED = Path(__file__).resolve().parent / "data" / "testvectors"
+VECTORS = Path(__file__).resolve().parent / "data" / "testvectors"
 EXAMPLE = (
     b"$VNYMR,+100.949,-007.330,+000.715,-00.0049,-00.2449,+00.5397,-01.258,-00.100,-09.701,"
     b"-00.000018,+00.001122,-00.000551*69"
@@ -68,9 +68,7 @@ def _good_lines(name: str) -> list[bytes]:
 
 
 def test_example_matches_shared_vector() -> None:
-    if not (SHARED / "vnymr.txt").exists():
-        pytest.skip("shared test vectors not checked out")
-    assert (SHARED / "vnymr.txt").read_bytes().strip() == EXAMPLE
+    assert (VECTORS / "vnymr.txt").read_bytes().strip() == EXAMPLE
 
 
 def test_example_decodes_to_si_values() -> None:
