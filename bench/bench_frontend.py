@@ -18,6 +18,7 @@ its budget is what the printed mix leaves of the 1 ms.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import time
 from collections.abc import Callable
@@ -25,10 +26,15 @@ from collections.abc import Callable
 from drivers.codecs.dvl_can import DvlCanEncoder
 from drivers.codecs.usbl import encode_psonlld
 from drivers.codecs.vectornav import encode_vnymr
-from drivers.frames import DvlFrame, InsFrame, Rejection, UsblFix
-from drivers.frontend import Frontend, Received
+from drivers.frames import DvlFrame, InsFrame, Received, Rejection, UsblFix
+from drivers.frontend import Frontend
+from drivers.source import SourceSpec
 
-SOURCES = {"ins": {"codec": "vectornav"}, "dvl": {"codec": "dvl_can"}, "usbl": {"codec": "usbl"}}
+SOURCES = {
+    "ins": SourceSpec("bytes", "vectornav"),
+    "dvl": SourceSpec("can", "dvl_can"),
+    "usbl": SourceSpec("bytes", "usbl"),
+}
 MIX_HZ = {"ins": 20.0, "dvl": 20.0, "usbl": 1.0}  # samples per second of session
 
 
@@ -68,7 +74,7 @@ def dvl_records(n: int) -> list[Received]:
             t_sensor_s=50.0 + i * 0.05,
         )
         for m in enc.encode_dvl(frame, counter=i):
-            m.timestamp = t + 0.0005  # arrives a little after its time of validity
+            m = dataclasses.replace(m, timestamp=t + 0.0005)  # a little after its validity
             out.append(Received("dvl", m.timestamp, b"", can=m))
     return out
 

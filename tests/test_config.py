@@ -98,3 +98,70 @@ def test_bad_config_names_key_and_line(tmp_path: Path, edit: tuple[str, str], me
 def test_missing_file_is_a_config_error(tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match="cannot read config"):
         load_config(tmp_path / "nope.toml")
+
+
+def test_every_section_takes_its_scalar_keys_from_the_environment(tmp_path: Path) -> None:
+    p = _write(tmp_path, GOOD + '\n[mavlink]\nconnection = "udpout:127.0.0.1:14550"\n')
+    env = {
+        "COMPANION_MAVLINK_CONNECTION": "udpout:127.0.0.1:14600",
+        "COMPANION_MAVLINK_OUTPUTS": "gps_input,vision_position_estimate",
+        "COMPANION_ENGINE_ALPHA": "0.9",
+        "COMPANION_ENGINE_GATING": "true",
+        "COMPANION_LOGGING_ENABLED": "false",
+        "COMPANION_SERVICE_STATUS_INTERVAL_S": "0.5",
+        "COMPANION_ORIGIN_ALTITUDE_M": "-3",
+    }
+    cfg = load_config(p, env=env)
+    assert cfg.mavlink is not None and cfg.mavlink.connection.endswith(":14600")
+    assert [o.value for o in cfg.mavlink.outputs] == ["gps_input", "vision_position_estimate"]
+    assert cfg.engine.alpha == 0.9 and cfg.engine.options == {"gating": True}
+    assert cfg.logging.enabled is False and cfg.service.status_interval_s == 0.5
+    assert cfg.origin is not None and cfg.origin.altitude_m == -3.0
+    with pytest.raises(ConfigError, match="COMPANION_ENGINE_ALFA: unknown setting"):
+        load_config(p, env={"COMPANION_ENGINE_ALFA": "1"})
+    with pytest.raises(ConfigError, match="COMPANION_LOGGING_ENABLED: must be true or false"):
+        load_config(p, env={"COMPANION_LOGGING_ENABLED": "maybe"})
+
+
+def test_engine_keys_override_a_calibration_file_and_say_so(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    from companion.config import BUNDLED_FUSION, resolve_engine
+    from companion.service.bridge import load_engine
+
+    base = GOOD + f'\n[engine]\nfusion = "{BUNDLED_FUSION}"\n'
+    plain = resolve_engine(load_config(_write(tmp_path, base), env={}).engine)
+    assert plain.method == "adaptive" and plain.notes == ()
+    assert plain.options.adaptive_alpha and plain.options.gating
+    cfg = load_config(
+        _write(tmp_path, base + "beta = 0.2\nlatency_compensation = true\ngating = false\n"),
+        env={},
+    )
+    with caplog.at_level("WARNING"):
+        engine = load_engine(cfg.engine)
+    assert engine.params.beta == 0.2
+    assert engine.options.latency_compensation and not engine.options.gating
+    assert engine.options.process_noise_scale == plain.options.process_noise_scale  # kept
+    assert any("engine.beta = 0.2 overrides" in n for n in engine.notes)
+    assert any("engine.gating = False overrides True" in n for n in engine.notes)
+    assert any("overrides" in r.message for r in caplog.records)
+
+
+@pytest.mark.parametrize(
+    ("edit", "message"),
+    [
+        (("[record]\nmax_file_mib = 16", "[record]\nmax_file_mib = inf"), r"record.max_file_mib"),
+        (("[record]\nmax_file_mib = 16", "[engine]\ndvl_hold_s = inf"), r"engine.dvl_hold_s: must be a finite"),
+        (("[record]\nmax_file_mib = 16", "[engine]\nalpha = 1.5"), r"engine.alpha: must be <= 1"),
+        (("[record]\nmax_file_mib = 16", "[engine]\ngate_probability = 1.0"), r"engine.*gate_probability"),
+        (("[record]\nmax_file_mib = 16", "[mavlink]\noutputs = []"), r"mavlink.outputs"),
+        (('channel = "nav"', 'channel = "nav", bitrate = -5'), r"sources.dvl.transport.bitrate: must be >= 1"),
+        (('interface = "virtual"', 'interface = "nosuchbus"'), r"not a python-can interface"),
+        (('baudrate = 115200', 'baudrate = "fast"'), r"sources.ins.transport.baudrate: must be an integer"),
+    ],
+)
+def test_values_are_checked_at_load(tmp_path: Path, edit: tuple[str, str], message: str) -> None:
+    text = GOOD.replace(*edit)
+    assert text != GOOD
+    with pytest.raises(ConfigError, match=message):
+        load_config(_write(tmp_path, text), env={})

@@ -14,6 +14,11 @@ Connection strings follow pymavlink's spelling, parsed here (no mavutil):
 Every read waits at most ``timeout_s`` (no busy polling) and returns ``b""`` when nothing came;
 a broken stream is closed, counted and reopened later, so a read never raises for link loss.
 Reconnect timing uses the real monotonic clock: it is about the OS, not about the navigation.
+
+Why these links are not :class:`drivers.transports.base.Transport` backends: the adapter needs
+writes that never raise (a send that cannot go out returns False and is counted as skipped),
+every datagram's sender (to pin the autopilot and refuse anyone else) and a reopen on the
+heartbeat watchdog's request; they share the transports' :class:`~drivers.transports.base.Backoff`.
 """
 
 from __future__ import annotations
@@ -28,11 +33,10 @@ from dataclasses import dataclass
 from typing import Any, Protocol
 
 from drivers.errors import ConfigError
+from drivers.transports.base import Backoff
 
 _DEFAULT_BAUD = 115200
 _READ_SIZE = 65535
-_BACKOFF_FIRST_S = 0.25
-_BACKOFF_MAX_S = 5.0
 
 
 class LinkKind(enum.Enum):
@@ -293,7 +297,7 @@ class _StreamLink(abc.ABC):
         self._opens = 0
         self._closed_for_good = False
         self._next_attempt = 0.0
-        self._backoff = _BACKOFF_FIRST_S
+        self._backoff = Backoff()
 
     @property
     def errors(self) -> int:
@@ -313,12 +317,11 @@ class _StreamLink(abc.ABC):
     def _failed(self) -> None:
         self._errors += 1
         self._drop()
-        self._next_attempt = time.monotonic() + self._backoff
-        self._backoff = min(_BACKOFF_MAX_S, self._backoff * 2.0)
+        self._next_attempt = time.monotonic() + self._backoff.next_delay()
 
     def _opened(self) -> None:
         self._opens += 1
-        self._backoff = _BACKOFF_FIRST_S
+        self._backoff.reset()
 
     def _wait_for_attempt(self, timeout_s: float) -> bool:
         """True if an open attempt is due now; else sleep (at most ``timeout_s``)."""
