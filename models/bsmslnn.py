@@ -70,7 +70,7 @@ non-finite values, and on invalid settings or model files.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TypeVar
@@ -294,6 +294,9 @@ class _VbState:
         self.adam_m = {n: np.zeros_like(v) for n, v in experts.items()}
         self.adam_v = {n: np.zeros_like(v) for n, v in experts.items()}
         self.adam_t = 0
+        self.y_obs = y  # the targets as given; self.y is them minus the random effects
+        self.effects: _RandomEffects | None = None
+        self.f_lab = np.zeros((self.n_lab, k, N_OUTPUTS))
 
     @property
     def k(self) -> int:
@@ -309,7 +312,10 @@ class _VbState:
     def elbo(self) -> float:
         """The evidence lower bound at the current q and expert weights."""
         data = float((self.weight @ (self.r * (self._log_joint() - self.lnr))).sum())
-        return data - self._kl_dirichlet() - self._kl_gauss_wishart() - self._kl_gamma()
+        kl_effects = 0.0 if self.effects is None else self.effects.kl()
+        return (
+            data - self._kl_dirichlet() - self._kl_gauss_wishart() - self._kl_gamma() - kl_effects
+        )
 
     def _kl_dirichlet(self) -> float:
         a0 = self.priors.a0
@@ -435,8 +441,31 @@ class _VbState:
 
     def refresh_residuals(self) -> None:
         _, f = _ExpertPass(self.experts).forward(self.x_lab32)
-        f -= self.y[:, None, :]
-        self.sq = f * f
+        self.f_lab = np.asarray(f, dtype=np.float64).reshape(self.n_lab, self.k, N_OUTPUTS)
+        self._refresh_sq()
+
+    def _refresh_sq(self) -> None:
+        """E[(y - b u - f_k)^2] per row, expert and output (the effects' variance included)."""
+        e = self.f_lab - self.y[:, None, :]
+        self.sq = e * e
+        if self.effects is not None:
+            self.sq += self.effects.extra_sq()[:, None, :]
+
+    def update_random_effects(self) -> None:
+        """Exact coordinate ascent on q(b_g) (Gaussian) and the prior variance (empirical
+        Bayes), then the effective targets ``y_obs - b u`` every other step uses."""
+        eff = self.effects
+        if eff is None:
+            return
+        e_tau = self.c / self.d  # (K, J)
+        r_lab = self.r[: self.n_lab] * self.weight[: self.n_lab, None]
+        w = r_lab @ e_tau  # (NL, J): sum_k r_nk E[tau_kj]
+        resid = self.y_obs[:, None, :] - self.f_lab  # (NL, K, J)
+        e = np.einsum("nk,kj,nkj->nj", r_lab, e_tau, resid)
+        eff.update(w, e)
+        self.y = self.y_obs - eff.shift()
+        self._refresh_sq()
+        self._refresh_ly()
 
     def adam_experts(
         self, steps: int, lr: float, batch_size: int, rng: np.random.Generator
@@ -499,11 +528,69 @@ class _VbState:
             self.d[keep],
         )
         self.lx, self.ly, self.sq = self.lx[:, keep], self.ly[:, keep], self.sq[:, keep]
+        self.f_lab = self.f_lab[:, keep]
         for store in (self.experts, self.adam_m, self.adam_v):
             for name in _PARAM_NAMES:
                 store[name] = store[name][keep]
         self.eln_pi = digamma(self.alpha) - digamma(np.array([self.alpha.sum()]))[0]
         return True
+
+
+class _RandomEffects:
+    """Per-trajectory random effects of the labelled targets: y_n = f(x_n) + U_n b_g(n) + noise.
+
+    ``U_n`` (J, E) are known directions per row (the residual form's: what a heading bias and a
+    DVL scale error of one dive do to the body-frame residual), ``b_g ~ N(mu, diag(s2))`` one
+    vector per trajectory; ``mu`` (what every dive shares: a fixed mounting misalignment and
+    scale factor) and ``s2`` (how much dives differ) by empirical Bayes. Under mean field q(b_g)
+    is Gaussian; both updates are exact coordinate-ascent steps on the ELBO. A new dive's
+    effect is predicted by ``mu``.
+    """
+
+    def __init__(self, groups: np.ndarray, u: FloatArray, prior_var: FloatArray) -> None:
+        self.groups = groups  # (NL,) int
+        self.u = u  # (NL, J, E)
+        self.n_groups = int(groups.max()) + 1 if groups.size else 0
+        e = u.shape[2]
+        self.prior_var = np.asarray(prior_var, dtype=np.float64)  # (E,)
+        self.prior_mean = np.zeros(e)
+        self.mean = np.zeros((self.n_groups, e))
+        self.cov = np.tile(np.diag(self.prior_var), (self.n_groups, 1, 1))
+
+    def shift(self) -> FloatArray:
+        """U_n E[b_g(n)] (NL, J)."""
+        return np.einsum("nje,ne->nj", self.u, self.mean[self.groups])
+
+    def extra_sq(self) -> FloatArray:
+        """U_n Cov[b_g(n)] U_n' diagonal (NL, J): the effects' share of E[(y - f)^2]."""
+        return np.einsum("nje,nef,njf->nj", self.u, self.cov[self.groups], self.u)
+
+    def update(self, w: FloatArray, e: FloatArray) -> None:
+        """q(b_g) from per-row precisions ``w`` (NL, J) and weighted residuals ``e`` (NL, J),
+        then the prior variance."""
+        n_e = self.u.shape[2]
+        prec_rows = np.einsum("nj,nje,njf->nef", w, self.u, self.u)  # (NL, E, E)
+        rhs_rows = np.einsum("nje,nj->ne", self.u, e)  # (NL, E)
+        prec = np.zeros((self.n_groups, n_e, n_e))
+        rhs = np.zeros((self.n_groups, n_e))
+        np.add.at(prec, self.groups, prec_rows)
+        np.add.at(rhs, self.groups, rhs_rows)
+        prec += np.diag(1.0 / self.prior_var)[None, :, :]
+        rhs += (self.prior_mean / self.prior_var)[None, :]
+        self.cov = np.asarray(np.linalg.inv(prec), dtype=np.float64)
+        self.mean = np.asarray(np.einsum("gef,gf->ge", self.cov, rhs), dtype=np.float64)
+        self.prior_mean = self.mean.mean(axis=0)
+        second = (self.mean - self.prior_mean) ** 2 + np.diagonal(self.cov, axis1=1, axis2=2)
+        self.prior_var = np.asarray(np.maximum(second.mean(axis=0), 1e-12), dtype=np.float64)
+
+    def kl(self) -> float:
+        """sum_g KL[q(b_g) || N(0, diag(s2))]."""
+        inv = 1.0 / self.prior_var
+        tr = np.einsum("gee,e->g", self.cov, inv)
+        quad = ((self.mean - self.prior_mean) ** 2 * inv).sum(axis=1)
+        _, logdet = np.linalg.slogdet(self.cov)
+        e = self.u.shape[2]
+        return float(0.5 * (tr + quad - e + np.log(self.prior_var).sum() - logdet).sum())
 
 
 def _kmeans_labels(
@@ -531,9 +618,16 @@ def _kmeans_labels(
 
 
 def _init_experts(
-    x_lab: FloatArray, y: FloatArray, r_lab: FloatArray, hidden: int, rng: np.random.Generator
+    x_lab: FloatArray,
+    y: FloatArray,
+    r_lab: FloatArray,
+    hidden: int,
+    rng: np.random.Generator,
+    *,
+    zero: bool = False,
 ) -> dict[str, FloatArray]:
-    """Random hidden layers (std 1/sqrt(D)); output layers by ridge least squares on each cluster."""
+    """Random hidden layers (std 1/sqrt(D)); output layers by ridge least squares on each
+    cluster, or zero (``zero``)."""
     k, d = r_lab.shape[1], x_lab.shape[1]
     p = {
         "w1": rng.normal(0.0, 1.0 / math.sqrt(d), (k, hidden, d)),
@@ -541,6 +635,8 @@ def _init_experts(
         "w2": np.zeros((k, N_OUTPUTS, hidden)),
         "b2": np.zeros((k, N_OUTPUTS)),
     }
+    if zero:
+        return p
     hid = _hidden(x_lab, p["w1"], p["b1"])
     for i in range(k):
         a = np.hstack([hid[:, i * hidden : (i + 1) * hidden], np.ones((x_lab.shape[0], 1))])
@@ -582,6 +678,11 @@ def train_bsmslnn(
     seed: int = 0,
     priors: Priors | None = None,
     progress: bool = False,
+    zero_start: bool = False,
+    center_targets: bool = True,
+    select: Callable[[BsmslnnModel, FloatArray], float] | None = None,
+    select_patience: int = 10,
+    effects: list[np.ndarray] | None = None,
 ) -> BsmslnnModel:
     """Fit a BSsMSLNN by variational Bayes + Adam (see the module docstring for the equations).
 
@@ -590,6 +691,16 @@ def train_bsmslnn(
     reference (they shape the gates only, with weight ``lambda_u``). ``lr`` and ``batch_size``
     are Adam's step size and the rows per Adam step (``batch_size >= rows`` is full batch).
     Deterministic for a given ``seed``. Raises EstimatorError on bad shapes, values or settings.
+
+    Options of the residual form (:mod:`models.residual`): ``zero_start`` starts every expert's
+    output layer at zero (the model first predicts ``y_mean``, 0 with ``center_targets=False``:
+    no correction); ``select(model, effect_mean)`` scores a snapshot of the model after every iteration (and
+    before the first) on held-out data, lower is better, and the best snapshot is returned,
+    training stopping ``select_patience`` iterations after it (model selection on held-out
+    trajectories, the VB counterpart of early stopping). ``effects[i]`` (N_i, 2, E), in target
+    units, adds one random-effect vector per labelled trajectory along those directions
+    (:class:`_RandomEffects`): what differs from dive to dive without being predictable from
+    the inputs is explained there, not learnt by the experts; predictions use E[b] = 0.
     """
     names = tuple(feature_names)
     dim = len(names)
@@ -619,6 +730,9 @@ def train_bsmslnn(
 
     x_scaler = Standardizer.fit(x_lab_raw)
     y_scaler = Standardizer.fit(y_raw)
+    if not center_targets:
+        spread = np.sqrt(np.mean(y_raw**2, axis=0))
+        y_scaler = Standardizer(np.zeros(N_OUTPUTS), np.where(spread > 1e-12, spread, 1.0))
     x = np.vstack([x_scaler.apply(x_lab_raw), x_scaler.apply(x_unl_raw)])
     y = y_scaler.apply(y_raw)
     n_lab = y.shape[0]
@@ -629,12 +743,22 @@ def train_bsmslnn(
         np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(3)
     )
     r0 = _kmeans_labels(x, n_experts, rng_seed)
-    experts = _init_experts(x[:n_lab], y, r0[:n_lab], hidden, rng_init)
+    experts = _init_experts(x[:n_lab], y, r0[:n_lab], hidden, rng_init, zero=zero_start)
     st = _VbState(x, y, weight, r0, experts, pri)
+    if effects is not None:
+        if len(effects) != len(train_x):
+            raise EstimatorError("effects: one (N_i, 2, E) array per labelled trajectory")
+        u_raw = np.concatenate([np.asarray(e, dtype=np.float64) for e in effects])
+        if u_raw.ndim != 3 or u_raw.shape[:2] != (n_lab, N_OUTPUTS) or not np.all(np.isfinite(u_raw)):
+            raise EstimatorError("effects: rows must match the labelled rows, (N_i, 2, E), finite")
+        groups = np.concatenate([np.full(len(a), i) for i, a in enumerate(train_x)])
+        u_std = u_raw / y_scaler.std[None, :, None]
+        st.effects = _RandomEffects(groups, u_std, np.ones(u_std.shape[2]))
     st.refresh_residuals()
     st.update_dirichlet()
     st.update_gauss_wishart()
     st.update_gamma()
+    st.update_random_effects()
 
     steps_log: list[list[float]] = []
     history: list[float] = []
@@ -647,8 +771,21 @@ def train_bsmslnn(
         from tqdm import tqdm
 
         bar = tqdm(total=max_iter, desc="bsmslnn", unit="it")
+
+    def snapshot(conv: bool) -> BsmslnnModel:
+        return _model_from_state(
+            st, names, x_scaler, y_scaler, history, steps_log, experts_history, {}, conv
+        )
+
+    def effect_mean() -> FloatArray:
+        return np.zeros(0) if st.effects is None else st.effects.prior_mean.copy()
+
+    best: tuple[float, int, BsmslnnModel, FloatArray] | None = None
+    if select is not None:
+        first = snapshot(False)
+        best = (select(first, effect_mean()), 0, first, effect_mean())
     try:
-        for _ in range(max_iter):
+        for it in range(max_iter):
             row = [st.elbo()]
             st.update_responsibilities()
             row.append(st.elbo())
@@ -657,6 +794,7 @@ def train_bsmslnn(
             st.update_gauss_wishart()
             row.append(st.elbo())
             st.update_gamma()
+            st.update_random_effects()  # (none: a no-op) exact, so logged with the gamma step
             row.append(st.elbo())
             st.adam_experts(adam_steps, lr, batch_size, rng_adam)
             row.append(st.elbo())
@@ -670,6 +808,13 @@ def train_bsmslnn(
             settled = prev is not None and abs(history[-1] - prev) < tol * abs(prev)
             pruned_last = st.prune()
             experts_history.append(st.k)
+            if best is not None and select is not None:
+                snap = snapshot(False)
+                score = select(snap, effect_mean())
+                if score < best[0]:
+                    best = (score, it + 1, snap, effect_mean())
+                elif it + 1 - best[1] >= select_patience:
+                    break
             if settled and not pruned_last:
                 converged = True
                 break
@@ -679,6 +824,7 @@ def train_bsmslnn(
         st.update_dirichlet()
         st.update_gauss_wishart()
         st.update_gamma()
+        st.update_random_effects()
         elbo_final = st.elbo()
     finally:
         if bar is not None:
@@ -701,7 +847,40 @@ def train_bsmslnn(
         "c0": pri.c0,
         "d0": pri.d0,
         "elbo_final": elbo_final,
+        "zero_start": zero_start,
+        "center_targets": center_targets,
     }
+    if st.effects is not None:
+        settings |= {
+            "effect_mean": effect_mean().tolist(),
+            "effect_std": np.sqrt(st.effects.prior_var).tolist(),
+            "effect_dives": int(st.effects.n_groups),
+        }
+    if best is not None:
+        score, iteration, model, mean = best
+        settings |= {"selected_iteration": iteration, "selection_score": score}
+        if st.effects is not None:
+            settings["effect_mean"] = mean.tolist()
+        return BsmslnnModel(
+            feature_names=names, arrays=model._arrays, settings=settings, converged=converged
+        )
+    return _model_from_state(
+        st, names, x_scaler, y_scaler, history, steps_log, experts_history, settings, converged
+    )
+
+
+def _model_from_state(
+    st: _VbState,
+    names: tuple[str, ...],
+    x_scaler: Standardizer,
+    y_scaler: Standardizer,
+    history: Sequence[float],
+    steps_log: Sequence[Sequence[float]],
+    experts_history: Sequence[int],
+    settings: dict[str, Any],
+    converged: bool,
+) -> BsmslnnModel:
+    """A model from the current VB state (copies: training may go on)."""
     return BsmslnnModel(
         feature_names=names,
         arrays={
@@ -709,16 +888,16 @@ def train_bsmslnn(
             "x_std": x_scaler.std,
             "y_mean": y_scaler.mean,
             "y_std": y_scaler.std,
-            **{f"expert_{n}": st.experts[n] for n in _PARAM_NAMES},
-            "alpha": st.alpha,
-            "beta": st.beta,
-            "m": st.m,
-            "w_inv": st.w_inv,
-            "nu": st.nu,
-            "tau_shape": st.c,
-            "tau_rate": st.d,
+            **{f"expert_{n}": st.experts[n].copy() for n in _PARAM_NAMES},
+            "alpha": st.alpha.copy(),
+            "beta": st.beta.copy(),
+            "m": st.m.copy(),
+            "w_inv": st.w_inv.copy(),
+            "nu": st.nu.copy(),
+            "tau_shape": st.c.copy(),
+            "tau_rate": st.d.copy(),
             "elbo_history": np.asarray(history),
-            "elbo_steps": np.asarray(steps_log).reshape(-1, len(ELBO_STEP_NAMES)),
+            "elbo_steps": np.asarray(steps_log, dtype=np.float64).reshape(-1, len(ELBO_STEP_NAMES)),
             "experts_history": np.asarray(experts_history, dtype=np.float64),
         },
         settings=settings,
@@ -943,9 +1122,9 @@ class BsmslnnModel:
 
     # ---- persistence
 
-    def save(self, path: str | Path) -> None:
-        """Write the model file (arrays only; see :mod:`models.base`)."""
-        meta = {
+    def parts(self) -> tuple[dict[str, Any], dict[str, FloatArray]]:
+        """The model file's meta and arrays (arrays only, no pickle; see :mod:`models.base`)."""
+        meta: dict[str, Any] = {
             "feature_names": list(self.feature_names),
             "settings": self.settings,
             "converged": self.converged,
@@ -954,7 +1133,11 @@ class BsmslnnModel:
             "gate_density": "student_t",
             "elbo_step_names": list(ELBO_STEP_NAMES),
         }
-        write_model_file(path, KIND, meta, self._arrays)
+        return meta, dict(self._arrays)
+
+    def save(self, path: str | Path) -> None:
+        """Write the model file (:meth:`parts`)."""
+        write_model_file(path, KIND, *self.parts())
 
 
 class BsmslnnStepper:

@@ -254,8 +254,8 @@ class DnnModel:
         """A fresh online stepper (the DNN is memoryless, so only its buffers are new)."""
         return DnnStepper(self)
 
-    def save(self, path: str | Path) -> None:
-        """Write the model file: scalers, ``w{k}``/``b{k}`` per layer, history in meta."""
+    def parts(self) -> tuple[dict[str, Any], dict[str, FloatArray]]:
+        """The model file's meta and arrays (scalers, ``w{k}``/``b{k}`` per layer, history in meta)."""
         arrays = scalers_to_arrays(self.x_scaler, self.y_scaler)
         for k, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
             arrays[f"w{k}"] = w
@@ -271,7 +271,11 @@ class DnnModel:
         }
         if self.history is not None:
             meta["training"] = self.history.to_meta()
-        write_model_file(path, KIND, meta, arrays)
+        return meta, arrays
+
+    def save(self, path: str | Path) -> None:
+        """Write the model file (:meth:`parts`)."""
+        write_model_file(path, KIND, *self.parts())
 
 
 class DnnStepper:

@@ -1,5 +1,8 @@
 """The paper's LSTM propagation model (Table 1): numpy inference, no torch.
 
+(``window = STATEFUL`` (0) is the stateful form the residual models use: the same cell run once
+over all rows of a trajectory, ``h`` and ``c`` carried from row to row, output at every row.)
+
 Input: the window of the last ``L`` (default 10) rows ``x_h`` ending at the current 20 Hz step;
 at a trajectory's start the missing predecessors repeat row 0. Network: one LSTM layer with
 ``H`` (64) units run over the window from a zero state, then a linear layer from the last
@@ -50,6 +53,9 @@ KIND = "lstm"
 LAYOUT_VERSION = 1
 #: Window length and hidden units of the paper's LSTM (Table 1).
 PAPER_WINDOW = 10
+#: ``window`` of the stateful form (the residual models' LSTM): one recurrence over the whole
+#: trajectory, its state carried from row to row, instead of a fresh window per row.
+STATEFUL = 0
 PAPER_HIDDEN_UNITS = 64
 #: Rows per chunk in batch prediction (bounds the temporary (chunk, 4H) arrays).
 _CHUNK_ROWS = 4096
@@ -124,8 +130,8 @@ class LstmModel:
         self.feature_names = tuple(feature_names)
         d = len(self.feature_names)
         check_scalers(x_scaler, y_scaler, d)
-        if not isinstance(window, int) or window < 1:
-            raise EstimatorError(f"window must be an integer >= 1, got {window!r}")
+        if not isinstance(window, int) or window < 0:
+            raise EstimatorError(f"window must be an integer >= 0 (0: stateful), got {window!r}")
         w_hh = np.asarray(w_hh, dtype=np.float64)
         if w_hh.ndim != 2 or w_hh.shape[0] != 4 * w_hh.shape[1] or w_hh.shape[1] < 1:
             raise EstimatorError(f"w_hh must be (4H, H), got {w_hh.shape}")
@@ -166,12 +172,36 @@ class LstmModel:
         """
         rows = check_rows(x, len(self.feature_names))
         proj = self.x_scaler.apply(rows) @ self._w_ih_t + self._b  # (N, 4H)
+        if self.window == STATEFUL:
+            out = self._run_sequence(proj)
+            return Prediction(out * self.y_scaler.std + self.y_scaler.mean, None)
         idx = window_indices(rows.shape[0], self.window)
         out = np.empty((rows.shape[0], 2))
         for start in range(0, rows.shape[0], _CHUNK_ROWS):
             sl = slice(start, start + _CHUNK_ROWS)
             out[sl] = self._run_windows(proj, idx[sl])
         return Prediction(out * self.y_scaler.std + self.y_scaler.mean, None)
+
+    def _run_sequence(self, proj: FloatArray) -> FloatArray:
+        """Standardised outputs (N, 2) of the stateful form: one recurrence over every row."""
+        hh = self.hidden_units
+        n = proj.shape[0]
+        hs = np.empty((n, hh))
+        h = np.zeros(hh)
+        c = np.zeros(hh)
+        a = np.empty(4 * hh)
+        for t in range(n):
+            np.matmul(h, self._w_hh_t, out=a)
+            a += proj[t]
+            _logistic_inplace(a)
+            g = a[3 * hh :]
+            g *= 2.0
+            g -= 1.0
+            c *= a[hh : 2 * hh]
+            c += a[:hh] * g
+            h = a[2 * hh : 3 * hh] * np.tanh(c)
+            hs[t] = h
+        return np.asarray(hs @ self._w_fc_t + self.b_fc, dtype=np.float64)
 
     def _run_windows(self, proj: FloatArray, idx: np.ndarray) -> FloatArray:
         """Standardised outputs (n, 2) for the windows ``proj[idx]`` (n windows of projections)."""
@@ -200,8 +230,8 @@ class LstmModel:
         """A fresh online stepper with an empty window (its first row fills the padding)."""
         return LstmStepper(self)
 
-    def save(self, path: str | Path) -> None:
-        """Write the model file: scalers, torch-layout LSTM and head arrays, history in meta."""
+    def parts(self) -> tuple[dict[str, Any], dict[str, FloatArray]]:
+        """The model file's meta and arrays (scalers, torch-layout LSTM and head arrays, history in meta)."""
         arrays = scalers_to_arrays(self.x_scaler, self.y_scaler)
         arrays |= {"w_ih": self.w_ih, "w_hh": self.w_hh, "b_ih": self.b_ih, "b_hh": self.b_hh}
         arrays |= {"w_fc": self.w_fc, "b_fc": self.b_fc}
@@ -215,7 +245,11 @@ class LstmModel:
         }
         if self.history is not None:
             meta["training"] = self.history.to_meta()
-        write_model_file(path, KIND, meta, arrays)
+        return meta, arrays
+
+    def save(self, path: str | Path) -> None:
+        """Write the model file (:meth:`parts`)."""
+        write_model_file(path, KIND, *self.parts())
 
 
 class LstmStepper:
@@ -233,7 +267,7 @@ class LstmStepper:
         hh = model.hidden_units
         self._z = np.empty(len(model.feature_names))
         self._p = np.empty(4 * hh)
-        self._proj = np.empty((2 * model.window, 4 * hh))
+        self._proj = np.empty((2 * max(1, model.window), 4 * hh))
         self._a = np.empty(4 * hh)
         self._h = np.empty(hh)
         self._c = np.empty(hh)
@@ -247,6 +281,8 @@ class LstmStepper:
         """
         m = self._model
         row = check_row(x, len(m.feature_names))
+        if m.window == STATEFUL:
+            return self._step_stateful(row)
         length, hh = m.window, m.hidden_units
         np.subtract(row, m.x_scaler.mean, out=self._z)
         np.divide(self._z, m.x_scaler.std, out=self._z)
@@ -283,6 +319,33 @@ class LstmStepper:
         return out * m.y_scaler.std + m.y_scaler.mean, None
 
 
+    def _step_stateful(self, row: FloatArray) -> tuple[FloatArray, None]:
+        m = self._model
+        hh = m.hidden_units
+        if self._count == 0:
+            self._h.fill(0.0)
+            self._c.fill(0.0)
+        self._count += 1
+        np.subtract(row, m.x_scaler.mean, out=self._z)
+        np.divide(self._z, m.x_scaler.std, out=self._z)
+        a, h, c, tmp = self._a, self._h, self._c, self._tmp
+        np.matmul(self._z, m._w_ih_t, out=self._p)
+        np.matmul(h, m._w_hh_t, out=a)
+        a += self._p
+        a += m._b
+        _logistic_inplace(a)
+        g_gate = a[3 * hh :]
+        np.multiply(g_gate, 2.0, out=g_gate)
+        np.subtract(g_gate, 1.0, out=g_gate)
+        np.multiply(c, a[hh : 2 * hh], out=c)
+        np.multiply(a[:hh], g_gate, out=tmp)
+        np.add(c, tmp, out=c)
+        np.tanh(c, out=h)
+        np.multiply(h, a[2 * hh : 3 * hh], out=h)
+        out = h @ m._w_fc_t + m.b_fc
+        return out * m.y_scaler.std + m.y_scaler.mean, None
+
+
 def load_parts(meta: dict[str, Any], arrays: dict[str, FloatArray]) -> LstmModel:
     """Rebuild an LstmModel from a model file's parts (see :mod:`models.registry`).
 
@@ -293,8 +356,8 @@ def load_parts(meta: dict[str, Any], arrays: dict[str, FloatArray]) -> LstmModel
         raise EstimatorError(f"unsupported LSTM gate order {meta.get('gate_order')!r}")
     names = parse_feature_names(meta)
     window = meta.get("window")
-    if not isinstance(window, int) or window < 1:
-        raise EstimatorError("lstm model file meta lacks an integer window >= 1")
+    if not isinstance(window, int) or window < 0:
+        raise EstimatorError("lstm model file meta lacks an integer window >= 0")
     x_scaler, y_scaler = scalers_from_arrays(arrays, len(names))
     missing = [k for k in ("w_ih", "w_hh", "b_ih", "b_hh", "w_fc", "b_fc") if k not in arrays]
     if missing:

@@ -4,9 +4,10 @@ from __future__ import annotations
 
 import importlib
 from pathlib import Path
+from typing import Any
 
 from drivers.errors import EstimatorError
-from models.base import PropagationModel, read_model_file
+from models.base import FloatArray, PropagationModel, read_model_file
 
 #: kind -> "module:function"; the function takes (meta, arrays) and returns the model.
 LOADERS: dict[str, str] = {
@@ -14,7 +15,17 @@ LOADERS: dict[str, str] = {
     "lstm": "models.lstm:load_parts",
     "bsmslnn": "models.bsmslnn:load_parts",
     "dead_reckoning": "models.dead_reckoning:load_parts",
+    "residual": "models.residual:load_parts",
 }
+
+
+def load_parts_of(kind: str, meta: dict[str, Any], arrays: dict[str, FloatArray]) -> Any:
+    """Rebuild a model of ``kind`` from a file's meta and arrays (nested models use this)."""
+    target = LOADERS.get(kind)
+    if target is None:
+        raise EstimatorError(f"unknown model kind {kind!r}; known: {', '.join(sorted(LOADERS))}")
+    module_name, func_name = target.split(":")
+    return getattr(importlib.import_module(module_name), func_name)(meta, arrays)
 
 
 def load_model(path: str | Path) -> PropagationModel:
@@ -26,7 +37,5 @@ def load_model(path: str | Path) -> PropagationModel:
         raise EstimatorError(
             f"{path}: unknown model kind {kind!r}; known: {', '.join(sorted(LOADERS))}"
         )
-    module_name, func_name = target.split(":")
-    loader = getattr(importlib.import_module(module_name), func_name)
-    model: PropagationModel = loader(meta, arrays)
+    model: PropagationModel = load_parts_of(kind, meta, arrays)
     return model

@@ -34,7 +34,8 @@ from drivers.errors import EstimatorError
 from models.base import FloatArray, Standardizer
 from models.dnn import PAPER_HIDDEN_UNITS, DnnModel, TrainingHistory
 from models.lstm import PAPER_HIDDEN_UNITS as LSTM_HIDDEN_UNITS
-from models.lstm import PAPER_WINDOW, LstmModel, window_indices
+from models.lstm import PAPER_WINDOW, STATEFUL, LstmModel, window_indices
+from models.residual import ResidualInputs
 
 NetT = TypeVar("NetT", bound=nn.Module)
 
@@ -102,7 +103,7 @@ def dnn_from_torch(
 
 
 def lstm_from_torch(
-    net: LstmNet,
+    net: LstmNet | StatefulLstmNet,
     feature_names: Sequence[str],
     x_scaler: Standardizer,
     y_scaler: Standardizer,
@@ -458,3 +459,281 @@ def _settings(
         "threads": DEFAULT_THREADS if threads is None else threads,
         "train_dtype": "float32",
     }
+
+
+# --------------------------------------------------------------------------------------------
+# Physics-informed residual form: trained on drift
+# --------------------------------------------------------------------------------------------
+#: Steps per training chunk of a trajectory (windows live inside a chunk) and chunk stride.
+_CHUNK_STEPS = 2400
+_CHUNK_STRIDE = 1200
+
+
+#: Steps at the start of a mid-trajectory chunk left out of the stateful LSTM's loss: its state
+#: starts from zero there, unlike online, and needs a few seconds to forget that.
+_BURN_IN_STEPS = 200
+
+
+class _DriftPiece:
+    """One stretch of a trajectory as tensors, with the valid window pairs of each length."""
+
+    def __init__(
+        self,
+        inp: ResidualInputs,
+        rows: slice,
+        phi_std: torch.Tensor,
+        windows_steps: Sequence[int],
+        burn_in: int,
+    ) -> None:
+        start, stop = rows.start, rows.stop
+        n = stop - start
+        self.n = n
+        self.cos = torch.from_numpy(inp.cos[start:stop].astype(np.float32))
+        self.sin = torch.from_numpy(inp.sin[start:stop].astype(np.float32))
+        self.dt = torch.from_numpy(inp.dt_s[start:stop].astype(np.float32))
+        self.use = torch.from_numpy(inp.usable[start:stop].astype(np.float32))
+        self.base = torch.from_numpy(inp.base_m[start:stop].astype(np.float32))
+        truth = inp.truth[start : stop + 1] - np.nan_to_num(inp.truth[start])
+        ok = np.all(np.isfinite(truth), axis=1)
+        self.truth = torch.from_numpy(np.nan_to_num(truth).astype(np.float32))
+        dt = float(np.median(inp.dt_s[start:stop])) if n else 0.05
+        self.pairs: list[tuple[torch.Tensor, torch.Tensor, float]] = []
+        for steps in windows_steps:
+            if steps + burn_in > n:
+                continue
+            a = np.arange(burn_in, n + 1 - steps)
+            b = a + steps
+            good = ok[a] & ok[b]
+            if good.sum() == 0:
+                continue
+            self.pairs.append(
+                (torch.from_numpy(a[good]), torch.from_numpy(b[good]), (steps * dt) ** 2)
+            )
+        self.inputs = phi_std[start:stop]
+
+    def loss(self, c_std: torch.Tensor, out_std: float) -> torch.Tensor:
+        """Mean over window lengths of the squared displacement error per window duration^2."""
+        c = c_std * out_std
+        dn = (self.cos * c[:, 0] - self.sin * c[:, 1]) * self.dt * self.use
+        de = (self.sin * c[:, 0] + self.cos * c[:, 1]) * self.dt * self.use
+        d = self.base + torch.stack([dn, de], dim=1)
+        p = torch.cat([torch.zeros(1, 2), torch.cumsum(d, dim=0)])
+        total = torch.zeros(())
+        for a, b, scale in self.pairs:
+            err = (p[b] - p[a]) - (self.truth[b] - self.truth[a])
+            total = total + torch.mean(torch.sum(err**2, dim=1)) / scale
+        return total / max(1, len(self.pairs))
+
+
+def _drift_pieces(
+    inputs: Sequence[ResidualInputs],
+    x_scaler: Standardizer,
+    windows_steps: Sequence[int],
+    *,
+    chunked: bool,
+    stateful: bool,
+) -> list[_DriftPiece]:
+    out = []
+    for inp in inputs:
+        phi_std = _f32(x_scaler.apply(inp.phi))
+        n = inp.phi.shape[0]
+        if chunked and n > _CHUNK_STEPS:
+            starts = list(range(0, n - _CHUNK_STEPS + 1, _CHUNK_STRIDE))
+            if starts[-1] + _CHUNK_STEPS < n:
+                starts.append(n - _CHUNK_STEPS)
+            spans = [slice(s, s + _CHUNK_STEPS) for s in starts]
+        else:
+            spans = [slice(0, n)]
+        for sp in spans:
+            burn = _BURN_IN_STEPS if stateful and sp.start > 0 else 0
+            piece = _DriftPiece(inp, sp, phi_std, windows_steps, burn)
+            if piece.pairs:
+                out.append(piece)
+    return out
+
+
+class StatefulLstmNet(nn.Module):
+    """One LSTM layer run over a whole (B, T, d) stretch, the head applied at every step."""
+
+    def __init__(self, n_inputs: int, hidden_units: int = LSTM_HIDDEN_UNITS) -> None:
+        super().__init__()
+        self.lstm = nn.LSTM(n_inputs, hidden_units, num_layers=1, batch_first=True)
+        self.fc = nn.Linear(hidden_units, 2)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """(B, T, d) standardised rows -> (B, T, 2) standardised corrections."""
+        seq, _ = self.lstm(x)
+        out: torch.Tensor = self.fc(seq)
+        return out
+
+
+def _corrections(net: nn.Module, pieces: Sequence[_DriftPiece], stateful: bool) -> list[torch.Tensor]:
+    """The network's standardised correction (n, 2) for each piece, batched where it can be."""
+    if not stateful:
+        c_all = net(torch.cat([p.inputs for p in pieces]))
+        return list(torch.split(c_all, [p.n for p in pieces]))
+    out: list[torch.Tensor | None] = [None] * len(pieces)
+    by_len: dict[int, list[int]] = {}
+    for i, p in enumerate(pieces):
+        by_len.setdefault(p.n, []).append(i)
+    for idx in by_len.values():
+        c = net(torch.stack([pieces[i].inputs for i in idx]))
+        for k, i in enumerate(idx):
+            out[i] = c[k]
+    return [c for c in out if c is not None]
+
+
+def _dnn_units(hidden_units: Sequence[int] | int | None) -> tuple[int, ...]:
+    if hidden_units is None:
+        return tuple(PAPER_HIDDEN_UNITS)
+    if isinstance(hidden_units, int):
+        return (hidden_units,)
+    return tuple(int(h) for h in hidden_units)
+
+
+def _lstm_units(hidden_units: Sequence[int] | int | None) -> int:
+    if hidden_units is None:
+        return int(LSTM_HIDDEN_UNITS)
+    if isinstance(hidden_units, int):
+        return hidden_units
+    return int(hidden_units[0])
+
+
+def train_residual(
+    kind: str,
+    train: Sequence[ResidualInputs],
+    val: Sequence[ResidualInputs],
+    feature_names: tuple[str, ...],
+    *,
+    out_std_mps: float,
+    windows_s: Sequence[float] = (5.0, 20.0, 60.0),
+    max_epochs: int = 300,
+    patience: int = 20,
+    batch_pieces: int = 8,
+    lr: float = 1e-3,
+    seed: int = 0,
+    progress: bool = False,
+    threads: int | None = None,
+    hidden_units: Sequence[int] | int | None = None,
+) -> DnnModel | LstmModel:
+    """Train the correction network of a residual model on drift; return the numpy net.
+
+    ``kind`` is ``dnn`` (one row in) or ``lstm`` (the stateful LSTM: one recurrence over the
+    trajectory, :data:`models.lstm.STATEFUL`; training runs it over stretches of
+    ``_CHUNK_STEPS`` rows and leaves each mid-trajectory stretch's first ``_BURN_IN_STEPS`` out
+    of the loss, since its state starts from zero there). The loss of a batch is, per stretch of trajectory and per
+    window length ``W`` in ``windows_s``, the mean over every window of ``W`` seconds of
+    ``|integrated displacement error|^2 / W^2``, where the integrated displacement is dead
+    reckoning's plus the rotated correction (:mod:`models.residual`). The output layer starts at
+    zero, so epoch 0 *is* dead reckoning; early stopping keeps the epoch with the lowest loss on
+    ``val`` (dead reckoning itself when nothing beats it). Outputs are in units of
+    ``out_std_mps``. Raises EstimatorError on empty sets or bad settings.
+    """
+    if kind not in ("dnn", "lstm"):
+        raise EstimatorError(f"train_residual: kind must be dnn or lstm, got {kind!r}")
+    _check_settings(max_epochs, patience, batch_pieces, lr, threads)
+    if not train or not val:
+        raise EstimatorError("train_residual: need training and validation trajectories")
+    if not (math.isfinite(out_std_mps) and out_std_mps > 0):
+        raise EstimatorError(f"train_residual: out_std_mps must be > 0, got {out_std_mps}")
+    width = len(feature_names)
+    for inp in (*train, *val):
+        if inp.phi.ndim != 2 or inp.phi.shape[1] != width:
+            raise EstimatorError(f"residual inputs must have {width} columns")
+    t0 = time.perf_counter()
+    x_scaler = Standardizer.fit(np.concatenate([inp.phi for inp in train]))
+    y_scaler = Standardizer(np.zeros(2), np.full(2, float(out_std_mps)))
+    dt = float(np.median(np.concatenate([inp.dt_s for inp in train])))
+    steps = [max(1, round(w / dt)) for w in windows_s]
+    stateful = kind == "lstm"
+    tr = _drift_pieces(train, x_scaler, steps, chunked=True, stateful=stateful)
+    va = _drift_pieces(val, x_scaler, steps, chunked=False, stateful=stateful)
+    if not tr or not va:
+        raise EstimatorError("train_residual: no window with a reference at both ends")
+
+    def build() -> nn.Module:
+        net: nn.Module
+        last: nn.Linear
+        if kind == "dnn":
+            dnn = DnnNet(width, _dnn_units(hidden_units))
+            last = [m for m in dnn.body if isinstance(m, nn.Linear)][-1]
+            net = dnn
+        else:
+            lstm = StatefulLstmNet(width, _lstm_units(hidden_units))
+            last = lstm.fc
+            net = lstm
+        with torch.no_grad():  # epoch 0 is dead reckoning
+            last.weight.zero_()
+            last.bias.zero_()
+        return net
+
+    def val_loss(net: nn.Module) -> float:
+        net.eval()
+        with torch.no_grad():
+            cs = _corrections(net, va, stateful)
+            vals = [p.loss(c, out_std_mps) for p, c in zip(va, cs, strict=True)]
+        return float(torch.mean(torch.stack(vals)))
+
+    def fit(net: nn.Module, gen: torch.Generator) -> tuple[list[float], list[float], int, bool]:
+        optimiser = torch.optim.Adam(net.parameters(), lr=lr)
+        train_loss: list[float] = []
+        val_hist: list[float] = [val_loss(net)]  # epoch 0: dead reckoning
+        best_epoch, best = 0, val_hist[0]
+        best_state = {k: v.detach().clone() for k, v in net.state_dict().items()}
+        stopped = False
+        bar = tqdm(range(1, max_epochs + 1), desc=f"train {kind} residual", disable=not progress)
+        for epoch in bar:
+            net.train()
+            order = torch.randperm(len(tr), generator=gen).tolist()
+            total = 0.0
+            for k in range(0, len(order), batch_pieces):
+                batch = [tr[i] for i in order[k : k + batch_pieces]]
+                optimiser.zero_grad(set_to_none=True)
+                cs = _corrections(net, batch, stateful)
+                losses = [p.loss(c, out_std_mps) for p, c in zip(batch, cs, strict=True)]
+                loss = torch.mean(torch.stack(losses))
+                loss.backward()
+                optimiser.step()
+                total += float(loss.detach()) * len(batch)
+            train_loss.append(total / len(tr))
+            v = val_loss(net)
+            val_hist.append(v)
+            if v < best:
+                best_epoch, best = epoch, v
+                best_state = {k2: t.detach().clone() for k2, t in net.state_dict().items()}
+            bar.set_postfix(loss=f"{train_loss[-1]:.3g}", val=f"{v:.3g}", best=best_epoch)
+            if epoch - best_epoch >= patience:
+                stopped = True
+                break
+        bar.close()
+        if not math.isfinite(best):
+            raise EstimatorError(f"{kind} residual training diverged")
+        net.load_state_dict(best_state)
+        return train_loss, val_hist, best_epoch, stopped
+
+    net, (loss, vhist, best, stopped) = _run(build, fit, seed, threads)
+    # The drift loss is a mean squared velocity error (m^2/s^2): its root is what the
+    # history's validation figure means here (the per-step RMSE for the paper's form).
+    val_rmse = tuple(math.sqrt(v) for v in vhist)
+    settings = {
+        "form": "residual",
+        "loss": "drift_windows",
+        "windows_s": list(windows_s),
+        "out_std_mps": out_std_mps,
+        "optimiser": "adam",
+        "lr": lr,
+        "batch_pieces": batch_pieces,
+        "max_epochs": max_epochs,
+        "patience": patience,
+        "seed": seed,
+        "threads": DEFAULT_THREADS if threads is None else threads,
+        "train_pieces": len(tr),
+        "val_trajectories": len(va),
+        "wall_time_s": time.perf_counter() - t0,
+    }
+    history = TrainingHistory(tuple(loss), val_rmse, best, stopped, val_rmse[0], settings)
+    if kind == "dnn":
+        assert isinstance(net, DnnNet)
+        return dnn_from_torch(net, feature_names, x_scaler, y_scaler, history)
+    assert isinstance(net, StatefulLstmNet)
+    return lstm_from_torch(net, feature_names, x_scaler, y_scaler, STATEFUL, history)
