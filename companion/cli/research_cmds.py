@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -175,7 +176,12 @@ def add_evaluate(sub: Any) -> None:
     sp.add_argument(
         "--work", default=None, metavar="DIR", help="model files (default REPORT/models)"
     )
-    sp.add_argument("--folds", type=int, default=t.folds, help=f"K (default {t.folds})")
+    sp.add_argument(
+        "--folds",
+        type=int,
+        default=None,
+        help=f"K (default {t.folds}, fewer when the data set has fewer training trajectories)",
+    )
     sp.add_argument("--seed", type=int, default=t.seed, help=f"seed (default {t.seed})")
     sp.add_argument(
         "--max-epochs", type=int, default=t.max_epochs, help=f"DNN/LSTM (default {t.max_epochs})"
@@ -190,7 +196,10 @@ def add_evaluate(sub: Any) -> None:
         help=f"BSsMSLNN iterations (default {t.bsmslnn_max_iter})",
     )
     sp.add_argument(
-        "--protocol", choices=PROTOCOLS, default=d.protocol, help="see above (default holdout)"
+        "--protocol",
+        choices=PROTOCOLS,
+        default=None,
+        help="see above (default holdout; kfold when the data set is too small for holdout)",
     )
     sp.add_argument(
         "--workers", type=int, default=d.workers, help=f"processes (default {d.workers})"
@@ -212,7 +221,7 @@ def eval_config_from_args(args: argparse.Namespace) -> EvalConfig:
     """The :class:`EvalConfig` of parsed arguments (ConfigError on a bad combination)."""
     try:
         train = TrainSettings(
-            folds=args.folds,
+            folds=TrainSettings().folds if args.folds is None else args.folds,
             seed=args.seed,
             max_epochs=args.max_epochs,
             patience=args.patience,
@@ -222,7 +231,7 @@ def eval_config_from_args(args: argparse.Namespace) -> EvalConfig:
         raise ConfigError(f"evaluate: {e}") from None
     return EvalConfig(
         train=train,
-        protocol=args.protocol,
+        protocol=EvalConfig().protocol if args.protocol is None else args.protocol,
         workers=args.workers,
         ekf_maxiter=args.ekf_maxiter,
         ekf_popsize=args.ekf_popsize,
@@ -230,6 +239,8 @@ def eval_config_from_args(args: argparse.Namespace) -> EvalConfig:
         depth_control=not args.no_depth_control,
         figures=not args.no_figures,
         progress=not args.quiet,
+        adapt_folds=args.folds is None,
+        adapt_protocol=args.protocol is None,
     )
 
 
@@ -238,7 +249,11 @@ def run_evaluate(args: argparse.Namespace) -> int:
     from companion.research.evaluate import COMPARED, run_evaluation
 
     result = run_evaluation(
-        args.data, args.report, eval_config_from_args(args), work_dir=args.work
+        args.data,
+        args.report,
+        eval_config_from_args(args),
+        work_dir=args.work,
+        on_note=lambda note: print(note, file=sys.stderr, flush=True),
     )
     t4 = result["tables"]["table4"]
     t3 = result["tables"]["table3"]

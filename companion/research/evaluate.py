@@ -55,7 +55,6 @@ from companion.research.pipeline import (
     read_dataset,
     score,
     select,
-    selection_fold,
     train_final,
     train_fold_models,
     warm_tables,
@@ -328,6 +327,19 @@ def _depth_key(scenario: str, depth_m: float) -> str:
     return f"{scenario}@{depth_m:.1f}"
 
 
+def _comparison_cells(entries: Sequence[DatasetEntry]) -> dict[str, str]:
+    """Scenario -> its model-comparison cell, named by the manifest's depths of the scenario's
+    comparison trajectories (``s1@0.3``; a range ``s1@11.6-25.0`` when they differ)."""
+    depths: dict[str, set[float]] = {}
+    for e in entries:
+        depths.setdefault(e.scenario, set()).add(round(e.depth_m, 1))
+    out = {}
+    for sc, ds in sorted(depths.items()):
+        lo, hi = min(ds), max(ds)
+        out[sc] = _depth_key(sc, lo) if lo == hi else f"{sc}@{lo:.1f}-{hi:.1f}"
+    return out
+
+
 def _cal_summary(c: CalibrationResult) -> dict[str, Any]:
     d = calibration_to_dict(c)
     d.pop("format")
@@ -365,17 +377,84 @@ class _Run:
         return self.tables["multi_depth_aware" if depth_aware else "multi_depth"]
 
 
-def _check_holdout(run: _Run) -> None:
-    if run.cfg.protocol != "holdout":
-        return
-    for which, es in run.sets.items():
-        held = selection_fold([e.session for e in es], run.cfg.train).validation
-        if len(held) < 2:
+def _holdout_ok(n: int, k: int) -> bool:
+    """Whether the holdout protocol works on ``n`` training trajectories with ``k`` folds: fold
+    0 (``ceil(n / k)`` names, :func:`calib.folds.kfold_trajectories`) must hold at least 2
+    out of fitting to cross-validate the fusion weights, and leave at least 1 to fit on."""
+    held = -(-n // k)
+    return 2 <= k <= n and held >= 2 and n - held >= 1
+
+
+def _set_text(which: str, names: Sequence[str]) -> str:
+    shown = ", ".join(names[:4]) + (", ..." if len(names) > 4 else "")
+    return f"the {which} training set has {len(names)} trajectories ({shown or 'none'})"
+
+
+def adapt_to_data(
+    cfg: EvalConfig, sets: dict[str, tuple[DatasetEntry, ...]]
+) -> tuple[EvalConfig, str | None]:
+    """K and the protocol that this data set's training sets allow, and a one-line note when
+    they differ from ``cfg``'s.
+
+    Every set needs ``2 <= K <= its trajectories``; the holdout protocol needs fold 0 to hold
+    out at least 2 of them and leave 1 to fit (:func:`_holdout_ok`). With ``cfg.adapt_folds``
+    (no ``--folds`` given) K is lowered to the largest value that works; with
+    ``cfg.adapt_protocol`` (no ``--protocol`` given) the kfold protocol replaces a holdout that
+    no K allows. Otherwise a ConfigError says what the data set has and which option fixes it.
+    """
+    names = {w: [e.session for e in es] for w, es in sets.items()}
+    smallest = min(names, key=lambda w: len(names[w]))
+    n_min = len(names[smallest])
+    k, protocol = cfg.train.folds, cfg.protocol
+    if n_min < 2:
+        raise ConfigError(
+            f"{_set_text(smallest, names[smallest])}; cross-validation needs at least 2: "
+            "simulate more trajectories (companion simulate --preset paper, without --small)"
+        )
+
+    def works(kk: int, proto: str) -> bool:
+        return kk <= n_min and (
+            proto != "holdout" or all(_holdout_ok(len(v), kk) for v in names.values())
+        )
+
+    if not works(k, protocol) and cfg.adapt_folds:
+        fits = [kk for kk in range(k, 1, -1) if works(kk, protocol)]
+        if fits:
+            k = fits[0]
+        elif protocol == "holdout" and cfg.adapt_protocol:
+            protocol, k = "kfold", min(k, n_min)
+    elif not works(k, protocol) and protocol == "holdout" and cfg.adapt_protocol and k <= n_min:
+        protocol = "kfold"
+    if not works(k, protocol):
+        if k > n_min and not (
+            protocol == "holdout" and not any(works(kk, protocol) for kk in range(2, n_min + 1))
+        ):
             raise ConfigError(
-                f"{which} training set: the holdout protocol holds {len(held)} trajectory "
-                "out of fitting and needs at least 2 to cross-validate fusion weights "
-                "(use fewer --folds, more training trajectories, or --protocol kfold)"
+                f"{_set_text(smallest, names[smallest])}, fewer than --folds {k}: use "
+                f"--folds {n_min} or fewer, or simulate more trajectories"
             )
+        bad = next(w for w, v in names.items() if not _holdout_ok(len(v), k))
+        raise ConfigError(
+            f"{_set_text(bad, names[bad])}: with --folds {k} the holdout protocol holds "
+            f"{-(-len(names[bad]) // k)} out of fitting and needs at least 2 (and 1 left to fit) "
+            "to cross-validate fusion weights: use --protocol kfold, fewer --folds, or more "
+            "training trajectories"
+        )
+    if (k, protocol) == (cfg.train.folds, cfg.protocol):
+        return cfg, None
+    changes = []
+    if k != cfg.train.folds:
+        changes.append(f"K = {k} folds instead of {cfg.train.folds}")
+    if protocol != cfg.protocol:
+        changes.append(f"the {protocol} protocol instead of {cfg.protocol}")
+    note = (
+        f"evaluate: {_set_text(smallest, names[smallest])}: using {' and '.join(changes)} "
+        "(give --folds / --protocol to insist; more trajectories for the full protocol)"
+    )
+    adapted = dataclasses.replace(
+        cfg, train=dataclasses.replace(cfg.train, folds=k), protocol=protocol
+    )
+    return adapted, note
 
 
 def _training_stage(run: _Run) -> None:
@@ -515,6 +594,7 @@ class _TestSets:
     by_scenario_aware: dict[str, list[Trajectory]]
     depth_plain: dict[str, list[Trajectory]]
     depth_aware: dict[str, list[Trajectory]]
+    comparison_cells: dict[str, str]
 
     @property
     def scenarios(self) -> list[str]:
@@ -533,6 +613,7 @@ def _load_test_sets(
         {sc: load_tables(es, depth_aware=True) for sc, es in comp.items()},
         {c: load_tables(es, depth_aware=False) for c, es in cells.items()},
         {c: load_tables(es, depth_aware=True) for c, es in cells.items()},
+        _comparison_cells(comp_test),
     )
     for sc, group in ts.by_scenario.items():
         run.audit.record(f"test:model_comparison:{sc}", group)
@@ -652,7 +733,9 @@ def _test_stage(run: _Run, ts: _TestSets) -> tuple[dict[str, Any], Positions]:
         params, opts = fusion_setup(run.calibrations[label]["algorithm1"])
         groups: dict[str, list[Trajectory]] = {}
         for sc in scen:
-            groups[_depth_key(sc, 0.3)] = (ts.by_scenario_aware if aware else ts.by_scenario)[sc]
+            groups[ts.comparison_cells[sc]] = (ts.by_scenario_aware if aware else ts.by_scenario)[
+                sc
+            ]
         for c in ts.depth_plain:
             groups[c] = (ts.depth_aware if aware else ts.depth_plain)[c]
         depth[label] = {
@@ -708,10 +791,13 @@ def run_evaluation(
     config: EvalConfig | None = None,
     *,
     work_dir: str | Path | None = None,
+    on_note: Callable[[str], None] | None = None,
 ) -> dict[str, Any]:
     """Run the whole protocol, write the report and return its JSON content.
 
-    ``work_dir`` (default ``REPORT/models``) receives the trained model files. Raises
+    ``work_dir`` (default ``REPORT/models``) receives the trained model files. ``on_note``
+    receives the one line that says K or the protocol was adapted to the data set (default:
+    logged as a warning; :func:`adapt_to_data`). Raises
     ConfigError on a bad data set or settings, EstimatorError if a step fails or the split
     leaked.
     """
@@ -732,16 +818,23 @@ def run_evaluation(
     depth_test = select(entries, split="test", purposes=("depth_study",))
     test_names = [e.session for e in select(entries, split="test")]
     if not comp_test:
-        raise ConfigError(f"{data_dir}: no model-comparison test trajectories")
+        raise ConfigError(
+            f"{data_dir}: no model-comparison test trajectories (the manifest has "
+            f"{len(entries)} trajectories, {len(test_names)} of them test, none with purpose "
+            "model_comparison): simulate one with companion simulate --preset paper"
+        )
+    sets = {"comparison": tuple(comp_train), "multi_depth": tuple(multi_train)}
+    cfg, note = adapt_to_data(cfg, sets)
+    if note is not None:
+        (on_note or _log_note)(note)
     run = _Run(
         cfg=cfg,
         work=work,
         prog=_Progress(cfg.progress),
         audit=Audit(),
         labels=[lbl for lbl in MODEL_LABELS if cfg.depth_control or lbl != "bsmslnn_multi"],
-        sets={"comparison": tuple(comp_train), "multi_depth": tuple(multi_train)},
+        sets=sets,
     )
-    _check_holdout(run)
 
     def stage(name: str, t0: float) -> None:
         stages[f"{name}_s"] = time.perf_counter() - t0
@@ -804,6 +897,7 @@ def run_evaluation(
         },
         "config": {
             "protocol": cfg.protocol,
+            "adapted_to_data": note,
             "train": dataclasses.asdict(cfg.train),
             "workers": cfg.workers,
             "ekf_maxiter": cfg.ekf_maxiter,
@@ -819,10 +913,11 @@ def run_evaluation(
             lbl: {m: _cal_summary(c) for m, c in d.items()} for lbl, d in run.calibrations.items()
         },
         "scenarios": ts.scenarios,
-        "depth_cells": [_depth_key(sc, 0.3) for sc in ts.scenarios] + list(ts.depth_plain),
+        "comparison_cells": ts.comparison_cells,
+        "depth_cells": [ts.comparison_cells[sc] for sc in ts.scenarios] + list(ts.depth_plain),
         "tables": tables,
         "fix_quality": {
-            **{f"{sc}@0.3": fix_quality(ts.by_scenario[sc]) for sc in ts.scenarios},
+            **{ts.comparison_cells[sc]: fix_quality(ts.by_scenario[sc]) for sc in ts.scenarios},
             **{c: fix_quality(group) for c, group in ts.depth_plain.items()},
         },
         "paper": PAPER,
@@ -844,6 +939,12 @@ def run_evaluation(
     )
     write_markdown(report, result)
     return result
+
+
+def _log_note(note: str) -> None:
+    import logging
+
+    logging.getLogger(__name__).warning("%s", note)
 
 
 def _jsonable(o: Any) -> Any:

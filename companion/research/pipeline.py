@@ -146,7 +146,18 @@ def default_training_entries(
     else:
         chosen = select(entries, split="train", purposes=("model_comparison",))
     if not chosen:
-        raise ConfigError("the data set has no training trajectories for this selection")
+        train = [e for e in entries if e.split == "train"]
+        have = sorted({f"{e.purpose}@{e.depth_m:.1f}" for e in train})
+        want = (
+            f"depths {', '.join(f'{d:g}' for d in depths_m)} m"
+            if depths_m is not None
+            else ("any" if depth_aware else "purpose model_comparison")
+        )
+        raise ConfigError(
+            f"the data set has no training trajectories for {want}: it has {len(train)} "
+            f"training trajectories ({', '.join(have) or 'none'}); choose --depths among "
+            "those, or simulate a data set with them (companion simulate --preset paper)"
+        )
     return chosen
 
 

@@ -57,6 +57,26 @@ def _chain(values: Sequence[tuple[str, float]]) -> tuple[bool, str]:
     )
 
 
+def comparison_cells(result: dict[str, Any]) -> dict[str, str]:
+    """Scenario -> model-comparison cell of a report (named by the manifest's depths; reports
+    written before the cells had names were at 0.3 m)."""
+    cells = result.get("comparison_cells")
+    if isinstance(cells, dict):
+        return {str(k): str(v) for k, v in cells.items()}
+    return {sc: f"{sc}@0.3" for sc in result.get("scenarios", [])}
+
+
+def _depths_of(cell: str) -> str:
+    """``"s1@0.3"`` -> ``"0.3 m"``, ``"s1@11.6-25.0"`` -> ``"11.6-25.0 m"``."""
+    return (cell.split("@", 1)[1] if "@" in cell else "?") + " m"
+
+
+def comparison_depths(result: dict[str, Any]) -> str:
+    """The model-comparison depth(s) of a report as text (``"0.3 m"``)."""
+    depths = sorted({_depths_of(c) for c in comparison_cells(result).values()})
+    return " / ".join(depths) or "?"
+
+
 def orderings(result: dict[str, Any]) -> list[dict[str, Any]]:
     """The paper's qualitative claims (its orderings), each checked on our numbers.
 
@@ -113,17 +133,20 @@ def orderings(result: dict[str, Any]) -> list[dict[str, Any]]:
     )
     t6 = t["table6"]["bsmslnn"]
     t7 = t["table7"].get("bsmslnn_depth", {})
-    cells = [k for k in result["depth_cells"] if not k.endswith("@0.3")]
+    comp = comparison_cells(result)
+    cells = [k for k in result["depth_cells"] if k not in comp.values()]
     for mode, what in (("alpha1", "alpha = 1"), ("corrected", "with correction")):
         for k in cells:
-            ref = _rm(t6.get(k.split("@")[0] + "@0.3", {}).get(mode))
+            base = comp.get(k.split("@")[0], "")
+            at = _depths_of(base)
+            ref = _rm(t6.get(base, {}).get(mode))
             v6 = _rm(t6.get(k, {}).get(mode))
             out.append(
                 _claim(
                     f"t6_degrades_{mode}_{k}",
-                    f"Table 6 {k} ({what}): the 0.3 m model is worse here than at 0.3 m",
+                    f"Table 6 {k} ({what}): the {at} model is worse here than at {at}",
                     v6 > ref,
-                    f"{v6:.2f} m vs {ref:.2f} m at 0.3 m",
+                    f"{v6:.2f} m vs {ref:.2f} m at {at}",
                 )
             )
         for k in cells:
@@ -237,7 +260,11 @@ def _depth_plot(path: Path, result: dict[str, Any]) -> str:
     x = np.arange(len(cells))
     for i, (label, row) in enumerate(rows):
         vals = [_rm(row.get(c, {}).get("corrected")) for c in cells]
-        name = "BSsMSLNN trained at 0.3 m" if label == "bsmslnn" else NAMES[label]
+        name = (
+            f"BSsMSLNN trained at {comparison_depths(result)}"
+            if label == "bsmslnn"
+            else NAMES[label]
+        )
         ax.bar(x + i * width, vals, width, label=name)
     ax.set_xticks(x + width * (len(rows) - 1) / 2)
     ax.set_xticklabels(cells)
@@ -474,20 +501,21 @@ def write_markdown(report: Path, result: dict[str, Any]) -> Path:
     )
     cells = result["depth_cells"]
     w("")
-    w("## Table 6: BSsMSLNN trained at 0.3 m, tested at other depths, RMSE m / R^2")
+    at = comparison_depths(result)
+    w(f"## Table 6: BSsMSLNN trained at {at}, tested at other depths, RMSE m / R^2")
     w("")
     w("| model | fusion | " + " | ".join(cells) + " |")
     w("|---|---|" + "---|" * len(cells))
     for mode in ("corrected", "alpha1"):
         row = t["table6"]["bsmslnn"]
         w(
-            f"| BSsMSLNN (0.3 m) | {'Algorithm 1' if mode == 'corrected' else 'alpha = 1'} | "
+            f"| BSsMSLNN ({at}) | {'Algorithm 1' if mode == 'corrected' else 'alpha = 1'} | "
             + " | ".join(_cell(row.get(k, {}).get(mode)) for k in cells)
             + " |"
         )
     ekf_row = t["table6"]["ekf"]
     w(
-        "| EKF (tuned at 0.3 m) | EKF | "
+        f"| EKF (tuned at {at}) | EKF | "
         + " | ".join(
             _cell(ekf_row.get(k, {}).get("corrected")) if k in ekf_row else "see Table 4"
             for k in cells

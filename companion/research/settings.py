@@ -66,6 +66,12 @@ class EvalConfig:
     depth_control: bool = True
     figures: bool = True
     progress: bool = True
+    #: K (``adapt_folds``) or the protocol (``adapt_protocol``) was not given explicitly (the
+    #: command line's defaults): the run may use fewer folds, or the kfold protocol, when the
+    #: data set has too few training trajectories for them, and says so in one line
+    #: (:func:`companion.research.evaluate.adapt_to_data`).
+    adapt_folds: bool = False
+    adapt_protocol: bool = False
 
     def __post_init__(self) -> None:
         if self.protocol not in PROTOCOLS:
