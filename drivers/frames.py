@@ -66,7 +66,8 @@ class DvlFrame(_ValidTimeDefault):
 
     ``velocity_valid`` is the instrument's own validity flag; ``bottom_lock`` says whether the
     beams see the seabed. A frame that is not valid is still delivered (so gaps are visible)
-    but must never be used as a measurement.
+    but must never be used as a measurement. ``velocity_covariance_body_m2ps2`` is the 3x3
+    covariance of the velocity (row-major, 9 values, body axes) when the instrument sends one.
     """
 
     source: str
@@ -77,6 +78,65 @@ class DvlFrame(_ValidTimeDefault):
     altitude_m: float | None
     figure_of_merit_mps: float | None
     counter: int | None = None
+    velocity_covariance_body_m2ps2: tuple[float, ...] | None = None
+    t_valid_s: float = math.nan
+    t_sensor_s: float | None = None
+    raw: bytes = field(default=b"", repr=False)
+
+
+@dataclass(frozen=True, slots=True)
+class DvlBeam:
+    """One DVL transducer's own report: its along-beam velocity and range, and signal levels."""
+
+    beam: int
+    velocity_mps: float | None
+    distance_m: float | None
+    rssi_dbm: float | None
+    nsd_dbm: float | None
+    valid: bool
+
+
+@dataclass(frozen=True, slots=True)
+class DvlBeams(_ValidTimeDefault):
+    """The transducer status of one DVL ping (per beam), for health and diagnostics only."""
+
+    source: str
+    t_host_s: float
+    beams: tuple[DvlBeam, ...]
+    t_valid_s: float = math.nan
+    t_sensor_s: float | None = None
+    raw: bytes = field(default=b"", repr=False)
+
+
+@dataclass(frozen=True, slots=True)
+class DvlDeadReckoning(_ValidTimeDefault):
+    """The DVL's own dead-reckoned position, from where it was last reset (Water Linked
+    ``position_local``): north/east/down metres in the DVL's start frame, its own 1-sigma
+    figure, and the attitude it integrated with. Logged and shown, never fused (it is the
+    DVL's integral of the very velocities the engine already uses)."""
+
+    source: str
+    t_host_s: float
+    position_ned_m: Vec3
+    position_std_m: float | None
+    roll_rad: float
+    pitch_rad: float
+    yaw_rad: float
+    valid: bool
+    t_valid_s: float = math.nan
+    t_sensor_s: float | None = None
+    raw: bytes = field(default=b"", repr=False)
+
+
+@dataclass(frozen=True, slots=True)
+class DeviceResponse(_ValidTimeDefault):
+    """A device's answer to a command the driver wrote (a configuration or a reset): what it
+    answered to, whether it succeeded, and its message. Refusals are rejections instead."""
+
+    source: str
+    t_host_s: float
+    command: str
+    detail: str
     t_valid_s: float = math.nan
     t_sensor_s: float | None = None
     raw: bytes = field(default=b"", repr=False)
@@ -178,11 +238,25 @@ class ReferenceFix(_ValidTimeDefault):
     raw: bytes = field(default=b"", repr=False)
 
 
-Frame = InsFrame | DvlFrame | DepthFrame | UsblFix | SonarPing | SonarFix | ReferenceFix
+Frame = (
+    InsFrame
+    | DvlFrame
+    | DvlBeams
+    | DvlDeadReckoning
+    | DeviceResponse
+    | DepthFrame
+    | UsblFix
+    | SonarPing
+    | SonarFix
+    | ReferenceFix
+)
 
 FRAME_KINDS: dict[type, str] = {
     InsFrame: "ins",
     DvlFrame: "dvl",
+    DvlBeams: "dvl_beams",
+    DvlDeadReckoning: "dvl_dead_reckoning",
+    DeviceResponse: "response",
     DepthFrame: "depth",
     UsblFix: "usbl",
     SonarPing: "sonar_ping",
@@ -209,6 +283,7 @@ class RejectReason(enum.Enum):
     DUPLICATE = "duplicate"
     NO_FIX = "no_fix"
     TORN_LINE = "torn_line"
+    REFUSED = "refused"
 
 
 @dataclass(frozen=True, slots=True)
@@ -280,6 +355,8 @@ def frame_kind(frame: Frame) -> str:
 
 
 def _jsonable(value: Any) -> Any:
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return {f.name: _jsonable(getattr(value, f.name)) for f in dataclasses.fields(value)}
     if isinstance(value, bytes):
         return value.hex()
     if isinstance(value, tuple):

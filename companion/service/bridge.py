@@ -32,6 +32,11 @@ DEFAULT_STALE_S: dict[str, float] = {
     "usbl": 10.0,
     "ping360": 5.0,
     "gga": 2.0,
+    "wl_dvl_json": 1.0,
+    "wl_dvl_serial": 1.0,
+    "nortek_dvl": 1.0,
+    "pd6": 1.0,
+    "wl_ugps": 10.0,
 }
 
 

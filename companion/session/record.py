@@ -20,6 +20,7 @@ from companion.config import Config
 from companion.session.acquire import Acquisition
 from companion.session.format import SessionWriter
 from drivers.codecs.dvl_can import default_dbc_path
+from drivers.codecs.registry import codec_greeting
 from drivers.transports.base import Transport
 from drivers.transports.registry import open_transport
 
@@ -35,11 +36,14 @@ class RecordStats:
 
 
 def open_transports(config: Config, clock: Callable[[], float] | None = None) -> list[Transport]:
-    """One (not yet opened) transport per configured source."""
-    return [
-        open_transport(name, spec.kind, spec.transport, clock=clock, prefix=f"sources.{name}")
-        for name, spec in config.sources.items()
-    ]
+    """One (not yet opened) transport per configured source, each with its codec's start-up
+    commands to write after every (re)connect (a DVL's configuration and reset)."""
+    out = []
+    for name, spec in config.sources.items():
+        t = open_transport(name, spec.kind, spec.transport, clock=clock, prefix=f"sources.{name}")
+        t.greeting = codec_greeting(spec.codec, name, spec.codec_options)
+        out.append(t)
+    return out
 
 
 def session_writer(

@@ -57,6 +57,36 @@ CODECS: dict[str, CodecInfo] = {
         float(2**32) / 1000.0,
         "DVL (and depth) over CAN, decoded with a DBC",
     ),
+    "wl_dvl_json": CodecInfo(
+        "drivers.codecs.wl_dvl_json:WlDvlJsonCodec",
+        "bytes",
+        None,
+        "Water Linked DVL A50/A125 TCP JSON (velocity, transducers, dead reckoning, responses)",
+    ),
+    "wl_dvl_serial": CodecInfo(
+        "drivers.codecs.wl_dvl_serial:WlDvlSerialCodec",
+        "bytes",
+        None,
+        "Water Linked DVL serial wrz / wrp / wru (CRC-8 checksum)",
+    ),
+    "nortek_dvl": CodecInfo(
+        "drivers.codecs.nortek_dvl:NortekDvlCodec",
+        "bytes",
+        None,
+        "Nortek DVL bottom track $PNORBT7 / $PNORBT9",
+    ),
+    "pd6": CodecInfo(
+        "drivers.codecs.pd6:Pd6Codec",
+        "bytes",
+        SECONDS_PER_DAY,
+        "Teledyne RDI PD6 bottom track (:TS :BI :BS :BE :BD), UTC time of day",
+    ),
+    "wl_ugps": CodecInfo(
+        "drivers.codecs.wl_ugps:WlUgpsCodec",
+        "bytes",
+        None,
+        "Water Linked Underwater GPS HTTP API (acoustic filtered + master position)",
+    ),
 }
 
 
@@ -66,6 +96,18 @@ def codec_info(name: str) -> CodecInfo:
     if info is None:
         raise ConfigError(f"unknown codec {name!r}; known: {', '.join(sorted(CODECS))}")
     return info
+
+
+def codec_greeting(name: str, source: str, options: Mapping[str, Any]) -> bytes:
+    """The bytes a codec's transport writes after every (re)connect (its ``startup_commands``:
+    a DVL's configuration and reset), or b"" for codecs that command nothing."""
+    info = codec_info(name)
+    module_name, cls_name = info.target.split(":")
+    cls = getattr(importlib.import_module(module_name), cls_name)
+    if not hasattr(cls, "startup_commands"):
+        return b""
+    data: bytes = cls.from_options(source, dict(options)).startup_commands()
+    return data
 
 
 def make_codec(name: str, source: str, options: Mapping[str, Any]) -> ByteCodec | CanCodec:

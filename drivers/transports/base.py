@@ -108,6 +108,9 @@ class Transport(abc.ABC):
         self._next_attempt = 0.0
         self._in_burst = 0
         self._wake = threading.Event()
+        #: Bytes written after every successful (re)open: the codec's start-up commands (a
+        #: DVL's configuration and reset, :func:`drivers.codecs.registry.codec_greeting`).
+        self.greeting = b""
 
     # -- what a backend implements -----------------------------------------------------------
     @abc.abstractmethod
@@ -161,7 +164,8 @@ class Transport(abc.ABC):
             except Exception as e:
                 self._failed(e, "open")
                 raise TransportError(f"{self.describe()}: {e}") from e
-            self._opened()
+            if not self._opened():
+                raise TransportError(f"{self.describe()}: {self.stats.last_error}")
 
     def read(self, timeout_s: float) -> Received | None:
         """The next record within ``timeout_s``, or None (see the module docstring)."""
@@ -190,7 +194,8 @@ class Transport(abc.ABC):
                 except Exception as e:
                     self._failed(e, "open")
                     continue
-                self._opened()
+                if not self._opened():
+                    continue
             try:
                 rec = self._read(timeout_s if deadline is None else self._left(deadline))
             except TransportClosed:
@@ -264,10 +269,18 @@ class Transport(abc.ABC):
             self.stats.errors[type(e).__name__] += 1
             log.debug("%s: close: %s", self.describe(), e)
 
-    def _opened(self) -> None:
+    def _opened(self) -> bool:
+        """Mark open and write the greeting; False (counted, dropped) if writing it failed."""
         self._is_open = True
         self.stats.opens += 1
+        if self.greeting:
+            try:
+                self._write(self.greeting)
+            except Exception as e:
+                self._failed(e, "greeting")
+                return False
         self._backoff.reset()
+        return True
 
     def _failed(self, err: BaseException, during: str) -> None:
         name = type(err).__name__

@@ -38,6 +38,12 @@ TRANSPORTS: dict[str, TransportInfo] = {
     "can": TransportInfo(
         "drivers.transports.can_bus:PythonCanTransport", "can", "any python-can interface"
     ),
+    "tcp": TransportInfo(
+        "drivers.transports.tcp_client:TcpClientTransport", "bytes", "TCP client (reconnects)"
+    ),
+    "http_poll": TransportInfo(
+        "drivers.transports.http_poll:HttpPollTransport", "bytes", "HTTP GET poller (JSON API)"
+    ),
 }
 
 
