@@ -12,7 +12,7 @@ import threading
 import time
 import tty
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import pytest
 
@@ -94,7 +94,7 @@ def test_tcp_dvl_records_reconnects_and_gets_its_commands_each_time(tmp_path: Pa
 
 
 class _Ugps(http.server.BaseHTTPRequestHandler):
-    answers: dict[str, tuple[int, bytes]] = {}
+    answers: ClassVar[dict[str, tuple[int, bytes]]] = {}
 
     def do_GET(self) -> None:
         status, body = self.answers.get(self.path, (404, b'{"error": "not found"}'))
