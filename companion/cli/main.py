@@ -20,7 +20,7 @@ from typing import Any
 from companion import __version__
 from companion.cli.research_cmds import add_calibrate, add_evaluate, add_train
 from companion.cli.service_cmds import add_run, add_status
-from companion.cli.session_cmds import add_inspect, add_play, add_record, add_replay
+from companion.cli.session_cmds import add_export, add_inspect, add_play, add_record, add_replay
 from companion.cli.simulate import add_simulate
 from drivers.errors import CompanionError
 
@@ -50,6 +50,7 @@ SUBCOMMANDS: tuple[Callable[[Any], None], ...] = (
     add_record,
     add_inspect,
     add_replay,
+    add_export,
     add_play,
     add_simulate,
     add_train,

@@ -99,14 +99,60 @@ def add_replay(sub: Any) -> None:
         "--model", default=None, help="model file for the engine (default dead reckoning)"
     )
     sp.add_argument("--fusion", default=None, help="calibration file (alpha, beta) for the engine")
+    sp.add_argument(
+        "--mcap",
+        default=None,
+        metavar="FILE",
+        help="also write the session, fixes and estimates as MCAP (Foxglove)",
+    )
+    sp.add_argument(
+        "--geojson", default=None, metavar="FILE", help="also write estimates and fixes as GeoJSON"
+    )
+    sp.add_argument(
+        "--csv", default=None, metavar="FILE", help="also write estimates and fixes as CSV"
+    )
     sp.set_defaults(func=run_replay)
+
+
+def _track_outputs(args: argparse.Namespace, tlog_dir: str | None = None) -> None:
+    """``--mcap`` / ``--geojson`` / ``--csv``: the session run through the bridge (no MAVLink;
+    the engine of --model / --fusion, else dead reckoning) and written for Foxglove and GIS."""
+    if not (args.mcap or args.geojson or args.csv):
+        return
+    from pathlib import Path
+
+    from companion.config import EngineConfig
+    from companion.service.run import replay_track
+    from companion.session.export import export_mcap
+    from companion.session.gis import write_csv, write_geojson
+
+    engine = EngineConfig(model=args.model or "dead_reckoning", fusion=args.fusion)
+    estimates, fixes = replay_track(args.session, engine_cfg=engine)
+    points = [*estimates, *fixes]
+    if args.geojson:
+        write_geojson(args.geojson, points, name=Path(args.session).name)
+    if args.csv:
+        write_csv(args.csv, points)
+    if args.mcap:
+        tlogs = sorted(Path(tlog_dir).glob("*.tlog")) if tlog_dir else None
+        counts = export_mcap(args.session, args.mcap, estimates=estimates, tlogs=tlogs)
+        print(f"wrote {sum(counts.values())} messages on {len(counts)} channels -> {args.mcap}")
+    print(
+        f"{len(estimates)} estimates, {len(fixes)} fixes"
+        + "".join(f" -> {f}" for f in (args.geojson, args.csv) if f)
+    )
 
 
 def run_replay(args: argparse.Namespace) -> int:
     if args.mavlink:
-        return _replay_mavlink(args)
-    if args.model:
+        rc = _replay_mavlink(args)
+        _track_outputs(args)
+        return rc
+    if args.model and not (args.mcap or args.geojson or args.csv):
         return _replay_model(args)
+    if args.model or args.fusion:
+        _track_outputs(args)
+        return 0
     from companion.session.inspect import FrameTimes, build_report, format_report
     from companion.session.replay import SessionDecoder, write_dump_line
 
@@ -128,6 +174,27 @@ def run_replay(args: argparse.Namespace) -> int:
     )
     if not args.quiet:
         print(format_report(build_report(dec, times)))
+    _track_outputs(args)
+    return 0
+
+
+def add_export(sub: Any) -> None:
+    sp = sub.add_parser(
+        "export",
+        help="a session (a field log with its tlog and estimates) as an MCAP file for Foxglove",
+    )
+    sp.add_argument("session")
+    sp.add_argument("--mcap", required=True, metavar="FILE", help="the MCAP file to write")
+    sp.set_defaults(func=run_export)
+
+
+def run_export(args: argparse.Namespace) -> int:
+    from companion.session.export import export_mcap
+
+    counts = export_mcap(args.session, args.mcap)
+    print(f"wrote {sum(counts.values())} messages on {len(counts)} channels -> {args.mcap}")
+    for topic in sorted(counts):
+        print(f"  {topic:<32} {counts[topic]}")
     return 0
 
 

@@ -930,6 +930,11 @@ def run_evaluation(
         write_figures(report, result, ts.by_scenario, positions) if cfg.figures else []
     )
     stages["figures_s"] = time.perf_counter() - t0
+    from companion.research.gis_out import write_test_tracks
+
+    result["gis"] = write_test_tracks(
+        report, ts.by_scenario, positions["corrected"], {e.session: e.path for e in comp_test}
+    )
     stages["total_s"] = time.perf_counter() - started
     result["stages"] = stages
     result["wall_time_s"] = stages["total_s"]

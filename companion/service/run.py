@@ -15,9 +15,11 @@ vehicle) and navigation goes on.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import datetime as _dt
 import json
 import logging
+import math
 import shutil
 import threading
 import time
@@ -267,3 +269,66 @@ def read_status(path: str | Path, max_age_s: float | None = None) -> dict[str, A
             f"with service.status_file set?"
         ) from None
     return status
+
+
+def replay_track(
+    session: str | Path, *, engine_cfg: EngineConfig | None = None
+) -> tuple[list[Any], list[Any]]:
+    """The estimates and fixes of a session run through the bridge (no MAVLink), as geodetic
+    points (:class:`companion.session.gis.GeoPointRecord`) for GeoJSON / CSV / MCAP export.
+
+    Times are UTC Unix seconds when the session has its UTC anchor. The engine is
+    ``engine_cfg``'s (default: dead reckoning with the bundled defaults).
+    """
+    from companion.session.export import fix_point
+    from companion.session.gis import GeoPointRecord
+
+    reader = SessionReader(session)
+    frontend = frontend_for(reader)
+    ecfg = engine_cfg or EngineConfig()
+    engine = load_engine(ecfg)
+    anchor = reader.utc_anchor
+    t_now = [0.0]
+
+    def unix(t: float) -> float:
+        return anchor[0] + (t - anchor[1]) if anchor is not None else t
+
+    estimates: list[GeoPointRecord] = []
+    fixes: list[GeoPointRecord] = []
+
+    def on_frame(item: Any) -> None:
+        p = fix_point(item, frontend.local) if not hasattr(item, "reason") else None
+        if p is not None:
+            fixes.append(dataclasses.replace(p, t_s=unix(p.t_s)))
+
+    def on_solution(sol: Any) -> None:
+        if frontend.local is None:
+            return
+        lat, lon = frontend.local.to_geodetic(sol.north_m, sol.east_m)
+        vn, ve = sol.covariance_ned_m2[0][0], sol.covariance_ned_m2[1][1]
+        estimates.append(
+            GeoPointRecord(
+                "estimate", "estimate", unix(sol.t_valid_s), lat, lon, math.sqrt(max(vn, ve))
+            )
+        )
+
+    nav = NavCore(engine.model, engine.params, engine.options, nav_settings(ecfg))
+    bridge = Bridge(
+        frontend,
+        nav,
+        codecs={n: s.codec for n, s in reader.sources.items()},
+        clock=lambda: t_now[0],
+        on_frame=on_frame,
+        on_solution=on_solution,
+        engine_notes=engine.notes,
+    )
+    acq = Acquisition([SessionTransport(reader)], threaded=False)
+    try:
+        while not acq.finished:
+            for rec in acq.poll(POLL_S):
+                t_now[0] = rec.t_host_s
+                bridge.push(rec)
+        bridge.finish(t_now[0])
+    finally:
+        acq.stop()
+    return estimates, fixes
