@@ -246,7 +246,7 @@ def test_inconsistent_model_parts_raise(tmp_path: Path) -> None:
     with pytest.raises(EstimatorError):
         lstm.load_parts(meta, {k: v for k, v in arrays.items() if k != "b_hh"})
     with pytest.raises(EstimatorError):
-        lstm.load_parts(meta | {"window": 0}, arrays)
+        lstm.load_parts(meta | {"window": -1}, arrays)
     with pytest.raises(EstimatorError):
         lstm.load_parts(meta | {"layout": lstm.LAYOUT_VERSION + 1}, arrays)
     with pytest.raises(EstimatorError):
@@ -359,3 +359,18 @@ def test_training_rejects_bad_data(synthetic: tuple[list[np.ndarray], ...]) -> N
         train_dnn(tx, ty, [], [], FEATURES, max_epochs=1)
     with pytest.raises(EstimatorError):
         train_dnn(tx, ty, vx, vy, FEATURES, max_epochs=0)
+
+
+def test_stateful_lstm_stepper_equals_predict_and_carries_its_state() -> None:
+    _, m = _lstm_pair()
+    sf = LstmModel(
+        FEATURES, m.x_scaler, m.y_scaler, m.w_ih, m.w_hh, m.b_ih, m.b_hh, m.w_fc, m.b_fc,
+        window=lstm.STATEFUL,
+    )  # fmt: skip
+    x = np.random.default_rng(4).normal(size=(60, D))
+    batch = sf.predict(x).increment_m
+    st = sf.stepper()
+    np.testing.assert_allclose([st.step(r)[0] for r in x], batch, atol=1e-10)
+    # The state is carried: the same row later gives another output than at the start.
+    again = sf.predict(np.vstack([x[:1], x[:1]])).increment_m
+    assert not np.allclose(again[0], again[1])
