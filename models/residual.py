@@ -377,7 +377,7 @@ class ResidualModel:
             },
             "low_pass_tau_s": LOW_PASS_TAU_S,
             "inner_kind": self.inner_kind,
-            "inner": inner_meta,
+            "inner": {**inner_meta, "kind": self.inner_kind},
             "effect": list(self.effect),
         }
         return meta, {f"inner/{k}": v for k, v in inner_arrays.items()}

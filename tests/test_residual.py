@@ -110,3 +110,28 @@ def test_prepare_rows_without_any_valid_dvl_are_not_usable() -> None:
     inp = prepare(x, NAMES, depth_aware=False)
     assert not inp.usable[:5].any() and inp.usable[5:].all()
     assert np.all(np.isfinite(inp.phi))
+
+
+@pytest.mark.parametrize("kind", ["dnn", "lstm"])
+def test_torch_residuals_start_at_dead_reckoning_and_round_trip(kind: str, tmp_path: Path) -> None:
+    from models.residual import correction_scale_mps
+    from models.train_torch import train_residual
+
+    train = [prepare_trajectory(_trajectory(s, 1600), depth_aware=False) for s in range(3)]
+    val = [prepare_trajectory(_trajectory(9, 1600), depth_aware=False)]
+    inner = train_residual(
+        kind, train, val, residual_feature_names(False),
+        out_std_mps=correction_scale_mps(train), max_epochs=6, patience=6,
+    )  # fmt: skip
+    h = inner.history
+    assert h is not None and h.val_rmse_m[0] == h.baseline_val_rmse_m  # epoch 0: DR itself
+    assert h.best_val_rmse_m < h.baseline_val_rmse_m  # the misalignment is learnt
+    model = ResidualModel(inner, NAMES)
+    x = _trajectory(4, 200).x
+    model.save(tmp_path / "m.npz")
+    back = load_model(tmp_path / "m.npz")
+    np.testing.assert_allclose(back.predict(x).increment_m, model.predict(x).increment_m)
+    st = back.stepper()
+    np.testing.assert_allclose(
+        [st.step(r)[0] for r in x], model.predict(x).increment_m, atol=1e-10
+    )

@@ -9,6 +9,7 @@ from typing import Any
 
 from companion.research.settings import (
     CALIBRATION_METHODS,
+    FORMS,
     PROPAGATION_KINDS,
     PROTOCOLS,
     EvalConfig,
@@ -69,6 +70,13 @@ def add_train(sub: Any) -> None:
     d = TrainSettings()
     sp.add_argument("--data", required=True, metavar="DIR", help="data set (dataset.json)")
     sp.add_argument("--model", required=True, choices=PROPAGATION_KINDS)
+    sp.add_argument(
+        "--form",
+        choices=FORMS,
+        default="paper",
+        help="paper: the paper's model (default); residual: dead reckoning + a learned "
+        "body-frame correction trained on drift (docs/bsmslnn.md)",
+    )
     sp.add_argument("--depth-aware", action="store_true", help="depth as a model input")
     sp.add_argument("--out", required=True, metavar="FILE", help="model file (.npz)")
     sp.add_argument(
@@ -102,9 +110,11 @@ def run_train(args: argparse.Namespace) -> int:
         depth_aware=args.depth_aware,
         depths=_parse_depths(args.depths),
         progress=not args.quiet,
+        form=args.form,
     )
+    form = " (residual form)" if args.form == "residual" else ""
     print(
-        f"trained {args.model}{' (depth-aware)' if args.depth_aware else ''} on "
+        f"trained {args.model}{form}{' (depth-aware)' if args.depth_aware else ''} on "
         f"{len(done.trained.fit_names)} trajectories ({done.trained.info['fit_rows']} rows), "
         f"{len(done.record['held_out'])} held out, in {done.seconds:.1f} s -> {args.out}"
     )

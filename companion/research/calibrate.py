@@ -23,7 +23,7 @@ from companion.research.pipeline import (
     load_tables,
     read_dataset,
 )
-from companion.research.settings import LEARNED_KINDS, TrainSettings
+from companion.research.settings import FITTED_KINDS, TrainSettings
 from companion.research.train import read_training_record
 from drivers.errors import ConfigError
 from models.base import DEPTH_FEATURE
@@ -69,7 +69,7 @@ def calibrate_to_file(
     else:
         chosen = default_training_entries(entries, depth_aware, depths)
         fit_names = []
-        if model.kind in LEARNED_KINDS:
+        if model.kind in FITTED_KINDS:
             print(
                 f"warning: no {model_path}.train.json; calibrating on every training trajectory, "
                 "some of which the model was probably fitted on (alpha will come out too high)",

@@ -88,16 +88,33 @@ PAPER: dict[str, Any] = {
     "table7_rmse_m": (2.35, 2.45, 3.19, 1.71),
 }
 
-#: Model labels of the run: (label, kind, depth-aware, training set).
-MODEL_LABELS: dict[str, tuple[str, bool, str]] = {
-    "dead_reckoning": ("dead_reckoning", False, "comparison"),
-    "dnn": ("dnn", False, "comparison"),
-    "lstm": ("lstm", False, "comparison"),
-    "bsmslnn": ("bsmslnn", False, "comparison"),
-    "bsmslnn_depth": ("bsmslnn", True, "multi_depth"),
-    "bsmslnn_multi": ("bsmslnn", False, "multi_depth"),
+#: Model labels of the run: label -> (kind, depth-aware, training set, form).
+MODEL_LABELS: dict[str, tuple[str, bool, str, str]] = {
+    "dead_reckoning": ("dead_reckoning", False, "comparison", "paper"),
+    "dnn": ("dnn", False, "comparison", "paper"),
+    "lstm": ("lstm", False, "comparison", "paper"),
+    "bsmslnn": ("bsmslnn", False, "comparison", "paper"),
+    "dnn_residual": ("dnn", False, "comparison", "residual"),
+    "lstm_residual": ("lstm", False, "comparison", "residual"),
+    "bsmslnn_residual": ("bsmslnn", False, "comparison", "residual"),
+    "bsmslnn_depth": ("bsmslnn", True, "multi_depth", "paper"),
+    "bsmslnn_multi": ("bsmslnn", False, "multi_depth", "paper"),
+    "bsmslnn_residual_depth": ("bsmslnn", True, "multi_depth", "residual"),
 }
-COMPARED: tuple[str, ...] = ("dead_reckoning", "dnn", "lstm", "bsmslnn")
+COMPARED: tuple[str, ...] = (
+    "dead_reckoning",
+    "dnn",
+    "lstm",
+    "bsmslnn",
+    "dnn_residual",
+    "lstm_residual",
+    "bsmslnn_residual",
+)
+#: The faithful models (the paper's rows) and their physics-informed residual forms.
+FAITHFUL: tuple[str, ...] = ("dnn", "lstm", "bsmslnn")
+RESIDUAL: tuple[str, ...] = ("dnn_residual", "lstm_residual", "bsmslnn_residual")
+#: Seconds of pure propagation (alpha = 1) after which the drift table reads the error.
+DRIFT_HORIZONS_S: tuple[float, ...] = (60.0, 120.0, 300.0)
 #: Our fusion variants beside the faithful one: (name, calibration method, latency comp.).
 VARIANTS: tuple[tuple[str, str, bool], ...] = (
     ("algorithm1", "algorithm1", False),
@@ -125,6 +142,7 @@ class _Job:
     progress: bool
     protocol: str = "holdout"
     fold: int = -1
+    form: str = "paper"
 
 
 def _run_job(job: _Job) -> dict[str, Any]:
@@ -143,6 +161,7 @@ def _run_job(job: _Job) -> dict[str, Any]:
             progress=job.progress,
             audit=audit,
             label=job.label,
+            form=job.form,
         )
         path = Path(job.out_dir) / f"{job.label}.npz"
         tm.model.save(path)
@@ -161,6 +180,7 @@ def _run_job(job: _Job) -> dict[str, Any]:
             audit=audit,
             label=job.label,
             only=[job.fold],
+            form=job.form,
         )
         path = Path(job.out_dir) / f"{job.label}.fold{job.fold}.npz"
         models[job.fold].save(path)
@@ -371,7 +391,7 @@ class _Run:
     tables: dict[str, list[Trajectory]] = field(default_factory=dict)
 
     def training_set(self, label: str) -> list[Trajectory]:
-        _, depth_aware, which = MODEL_LABELS[label]
+        _, depth_aware, which, _ = MODEL_LABELS[label]
         if which == "comparison":
             return self.tables["comparison"]
         return self.tables["multi_depth_aware" if depth_aware else "multi_depth"]
@@ -465,7 +485,7 @@ def _training_stage(run: _Run) -> None:
     inner_progress = cfg.progress and cfg.workers <= 1
     jobs: list[_Job] = []
     for label in run.labels:
-        kind, depth_aware, which = MODEL_LABELS[label]
+        kind, depth_aware, which, form = MODEL_LABELS[label]
         if kind == "dead_reckoning":
             continue
         base = _Job(
@@ -480,10 +500,12 @@ def _training_stage(run: _Run) -> None:
             ekf_popsize=0,
             progress=inner_progress,
             protocol=cfg.protocol,
+            form=form,
         )
         jobs.append(base)
         if cfg.protocol == "kfold":
-            first = 1 if kind in ("dnn", "lstm") else 0  # fold 0 of DNN/LSTM = the final model
+            # fold 0 of the models that select on held-out data is the final model
+            first = 1 if kind in ("dnn", "lstm") or form == "residual" else 0
             for fold in range(first, s.folds):
                 jobs.append(dataclasses.replace(base, task="fold", fold=fold, progress=False))
     jobs.append(
@@ -500,6 +522,7 @@ def _training_stage(run: _Run) -> None:
             progress=False,
         )
     )
+    # Longest first, so the two workers finish together.
     order = {"lstm": 0, "dnn": 1, "ekf": 2, "bsmslnn_depth": 3, "bsmslnn_multi": 4}
     jobs.sort(key=lambda j: (order.get(j.label, 5), j.task, j.fold))
     bar = run.prog.bar(len(jobs), "training jobs")
@@ -525,7 +548,7 @@ def _training_stage(run: _Run) -> None:
         if cfg.protocol == "kfold":
             per: dict[int, PropagationModel] = {}
             for fold in range(s.folds):
-                if fold == 0 and kind in ("dnn", "lstm"):
+                if fold == 0 and (kind in ("dnn", "lstm") or MODEL_LABELS[label][3] == "residual"):
                     per[fold] = run.models[label]
                 else:
                     per[fold] = load_model(results[f"{label}:fold{fold}"]["path"])
@@ -726,9 +749,16 @@ def _test_stage(run: _Run, ts: _TestSets) -> tuple[dict[str, Any], Positions]:
     bar.close()
 
     depth: dict[str, dict[str, Any]] = {}
-    rows = [("bsmslnn", False), ("bsmslnn_depth", True)]
+    rows = [
+        ("dead_reckoning", False),
+        ("bsmslnn", False),
+        ("bsmslnn_residual", False),
+        ("bsmslnn_depth", True),
+    ]
     if "bsmslnn_multi" in run.models:
         rows.append(("bsmslnn_multi", False))
+    if "bsmslnn_residual_depth" in run.models:
+        rows.append(("bsmslnn_residual_depth", True))
     for label, aware in rows:
         params, opts = fusion_setup(run.calibrations[label]["algorithm1"])
         groups: dict[str, list[Trajectory]] = {}
@@ -746,14 +776,48 @@ def _test_stage(run: _Run, ts: _TestSets) -> tuple[dict[str, Any], Positions]:
             for c, group in groups.items()
         }
     depth["ekf"] = {c: {"corrected": ekf_cell(group)[0]} for c, group in ts.depth_plain.items()}
+    table6_rows = ("bsmslnn", "bsmslnn_residual", "dead_reckoning", "ekf")
+    table7_rows = ("bsmslnn_depth", "bsmslnn_multi", "bsmslnn_residual_depth")
     tables = {
         "table3": table3,
         "table4": table4 | {"svin2": None},
-        "table6": {"bsmslnn": depth["bsmslnn"], "ekf": depth["ekf"]},
-        "table7": {k: v for k, v in depth.items() if k in ("bsmslnn_depth", "bsmslnn_multi")},
+        "table6": {k: depth[k] for k in table6_rows if k in depth},
+        "table7": {k: depth[k] for k in table7_rows if k in depth},
         "improvements": improvements,
+        "drift": _drift_table(run, ts, predict),
     }
     return tables, positions
+
+
+def _drift_table(
+    run: _Run, ts: _TestSets, predict: Callable[[str, Trajectory], Prediction]
+) -> dict[str, Any]:
+    """Error (m) after 60/120/300 s of pure propagation (alpha = 1) from the reference start.
+
+    Per model and scenario: the RMS over the test trajectories long enough, of the horizontal
+    error at the first step at or after each horizon (and how many trajectories reached it).
+    """
+    out: dict[str, Any] = {"horizons_s": list(DRIFT_HORIZONS_S)}
+    for label in COMPARED:
+        per: dict[str, Any] = {}
+        for sc in ts.scenarios:
+            cells: dict[str, Any] = {}
+            for h in DRIFT_HORIZONS_S:
+                errs = []
+                for t in ts.by_scenario[sc]:
+                    idx = int(np.searchsorted(t.t_s, h - 1e-9))
+                    if idx >= t.n_steps or not np.all(np.isfinite(t.truth_ne[idx])):
+                        continue
+                    inc = np.nan_to_num(predict(label, t).increment_m[: idx + 1])
+                    p = t.p0_ne + inc.sum(axis=0)
+                    errs.append(float(np.linalg.norm(p - t.truth_ne[idx])))
+                cells[f"{h:g}"] = {
+                    "rms_error_m": float(np.sqrt(np.mean(np.square(errs)))) if errs else None,
+                    "trajectories": len(errs),
+                }
+            per[sc] = cells
+        out[label] = per
+    return out
 
 
 def _timing_stage(run: _Run, ts: _TestSets) -> dict[str, Any]:
@@ -763,7 +827,7 @@ def _timing_stage(run: _Run, ts: _TestSets) -> dict[str, Any]:
     first = ts.scenarios[0]
     plain = max(ts.by_scenario[first], key=lambda t: t.n_steps)
     aware = max(ts.by_scenario_aware[first], key=lambda t: t.n_steps)
-    labels = [*COMPARED, "bsmslnn_depth"]
+    labels = [lbl for lbl in (*COMPARED, "bsmslnn_depth", "bsmslnn_residual_depth") if lbl in run.models]
     out: dict[str, Any] = {}
     bar = run.prog.bar(len(labels) + 1, "timing")
     with threadpool_limits(1):

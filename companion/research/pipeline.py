@@ -46,6 +46,8 @@ from calib.metrics import r2, rmse
 from companion.fusion.engine import replay_trajectory
 from companion.research.settings import (
     CALIBRATION_METHODS,
+    FITTED_KINDS,
+    FORMS,
     LEARNED_KINDS,
     PROPAGATION_KINDS,
     PROTOCOLS,
@@ -332,23 +334,44 @@ def train_model(
     progress: bool = False,
     audit: Audit | None = None,
     label: str | None = None,
+    form: str = "paper",
 ) -> TrainedModel:
     """Train one propagation model on ``trajectories`` (all of them are fitted on).
 
-    DNN/LSTM early-stop on ``early_stopping`` (required for them); BSsMSLNN stops on its ELBO
-    and uses the rows without a reference as unlabelled rows; dead reckoning has nothing to
-    fit. Runs with one BLAS thread (threadpoolctl). Raises ConfigError for an unknown kind,
-    EstimatorError on unusable data.
+    ``form`` ``paper``: the paper's models. DNN/LSTM early-stop on ``early_stopping``
+    (required for them); BSsMSLNN stops on its ELBO and uses the rows without a reference as
+    unlabelled rows; dead reckoning has nothing to fit. ``form`` ``residual``: the
+    physics-informed form (:mod:`models.residual`), every learned kind selecting on
+    ``early_stopping`` (required). Runs with one BLAS thread (threadpoolctl). Raises
+    ConfigError for an unknown kind or form, EstimatorError on unusable data.
     """
     if kind not in PROPAGATION_KINDS:
         raise ConfigError(f"unknown model kind {kind!r}; known: {', '.join(PROPAGATION_KINDS)}")
+    if form not in FORMS:
+        raise ConfigError(f"unknown model form {form!r}; known: {', '.join(FORMS)}")
     names = _check_features(trajectories, depth_aware)
     tag = label or kind
     _audit(audit, f"train:{tag}", trajectories)
     t0 = time.perf_counter()
-    info: dict[str, Any] = {"kind": kind, "depth_aware": depth_aware}
+    info: dict[str, Any] = {"kind": kind, "depth_aware": depth_aware, "form": form}
     es_names: tuple[str, ...] = ()
     model: PropagationModel
+    if form == "residual" and kind in LEARNED_KINDS:
+        if not early_stopping:
+            raise ConfigError(f"{kind} residual: model selection needs held-out trajectories")
+        _check_features(early_stopping, depth_aware)
+        _audit(audit, f"early_stopping:{tag}", early_stopping)
+        with threadpool_limits(1):
+            model, extra = _train_residual(
+                kind, trajectories, early_stopping, names, settings, depth_aware, progress
+            )
+        info |= extra
+        seconds = time.perf_counter() - t0
+        info["seconds"] = seconds
+        info["fit_trajectories"] = len(trajectories)
+        info["fit_rows"] = int(sum(t.n_steps for t in trajectories))
+        es = tuple(t.name for t in early_stopping)
+        return TrainedModel(model, tuple(t.name for t in trajectories), es, seconds, info)
     with threadpool_limits(1):
         if kind == "dead_reckoning":
             model = DeadReckoning(names)
@@ -416,6 +439,78 @@ def train_model(
     return TrainedModel(model, tuple(t.name for t in trajectories), es_names, seconds, info)
 
 
+def _train_residual(
+    kind: str,
+    fit: Sequence[Trajectory],
+    held: Sequence[Trajectory],
+    names: tuple[str, ...],
+    settings: TrainSettings,
+    depth_aware: bool,
+    progress: bool,
+) -> tuple[PropagationModel, dict[str, Any]]:
+    """One residual model (docs/bsmslnn.md "residual form", models/residual.py)."""
+    from models.residual import (
+        ResidualModel,
+        correction_scale_mps,
+        effect_of,
+        prepare_trajectory,
+        residual_feature_names,
+        train_residual_bsmslnn,
+    )
+
+    fit_in = [prepare_trajectory(t, depth_aware=depth_aware) for t in fit]
+    held_in = [prepare_trajectory(t, depth_aware=depth_aware) for t in held]
+    rf = residual_feature_names(depth_aware)
+    info: dict[str, Any] = {}
+    if kind == "bsmslnn":
+        inner = train_residual_bsmslnn(
+            fit_in,
+            held_in,
+            rf,
+            max_iter=settings.residual_bsmslnn_max_iter,
+            lr=settings.residual_bsmslnn_lr,
+            hidden=settings.residual_bsmslnn_hidden,
+            lambda_u=settings.lambda_u,
+            seed=settings.seed,
+            progress=progress,
+        )
+        effect = effect_of(inner)
+        info |= {
+            "iterations": inner.n_iter,
+            "experts": inner.n_experts,
+            "selected_iteration": inner.settings.get("selected_iteration"),
+            "dive_effect_mean": list(effect),
+            "dive_effect_std": inner.settings.get("effect_std"),
+        }
+    else:
+        from models.train_torch import train_residual
+
+        effect = (0.0, 0.0)
+        inner = train_residual(
+            kind,
+            fit_in,
+            held_in,
+            rf,
+            out_std_mps=correction_scale_mps(fit_in),
+            max_epochs=settings.max_epochs,
+            patience=settings.residual_patience,
+            lr=settings.lr,
+            seed=settings.seed,
+            progress=progress,
+        )
+        h = inner.history
+        if h is not None:
+            info |= {
+                "epochs_run": h.epochs_run,
+                "best_epoch": h.best_epoch,
+                "stopped_early": h.stopped_early,
+                "best_val_drift_rms_mps": h.best_val_rmse_m,
+                "dead_reckoning_val_drift_rms_mps": h.baseline_val_rmse_m,
+            }
+    model = ResidualModel(inner, names, depth_aware=depth_aware, effect=effect)
+    return model, info
+
+
 def train_final(
     kind: str,
     training: Sequence[Trajectory],
@@ -426,6 +521,7 @@ def train_final(
     progress: bool = False,
     audit: Audit | None = None,
     label: str | None = None,
+    form: str = "paper",
 ) -> TrainedModel:
     """The model used on the test set.
 
@@ -437,7 +533,8 @@ def train_final(
     """
     if protocol not in PROTOCOLS:
         raise ConfigError(f"protocol must be one of {PROTOCOLS}, got {protocol!r}")
-    if kind in LEARNED_KINDS and (kind != "bsmslnn" or protocol == "holdout"):
+    selects = kind != "bsmslnn" or form == "residual"  # needs held-out trajectories
+    if kind in LEARNED_KINDS and (selects or protocol == "holdout"):
         fold = selection_fold([t.name for t in training], settings)
         by = {t.name: t for t in training}
         return train_model(
@@ -445,10 +542,11 @@ def train_final(
             [by[n] for n in fold.fit],
             settings,
             depth_aware=depth_aware,
-            early_stopping=[by[n] for n in fold.validation] if kind != "bsmslnn" else None,
+            early_stopping=[by[n] for n in fold.validation] if selects else None,
             progress=progress,
             audit=audit,
             label=label,
+            form=form,
         )
     return train_model(
         kind,
@@ -471,6 +569,7 @@ def train_fold_models(
     audit: Audit | None = None,
     label: str | None = None,
     only: Iterable[int] | None = None,
+    form: str = "paper",
 ) -> dict[int, PropagationModel]:
     """One model per K-fold fold of ``training`` (the kfold protocol's out-of-fold models).
 
@@ -492,10 +591,11 @@ def train_fold_models(
             [by[n] for n in f.fit],
             settings,
             depth_aware=depth_aware,
-            early_stopping=held if kind in ("dnn", "lstm") else None,
+            early_stopping=held if kind in ("dnn", "lstm") or form == "residual" else None,
             progress=progress,
             audit=audit,
             label=f"{tag}:fold{f.index}",
+            form=form,
         )
         out[f.index] = tm.model
     return out
@@ -515,7 +615,7 @@ def calibration_trajectories(
     more training trajectories, fewer folds or the kfold protocol). Otherwise (dead reckoning,
     or the kfold protocol with per-fold models): every training trajectory, K folds.
     """
-    if protocol == "holdout" and kind in LEARNED_KINDS:
+    if protocol == "holdout" and kind in FITTED_KINDS:
         seen = set(fit_names)
         held = [t for t in training if t.name not in seen]
         if len(held) < 2:

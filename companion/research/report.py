@@ -22,8 +22,12 @@ NAMES = {
     "dnn": "DNN",
     "lstm": "LSTM",
     "bsmslnn": "BSsMSLNN",
+    "dnn_residual": "DNN (residual)",
+    "lstm_residual": "LSTM (residual)",
+    "bsmslnn_residual": "BSsMSLNN (residual)",
     "bsmslnn_depth": "BSsMSLNN depth-aware, multi-depth",
     "bsmslnn_multi": "BSsMSLNN plain, multi-depth (control)",
+    "bsmslnn_residual_depth": "BSsMSLNN (residual) depth-aware, multi-depth",
     "ekf": "EKF",
     "svin2": "SVIn2",
 }
@@ -32,9 +36,13 @@ COLOURS = {
     "dnn": "tab:blue",
     "lstm": "tab:orange",
     "bsmslnn": "tab:green",
+    "dnn_residual": "tab:cyan",
+    "lstm_residual": "tab:brown",
+    "bsmslnn_residual": "tab:olive",
     "ekf": "tab:red",
 }
 LEARNED = ("dnn", "lstm", "bsmslnn")
+RESIDUAL = ("dnn_residual", "lstm_residual", "bsmslnn_residual")
 
 
 # --------------------------------------------------------------------------------------------
@@ -116,6 +124,7 @@ def orderings(result: dict[str, Any]) -> list[dict[str, Any]]:
                     f"{a:.2f} -> {b:.2f} m",
                 )
             )
+    out += _residual_claims(result)
     t5 = t["table5"]
     means = [(m, float(t5[m]["stepper"]["mean_ms"])) for m in LEARNED if m in t5]
     ok, det = _chain(means)
@@ -160,6 +169,70 @@ def orderings(result: dict[str, Any]) -> list[dict[str, Any]]:
                     f"{v7:.2f} vs {v6:.2f} m",
                 )
             )
+    return out
+
+
+def _residual_claims(result: dict[str, Any]) -> list[dict[str, Any]]:
+    """What the residual form is for (our claims, not the paper's): beating dead reckoning."""
+    t = result["tables"]
+    if not all(m in t["table3"] for m in RESIDUAL):
+        return []
+    out: list[dict[str, Any]] = []
+    cells: dict[str, tuple[str, str, str]] = {}  # cell -> (table, row key, mode key)
+    for sc in result["scenarios"]:
+        cells[sc] = ("table3", sc, "")
+    for k in result["depth_cells"]:
+        cells[k] = ("table6", k, "alpha1")
+
+    def alpha1(model: str, cell: str) -> float:
+        table, key, mode = cells[cell]
+        if table == "table3":
+            return _rm(t["table3"][model].get(key))
+        dr_or_model = t["table6"].get(model, {}).get(key, {})
+        return _rm(dr_or_model.get(mode))
+
+    for cell in cells:
+        if cells[cell][0] == "table6" and cell in comparison_cells(result).values():
+            continue  # the comparison cells are Table 3's
+        for m in RESIDUAL:
+            if cells[cell][0] == "table6" and m != "bsmslnn_residual":
+                continue  # only BSsMSLNN is run at the other depths
+            a, dr = alpha1(m, cell), alpha1("dead_reckoning", cell)
+            if cells[cell][0] == "table6":
+                dr = _rm(t["table6"].get("dead_reckoning", {}).get(cell, {}).get("alpha1"))
+            out.append(
+                {
+                    "id": f"res_beats_dr_{m}_{cell}",
+                    "claim": f"{cell}: {NAMES[m]} beats dead reckoning at alpha = 1",
+                    "paper": None,
+                    "ours": a < dr,
+                    "detail": f"{a:.2f} vs {dr:.2f} m",
+                }
+            )
+    for sc in result["scenarios"]:
+        vals = {m: _rm(t["table3"][m].get(sc)) for m in RESIDUAL}
+        best = min(vals, key=lambda m: vals[m])
+        out.append(
+            {
+                "id": f"res_best_is_bsmslnn_{sc}",
+                "claim": f"{sc}: the residual BSsMSLNN is the best residual model (alpha = 1)",
+                "paper": None,
+                "ours": best == "bsmslnn_residual",
+                "detail": ", ".join(f"{NAMES[m]} {v:.2f}" for m, v in vals.items()),
+            }
+        )
+        imp = t["improvements"]
+        ours_b = _rm(imp["bsmslnn_residual"]["adaptive+gating+latency"].get(sc))
+        ours_dr = _rm(imp["dead_reckoning"]["adaptive+gating+latency"].get(sc))
+        out.append(
+            {
+                "id": f"res_ours_beats_dr_{sc}",
+                "claim": f"{sc}: ours with the residual BSsMSLNN beats ours with dead reckoning",
+                "paper": None,
+                "ours": ours_b < ours_dr,
+                "detail": f"{ours_b:.2f} vs {ours_dr:.2f} m (adaptive + gating + latency)",
+            }
+        )
     return out
 
 
@@ -440,7 +513,9 @@ def write_markdown(report: Path, result: dict[str, Any]) -> Path:
     w("")
     w("| model | " + " | ".join(f"{sc} ours | {sc} paper" for sc in scen) + " | pooled ours |")
     w("|---|" + "---|---|" * len(scen) + "---|")
-    for mdl in ("dnn", "lstm", "bsmslnn", "dead_reckoning"):
+    for mdl in ("dnn", "lstm", "bsmslnn", *RESIDUAL, "dead_reckoning"):
+        if mdl not in t["table3"]:
+            continue
         row = [NAMES[mdl]]
         for sc in scen:
             row.append(_cell(t["table3"][mdl].get(sc)))
@@ -456,7 +531,9 @@ def write_markdown(report: Path, result: dict[str, Any]) -> Path:
         + " | pooled ours |"
     )
     w("|---|---|---|" + "---|---|" * len(scen) + "---|")
-    for mdl in ("ekf", "svin2", "dead_reckoning", "dnn", "lstm", "bsmslnn"):
+    for mdl in ("ekf", "svin2", "dead_reckoning", "dnn", "lstm", "bsmslnn", *RESIDUAL):
+        if mdl not in t["table4"]:
+            continue
         cal = result["calibration"].get(mdl, {}).get("algorithm1")
         row = [NAMES[mdl], _f(cal["alpha"], 3) if cal else "", _f(cal["beta"], 3) if cal else ""]
         for sc in [*scen, "all"]:
@@ -481,7 +558,10 @@ def write_markdown(report: Path, result: dict[str, Any]) -> Path:
         "engine step p99 ms | paper mean ms |"
     )
     w("|---|---|---|---|---|---|")
-    for mdl in ("dead_reckoning", "dnn", "lstm", "bsmslnn", "bsmslnn_depth"):
+    for mdl in (
+        "dead_reckoning", "dnn", "lstm", "bsmslnn", *RESIDUAL, "bsmslnn_depth",
+        "bsmslnn_residual_depth",
+    ):  # fmt: skip
         r = t["table5"].get(mdl)
         if not r:
             continue
@@ -506,13 +586,16 @@ def write_markdown(report: Path, result: dict[str, Any]) -> Path:
     w("")
     w("| model | fusion | " + " | ".join(cells) + " |")
     w("|---|---|" + "---|" * len(cells))
-    for mode in ("corrected", "alpha1"):
-        row = t["table6"]["bsmslnn"]
-        w(
-            f"| BSsMSLNN ({at}) | {'Algorithm 1' if mode == 'corrected' else 'alpha = 1'} | "
-            + " | ".join(_cell(row.get(k, {}).get(mode)) for k in cells)
-            + " |"
-        )
+    for key in ("bsmslnn", "bsmslnn_residual", "dead_reckoning"):
+        if key not in t["table6"]:
+            continue
+        for mode in ("corrected", "alpha1"):
+            row = t["table6"][key]
+            w(
+                f"| {NAMES[key]} ({at}) | {'Algorithm 1' if mode == 'corrected' else 'alpha = 1'} | "
+                + " | ".join(_cell(row.get(k, {}).get(mode)) for k in cells)
+                + " |"
+            )
     ekf_row = t["table6"]["ekf"]
     w(
         f"| EKF (tuned at {at}) | EKF | "
@@ -534,7 +617,7 @@ def write_markdown(report: Path, result: dict[str, Any]) -> Path:
     w("")
     w("| model | fusion | " + " | ".join(cells) + " |")
     w("|---|---|" + "---|" * len(cells))
-    for k in ("bsmslnn_depth", "bsmslnn_multi"):
+    for k in ("bsmslnn_depth", "bsmslnn_multi", "bsmslnn_residual_depth"):
         if k not in t["table7"]:
             continue
         for mode in ("corrected", "alpha1"):
@@ -551,6 +634,34 @@ def write_markdown(report: Path, result: dict[str, Any]) -> Path:
         "from that of more diverse training data."
     )
     w("")
+    drift = t.get("drift")
+    if drift:
+        hz = drift["horizons_s"]
+        w("## Drift: error after pure propagation (alpha = 1), RMS over test trajectories, m")
+        w("")
+        w(
+            "| model | "
+            + " | ".join(f"{sc} {h:g} s" for sc in scen for h in hz)
+            + " |"
+        )
+        w("|---|" + "---|" * (len(scen) * len(hz)))
+        for mdl in ("dead_reckoning", "dnn", "lstm", "bsmslnn", *RESIDUAL):
+            if mdl not in drift:
+                continue
+            vals = []
+            for sc in scen:
+                for h in hz:
+                    c = drift[mdl].get(sc, {}).get(f"{h:g}", {})
+                    v = c.get("rms_error_m")
+                    vals.append(f"{v:.2f} ({c.get('trajectories', 0)})" if v is not None else "")
+            w(f"| {NAMES[mdl]} | " + " | ".join(vals) + " |")
+        w("")
+        w(
+            "From the reference start position, the model's increments alone; in brackets the "
+            "number of test trajectories long enough. The residual models are dead reckoning's "
+            "geometry plus a learned body-frame correction trained on drift (docs/bsmslnn.md)."
+        )
+        w("")
     w("## Our improvements beside the faithful version (same models, same split), RMSE m")
     w("")
     w(

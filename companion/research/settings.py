@@ -14,6 +14,11 @@ from drivers.errors import ConfigError
 LEARNED_KINDS: tuple[str, ...] = ("dnn", "lstm", "bsmslnn")
 #: Every propagation model the evaluation compares (dead reckoning needs no training).
 PROPAGATION_KINDS: tuple[str, ...] = ("dead_reckoning", *LEARNED_KINDS)
+#: Kinds whose file holds fitted weights (a residual model wraps a learned one).
+FITTED_KINDS: tuple[str, ...] = (*LEARNED_KINDS, "residual")
+#: Model forms (``companion train --form``): the paper's, and the physics-informed residual
+#: form (models/residual.py).
+FORMS: tuple[str, ...] = ("paper", "residual")
 #: Calibration methods: the paper's alpha/beta, and our adaptive weight (with gating).
 CALIBRATION_METHODS: tuple[str, ...] = ("algorithm1", "adaptive", "adaptive_gated")
 #: Selection protocols (docs/evaluation.md): fusion weights of a learned model fitted on the
@@ -30,7 +35,12 @@ class TrainSettings:
     selection fold, :func:`selection_fold`). DNN/LSTM: Adam ``lr``, ``batch_size``, at most ``max_epochs`` with
     early stopping after ``patience`` epochs without a better validation RMSE. BSsMSLNN: at
     most ``bsmslnn_max_iter`` iterations, relative ELBO tolerance ``bsmslnn_tol``, weight
-    ``lambda_u`` of unlabelled rows. Raises ConfigError on a bad value.
+    ``lambda_u`` of unlabelled rows. Residual form (models/residual.py): DNN/LSTM early-stop
+    after ``residual_patience`` epochs without a better held-out drift; the residual BSsMSLNN
+    runs at most ``residual_bsmslnn_max_iter`` iterations with Adam step ``residual_bsmslnn_lr``
+    and ``residual_bsmslnn_hidden`` sigmoid units per expert (a correction is a small, smooth
+    function: fewer units than the paper's 20 for whole increments). Raises ConfigError on a
+    bad value.
     """
 
     folds: int = 5
@@ -42,14 +52,26 @@ class TrainSettings:
     bsmslnn_max_iter: int = 300
     bsmslnn_tol: float = 1e-6
     lambda_u: float = 0.5
+    residual_patience: int = 8
+    residual_bsmslnn_max_iter: int = 100
+    residual_bsmslnn_lr: float = 3e-4
+    residual_bsmslnn_hidden: int = 5
 
     def __post_init__(self) -> None:
         if self.folds < 2:
             raise ConfigError(f"folds must be >= 2, got {self.folds}")
-        for name in ("max_epochs", "patience", "batch_size", "bsmslnn_max_iter"):
+        for name in (
+            "max_epochs",
+            "patience",
+            "batch_size",
+            "bsmslnn_max_iter",
+            "residual_patience",
+            "residual_bsmslnn_max_iter",
+            "residual_bsmslnn_hidden",
+        ):
             if getattr(self, name) < 1:
                 raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
-        if not self.lr > 0:
+        if not (self.lr > 0 and self.residual_bsmslnn_lr > 0):
             raise ConfigError(f"lr must be > 0, got {self.lr}")
 
 

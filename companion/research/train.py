@@ -111,6 +111,7 @@ def train_to_file(
     depth_aware: bool = False,
     depths: list[float] | None = None,
     progress: bool = False,
+    form: str = "paper",
 ) -> TrainOutcome:
     """``companion train``: fit on the data set's training trajectories, write the model file
     and its training record. Raises ConfigError for a data set that cannot make the folds."""
@@ -124,7 +125,13 @@ def train_to_file(
     t0 = time.perf_counter()
     trajs = load_tables(chosen, depth_aware=depth_aware)
     trained = train_final(
-        kind, trajs, settings, protocol="holdout", depth_aware=depth_aware, progress=progress
+        kind,
+        trajs,
+        settings,
+        protocol="holdout",
+        depth_aware=depth_aware,
+        progress=progress,
+        form=form,
     )
     path = Path(out)
     path.parent.mkdir(parents=True, exist_ok=True)
