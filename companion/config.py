@@ -85,7 +85,9 @@ class EngineConfig:
     ``model``: ``"dead_reckoning"`` or a model file; ``fusion``: a calibration file (from
     ``companion calibrate``); ``alpha``/``beta`` and ``options`` (any
     :class:`~calib.blend.FusionOptions` key, written flat in ``[engine]``) are the values given
-    explicitly, which win over the calibration file (:func:`resolve_engine`).
+    explicitly, which win over the calibration file (:func:`resolve_engine`). ``dvl_hold_s``
+    unset: the DVL's measured rate decides how long a sample is held (2.5 median intervals,
+    at least 1 s).
     """
 
     model: str = DEAD_RECKONING
@@ -93,7 +95,7 @@ class EngineConfig:
     alpha: float | None = opt(None, lo=0.0, hi=1.0)
     beta: float | None = opt(None, lo=0.0, hi=1.0)
     options: Mapping[str, Any] = field(default_factory=dict)
-    dvl_hold_s: float = opt(1.0, lo=0.0, lo_open=True)
+    dvl_hold_s: float | None = opt(None, lo=0.0, lo_open=True)
     max_sigma_m: float = opt(50.0, lo=0.0, lo_open=True)
 
 

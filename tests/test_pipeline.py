@@ -19,6 +19,7 @@ import pytest
 import companion.fusion.ekf
 import companion.research.pipeline as pipeline
 import models.bsmslnn
+import models.residual
 import models.train_torch
 from calib.alpha_beta import load_calibration
 from companion.cli import research_cmds
@@ -100,6 +101,14 @@ def evaluated(data_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> dict[
 
         return f
 
+    def wrap_prep(orig: Any) -> Any:  # the residual models' training and selection data
+        def f(traj: Trajectory, *a: Any, **k: Any) -> Any:
+            seen["rows"] |= _row_keys([traj.x])
+            names("residual_inputs", [traj])
+            return orig(traj, *a, **k)
+
+        return f
+
     def wrap_ekf(orig: Any) -> Any:
         def f(trajs: Any, *a: Any, **k: Any) -> Any:
             names("tune_ekf", trajs)
@@ -124,6 +133,9 @@ def evaluated(data_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> dict[
         mp.setattr(pipeline, "fit_alpha_beta", wrap_fit("fit_alpha_beta", pipeline.fit_alpha_beta))
         mp.setattr(pipeline, "fit_adaptive", wrap_fit("fit_adaptive", pipeline.fit_adaptive))
         mp.setattr(companion.fusion.ekf, "tune_ekf", wrap_ekf(companion.fusion.ekf.tune_ekf))
+        mp.setattr(
+            models.residual, "prepare_trajectory", wrap_prep(models.residual.prepare_trajectory)
+        )
         result = evaluate.run_evaluation(data_dir, report, cfg)
     return {"result": result, "report": report, "seen": seen}
 

@@ -13,7 +13,12 @@ Alignment (all times are times of *validity* on the host clock, ``t_valid_s``):
   before the first valid DVL sample are dropped;
 * depth: the latest depth frame (same rule);
 * reference: the RTK track interpolated linearly at each step time (NaN across gaps longer
-  than ``ref_gap_s``); its differences are the training targets;
+  than ``ref_gap_s``); its differences are the training targets. The first row is the first
+  INS step after a DVL sample at whose *previous* INS time the reference can be interpolated:
+  that interpolated position is ``p0``, the start of every propagation;
+* rates are not assumed: by default ``dvl_hold_s`` and ``ref_gap_s`` follow the session's own
+  measured sample intervals (:func:`hold_for`: 2.5 median intervals, at least 1 s / 0.5 s), so
+  a 1 Hz DVL or a 1 Hz reference gives a table as a 20 Hz one does;
 * fixes: a USBL or sonar fix is placed at the step at which it *arrived* (``t_host_s``: when an
   online system can first use it), with ``*_latency_s`` = arrival - validity, so that latency
   compensation can move it back; its per-axis variance is ``horizontal_accuracy_m**2 / 2``
@@ -39,12 +44,16 @@ from models.base import FloatArray, feature_names
 from models.features import fix_variance_m2, ins_features
 from models.trajectory import Trajectory
 
-TABLE_VERSION = 1
+TABLE_VERSION = 2
+#: A gap longer than this many median sample intervals is a gap (one lost sample is not).
+GAP_INTERVALS = 2.5
 
 
 @dataclass(frozen=True)
 class TableStats:
-    """What went into a table (reported by train/evaluate)."""
+    """What went into a table (reported by train/evaluate). ``dropped_before_dvl``: rows before
+    the first with a DVL sample and a reference to start from; ``dvl_hold_s``/``ref_gap_s``:
+    the hold and gap limits used (measured from the session unless given)."""
 
     ins_frames: int
     rows: int
@@ -53,6 +62,20 @@ class TableStats:
     rows_without_reference: int
     usbl_fixes: int
     sonar_fixes: int
+    dvl_hold_s: float = math.nan
+    ref_gap_s: float = math.nan
+
+
+def hold_for(times_s: FloatArray, floor_s: float) -> float:
+    """How long a sample may be held (or a gap bridged): :data:`GAP_INTERVALS` median sample
+    intervals of ``times_s``, at least ``floor_s`` (a fast sensor keeps the usual limit)."""
+    if len(times_s) < 2:
+        return floor_s
+    dt = np.diff(np.sort(np.asarray(times_s, dtype=np.float64)))
+    dt = dt[dt > 0]
+    if dt.size == 0:
+        return floor_s
+    return max(floor_s, GAP_INTERVALS * float(np.median(dt)))
 
 
 def _interp(t: FloatArray, ts: FloatArray, vs: FloatArray, gap_s: float) -> FloatArray:
@@ -86,10 +109,13 @@ def build_table(
     depth_aware: bool = False,
     name: str | None = None,
     nominal_depth_m: float = math.nan,
-    dvl_hold_s: float = 1.0,
-    ref_gap_s: float = 0.5,
+    dvl_hold_s: float | None = None,
+    ref_gap_s: float | None = None,
 ) -> tuple[Trajectory, TableStats]:
-    """Decode a session and build its aligned table (see the module docstring)."""
+    """Decode a session and build its aligned table (see the module docstring).
+
+    ``dvl_hold_s`` / ``ref_gap_s``: None follows the session's measured rates.
+    """
     ins: list[InsFrame] = []
     dvl: list[DvlFrame] = []
     depth: list[DepthFrame] = []
@@ -122,9 +148,23 @@ def build_table(
     dvl.sort(key=lambda f: f.t_valid_s)
     dvl_t = np.array([f.t_valid_s for f in dvl])
     dvl_v = np.array([f.velocity_body_mps for f in dvl])
+    hold = hold_for(dvl_t, 1.0) if dvl_hold_s is None else dvl_hold_s
     v_all, v_age = _hold(t_all, dvl_t, dvl_v)
     first = int(np.argmax(np.isfinite(v_age)))  # first step with any valid DVL before it
     first = max(first, 1)  # step 0 is the start point p0, rows start at step 1
+    truth_all: FloatArray | None = None
+    gap = 0.5 if ref_gap_s is None else ref_gap_s
+    if ref:
+        ref.sort(key=lambda f: f.t_valid_s)
+        r_t = np.array([f.t_valid_s for f in ref])
+        r_ne = np.array([(f.north_m, f.east_m) for f in ref], dtype=np.float64)
+        gap = hold_for(r_t, 0.5) if ref_gap_s is None else ref_gap_s
+        truth_all = _interp(t_all, r_t, r_ne, gap)
+        known = np.flatnonzero(np.all(np.isfinite(truth_all[first - 1 :]), axis=1))
+        if len(known):  # p0 is the reference at the row before the first step
+            first += int(known[0])
+        if first >= len(t_all):
+            raise SessionError(f"{path}: the reference never overlaps the INS and DVL rows")
     t = t_all[first:]
     cols = [ins_cols[first:], v_all[first:]]
     if depth_aware:
@@ -139,17 +179,9 @@ def build_table(
         cols.append(d_hold)
     x = np.hstack(cols)
 
-    if ref:
-        ref.sort(key=lambda f: f.t_valid_s)
-        r_t = np.array([f.t_valid_s for f in ref])
-        r_ne = np.array([(f.north_m, f.east_m) for f in ref], dtype=np.float64)
-        truth = _interp(t_all[first - 1 :], r_t, r_ne, ref_gap_s)
-    else:
-        truth = np.full((len(t) + 1, 2), np.nan)
-    p0 = truth[0]
-    if not np.all(np.isfinite(p0)):
-        finite = np.flatnonzero(np.all(np.isfinite(truth), axis=1))
-        p0 = truth[finite[0]] if len(finite) else np.zeros(2)
+    no_ref = np.full((len(t) + 1, 2), np.nan)
+    truth = truth_all[first - 1 :] if truth_all is not None else no_ref
+    p0 = truth[0] if np.all(np.isfinite(truth[0])) else np.zeros(2)
     truth = truth[1:]
     dt = np.diff(t_all[first - 1 :])
 
@@ -189,10 +221,12 @@ def build_table(
         ins_frames=len(ins),
         rows=n,
         dropped_before_dvl=first - 1,
-        dvl_stale_rows=int(np.sum(v_age[first:] > dvl_hold_s)),
+        dvl_stale_rows=int(np.sum(v_age[first:] > hold)),
         rows_without_reference=int(np.sum(~np.all(np.isfinite(truth), axis=1))),
         usbl_fixes=counts["usbl"],
         sonar_fixes=counts["sonar"],
+        dvl_hold_s=hold,
+        ref_gap_s=gap,
     )
     return traj, stats
 

@@ -24,7 +24,8 @@ What only the live service does (documented, never silent):
 from __future__ import annotations
 
 import math
-from collections import Counter
+import statistics
+from collections import Counter, deque
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -36,12 +37,17 @@ from drivers.frames import DepthFrame, DvlFrame, Frame, InsFrame, SonarFix, Usbl
 from models.base import DEPTH_FEATURE, FloatArray, PropagationModel, Stepper
 from models.features import fix_variance_m2, ins_features
 
+#: The measured-rate rule of the DVL hold: this many median intervals, at least the floor.
+DVL_HOLD_INTERVALS = 2.5
+DVL_HOLD_FLOOR_S = 1.0
+
 
 @dataclass(frozen=True)
 class NavSettings:
-    """Settings of the navigation core (SI units)."""
+    """Settings of the navigation core (SI units). ``dvl_hold_s`` None: follow the DVL's own
+    measured rate (:meth:`NavCore.dvl_hold_s`)."""
 
-    dvl_hold_s: float = 1.0
+    dvl_hold_s: float | None = None
     depth_sigma_m: float = 0.05
     heading_sigma_rad: float = math.radians(2.0)
     dvl_sigma_mps: float = 0.02
@@ -89,6 +95,7 @@ class NavCore:
         self._depth_aware = DEPTH_FEATURE in model.feature_names
         self.engine: FusionEngine | None = None
         self._dvl: DvlFrame | None = None
+        self._dvl_dt: deque[float] = deque(maxlen=32)
         self._depth: DepthFrame | None = None
         self._ins_t: float | None = None
         self._pending: list[UsblFix | SonarFix] = []
@@ -101,10 +108,19 @@ class NavCore:
     def estimate(self) -> Estimate | None:
         return self._last
 
+    @property
+    def dvl_hold_s(self) -> float:
+        """How long a DVL sample is held: the configured value, else 2.5 median intervals of the
+        last valid samples (at least 1 s), so a 1 Hz DVL is not stale between its samples."""
+        if self.settings.dvl_hold_s is not None:
+            return self.settings.dvl_hold_s
+        if len(self._dvl_dt) < 3:
+            return DVL_HOLD_FLOOR_S
+        return max(DVL_HOLD_FLOOR_S, DVL_HOLD_INTERVALS * statistics.median(self._dvl_dt))
+
     def _row(self, f: InsFrame) -> FloatArray:
-        s = self.settings
         dvl = self._dvl
-        fresh = dvl is not None and f.t_valid_s - dvl.t_valid_s <= s.dvl_hold_s
+        fresh = dvl is not None and f.t_valid_s - dvl.t_valid_s <= self.dvl_hold_s
         self.dvl_stale = not fresh
         v = dvl.velocity_body_mps if (dvl is not None and fresh) else (math.nan,) * 3
         cols = [*ins_features(f), *v]
@@ -134,6 +150,8 @@ class NavCore:
         """Take one frame; return a new solution when an engine step was made."""
         if isinstance(frame, DvlFrame):
             if frame.velocity_valid and all(math.isfinite(v) for v in frame.velocity_body_mps):
+                if self._dvl is not None and frame.t_valid_s > self._dvl.t_valid_s:
+                    self._dvl_dt.append(frame.t_valid_s - self._dvl.t_valid_s)
                 self._dvl = frame
             return None
         if isinstance(frame, DepthFrame):
