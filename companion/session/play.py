@@ -25,6 +25,11 @@ Outputs (``TRANSPORT`` strings):
 Error frames go only where they can be carried (python-can ``virtual``); elsewhere they are
 counted and skipped, as are records of sources that are not mapped. A pty whose reader does not
 keep up drops bytes (counted) instead of stalling the timeline, as a real UART would.
+
+Sources whose clock is referenced to UTC (``clock.reference = "utc"`` in the session) carry
+UTC time-of-day stamps; they are moved to the playback time (``utc="playback"``, the default;
+:mod:`companion.session.restamp`), so a live bridge with the same clock setting sees fixes of
+*now*, or written as recorded with ``utc="recorded"`` (``--keep-utc``).
 """
 
 from __future__ import annotations
@@ -42,6 +47,7 @@ from types import TracebackType
 from typing import Any, Literal
 
 from companion.session.format import SessionReader
+from companion.session.restamp import LineRestamper, time_of_day_mapper
 from drivers.codecs.slcan import SlcanDevice, slcan_encode
 from drivers.errors import ConfigError, TransportError
 from drivers.frames import Received
@@ -354,8 +360,13 @@ class Player:
         loop: bool = False,
         start_s: float | None = None,
         end_s: float | None = None,
+        utc: Literal["playback", "recorded"] = "playback",
     ) -> None:
-        """Check the session and mapping; ConfigError/SessionError before anything is opened."""
+        """Check the session and mapping; ConfigError/SessionError before anything is opened.
+
+        ``utc``: UTC time-of-day stamps of UTC-referenced sources moved to the playback time
+        (``"playback"``) or written as recorded (``"recorded"``).
+        """
         if not speed > 0:
             raise ConfigError(f"--speed must be > 0, got {speed}")
         if start_s is not None and start_s < 0:
@@ -388,6 +399,28 @@ class Player:
                 )
             self.specs[name] = spec
         self.unmapped = [n for n in sources if n not in self.specs]
+        if utc not in ("playback", "recorded"):
+            raise ConfigError(f"utc must be 'playback' or 'recorded', got {utc!r}")
+        #: Sources whose UTC stamps are moved to the playback time.
+        self.restamped: list[str] = []
+        self._restampers: dict[str, LineRestamper] = {}
+        utc_sources = [
+            n
+            for n, spec in self.specs.items()
+            if spec.source_kind == "bytes" and sources[n].clock.get("reference") == "utc"
+        ]
+        if utc == "playback" and utc_sources:
+            if self.reader.utc_anchor is None:
+                log.warning(
+                    "%s: the session has no UTC anchor: UTC stamps of %s are played as recorded",
+                    session,
+                    ", ".join(utc_sources),
+                )
+            else:
+                for n in utc_sources:  # recorded from UDP: every record is whole datagrams
+                    udp = sources[n].transport.get("type") == "udp"
+                    self._restampers[n] = LineRestamper(datagrams=udp)
+                self.restamped = utc_sources
         self.speed = speed
         self.loop = loop
         self.start_s = start_s
@@ -435,6 +468,19 @@ class Player:
                 return False
             if remaining > _POLL_SLICE_S:
                 self._poll()
+
+    def _restamp(self, rec: Received, to_playback: Callable[[float], float]) -> Received | None:
+        """``rec`` with its UTC stamps moved to the playback time (None: nothing to write
+        yet, an unfinished line is held); ``rec`` itself for sources not restamped."""
+        restamper = self._restampers.get(rec.source)
+        anchor = self.reader.utc_anchor
+        if restamper is None or anchor is None or rec.can is not None:
+            return rec
+        recorded_unix = anchor[0] + (rec.t_host_s - anchor[1])
+        data = restamper.feed(rec.data, time_of_day_mapper(recorded_unix, to_playback))
+        if not data:
+            return None
+        return Received(rec.source, rec.t_host_s, data)
 
     def _send(self, name: str, out: Output, rec: Received, stats: PlayStats) -> None:
         if rec.can is not None and rec.can.is_error_frame and not out.carries_error_frames:
@@ -487,6 +533,7 @@ class Player:
                 if base is None:
                     base = started + offset if stats.passes else self._clock()
                     t_first = rec.t_host_s
+                    to_playback = self._utc_map(base, t_first)
                 due_rel = (rec.t_host_s - t_first) / self.speed
                 due = base + due_rel
                 if not self._wait_until(due, stop):
@@ -494,9 +541,15 @@ class Player:
                     break
                 # Lateness is taken as the write starts: what follows is the line's own time.
                 stats.lateness.add(self._clock() - due)
-                self._send(rec.source, out, rec, stats)
+                to_send = self._restamp(rec, to_playback)
+                if to_send is not None:
+                    self._send(rec.source, out, to_send, stats)
                 last_due_rel = due_rel
                 played += 1
+            for name, restamper in self._restampers.items():
+                rest = restamper.flush()  # an unfinished last line: as recorded
+                if rest and name in self.outputs:
+                    self._send(name, self.outputs[name], Received(name, t_first, rest), stats)
             if stats.passes == 0:
                 stats.torn_lines = len(self.reader.torn)
             if stats.stopped:
@@ -509,6 +562,15 @@ class Player:
         self._poll()
         stats.duration_s = self._clock() - started
         return stats
+
+    def _utc_map(self, base: float, t_first: float) -> Callable[[float], float]:
+        """Recorded Unix seconds -> playback Unix seconds for a pass whose first record (host
+        time ``t_first``) is due at ``base`` on the monotonic clock."""
+        anchor = self.reader.utc_anchor
+        wall_base = time.time() + (base - self._clock())
+        u_first = 0.0 if anchor is None else anchor[0] + (t_first - anchor[1])
+        speed = self.speed
+        return lambda u: wall_base + (u - u_first) / speed
 
     def close(self) -> None:
         """Close every output (removes pty links)."""
@@ -542,6 +604,7 @@ def play_session(
     wait_ready_s: float = 0.0,
     stop_event: threading.Event | None = None,
     on_open: Callable[[Mapping[str, str]], None] | None = None,
+    utc: Literal["playback", "recorded"] = "playback",
 ) -> PlayStats:
     """Open the outputs, call ``on_open(source -> description)``, wait ``wait_ready_s``, play.
 
@@ -549,7 +612,9 @@ def play_session(
     that cannot be opened). Errors while writing are counted in the returned stats instead.
     """
     stop = stop_event or threading.Event()
-    with Player(path, mapping, speed=speed, loop=loop, start_s=start_s, end_s=end_s) as player:
+    with Player(
+        path, mapping, speed=speed, loop=loop, start_s=start_s, end_s=end_s, utc=utc
+    ) as player:
         opened = player.open()
         if on_open is not None:
             on_open(opened)

@@ -12,6 +12,8 @@ Public API (kept small on purpose, other codecs import it):
 * :func:`build_sentence` -- the inverse: body to ``$body*HH\\r\\n``.
 * :func:`parse_decimal` -- a strict fixed-point number field.
 * :func:`hhmmss_to_seconds` / :func:`seconds_to_hhmmss` -- UTC time of day fields.
+* :func:`restamp_time_of_day` -- the same sentence with another time of day (``companion
+  play`` moves recorded UTC stamps to the playback time with it).
 * :func:`decode_lines` -- turn framer output into frames and counted rejections.
 
 Every parse function raises only :class:`drivers.errors.ParseError` subclasses, each with
@@ -195,6 +197,62 @@ def seconds_to_hhmmss(t_s: float, decimals: int = 3) -> str:
     whole, frac = divmod(sec_ticks, scale)
     text = f"{hh:02d}{mm:02d}{whole:02d}"
     return f"{text}.{frac:0{decimals}d}" if decimals else text
+
+
+#: Sentences whose first field is the UTC time of day: ``xxGGA`` (any talker) and the USBL
+#: sentences ``$PSONLLD`` / ``$PSIMSSB`` (:mod:`drivers.codecs.usbl`).
+TIME_OF_DAY_FIRST = frozenset({"GGA", "PSONLLD", "PSIMSSB"})
+
+
+def _time_first(address: bytes) -> bool:
+    a = address.decode("ascii", "replace")
+    return a in TIME_OF_DAY_FIRST or (len(a) == 5 and a[2:] in TIME_OF_DAY_FIRST)
+
+
+def restamp_time_of_day(line: bytes, new_time: Callable[[float], float]) -> bytes:
+    """``line`` with the UTC time of day in its first field replaced by
+    ``new_time(old seconds of day) mod 86400``, written with the same number of decimals, and
+    its checksum recomputed: the line keeps its length (bytes around it, a ``\r\n``, stay).
+
+    Only sentences of :data:`TIME_OF_DAY_FIRST` are touched; any other line, a line whose
+    first field is empty or not ``hhmmss[.s]``, or whose checksum is there but wrong or
+    malformed, is returned unchanged (a corrupt capture stays corrupt); a line without ``*``
+    is rewritten without one. Pure: no clock, no I/O.
+    """
+    start = line.find(b"$")
+    if start < 0:
+        return line
+    comma = line.find(b",", start)
+    if comma < 0 or not _time_first(line[start + 1 : comma]):
+        return line
+    end = comma + 1
+    while end < len(line) and line[end : end + 1] not in (b",", b"*", b"\r", b"\n"):
+        end += 1
+    field = line[comma + 1 : end].decode("ascii", "replace")
+    m = _HHMMSS.fullmatch(field)
+    if m is None:
+        return line
+    star = line.find(b"*", end)
+    if star >= 0:
+        cs = line[star + 1 : star + 3]
+        if len(cs) != 2 or not is_hex(cs) or int(cs, 16) != nmea_xor(line[start + 1 : star]):
+            return line
+    try:
+        old = hhmmss_to_seconds(field)
+    except ParseError:
+        return line
+    decimals = len(field) - field.index(".") - 1 if "." in field else 0
+    t = new_time(old) % SECONDS_PER_DAY
+    text = seconds_to_hhmmss(t, decimals)
+    if len(text) != len(field):  # cannot happen for hhmmss.s...; keep the length promise
+        return line
+    out = line[: comma + 1] + text.encode("ascii") + line[end:]
+    if star >= 0:
+        body = out[start + 1 : star]
+        lower = any(c in b"abcdef" for c in line[star + 1 : star + 3])
+        cs_text = f"{nmea_xor(body):02x}" if lower else f"{nmea_xor(body):02X}"
+        out = out[: star + 1] + cs_text.encode("ascii") + out[star + 3 :]
+    return out
 
 
 def _discard_detail(d: Discard) -> str:
