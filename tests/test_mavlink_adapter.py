@@ -37,6 +37,7 @@ from companion.mavlink.bench_autopilot import BenchAutopilot
 from companion.mavlink.geo import ardupilot_ne, ardupilot_offset
 from companion.mavlink.gpstime import gps_week_time
 from companion.mavlink.link import parse_connection
+from companion.mavlink.messages import vision_covariance
 from drivers.errors import ConfigError
 from drivers.geodesy import GeoPoint, LocalFrame
 
@@ -267,17 +268,13 @@ def test_decoded_messages_match_the_solution(session_factory: Any) -> None:
     x, y = ardupilot_ne(OURS, lat, lon)
     assert (vpe.x, vpe.y, vpe.z) == pytest.approx((x, y, 4.25), abs=1e-3)
     assert vpe.yaw == pytest.approx(math.radians(-160.0), abs=1e-6)
-    want = [0.0] * 21
-    want[0], want[1], want[2], want[6], want[7], want[11], want[20] = (
-        0.64,
-        0.05,
-        0.001,
-        0.36,
-        0.002,
-        0.0004,
-        0.0009,
-    )
-    assert vpe.covariance == pytest.approx(want, rel=1e-6, abs=1e-12)
+    # The covariance as ArduPilot reads it (cube-root rule by default): posErr is our
+    # worst-axis sigma, angErr our yaw sigma; the estimator's shape is kept.
+    assert vpe.covariance == pytest.approx(vision_covariance(sol, 0.0009), rel=1e-6, abs=1e-12)
+    cb = vpe.covariance
+    assert (cb[0] ** 2 + cb[6] ** 2 + cb[11] ** 2) ** (1 / 3) == pytest.approx(sigma, rel=1e-6)
+    assert (cb[20] ** 2) ** (1 / 3) == pytest.approx(0.03, rel=1e-6)
+    assert cb[1] / cb[0] == pytest.approx(0.05 / 0.64, rel=1e-6) and cb[11] == pytest.approx(0.0004)
     assert vpe.reset_counter == 1  # the solution was a deliberate jump
     # VISION_SPEED_ESTIMATE
     assert (vse.x, vse.y, vse.z) == pytest.approx((0.4, -0.3, 0.05))
@@ -285,6 +282,67 @@ def test_decoded_messages_match_the_solution(session_factory: Any) -> None:
     assert vse.reset_counter == 1
     st = s.adapter.status()
     assert st.reset_counter == 1 and st.latency_s == pytest.approx(0.0, abs=1e-9)
+
+
+@pytest.mark.parametrize("rule", ["cbrt", "sqrt"])
+def test_sent_uncertainty_is_what_ardupilot_reads_for_every_solution(
+    session_factory: Any, rule: str
+) -> None:
+    """Decoded on the peer: ArduPilot's posErr (by the configured firmware rule) and
+    GPS_INPUT's horiz_accuracy equal each solution's horizontal sigma within 1 %."""
+    peer = autopilot(origin=OURS)
+    s = session_factory(peer, config(peer, vision_pos_err_rule=rule))
+    s.run(1.0)
+    sols: dict[float, NavSolution] = {}
+
+    def growing(t: float) -> NavSolution:
+        k = len(sols)
+        sigma_n, sigma_e = 0.05 + 0.02 * k, 0.03 + 0.01 * k  # 5 cm .. over 1 m
+        sol = NavSolution.from_variances(t, 0.1 * k, -0.05 * k, 2.0, (sigma_n**2, sigma_e**2, 0.0025))
+        sols[round(WALL0 + (t - 1000.0), 6)] = sol
+        return sol
+
+    s.run(3.0, growing)
+    vpes, gpss = peer.of("VISION_POSITION_ESTIMATE"), peer.of("GPS_INPUT")
+    assert len(vpes) >= 25 and len(gpss) >= 12
+    for m in vpes:
+        want = sols[round(m.usec / 1e6, 6)].horizontal_sigma_m
+        c = m.covariance
+        if rule == "cbrt":
+            pos_err = (c[0] ** 2 + c[6] ** 2 + c[11] ** 2) ** (1 / 3)
+        else:
+            pos_err = math.sqrt(c[0] + c[6] + c[11])
+        assert pos_err == pytest.approx(want, rel=0.01)
+    for m in gpss:
+        want = sols[round(m.time_usec / 1e6, 6)].horizontal_sigma_m
+        assert m.horiz_accuracy == pytest.approx(want, rel=0.01)
+        assert m.hdop == pytest.approx(want, rel=0.01)  # HDOP 1 per metre (gps_hdop_uere_m)
+
+
+def test_latency_per_output_and_the_delay_parameters(session_factory: Any) -> None:
+    """Solutions 30 ms old when they arrive (20 Hz): every message goes out with the
+    solution that was just submitted (none later and older from a poll), so the minimum,
+    median and p95 latency are 30 ms and both delay parameters are 30."""
+    peer = autopilot(origin=OURS)
+    cfg = config(
+        peer,
+        outputs=(Output.GPS_INPUT, Output.VISION_POSITION_ESTIMATE, Output.VISION_SPEED_ESTIMATE),
+    )
+    s = session_factory(peer, cfg)
+    s.run(1.0)
+    s.run(5.0, lambda t: moving(t - 0.03))
+    st = s.adapter.status()
+    assert set(st.latency) == {o.value for o in cfg.outputs}
+    for name, lat in st.latency.items():
+        assert lat.n >= 20, name
+        assert lat.min_s == pytest.approx(0.03, abs=1e-6), name
+        assert lat.median_s == pytest.approx(0.03, abs=1e-6), name
+        assert lat.p95_s == pytest.approx(0.03, abs=1e-6), name
+        assert lat.wire_s == 0.0  # UDP
+    assert dict(st.recommended_params) == {"VISO_DELAY_MS": 30, "GPS1_DELAY_MS": 30}
+    # Rates unchanged by sending on submit: 10 Hz and 5 Hz from the 20 Hz estimator.
+    assert len(peer.of("VISION_POSITION_ESTIMATE")) == pytest.approx(50, abs=2)
+    assert len(peer.of("GPS_INPUT")) == pytest.approx(25, abs=2)
 
 
 def test_missing_depth_uses_the_autopilots(session_factory: Any) -> None:

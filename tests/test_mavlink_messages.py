@@ -13,6 +13,7 @@ from hypothesis import strategies as st
 from pymavlink.dialects.v20 import ardupilotmega as mav2
 
 from companion.fusion.solution import NavSolution
+from companion.mavlink.config import PosErrRule
 from companion.mavlink.geo import (
     ARDUPILOT_SCALING_M_PER_E7,
     VehicleFrame,
@@ -25,6 +26,7 @@ from companion.mavlink.messages import (
     HDOP_MAX,
     YAW_VARIANCE_UNKNOWN_RAD2,
     GpsQualityMap,
+    ardupilot_errors,
     build_gps_input,
     build_heartbeat,
     build_request_message,
@@ -285,19 +287,44 @@ def test_gps_quality_mapping(sigma: float, sats: int, hdop: float) -> None:
 # ---------------------------------------------------------------- VISION_*
 
 
-def test_vision_covariance_layout() -> None:
+def test_vision_covariance_layout_and_what_ardupilot_reads() -> None:
     c = ((0.81, 0.1, 0.01), (0.1, 0.64, 0.01), (0.01, 0.01, 0.0004))
     s = NavSolution(1.0, 0.0, 0.0, 2.0, c)
-    cov = vision_covariance(s, 0.05)
-    assert len(cov) == 21
-    expected = {0: 0.81, 1: 0.1, 2: 0.01, 6: 0.64, 7: 0.01, 11: 0.0004, 20: 0.05}
-    for k in range(21):
-        assert cov[k] == pytest.approx(expected.get(k, 0.0)), k
-    # What ArduPilot derives from it (GCS_Common): posErr = sqrt(c0 + c6 + c11),
-    # angErr = sqrt(c15 + c18 + c20): finite, and angErr is our yaw sigma.
-    assert math.sqrt(cov[0] + cov[6] + cov[11]) == pytest.approx(math.sqrt(0.81 + 0.64 + 0.0004))
-    assert math.sqrt(cov[15] + cov[18] + cov[20]) == pytest.approx(math.sqrt(0.05))
-    assert all(math.isfinite(v) for v in cov)
+    sigma = s.horizontal_sigma_m  # the worst horizontal axis: sqrt(0.8655...) m
+    assert sigma == pytest.approx(math.sqrt(0.725 + math.sqrt(0.085**2 + 0.01)))
+    for rule in PosErrRule:
+        cov = vision_covariance(s, 0.05, rule)
+        assert len(cov) == 21 and all(math.isfinite(v) for v in cov)
+        # Only the position block, roll/pitch (0) and yaw: attitude cross terms stay 0.
+        assert all(cov[k] == 0.0 for k in range(21) if k not in (0, 1, 2, 6, 7, 11, 20))
+        # The estimator's shape is kept (one factor on the horizontal block) ...
+        assert cov[1] / cov[0] == pytest.approx(0.1 / 0.81) and cov[6] / cov[0] == pytest.approx(
+            0.64 / 0.81
+        )
+        assert cov[11] == pytest.approx(0.0004)  # the honest depth variance
+        # ... and ArduPilot's one number is our sigma, its angle error our yaw sigma.
+        pos_err, ang_err = ardupilot_errors(cov, rule)
+        assert pos_err == pytest.approx(sigma, rel=1e-12)
+        assert ang_err == pytest.approx(math.sqrt(0.05), rel=1e-12)
+    cb = vision_covariance(s, 0.05, PosErrRule.CBRT)
+    assert (cb[0] ** 2 + cb[6] ** 2 + cb[11] ** 2) ** (1 / 3) == pytest.approx(sigma)
+    sq = vision_covariance(s, 0.05, PosErrRule.SQRT)
+    assert math.sqrt(sq[0] + sq[6] + sq[11]) == pytest.approx(sigma)
+    # The variances sent as they are (the old layout): ArduPilot 4.5 reads 1.02 m, not 0.925.
+    assert (0.81**2 + 0.64**2 + 0.0004**2) ** (1 / 3) == pytest.approx(1.0214, abs=1e-4)
+    assert sigma == pytest.approx(0.9253, abs=1e-4)
+
+
+@pytest.mark.parametrize("rule", list(PosErrRule))
+@pytest.mark.parametrize("sigma", [0.001, 0.01, 0.05, 0.3, 1.0, 7.0, 99.0])
+def test_vision_covariance_matches_ardupilot_at_every_scale(rule: PosErrRule, sigma: float) -> None:
+    """Tiny sigmas too: a depth variance that alone exceeds what posErr allows is cut."""
+    s = NavSolution.from_variances(1.0, 0.0, 0.0, 2.0, (sigma**2, 0.25 * sigma**2, 0.0025))
+    cov = vision_covariance(s, math.radians(2.0) ** 2, rule)
+    pos_err, ang_err = ardupilot_errors(cov, rule)
+    assert pos_err == pytest.approx(sigma, rel=1e-9)
+    assert ang_err == pytest.approx(math.radians(2.0), rel=1e-9)
+    assert 0.0 <= cov[11] <= 0.0025 and cov[6] == pytest.approx(0.25 * cov[0])
 
 
 def test_vision_position_estimate_on_the_wire() -> None:
@@ -312,8 +339,9 @@ def test_vision_position_estimate_on_the_wire() -> None:
     assert m.yaw == pytest.approx(math.radians(-10.0), abs=1e-6)
     # Extension fields (covariance, reset_counter) survive MAVLink 2 packing.
     assert m.reset_counter == 1  # 257 mod 256
-    assert m.covariance[0] == pytest.approx(0.81) and m.covariance[6] == pytest.approx(0.64)
-    assert m.covariance[11] == pytest.approx(0.0004) and m.covariance[20] == pytest.approx(0.002)
+    want = vision_covariance(s, 0.002)
+    assert list(m.covariance) == pytest.approx(want, rel=1e-6)
+    assert ardupilot_errors(m.covariance, PosErrRule.CBRT)[0] == pytest.approx(0.9, rel=1e-6)
 
 
 def test_vision_position_yaw_fallbacks() -> None:
@@ -328,10 +356,14 @@ def test_vision_position_yaw_fallbacks() -> None:
         attitude_yaw_variance_rad2=0.003,
     )
     assert (m.roll, m.pitch, m.yaw) == pytest.approx((0.1, -0.2, 1.5))
-    assert m.covariance[20] == pytest.approx(0.003)
+    # angErr (cbrt of c20^2) is the fallback's yaw sigma.
+    assert ardupilot_errors(m.covariance, PosErrRule.CBRT)[1] == pytest.approx(math.sqrt(0.003))
     m = build_vision_position_estimate(s, vf, unix_valid_s=T_2017, reset_counter=0)
     assert (m.roll, m.pitch, m.yaw) == (0.0, 0.0, 0.0)
-    assert m.covariance[20] == pytest.approx(YAW_VARIANCE_UNKNOWN_RAD2)
+    # "Unknown" yaw: angErr pi rad, which ArduPilot clamps to its 1.5 rad "no information".
+    assert ardupilot_errors(m.covariance, PosErrRule.CBRT)[1] == pytest.approx(
+        math.sqrt(YAW_VARIANCE_UNKNOWN_RAD2), rel=1e-6
+    )
     nan_z = ((0.25, 0.0, math.nan), (0.0, 0.25, math.nan), (math.nan, math.nan, math.nan))
     with pytest.raises(ValueError, match="down_m"):
         build_vision_position_estimate(
@@ -371,7 +403,8 @@ def test_wire_roundtrip_property(n: float, e: float, d: float, var: float, reset
     vpe = roundtrip(build_vision_position_estimate(s, vf, unix_valid_s=T_2017, reset_counter=reset))
     assert (vpe.x, vpe.y, vpe.z) == pytest.approx(vf.vehicle_ned(n, e, d), abs=1e-3)
     assert vpe.reset_counter == reset % 256
-    assert vpe.covariance[0] == pytest.approx(var, rel=1e-6)
+    pos_err, _ = ardupilot_errors(vpe.covariance, PosErrRule.CBRT)
+    assert pos_err == pytest.approx(math.sqrt(var), rel=1e-5)  # float32 on the wire
 
 
 # ---------------------------------------------------------------- small messages

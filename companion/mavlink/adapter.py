@@ -44,6 +44,7 @@ from companion.mavlink.config import (
 )
 from companion.mavlink.geo import VehicleFrame
 from companion.mavlink.gpstime import gps_week_time
+from companion.mavlink.latency import LatencyStats, LatencyTracker
 from companion.mavlink.link import Link, LinkKind, open_link
 from companion.mavlink.messages import (
     GpsQualityMap,
@@ -71,8 +72,15 @@ from drivers.geodesy import GeoPoint, LocalFrame
 
 #: Datagrams / chunks read without waiting after the first one in a poll.
 _MAX_DRAIN = 256
-#: Send up to this fraction of a period early (the service loop ticks at its own rate).
+#: A solution handed over by :meth:`MavlinkAdapter.submit` is sent up to this fraction of a
+#: period early ...
 _EARLY_FRACTION = 0.2
+#: ... or up to one solution interval early, at most this fraction of a period: a fresh
+#: solution goes out when it arrives if the output falls due before the next one is expected.
+#: From :meth:`MavlinkAdapter.poll` an output goes out only once it is due (an estimator slower
+#: than the output rate, a stale re-send): the newest solution then, never an older one early.
+#: So the latency is the solution's own age, not that plus a wait for the next poll.
+_EARLY_MAX_FRACTION = 0.5
 #: An ATTITUDE older than this (s) is not used as the fallback yaw.
 _ATTITUDE_MAX_AGE_S = 1.0
 #: Unix time of the MAVLink signing epoch (2015-01-01), and its tick (10 us).
@@ -119,8 +127,11 @@ class MavlinkStatus:
     ``sent``/``received``: packets per message name. ``skipped``: ``"<output>:<reason>"`` ->
     number of solutions not sent for that reason (``stale``, ``fix_invalid``, ``link_down``,
     ``no_vehicle_origin``, ``no_depth``, ...; each solution counted once per reason).
-    ``latency_s`` (last, min, max): age of a fresh solution when it was sent, the figure behind
-    GPS1_DELAY_MS / VISO_DELAY_MS.
+    ``latency_s`` (last, min, max): age of a fresh solution when it was sent, any output;
+    ``latency``: per output, min / median / p95 / max over the recent sends
+    (:class:`~companion.mavlink.latency.LatencyStats`); ``recommended_params``: the ArduPilot
+    delay parameters that follow (``VISO_DELAY_MS``, ``GPS1_DELAY_MS``: the minimum latency,
+    see :mod:`companion.mavlink.latency`).
     """
 
     connection: str
@@ -153,6 +164,8 @@ class MavlinkStatus:
     latency_s: float | None
     min_latency_s: float | None
     max_latency_s: float | None
+    latency: Mapping[str, LatencyStats]
+    recommended_params: Mapping[str, int]
     last_statustext: StatusText | None
     autopilot: AutopilotState
     signing: bool
@@ -261,6 +274,7 @@ class MavlinkAdapter:
         )
         self._events: list[MavlinkEvent] = []
         self._latest: NavSolution | None = None
+        self._intervals_s: deque[float] = deque(maxlen=16)
         self._next_due: dict[Output, float | None] = dict.fromkeys(config.outputs)
         self._last_sent_t: dict[Output, float | None] = dict.fromkeys(config.outputs)
         self._last_skip: dict[Output, tuple[float, str]] = {}
@@ -274,6 +288,8 @@ class MavlinkAdapter:
         self._latency: float | None = None
         self._min_latency: float | None = None
         self._max_latency: float | None = None
+        baud = self._link.endpoint.baudrate if self._link.endpoint.kind is LinkKind.SERIAL else None
+        self._latencies = {out: LatencyTracker(baud) for out in config.outputs}
         self._statustext_id = 0
         self._commands: deque[_Command] = deque()
         self._inflight: _Command | None = None
@@ -335,10 +351,12 @@ class MavlinkAdapter:
         if self._latest is not None and solution.t_valid_s <= self._latest.t_valid_s:
             self._skipped["submit:not_newer"] += 1
             return
+        if self._latest is not None:
+            self._intervals_s.append(solution.t_valid_s - self._latest.t_valid_s)
         self._latest = solution
         if solution.reset:
             self._reset_counter += 1
-        self._send_due(self._clock())
+        self._send_due(self._clock(), submitted=True)
 
     def announce(self, severity: int, text: str) -> None:
         """Send a STATUSTEXT (severity 0..7, MAV_SEVERITY_*) to the vehicle.
@@ -399,11 +417,36 @@ class MavlinkAdapter:
             latency_s=self._latency,
             min_latency_s=self._min_latency,
             max_latency_s=self._max_latency,
+            latency=MappingProxyType(self._latency_stats()),
+            recommended_params=MappingProxyType(self._recommended_params()),
             last_statustext=last_text[-1] if last_text else None,
             autopilot=self._tracker.state(),
             signing=self._signing,
             tlog_path=str(self._tlog.path) if self._tlog and self._tlog.path else None,
         )
+
+    def _latency_stats(self) -> dict[str, LatencyStats]:
+        out: dict[str, LatencyStats] = {}
+        for o, tracker in self._latencies.items():
+            st = tracker.stats()
+            if st is not None:
+                out[o.value] = st
+        return out
+
+    def _recommended_params(self) -> dict[str, int]:
+        """ArduPilot's delay parameters from the minimum latency of the outputs they apply to
+        (VISO_DELAY_MS: VISION_POSITION_ESTIMATE, else VISION_SPEED_ESTIMATE)."""
+        stats = self._latency_stats()
+        out: dict[str, int] = {}
+        for param, outputs in (
+            ("VISO_DELAY_MS", (Output.VISION_POSITION_ESTIMATE, Output.VISION_SPEED_ESTIMATE)),
+            ("GPS1_DELAY_MS", (Output.GPS_INPUT,)),
+        ):
+            for o in outputs:
+                if o.value in stats:
+                    out[param] = stats[o.value].recommended_delay_ms
+                    break
+        return out
 
     def close(self) -> None:
         """Close the link and the tlog. Further calls do nothing."""
@@ -441,7 +484,7 @@ class MavlinkAdapter:
     ) -> None:
         self._events.append(MavlinkEvent(kind, now, text, severity))
 
-    def _send_due(self, now: float) -> None:
+    def _send_due(self, now: float, submitted: bool = False) -> None:
         sol = self._latest
         if sol is None:
             return
@@ -455,10 +498,18 @@ class MavlinkAdapter:
                 f"solution age {age:.2f} s (stale after {self._cfg.stale_after_s:g} s, "
                 f"policy {self._cfg.stale_policy.value})",
             )
+        interval = (
+            sorted(self._intervals_s)[len(self._intervals_s) // 2] if self._intervals_s else 0.0
+        )
         for out in self._cfg.outputs:
             period = self._cfg.period_s(out)
             due = self._next_due[out]
-            if due is not None and now < due - _EARLY_FRACTION * period:
+            early = (
+                min(_EARLY_MAX_FRACTION * period, max(_EARLY_FRACTION * period, interval))
+                if submitted
+                else 0.0
+            )
+            if due is not None and now < due - early:
                 continue
             reason = self._try_send(out, sol, now, age, stale)
             if reason is None:
@@ -522,6 +573,7 @@ class MavlinkAdapter:
                     reset_counter=self._reset_counter,
                     attitude_rad=self._fallback_attitude(now),
                     attitude_yaw_variance_rad2=self._cfg.attitude_yaw_variance_rad2,
+                    rule=self._cfg.vision_pos_err_rule,
                 )
             else:  # velocity is the same in every NED frame: no origin needed
                 if s.velocity_ned_mps is None:
@@ -540,6 +592,7 @@ class MavlinkAdapter:
             self._min_latency = min(
                 self._latency if self._min_latency is None else self._min_latency, self._latency
             )
+            self._latencies[out].add(self._latency, len(self._sink.last_buf))
         return None
 
     def _with_autopilot_depth(self, s: NavSolution) -> NavSolution | None:

@@ -13,14 +13,103 @@ Used by ``companion demo``, the end-to-end tests and the adapter's tests; bound 
 
 from __future__ import annotations
 
+import itertools
+import math
 import socket
 import time
 from collections import Counter
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from typing import Any
 
 from pymavlink.dialects.v20 import ardupilotmega as mav2
 
-from drivers.geodesy import GeoPoint
+from companion.mavlink.config import PosErrRule
+from companion.mavlink.geo import ardupilot_offset
+from companion.mavlink.messages import ardupilot_errors
+from drivers.geodesy import GeoPoint, LocalFrame
+
+
+@dataclass(frozen=True, slots=True)
+class ReceivedPosition:
+    """One position message as the autopilot reads it, back in the bridge's local frame.
+
+    ``t_valid_s``: its time of validity on the bridge's monotonic clock (from ``usec`` /
+    ``time_usec`` and the session's UTC anchor); ``sigma_m``: what ArduPilot takes as the
+    standard deviation of each horizontal axis (VISION_POSITION_ESTIMATE: posErr by the
+    firmware's rule, before its clamps; GPS_INPUT: ``horiz_accuracy``); ``reset_counter``:
+    VISION_POSITION_ESTIMATE's (None for GPS_INPUT).
+    """
+
+    t_valid_s: float
+    north_m: float
+    east_m: float
+    sigma_m: float
+    reset_counter: int | None
+
+
+@dataclass(frozen=True)
+class TrackAssessment:
+    """What the received positions are worth against a reference (metres).
+
+    ``beyond_3sigma``: share of messages whose horizontal error exceeds 3 ``sigma_m`` (1.1 %
+    for a consistent 2-D Gaussian); ``max_step_ratio``: the largest distance between two
+    consecutive messages over the later one's ``sigma_m``, steps with a bumped reset_counter
+    left out (``resets`` of them).
+    """
+
+    n: int
+    rmse_m: float
+    p95_m: float
+    max_m: float
+    beyond_3sigma: float
+    median_sigma_m: float
+    max_step_m: float
+    max_step_ratio: float
+    resets: int
+
+
+def assess_track(
+    received: Sequence[ReceivedPosition],
+    reference: Callable[[float], tuple[float, float] | None],
+) -> TrackAssessment:
+    """Score ``received`` against ``reference(t) -> (north_m, east_m)`` (None: no reference at
+    that time; such messages count for the steps only). Raises ValueError when nothing could
+    be scored."""
+    errors: list[float] = []
+    beyond = 0
+    for r in received:
+        ref = reference(r.t_valid_s)
+        if ref is None:
+            continue
+        err = math.hypot(r.north_m - ref[0], r.east_m - ref[1])
+        errors.append(err)
+        beyond += err > 3.0 * r.sigma_m
+    if not errors:
+        raise ValueError("assess_track: no message has a reference")
+    max_step = max_ratio = 0.0
+    resets = 0
+    for a, b in itertools.pairwise(received):
+        step = math.hypot(b.north_m - a.north_m, b.east_m - a.east_m)
+        if b.reset_counter is not None and b.reset_counter != a.reset_counter:
+            resets += 1
+            continue
+        max_step = max(max_step, step)
+        max_ratio = max(max_ratio, step / b.sigma_m if b.sigma_m > 0 else math.inf)
+    errors.sort()
+    n = len(errors)
+    sigmas = sorted(r.sigma_m for r in received)
+    return TrackAssessment(
+        n=n,
+        rmse_m=math.sqrt(sum(e * e for e in errors) / n),
+        p95_m=errors[min(n - 1, math.ceil(0.95 * n) - 1)],
+        max_m=errors[-1],
+        beyond_3sigma=beyond / n,
+        median_sigma_m=sigmas[len(sigmas) // 2],
+        max_step_m=max_step,
+        max_step_ratio=max_ratio,
+        resets=resets,
+    )
 
 
 class BenchAutopilot:
@@ -203,6 +292,39 @@ class BenchAutopilot:
         """(receive time, message) of one type (the ``now_s`` clock given to :meth:`pump`)."""
         pairs = zip(self.recv_times, self.received, strict=True)
         return [(t, m) for t, m in pairs if m.get_type() == kind]
+
+    def positions(
+        self,
+        kind: str,
+        frame: LocalFrame,
+        utc_anchor: tuple[float, float],
+        rule: PosErrRule = PosErrRule.CBRT,
+    ) -> list[ReceivedPosition]:
+        """The VISION_POSITION_ESTIMATE or GPS_INPUT messages received, as the autopilot reads
+        them (:class:`ReceivedPosition`), in ``frame``. ``utc_anchor``: (Unix s, monotonic s)
+        of the same instant (the session's). VISION_POSITION_ESTIMATE needs the vehicle origin
+        (ValueError without one); its NED is read back with ArduPilot's own spherical offset.
+        """
+        unix0, mono0 = utc_anchor
+        out: list[ReceivedPosition] = []
+        if kind == "VISION_POSITION_ESTIMATE":
+            if self.origin is None:
+                raise ValueError("BenchAutopilot.positions: no vehicle origin")
+            vehicle = GeoPoint(self.origin[0] / 1e7, self.origin[1] / 1e7, self.origin[2] / 1e3)
+            for m in self.of(kind):
+                lat, lon = ardupilot_offset(vehicle, m.x, m.y)
+                n, e = frame.to_local(lat, lon)
+                pos_err, _ = ardupilot_errors(m.covariance, rule)
+                t = mono0 + m.usec / 1e6 - unix0
+                out.append(ReceivedPosition(t, n, e, pos_err, int(m.reset_counter)))
+        elif kind == "GPS_INPUT":
+            for m in self.of(kind):
+                n, e = frame.to_local(m.lat / 1e7, m.lon / 1e7)
+                t = mono0 + m.time_usec / 1e6 - unix0
+                out.append(ReceivedPosition(t, n, e, float(m.horiz_accuracy), None))
+        else:
+            raise ValueError(f"BenchAutopilot.positions: {kind} carries no position")
+        return out
 
     def close(self) -> None:
         self.drop()

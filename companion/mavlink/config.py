@@ -45,6 +45,19 @@ class StalePolicy(enum.Enum):
     INFLATE = "inflate"
 
 
+class PosErrRule(enum.Enum):
+    """How the autopilot's firmware turns VISION_POSITION_ESTIMATE's covariance into its one
+    position error (GCS_Common.cpp ``handle_common_vision_position_estimate_data``).
+
+    CBRT: ``cbrt(c0^2 + c6^2 + c11^2)``, ArduPilot 4.1 .. 4.6 (PR #14516, June 2020; ArduSub
+    4.5 stable). SQRT: ``sqrt(c0 + c6 + c11)``, ArduPilot master since PR #32084 (February
+    2026). The adapter sets the covariance so that either gives our horizontal sigma.
+    """
+
+    CBRT = "cbrt"
+    SQRT = "sqrt"
+
+
 def _default_rates() -> Mapping[Output, float]:
     return MappingProxyType(
         {
@@ -118,6 +131,7 @@ class MavlinkConfig:
     gps_satellites_poor: int = opt(4, lo=0, hi=5)
     gps_send_yaw: bool = False
     attitude_yaw_variance_rad2: float = opt(math.radians(3.0) ** 2, lo=0.0)
+    vision_pos_err_rule: PosErrRule = PosErrRule.CBRT
     autopilot_depth_variance_m2: float = opt(0.01, lo=0.0)
     request_rates_hz: Mapping[str, float] = opt(lo=0.0, default_factory=_default_requests)
     command_timeout_s: float = opt(1.0, lo=0.0, lo_open=True)
@@ -136,6 +150,8 @@ class MavlinkConfig:
         if not outs:
             raise ConfigError("mavlink.outputs: name at least one output")
         object.__setattr__(self, "outputs", outs)
+        # Built in code with the value ("cbrt"): the enum, as from a config table.
+        object.__setattr__(self, "vision_pos_err_rule", PosErrRule(self.vision_pos_err_rule))
         rates = {**_default_rates(), **dict(self.rates_hz)}
         object.__setattr__(self, "rates_hz", MappingProxyType(rates))
         if self.system_id == 255:

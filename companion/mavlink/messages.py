@@ -18,6 +18,7 @@ from dataclasses import dataclass
 from pymavlink.dialects.v20 import ardupilotmega as mav2
 
 from companion.fusion.solution import Matrix3, NavSolution
+from companion.mavlink.config import PosErrRule
 from companion.mavlink.geo import VehicleFrame, to_e7
 from drivers.geodesy import GeoPoint, LocalFrame
 
@@ -28,6 +29,8 @@ HDOP_MAX = 99.99
 #: Yaw variance (rad^2) sent when nothing at all is known about heading: ArduPilot clamps the
 #: resulting angErr to 1.5 rad, i.e. "no information".
 YAW_VARIANCE_UNKNOWN_RAD2 = math.pi**2
+
+
 def inflate(solution: NavSolution, age_s: float, growth_mps: float) -> NavSolution:
     """The solution as an honest statement about *now*, ``age_s`` after it was valid.
 
@@ -148,24 +151,66 @@ def build_gps_input(
     )
 
 
-def vision_covariance(solution: NavSolution, yaw_variance_rad2: float) -> list[float]:
-    """VISION_POSITION_ESTIMATE's covariance[21]: row-major upper triangle of the 6x6 pose
-    covariance (x, y, z, roll, pitch, yaw).
+def ardupilot_errors(cov21: Sequence[float], rule: PosErrRule) -> tuple[float, float]:
+    """(posErr, angErr) as ArduPilot derives them from a VISION_POSITION_ESTIMATE covariance,
+    before its clamps (GCS_Common.cpp ``handle_common_vision_position_estimate_data``)."""
+    c = cov21
+    if rule is PosErrRule.CBRT:
+        return (
+            (c[0] ** 2 + c[6] ** 2 + c[11] ** 2) ** (1.0 / 3.0),
+            (c[15] ** 2 + c[18] ** 2 + c[20] ** 2) ** (1.0 / 3.0),
+        )
+    return math.sqrt(c[0] + c[6] + c[11]), math.sqrt(c[15] + c[18] + c[20])
 
-    Position block from the solution (z terms included: ArduPilot's posErr is
-    sqrt(c0 + c6 + c11)); position/attitude cross terms 0; roll and pitch variances 0
-    (ArduPilot uses only yaw, and angErr = sqrt(c15 + c18 + c20) then equals our yaw sigma); yaw
-    variance as given. Never NaN once c0 is finite: ArduPilot would raise an internal error
-    (constraining NaN) and use the midpoint of its clamp range.
+
+def vision_covariance(
+    solution: NavSolution, yaw_variance_rad2: float, rule: PosErrRule = PosErrRule.CBRT
+) -> list[float]:
+    """VISION_POSITION_ESTIMATE's covariance[21]: row-major upper triangle of the 6x6 pose
+    covariance (x, y, z, roll, pitch, yaw), chosen so that ArduPilot reads our uncertainty.
+
+    ArduPilot reduces the message to two numbers (GCS_Common.cpp,
+    ``handle_common_vision_position_estimate_data``) and uses posErr as the standard deviation
+    of *each* horizontal axis (and angErr for yaw); ``rule`` says which firmware formula:
+
+    * ``CBRT`` (ArduPilot 4.1 .. 4.6, PR #14516 of June 2020):
+      ``posErr = cbrt(c0^2 + c6^2 + c11^2)``, ``angErr = cbrt(c15^2 + c18^2 + c20^2)``;
+    * ``SQRT`` (ArduPilot master since PR #32084 of February 2026):
+      ``posErr = sqrt(c0 + c6 + c11)``, ``angErr = sqrt(c15 + c18 + c20)``.
+
+    The solution's position covariance ``C`` is sent as ``D C D`` with
+    ``D = diag(sqrt(k), sqrt(k), sqrt(m))``: its shape (correlations) is kept and ``k`` is
+    chosen so that posErr equals ``solution.horizontal_sigma_m``, the worst horizontal axis
+    (never understating either axis). ``m`` is 1 (the honest depth variance in ``c11``) unless
+    the depth variance alone would exceed what posErr allows (a horizontal sigma of a few cm:
+    ``c11^2 > sigma^3 / 2`` resp. ``c11 > sigma^2 / 2``), then ``c11`` is cut to that share.
+    Roll and pitch variances are 0 (ArduPilot uses only yaw); ``c20`` is chosen so that angErr
+    equals ``sqrt(yaw_variance_rad2)`` (``sigma^1.5`` resp. ``sigma^2``). Position/attitude cross
+    terms 0. Never NaN once c0 is finite: ArduPilot would raise an internal error (constraining
+    NaN) and use the midpoint of its clamp range.
     """
     c = solution.covariance_ned_m2
+    sigma = solution.horizontal_sigma_m
+    a, d, v = c[0][0], c[1][1], max(0.0, c[2][2])
+    if rule is PosErrRule.CBRT:
+        v_sent = min(v, math.sqrt(sigma**3 / 2.0))
+        hor = a * a + d * d
+        k = math.sqrt(max(0.0, sigma**3 - v_sent**2) / hor) if hor > 0.0 else 0.0
+        yaw_term = max(0.0, yaw_variance_rad2) ** 0.75
+    else:
+        v_sent = min(v, sigma**2 / 2.0)
+        hor = a + d
+        k = max(0.0, sigma**2 - v_sent) / hor if hor > 0.0 else 0.0
+        yaw_term = max(0.0, yaw_variance_rad2)
+    m = v_sent / v if v > 0.0 else 1.0
+    sk, sm = math.sqrt(k), math.sqrt(m)
     cov = [0.0] * 21
-    cov[0], cov[1], cov[2] = c[0][0], c[0][1], c[0][2]
-    cov[6], cov[7] = c[1][1], c[1][2]
-    cov[11] = c[2][2]
+    cov[0], cov[1], cov[2] = k * a, k * c[0][1], sk * sm * c[0][2]
+    cov[6], cov[7] = k * d, sk * sm * c[1][2]
+    cov[11] = v_sent
     cov[15] = 0.0
     cov[18] = 0.0
-    cov[20] = yaw_variance_rad2
+    cov[20] = yaw_term
     return cov
 
 
@@ -177,8 +222,11 @@ def build_vision_position_estimate(
     reset_counter: int,
     attitude_rad: tuple[float, float, float] | None = None,
     attitude_yaw_variance_rad2: float = 0.0,
+    rule: PosErrRule = PosErrRule.CBRT,
 ) -> mav2.MAVLink_vision_position_estimate_message:
     """VISION_POSITION_ESTIMATE for ``solution`` in the vehicle's EKF NED frame.
+
+    The covariance follows :func:`vision_covariance` for the firmware's ``rule``.
 
     ``solution.down_m`` must be set (the adapter fills it from the autopilot's depth when the
     estimator has none). Yaw is the solution's heading; else the autopilot's own ATTITUDE yaw
@@ -206,7 +254,7 @@ def build_vision_position_estimate(
         roll=roll,
         pitch=pitch,
         yaw=yaw,
-        covariance=vision_covariance(solution, yaw_var),
+        covariance=vision_covariance(solution, yaw_var, rule),
         reset_counter=reset_counter % 256,
     )
 
