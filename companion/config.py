@@ -9,7 +9,7 @@ Precedence, decided here and nowhere else (lowest first):
 
 1. the defaults of each dataclass;
 2. for the engine: the calibration file named by ``engine.fusion`` (its alpha, beta and
-   options), see :func:`resolve_engine`;
+   options), by default the bundled engine's (:data:`BUNDLED`), see :func:`resolve_engine`;
 3. the TOML file;
 4. the environment: ``COMPANION_<SECTION>_<KEY>`` for every scalar key of ``[origin]``,
    ``[record]``, ``[engine]``, ``[mavlink]``, ``[service]`` and ``[logging]``
@@ -50,9 +50,42 @@ SECTIONS = ("version", "origin", "sources", "record", "engine", "mavlink", "serv
 _SOURCE_KEYS = ("codec", "codec_options", "transport", "clock", "latency_s", "extra", "enabled")
 #: The model name that needs no model file.
 DEAD_RECKONING = "dead_reckoning"
-#: The calibration shipped with the package (dead reckoning + our adaptive gated weight, fitted
-#: with ``companion calibrate`` on the simulator's paper preset; ``companion/data/README.md``).
-BUNDLED_FUSION = Path(__file__).resolve().parent / "data" / "default_fusion.json"
+#: ``engine.model`` / ``engine.fusion`` = ``"bundled"`` (their default): the bundled engine's.
+BUNDLED_CHOICE = "bundled"
+#: ``engine.fusion = "none"``: no calibration file at all (the engine runs on the
+#: :class:`~calib.blend.FusionParams` / :class:`~calib.blend.FusionOptions` defaults and the
+#: ``[engine]`` keys; alpha = 1 there is pure dead reckoning).
+NO_CALIBRATION = "none"
+DATA_DIR = Path(__file__).resolve().parent / "data"
+
+
+@dataclass(frozen=True)
+class BundledEngine:
+    """The engine shipped with the package, which every command runs unless a config or the
+    command line names another: ``model`` (:data:`DEAD_RECKONING` or a model file in
+    ``companion/data/``) and ``fusion`` (its calibration file, from ``companion calibrate``)."""
+
+    model: str
+    fusion: Path
+    output_var_scale: float = 1.0
+
+    @property
+    def name(self) -> str:
+        model = self.model if self.model == DEAD_RECKONING else Path(self.model).name
+        return f"{model} + {self.fusion.name}"
+
+
+#: THE default engine, chosen here and nowhere else (``companion run``, ``replay --mavlink``,
+#: ``demo`` and the example config all follow it): dead reckoning + our adaptive, gated fusion
+#: weight, fitted with ``companion calibrate`` on the simulator's paper preset, and the factor
+#: on its covariance that makes what is sent consistent (mean NEES 1 on the same training
+#: trajectories, ``bench/fit_output_scale.py``); ``companion/data/README.md`` says how each was
+#: fitted. To ship a better engine, put its files in ``companion/data/`` and change this line.
+BUNDLED = BundledEngine(
+    model=DEAD_RECKONING, fusion=DATA_DIR / "default_fusion.json", output_var_scale=1.40
+)
+#: The bundled calibration file (kept as a name of its own for callers that need the file).
+BUNDLED_FUSION = BUNDLED.fusion
 
 
 # --------------------------------------------------------------------------------------------
@@ -82,21 +115,30 @@ class RecordConfig:
 class EngineConfig:
     """``[engine]``: which model and fusion the service runs.
 
-    ``model``: ``"dead_reckoning"`` or a model file; ``fusion``: a calibration file (from
-    ``companion calibrate``); ``alpha``/``beta`` and ``options`` (any
-    :class:`~calib.blend.FusionOptions` key, written flat in ``[engine]``) are the values given
-    explicitly, which win over the calibration file (:func:`resolve_engine`). ``dvl_hold_s``
-    unset: the DVL's measured rate decides how long a sample is held (2.5 median intervals,
-    at least 1 s).
+    ``model``: ``"dead_reckoning"`` or a model file, ``"bundled"`` (default): the bundled
+    engine's (:data:`BUNDLED`); ``fusion``: a calibration file (from ``companion calibrate``),
+    ``"bundled"`` (default): the bundled calibration, ``"none"``: no calibration file; ``alpha``/``beta`` and ``options``
+    (any :class:`~calib.blend.FusionOptions` key, written flat in ``[engine]``) are the values
+    given explicitly, which win over the calibration file (:func:`resolve_engine`).
+    ``dvl_hold_s`` unset: the DVL's measured rate decides how long a sample is held (2.5 median
+    intervals, at least 1 s). ``correction_tau_s``: time constant (s) with which a fix's
+    correction is spread over the following outputs (0: sent at once);
+    ``reset_jump_m``: a pending correction larger than this is sent at once as a deliberate
+    jump (reset_counter bumped) instead (:mod:`companion.service.continuity`).
+    ``output_var_scale``: factor on the estimator's covariance in what is sent, unset: the
+    bundled engine's fitted factor when it runs the bundled calibration, else 1.
     """
 
-    model: str = DEAD_RECKONING
-    fusion: str | None = None
+    model: str = BUNDLED_CHOICE
+    fusion: str = BUNDLED_CHOICE
     alpha: float | None = opt(None, lo=0.0, hi=1.0)
     beta: float | None = opt(None, lo=0.0, hi=1.0)
     options: Mapping[str, Any] = field(default_factory=dict)
     dvl_hold_s: float | None = opt(None, lo=0.0, lo_open=True)
     max_sigma_m: float = opt(50.0, lo=0.0, lo_open=True)
+    correction_tau_s: float = opt(1.0, lo=0.0, hi=60.0)
+    reset_jump_m: float = opt(5.0, lo=0.0, lo_open=True)
+    output_var_scale: float | None = opt(None, lo=0.0, lo_open=True, hi=100.0)
 
 
 @dataclass(frozen=True)
@@ -140,7 +182,9 @@ class EngineSetup:
     """What the engine runs, resolved: model, weights, options, where they came from.
 
     ``method``: the calibration's method (``algorithm1``/``adaptive``), or ``"config"`` when no
-    calibration file is used. ``notes``: every ``[engine]`` value that overrode the file's.
+    calibration file is used. ``notes``: one line naming what differs from the bundled engine
+    (when anything does), then every ``[engine]`` value that overrode the file's. ``default``:
+    exactly the bundled engine (:data:`BUNDLED`), nothing overridden.
     """
 
     model: str
@@ -149,51 +193,118 @@ class EngineSetup:
     fusion: str | None
     method: str
     notes: tuple[str, ...] = ()
+    default: bool = False
+    output_var_scale: float = 1.0
+
+    @property
+    def name(self) -> str:
+        """``model + calibration`` in words (``dead_reckoning + default_fusion.json``)."""
+        model = self.model if self.model == DEAD_RECKONING else Path(self.model).name
+        return f"{model} + {Path(self.fusion).name if self.fusion else 'no calibration'}"
+
+    @property
+    def weight(self) -> str:
+        """How fixes are weighted: ``adaptive`` (per step, from the variances) or ``alpha X``."""
+        if self.options.adaptive_alpha:
+            return "adaptive"
+        return f"alpha {self.params.alpha:g}" + (
+            " (fixes unused)" if self.params.alpha == 1 else ""
+        )
+
+
+def _same_file(a: str | Path, b: str | Path) -> bool:
+    try:
+        return Path(a).resolve() == Path(b).resolve()
+    except OSError:
+        return False
 
 
 def resolve_engine(cfg: EngineConfig) -> EngineSetup:
     """Apply the precedence of the module docstring to the engine settings.
+
+    The base is the bundled engine (:data:`BUNDLED`): its model and its calibration file, unless
+    ``engine.model`` / ``engine.fusion`` name others (``fusion = "none"``: no calibration file).
+    Anything that makes the engine differ from the bundled one is said in one note (logged as a
+    warning and shown in the status), so a non-default engine is never silent.
 
     Raises ConfigError for a missing or malformed calibration file, or options that do not
     combine (a FusionOptions rule).
     """
     from calib.alpha_beta import load_calibration
 
+    model = BUNDLED.model if cfg.model == BUNDLED_CHOICE else cfg.model
+    if cfg.fusion == BUNDLED_CHOICE:
+        fusion: str | None = str(BUNDLED.fusion)
+    elif cfg.fusion == NO_CALIBRATION:
+        fusion = None
+    else:
+        fusion = cfg.fusion
     params = FusionParams()
     base = FusionOptions()
     method = "config"
     notes: list[str] = []
-    if cfg.fusion is not None:
-        if not Path(cfg.fusion).is_file():
-            raise ConfigError(f"engine.fusion: no calibration file {cfg.fusion}")
-        cal = load_calibration(cfg.fusion)
+    if fusion is not None:
+        if not Path(fusion).is_file():
+            raise ConfigError(f"engine.fusion: no calibration file {fusion}")
+        cal = load_calibration(fusion)
         params, base, method = cal.params, cal.options, cal.method
     given = {"alpha": cfg.alpha, "beta": cfg.beta}
     weights = {"alpha": params.alpha, "beta": params.beta}
+    overridden: list[str] = []
     for key, value in given.items():
         if value is None:
             continue
-        if cfg.fusion is not None and value != weights[key]:
+        if fusion is not None and value != weights[key]:
             notes.append(
-                f"engine.{key} = {value:g} overrides {weights[key]:g} of {Path(cfg.fusion).name}"
+                f"engine.{key} = {value:g} overrides {weights[key]:g} of {Path(fusion).name}"
             )
+            overridden.append(key)
         weights[key] = value
     changes: dict[str, Any] = {}
     for key, value in cfg.options.items():
         before = getattr(base, key)
-        if cfg.fusion is not None and value != before:
-            notes.append(
-                f"engine.{key} = {value!r} overrides {before!r} of {Path(cfg.fusion).name}"
-            )
+        if fusion is not None and value != before:
+            notes.append(f"engine.{key} = {value!r} overrides {before!r} of {Path(fusion).name}")
+            overridden.append(key)
         changes[key] = value
     try:
         options = dataclasses.replace(base, **changes)
         params = FusionParams(weights["alpha"], weights["beta"])
     except ConfigError as e:
         raise ConfigError(f"engine: {e}") from None
+    if options.adaptive_alpha and cfg.alpha is not None:
+        notes.append(
+            f"engine.alpha = {cfg.alpha:g} is not used: the weight is adaptive "
+            "(set adaptive_alpha = false for a fixed alpha)"
+        )
+    differs: list[str] = []
+    if model != BUNDLED.model:
+        differs.append(f"model {model if model == DEAD_RECKONING else Path(model).name}")
+    if fusion is None:
+        differs.append("no calibration file (engine.fusion = none)")
+    elif not _same_file(fusion, BUNDLED.fusion):
+        differs.append(f"calibration {Path(fusion).name}")
+    if fusion is None:
+        explicit = {**{k: v for k, v in given.items() if v is not None}, **cfg.options}
+        differs.extend(f"engine.{k} = {v!r}" for k, v in explicit.items())
+    elif overridden:
+        differs.append(f"{', '.join('engine.' + k for k in overridden)} overridden")
+    bundled = not differs
+    scale = BUNDLED.output_var_scale if bundled else 1.0
+    if cfg.output_var_scale is not None:
+        if cfg.output_var_scale != scale:
+            differs.append(f"engine.output_var_scale = {cfg.output_var_scale:g} (not {scale:g})")
+        scale = cfg.output_var_scale
+    setup = EngineSetup(model, params, options, fusion, method, output_var_scale=scale)
+    if differs:
+        notes.insert(
+            0,
+            f"engine: not the bundled default ({BUNDLED.name}): {'; '.join(differs)}; "
+            f"runs {setup.name}, weight {setup.weight}",
+        )
     for note in notes:
         log.warning("%s", note)
-    return EngineSetup(cfg.model, params, options, cfg.fusion, method, tuple(notes))
+    return dataclasses.replace(setup, notes=tuple(notes), default=not differs)
 
 
 # --------------------------------------------------------------------------------------------
@@ -351,9 +462,11 @@ def _engine(t: Mapping[str, Any], base: Path) -> EngineConfig:
     checked = parse_table(FusionOptions, given, "engine")  # types and each option's rule
     options = {k: getattr(checked, k) for k in given}
     model = cfg.model
-    if model != DEAD_RECKONING:
+    if model not in (BUNDLED_CHOICE, DEAD_RECKONING):
         model = _path_relative_to(base, model)
-    fusion = None if cfg.fusion is None else _path_relative_to(base, cfg.fusion)
+    fusion = cfg.fusion
+    if fusion not in (BUNDLED_CHOICE, NO_CALIBRATION):
+        fusion = _path_relative_to(base, fusion)
     return dataclasses.replace(cfg, model=model, fusion=fusion, options=options)
 
 

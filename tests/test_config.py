@@ -55,6 +55,66 @@ def test_precedence_cli_over_env_over_file(tmp_path: Path) -> None:
         load_config(p, env={"COMPANION_RECORD_MAX_FILE_MIB": "big"})
 
 
+def test_nothing_said_runs_the_bundled_engine_and_says_it_is_the_default(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    from companion.config import BUNDLED, resolve_engine
+    from companion.service.bridge import load_engine
+
+    cfg = load_config(_write(tmp_path, GOOD), env={})
+    with caplog.at_level("WARNING"):
+        setup = resolve_engine(cfg.engine)
+    assert setup.default and setup.notes == () and not caplog.records
+    assert setup.model == BUNDLED.model and setup.fusion == str(BUNDLED.fusion)
+    assert setup.method == "adaptive" and setup.weight == "adaptive"
+    assert setup.output_var_scale == BUNDLED.output_var_scale
+    # Never pure dead reckoning by default: fixes are weighted, gated.
+    assert setup.options.adaptive_alpha and setup.options.gating
+    engine = load_engine(cfg.engine)
+    assert engine.setup is not None and engine.setup.default
+
+
+@pytest.mark.parametrize(
+    ("engine", "env", "said"),
+    [
+        ('fusion = "none"\n', {}, ["no calibration file", "weight alpha 1 (fixes unused)"]),
+        ("", {"COMPANION_ENGINE_FUSION": "none"}, ["no calibration file", "alpha 1 (fixes unused)"]),
+        ('fusion = "none"\nalpha = 0.8\ngating = true\n', {}, ["engine.alpha = 0.8", "engine.gating = True"]),
+        ("gating = false\n", {}, ["engine.gating overridden", "engine.gating = False overrides True"]),
+        ("output_var_scale = 1.0\n", {}, ["engine.output_var_scale = 1"]),
+    ],
+)
+def test_any_other_engine_is_named_in_the_notes_and_the_log(
+    tmp_path: Path,
+    caplog: pytest.LogCaptureFixture,
+    engine: str,
+    env: dict[str, str],
+    said: list[str],
+) -> None:
+    from companion.config import resolve_engine
+
+    cfg = load_config(_write(tmp_path, GOOD + "\n[engine]\n" + engine), env=env)
+    with caplog.at_level("WARNING"):
+        setup = resolve_engine(cfg.engine)
+    assert not setup.default
+    assert setup.notes[0].startswith("engine: not the bundled default (dead_reckoning + ")
+    text = " | ".join(setup.notes)
+    for words in said:
+        assert words in text, (words, text)
+    assert any("not the bundled default" in r.message for r in caplog.records)
+
+
+def test_a_model_file_with_the_bundled_calibration_is_named(tmp_path: Path) -> None:
+    from companion.config import resolve_engine
+    from models.dead_reckoning import DeadReckoning
+
+    DeadReckoning().save(tmp_path / "dr.npz")
+    cfg = load_config(_write(tmp_path, GOOD + '\n[engine]\nmodel = "dr.npz"\n'), env={})
+    setup = resolve_engine(cfg.engine)
+    assert setup.model == str(tmp_path / "dr.npz") and not setup.default
+    assert "model dr.npz" in setup.notes[0] and setup.output_var_scale == 1.0
+
+
 @pytest.mark.parametrize(
     ("edit", "message"),
     [

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from companion.config import load_config
+from companion.config import BUNDLED, load_config, resolve_engine
 
 EXAMPLE = Path(__file__).resolve().parent.parent / "companion" / "configs" / "bridge.example.toml"
 
@@ -12,6 +12,12 @@ EXAMPLE = Path(__file__).resolve().parent.parent / "companion" / "configs" / "br
 def test_example_config_is_valid() -> None:
     cfg = load_config(EXAMPLE, env={})
     assert set(cfg.sources) == {"ins", "dvl", "usbl"}
-    assert cfg.engine.alpha == 0.8 and cfg.engine.options == {"gating": True}
+    # No engine chosen: the bundled one, said to be the default.
+    assert cfg.engine.model == "bundled" and cfg.engine.fusion == "bundled"
+    assert cfg.engine.alpha is None
+    setup = resolve_engine(cfg.engine)
+    assert setup.default and setup.notes == () and setup.fusion == str(BUNDLED.fusion)
+    assert setup.options.adaptive_alpha and setup.options.gating
+    assert cfg.engine.correction_tau_s == 1.0
     assert cfg.mavlink is not None and cfg.mavlink.component_id == 197
     assert cfg.service.status_file == "/run/companion/status.json"

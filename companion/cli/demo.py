@@ -91,7 +91,7 @@ def run_demo(out: Path, *, quiet: bool = False) -> int:
 
 def _describe_engine(kind: str, p: Any, o: Any, fusion: str | None) -> str:
     if fusion is None:
-        return f"{kind}, alpha {p.alpha:.3f} (no calibration file: propagation only)"
+        return f"{kind}, alpha {p.alpha:.3f} (no calibration file)"
     if o.adaptive_alpha:
         how = (
             f"adaptive weight (process-noise scale {o.process_noise_scale:.3g}"
@@ -107,7 +107,7 @@ def bridge_to_autopilot(session: Path, out: Path) -> dict[str, Any]:
     """Replay ``session`` through the bridge into a :class:`BenchAutopilot`; measure errors."""
     import numpy as np
 
-    from companion.config import BUNDLED_FUSION, EngineConfig
+    from companion.config import EngineConfig
     from companion.mavlink.bench_autopilot import BenchAutopilot
     from companion.mavlink.geo import ardupilot_offset
     from companion.service.run import replay_to_mavlink
@@ -118,7 +118,7 @@ def bridge_to_autopilot(session: Path, out: Path) -> dict[str, Any]:
     reader = SessionReader(session)
     anchor = reader.utc_anchor
     assert anchor is not None
-    engine = EngineConfig(fusion=str(BUNDLED_FUSION))
+    engine = EngineConfig()  # the bundled default engine (companion.config.BUNDLED)
     ref: list[tuple[float, float, float]] = []
 
     def on_frame(item: Any) -> None:
@@ -174,7 +174,12 @@ def bridge_to_autopilot(session: Path, out: Path) -> dict[str, Any]:
     p = bridge.nav.params
     return {
         "port": ap.port,
-        "engine": _describe_engine(bridge.nav.model.kind, p, bridge.nav.options, engine.fusion),
+        "engine": _describe_engine(
+            bridge.nav.model.kind,
+            p,
+            bridge.nav.options,
+            None if bridge.engine_setup is None else bridge.engine_setup.fusion,
+        ),
         "received": dict(sorted(ap.counts.items())),
         "origin": "set by the bridge (the vehicle had none)"
         if ap.origin_set_by_bridge

@@ -62,16 +62,37 @@ def run_status(args: argparse.Namespace) -> int:
             + (f"  age {src['age_s']:.2f} s" if src.get("age_s") is not None else "")
         )
     e = st.get("engine", {})
+    which = ""
+    if e.get("engine"):
+        which = f"  {e['engine']} ({'bundled default' if e.get('default') else 'NOT the default'})"
     print(
-        f"  engine   {e.get('state')}  model {e.get('model')}  steps {e.get('steps')}  "
-        f"sigma {e.get('sigma_m')} m  fixes {e.get('fixes')}"
+        f"  engine   {e.get('state')}{which}  weight {e.get('weight', '?')}  steps "
+        f"{e.get('steps')}  sigma {e.get('sigma_m')} m  fixes {e.get('fixes')}"
     )
     for note in e.get("overrides") or []:
         print(f"           {note}")
+    out = e.get("output")
+    if out:
+        print(
+            f"  output   sigma {out['sigma_m']} m  pending correction {out['pending_m']} m  "
+            f"(tau {out['correction_tau_s']:g} s)  resets {out['resets']}"
+        )
     m = st.get("mavlink")
     if m:
         print(
             f"  mavlink  {m['connection']}  link {'up' if m['link_up'] else 'down'}  origin "
             f"{m['origin']}  accepted {m['position_accepted']}  sent {m['sent']}"
         )
+        for name, lat in (m.get("latency_ms") or {}).items():
+            print(
+                f"  latency  {name:<24} min {lat['min']:.1f}  median {lat['median']:.1f}  "
+                f"p95 {lat['p95']:.1f}  max {lat['max']:.1f} ms  (validity -> sent, {lat['n']} sends)"
+            )
+        rec = m.get("recommended_params") or {}
+        if rec:
+            print(
+                "  set      "
+                + "  ".join(f"{k} = {v}" for k, v in sorted(rec.items()))
+                + "  (the minimum latency: ArduPilot corrects the jitter itself)"
+            )
     return 0

@@ -96,9 +96,28 @@ def add_replay(sub: Any) -> None:
         help="drive the whole bridge into this MAVLink endpoint (udpout:127.0.0.1:14550, tcp:..., serial)",
     )
     sp.add_argument(
-        "--model", default=None, help="model file for the engine (default dead reckoning)"
+        "--model",
+        default=None,
+        help="model file for the engine (default: the bundled engine's, dead reckoning)",
     )
-    sp.add_argument("--fusion", default=None, help="calibration file (alpha, beta) for the engine")
+    sp.add_argument(
+        "--fusion",
+        default=None,
+        help="calibration file for the engine (default: the bundled one; 'none': no calibration)",
+    )
+    sp.add_argument(
+        "--config",
+        default=None,
+        metavar="FILE",
+        help="take [engine] and [mavlink] from this service config (as `companion run` would)",
+    )
+    sp.add_argument(
+        "--outputs",
+        default=None,
+        metavar="LIST",
+        help="with --mavlink: comma-separated gps_input,vision_position_estimate,"
+        "vision_speed_estimate (default: the config's, else vision_position_estimate)",
+    )
     sp.add_argument(
         "--mcap",
         default=None,
@@ -116,17 +135,17 @@ def add_replay(sub: Any) -> None:
 
 def _track_outputs(args: argparse.Namespace, tlog_dir: str | None = None) -> None:
     """``--mcap`` / ``--geojson`` / ``--csv``: the session run through the bridge (no MAVLink;
-    the engine of --model / --fusion, else dead reckoning) and written for Foxglove and GIS."""
+    the engine of --config / --model / --fusion, else the bundled one) and written for
+    Foxglove and GIS."""
     if not (args.mcap or args.geojson or args.csv):
         return
     from pathlib import Path
 
-    from companion.config import EngineConfig
     from companion.service.run import replay_track
     from companion.session.export import export_mcap
     from companion.session.gis import write_csv, write_geojson
 
-    engine = EngineConfig(model=args.model or "dead_reckoning", fusion=args.fusion)
+    engine, _ = _replay_settings(args)
     estimates, fixes = replay_track(args.session, engine_cfg=engine)
     points = [*estimates, *fixes]
     if args.geojson:
@@ -198,11 +217,54 @@ def run_export(args: argparse.Namespace) -> int:
     return 0
 
 
+def _replay_settings(args: argparse.Namespace) -> tuple[Any, Any]:
+    """The engine settings and MAVLink config of a replay: ``--config``'s ``[engine]`` and
+    ``[mavlink]`` (with its environment overrides, as ``run`` reads them), then ``--model``,
+    ``--fusion``, ``--mavlink`` and ``--outputs`` over them. Without ``--config``: the bundled
+    engine and the MavlinkConfig defaults. Raises ConfigError for a bad file or value."""
+    from pathlib import Path
+
+    from companion.config import (
+        BUNDLED_CHOICE,
+        DEAD_RECKONING,
+        NO_CALIBRATION,
+        EngineConfig,
+        load_config,
+    )
+    from companion.mavlink import MavlinkConfig
+
+    def cli_path(v: str | None) -> str | None:
+        if v is None or v in (NO_CALIBRATION, DEAD_RECKONING, BUNDLED_CHOICE):
+            return v
+        return str(Path(v).resolve())
+
+    engine_over = {
+        k: v
+        for k, v in (("model", cli_path(args.model)), ("fusion", cli_path(args.fusion)))
+        if v is not None
+    }
+    mav_over: dict[str, Any] = {}
+    if getattr(args, "mavlink", None):
+        mav_over["connection"] = args.mavlink
+    if getattr(args, "outputs", None):
+        mav_over["outputs"] = [o.strip() for o in args.outputs.split(",") if o.strip()]
+    if args.config:
+        overrides: dict[str, dict[str, Any]] = {"engine": engine_over}
+        if mav_over:
+            overrides["mavlink"] = mav_over
+        cfg = load_config(args.config, overrides=overrides)
+        return cfg.engine, cfg.mavlink
+    engine = EngineConfig(
+        model=engine_over.get("model", BUNDLED_CHOICE),
+        fusion=engine_over.get("fusion", BUNDLED_CHOICE),
+    )
+    return engine, MavlinkConfig.from_mapping(mav_over) if mav_over else None
+
+
 def _replay_mavlink(args: argparse.Namespace) -> int:
-    from companion.config import EngineConfig
     from companion.service.run import replay_to_mavlink
 
-    engine = EngineConfig(model=args.model or "dead_reckoning", fusion=args.fusion)
+    engine, mavlink = _replay_settings(args)
     stop = threading.Event()
     with stop_on_signals(stop):
         bridge = replay_to_mavlink(
@@ -211,14 +273,30 @@ def _replay_mavlink(args: argparse.Namespace) -> int:
             realtime=args.realtime,
             speed=args.speed,
             engine_cfg=engine,
+            mavlink_config=mavlink,
             stop=stop,
         )
     st = bridge.status()
     m = st.get("mavlink", {})
+    e = st.get("engine", {})
     print(
         f"replayed {args.session} into {args.mavlink}: {st['solutions']} solutions; "
         f"sent {m.get('sent')}; origin {m.get('origin')}; link {'up' if m.get('link_up') else 'down'}"
     )
+    print(
+        f"engine {e.get('engine')} ({'the bundled default' if e.get('default') else 'NOT the bundled default'}), "
+        f"weight {e.get('weight')}; output resets {(e.get('output') or {}).get('resets')}"
+    )
+    for note in e.get("overrides") or []:
+        print(f"  {note}")
+    for name, lat in (m.get("latency_ms") or {}).items():
+        print(
+            f"latency {name}: min {lat['min']:.1f} ms, median {lat['median']:.1f} ms, "
+            f"p95 {lat['p95']:.1f} ms (time of validity -> sent)"
+        )
+    rec = m.get("recommended_params") or {}
+    if rec:
+        print("set " + ", ".join(f"{k} = {v}" for k, v in sorted(rec.items())))
     return 0
 
 
@@ -293,6 +371,12 @@ def add_play(sub: Any) -> None:
         metavar="S",
         help="pause S seconds after opening (time to start a reader on a new pty)",
     )
+    sp.add_argument(
+        "--keep-utc",
+        action="store_true",
+        help="write the UTC time-of-day stamps of UTC-referenced sources (USBL, GGA) as "
+        "recorded (default: moved to the playback time)",
+    )
     sp.add_argument("--quiet", action="store_true", help="print only the summary")
     sp.set_defaults(func=run_play)
 
@@ -357,6 +441,7 @@ def run_play(args: argparse.Namespace) -> int:
             wait_ready_s=args.wait_ready,
             stop_event=stop,
             on_open=on_open,
+            utc="recorded" if args.keep_utc else "playback",
         )
     print(format_play_summary(stats, [n for n in sources if n in mapping]), flush=True)
     return 0

@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import IO, Any
 
 from calib.blend import FusionOptions, FusionParams
-from companion.config import DEAD_RECKONING, EngineConfig, resolve_engine
+from companion.config import DEAD_RECKONING, EngineConfig, EngineSetup, resolve_engine
 from companion.fusion.engine import Health
 from companion.service.nav import NavCore, NavSettings
 from drivers.errors import ConfigError
@@ -61,6 +61,7 @@ class Engine:
     params: FusionParams
     options: FusionOptions
     notes: tuple[str, ...]
+    setup: EngineSetup | None = None
 
 
 def load_engine(cfg: EngineConfig) -> Engine:
@@ -80,7 +81,7 @@ def load_engine(cfg: EngineConfig) -> Engine:
         if not Path(setup.model).is_file():
             raise ConfigError(f"engine.model: no model file {setup.model}")
         model = load_model(setup.model)
-    return Engine(model, setup.params, setup.options, setup.notes)
+    return Engine(model, setup.params, setup.options, setup.notes, setup)
 
 
 @dataclass(frozen=True)
@@ -107,9 +108,11 @@ class Bridge:
         on_frame: Callable[[Frame | Rejection], None] | None = None,
         on_solution: Callable[[Any], None] | None = None,
         engine_notes: tuple[str, ...] = (),
+        engine_setup: EngineSetup | None = None,
     ) -> None:
         self.frontend = frontend
         self.engine_notes = engine_notes
+        self.engine_setup = engine_setup
         self._on_solution = on_solution
         self.nav = nav
         self.adapter = adapter
@@ -130,7 +133,9 @@ class Bridge:
         self._next_health: float | None = None
         if estimates is not None:
             estimates.write(
-                "t_valid_s,north_m,east_m,var_north_m2,var_east_m2,source,health,fix_valid,reset\n"
+                "t_valid_s,north_m,east_m,var_north_m2,var_east_m2,source,health,fix_valid,reset,"
+                "cov_north_east_m2,estimate_north_m,estimate_east_m,estimate_var_north_m2,"
+                "estimate_var_east_m2\n"
             )
 
     def push(self, rec: Received) -> None:
@@ -171,10 +176,13 @@ class Bridge:
             self.adapter.submit(sol)
         est = self.nav.estimate
         if self._estimates is not None and est is not None:
+            c = sol.covariance_ned_m2
             self._estimates.write(
                 f"{sol.t_valid_s:.6f},{sol.north_m:.4f},{sol.east_m:.4f},"
-                f"{est.variance_ne_m2[0]:.6g},{est.variance_ne_m2[1]:.6g},{est.source.value},"
-                f"{est.health.value},{int(sol.fix_valid)},{int(sol.reset)}\n"
+                f"{c[0][0]:.6g},{c[1][1]:.6g},{est.source.value},"
+                f"{est.health.value},{int(sol.fix_valid)},{int(sol.reset)},{c[0][1]:.6g},"
+                f"{est.north_m:.4f},{est.east_m:.4f},"
+                f"{est.variance_ne_m2[0]:.6g},{est.variance_ne_m2[1]:.6g}\n"
             )
 
     # -- health ------------------------------------------------------------------------------
@@ -260,6 +268,7 @@ class Bridge:
             "engine": {
                 "state": self.engine_state(),
                 "model": self.nav.model.kind,
+                **self._engine_choice(),
                 "alpha": self.nav.params.alpha,
                 "beta": self.nav.params.beta,
                 "steps": self.nav.counters.steps,
@@ -269,6 +278,7 @@ class Bridge:
                 "east_m": None if est is None else round(est.east_m, 3),
                 "sigma_m": None if est is None else round(math.sqrt(max(est.variance_ne_m2)), 3),
                 "overrides": list(self.engine_notes),
+                "output": self._output_status(),
             },
             "solutions": self.solutions,
         }
@@ -292,11 +302,53 @@ class Bridge:
                 "received": dict(s.received),
                 "skipped": dict(s.skipped),
                 "latency_s": s.latency_s,
+                "latency_ms": {
+                    name: {
+                        "n": st.n,
+                        "min": round(1e3 * st.min_s, 3),
+                        "median": round(1e3 * st.median_s, 3),
+                        "p95": round(1e3 * st.p95_s, 3),
+                        "max": round(1e3 * st.max_s, 3),
+                        "wire": round(1e3 * st.wire_s, 3),
+                    }
+                    for name, st in s.latency.items()
+                },
+                "recommended_params": dict(s.recommended_params),
+                "reset_counter": s.reset_counter,
                 "last_statustext": None
                 if s.last_statustext is None
                 else str(s.last_statustext.text),
             }
         return out
+
+    def _engine_choice(self) -> dict[str, Any]:
+        """Which engine runs and whether it is the bundled default (status ``engine``)."""
+        st = self.engine_setup
+        if st is None:
+            return {}
+        return {
+            "engine": st.name,
+            "default": st.default,
+            "calibration": None if st.fusion is None else Path(st.fusion).name,
+            "method": st.method,
+            "weight": st.weight,
+        }
+
+    def _output_status(self) -> dict[str, Any] | None:
+        """What is sent (status ``engine.output``): the continuous output, its pending part."""
+        out = self.nav.output
+        if out is None:
+            return None
+        spreader = self.nav.spreader
+        return {
+            "north_m": round(out.north_m, 3),
+            "east_m": round(out.east_m, 3),
+            "sigma_m": round(out.sigma_m, 3),
+            "pending_m": round(math.hypot(*out.pending_ne_m), 3),
+            "correction_tau_s": spreader.settings.tau_s,
+            "var_scale": self.nav.settings.output_var_scale,
+            "resets": dict(spreader.resets),
+        }
 
     def status_line(self) -> str:
         """One line for systemd's STATUS=."""
@@ -319,5 +371,13 @@ def write_status_file(path: str | Path, status: Mapping[str, Any]) -> None:
     tmp.replace(p)
 
 
-def nav_settings(cfg: EngineConfig) -> NavSettings:
-    return NavSettings(dvl_hold_s=cfg.dvl_hold_s, max_sigma_m=cfg.max_sigma_m)
+def nav_settings(cfg: EngineConfig, setup: EngineSetup | None = None) -> NavSettings:
+    """The navigation core's settings from ``[engine]`` (and the resolved engine's
+    covariance factor, :attr:`EngineSetup.output_var_scale`)."""
+    return NavSettings(
+        dvl_hold_s=cfg.dvl_hold_s,
+        max_sigma_m=cfg.max_sigma_m,
+        reset_jump_m=cfg.reset_jump_m,
+        correction_tau_s=cfg.correction_tau_s,
+        output_var_scale=1.0 if setup is None else setup.output_var_scale,
+    )

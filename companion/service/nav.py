@@ -18,7 +18,10 @@ What only the live service does (documented, never silent):
   step is *lost* (zero increment, variance growing at ``lost_process_var_m2ps``) until DVL comes
   back, so a DVL that lost bottom lock turns into honest, growing uncertainty, never into zero
   deltas;
-* a solution whose horizontal sigma exceeds ``max_sigma_m`` is marked not valid (not sent).
+* a solution whose horizontal sigma exceeds ``max_sigma_m`` is marked not valid (not sent);
+* what is sent is continuous: each fix's correction is spread over the following steps with
+  the pending part inside the sent covariance, or sent at once as a deliberate reset when the
+  jump is the truth (:mod:`companion.service.continuity`).
 """
 
 from __future__ import annotations
@@ -30,9 +33,15 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from calib.blend import FixKind, FusionOptions, FusionParams
+from calib.blend import FixKind, FixReason, FusionOptions, FusionParams
 from companion.fusion.engine import Estimate, FixDecision, FusionEngine, Health
 from companion.fusion.solution import NavSolution
+from companion.service.continuity import (
+    ContinuitySettings,
+    CorrectionSpreader,
+    ResetReason,
+    SmoothedOutput,
+)
 from drivers.frames import DepthFrame, DvlFrame, Frame, InsFrame, SonarFix, UsblFix
 from models.base import DEPTH_FEATURE, FloatArray, PropagationModel, Stepper
 from models.features import fix_variance_m2, ins_features
@@ -53,6 +62,8 @@ class NavSettings:
     dvl_sigma_mps: float = 0.02
     max_sigma_m: float = 50.0
     reset_jump_m: float = 5.0
+    correction_tau_s: float = 1.0
+    output_var_scale: float = 1.0
 
 
 class _LostAwareStepper:
@@ -103,6 +114,11 @@ class NavCore:
         self.last_decisions: list[FixDecision] = []
         self.counters = NavCounters()
         self.dvl_stale = False
+        self.spreader = CorrectionSpreader(
+            ContinuitySettings(self.settings.correction_tau_s, self.settings.reset_jump_m)
+        )
+        #: The output of the latest step (what was handed on), or None before the first.
+        self.output: SmoothedOutput | None = None
 
     @property
     def estimate(self) -> Estimate | None:
@@ -177,12 +193,14 @@ class NavCore:
             self._start(self._pending[-1], f.t_valid_s)
             self._pending.clear()
             assert self.engine is not None
-            self._last = self.engine.estimate
-            return self._solution(f, self._last, reset=True)
+            self._last = est = self.engine.estimate
+            self.output = self.spreader.start(est.north_m, est.east_m, self._cov2(est))
+            return self._solution(f, est, self.output)
         if prev_t is None or f.t_valid_s <= prev_t:
             return None  # out-of-order or repeated INS time: no step (counted by the clock)
         x = self._row(f)
-        est = self.engine.step(x, f.t_valid_s - prev_t)
+        dt = f.t_valid_s - prev_t
+        prior = self.engine.step(x, dt)
         self.counters.steps += 1
         if not np.all(np.isfinite(x)):
             self.counters.lost_steps += 1
@@ -195,22 +213,40 @@ class NavCore:
             self.counters.fixes[f"{kind.value}_{d.reason.value}"] += 1
             self.last_decisions.append(d)
         self._pending.clear()
-        before = self._last
         est = self.engine.estimate
         self._last = est
-        jump = (
-            before is not None
-            and math.hypot(est.north_m - before.north_m, est.east_m - before.east_m)
-            > self.settings.reset_jump_m
+        self.output = self.spreader.step(
+            dt,
+            (prior.north_m, prior.east_m),
+            (est.north_m, est.east_m),
+            self._cov2(est),
+            truth=self._truth(prior),
         )
-        return self._solution(f, est, reset=jump)
+        return self._solution(f, est, self.output)
 
-    def _solution(self, f: InsFrame, est: Estimate, *, reset: bool) -> NavSolution:
-        s = self.settings
+    def _cov2(self, est: Estimate) -> tuple[tuple[float, float], tuple[float, float]]:
+        """The estimate's north/east covariance (the engine keeps it diagonal) times
+        ``output_var_scale``: what the output's uncertainty starts from."""
+        k = self.settings.output_var_scale
         vn, ve = est.variance_ne_m2
+        return ((k * vn, 0.0), (0.0, k * ve))
+
+    def _truth(self, prior: Estimate) -> ResetReason | None:
+        """Whether this step's correction is a jump that is the truth (see continuity)."""
+        accepted = [d for d in self.last_decisions if d.accepted]
+        if any(d.reason is FixReason.REACQUIRED for d in accepted):
+            return ResetReason.REACQUIRED
+        if accepted and prior.health is Health.NO_RECENT_FIX:
+            return ResetReason.OUTAGE
+        return None
+
+    def _solution(self, f: InsFrame, est: Estimate, out: SmoothedOutput) -> NavSolution:
+        s = self.settings
+        c = out.covariance_ne_m2
+        vn, ve = c[0][0], c[1][1]
         depth = self._depth.depth_m if self._depth is not None else None
         dvar = s.depth_sigma_m**2 if depth is not None else math.nan
-        cov = ((vn, 0.0, 0.0), (0.0, ve, 0.0), (0.0, 0.0, dvar))
+        cov = ((vn, c[0][1], 0.0), (c[1][0], ve, 0.0), (0.0, 0.0, dvar))
         vel = var_v = None
         dvl = self._dvl
         if dvl is not None and not self.dvl_stale:
@@ -218,13 +254,11 @@ class NavCore:
             vx, vy, vz = dvl.velocity_body_mps
             vel = (ch * vx - sh * vy, sh * vx + ch * vy, vz)
             var_v = (s.dvl_sigma_mps**2,) * 3
-        valid = (
-            math.sqrt(max(vn, ve)) <= s.max_sigma_m and est.health is not Health.PROPAGATION_LOST
-        )
+        valid = out.sigma_m <= s.max_sigma_m and est.health is not Health.PROPAGATION_LOST
         return NavSolution(
             t_valid_s=f.t_valid_s,
-            north_m=est.north_m,
-            east_m=est.east_m,
+            north_m=out.north_m,
+            east_m=out.east_m,
             down_m=depth,
             covariance_ned_m2=cov,
             heading_rad=f.heading_rad,
@@ -232,5 +266,5 @@ class NavCore:
             velocity_ned_mps=vel,
             velocity_variance_ned_m2s2=var_v,
             fix_valid=valid,
-            reset=reset,
+            reset=out.reset,
         )

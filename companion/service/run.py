@@ -28,6 +28,7 @@ from pathlib import Path
 from typing import Any
 
 from companion.config import Config, EngineConfig
+from companion.mavlink.config import MavlinkConfig
 from companion.service.bridge import Bridge, load_engine, nav_settings, write_status_file
 from companion.service.nav import NavCore
 from companion.service.sdnotify import Notifier, WatchdogPinger
@@ -87,7 +88,9 @@ def run_service(
 
         adapter = MavlinkAdapter(cfg.mavlink, cfg.origin, clock=clock, tlog_dir=log_dir)
     frontend = Frontend(cfg.sources, cfg.origin, utc_anchor=anchor)
-    nav = NavCore(engine.model, engine.params, engine.options, nav_settings(cfg.engine))
+    nav = NavCore(
+        engine.model, engine.params, engine.options, nav_settings(cfg.engine, engine.setup)
+    )
     # The field log rotates at logging.max_file_mib (record's own setting is for `record`).
     writer = (
         None
@@ -110,6 +113,7 @@ def run_service(
         clock=clock,
         estimates=estimates,
         engine_notes=engine.notes,
+        engine_setup=engine.setup,
     )
     acq.start()
     acq.wait_ready(5.0)
@@ -181,11 +185,13 @@ def replay_to_mavlink(
     speed: float = 1.0,
     engine_cfg: EngineConfig | None = None,
     mavlink_overrides: dict[str, Any] | None = None,
+    mavlink_config: MavlinkConfig | None = None,
     tlog_dir: str | Path | None = None,
     stop: threading.Event | None = None,
     on_record: Callable[[float], None] | None = None,
     on_frame: Callable[[Any], None] | None = None,
     on_solution: Callable[[Any], None] | None = None,
+    on_ready: Callable[[Bridge], None] | None = None,
 ) -> Bridge:
     """Drive a recorded session through the whole bridge into a MAVLink endpoint.
 
@@ -194,15 +200,23 @@ def replay_to_mavlink(
     ``realtime`` the records are paced as recorded; otherwise as fast as possible, on a
     virtual clock that follows the recording, so output rates are the configured ones in
     session time, and message times (``time_usec``) are the session's UTC. ``on_record`` is
-    called with the session time after each record (a bench peer pumps its socket there).
+    called with the session time after each record (a bench peer pumps its socket there),
+    ``on_ready`` with the bridge before the first record. The engine is ``engine_cfg``'s (default: the bundled engine); the MAVLink settings are
+    ``mavlink_config`` (its connection replaced by ``connection``), or the defaults with
+    ``mavlink_overrides`` (a ``[mavlink]``-like table) over them.
     """
-    from companion.mavlink import MavlinkAdapter, MavlinkConfig
+    from companion.mavlink import MavlinkAdapter
 
     reader = SessionReader(session)
     frontend = frontend_for(reader)
     ecfg = engine_cfg or EngineConfig()
     engine = load_engine(ecfg)
-    mcfg = MavlinkConfig.from_mapping({"connection": connection, **(mavlink_overrides or {})})
+    if mavlink_config is not None and mavlink_overrides:
+        raise ValueError("replay_to_mavlink: give mavlink_config or mavlink_overrides, not both")
+    if mavlink_config is None:
+        mcfg = MavlinkConfig.from_mapping({"connection": connection, **(mavlink_overrides or {})})
+    else:
+        mcfg = dataclasses.replace(mavlink_config, connection=connection)
     t_rec = [0.0]
     wall0 = time.monotonic()
     first: list[float] = []
@@ -220,7 +234,7 @@ def replay_to_mavlink(
     adapter = MavlinkAdapter(
         mcfg, frontend.origin, clock=session_clock, tlog_dir=tlog_dir, wall_clock=session_wall
     )
-    nav = NavCore(engine.model, engine.params, engine.options, nav_settings(ecfg))
+    nav = NavCore(engine.model, engine.params, engine.options, nav_settings(ecfg, engine.setup))
     bridge = Bridge(
         frontend,
         nav,
@@ -230,8 +244,11 @@ def replay_to_mavlink(
         on_frame=on_frame,
         on_solution=on_solution,
         engine_notes=engine.notes,
+        engine_setup=engine.setup,
     )
     acq = Acquisition([SessionTransport(reader, realtime=realtime, speed=speed)], threaded=False)
+    if on_ready is not None:
+        on_ready(bridge)
     try:
         while not acq.finished and not (stop is not None and stop.is_set()):
             recs = acq.poll(POLL_S)
@@ -278,7 +295,7 @@ def replay_track(
     points (:class:`companion.session.gis.GeoPointRecord`) for GeoJSON / CSV / MCAP export.
 
     Times are UTC Unix seconds when the session has its UTC anchor. The engine is
-    ``engine_cfg``'s (default: dead reckoning with the bundled defaults).
+    ``engine_cfg``'s (default: the bundled engine).
     """
     from companion.session.export import fix_point
     from companion.session.gis import GeoPointRecord
@@ -312,7 +329,7 @@ def replay_track(
             )
         )
 
-    nav = NavCore(engine.model, engine.params, engine.options, nav_settings(ecfg))
+    nav = NavCore(engine.model, engine.params, engine.options, nav_settings(ecfg, engine.setup))
     bridge = Bridge(
         frontend,
         nav,
@@ -321,6 +338,7 @@ def replay_track(
         on_frame=on_frame,
         on_solution=on_solution,
         engine_notes=engine.notes,
+        engine_setup=engine.setup,
     )
     acq = Acquisition([SessionTransport(reader)], threaded=False)
     try:
