@@ -113,8 +113,10 @@ class FusionOptions(FixGateSettings):
     the model's variances, ``usbl_var_scale``/``sonar_var_scale`` the fixes' variances.
     ``gate_max_rejections``: gated fixes in a row before the next one is taken anyway (0: never).
     ``history_steps`` bounds how far back latency compensation reaches. ``fix_timeout_s``: no
-    accepted fix for longer -> the engine's health is ``no_recent_fix``. Raises ConfigError on a
-    bad value.
+    accepted fix for longer -> the engine's health is ``no_recent_fix``. ``output_var_scale``
+    multiplies the *reported* variance only (the blend is unchanged): the consistency
+    correction fitted on training folds (mean NEES / 2), 1 when none was fitted. Raises
+    ConfigError on a bad value.
     """
 
     adaptive_alpha: bool = False
@@ -132,6 +134,7 @@ class FusionOptions(FixGateSettings):
     initial_var_m2: float = 0.0
     history_steps: int = 200
     fix_timeout_s: float = 30.0
+    output_var_scale: float = 1.0
 
     def __post_init__(self) -> None:
         if not 0.0 < self.gate_probability < 1.0:
@@ -143,6 +146,7 @@ class FusionOptions(FixGateSettings):
             "default_process_var_m2ps",
             "lost_process_var_m2ps",
             "default_fix_var_m2",
+            "output_var_scale",
         ):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):

@@ -25,7 +25,7 @@ class SearchResult:
 
 
 def run_de(
-    objective: Callable[[FloatArray], float],
+    objective: Callable[[FloatArray], float | FloatArray],
     bounds: Sequence[tuple[float, float]],
     *,
     seed: int,
@@ -34,8 +34,15 @@ def run_de(
     tol: float,
     polish: bool = True,
     workers: int = 1,
+    vectorized: bool = False,
 ) -> SearchResult:
-    """Minimise ``objective`` over ``bounds`` (seeded; picklable objective when workers > 1)."""
+    """Minimise ``objective`` over ``bounds`` (seeded; picklable objective when workers > 1).
+
+    ``vectorized``: the objective takes a whole generation, (parameters, S) -> (S,), and is
+    evaluated once per generation (SciPy's ``vectorized``; updating is then deferred).
+    """
+    if vectorized:
+        workers = 1
     res = differential_evolution(
         objective,
         list(bounds),
@@ -45,6 +52,7 @@ def run_de(
         tol=tol,
         polish=polish,
         workers=workers,
-        updating="deferred" if workers != 1 else "immediate",
+        updating="deferred" if workers != 1 or vectorized else "immediate",
+        vectorized=vectorized,
     )
     return SearchResult(np.asarray(res.x, dtype=np.float64), int(res.nfev))

@@ -1,4 +1,5 @@
-"""The EKF baseline: Jacobians, immutability, Joseph form, gating, accuracy, tuning."""
+"""The EKF baseline: Jacobians, immutability, Joseph form, gating, delayed fixes, batches,
+accuracy, tuning."""
 
 from __future__ import annotations
 
@@ -12,6 +13,7 @@ from hypothesis import strategies as st
 from calib.blend import FixKind, FixReason, FusionParams
 from calib.metrics import rmse
 from companion.fusion.ekf import (
+    N_STATES,
     DvlStep,
     EkfInputs,
     EkfParams,
@@ -21,6 +23,7 @@ from companion.fusion.ekf import (
     initial_state,
     predict,
     run_ekf,
+    run_ekf_batch,
     run_ekf_reference,
     transition,
     transition_jacobian,
@@ -76,7 +79,11 @@ finite = st.floats(-3, 3, allow_nan=False)
 
 @given(
     st.tuples(
-        st.floats(-100, 100), st.floats(-100, 100), st.floats(0.7, 1.3), st.floats(-0.5, 0.5)
+        st.floats(-100, 100),
+        st.floats(-100, 100),
+        st.floats(0.7, 1.3),
+        st.floats(-0.5, 0.5),
+        st.floats(-0.2, 0.2),
     ),
     st.floats(-math.pi, math.pi),
     finite,
@@ -85,35 +92,35 @@ finite = st.floats(-3, 3, allow_nan=False)
 )
 @settings(max_examples=200, deadline=None)
 def test_transition_jacobian_matches_finite_differences(
-    mean: tuple[float, float, float, float], psi: float, vx: float, vy: float, dt: float
+    mean: tuple[float, float, float, float, float], psi: float, vx: float, vy: float, dt: float
 ) -> None:
     x = np.array(mean)
     u = DvlStep(psi, (vx, vy), dt)
     jac = transition_jacobian(x, u)
     eps = 1e-6
-    num = np.empty((4, 4))
-    for j in range(4):
-        d = np.zeros(4)
+    num = np.empty((N_STATES, N_STATES))
+    for j in range(N_STATES):
+        d = np.zeros(N_STATES)
         d[j] = eps
         num[:, j] = (transition(x + d, u) - transition(x - d, u)) / (2 * eps)
     np.testing.assert_allclose(jac, num, atol=1e-7)
 
 
 def test_unusable_step_does_not_move() -> None:
-    x = np.array([1.0, 2.0, 1.0, 0.1])
+    x = np.array([1.0, 2.0, 1.0, 0.1, 0.02])
     u = DvlStep(0.3, (1.0, 0.0), 0.05, usable=False)
     np.testing.assert_array_equal(transition(x, u), x)
-    np.testing.assert_array_equal(transition_jacobian(x, u), np.eye(4))
+    np.testing.assert_array_equal(transition_jacobian(x, u), np.eye(N_STATES))
 
 
 def spd(rng: np.random.Generator, scale: float) -> np.ndarray:
-    a = rng.normal(0, scale, (4, 4))
-    return a @ a.T + 1e-6 * np.eye(4)
+    a = rng.normal(0, scale, (N_STATES, N_STATES))
+    return a @ a.T + 1e-6 * np.eye(N_STATES)
 
 
 def test_predict_and_update_do_not_mutate_inputs() -> None:
     rng = np.random.default_rng(0)
-    st0 = EkfState(np.array([1.0, 2.0, 1.0, 0.01]), spd(rng, 0.3), 4, 0.2)
+    st0 = EkfState(np.array([1.0, 2.0, 1.0, 0.01, 0.0]), spd(rng, 0.3), 4, 0.2)
     mean0, cov0 = st0.mean.copy(), st0.covariance.copy()
     u = DvlStep(0.5, (1.0, 0.1), 0.05)
     params = EkfParams()
@@ -126,12 +133,12 @@ def test_predict_and_update_do_not_mutate_inputs() -> None:
     for arr in (st0.mean, st1.covariance, res.state.mean):
         with pytest.raises(ValueError):
             arr[0] = 0.0
-    src = np.zeros(4)
-    st2 = EkfState(src, np.eye(4))
+    src = np.zeros(N_STATES)
+    st2 = EkfState(src, np.eye(N_STATES))
     src[0] = 5.0
     assert st2.mean[0] == 0.0
     with pytest.raises(EstimatorError):
-        EkfState(np.zeros(3), np.eye(4))
+        EkfState(np.zeros(3), np.eye(N_STATES))
 
 
 @given(st.integers(0, 2**32 - 1), st.floats(-8, 3), st.floats(-3, 1))
@@ -139,7 +146,7 @@ def test_predict_and_update_do_not_mutate_inputs() -> None:
 def test_joseph_update_keeps_covariance_spd(seed: int, log_r: float, log_p: float) -> None:
     rng = np.random.default_rng(seed)
     params = EkfParams(gating=False)
-    state = EkfState(rng.normal(0, 1, 4), spd(rng, 10.0**log_p))
+    state = EkfState(rng.normal(0, 1, N_STATES), spd(rng, 10.0**log_p))
     for _ in range(5):
         z = state.mean[:2] + rng.normal(0, 1, 2)
         new = update(
@@ -181,43 +188,95 @@ def test_angle_residual_wraps() -> None:
     assert float(angle_residual(np.array(0.3), np.array(0.1))) == pytest.approx(0.2)
 
 
+def delayed(traj: Trajectory, rng: np.random.Generator, lag_steps: int = 12) -> Trajectory:
+    """The same vehicle with every USBL fix arriving ``lag_steps`` after its ping (latency
+    given), plus 2 m sonar fixes every 2 s that arrive at once (latency 0)."""
+    n = traj.n_steps
+    usbl = np.full((n, 2), np.nan)
+    var = np.full(n, np.nan)
+    lat = np.full(n, np.nan)
+    for i in np.flatnonzero(np.isfinite(traj.usbl_ne[:, 0])):
+        if i + lag_steps < n:
+            usbl[i + lag_steps], var[i + lag_steps] = traj.usbl_ne[i], traj.usbl_var_m2[i]
+            lat[i + lag_steps] = lag_steps * 0.05
+    at = np.arange(n) % 40 == 19
+    sonar = np.where(at[:, None], traj.truth_ne + rng.normal(0, 2, (n, 2)), np.nan)
+    return Trajectory(
+        **{
+            **traj.__dict__,
+            "usbl_ne": usbl,
+            "usbl_var_m2": var,
+            "usbl_latency_s": lat,
+            "sonar_ne": sonar,
+            "sonar_var_m2": np.where(at, 4.0, np.nan),
+            "sonar_latency_s": np.where(at, 0.0, np.nan),
+        }
+    )
+
+
 def test_fast_run_equals_reference() -> None:
     rng = np.random.default_rng(2)
-    traj = make_vehicle(rng, 1500)
+    traj = delayed(make_vehicle(rng, 1500), rng)
     x = np.array(traj.x)
     x[300:340, COL["dvl_vx_mps"]] = np.nan  # 2 s gap: held for 1 s, then lost
     x[700:705, COL["heading_rad"]] = np.nan
     usbl = np.array(traj.usbl_ne)
-    usbl[[419, 819, 839, 859]] += 60.0  # outliers, three in a row
-    sonar = np.where(
-        (np.arange(1500) % 40 == 19)[:, None], traj.truth_ne + rng.normal(0, 2, (1500, 2)), np.nan
-    )
-    traj = Trajectory(
-        **{
-            **traj.__dict__,
-            "x": x,
-            "usbl_ne": usbl,
-            "sonar_ne": sonar,
-            "sonar_var_m2": np.where(np.isfinite(sonar[:, 0]), 4.0, np.nan),
-        }
-    )
-    params = EkfParams(gate_max_rejections=2)
-    inp = EkfInputs(traj)
-    assert not inp.usable[330] and inp.usable[310] and inp.hold_var[310] > 0
-    fast, ref = run_ekf(inp, params), run_ekf_reference(inp, params)
-    np.testing.assert_allclose(fast.states, ref.states, atol=1e-9)
-    np.testing.assert_allclose(fast.variance_ne_m2, ref.variance_ne_m2, rtol=1e-9)
-    assert fast.counts == ref.counts and ref.counts["usbl_gated"] >= 3
+    usbl[[431, 831, 851, 871]] += 60.0  # outliers, three in a row
+    traj = Trajectory(**{**traj.__dict__, "x": x, "usbl_ne": usbl})
+    for latency in (True, False):
+        params = EkfParams(gate_max_rejections=2, latency_compensation=latency)
+        inp = EkfInputs(traj, latency_compensation=latency)
+        assert not inp.usable[330] and inp.usable[310] and inp.hold_var[310] > 0
+        fast, ref = run_ekf(inp, params), run_ekf_reference(inp, params)
+        np.testing.assert_allclose(fast.states, ref.states, atol=1e-9)
+        np.testing.assert_allclose(fast.covariance_ne_m2, ref.covariance_ne_m2, rtol=1e-9)
+        np.testing.assert_allclose(fast.variance_ne_m2, ref.variance_ne_m2, rtol=1e-9)
+        assert fast.counts == ref.counts and ref.counts["usbl_gated"] >= 3
+        # a delayed fix is applied at the step of its ping: 12 steps back
+        assert {a.valid_step for a in inp.arrivals(31)} == ({19} if latency else {31})
 
 
-def test_ekf_beats_dead_reckoning_and_learns_scale_and_bias() -> None:
+def test_batch_equals_one_run_per_parameter_set() -> None:
+    rng = np.random.default_rng(5)
+    traj = delayed(make_vehicle(rng, 900), rng)
+    sets = [
+        EkfParams(q_position_m2ps=q, usbl_var_scale=u, covariance_inflation=k)
+        for q, u, k in ((1e-4, 0.5, 1.0), (1e-2, 2.0, 1.5), (1e-3, 1.0, 3.0))
+    ]
+    batch = run_ekf_batch(traj, sets)
+    for k, prm in enumerate(sets):
+        one = run_ekf_reference(traj, prm)
+        np.testing.assert_allclose(batch.states[k], one.states, atol=1e-9)
+        np.testing.assert_allclose(batch.covariance_ne_m2[k], one.covariance_ne_m2, rtol=1e-9)
+        assert batch.counts[k] == one.counts
+    with pytest.raises(ConfigError, match="share gating"):
+        run_ekf_batch(traj, [EkfParams(), EkfParams(gating=False)])
+    with pytest.raises(ConfigError, match="latency_compensation"):
+        run_ekf(EkfInputs(traj, latency_compensation=False), EkfParams())
+
+
+def test_delayed_fixes_at_their_validity_beat_fixes_on_arrival() -> None:
+    rng = np.random.default_rng(6)
+    traj = delayed(make_vehicle(rng, 4000, usbl_sigma=0.3), rng, lag_steps=16)
+    on_time = run_ekf(traj, EkfParams())
+    late = run_ekf(traj, EkfParams(latency_compensation=False))
+    e_on, e_late = rmse(on_time.positions_ne_m, traj.truth_ne), rmse(late.positions_ne_m, traj.truth_ne)
+    assert e_on < 0.7 * e_late
+    # a fix older than the history is refused and counted, never applied
+    short = run_ekf(traj, EkfParams(history_s=0.5))
+    assert short.counts["usbl_too_old"] == int(np.isfinite(traj.usbl_ne[:, 0]).sum())
+    assert "usbl_accepted" not in short.counts
+
+
+def test_ekf_beats_dead_reckoning_and_learns_scale_and_heading_error() -> None:
     traj = make_vehicle(np.random.default_rng(3), 6000)
     dr = run_trajectory(traj, DeadReckoning().predict(traj.x), FusionParams(alpha=1.0))
     run = run_ekf(traj, EkfParams(q_position_m2ps=1e-3))
     e_ekf, e_dr = rmse(run.positions_ne_m, traj.truth_ne), rmse(dr, traj.truth_ne)
     assert e_ekf < 1.0 and e_ekf < 0.1 * e_dr
     assert run.states[-1, 2] == pytest.approx(1.03, abs=0.01)
-    assert run.states[-1, 3] == pytest.approx(math.radians(3.0), abs=math.radians(1.0))
+    heading_error = run.states[-1, 3] + run.states[-1, 4]  # bias + mount: observed together
+    assert heading_error == pytest.approx(math.radians(3.0), abs=math.radians(1.0))
 
 
 @pytest.mark.slow
@@ -228,6 +287,7 @@ def test_tune_ekf_on_folds() -> None:
     assert {n for f in res.folds for n in f.validation} == {t.name for t in trajs}
     assert 1e-5 <= res.params.q_position_m2ps <= 1.0
     assert res.params.q_scale_1ps == res.params.q_bias_rad2ps
+    assert res.params.covariance_inflation == pytest.approx(max(1.0, res.mean_val_nees / 2))
     by_name = {t.name: t for t in trajs}
     for f, score in zip(res.folds, res.fold_scores, strict=True):
         (name,) = f.validation
@@ -247,3 +307,45 @@ def test_params_validation() -> None:
         EkfParams(q_position_m2ps=-1.0)
     with pytest.raises(ConfigError):
         EkfParams(gate_probability=1.0)
+    with pytest.raises(ConfigError):
+        EkfParams(history_s=0.0)
+    with pytest.raises(ConfigError):
+        EkfParams(covariance_inflation=0.0)
+
+
+def test_output_scale_fitted_on_held_out_runs_makes_the_engine_honest() -> None:
+    from calib.blend import FusionOptions
+    from companion.research.pipeline import engine_nees, fit_output_scale
+
+    # Dead reckoning with a 3 % scale and 3 deg heading error: the engine's variance assumes
+    # independent increments and is far too small; the fitted scale corrects what is reported.
+    rng = np.random.default_rng(8)
+    fit = [make_vehicle(rng, 2400, name=f"f{i}", usbl_sigma=0.5) for i in range(3)]
+    new = [make_vehicle(rng, 2400, name=f"n{i}", usbl_sigma=0.5) for i in range(2)]
+    dr = DeadReckoning()
+    params = FusionParams()
+    opts = FusionOptions(adaptive_alpha=True, beta_from_variance=True)
+    runs = [(t, dr.predict(t.x)) for t in fit]
+    before, _ = engine_nees([(t, dr.predict(t.x)) for t in new], params, opts)
+    fitted = fit_output_scale(runs, params, opts)
+    assert fitted.output_var_scale > 2.0
+    on_fit, rows = engine_nees(runs, params, fitted)
+    assert on_fit == pytest.approx(2.0, rel=1e-9) and rows > 0
+    after, _ = engine_nees([(t, dr.predict(t.x)) for t in new], params, fitted)
+    assert before > 4.0 and abs(math.log(after / 2.0)) < abs(math.log(before / 2.0))
+    # positions are untouched: only the reported variance changes
+    a = run_trajectory(new[0], dr.predict(new[0].x), params, opts)
+    b = run_trajectory(new[0], dr.predict(new[0].x), params, fitted)
+    np.testing.assert_array_equal(a, b)
+
+
+def test_raw_usbl_forwarding_holds_each_fix_until_the_next() -> None:
+    from companion.fusion.raw_fixes import forward_usbl
+
+    traj = make_vehicle(np.random.default_rng(9), 100, usbl_sigma=1.0)
+    run = forward_usbl(traj)
+    assert run.fixes == 5  # every 20th step from step 19
+    np.testing.assert_array_equal(run.positions_ne_m[:19], np.tile(traj.p0_ne, (19, 1)))
+    np.testing.assert_array_equal(run.positions_ne_m[19:39], np.tile(traj.usbl_ne[19], (20, 1)))
+    np.testing.assert_array_equal(run.variance_ne_m2[19:39], np.ones((20, 2)))
+    assert run.variance_ne_m2[0, 0] == 0.01

@@ -342,7 +342,8 @@ def test_report_has_every_table_and_row(evaluated: dict[str, Any]) -> None:
     report = evaluated["report"]
     data = json.loads((report / "report.json").read_text())
     t = data["tables"]
-    for model in ("dead_reckoning", "dnn", "lstm", "bsmslnn"):
+    faithful, residual = ("dnn", "lstm", "bsmslnn"), ("dnn_residual", "lstm_residual", "bsmslnn_residual")
+    for model in ("dead_reckoning", *faithful, *residual):
         for sc in ("s1", "s2", "all"):
             for table in ("table3", "table4"):
                 cell = t[table][model][sc]
@@ -361,6 +362,12 @@ def test_report_has_every_table_and_row(evaluated: dict[str, Any]) -> None:
     for row in (t["table6"]["bsmslnn"], t["table7"]["bsmslnn_depth"], t["table7"]["bsmslnn_multi"]):
         for c in cells:
             assert row[c]["corrected"]["rmse_m"] > 0 and row[c]["alpha1"]["rmse_m"] > 0
+    assert {"bsmslnn_residual", "dead_reckoning"} <= set(t["table6"])
+    assert "bsmslnn_residual_depth" in t["table7"]
+    for model in ("dead_reckoning", *faithful, *residual):
+        for sc in ("s1", "s2"):
+            cell = t["drift"][model][sc]["60"]  # the small set's dives are shorter than 60 s
+            assert cell["trajectories"] == 0 and cell["rms_error_m"] is None
     assert data["orderings"] and all(o["ours"] in (True, False) for o in data["orderings"])
     assert {"usbl", "sonar"} <= set(data["fix_quality"]["s1@0.6"])
     assert data["wall_time_s"] > 0 and data["machine"]["cpu_count"]

@@ -28,16 +28,17 @@ def test_paper_preset_is_sized_for_the_paper_pipeline() -> None:
     for s in specs:
         rows[s.depth_m] += s.duration_s * 20
         assert 120 <= s.duration_s <= 300 and 0.3 <= s.speed_mps <= 2.0
-    assert 50_000 <= rows[0.3] <= 80_000
+    assert 70_000 <= rows[0.3] <= 100_000
     assert rows[0.6] > 0 and rows[0.9] > 0
     assert len({s.seed for s in specs}) == len(specs)
     groups: dict[tuple[str, float], list[str]] = defaultdict(list)
     for s in specs:
         groups[(s.scenario, s.depth_m)].append(s.split)
     assert set(groups) == {(sc, d) for sc in ("s1", "s2") for d in (0.3, 0.6, 0.9)}
-    for splits in groups.values():
-        frac = splits.count("test") / len(splits)
-        assert 0.15 <= frac <= 0.25  # ~80/20 per scenario and depth
+    for (_, depth), splits in groups.items():
+        # 4 test dives per scenario at 0.3 m, 2 per cell of the depth study; 8 / 4 to train
+        want = (8, 4) if depth == 0.3 else (4, 2)
+        assert (splits.count("train"), splits.count("test")) == want
     assert paper_specs() == specs  # deterministic
 
 

@@ -1,32 +1,53 @@
-"""The EKF baseline: DVL dead reckoning with scale and heading-bias states, USBL/sonar updates.
+"""The EKF baseline: error-state DVL dead reckoning with calibration states and delayed fixes.
 
-State ``x = [north_m, east_m, dvl_scale, heading_bias_rad]``. Per 20 Hz step, with the INS
-heading ``psi``, the DVL body velocity ``v = [vx, vy]`` (forward, starboard) and ``dt``::
+The strongest classical filter a navigation engineer would build on these sensors, so that the
+learned models are compared against something fair.
 
-    predict:  p' = p + dt * s * R(psi + b) v          R(a) = [[cos a, -sin a], [sin a, cos a]]
-              s' = s,  b' = b                         (random walks)
-              F  = I + [[0, 0, dt R v,  dt s R' v], ...]   R'(a) = dR/da
-              P' = F P F^T + Q,  Q = diag(q_p dt + (dt s sigma_v)^2 + h, same, q_s dt, q_b dt)
-    update:   z = H x + noise, H = [I_2 0],  R = var_m2 * scale_kind * I_2
-              y = residual(z, H x),  S = H P H^T + R,  d2 = y^T S^-1 y  (gate: chi-square, 2 dof)
-              K = P H^T S^-1,  x' = x + K y,  P' = (I - K H) P (I - K H)^T + K R K^T   (Joseph)
+Nominal state ``x = [north_m, east_m, dvl_scale, heading_bias_rad, dvl_yaw_misalignment_rad]``;
+the filter's covariance is that of the error ``dx`` of the nominal state. Per 20 Hz step, with
+the INS heading ``psi``, the DVL body velocity ``v = [vx, vy]`` (forward, starboard) and ``dt``::
 
-``h`` is the extra position variance of a held DVL sample (the dead-reckoning hold rule of
-:mod:`models.dead_reckoning`: the last valid velocity/heading is held for ``hold_s``, with a
-variance growing with its age); past the hold the step does not move and the position variance
+    nominal:  p' = p + dt * s * R(psi + b + m) v        R(a) = [[cos a, -sin a], [sin a, cos a]]
+              s' = s,  b' = b,  m' = m
+    error:    F  = I + [rows 0-1: [0, 0, dt R v,  dt s R' v,  dt s R' v]]   R'(a) = dR/da
+              P' = F P F^T + Q,   Q = diag(qp, qp, q_s dt, q_b dt, q_m dt),
+              qp = q_p dt + (dt s sigma_v)^2 + h
+    fix:      z = p + noise,  R = var_m2 * scale_kind * I_2,  y = z - p,  S = P_pp + R,
+              d2 = y^T S^-1 y (chi-square gate, 2 dof),  K = P H^T S^-1,
+              dx = K y,  x <- x + dx (injection; every error is additive, so the reset
+              Jacobian is I),  P <- (I - K H) P (I - K H)^T + K R K^T   (Joseph)
+
+``b`` is the INS heading error (a random walk: an AHRS's heading wanders), ``m`` the DVL's yaw
+mounting misalignment (constant unless ``q_misalignment_rad2ps`` > 0). Both rotate the DVL
+velocity the same way, so position fixes observe only ``b + m``; what separates them is their
+dynamics: the constant part of the heading error is remembered in ``m`` while ``b`` may wander
+(and be re-learnt after a dropout without forgetting the mount). ``s`` is the DVL scale factor.
+
+**Delayed fixes.** A USBL fix arrives 0.3-1 s after the ping it measured. With
+``latency_compensation`` (default) each fix is applied at the step of its time of validity
+(arrival minus its latency, :class:`EkfInputs`): the filter keeps the posterior of the last
+``history_s`` seconds, goes back to that step, applies the fix there and re-propagates to the
+present, re-applying the fixes it already took in between with the decisions made then (the
+same rule as the fusion engine's latency compensation). A fix older than the history is
+rejected ``TOO_OLD``; one valid after its arrival ``FUTURE``. Without it, fixes are applied on
+arrival (the textbook EKF that the report keeps beside it).
+
+``h`` is the extra position variance of a held DVL sample (the hold rule of
+:mod:`models.dead_reckoning`); past the hold a step does not move and the position variance
 grows by ``lost_process_var_m2ps * dt``. The rotation uses the heading only (horizontal DVL
-velocity); pitch/roll are left to the dead-reckoning model's full-rotation option.
+velocity). ``covariance_inflation`` multiplies the *reported* position covariance only (the
+filter itself is unchanged): :func:`tune_ekf` fits it on the training folds so that the mean
+NEES there is 2 (honest for 2-D errors), never on test data.
 
 Not included, on purpose: a north/east velocity-bias (current) state. Bottom-track DVL measures
 velocity over the ground, so current does not enter the measurement, and a constant body-frame
-DVL bias is mostly absorbed by the scale and heading-bias states; an extra state would be weakly
-observable between ~1 Hz fixes. The lever arm of the USBL transponder is applied upstream, where
-the fix is formed.
+DVL bias is mostly absorbed by the scale and angle states; an extra state would be weakly
+observable between ~1 Hz fixes. The lever arm of the USBL transponder is applied upstream.
 
-Style (Stone Soup): :func:`predict` and :func:`update` take frozen states and return new ones,
-never mutating their inputs; ``residual=`` is the hook for measurements with angles (see
-:func:`angle_residual`). :func:`run_ekf` runs a whole trajectory with the same equations written
-out in scalars (fast enough for tuning; a test checks it against predict/update).
+Style (Stone Soup): :func:`predict` and :func:`update` take frozen states and return new ones;
+:func:`run_ekf_reference` runs a trajectory with them (slow, clear). :func:`run_ekf_batch` runs
+the same equations for many parameter sets at once, vectorised over the set (what tuning
+needs); :func:`run_ekf` is that with one set. A test checks the two against each other.
 """
 
 from __future__ import annotations
@@ -40,7 +61,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from calib.blend import FixGateSettings, FixKind, FixReason, Gate
+from calib.blend import FixGateSettings, FixKind, FixReason
 from calib.folds import Fold, kfold_trajectories
 from calib.search import run_de
 from drivers.errors import ConfigError, EstimatorError
@@ -48,9 +69,17 @@ from models.base import FloatArray
 from models.dead_reckoning import DeadReckoning, DeadReckoningSettings
 from models.trajectory import Trajectory, has_fix
 
-STATE_NAMES: tuple[str, ...] = ("north_m", "east_m", "dvl_scale", "heading_bias_rad")
-_H = np.hstack([np.eye(2), np.zeros((2, 2))])
+STATE_NAMES: tuple[str, ...] = (
+    "north_m",
+    "east_m",
+    "dvl_scale",
+    "heading_bias_rad",
+    "dvl_yaw_misalignment_rad",
+)
+N_STATES = len(STATE_NAMES)
+_H = np.hstack([np.eye(2), np.zeros((2, N_STATES - 2))])
 _H.setflags(write=False)
+_ANGLES = (3, 4)
 
 Residual = Callable[[FloatArray, FloatArray], FloatArray]
 
@@ -71,20 +100,43 @@ def angle_residual(a: FloatArray, b: FloatArray) -> FloatArray:
     return wrap_angle(np.asarray(a, dtype=np.float64) - np.asarray(b, dtype=np.float64))
 
 
+#: Fields that may differ between the parameter sets of one batch run (the rest must agree).
+_PER_MEMBER = (
+    "q_position_m2ps",
+    "dvl_sigma_mps",
+    "q_scale_1ps",
+    "q_bias_rad2ps",
+    "q_misalignment_rad2ps",
+    "usbl_var_scale",
+    "sonar_var_scale",
+    "default_fix_var_m2",
+    "lost_process_var_m2ps",
+    "init_position_var_m2",
+    "init_scale_sigma",
+    "init_bias_sigma_rad",
+    "init_misalignment_sigma_rad",
+    "covariance_inflation",
+)
+
+
 @dataclass(frozen=True)
 class EkfParams(FixGateSettings):
-    """Noise and gating settings of the EKF (per axis; units in the names).
+    """Noise, gating and latency settings of the EKF (per axis; units in the names).
 
     ``q_position_m2ps``: position random walk (unmodelled motion); ``dvl_sigma_mps``: DVL noise;
-    ``q_scale_1ps`` / ``q_bias_rad2ps``: random walks of the scale and heading bias;
-    ``usbl_var_scale`` / ``sonar_var_scale``: multipliers on the fixes' own variances. The
-    ``init_*`` values set the initial covariance. Raises ConfigError on a bad value.
+    ``q_scale_1ps`` / ``q_bias_rad2ps`` / ``q_misalignment_rad2ps``: random walks of the scale,
+    the heading bias and the mounting misalignment; ``usbl_var_scale`` / ``sonar_var_scale``:
+    multipliers on the fixes' own variances. The ``init_*`` values set the initial covariance.
+    ``latency_compensation`` / ``history_s``: delayed fixes (module docstring).
+    ``covariance_inflation``: multiplier of the reported position covariance. Raises
+    ConfigError on a bad value.
     """
 
     q_position_m2ps: float = 1e-3
     dvl_sigma_mps: float = 0.02
     q_scale_1ps: float = 1e-6
     q_bias_rad2ps: float = 1e-6
+    q_misalignment_rad2ps: float = 0.0
     usbl_var_scale: float = 1.0
     sonar_var_scale: float = 1.0
     default_fix_var_m2: float = 1.0
@@ -95,11 +147,15 @@ class EkfParams(FixGateSettings):
     init_position_var_m2: float = 0.01
     init_scale_sigma: float = 0.05
     init_bias_sigma_rad: float = math.radians(5.0)
+    init_misalignment_sigma_rad: float = math.radians(3.0)
+    latency_compensation: bool = True
+    history_s: float = 5.0
+    covariance_inflation: float = 1.0
 
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
             v = getattr(self, f.name)
-            if f.name in ("gating", "gate_max_rejections"):
+            if f.name in ("gating", "gate_max_rejections", "latency_compensation"):
                 continue
             if not (isinstance(v, int | float) and math.isfinite(v) and v >= 0):
                 raise ConfigError(f"EkfParams.{f.name} must be finite and >= 0, got {v}")
@@ -108,6 +164,8 @@ class EkfParams(FixGateSettings):
             "sonar_var_scale",
             "default_fix_var_m2",
             "lost_process_var_m2ps",
+            "history_s",
+            "covariance_inflation",
         ):
             if not getattr(self, name) > 0:
                 raise ConfigError(f"EkfParams.{name} must be > 0")
@@ -121,7 +179,7 @@ class EkfParams(FixGateSettings):
 
 @dataclass(frozen=True)
 class EkfState:
-    """Mean (4,) and covariance (4, 4) after ``step`` (read-only copies), at ``t_s``."""
+    """Mean (5,) and covariance (5, 5) after ``step`` (read-only copies), at ``t_s``."""
 
     mean: FloatArray
     covariance: FloatArray
@@ -131,25 +189,32 @@ class EkfState:
     def __post_init__(self) -> None:
         mean = _frozen(self.mean)
         cov = _frozen(self.covariance)
-        if mean.shape != (4,) or cov.shape != (4, 4):
+        if mean.shape != (N_STATES,) or cov.shape != (N_STATES, N_STATES):
             raise EstimatorError(
-                f"EkfState needs mean (4,) and covariance (4, 4), got {mean.shape}, {cov.shape}"
+                f"EkfState needs mean ({N_STATES},) and covariance ({N_STATES}, {N_STATES}), "
+                f"got {mean.shape}, {cov.shape}"
             )
         object.__setattr__(self, "mean", mean)
         object.__setattr__(self, "covariance", cov)
 
 
-def initial_state(p0_ne: FloatArray, params: EkfParams, t0_s: float = 0.0) -> EkfState:
-    """Start at ``p0_ne`` with scale 1, bias 0 and the ``init_*`` covariance."""
-    mean = np.array([p0_ne[0], p0_ne[1], 1.0, 0.0], dtype=np.float64)
+def _initial(p0_ne: FloatArray, params: EkfParams) -> tuple[FloatArray, FloatArray]:
+    mean = np.array([p0_ne[0], p0_ne[1], 1.0, 0.0, 0.0], dtype=np.float64)
     cov = np.diag(
         [
             params.init_position_var_m2,
             params.init_position_var_m2,
             params.init_scale_sigma**2,
             params.init_bias_sigma_rad**2,
+            params.init_misalignment_sigma_rad**2,
         ]
     )
+    return mean, cov
+
+
+def initial_state(p0_ne: FloatArray, params: EkfParams, t0_s: float = 0.0) -> EkfState:
+    """Start at ``p0_ne`` with scale 1, angles 0 and the ``init_*`` covariance."""
+    mean, cov = _initial(p0_ne, params)
     return EkfState(mean, cov, -1, t0_s)
 
 
@@ -191,11 +256,11 @@ class EkfUpdate:
 # Models and Jacobians
 # --------------------------------------------------------------------------------------------
 def transition(mean: FloatArray, u: DvlStep) -> FloatArray:
-    """The state after one step (4,); see the module docstring."""
+    """The nominal state after one step (5,); see the module docstring."""
     x = np.array(mean, dtype=np.float64)
     if not u.usable:
         return x
-    a = u.heading_rad + x[3]
+    a = u.heading_rad + x[3] + x[4]
     c, s = math.cos(a), math.sin(a)
     vx, vy = u.velocity_xy_mps
     x[0] += u.dt_s * x[2] * (c * vx - s * vy)
@@ -204,21 +269,22 @@ def transition(mean: FloatArray, u: DvlStep) -> FloatArray:
 
 
 def transition_jacobian(mean: FloatArray, u: DvlStep) -> FloatArray:
-    """Analytic d transition / d state (4, 4) at ``mean``."""
-    f = np.eye(4)
+    """Analytic d transition / d state (5, 5) at ``mean``: the error-state ``F``."""
+    f = np.eye(N_STATES)
     if not u.usable:
         return f
-    a = u.heading_rad + float(mean[3])
+    a = u.heading_rad + float(mean[3]) + float(mean[4])
     c, s = math.cos(a), math.sin(a)
     vx, vy = u.velocity_xy_mps
     rn, re = c * vx - s * vy, s * vx + c * vy  # R v
     f[0, 2], f[1, 2] = u.dt_s * rn, u.dt_s * re
-    f[0, 3], f[1, 3] = -u.dt_s * mean[2] * re, u.dt_s * mean[2] * rn  # s R' v = s J R v
+    for j in _ANGLES:  # s R' v = s J R v
+        f[0, j], f[1, j] = -u.dt_s * mean[2] * re, u.dt_s * mean[2] * rn
     return f
 
 
 def process_noise(mean: FloatArray, u: DvlStep, params: EkfParams) -> FloatArray:
-    """Q (4, 4) of one step."""
+    """Q (5, 5) of one step."""
     if u.usable:
         qp = (
             params.q_position_m2ps * u.dt_s
@@ -227,7 +293,15 @@ def process_noise(mean: FloatArray, u: DvlStep, params: EkfParams) -> FloatArray
         )
     else:
         qp = params.lost_process_var_m2ps * u.dt_s
-    return np.diag([qp, qp, params.q_scale_1ps * u.dt_s, params.q_bias_rad2ps * u.dt_s])
+    return np.diag(
+        [
+            qp,
+            qp,
+            params.q_scale_1ps * u.dt_s,
+            params.q_bias_rad2ps * u.dt_s,
+            params.q_misalignment_rad2ps * u.dt_s,
+        ]
+    )
 
 
 # --------------------------------------------------------------------------------------------
@@ -247,11 +321,18 @@ def _joseph(
 ) -> tuple[FloatArray, FloatArray]:
     s = cov[:2, :2] + r * np.eye(2)
     k = np.linalg.solve(s, cov[:2, :]).T  # P H^T S^-1 (S symmetric)
-    ikh = np.eye(4) - k @ _H
+    ikh = np.eye(N_STATES) - k @ _H
     new_cov = ikh @ cov @ ikh.T + r * (k @ k.T)
-    new_mean = mean + k @ y
-    new_mean[3] = float(wrap_angle(new_mean[3]))
+    new_mean = mean + k @ y  # injection of the error estimate
+    for j in _ANGLES:
+        new_mean[j] = float(wrap_angle(new_mean[j]))
     return new_mean, 0.5 * (new_cov + new_cov.T)
+
+
+def fix_noise(fix: PositionFix, params: EkfParams) -> float:
+    """The per-axis variance R (m^2) a fix is blended with (its own, or the default, scaled)."""
+    var_ok = math.isfinite(fix.var_m2) and fix.var_m2 > 0
+    return (fix.var_m2 if var_ok else params.default_fix_var_m2) * params.var_scale(fix.kind)
 
 
 def update(
@@ -261,27 +342,31 @@ def update(
     *,
     residual: Residual = np.subtract,
     force: bool = False,
+    gate: bool = True,
 ) -> EkfUpdate:
     """Blend one position fix (Joseph form); returns a new state, never mutates ``state``.
 
-    A fix with a non-finite position is rejected (``INVALID``); with gating on, one whose
-    ``d2`` exceeds the gate is rejected (``GATED``) unless ``force``: then it is taken and the
-    position covariance is first widened by the squared innovation (``REACQUIRED``).
+    A fix with a non-finite position is rejected (``INVALID``); with gating on (and ``gate``),
+    one whose ``d2`` exceeds the gate is rejected (``GATED``) unless ``force``: then it is
+    taken and the position covariance is first widened by the squared innovation
+    (``REACQUIRED``). ``gate`` False re-applies a fix already decided (re-propagation).
     """
     z = np.asarray(fix.ne, dtype=np.float64)
     if not np.all(np.isfinite(z)):
         return EkfUpdate(state, False, FixReason.INVALID, math.nan, np.full(2, np.nan))
-    var_ok = math.isfinite(fix.var_m2) and fix.var_m2 > 0
-    r = (fix.var_m2 if var_ok else params.default_fix_var_m2) * params.var_scale(fix.kind)
+    r = fix_noise(fix, params)
     y = np.asarray(residual(z, _H @ state.mean), dtype=np.float64)
     cov = np.array(state.covariance)
     s = cov[:2, :2] + r * np.eye(2)
     d2 = float(y @ np.linalg.solve(s, y))
     reason = FixReason.ACCEPTED
-    if params.gating and not d2 <= params.gate_d2:
+    if gate and params.gating and not d2 <= params.gate_d2:
         if not force:
             return EkfUpdate(state, False, FixReason.GATED, d2, y)
         reason = FixReason.REACQUIRED
+    elif not gate and force:  # re-applying a fix that was taken despite the gate
+        reason = FixReason.REACQUIRED
+    if reason is FixReason.REACQUIRED:
         cov[0, 0] += y[0] ** 2
         cov[1, 1] += y[1] ** 2
     mean, new_cov = _joseph(np.array(state.mean), cov, y, r)
@@ -293,11 +378,13 @@ def update(
 # --------------------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class EkfRun:
-    """Per-step outputs over one trajectory: positions (N, 2), per-axis variance (N, 2),
-    states (N, 4), and fix decisions counted ``"<kind>_<reason>"``."""
+    """Per-step outputs over one trajectory: positions (N, 2), per-axis variance (N, 2) and
+    the full position covariance (N, 2, 2) (both times ``covariance_inflation``), states (N, 5),
+    and fix decisions counted ``"<kind>_<reason>"``."""
 
     positions_ne_m: FloatArray
     variance_ne_m2: FloatArray
+    covariance_ne_m2: FloatArray
     states: FloatArray
     counts: dict[str, int]
 
@@ -306,10 +393,32 @@ def _pair(a: FloatArray) -> tuple[float, float]:
     return float(a[0]), float(a[1])
 
 
-class EkfInputs:
-    """One trajectory's propagation inputs and fixes, prepared once (reused while tuning)."""
+@dataclass(frozen=True)
+class Arrival:
+    """A fix arriving at some step, with the step of its time of validity (``valid_step``;
+    None: rejected for ``reason``)."""
 
-    def __init__(self, traj: Trajectory, dr_settings: DeadReckoningSettings | None = None) -> None:
+    fix: PositionFix
+    valid_step: int | None
+    reason: FixReason = FixReason.ACCEPTED
+
+
+class EkfInputs:
+    """One trajectory's propagation inputs and fixes, prepared once (reused while tuning).
+
+    The fixes of step ``i`` are those that *arrived* there; with latency information and
+    ``latency_compensation``, each one's ``valid_step`` is the step whose end time is nearest
+    to its arrival time minus its latency, within ``history_s``.
+    """
+
+    def __init__(
+        self,
+        traj: Trajectory,
+        dr_settings: DeadReckoningSettings | None = None,
+        *,
+        latency_compensation: bool = True,
+        history_s: float = 5.0,
+    ) -> None:
         settings = dr_settings if dr_settings is not None else DeadReckoningSettings()
         settings = dataclasses.replace(settings, full_rotation=False)
         dr = DeadReckoning(traj.feature_names, settings)
@@ -324,20 +433,40 @@ class EkfInputs:
         self.dt = dt
         self.hold_var = np.where(held.usable, hold, 0.0)
         self.usable = held.usable
+        self.latency_compensation = latency_compensation
+        self.history_steps = max(1, math.ceil(history_s / float(np.median(dt)))) if len(dt) else 1
         self.has_usbl = has_fix(traj.usbl_ne)
         self.has_sonar = has_fix(traj.sonar_ne)
-        self._fixes: dict[int, list[PositionFix]] = {}
+        t = traj.t_s
+        self._fixes: dict[int, list[Arrival]] = {}
+        sources = (
+            (FixKind.USBL, traj.usbl_ne, traj.usbl_var_m2, traj.usbl_latency_s, self.has_usbl),
+            (FixKind.SONAR, traj.sonar_ne, traj.sonar_var_m2, traj.sonar_latency_s, self.has_sonar),
+        )
         for i in np.flatnonzero(self.has_usbl | self.has_sonar).tolist():
             row = []
-            if self.has_usbl[i]:
-                row.append(
-                    PositionFix(FixKind.USBL, _pair(traj.usbl_ne[i]), float(traj.usbl_var_m2[i]))
-                )
-            if self.has_sonar[i]:
-                row.append(
-                    PositionFix(FixKind.SONAR, _pair(traj.sonar_ne[i]), float(traj.sonar_var_m2[i]))
-                )
+            for kind, ne, var, lat, present in sources:  # USBL first, as in the fusion engine
+                if not present[i]:
+                    continue
+                fix = PositionFix(kind, _pair(ne[i]), float(var[i]))
+                row.append(self._arrival(fix, i, t, None if lat is None else float(lat[i])))
             self._fixes[i] = row
+
+    def _arrival(self, fix: PositionFix, i: int, t: FloatArray, latency_s: float | None) -> Arrival:
+        if not self.latency_compensation or latency_s is None or not math.isfinite(latency_s):
+            return Arrival(fix, i)
+        tau = float(t[i]) - latency_s
+        if tau > float(t[i]) + 0.5 * float(self.dt[i]):
+            return Arrival(fix, None, FixReason.FUTURE)
+        lo = max(0, i - self.history_steps + 1)
+        if tau < float(t[lo]) - 0.5 * float(self.dt[lo]):
+            return Arrival(fix, None, FixReason.TOO_OLD)
+        k = int(np.searchsorted(t[lo : i + 1], tau)) + lo
+        if k > i:
+            k = i
+        elif k > lo and tau - float(t[k - 1]) < float(t[k]) - tau:
+            k -= 1
+        return Arrival(fix, k)
 
     def dvl_step(self, i: int) -> DvlStep:
         """Propagation input of step ``i``."""
@@ -349,124 +478,299 @@ class EkfInputs:
             bool(self.usable[i]),
         )
 
-    def fixes(self, i: int) -> list[PositionFix]:
-        """Fixes available at step ``i`` (USBL first, as in the fusion engine)."""
+    def arrivals(self, i: int) -> list[Arrival]:
+        """Fixes arriving at step ``i`` (USBL first), with their validity steps."""
         return self._fixes.get(i, [])
+
+    def fixes(self, i: int) -> list[PositionFix]:
+        """Fixes arriving at step ``i`` (USBL first, as in the fusion engine)."""
+        return [a.fix for a in self.arrivals(i)]
+
+
+def _inputs(traj: Trajectory | EkfInputs, params: EkfParams) -> EkfInputs:
+    if isinstance(traj, EkfInputs):
+        if traj.latency_compensation != params.latency_compensation:
+            raise ConfigError(
+                "EkfInputs were prepared with latency_compensation="
+                f"{traj.latency_compensation}, the parameters say {params.latency_compensation}"
+            )
+        return traj
+    return EkfInputs(
+        traj, latency_compensation=params.latency_compensation, history_s=params.history_s
+    )
 
 
 def run_ekf_reference(traj: Trajectory | EkfInputs, params: EkfParams | None = None) -> EkfRun:
-    """Run the EKF with :func:`predict` / :func:`update` (slow, the reference)."""
+    """Run the EKF with :func:`predict` / :func:`update` and an explicit history (slow, the
+    reference for :func:`run_ekf_batch`)."""
     prm = params if params is not None else EkfParams()
-    inp = traj if isinstance(traj, EkfInputs) else EkfInputs(traj)
+    inp = _inputs(traj, prm)
     n = inp.traj.n_steps
-    states = np.empty((n, 4))
-    var = np.empty((n, 2))
+    states = np.empty((n, N_STATES))
+    cov_out = np.empty((n, 2, 2))
     counts: Counter[str] = Counter()
+    hist: dict[int, EkfState] = {}
+    taken: dict[int, list[tuple[PositionFix, bool]]] = {}  # step -> (fix, forced)
     st = initial_state(inp.traj.p0_ne, prm)
     in_row = 0
     for i in range(n):
         st = predict(st, inp.dvl_step(i), prm)
-        for fx in inp.fixes(i):
-            force = bool(prm.gate_max_rejections) and in_row >= prm.gate_max_rejections
-            res = update(st, fx, prm, force=force)
-            counts[f"{fx.kind.value}_{res.reason.value}"] += 1
-            if res.reason is FixReason.GATED:
-                in_row += 1
-            elif res.accepted:
-                in_row = 0
-            st = res.state
+        arrivals = inp.arrivals(i)
+        for a in arrivals:
+            if a.valid_step is None:
+                counts[f"{a.fix.kind.value}_{a.reason.value}"] += 1
+        live = [a for a in arrivals if a.valid_step is not None]
+        if live:
+            k0 = min(a.valid_step for a in live if a.valid_step is not None)
+            if k0 < i:
+                st = hist[k0]
+            for j in range(k0, i + 1):
+                if j > k0:
+                    st = predict(st, inp.dvl_step(j), prm)
+                    for fx, forced in taken.get(j, []):
+                        st = update(st, fx, prm, force=forced, gate=False).state
+                for a in live:
+                    if a.valid_step != j:
+                        continue
+                    force = bool(prm.gate_max_rejections) and in_row >= prm.gate_max_rejections
+                    res = update(st, a.fix, prm, force=force)
+                    counts[f"{a.fix.kind.value}_{res.reason.value}"] += 1
+                    if res.reason is FixReason.GATED:
+                        in_row += 1
+                    elif res.accepted:
+                        in_row = 0
+                        taken.setdefault(j, []).append((a.fix, res.reason is FixReason.REACQUIRED))
+                    st = res.state
+                if j < i:
+                    hist[j] = st
+        hist[i] = st
+        hist.pop(i - inp.history_steps - 1, None)
+        taken.pop(i - inp.history_steps - 1, None)
         states[i] = st.mean
-        var[i] = np.diag(st.covariance)[:2]
-    return EkfRun(states[:, :2].copy(), var, states, dict(counts))
+        cov_out[i] = st.covariance[:2, :2]
+    cov_out *= prm.covariance_inflation
+    var = np.stack([cov_out[:, 0, 0], cov_out[:, 1, 1]], axis=1)
+    return EkfRun(states[:, :2].copy(), var, cov_out, states, dict(counts))
+
+
+@dataclass(frozen=True)
+class EkfBatchRun:
+    """:func:`run_ekf_batch`'s outputs for M parameter sets: positions (M, N, 2), position
+    covariances (M, N, 2, 2) (inflated), states (M, N, 5), counts per set."""
+
+    positions_ne_m: FloatArray
+    covariance_ne_m2: FloatArray
+    states: FloatArray
+    counts: list[dict[str, int]]
+
+    def member(self, m: int) -> EkfRun:
+        """The run of parameter set ``m``."""
+        cov = self.covariance_ne_m2[m]
+        var = np.stack([cov[:, 0, 0], cov[:, 1, 1]], axis=1)
+        return EkfRun(
+            self.positions_ne_m[m].copy(), var, cov.copy(), self.states[m].copy(), self.counts[m]
+        )
+
+
+class _Members:
+    """Per-set parameter arrays (M,) of a batch (the :data:`_PER_MEMBER` fields), and the
+    settings all sets share."""
+
+    q_position_m2ps: FloatArray
+    dvl_sigma_mps: FloatArray
+    q_scale_1ps: FloatArray
+    q_bias_rad2ps: FloatArray
+    q_misalignment_rad2ps: FloatArray
+    usbl_var_scale: FloatArray
+    sonar_var_scale: FloatArray
+    default_fix_var_m2: FloatArray
+    lost_process_var_m2ps: FloatArray
+    init_position_var_m2: FloatArray
+    init_scale_sigma: FloatArray
+    init_bias_sigma_rad: FloatArray
+    init_misalignment_sigma_rad: FloatArray
+    covariance_inflation: FloatArray
+
+    def __init__(self, params: Sequence[EkfParams]) -> None:
+        if not params:
+            raise ConfigError("run_ekf_batch: no parameter sets")
+        first = params[0]
+        for f in dataclasses.fields(first):
+            if f.name in _PER_MEMBER:
+                continue
+            if any(getattr(p, f.name) != getattr(first, f.name) for p in params[1:]):
+                raise ConfigError(f"run_ekf_batch: every parameter set must share {f.name}")
+        self.shared = first
+        for name in _PER_MEMBER:
+            setattr(self, name, np.array([getattr(p, name) for p in params], dtype=np.float64))
+        self.m = len(params)
+
+
+def run_ekf_batch(traj: Trajectory | EkfInputs, params: Sequence[EkfParams]) -> EkfBatchRun:
+    """Run the EKF over a trajectory for M parameter sets at once (vectorised over the sets).
+
+    The sets may differ in their noise, scales, initial covariances and inflation; gating,
+    latency handling and history must agree (ConfigError otherwise), so every set rewinds at
+    the same steps. Same result as :func:`run_ekf_reference` per set, up to rounding.
+
+    Arrays keep the set index last (mean (5, M), covariance (5, 5, M)), so every term of the
+    module docstring's equations is one elementwise operation over the sets: ``F`` touches
+    rows 0-1 only, and ``H = [I 0]``, so neither needs a matrix product.
+    """
+    pm = _Members(params)
+    prm = pm.shared
+    inp = _inputs(traj, prm)
+    n, m = inp.traj.n_steps, pm.m
+    ns = N_STATES
+    mean = np.zeros((ns, m))
+    cov = np.zeros((ns, ns, m))
+    for k, p in enumerate(params):
+        mk, ck = _initial(inp.traj.p0_ne, p)
+        mean[:, k], cov[:, :, k] = mk, ck
+    depth = inp.history_steps + 1
+    h_mean = np.empty((depth, ns, m))
+    h_cov = np.empty((depth, ns, ns, m))
+    taken: dict[int, list[tuple[FloatArray, FloatArray, FloatArray, FloatArray]]] = {}
+    out_state = np.empty((n, ns, m))
+    out_cov = np.empty((n, 2, 2, m))
+    counts: list[Counter[str]] = [Counter() for _ in range(m)]
+    in_row = np.zeros(m, dtype=np.int64)
+    gate_d2 = prm.gate_d2 if prm.gating else math.inf
+    max_rej = prm.gate_max_rejections
+    sig2 = pm.dvl_sigma_mps**2
+    rows = list(
+        zip(
+            inp.heading.tolist(), inp.vx.tolist(), inp.vy.tolist(), inp.dt.tolist(),
+            inp.hold_var.tolist(), inp.usable.tolist(), strict=True,
+        )
+    )  # fmt: skip
+
+    def step(j: int) -> None:
+        """Predict one step: nominal state and error covariance ``F P F' + Q``."""
+        psi, vx, vy, dt, hv, ok = rows[j]
+        if ok:
+            ang = psi + mean[3] + mean[4]
+            c, s = np.cos(ang), np.sin(ang)
+            rn, re = c * vx - s * vy, s * vx + c * vy
+            sc = mean[2]
+            a0, a1 = dt * rn, dt * re  # d p / d scale
+            b0, b1 = -dt * sc * re, dt * sc * rn  # d p / d angle (heading bias and mount)
+            p2, p34 = cov[2], cov[3] + cov[4]  # (ns, m)
+            w0 = a0 * p2 + b0 * p34  # rows of G P
+            w1 = a1 * p2 + b1 * p34
+            wg00 = w0[2] * a0 + (w0[3] + w0[4]) * b0
+            wg01 = w0[2] * a1 + (w0[3] + w0[4]) * b1
+            wg11 = w1[2] * a1 + (w1[3] + w1[4]) * b1
+            cov[0] += w0
+            cov[1] += w1
+            cov[:, 0] += w0
+            cov[:, 1] += w1
+            qp = pm.q_position_m2ps * dt + (dt * sc) ** 2 * sig2 + hv
+            cov[0, 0] += wg00 + qp
+            cov[0, 1] += wg01
+            cov[1, 0] += wg01
+            cov[1, 1] += wg11 + qp
+            mean[0] += sc * a0
+            mean[1] += sc * a1
+        else:
+            ql = pm.lost_process_var_m2ps * dt
+            cov[0, 0] += ql
+            cov[1, 1] += ql
+        cov[2, 2] += pm.q_scale_1ps * dt
+        cov[3, 3] += pm.q_bias_rad2ps * dt
+        cov[4, 4] += pm.q_misalignment_rad2ps * dt
+
+    def blend(z: FloatArray, r: FloatArray, apply: FloatArray, force: FloatArray) -> None:
+        """Joseph update of the sets in ``apply``, widening those in ``force`` first:
+        ``P - K A' - A K' + K S K'`` with ``A = P H'``, ``K = A S^-1``."""
+        nonlocal mean, cov
+        y0, y1 = z[0] - mean[0], z[1] - mean[1]
+        c2 = cov.copy()
+        if force.any():
+            c2[0, 0] += np.where(force, y0**2, 0.0)
+            c2[1, 1] += np.where(force, y1**2, 0.0)
+        s00, s01, s11 = c2[0, 0] + r, c2[0, 1], c2[1, 1] + r
+        det = s00 * s11 - s01 * s01
+        i00, i01, i11 = s11 / det, -s01 / det, s00 / det
+        a0, a1 = c2[:, 0], c2[:, 1]  # (ns, m): columns of P H'
+        k0 = a0 * i00 + a1 * i01
+        k1 = a0 * i01 + a1 * i11
+        ka = k0[:, None] * a0[None, :] + k1[:, None] * a1[None, :]  # K A'
+        ks0 = k0 * s00 + k1 * s01  # K S
+        ks1 = k0 * s01 + k1 * s11
+        ksk = ks0[:, None] * k0[None, :] + ks1[:, None] * k1[None, :]
+        nc = c2 - ka - ka.transpose(1, 0, 2) + ksk
+        nc = 0.5 * (nc + nc.transpose(1, 0, 2))
+        nm = mean + k0 * y0 + k1 * y1
+        for ax in _ANGLES:
+            nm[ax] = wrap_angle(nm[ax])
+        if apply.all():
+            mean, cov = nm, nc
+        else:
+            mean = np.where(apply, nm, mean)
+            cov = np.where(apply, nc, cov)
+
+    def decide(z: FloatArray, r: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """Gate one new fix for every set: (apply, force, reason codes 0/1/2)."""
+        y0, y1 = z[0] - mean[0], z[1] - mean[1]
+        s00, s01, s11 = cov[0, 0] + r, cov[0, 1], cov[1, 1] + r
+        det = s00 * s11 - s01 * s01
+        d2 = (s11 * y0**2 - 2.0 * s01 * y0 * y1 + s00 * y1**2) / det
+        reject = ~(d2 <= gate_d2)
+        force = reject & (max_rej > 0) & (in_row >= max_rej)
+        gated = reject & ~force
+        in_row[:] = np.where(gated, in_row + 1, 0)
+        return ~gated, force, np.where(gated, 2, np.where(force, 1, 0))
+
+    names = (FixReason.ACCEPTED.value, FixReason.REACQUIRED.value, FixReason.GATED.value)
+    for i in range(n):
+        step(i)
+        live = []
+        for a in inp.arrivals(i):
+            if a.valid_step is None:
+                for cnt in counts:
+                    cnt[f"{a.fix.kind.value}_{a.reason.value}"] += 1
+            else:
+                live.append(a)
+        if live:
+            k0 = min(int(a.valid_step) for a in live if a.valid_step is not None)
+            if k0 < i:
+                mean, cov = h_mean[k0 % depth].copy(), h_cov[k0 % depth].copy()
+            for j in range(k0, i + 1):
+                if j > k0:
+                    step(j)
+                    for z, r, apply, force in taken.get(j, []):
+                        blend(z, r, apply, force)
+                for a in live:
+                    if a.valid_step != j:
+                        continue
+                    z = np.asarray(a.fix.ne, dtype=np.float64)
+                    var_ok = math.isfinite(a.fix.var_m2) and a.fix.var_m2 > 0
+                    base = np.full(m, a.fix.var_m2) if var_ok else pm.default_fix_var_m2
+                    scale = pm.usbl_var_scale if a.fix.kind is FixKind.USBL else pm.sonar_var_scale
+                    r = base * scale
+                    apply, force, code = decide(z, r)
+                    tag = a.fix.kind.value
+                    for k, c in enumerate(code.tolist()):
+                        counts[k][f"{tag}_{names[c]}"] += 1
+                    blend(z, r, apply, force)
+                    taken.setdefault(j, []).append((z, r, apply, force))
+                if j < i:
+                    h_mean[j % depth], h_cov[j % depth] = mean, cov
+        h_mean[i % depth], h_cov[i % depth] = mean, cov
+        taken.pop(i - depth, None)
+        out_state[i] = mean
+        out_cov[i] = cov[:2, :2]
+    states = np.ascontiguousarray(out_state.transpose(2, 0, 1))  # (m, n, ns)
+    covs = np.ascontiguousarray(out_cov.transpose(3, 0, 1, 2))  # (m, n, 2, 2)
+    covs *= pm.covariance_inflation[:, None, None, None]
+    return EkfBatchRun(states[:, :, :2].copy(), covs, states, [dict(c) for c in counts])
 
 
 def run_ekf(traj: Trajectory | EkfInputs, params: EkfParams | None = None) -> EkfRun:
-    """Run the EKF over a trajectory (scalar predictions, Joseph updates); same result as
-    :func:`run_ekf_reference` up to rounding, several times faster."""
+    """Run the EKF over a trajectory (:func:`run_ekf_batch` with one parameter set)."""
     prm = params if params is not None else EkfParams()
-    inp = traj if isinstance(traj, EkfInputs) else EkfInputs(traj)
-    t = inp.traj
-    n = t.n_steps
-    out: list[tuple[float, float, float, float, float, float]] = []
-    counts: Counter[str] = Counter()
-    x0 = initial_state(t.p0_ne, prm)
-    pn, pe, sc, bi = (float(v) for v in x0.mean)
-    c0 = x0.covariance
-    p00, p01, p02, p03 = (float(v) for v in c0[0])
-    p11, p12, p13 = (float(v) for v in c0[1, 1:])
-    p22, p23 = float(c0[2, 2]), float(c0[2, 3])
-    p33 = float(c0[3, 3])
-    qpos, sig2 = prm.q_position_m2ps, prm.dvl_sigma_mps**2
-    qs, qb, qlost = prm.q_scale_1ps, prm.q_bias_rad2ps, prm.lost_process_var_m2ps
-    gate = Gate(prm.gating, prm.gate_d2, prm.gate_max_rejections)
-    fix_rows = inp.has_usbl | inp.has_sonar
-    cos, sin = math.cos, math.sin
-    rows = zip(
-        inp.heading.tolist(), inp.vx.tolist(), inp.vy.tolist(), inp.dt.tolist(),
-        inp.hold_var.tolist(), inp.usable.tolist(), fix_rows.tolist(), strict=True,
-    )  # fmt: skip
-    for i, (psi, vx, vy, dt, hv, ok, any_fix) in enumerate(rows):
-        if ok:
-            ang = psi + bi
-            c, s = cos(ang), sin(ang)
-            rn, re = c * vx - s * vy, s * vx + c * vy
-            a0, a1 = dt * rn, dt * re
-            c0_, c1_ = -dt * sc * re, dt * sc * rn
-            qp = qpos * dt + (dt * sc) ** 2 * sig2 + hv
-            pn += sc * a0
-            pe += sc * a1
-            g00 = a0 * p02 + c0_ * p03
-            g01 = a0 * p12 + c0_ * p13
-            g10 = a1 * p02 + c1_ * p03
-            g11 = a1 * p12 + c1_ * p13
-            m00 = a0 * a0 * p22 + 2.0 * a0 * c0_ * p23 + c0_ * c0_ * p33
-            m01 = a0 * a1 * p22 + (a0 * c1_ + c0_ * a1) * p23 + c0_ * c1_ * p33
-            m11 = a1 * a1 * p22 + 2.0 * a1 * c1_ * p23 + c1_ * c1_ * p33
-            p00, p01, p11 = (
-                p00 + 2.0 * g00 + m00 + qp,
-                p01 + g01 + g10 + m01,
-                p11 + 2.0 * g11 + m11 + qp,
-            )
-            p02, p03 = p02 + a0 * p22 + c0_ * p23, p03 + a0 * p23 + c0_ * p33
-            p12, p13 = p12 + a1 * p22 + c1_ * p23, p13 + a1 * p23 + c1_ * p33
-        else:
-            ql = qlost * dt
-            p00, p11 = p00 + ql, p11 + ql
-        p22 += qs * dt
-        p33 += qb * dt
-        if any_fix:
-            mean = np.array([pn, pe, sc, bi])
-            cov = np.array(
-                [
-                    [p00, p01, p02, p03],
-                    [p01, p11, p12, p13],
-                    [p02, p12, p22, p23],
-                    [p03, p13, p23, p33],
-                ]
-            )
-            for fx in inp.fixes(i):
-                var_ok = math.isfinite(fx.var_m2) and fx.var_m2 > 0
-                r = (fx.var_m2 if var_ok else prm.default_fix_var_m2) * prm.var_scale(fx.kind)
-                y = np.array(fx.ne) - mean[:2]
-                sm = cov[:2, :2] + r * np.eye(2)
-                d2 = float(y @ np.linalg.solve(sm, y))
-                reason = gate.decide(d2)
-                if reason is FixReason.GATED:
-                    counts[f"{fx.kind.value}_{reason.value}"] += 1
-                    continue
-                if reason is FixReason.REACQUIRED:
-                    cov[0, 0] += y[0] ** 2
-                    cov[1, 1] += y[1] ** 2
-                counts[f"{fx.kind.value}_{reason.value}"] += 1
-                mean, cov = _joseph(mean, cov, y, r)
-            pn, pe, sc, bi = (float(v) for v in mean)
-            p00, p01, p02, p03 = (float(v) for v in cov[0])
-            p11, p12, p13 = (float(v) for v in cov[1, 1:])
-            p22, p23 = float(cov[2, 2]), float(cov[2, 3])
-            p33 = float(cov[3, 3])
-        out.append((pn, pe, sc, bi, p00, p11))
-    arr = np.array(out, dtype=np.float64).reshape(n, 6)
-    return EkfRun(arr[:, :2].copy(), arr[:, 4:].copy(), arr[:, :4].copy(), dict(counts))
+    return run_ekf_batch(traj, [prm]).member(0)
 
 
 # --------------------------------------------------------------------------------------------
@@ -474,7 +778,9 @@ def run_ekf(traj: Trajectory | EkfInputs, params: EkfParams | None = None) -> Ek
 # --------------------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class EkfTuneResult:
-    """Tuned EKF parameters and their cross-validation scores (RMSE, m)."""
+    """Tuned EKF parameters and their cross-validation scores (RMSE, m); ``mean_val_nees``:
+    the mean NEES of the tuned filter on the validation folds before inflation (2 = honest),
+    from which ``params.covariance_inflation`` was set."""
 
     params: EkfParams
     fold_scores: tuple[float, ...]
@@ -483,6 +789,7 @@ class EkfTuneResult:
     seconds: float
     seed: int
     folds: tuple[Fold, ...]
+    mean_val_nees: float = math.nan
 
 
 #: Tuned quantities (log10) and their default bounds.
@@ -506,30 +813,50 @@ def _params_from(theta: FloatArray, base: EkfParams) -> EkfParams:
     )
 
 
+def _nees_sum(run: EkfRun, truth: FloatArray) -> tuple[float, int]:
+    ok = np.all(np.isfinite(truth), axis=1)
+    e = run.positions_ne_m[ok] - truth[ok]
+    p = run.covariance_ne_m2[ok]
+    det = p[:, 0, 0] * p[:, 1, 1] - p[:, 0, 1] ** 2
+    v = p[:, 1, 1] * e[:, 0] ** 2 - 2 * p[:, 0, 1] * e[:, 0] * e[:, 1] + p[:, 0, 0] * e[:, 1] ** 2
+    return float(np.sum(v / det)), int(ok.sum())
+
+
 class _EkfObjective:
-    """Mean over folds of the pooled validation RMSE (picklable, for DE's ``workers``)."""
+    """Mean over folds of the pooled validation RMSE, for a population of parameter vectors
+    at once (DE's ``vectorized``: ``theta`` is (P, S), the result (S,))."""
 
     def __init__(self, folds: Sequence[Sequence[EkfInputs]], base: EkfParams) -> None:
         self.folds = folds
         self.base = base
 
-    def fold_scores(self, theta: FloatArray) -> list[float]:
-        params = _params_from(theta, self.base)
-        out = []
-        for fold in self.folds:
-            sse, n = 0.0, 0
+    def fold_scores_batch(self, thetas: FloatArray) -> FloatArray:
+        """(folds, S) pooled validation RMSE per fold and parameter vector."""
+        sets = [_params_from(th, self.base) for th in np.atleast_2d(thetas)]
+        out = np.empty((len(self.folds), len(sets)))
+        for f, fold in enumerate(self.folds):
+            sse = np.zeros(len(sets))
+            n = 0
             for inp in fold:
-                est = run_ekf(inp, params).positions_ne_m
+                est = run_ekf_batch(inp, sets).positions_ne_m
                 truth = inp.traj.truth_ne
                 ok = np.all(np.isfinite(truth), axis=1)
-                err = est[ok] - truth[ok]
-                sse += float(np.sum(err**2)) if np.all(np.isfinite(err)) else math.inf
+                err = est[:, ok] - truth[None, ok]
+                with np.errstate(invalid="ignore", over="ignore"):
+                    part = np.sum(err**2, axis=(1, 2))
+                sse += np.where(np.isfinite(part), part, np.inf)
                 n += int(ok.sum())
-            out.append(math.sqrt(sse / n))
+            out[f] = np.sqrt(sse / n)
         return out
 
-    def __call__(self, theta: FloatArray) -> float:
-        return float(np.mean(self.fold_scores(theta)))
+    def fold_scores(self, theta: FloatArray) -> list[float]:
+        return [float(v) for v in self.fold_scores_batch(np.asarray(theta)[None, :])[:, 0]]
+
+    def __call__(self, thetas: FloatArray) -> FloatArray:
+        th = np.asarray(thetas, dtype=np.float64)
+        if th.ndim == 1:
+            return np.asarray(np.mean(self.fold_scores_batch(th[None, :]), axis=0)[0])
+        return np.asarray(np.mean(self.fold_scores_batch(th.T), axis=0))
 
 
 def tune_ekf(
@@ -544,39 +871,63 @@ def tune_ekf(
     popsize: int = 5,
     workers: int = 1,
 ) -> EkfTuneResult:
-    """Tune the EKF noise (log10 of :data:`TUNED`) by differential evolution on K folds.
+    """Tune the EKF noise (log10 of :data:`TUNED`) by differential evolution on K folds, then
+    its covariance inflation.
 
     Like :func:`calib.alpha_beta.fit_alpha_beta`: the objective is the mean over folds of the
     pooled RMSE on each fold's held-out training trajectories (the EKF has no other trained
-    part). Only the trajectories given are used. Raises ConfigError on a bad split or bounds,
-    EstimatorError if a fold has no reference rows.
+    part); the whole population of a generation runs as one batch. The inflation is the mean
+    NEES / 2 of the tuned filter on those same held-out trajectories (at least 1: an
+    over-cautious filter is left as it is). Only the trajectories given are used. Raises
+    ConfigError on a bad split or bounds, EstimatorError if a fold has no reference rows.
     """
+    del workers  # the population is vectorised; kept for callers that pass it
     started = time.perf_counter()
     prm = base if base is not None else EkfParams()
     by_name = {t.name: t for t in trajectories}
     if len(by_name) != len(trajectories):
         raise ConfigError("tune_ekf: trajectory names must be unique")
     split = kfold_trajectories([t.name for t in trajectories], folds, seed)
-    fold_inputs = [[EkfInputs(by_name[name], dr_settings) for name in f.validation] for f in split]
+    fold_inputs = [
+        [
+            EkfInputs(
+                by_name[name],
+                dr_settings,
+                latency_compensation=prm.latency_compensation,
+                history_s=prm.history_s,
+            )
+            for name in f.validation
+        ]
+        for f in split
+    ]
     for f, fold in zip(split, fold_inputs, strict=True):
         if not any(np.all(np.isfinite(inp.traj.truth_ne), axis=1).any() for inp in fold):
             raise EstimatorError(f"tune_ekf: fold {f.index} has no reference rows")
     b = list(bounds) if bounds is not None else [bnd for _, bnd in TUNED]
     if len(b) != len(TUNED):
         raise ConfigError(f"tune_ekf: need {len(TUNED)} bounds ({', '.join(n for n, _ in TUNED)})")
-    objective = _EkfObjective(fold_inputs, prm)
+    objective = _EkfObjective(fold_inputs, dataclasses.replace(prm, covariance_inflation=1.0))
     found = run_de(
         objective, b, seed=seed, maxiter=maxiter, popsize=popsize, tol=1e-3, polish=False,
-        workers=workers,
+        vectorized=True,
     )  # fmt: skip
     best = found.x
     scores = objective.fold_scores(best)
+    tuned = _params_from(best, objective.base)
+    total, rows = 0.0, 0
+    for fold in fold_inputs:
+        for inp in fold:
+            s, k = _nees_sum(run_ekf(inp, tuned), inp.traj.truth_ne)
+            total, rows = total + s, rows + k
+    mean_nees = total / rows if rows else math.nan
+    inflation = max(1.0, mean_nees / 2.0) if math.isfinite(mean_nees) else 1.0
     return EkfTuneResult(
-        params=_params_from(best, prm),
+        params=dataclasses.replace(tuned, covariance_inflation=inflation),
         fold_scores=tuple(scores),
         mean_val_rmse=float(np.mean(scores)),
         n_evals=found.n_evals,
         seconds=time.perf_counter() - started,
         seed=seed,
         folds=split,
+        mean_val_nees=mean_nees,
     )

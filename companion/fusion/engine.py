@@ -12,6 +12,10 @@ increment errors and fix errors are independent::
     P_pre = P_prev + q_i                      q_i: model variance (or a default rate x dt)
     P     = alpha_t^2 P_pre + (1 - alpha_t)^2 R_obs        at a fix (alpha_t = alpha if faithful)
 
+and what is reported is ``output_var_scale * P``: the independence assumption makes ``P`` too
+small when increment errors are correlated (a learned model's bias, a DVL scale error), so the
+scale is fitted on training folds (:func:`companion.research.pipeline.fit_output_scale`).
+
 The 2-D state is kept as plain floats per axis (north, east): it is the 20 Hz hot path.
 """
 
@@ -179,6 +183,7 @@ class FusionEngine:
         self._counts: Counter[str] = Counter()
         self._gate = Gate(o.gating, o.gate_d2, o.gate_max_rejections)
         self._alpha = None if o.adaptive_alpha else self.params.alpha
+        self._out_scale = float(o.output_var_scale)
 
     # -- public state ------------------------------------------------------------------------
     @property
@@ -359,7 +364,7 @@ class FusionEngine:
             t_s=rec.t_s,
             north_m=rec.n,
             east_m=rec.e,
-            variance_ne_m2=(rec.var_n, rec.var_e),
+            variance_ne_m2=(rec.var_n * self._out_scale, rec.var_e * self._out_scale),
             alpha_ne=(rec.alpha_n, rec.alpha_e),
             source=source,
             health=self._health(rec),
@@ -450,7 +455,8 @@ def replay_trajectory(
                 engine.fix(kind, ne[i], float(fvar[i]), valid_time_s=valid)
         rec = engine._current
         out[i] = (rec.n, rec.e, rec.var_n, rec.var_e, rec.alpha_n, rec.alpha_e)
-    return FusionRun(out[:, 0:2].copy(), out[:, 2:4].copy(), out[:, 4:6].copy(), engine.counts)
+    var = out[:, 2:4] * engine.options.output_var_scale
+    return FusionRun(out[:, 0:2].copy(), var, out[:, 4:6].copy(), engine.counts)
 
 
 def run_trajectory(

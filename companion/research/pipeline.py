@@ -692,6 +692,59 @@ def calibrate(
         )
 
 
+def held_out_runs(
+    calibration: CalibrationResult,
+    training: Sequence[Trajectory],
+    predictions: Sequence[Prediction],
+    fold_models: dict[int, PropagationModel] | None = None,
+) -> list[tuple[Trajectory, Prediction]]:
+    """Every held-out trajectory of a calibration's folds with the predictions it was scored
+    with there (its fold model's when ``fold_models`` is given): out-of-sample runs for
+    anything fitted after the weights."""
+    by_name = {t.name: (t, p) for t, p in zip(training, predictions, strict=True)}
+    out = []
+    for fold in calibration.folds:
+        for name in fold.validation:
+            traj, pred = by_name[name]
+            if fold_models is not None:
+                pred = fold_models[fold.index].predict(traj.x)
+            out.append((traj, pred))
+    return out
+
+
+def engine_nees(
+    runs: Sequence[tuple[Trajectory, Prediction | FloatArray]],
+    params: FusionParams,
+    options: FusionOptions,
+) -> tuple[float, int]:
+    """Mean NEES (2-D, per-axis variances) of the online engine's reported covariance on
+    ``runs``, and the number of reference rows it is over (NaN, 0 without any)."""
+    total, rows = 0.0, 0
+    for traj, pred in runs:
+        fr = replay_trajectory(traj, pred, params, options)
+        ok = np.all(np.isfinite(traj.truth_ne), axis=1)
+        ok &= np.all(np.isfinite(fr.variance_ne_m2) & (fr.variance_ne_m2 > 0), axis=1)
+        e2 = (fr.positions_ne_m[ok] - traj.truth_ne[ok]) ** 2
+        total += float(np.sum(e2 / fr.variance_ne_m2[ok]))
+        rows += int(ok.sum())
+    return (total / rows if rows else math.nan), rows
+
+
+def fit_output_scale(
+    runs: Sequence[tuple[Trajectory, Prediction | FloatArray]],
+    params: FusionParams,
+    options: FusionOptions,
+) -> FusionOptions:
+    """``options`` with ``output_var_scale`` set so that the engine's mean NEES on ``runs``
+    (training trajectories it was not fitted on: :func:`held_out_runs`) is 2, the value of an
+    honest 2-D covariance. The blend itself does not change, only what is reported."""
+    base = dataclasses.replace(options, output_var_scale=1.0)
+    mean, rows = engine_nees(runs, params, base)
+    if not rows or not math.isfinite(mean) or mean <= 0:
+        return base
+    return dataclasses.replace(base, output_var_scale=mean / 2.0)
+
+
 def fusion_setup(
     calibration: CalibrationResult, *, latency_compensation: bool = False
 ) -> tuple[FusionParams, FusionOptions]:

@@ -2,16 +2,19 @@
 
 ``paper`` (the source paper's experiments, sized for a 2-core machine):
 
-* model comparison at 0.3 m: scenarios ``s1`` and ``s2``, 10 trajectories each;
-* depth study at 0.6 m and 0.9 m: ``s1`` and ``s2``, 5 trajectories each per depth;
+* model comparison at 0.3 m: scenarios ``s1`` and ``s2``, 12 trajectories each, 4 of them
+  test (with 2 test trajectories per cell the orderings of close models were a coin toss);
+* depth study at 0.6 m and 0.9 m: ``s1`` and ``s2``, 6 trajectories each per depth, 2 test;
 * durations drawn uniformly in 120..220 s, speeds in 0.7..1.3 m/s, seeds consecutive from
-  ``base_seed``: about 3660 s (73 000 rows at 20 Hz) at 0.3 m and 3250 s more at 0.6 + 0.9 m.
+  ``base_seed``: about 4180 s (84 000 rows at 20 Hz) at 0.3 m and 4300 s more at 0.6 + 0.9 m.
+  The training sets are as large as with the former 10/5 trajectories (8 and 4 per group);
+  only the test sets grew.
 
-``--small`` keeps the same structure with 2 trajectories per group of 15 s (for tests).
+``--small`` keeps the same structure with 2 trajectories per group of 15 s, 1 test (for tests).
 
-Each (scenario, depth) group is split at trajectory level, ``round(0.2 n)`` (at least one)
-trajectories to ``test``, the rest to ``train``, chosen by a generator of ``base_seed``. The
-manifest ``DIR/dataset.json`` is documented in ``docs/simulator.md``.
+Each (scenario, depth) group is split at trajectory level, its test trajectories chosen by a
+generator of ``base_seed``. The manifest ``DIR/dataset.json`` is documented in
+``docs/simulator.md``.
 """
 
 from __future__ import annotations
@@ -53,17 +56,16 @@ class TrajectorySpec:
 def paper_specs(small: bool = False, base_seed: int = DEFAULT_BASE_SEED) -> list[TrajectorySpec]:
     """The trajectories of the ``paper`` preset (see the module docstring)."""
     rng = np.random.default_rng(np.random.SeedSequence([base_seed, 1]))
-    groups: list[tuple[str, float, int, str]] = []
-    per_03, per_depth = (2, 2) if small else (10, 5)
+    groups: list[tuple[str, float, int, int, str]] = []  # scenario, depth, count, test, purpose
+    (per_03, test_03), (per_depth, test_depth) = ((2, 1), (2, 1)) if small else ((12, 4), (6, 2))
     for scenario in ("s1", "s2"):
-        groups.append((scenario, 0.3, per_03, "model_comparison"))
+        groups.append((scenario, 0.3, per_03, test_03, "model_comparison"))
     for depth in (0.6, 0.9):
         for scenario in ("s1", "s2"):
-            groups.append((scenario, depth, per_depth, "depth_study"))
+            groups.append((scenario, depth, per_depth, test_depth, "depth_study"))
     specs: list[TrajectorySpec] = []
     seed = base_seed * 1000
-    for scenario, depth, count, purpose in groups:
-        n_test = max(1, round(0.2 * count)) if count >= 2 else 0
+    for scenario, depth, count, n_test, purpose in groups:
         test = set(rng.permutation(count)[:n_test].tolist())
         for k in range(count):
             duration = 15.0 if small else float(round(rng.uniform(120.0, 220.0)))
@@ -200,7 +202,7 @@ def dataset_manifest(
         "small": small,
         "base_seed": base_seed,
         "overrides": overrides,
-        "split": "trajectory-level, ~80/20 per (scenario, depth)",
+        "split": "trajectory-level, 8/4 (0.3 m) and 4/2 (0.6, 0.9 m) per scenario",
         "trajectories": trajectories,
         "rows_20hz_by_depth": rows,
     }
