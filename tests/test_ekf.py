@@ -240,7 +240,7 @@ def test_batch_equals_one_run_per_parameter_set() -> None:
     rng = np.random.default_rng(5)
     traj = delayed(make_vehicle(rng, 900), rng)
     sets = [
-        EkfParams(q_position_m2ps=q, usbl_var_scale=u, covariance_inflation=k)
+        EkfParams(q_position_m2ps=q, usbl_var_scale=u, output_cov_scale=k)
         for q, u, k in ((1e-4, 0.5, 1.0), (1e-2, 2.0, 1.5), (1e-3, 1.0, 3.0))
     ]
     batch = run_ekf_batch(traj, sets)
@@ -287,7 +287,7 @@ def test_tune_ekf_on_folds() -> None:
     assert {n for f in res.folds for n in f.validation} == {t.name for t in trajs}
     assert 1e-5 <= res.params.q_position_m2ps <= 1.0
     assert res.params.q_scale_1ps == res.params.q_bias_rad2ps
-    assert res.params.covariance_inflation == pytest.approx(max(1.0, res.mean_val_nees / 2))
+    assert res.params.output_cov_scale == pytest.approx(res.mean_val_nees / 2)
     by_name = {t.name: t for t in trajs}
     for f, score in zip(res.folds, res.fold_scores, strict=True):
         (name,) = f.validation
@@ -310,7 +310,7 @@ def test_params_validation() -> None:
     with pytest.raises(ConfigError):
         EkfParams(history_s=0.0)
     with pytest.raises(ConfigError):
-        EkfParams(covariance_inflation=0.0)
+        EkfParams(output_cov_scale=0.0)
 
 
 def test_output_scale_fitted_on_held_out_runs_makes_the_engine_honest() -> None:

@@ -35,9 +35,10 @@ arrival (the textbook EKF that the report keeps beside it).
 ``h`` is the extra position variance of a held DVL sample (the hold rule of
 :mod:`models.dead_reckoning`); past the hold a step does not move and the position variance
 grows by ``lost_process_var_m2ps * dt``. The rotation uses the heading only (horizontal DVL
-velocity). ``covariance_inflation`` multiplies the *reported* position covariance only (the
+velocity). ``output_cov_scale`` multiplies the *reported* position covariance only (the
 filter itself is unchanged): :func:`tune_ekf` fits it on the training folds so that the mean
-NEES there is 2 (honest for 2-D errors), never on test data.
+NEES there is 2 (honest for 2-D errors; a filter tuned for RMSE is as often over-cautious as
+over-confident, so the scale may be below 1), never on test data.
 
 Not included, on purpose: a north/east velocity-bias (current) state. Bottom-track DVL measures
 velocity over the ground, so current does not enter the measurement, and a constant body-frame
@@ -115,7 +116,7 @@ _PER_MEMBER = (
     "init_scale_sigma",
     "init_bias_sigma_rad",
     "init_misalignment_sigma_rad",
-    "covariance_inflation",
+    "output_cov_scale",
 )
 
 
@@ -128,7 +129,7 @@ class EkfParams(FixGateSettings):
     the heading bias and the mounting misalignment; ``usbl_var_scale`` / ``sonar_var_scale``:
     multipliers on the fixes' own variances. The ``init_*`` values set the initial covariance.
     ``latency_compensation`` / ``history_s``: delayed fixes (module docstring).
-    ``covariance_inflation``: multiplier of the reported position covariance. Raises
+    ``output_cov_scale``: multiplier of the reported position covariance. Raises
     ConfigError on a bad value.
     """
 
@@ -150,7 +151,7 @@ class EkfParams(FixGateSettings):
     init_misalignment_sigma_rad: float = math.radians(3.0)
     latency_compensation: bool = True
     history_s: float = 5.0
-    covariance_inflation: float = 1.0
+    output_cov_scale: float = 1.0
 
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
@@ -165,7 +166,7 @@ class EkfParams(FixGateSettings):
             "default_fix_var_m2",
             "lost_process_var_m2ps",
             "history_s",
-            "covariance_inflation",
+            "output_cov_scale",
         ):
             if not getattr(self, name) > 0:
                 raise ConfigError(f"EkfParams.{name} must be > 0")
@@ -379,7 +380,7 @@ def update(
 @dataclass(frozen=True)
 class EkfRun:
     """Per-step outputs over one trajectory: positions (N, 2), per-axis variance (N, 2) and
-    the full position covariance (N, 2, 2) (both times ``covariance_inflation``), states (N, 5),
+    the full position covariance (N, 2, 2) (both scaled by ``output_cov_scale``), states (N, 5),
     and fix decisions counted ``"<kind>_<reason>"``."""
 
     positions_ne_m: FloatArray
@@ -548,7 +549,7 @@ def run_ekf_reference(traj: Trajectory | EkfInputs, params: EkfParams | None = N
         taken.pop(i - inp.history_steps - 1, None)
         states[i] = st.mean
         cov_out[i] = st.covariance[:2, :2]
-    cov_out *= prm.covariance_inflation
+    cov_out *= prm.output_cov_scale
     var = np.stack([cov_out[:, 0, 0], cov_out[:, 1, 1]], axis=1)
     return EkfRun(states[:, :2].copy(), var, cov_out, states, dict(counts))
 
@@ -556,7 +557,7 @@ def run_ekf_reference(traj: Trajectory | EkfInputs, params: EkfParams | None = N
 @dataclass(frozen=True)
 class EkfBatchRun:
     """:func:`run_ekf_batch`'s outputs for M parameter sets: positions (M, N, 2), position
-    covariances (M, N, 2, 2) (inflated), states (M, N, 5), counts per set."""
+    covariances (M, N, 2, 2) (scaled by ``output_cov_scale``), states (M, N, 5), counts per set."""
 
     positions_ne_m: FloatArray
     covariance_ne_m2: FloatArray
@@ -589,7 +590,7 @@ class _Members:
     init_scale_sigma: FloatArray
     init_bias_sigma_rad: FloatArray
     init_misalignment_sigma_rad: FloatArray
-    covariance_inflation: FloatArray
+    output_cov_scale: FloatArray
 
     def __init__(self, params: Sequence[EkfParams]) -> None:
         if not params:
@@ -609,7 +610,7 @@ class _Members:
 def run_ekf_batch(traj: Trajectory | EkfInputs, params: Sequence[EkfParams]) -> EkfBatchRun:
     """Run the EKF over a trajectory for M parameter sets at once (vectorised over the sets).
 
-    The sets may differ in their noise, scales, initial covariances and inflation; gating,
+    The sets may differ in their noise, scales, initial covariances and output scale; gating,
     latency handling and history must agree (ConfigError otherwise), so every set rewinds at
     the same steps. Same result as :func:`run_ekf_reference` per set, up to rounding.
 
@@ -763,7 +764,7 @@ def run_ekf_batch(traj: Trajectory | EkfInputs, params: Sequence[EkfParams]) -> 
         out_cov[i] = cov[:2, :2]
     states = np.ascontiguousarray(out_state.transpose(2, 0, 1))  # (m, n, ns)
     covs = np.ascontiguousarray(out_cov.transpose(3, 0, 1, 2))  # (m, n, 2, 2)
-    covs *= pm.covariance_inflation[:, None, None, None]
+    covs *= pm.output_cov_scale[:, None, None, None]
     return EkfBatchRun(states[:, :, :2].copy(), covs, states, [dict(c) for c in counts])
 
 
@@ -779,8 +780,8 @@ def run_ekf(traj: Trajectory | EkfInputs, params: EkfParams | None = None) -> Ek
 @dataclass(frozen=True)
 class EkfTuneResult:
     """Tuned EKF parameters and their cross-validation scores (RMSE, m); ``mean_val_nees``:
-    the mean NEES of the tuned filter on the validation folds before inflation (2 = honest),
-    from which ``params.covariance_inflation`` was set."""
+    the mean NEES of the tuned filter on the validation folds before scaling (2 = honest),
+    from which ``params.output_cov_scale`` was set."""
 
     params: EkfParams
     fold_scores: tuple[float, ...]
@@ -872,13 +873,13 @@ def tune_ekf(
     workers: int = 1,
 ) -> EkfTuneResult:
     """Tune the EKF noise (log10 of :data:`TUNED`) by differential evolution on K folds, then
-    its covariance inflation.
+    the scale of its reported covariance.
 
     Like :func:`calib.alpha_beta.fit_alpha_beta`: the objective is the mean over folds of the
     pooled RMSE on each fold's held-out training trajectories (the EKF has no other trained
-    part); the whole population of a generation runs as one batch. The inflation is the mean
-    NEES / 2 of the tuned filter on those same held-out trajectories (at least 1: an
-    over-cautious filter is left as it is). Only the trajectories given are used. Raises
+    part); the whole population of a generation runs as one batch. The output covariance
+    scale is the mean NEES / 2 of the tuned filter on those same held-out trajectories. Only
+    the trajectories given are used. Raises
     ConfigError on a bad split or bounds, EstimatorError if a fold has no reference rows.
     """
     del workers  # the population is vectorised; kept for callers that pass it
@@ -906,7 +907,7 @@ def tune_ekf(
     b = list(bounds) if bounds is not None else [bnd for _, bnd in TUNED]
     if len(b) != len(TUNED):
         raise ConfigError(f"tune_ekf: need {len(TUNED)} bounds ({', '.join(n for n, _ in TUNED)})")
-    objective = _EkfObjective(fold_inputs, dataclasses.replace(prm, covariance_inflation=1.0))
+    objective = _EkfObjective(fold_inputs, dataclasses.replace(prm, output_cov_scale=1.0))
     found = run_de(
         objective, b, seed=seed, maxiter=maxiter, popsize=popsize, tol=1e-3, polish=False,
         vectorized=True,
@@ -920,9 +921,9 @@ def tune_ekf(
             s, k = _nees_sum(run_ekf(inp, tuned), inp.traj.truth_ne)
             total, rows = total + s, rows + k
     mean_nees = total / rows if rows else math.nan
-    inflation = max(1.0, mean_nees / 2.0) if math.isfinite(mean_nees) else 1.0
+    scale = mean_nees / 2.0 if math.isfinite(mean_nees) and mean_nees > 0 else 1.0
     return EkfTuneResult(
-        params=dataclasses.replace(tuned, covariance_inflation=inflation),
+        params=dataclasses.replace(tuned, output_cov_scale=scale),
         fold_scores=tuple(scores),
         mean_val_rmse=float(np.mean(scores)),
         n_evals=found.n_evals,
