@@ -12,9 +12,20 @@ from typing import Any
 
 from companion.service.signals import stop_on_signals
 
+#: ``companion record``'s exit status when the recording finished but something was lost.
+RECORD_LOST = 3
+
 
 def add_record(sub: Any) -> None:
-    sp = sub.add_parser("record", help="record every configured sensor into a session directory")
+    sp = sub.add_parser(
+        "record",
+        help="record every configured sensor into a session directory",
+        description="Record every configured sensor into a session directory. Exit status: 0 "
+        "nothing lost; 3 recorded, but something was lost (transport errors, inputs a backend "
+        "could not read, a source that never opened; listed on stdout); 2 an error ended or "
+        "prevented the recording (bad config, a disk that refused the writes: one line on "
+        "stderr, the session holds what was written before).",
+    )
     sp.add_argument("--config", required=True, help="TOML config file (sources, transports)")
     sp.add_argument("--out", required=True, help="new session directory")
     sp.add_argument(
@@ -54,10 +65,16 @@ def run_record(args: argparse.Namespace) -> int:
         f"recorded {total} records into {args.out}: "
         + ", ".join(f"{n} {stats.records[n]}" for n in cfg.sources)
     )
-    errs = {n: c for n, c in stats.transport_errors.items() if c}
-    if errs:
-        print("transport errors: " + ", ".join(f"{n} {c}" for n, c in errs.items()))
-    return 0
+    for line in stats.loss_lines():
+        print(f"lost: {line}")
+    if stats.log_error is not None:
+        print(
+            f"companion record: error: the disk refused the session's writes ({stats.log_error}); "
+            f"{args.out} holds what was written before",
+            file=sys.stderr,
+        )
+        return 2
+    return RECORD_LOST if stats.lost else 0
 
 
 def add_inspect(sub: Any) -> None:

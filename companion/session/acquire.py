@@ -24,7 +24,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 from companion.session.format import SessionWriter
-from drivers.errors import CompanionError, TransportClosed, TransportError
+from drivers.errors import CompanionError, ConfigError, TransportClosed, TransportError
 from drivers.frames import Received
 from drivers.transports.base import Transport
 
@@ -89,6 +89,11 @@ class Acquisition:
     def wait_ready(self, timeout_s: float) -> bool:
         """True once every transport has been tried once (opened, or failed and counted)."""
         return self._ready.wait(timeout_s)
+
+    def raise_fatal(self) -> None:
+        """Raise the ConfigError (or other CompanionError) that stopped a reader, if any."""
+        if self._fatal is not None:
+            raise self._fatal
 
     @property
     def finished(self) -> bool:
@@ -205,9 +210,12 @@ class Acquisition:
                         continue  # the consumer is behind: wait, never drop a record
         except TransportClosed:
             pass
-        except CompanionError as e:  # a setting that cannot work: the service must stop
+        except ConfigError as e:  # a setting that cannot work: the service must stop
+            # poll() raises it, and the command says it in one line (naming the key).
+            key = t.config_key
+            self._fatal = ConfigError(f"{key}: {e}") if key and not str(e).startswith(key) else e
+        except CompanionError as e:
             self._fatal = e
-            log.error("%s: %s", t.describe(), e)
         except Exception:  # a bug in a backend: said loudly, never a silent dead reader
             log.exception("%s: reader stopped by an unexpected error", t.describe())
             self._fatal = TransportError(f"{t.describe()}: reader stopped by an unexpected error")

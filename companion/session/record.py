@@ -4,7 +4,10 @@
 transports (:mod:`drivers.transports.registry`) read by one
 :class:`~companion.session.acquire.Acquisition` into a
 :class:`~companion.session.format.SessionWriter`. A transport that fails is counted and reopened
-after a back-off by the transport base, so an unplugged sensor never ends the recording.
+after a back-off by the transport base, so an unplugged sensor never ends the recording; the
+final :class:`RecordStats` says what that cost (errors by type, inputs the backend could not
+read, seconds without a reader). A disk that refuses the session's writes ends the recording
+cleanly (what was written stays a readable session) with :attr:`RecordStats.log_error` set.
 """
 
 from __future__ import annotations
@@ -20,24 +23,72 @@ from companion.config import Config
 from companion.session.acquire import Acquisition
 from companion.session.format import SessionWriter
 from drivers.codecs.dvl_can import default_dbc_path
+from drivers.errors import ConfigError
 from drivers.transports.base import Transport
 from drivers.transports.registry import open_transport
 
 
 @dataclass
 class RecordStats:
-    """What the recorder saw, per source."""
+    """What the recorder saw, per source: records and bytes delivered, transport errors (each
+    followed by a reopen) and their types, inputs the backend could not read (``bad_input``,
+    by type), reopen attempts, seconds the source could not be read (``down_s``), records not
+    written to disk (``dropped``), and why the disk refused them (``log_error``)."""
 
     records: Counter[str] = field(default_factory=Counter)
     bytes: Counter[str] = field(default_factory=Counter)
     transport_errors: Counter[str] = field(default_factory=Counter)
     reconnects: Counter[str] = field(default_factory=Counter)
+    error_types: dict[str, Counter[str]] = field(default_factory=dict)
+    bad_input: dict[str, Counter[str]] = field(default_factory=dict)
+    down_s: dict[str, float] = field(default_factory=dict)
+    never_opened: list[str] = field(default_factory=list)
+    dropped: Counter[str] = field(default_factory=Counter)
+    log_error: str | None = None
+
+    @property
+    def lost(self) -> bool:
+        """True when anything may be missing from the session."""
+        return bool(
+            sum(self.transport_errors.values())
+            or any(sum(c.values()) for c in self.bad_input.values())
+            or self.never_opened
+            or sum(self.dropped.values())
+            or self.log_error
+        )
+
+    def loss_lines(self) -> list[str]:
+        """One line per source that lost something, in words (empty when nothing was lost)."""
+        out = []
+        for name in sorted(set(self.records) | set(self.error_types) | set(self.dropped)):
+            parts = []
+            if name in self.never_opened:
+                parts.append("never opened")
+            errs = self.error_types.get(name)
+            if errs and sum(errs.values()):
+                kinds = ", ".join(f"{k} {v}" for k, v in errs.most_common())
+                parts.append(f"{sum(errs.values())} transport errors ({kinds})")
+            if self.reconnects.get(name):
+                parts.append(f"{self.reconnects[name]} reopen attempts")
+            if self.down_s.get(name, 0.0) > 0.0:
+                parts.append(f"{self.down_s[name]:.2f} s without a reader")
+            bad = self.bad_input.get(name)
+            if bad and sum(bad.values()):
+                kinds = ", ".join(f"{k} {v}" for k, v in bad.most_common())
+                parts.append(f"{sum(bad.values())} inputs the backend could not read ({kinds})")
+            if self.dropped.get(name):
+                parts.append(f"{self.dropped[name]} records not written to disk")
+            if parts:
+                out.append(f"{name}: " + ", ".join(parts))
+        return out
 
 
 def open_transports(config: Config, clock: Callable[[], float] | None = None) -> list[Transport]:
     """One (not yet opened) transport per configured source."""
     return [
-        open_transport(name, spec.kind, spec.transport, clock=clock, prefix=f"sources.{name}")
+        open_transport(
+            name, spec.kind, spec.transport, clock=clock, prefix=f"sources.{name}.transport"
+        )
         for name, spec in config.sources.items()
     ]
 
@@ -77,11 +128,22 @@ def session_writer(
 
 
 def stats_of(acq: Acquisition) -> RecordStats:
-    """The per-source counts of an acquisition and its transports."""
+    """The per-source counts of an acquisition, its transports and its writer."""
     st = RecordStats(records=Counter(acq.stats.records), bytes=Counter(acq.stats.bytes))
+    now = time.monotonic()
     for t in acq.transports:
-        st.transport_errors[t.source] = sum(t.stats.errors.values())
-        st.reconnects[t.source] = t.stats.reconnects
+        ts = t.stats
+        st.transport_errors[t.source] = sum(ts.errors.values())
+        st.reconnects[t.source] = ts.reconnects
+        st.error_types[t.source] = Counter(ts.errors)
+        st.bad_input[t.source] = Counter(ts.bad_input)
+        st.down_s[t.source] = ts.lost_s(now)
+        if ts.opens == 0:
+            st.never_opened.append(t.source)
+    w = acq.writer
+    if w is not None:
+        st.dropped = Counter({n: c for n, c in w.dropped_records.items() if c})
+        st.log_error = w.first_error
     return st
 
 
@@ -94,7 +156,12 @@ def record(
     on_progress: Callable[[RecordStats], None] | None = None,
     clock: Callable[[], float] = time.monotonic,
 ) -> RecordStats:
-    """Record until ``duration_s`` passed or ``stop_event`` is set (SIGINT/SIGTERM in the CLI)."""
+    """Record until ``duration_s`` passed, ``stop_event`` is set (SIGINT/SIGTERM in the CLI) or
+    the disk refuses the session's writes (then :attr:`RecordStats.log_error` says why).
+
+    Raises SessionError when the session directory cannot be created, ConfigError (located in
+    the config file) when a transport's settings can never work (a UDP port in use).
+    """
     writer = session_writer(config, out_dir, monotonic_anchor_s=clock())
     acq = Acquisition(open_transports(config, clock), writer=writer)
     t_end = None if duration_s is None else time.monotonic() + duration_s
@@ -105,7 +172,12 @@ def record(
             now = time.monotonic()
             if t_end is not None and now >= t_end:
                 break
-            acq.poll(0.2 if t_end is None else max(0.0, min(0.2, t_end - now)))
+            try:
+                acq.poll(0.2 if t_end is None else max(0.0, min(0.2, t_end - now)))
+            except ConfigError as e:
+                raise config.error(e) from None
+            if writer.error is not None:  # the disk refused: end cleanly, say it
+                break
             if on_progress is not None and now - last_report >= 1.0:
                 on_progress(stats_of(acq))
                 last_report = now

@@ -10,9 +10,17 @@ the OS or library raises. :meth:`Transport.read` owns everything around them (py
   logged once per burst (the first error at WARNING, the recovery at INFO), the device closed
   and reopened after a back-off that doubles up to ``backoff_max_s``: a reader never dies on a
   malformed SLCAN line or an unplugged adapter;
+* an exception a backend lists in :attr:`Transport.DATA_ERRORS` is one unreadable input (python-can's
+  slcan backend raises ValueError on a malformed line, its buffer already cleared): it is counted
+  (:attr:`TransportStats.bad_input`) and reading goes on without a reopen, unless
+  ``DATA_ERROR_LIMIT`` of them come in a row (then the device is treated as failed);
 * only two things leave :meth:`read`: :class:`~drivers.errors.ConfigError` (a setting that will
   not fix itself: a port number that cannot be bound, an interface that does not exist) and
-  :class:`~drivers.errors.TransportClosed` (the end of a recorded stream, or :meth:`close`).
+  :class:`~drivers.errors.TransportClosed` (the end of a recorded stream, or :meth:`close`; an
+  error raised because :meth:`close` pulled the device from under a read is not counted).
+
+:attr:`TransportStats.down_s` adds up the time between each failure and the next successful
+open, so a report can say how long a source could not be read (what was lost on the wire).
 
 Outputs (``companion play``) use :meth:`write` / :meth:`send`, which open on demand and raise
 :class:`~drivers.errors.TransportError` for the caller to count.
@@ -37,6 +45,10 @@ log = logging.getLogger(__name__)
 
 BACKOFF_FIRST_S = 0.25
 BACKOFF_MAX_S = 5.0
+#: This many DATA_ERRORS in a row, with no good record between, count as a device failure.
+DATA_ERROR_LIMIT = 50
+#: Unreadable inputs are logged at most this often (each is counted).
+BAD_INPUT_LOG_INTERVAL_S = 60.0
 
 
 class Backoff:
@@ -63,19 +75,29 @@ class Backoff:
 @dataclass
 class TransportStats:
     """What one transport did: open attempts and successes, records and bytes read, errors by
-    exception type (every error is followed by a reopen attempt after the back-off)."""
+    exception type (every error is followed by a reopen attempt after the back-off), unreadable
+    inputs by exception type (no reopen), and seconds spent failed (``down_s``: from each
+    failure to the next open; an outage still going on is counted up to now by :meth:`lost_s`)."""
 
     attempts: int = 0
     opens: int = 0
     records: int = 0
     bytes: int = 0
     errors: Counter[str] = field(default_factory=Counter)
+    bad_input: Counter[str] = field(default_factory=Counter)
     last_error: str | None = None
+    down_s: float = 0.0
+    down_since: float | None = None
 
     @property
     def reconnects(self) -> int:
         """Open attempts after the first (each follows an error)."""
         return max(0, self.attempts - 1)
+
+    def lost_s(self, now: float) -> float:
+        """Seconds this transport could not be read so far (``now``: ``time.monotonic()``)."""
+        ongoing = 0.0 if self.down_since is None else max(0.0, now - self.down_since)
+        return self.down_s + ongoing
 
 
 class Transport(abc.ABC):
@@ -91,6 +113,9 @@ class Transport(abc.ABC):
     #: Exceptions that end :meth:`read` instead of a reopen: settings that cannot work. A
     #: recorded stream makes every error fatal (a reopen would replay it from the start).
     FATAL: ClassVar[tuple[type[BaseException], ...]] = (ConfigError,)
+    #: Exceptions of ``_read`` that mean one unreadable input, not a failed device: counted,
+    #: no reopen (see the module docstring).
+    DATA_ERRORS: ClassVar[tuple[type[BaseException], ...]] = ()
 
     def __init__(
         self,
@@ -100,6 +125,9 @@ class Transport(abc.ABC):
         backoff: Backoff | None = None,
     ) -> None:
         self.source = source
+        #: The settings key this transport comes from (``sources.usbl.transport``), so a
+        #: ConfigError found when it opens can name it; set by the registry.
+        self.config_key: str | None = None
         self.clock = clock or time.monotonic
         self.stats = TransportStats()
         self._backoff = backoff or Backoff()
@@ -107,6 +135,8 @@ class Transport(abc.ABC):
         self._closed = False
         self._next_attempt = 0.0
         self._in_burst = 0
+        self._data_errors_in_row = 0
+        self._next_bad_log = 0.0
         self._wake = threading.Event()
 
     # -- what a backend implements -----------------------------------------------------------
@@ -199,18 +229,21 @@ class Transport(abc.ABC):
             except self.FATAL:
                 raise
             except Exception as e:
-                self._failed(e, "read")
+                if self._closed:  # close() pulled the device from under this read
+                    raise TransportClosed(f"{self.describe()}: closed") from None
                 if deadline is None:
                     deadline = time.monotonic() + max(0.0, timeout_s)
+                if isinstance(e, self.DATA_ERRORS) and self._bad_input(e):
+                    continue
+                self._failed(e, "read")
                 continue
             if rec is not None:
+                self._data_errors_in_row = 0
                 st = self.stats
                 st.records += 1
                 st.bytes += len(rec.data) if rec.can is None else len(rec.can.data)
                 if self._in_burst:
-                    log.info(
-                        "%s: recovered after %d error(s)", self.describe(), self._in_burst
-                    )
+                    log.info("%s: recovered after %d error(s)", self.describe(), self._in_burst)
                     self._in_burst = 0
             return rec
 
@@ -266,8 +299,33 @@ class Transport(abc.ABC):
 
     def _opened(self) -> None:
         self._is_open = True
-        self.stats.opens += 1
+        st = self.stats
+        st.opens += 1
+        if st.down_since is not None:
+            st.down_s += max(0.0, time.monotonic() - st.down_since)
+            st.down_since = None
         self._backoff.reset()
+
+    def _bad_input(self, err: BaseException) -> bool:
+        """Count one unreadable input; False once too many came in a row (then it fails)."""
+        name = type(err).__name__
+        self.stats.bad_input[name] += 1
+        self._data_errors_in_row += 1
+        if self._data_errors_in_row >= DATA_ERROR_LIMIT:
+            self._data_errors_in_row = 0
+            return False
+        now = time.monotonic()
+        if now >= self._next_bad_log:  # at most one line a minute, however many come
+            total = sum(self.stats.bad_input.values())
+            log.warning(
+                "%s: unreadable input dropped by the backend (%s: %s; %d so far); reading goes on",
+                self.describe(),
+                name,
+                err,
+                total,
+            )
+            self._next_bad_log = now + BAD_INPUT_LOG_INTERVAL_S
+        return True
 
     def _failed(self, err: BaseException, during: str) -> None:
         name = type(err).__name__
@@ -286,7 +344,10 @@ class Transport(abc.ABC):
             )
         self._in_burst += 1
         self._drop()
-        self._next_attempt = time.monotonic() + delay
+        now = time.monotonic()
+        if self.stats.down_since is None:
+            self.stats.down_since = now
+        self._next_attempt = now + delay
 
     def __enter__(self) -> Transport:
         return self

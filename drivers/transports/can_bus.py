@@ -69,6 +69,10 @@ class PythonCanTransport(Transport):
 
     kind = "can"
     Options = CanOptions
+    #: python-can's text backends (slcan, ...) parse each line with int()/fromhex() and raise
+    #: these on a malformed one, after dropping it from their buffer: one lost frame, counted,
+    #: while the bus itself is fine (no reopen, which would cost every frame of the back-off).
+    DATA_ERRORS = (ValueError, IndexError)
 
     def __init__(
         self,

@@ -92,4 +92,5 @@ def open_transport(
     cls = transport_class(str(table["type"]))
     factory: Any = cls  # backends take (source, options, *, clock)
     transport: Transport = factory(source, options, clock=clock)
+    transport.config_key = prefix
     return transport

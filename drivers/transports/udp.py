@@ -59,6 +59,9 @@ class UdpTransport(Transport):
         sock = socket.socket(family, socket.SOCK_DGRAM)
         try:
             sock.bind((o.host, o.port))
+        except socket.gaierror as e:  # a host name that does not resolve to a local address
+            sock.close()
+            raise ConfigError(f"{self.describe()}: host {o.host!r}: {e.strerror or e}") from e
         except OSError as e:
             sock.close()
             if e.errno in _PERMANENT:
