@@ -7,6 +7,7 @@ The same description drives the live service (from the config), a recorded sessi
 from __future__ import annotations
 
 import dataclasses
+import math
 import re
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -47,6 +48,8 @@ class SourceSpec:
     @classmethod
     def from_json(cls, name: str, d: Mapping[str, Any]) -> SourceSpec:
         """Parse a manifest entry; raise SessionError naming the source and key."""
+        if not isinstance(d, Mapping):
+            raise SessionError(f"source {name!r}: must be an object, got {d!r}")
         known = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(d) - known)
         if unknown:
@@ -59,10 +62,14 @@ class SourceSpec:
         codec = d.get("codec")
         if not isinstance(codec, str) or not codec:
             raise SessionError(f"manifest: source {name!r}: 'codec' must be a non-empty string")
-        try:
-            latency = float(d.get("latency_s", 0.0))
-        except (TypeError, ValueError):
-            raise SessionError(f"manifest: source {name!r}: latency_s must be a number") from None
+        raw_latency = d.get("latency_s", 0.0)
+        if isinstance(raw_latency, bool) or not isinstance(raw_latency, int | float):
+            raise SessionError(f"manifest: source {name!r}: latency_s must be a number")
+        latency = float(raw_latency)
+        if not 0.0 <= latency < math.inf:
+            raise SessionError(
+                f"manifest: source {name!r}: latency_s must be a finite number >= 0, got {latency!r}"
+            )
         for key in ("codec_options", "transport", "clock", "extra"):
             if not isinstance(d.get(key, {}), Mapping):
                 raise SessionError(f"manifest: source {name!r}: {key!r} must be an object")

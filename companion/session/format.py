@@ -17,9 +17,11 @@ is detected and skipped on reading instead of corrupting the rest.
 
 from __future__ import annotations
 
+import contextlib
 import datetime as _dt
 import heapq
 import json
+import math
 import os
 import re
 import time
@@ -122,39 +124,89 @@ def parse_can_line(source: str, line: str) -> Received:
 
 
 class _RotatingFile:
-    """An append-only text file that rotates to ``<stem>.<NNN>.<suffix>`` by size."""
+    """An append-only text file that rotates to ``<stem>.<NNN>.<suffix>`` by size.
 
-    def __init__(self, directory: Path, stem: str, suffix: str, max_bytes: int) -> None:
+    Lines go through a buffer and reach the OS at :meth:`sync`. What has not reached the disk
+    is known line by line (``_pending``: payload bytes of each line since the last sync), so a
+    failed write or sync can say exactly which records were lost: after the failure the
+    file's size on disk tells how many whole pending lines made it (a line cut by a full disk
+    is a torn last line, which the reader skips and reports).
+    """
+
+    def __init__(self, directory: Path, stem: str, suffix: str, max_bytes: int, index: int) -> None:
         self._dir = directory
         self._stem = stem
         self._suffix = suffix
         self._max = max_bytes
-        self._index = 0
-        self._fh = self._open()
+        self.index = index
+        self._pending: list[tuple[int, int]] = []  # (line bytes, payload bytes) since the sync
+        self._fh: Any = None
         self._size = 0
+        self._synced = 0
+        self._open()
 
-    def _open(self) -> Any:
-        path = self._dir / f"{self._stem}.{self._index:03d}.{self._suffix}"
-        return open(path, "a", encoding="ascii", newline="\n")
+    def _open(self) -> None:
+        path = self._dir / f"{self._stem}.{self.index:03d}.{self._suffix}"
+        self._fh = open(path, "ab", buffering=1 << 16)  # noqa: SIM115 (closed in close())
+        self._size = self._synced = self._fh.tell()
 
-    def write(self, line: str) -> None:
+    def write(self, line: bytes, payload_bytes: int) -> None:
+        """Append one line; OSError when the file system refuses it (see :meth:`lost`)."""
         if self._size and self._size + len(line) > self._max:
             self.sync()
             self._fh.close()
-            self._index += 1
-            self._fh = self._open()
-            self._size = 0
+            self._fh = None
+            self.index += 1
+            self._open()
+        self._pending.append((len(line), payload_bytes))
         self._fh.write(line)
         self._size += len(line)
 
+    @property
+    def pending(self) -> int:
+        """Lines written since the last sync (not known to be on disk)."""
+        return len(self._pending)
+
     def sync(self) -> None:
+        """Flush and fsync; OSError when the file system refuses it."""
         self._fh.flush()
         os.fsync(self._fh.fileno())
+        self._synced = self._size
+        self._pending.clear()
+
+    def lost(self) -> tuple[int, int]:
+        """After a failure: (records, payload bytes) of the pending lines not wholly on disk;
+        closes the file (whatever the OS still refuses is dropped with it)."""
+        fh, self._fh = self._fh, None
+        on_disk = self._synced
+        if fh is not None:
+            with contextlib.suppress(OSError):
+                on_disk = os.fstat(fh.fileno()).st_size
+            with contextlib.suppress(OSError):  # what the buffer kept is counted below
+                fh.close()
+        made = on_disk - self._synced
+        records = payload = 0
+        for line_bytes, payload_bytes in self._pending:
+            if made >= line_bytes:
+                made -= line_bytes
+            else:
+                made = 0
+                records += 1
+                payload += payload_bytes
+        self._pending.clear()
+        return records, payload
 
     def close(self) -> None:
-        if not self._fh.closed:
+        if self._fh is not None and not self._fh.closed:
             self.sync()
             self._fh.close()
+        self._fh = None
+
+
+#: How a field log degrades (:class:`SessionWriter`): first retry after this many seconds,
+#: doubling up to the maximum.
+RETRY_FIRST_S = 1.0
+RETRY_MAX_S = 30.0
 
 
 class SessionWriter:
@@ -163,6 +215,16 @@ class SessionWriter:
     Writes reach the OS at least every ``flush_interval_s`` (flush + fsync), so a ``kill -9``
     or a power cut loses at most that much; call :meth:`tick` from an idle loop so quiet
     periods get flushed too.
+
+    A file system that refuses a write (a full disk, an I/O error, a removed medium) never
+    raises out of :meth:`write` / :meth:`tick` / :meth:`close`: the writer *degrades*. Its
+    files are closed, every record not on disk is counted per source (:attr:`dropped_records`,
+    :attr:`dropped_bytes`: payload bytes), :attr:`error` says why, and after a back-off
+    (``RETRY_FIRST_S`` doubling to ``RETRY_MAX_S``) it tries again with the next file of each
+    source (``<source>.<NNN+1>``), so the session stays readable: what was written before is
+    intact, a line cut by the failure is a torn line. :meth:`pause` / :meth:`resume` do the
+    same on purpose (the service's free-space guard). Creating the session directory is the
+    only step that raises (:class:`SessionError`, one line naming the path).
     """
 
     def __init__(
@@ -177,6 +239,7 @@ class SessionWriter:
         max_file_bytes: int = 64 << 20,
         flush_interval_s: float = 1.0,
         dbc_files: Mapping[str, str | Path] | None = None,
+        clock: Any = time.monotonic,
     ) -> None:
         self.path = Path(directory)
         if (self.path / MANIFEST).exists():
@@ -184,11 +247,11 @@ class SessionWriter:
         for name in sources:
             if not NAME_RE.match(name):
                 raise SessionError(f"source name {name!r}: use letters, digits, '_' or '-'")
-        self.path.mkdir(parents=True, exist_ok=True)
         self._sources = dict(sources)
         self._flush_interval = flush_interval_s
-        self._clock = time.monotonic
+        self._clock = clock
         self._last_flush = self._clock()
+        self._max_file_bytes = max_file_bytes
         anchor = time.monotonic() if monotonic_anchor_s is None else monotonic_anchor_s
         manifest: dict[str, Any] = {
             "format": SESSION_FORMAT,
@@ -200,34 +263,154 @@ class SessionWriter:
             "sources": {n: s.to_json() for n, s in self._sources.items()},
             "extra": dict(extra or {}),
         }
-        for name, dbc in (dbc_files or {}).items():
-            target = self.path / f"{name}.dbc"
-            target.write_bytes(Path(dbc).read_bytes())
-            manifest["sources"][name]["codec_options"]["dbc"] = target.name
-        tmp = self.path / (MANIFEST + ".tmp")
-        tmp.write_text(json.dumps(manifest, indent=2, sort_keys=True) + "\n", encoding="utf-8")
-        os.replace(tmp, self.path / MANIFEST)
-        self._files = {
-            n: _RotatingFile(self.path, n, _SUFFIX[s.kind], max_file_bytes)
-            for n, s in self._sources.items()
-        }
+        try:
+            self.path.mkdir(parents=True, exist_ok=True)
+            for name, dbc in (dbc_files or {}).items():
+                target = self.path / f"{name}.dbc"
+                target.write_bytes(Path(dbc).read_bytes())
+                manifest["sources"][name]["codec_options"]["dbc"] = target.name
+            tmp = self.path / (MANIFEST + ".tmp")
+            text = json.dumps(manifest, indent=2, sort_keys=True) + "\n"
+            tmp.write_text(text, encoding="utf-8")
+            os.replace(tmp, self.path / MANIFEST)
+            self._files: dict[str, _RotatingFile | None] = {
+                n: _RotatingFile(self.path, n, _SUFFIX[s.kind], max_file_bytes, 0)
+                for n, s in self._sources.items()
+            }
+        except OSError as e:
+            raise SessionError(
+                f"{self.path}: cannot create the session: {e.strerror or e}"
+                + (f" ({e.filename})" if e.filename else "")
+            ) from None
         self.counts: dict[str, int] = dict.fromkeys(self._sources, 0)
+        self.dropped_records: dict[str, int] = dict.fromkeys(self._sources, 0)
+        self.dropped_bytes: dict[str, int] = dict.fromkeys(self._sources, 0)
+        #: Why the log is degraded (None while it writes); the first failure is kept in
+        #: :attr:`first_error`, the number of failures in :attr:`failures`.
+        self.error: str | None = None
+        self.first_error: str | None = None
+        self.failures = 0
+        self.paused: str | None = None
+        self._retry_at: float | None = None
+        self._retry_delay = RETRY_FIRST_S
+        self._next_index: dict[str, int] = dict.fromkeys(self._sources, 1)
 
-    def _spec(self, source: str, kind: str) -> _RotatingFile:
+    # -- state -------------------------------------------------------------------------------
+    @property
+    def writing(self) -> bool:
+        """True while records reach the files (not degraded, not paused)."""
+        return self.error is None and self.paused is None
+
+    @property
+    def dropped(self) -> int:
+        """Records not written, all sources."""
+        return sum(self.dropped_records.values())
+
+    def _fail(self, err: OSError, during: str) -> None:
+        """Close everything, count what is not on disk, schedule the retry."""
+        text = f"{during}: {err.strerror or err}"
+        if err.filename:
+            text += f" ({Path(str(err.filename)).name})"
+        self.failures += 1
+        if self.first_error is None:
+            self.first_error = text
+        self.error = text
+        self._close_files()
+        now = self._clock()
+        self._retry_at = now + self._retry_delay
+        self._retry_delay = min(RETRY_MAX_S, self._retry_delay * 2.0)
+
+    def _close_files(self) -> None:
+        for name, f in self._files.items():
+            if f is None:
+                continue
+            records, payload = f.lost()
+            self.dropped_records[name] += records
+            self.dropped_bytes[name] += payload
+            self.counts[name] -= records
+            self._next_index[name] = f.index + 1
+            self._files[name] = None
+
+    def _reopen(self) -> bool:
+        """Open the next file of every source; False (and a later retry) if that fails."""
+        try:
+            for name, spec in self._sources.items():
+                self._files[name] = _RotatingFile(
+                    self.path,
+                    name,
+                    _SUFFIX[spec.kind],
+                    self._max_file_bytes,
+                    self._next_index[name],
+                )
+        except OSError as e:
+            self._fail(e, "reopen")
+            return False
+        self.error = None
+        self._retry_at = None
+        self._last_flush = self._clock()
+        return True
+
+    def pause(self, reason: str) -> None:
+        """Stop writing on purpose (records are counted as dropped) until :meth:`resume`."""
+        if self.paused is None:
+            self.paused = reason
+            self._sync_all()
+            if self.error is None:
+                self._close_files()
+
+    def resume(self) -> None:
+        """Write again after :meth:`pause` (into the next file of each source)."""
+        if self.paused is not None:
+            self.paused = None
+            if self.error is None:
+                self._reopen()
+
+    def _drop(self, source: str, payload_bytes: int) -> None:
+        self.dropped_records[source] += 1
+        self.dropped_bytes[source] += payload_bytes
+
+    def _writable(self) -> bool:
+        if self.paused is not None:
+            return False
+        if self.error is not None:
+            if self._retry_at is None or self._clock() < self._retry_at:
+                return False
+            return self._reopen()
+        return True
+
+    # -- writing -----------------------------------------------------------------------------
+    def _spec(self, source: str, kind: str) -> None:
         spec = self._sources.get(source)
         if spec is None:
             raise SessionError(f"unknown source {source!r}")
         if spec.kind != kind:
             raise SessionError(f"source {source!r} is a {spec.kind} source, not {kind}")
-        return self._files[source]
+
+    def _put(self, source: str, line: str, payload_bytes: int) -> None:
+        if not self._writable():
+            self._drop(source, payload_bytes)
+            return
+        f = self._files[source]
+        assert f is not None
+        queued = f.pending
+        try:
+            f.write(line.encode("ascii"), payload_bytes)
+        except OSError as e:
+            if f.pending > queued:  # in the buffer: _fail's tally decides whether it made it
+                self.counts[source] += 1
+            else:  # refused before it was queued (rotating to the next file)
+                self._drop(source, payload_bytes)
+            self._fail(e, "write")
+            return
+        self.counts[source] += 1
+        self.tick()
 
     def write_bytes(self, source: str, t_host_s: float, data: bytes) -> None:
         """Record one received chunk exactly as received."""
         if not data:
             return
-        self._spec(source, "bytes").write(f"{format_t(t_host_s)} {data.hex()}\n")
-        self.counts[source] += 1
-        self.tick()
+        self._spec(source, "bytes")
+        self._put(source, f"{format_t(t_host_s)} {data.hex()}\n", len(data))
 
     def write(self, rec: Received) -> None:
         """Record one received record (a chunk, or a CAN frame when ``rec.can`` is set)."""
@@ -239,34 +422,56 @@ class SessionWriter:
     def write_can(self, source: str, msg: Any) -> None:
         """Record one CAN frame (a :class:`~drivers.frames.CanFrame` or python-can Message;
         ``msg.timestamp`` = host monotonic receive time)."""
-        f = self._spec(source, "can")
-        f.write(
-            format_can_line(
-                float(msg.timestamp),
-                str(msg.channel if msg.channel is not None else source),
-                int(msg.arbitration_id),
-                is_extended_id=bool(msg.is_extended_id),
-                is_error_frame=bool(msg.is_error_frame),
-                is_remote_frame=bool(msg.is_remote_frame),
-                dlc=int(msg.dlc),
-                data=bytes(msg.data),
-            )
+        self._spec(source, "can")
+        data = bytes(msg.data)
+        line = format_can_line(
+            float(msg.timestamp),
+            str(msg.channel if msg.channel is not None else source),
+            int(msg.arbitration_id),
+            is_extended_id=bool(msg.is_extended_id),
+            is_error_frame=bool(msg.is_error_frame),
+            is_remote_frame=bool(msg.is_remote_frame),
+            dlc=int(msg.dlc),
+            data=data,
         )
-        self.counts[source] += 1
-        self.tick()
+        self._put(source, line, len(data))
+
+    def _sync_all(self) -> bool:
+        for f in self._files.values():
+            if f is None:
+                continue
+            try:
+                f.sync()
+            except OSError as e:
+                self._fail(e, "sync")
+                return False
+        return True
 
     def tick(self) -> None:
-        """Flush and fsync everything if the flush interval has passed."""
+        """Flush and fsync everything if the flush interval has passed (and retry a degraded
+        log when its back-off is over)."""
         now = self._clock()
         if now - self._last_flush >= self._flush_interval:
-            for f in self._files.values():
-                f.sync()
             self._last_flush = now
+            if self._writable():
+                self._sync_all()
 
     def close(self) -> None:
-        """Flush, fsync and close every file."""
-        for f in self._files.values():
-            f.close()
+        """Flush, fsync and close every file (a failure is counted, never raised). Records
+        written after this are counted as dropped."""
+        if self.paused == "closed":
+            return
+        if self._sync_all():
+            for f in self._files.values():
+                if f is not None:
+                    try:
+                        f.close()
+                    except OSError as e:
+                        self._fail(e, "close")
+                        break
+        self._close_files()
+        self.paused = "closed"
+        self._retry_at = None
 
     def __enter__(self) -> SessionWriter:
         return self
@@ -280,18 +485,106 @@ class SessionWriter:
         self.close()
 
 
+#: A data-file line longer than this (characters) is unreadable: a chunk is at most one UDP
+#: datagram (65535 bytes, 131070 hex digits) or one serial read.
+MAX_LINE_CHARS = 1 << 20
+_ORIGIN_KEYS = ("latitude_deg", "longitude_deg", "altitude_m")
+
+
+def _finite(value: Any) -> bool:
+    return (
+        isinstance(value, int | float)
+        and not isinstance(value, bool)
+        and math.isfinite(float(value))
+    )
+
+
+def _check_anchor(mpath: Path, manifest: Mapping[str, Any]) -> tuple[float, float] | None:
+    """``(created_utc as Unix seconds, monotonic_anchor_s)``; None when either is absent."""
+    created = manifest.get("created_utc")
+    mono = manifest.get("monotonic_anchor_s")
+    if created is not None and not isinstance(created, str):
+        raise SessionError(f"{mpath}: 'created_utc' must be an ISO 8601 UTC time, got {created!r}")
+    if mono is not None and not _finite(mono):
+        raise SessionError(f"{mpath}: 'monotonic_anchor_s' must be a finite number, got {mono!r}")
+    if created is None or mono is None:
+        return None
+    try:
+        utc = _dt.datetime.fromisoformat(created.replace("Z", "+00:00"))
+    except ValueError:
+        raise SessionError(
+            f"{mpath}: 'created_utc' {created!r} is not an ISO 8601 time "
+            "(e.g. 2026-06-01T10:00:00.000000Z)"
+        ) from None
+    if utc.tzinfo is None:
+        utc = utc.replace(tzinfo=_dt.UTC)
+    return utc.timestamp(), float(mono)
+
+
+def _check_origin(mpath: Path, origin: Any) -> dict[str, float] | None:
+    if origin is None:
+        return None
+    if not isinstance(origin, dict):
+        raise SessionError(
+            f"{mpath}: 'origin' must be null or an object with latitude_deg, longitude_deg "
+            f"(and altitude_m), got {origin!r}"
+        )
+    unknown = sorted(set(origin) - set(_ORIGIN_KEYS))
+    if unknown:
+        raise SessionError(f"{mpath}: origin: unknown key(s) {', '.join(unknown)}")
+    out: dict[str, float] = {}
+    for key in _ORIGIN_KEYS:
+        if key not in origin:
+            if key == "altitude_m":
+                continue
+            raise SessionError(f"{mpath}: origin.{key}: is required")
+        if not _finite(origin[key]):
+            raise SessionError(
+                f"{mpath}: origin.{key}: must be a finite number, got {origin[key]!r}"
+            )
+        out[key] = float(origin[key])
+    for key, limit in (("latitude_deg", 90.0), ("longitude_deg", 180.0)):
+        if abs(out[key]) > limit:
+            raise SessionError(
+                f"{mpath}: origin.{key}: {out[key]!r} is outside [-{limit:g}, {limit:g}]"
+            )
+    return out
+
+
+def _check_codec(mpath: Path, name: str, spec: SourceSpec) -> None:
+    """The codec exists and reads this kind of source (a CAN codec for a 'can' source)."""
+    from drivers.codecs.registry import codec_info
+    from drivers.errors import ConfigError
+
+    try:
+        info = codec_info(spec.codec)
+    except ConfigError as e:
+        raise SessionError(f"{mpath}: source {name!r}: {e}") from None
+    if info.kind != spec.kind:
+        raise SessionError(
+            f"{mpath}: source {name!r}: kind {spec.kind!r} does not match codec "
+            f"{spec.codec!r}, which reads {info.kind!r} sources"
+        )
+
+
 class SessionReader:
     """Reads a session directory written by :class:`SessionWriter` (or by a user's script)."""
 
     def __init__(self, directory: str | Path) -> None:
+        """Read and check ``manifest.json``: every expected problem (not JSON, nested too
+        deeply, a key of the wrong type, a NaN anchor, an origin out of range or not an object,
+        a source name or kind that breaks the rules, an unknown codec) is one SessionError
+        naming the manifest and the key."""
         self.path = Path(directory)
         mpath = self.path / MANIFEST
         if not mpath.is_file():
             raise SessionError(f"{self.path}: no {MANIFEST}; not a session directory")
         try:
             manifest = json.loads(mpath.read_text(encoding="utf-8"))
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-            raise SessionError(f"{mpath}: unreadable manifest: {e}") from e
+        except (OSError, UnicodeDecodeError, ValueError) as e:
+            raise SessionError(f"{mpath}: unreadable manifest: {e}") from None
+        except RecursionError:
+            raise SessionError(f"{mpath}: unreadable manifest: nested too deeply") from None
         if not isinstance(manifest, dict) or manifest.get("format") != SESSION_FORMAT:
             raise SessionError(f"{mpath}: 'format' must be {SESSION_FORMAT!r}")
         version = manifest.get("version")
@@ -303,30 +596,32 @@ class SessionReader:
         if not isinstance(sources, dict) or not sources:
             raise SessionError(f"{mpath}: 'sources' must be a non-empty object")
         self.manifest: dict[str, Any] = manifest
-        self.sources: dict[str, SourceSpec] = {
-            n: SourceSpec.from_json(n, s) for n, s in sources.items()
-        }
+        self._anchor = _check_anchor(mpath, manifest)
+        self._origin = _check_origin(mpath, manifest.get("origin"))
+        self.sources: dict[str, SourceSpec] = {}
+        for n, spec in sources.items():
+            if not NAME_RE.match(n):
+                raise SessionError(
+                    f"{mpath}: source name {n!r}: use a letter, then letters, digits, '_' or '-' "
+                    "(at most 64)"
+                )
+            try:
+                parsed = SourceSpec.from_json(n, spec)
+            except SessionError as e:
+                raise SessionError(f"{mpath}: {str(e).removeprefix('manifest: ')}") from None
+            _check_codec(mpath, n, parsed)
+            self.sources[n] = parsed
         self.torn: list[TornLine] = []
 
     @property
     def origin(self) -> dict[str, float] | None:
-        o = self.manifest.get("origin")
-        return dict(o) if isinstance(o, dict) else None
+        """The manifest's origin (checked: finite, in range), or None for "first fix"."""
+        return None if self._origin is None else dict(self._origin)
 
     @property
     def utc_anchor(self) -> tuple[float, float] | None:
         """(Unix UTC seconds, host monotonic seconds) that were read together at start."""
-        created = self.manifest.get("created_utc")
-        mono = self.manifest.get("monotonic_anchor_s")
-        if not isinstance(created, str) or not isinstance(mono, int | float):
-            return None
-        try:
-            utc = _dt.datetime.fromisoformat(created.replace("Z", "+00:00"))
-        except ValueError:
-            return None
-        if utc.tzinfo is None:
-            utc = utc.replace(tzinfo=_dt.UTC)
-        return utc.timestamp(), float(mono)
+        return self._anchor
 
     def files(self, source: str) -> list[Path]:
         """The data files of one source in rotation order."""
@@ -334,9 +629,15 @@ class SessionReader:
         suffix = _SUFFIX[spec.kind]
         pat = re.compile(rf"^{re.escape(source)}\.(\d{{3,}})\.{suffix}$")
         found = []
-        for p in self.path.iterdir():
+        try:
+            entries = list(self.path.iterdir())
+        except OSError as e:
+            raise SessionError(f"{self.path}: cannot list the session: {e.strerror or e}") from None
+        for p in entries:
             m = pat.match(p.name)
             if m:
+                if not p.is_file():
+                    raise SessionError(f"{p}: a data file of {source!r} that is not a regular file")
                 found.append((int(m.group(1)), p))
         return [p for _, p in sorted(found)]
 
@@ -349,26 +650,51 @@ class SessionReader:
         return p if p.is_absolute() else self.path / p
 
     def iter_source(self, source: str) -> Iterator[Record]:
-        """Records of one source in file order. Unreadable lines go to :attr:`torn`."""
+        """Records of one source in file order. Unreadable lines (torn, bad hex, longer than
+        ``MAX_LINE_CHARS``) go to :attr:`torn`. SessionError for a file that cannot be read or
+        whose lines end in CR LF (all of them would be unreadable: convert it with dos2unix)."""
         spec = self.sources[source]
         for path in self.files(source):
-            with open(path, encoding="ascii", errors="replace", newline="\n") as fh:
-                for line_no, line in enumerate(fh, 1):
-                    text = line.rstrip("\n")
-                    if not line.endswith("\n") or not text:
-                        if text:
-                            self.torn.append(TornLine(source, path.name, line_no, text[:80]))
-                        continue
-                    try:
-                        if spec.kind == "bytes":
-                            m = _CHUNK_LINE.match(text)
-                            if m is None:
-                                raise ValueError("not '<t_host_s> <hex>'")
-                            yield Received(source, float(m["t"]), bytes.fromhex(m["hex"]))
-                        else:
-                            yield parse_can_line(source, text)
-                    except ValueError:
+            try:
+                yield from self._iter_file(source, spec.kind, path)
+            except OSError as e:
+                raise SessionError(f"{path}: cannot read: {e.strerror or e}") from None
+
+    def _iter_file(self, source: str, kind: str, path: Path) -> Iterator[Record]:
+        with open(path, encoding="ascii", errors="replace", newline="\n") as fh:
+            line_no = 0
+            while True:
+                line = fh.readline(MAX_LINE_CHARS)
+                if not line:
+                    return
+                line_no += 1
+                if len(line) == MAX_LINE_CHARS and not line.endswith("\n"):
+                    while True:  # the rest of an over-long line
+                        more = fh.readline(MAX_LINE_CHARS)
+                        if not more or more.endswith("\n"):
+                            break
+                    self.torn.append(TornLine(source, path.name, line_no, line[:80]))
+                    continue
+                if line_no == 1 and line.endswith("\r\n"):
+                    raise SessionError(
+                        f"{path}:1: line ends in CR LF; session files end lines with LF only "
+                        "(convert the file with dos2unix)"
+                    )
+                text = line.rstrip("\n")
+                if not line.endswith("\n") or not text:
+                    if text:
                         self.torn.append(TornLine(source, path.name, line_no, text[:80]))
+                    continue
+                try:
+                    if kind == "bytes":
+                        m = _CHUNK_LINE.match(text)
+                        if m is None:
+                            raise ValueError("not '<t_host_s> <hex>'")
+                        yield Received(source, float(m["t"]), bytes.fromhex(m["hex"]))
+                    else:
+                        yield parse_can_line(source, text)
+                except ValueError:
+                    self.torn.append(TornLine(source, path.name, line_no, text[:80]))
 
     def iter_merged(self) -> Iterator[Record]:
         """All sources merged by host time; ties keep manifest source order (deterministic)."""

@@ -18,8 +18,8 @@ from pathlib import Path
 from typing import IO
 
 from companion.session.acquire import Acquisition
-from companion.session.format import SessionReader
-from drivers.errors import TransportClosed
+from companion.session.format import MANIFEST, SessionReader
+from drivers.errors import ConfigError, SessionError, TransportClosed
 from drivers.frames import Frame, Received, Rejection, RejectReason, to_record
 from drivers.frontend import Frontend
 from drivers.geodesy import GeoPoint
@@ -105,7 +105,10 @@ def frontend_for(reader: SessionReader) -> Frontend:
         if o
         else None
     )
-    return Frontend(sources, origin, utc_anchor=reader.utc_anchor)
+    try:
+        return Frontend(sources, origin, utc_anchor=reader.utc_anchor)
+    except ConfigError as e:  # a codec option in the manifest that the codec refuses
+        raise SessionError(f"{reader.path / MANIFEST}: {e}") from None
 
 
 class SessionDecoder:
