@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import math
 import os
 import re
 import tomllib
@@ -99,11 +100,13 @@ class EngineConfig:
 
 @dataclass(frozen=True)
 class ServiceConfig:
-    """``[service]``: status output and per-source staleness limits (seconds)."""
+    """``[service]``: status output, per-source staleness limits (seconds), and the share of
+    rejected inputs (of a source's last 200) at which its health turns ``degraded``."""
 
     status_interval_s: float = opt(1.0, lo=0.0, lo_open=True)
     status_file: str | None = None
     stale_after_s: Mapping[str, float] = opt(lo=0.0, lo_open=True, default_factory=dict)
+    degraded_reject_share: float = opt(0.05, lo=0.0, lo_open=True, hi=1.0)
 
 
 @dataclass(frozen=True)
@@ -128,6 +131,19 @@ class Config:
     mavlink: MavlinkConfig | None = None
     service: ServiceConfig = ServiceConfig()
     logging: LoggingConfig = LoggingConfig()
+
+    def error(self, err: ConfigError | str) -> ConfigError:
+        """A problem found after loading (a log directory that cannot be made, a port in use)
+        as a ConfigError located like the loader's: ``FILE:LINE: key: message`` when the
+        message starts with a dotted key of this file."""
+        msg = str(err)
+        if msg.startswith(f"{self.path}:"):
+            return ConfigError(msg)
+        try:
+            text = Path(self.path).read_text(encoding="utf-8")
+        except (OSError, UnicodeDecodeError):
+            text = ""
+        return _Located(self.path, text).error(msg)
 
 
 # --------------------------------------------------------------------------------------------
@@ -318,8 +334,12 @@ def _source(name: str, table: Any, base: Path) -> SourceSpec | None:
     clock = dict(table.get("clock", {}))
     parse_table(ClockConfig, clock, f"{prefix}.clock")
     latency = table.get("latency_s", 0.0)
-    if isinstance(latency, bool) or not isinstance(latency, int | float) or not latency >= 0:
-        raise ConfigError(f"{prefix}.latency_s: must be a number >= 0, got {latency!r}")
+    if (
+        isinstance(latency, bool)
+        or not isinstance(latency, int | float)
+        or not 0 <= float(latency) < math.inf
+    ):
+        raise ConfigError(f"{prefix}.latency_s: must be a finite number >= 0, got {latency!r}")
     extra = dict(table.get("extra", {}))
     if "sonar_fix" in extra:
         from drivers.sonar import SonarFixConfig

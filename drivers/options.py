@@ -131,7 +131,12 @@ def convert(key: str, value: Any, tp: Any, o: Opt | None = None) -> Any:
     if tp is float:
         if isinstance(value, bool) or not isinstance(value, int | float):
             raise ConfigError(f"{key}: must be a number, got {value!r}")
-        v = float(value)  # OverflowError is impossible: TOML ints are 64-bit
+        try:
+            v = float(value)
+        except OverflowError:  # tomllib reads any integer, e.g. 1 followed by 400 zeros
+            raise ConfigError(
+                f"{key}: must be a finite number, got an integer of {len(str(abs(value)))} digits"
+            ) from None
         if math.isnan(v) or (math.isinf(v) and not o.allow_inf):
             raise ConfigError(f"{key}: must be a finite number, got {value!r}")
         _range(key, v, o)
@@ -175,9 +180,7 @@ def parse_table(cls: type[T], table: Mapping[str, Any], prefix: str) -> T:
     fields = {f.name: f for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
     for k in table:
         if k not in fields:
-            raise ConfigError(
-                f"{prefix}.{k}: unknown key; known here: {', '.join(sorted(fields))}"
-            )
+            raise ConfigError(f"{prefix}.{k}: unknown key; known here: {', '.join(sorted(fields))}")
     hints = _hints(cls)
     kwargs: dict[str, Any] = {}
     for name, f in fields.items():

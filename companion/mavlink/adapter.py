@@ -157,6 +157,8 @@ class MavlinkStatus:
     autopilot: AutopilotState
     signing: bool
     tlog_path: str | None
+    tlog_dropped: int
+    tlog_error: str | None
 
 
 class _Sink:
@@ -403,6 +405,8 @@ class MavlinkAdapter:
             autopilot=self._tracker.state(),
             signing=self._signing,
             tlog_path=str(self._tlog.path) if self._tlog and self._tlog.path else None,
+            tlog_dropped=0 if self._tlog is None else self._tlog.dropped,
+            tlog_error=None if self._tlog is None else self._tlog.error,
         )
 
     def close(self) -> None:

@@ -14,7 +14,7 @@ from collections import deque
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import IO, Any
+from typing import Any, Protocol
 
 from calib.blend import FusionOptions, FusionParams
 from companion.config import DEAD_RECKONING, EngineConfig, resolve_engine
@@ -37,6 +37,18 @@ DEFAULT_STALE_S: dict[str, float] = {
 
 #: How often :meth:`Bridge.tick` re-evaluates health (and announces changes), in seconds.
 HEALTH_INTERVAL_S = 0.2
+#: A source is ``degraded`` when at least ``degraded_share`` of its last ``HEALTH_WINDOW``
+#: inputs (frames and rejections) were rejected, and ``ok`` again below half that share.
+HEALTH_WINDOW = 200
+#: ... judged only once this many inputs are in the window.
+HEALTH_MIN_INPUTS = 20
+DEFAULT_DEGRADED_SHARE = 0.05
+#: ``rejecting`` looks at the last this many inputs (most of them rejected).
+REJECTING_WINDOW = 50
+#: The first line of ``estimates.csv``.
+ESTIMATES_HEADER = (
+    "t_valid_s,north_m,east_m,var_north_m2,var_east_m2,source,health,fix_valid,reset\n"
+)
 
 
 class SourceState(enum.Enum):
@@ -46,6 +58,35 @@ class SourceState(enum.Enum):
     OK = "ok"
     STALE = "stale"  # silent for longer than its limit
     REJECTING = "rejecting"  # most of its recent input was rejected
+    DEGRADED = "degraded"  # decoding, but a rejection share past the threshold
+
+
+class _Window:
+    """The last inputs of one source, rejected or not, with running counts (cheap per item)."""
+
+    __slots__ = ("long", "n_long", "n_short", "short")
+
+    def __init__(self) -> None:
+        self.long: deque[bool] = deque(maxlen=HEALTH_WINDOW)
+        self.short: deque[bool] = deque(maxlen=REJECTING_WINDOW)
+        self.n_long = 0
+        self.n_short = 0
+
+    def add(self, rejected: bool) -> None:
+        long, short = self.long, self.short
+        if len(long) == HEALTH_WINDOW:
+            self.n_long -= long[0]
+        long.append(rejected)
+        self.n_long += rejected
+        if len(short) == REJECTING_WINDOW:
+            self.n_short -= short[0]
+        short.append(rejected)
+        self.n_short += rejected
+
+    @property
+    def share(self) -> float:
+        """Rejected share of the long window (0 when empty)."""
+        return self.n_long / len(self.long) if self.long else 0.0
 
 
 @dataclass(frozen=True)
@@ -78,12 +119,19 @@ def load_engine(cfg: EngineConfig) -> Engine:
     return Engine(model, setup.params, setup.options, setup.notes)
 
 
+class TextSink(Protocol):
+    """Where ``estimates.csv`` lines go (a text file, or the service's guarded one)."""
+
+    def write(self, text: str, /) -> int: ...
+
+
 @dataclass(frozen=True)
 class SourceHealth:
     state: SourceState
     age_s: float | None
     decoded: int
     rejected: int
+    recent_reject_share: float = 0.0
 
 
 class Bridge:
@@ -98,10 +146,12 @@ class Bridge:
         stale_after_s: Mapping[str, float] | None = None,
         codecs: Mapping[str, str] | None = None,
         clock: Callable[[], float],
-        estimates: IO[str] | None = None,
+        estimates: TextSink | None = None,
         on_frame: Callable[[Frame | Rejection], None] | None = None,
         on_solution: Callable[[Any], None] | None = None,
         engine_notes: tuple[str, ...] = (),
+        degraded_share: float = DEFAULT_DEGRADED_SHARE,
+        write_header: bool = True,
     ) -> None:
         self.frontend = frontend
         self.engine_notes = engine_notes
@@ -116,17 +166,20 @@ class Bridge:
             n: (stale_after_s or {}).get(n, DEFAULT_STALE_S.get(codecs.get(n, ""), 5.0))
             for n in frontend.pipelines
         }
-        self._recent: dict[str, deque[bool]] = {n: deque(maxlen=50) for n in frontend.pipelines}
+        self._recent: dict[str, _Window] = {n: _Window() for n in frontend.pipelines}
+        self._degraded_share = degraded_share
+        self._degraded: set[str] = set()
+        #: Extra health entries shown and announced like the sources' (``logging``, ...):
+        #: name -> callable giving (state, detail or None).
+        self.extra_health: dict[str, Callable[[], tuple[str, str | None]]] = {}
         self._origin_sent = False
         self.solutions = 0
         self.last_solution: Any = None
         self._announced: dict[str, str] = {}
         self.latency_s: deque[float] = deque(maxlen=4096)
         self._next_health: float | None = None
-        if estimates is not None:
-            estimates.write(
-                "t_valid_s,north_m,east_m,var_north_m2,var_east_m2,source,health,fix_valid,reset\n"
-            )
+        if estimates is not None and write_header:
+            estimates.write(ESTIMATES_HEADER)
 
     def push(self, rec: Received) -> None:
         """Decode one received record and act on what it yields.
@@ -147,7 +200,7 @@ class Bridge:
             self._take(item)
 
     def _take(self, item: Frame | Rejection) -> None:
-        self._recent[item.source].append(isinstance(item, Rejection))
+        self._recent[item.source].add(isinstance(item, Rejection))
         if self._on_frame is not None:
             self._on_frame(item)
         if isinstance(item, Rejection):
@@ -179,26 +232,41 @@ class Bridge:
         for name, pipe in self.frontend.pipelines.items():
             st = pipe.stats
             last = st.last_frame_t_host_s
-            recent = self._recent[name]
+            w = self._recent[name]
+            short = w.short
+            share = w.share
             if last is None:
                 state = (
                     SourceState.REJECTING
-                    if len(recent) >= 5 and all(recent)
+                    if len(short) >= 5 and w.n_short == len(short)
                     else SourceState.WAITING
                 )
                 age = None
             else:
                 age = now - last
-                if len(recent) >= 10 and sum(recent) > len(recent) / 2 and recent[-1]:
+                if len(short) >= 10 and w.n_short > len(short) / 2 and short[-1]:
                     state = SourceState.REJECTING
                 elif age > self._stale[name]:
                     state = SourceState.STALE
+                elif self._is_degraded(name, w):
+                    state = SourceState.DEGRADED
                 else:
                     state = SourceState.OK
             out[name] = SourceHealth(
-                state, age, sum(st.decoded.values()), sum(st.rejected.values())
+                state, age, sum(st.decoded.values()), sum(st.rejected.values()), share
             )
         return out
+
+    def _is_degraded(self, name: str, w: _Window) -> bool:
+        """Rejection share past the threshold (and, once degraded, until below half of it)."""
+        if len(w.long) < HEALTH_MIN_INPUTS:
+            return name in self._degraded
+        limit = self._degraded_share * (0.5 if name in self._degraded else 1.0)
+        if w.share >= limit:
+            self._degraded.add(name)
+            return True
+        self._degraded.discard(name)
+        return False
 
     def engine_state(self) -> str:
         est = self.nav.estimate
@@ -214,30 +282,47 @@ class Bridge:
         The link is polled on every call; health is evaluated at most every
         ``HEALTH_INTERVAL_S`` (it walks every source), not after every record.
         """
-        if self.adapter is not None:
-            self.adapter.poll(poll_timeout_s)
         changes: list[str] = []
+        if self.adapter is not None:
+            for ev in self.adapter.poll(poll_timeout_s):
+                changes.append(f"mavlink: {ev.kind.value}: {ev.text}")
         now = self.clock()
         if self._next_health is not None and now < self._next_health:
             return changes
         self._next_health = now + HEALTH_INTERVAL_S
-        states = {n: h.state.value for n, h in self.source_health().items()}
-        states["engine"] = self.engine_state()
-        for key, value in states.items():
+        health = self.source_health()
+        states: dict[str, tuple[str, str | None]] = {}
+        for n, h in health.items():
+            detail = None
+            if h.state in (SourceState.DEGRADED, SourceState.REJECTING):
+                detail = f"{h.recent_reject_share:.0%} of recent inputs rejected" + (
+                    f": {self._top_reasons(n)}" if self._top_reasons(n) else ""
+                )
+            states[n] = (h.state.value, detail)
+        states["engine"] = (self.engine_state(), None)
+        for key, fn in self.extra_health.items():
+            states[key] = fn()
+        for key, (value, detail) in states.items():
             before = self._announced.get(key)
             if before is not None and before != value:
-                text = f"companion: {key} {before} -> {value}"
+                text = f"companion: {key} {before} -> {value}" + (f" ({detail})" if detail else "")
                 changes.append(text)
                 if self.adapter is not None:
                     bad = value in (
                         "stale",
                         "rejecting",
+                        "degraded",
                         "dvl_stale",
                         Health.PROPAGATION_LOST.value,
                     )
                     self.adapter.announce(4 if bad else 6, text)  # WARNING / INFO
             self._announced[key] = value
         return changes
+
+    def _top_reasons(self, name: str) -> str:
+        """The commonest rejection reasons of a source so far (for announcements)."""
+        rej = self.frontend.pipelines[name].stats.rejected
+        return ", ".join(f"{r} {c}" for r, c in rej.most_common(2))
 
     def status(self) -> dict[str, Any]:
         """The machine-readable health summary (``companion status`` prints it)."""
@@ -249,6 +334,8 @@ class Bridge:
                     "age_s": None if h.age_s is None else round(h.age_s, 3),
                     "decoded": h.decoded,
                     "rejected": h.rejected,
+                    "recent_reject_share": round(h.recent_reject_share, 4),
+                    "rejected_by_reason": dict(self.frontend.pipelines[n].stats.rejected),
                 }
                 for n, h in self.source_health().items()
             },
@@ -303,7 +390,8 @@ class Bridge:
         if "mavlink" in s:
             m = s["mavlink"]
             mav = f" mavlink={'up' if m['link_up'] else 'down'} accepted={m['position_accepted']}"
-        return f"{src} engine={eng['state']}{pos}{mav}"
+        extra = "".join(f" {k}={fn()[0]}" for k, fn in self.extra_health.items())
+        return f"{src} engine={eng['state']}{pos}{mav}{extra}"
 
 
 def write_status_file(path: str | Path, status: Mapping[str, Any]) -> None:

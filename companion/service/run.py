@@ -7,18 +7,21 @@ the systemd watchdog every loop and writes the status. Nothing blocks longer tha
 (20 ms) without data. ``replay --mavlink`` is the same loop over a recorded session.
 
 Field log per run: ``<logging.dir>/<UTC start>/`` holds the raw session (as ``record``),
-``mavlink.tlog`` (every message sent and received) and ``estimates.csv``. When the disk's free
-space falls below ``logging.min_free_mib`` the raw log is closed (said in the status and to the
-vehicle) and navigation goes on.
+``mavlink.tlog`` (every message sent and received) and ``estimates.csv``. A full or failing disk
+never stops navigation: each log degrades (closed, what it could not write counted, retried
+with back-off), and below ``logging.min_free_mib`` of free space the raw log is paused; the
+status says ``logging: degraded`` and the vehicle gets a STATUSTEXT
+(:mod:`companion.service.fieldlog`).
 """
 
 from __future__ import annotations
 
 import contextlib
 import datetime as _dt
+import errno
 import json
 import logging
-import shutil
+import os
 import threading
 import time
 from collections.abc import Callable
@@ -26,11 +29,18 @@ from pathlib import Path
 from typing import Any
 
 from companion.config import Config, EngineConfig
-from companion.service.bridge import Bridge, load_engine, nav_settings, write_status_file
+from companion.service.bridge import (
+    ESTIMATES_HEADER,
+    Bridge,
+    load_engine,
+    nav_settings,
+    write_status_file,
+)
+from companion.service.fieldlog import DISK_ERRNOS, FieldLog
 from companion.service.nav import NavCore
 from companion.service.sdnotify import Notifier, WatchdogPinger
 from companion.session.acquire import Acquisition
-from companion.session.format import SessionReader
+from companion.session.format import SessionReader, SessionWriter
 from companion.session.record import open_transports, session_writer
 from companion.session.replay import SessionTransport, frontend_for
 from drivers.errors import ConfigError
@@ -43,11 +53,37 @@ log = logging.getLogger(__name__)
 POLL_S = 0.02
 
 
-def _free_mib(path: Path) -> float:
+def _log_base(cfg: Config) -> Path:
+    """``logging.dir``, made if missing. A path that cannot work (under /proc, a file, no
+    permission, a read-only file system) is a ConfigError naming the key; a full or failing
+    disk is not (the service starts and its field log degrades)."""
+    base = Path(cfg.logging.dir)
     try:
-        return shutil.disk_usage(path).free / (1 << 20)
-    except OSError:
-        return float("inf")
+        base.mkdir(parents=True, exist_ok=True)
+        if not os.access(base, os.W_OK | os.X_OK):
+            raise PermissionError(errno.EACCES, "not writable", str(base))
+    except OSError as e:
+        if e.errno in DISK_ERRNOS:
+            log.warning("logging.dir %s: %s; the field log waits for the disk", base, e)
+            return base
+        raise cfg.error(
+            f"logging.dir: cannot use {base} for the field log: {e.strerror or e}"
+        ) from None
+    return base
+
+
+def _check_status_file(cfg: Config) -> None:
+    """Write the status file once at start: a path that can never be written is a ConfigError
+    (it would otherwise fail silently for the whole run)."""
+    path = cfg.service.status_file
+    if not path:
+        return
+    try:
+        write_status_file(path, {"starting": True})
+    except OSError as e:
+        if e.errno in DISK_ERRNOS:
+            return
+        raise cfg.error(f"service.status_file: cannot write {path}: {e.strerror or e}") from None
 
 
 def run_service(
@@ -58,47 +94,59 @@ def run_service(
     clock: Callable[[], float] = time.monotonic,
     on_ready: Callable[[Bridge], None] | None = None,
 ) -> int:
-    """Run until ``stop`` is set (SIGTERM/SIGINT in the CLI). Returns the exit code."""
+    """Run until ``stop`` is set (SIGTERM/SIGINT in the CLI). Returns the exit code.
+
+    Raises ConfigError (one line naming the key and its line) for a setting found unusable
+    at start: the log directory, the status file, a transport that can never open.
+    """
     stop = stop or threading.Event()
     notifier = notifier or Notifier.from_env()
     pinger = WatchdogPinger(notifier, clock=clock)
     engine = load_engine(cfg.engine)
     anchor = (time.time(), clock())
+    _check_status_file(cfg)
 
-    log_dir: Path | None = None
+    run_dir: Path | None = None
     if cfg.logging.enabled:
-        base = Path(cfg.logging.dir)
-        base.mkdir(parents=True, exist_ok=True)
-        if _free_mib(base) < cfg.logging.min_free_mib:
-            log.warning(
-                "logging: %.0f MiB free < %.0f MiB: field log disabled",
-                _free_mib(base),
-                cfg.logging.min_free_mib,
-            )
-        else:
-            stamp = _dt.datetime.now(_dt.UTC).strftime("%Y%m%dT%H%M%S.%fZ")
-            log_dir = base / stamp
+        base = _log_base(cfg)
+        stamp = _dt.datetime.now(_dt.UTC).strftime("%Y%m%dT%H%M%S.%fZ")
+        run_dir = base / stamp
 
     adapter = None
     if cfg.mavlink is not None:
         from companion.mavlink import MavlinkAdapter
 
-        adapter = MavlinkAdapter(cfg.mavlink, cfg.origin, clock=clock, tlog_dir=log_dir)
+        tlog_dir = None
+        if run_dir is not None:
+            try:
+                run_dir.mkdir(parents=True, exist_ok=True)
+                tlog_dir = run_dir
+            except OSError as e:  # a full disk: no tlog this run, the field log retries
+                log.warning("tlog: %s: %s; no tlog this run", run_dir, e.strerror or e)
+        adapter = MavlinkAdapter(cfg.mavlink, cfg.origin, clock=clock, tlog_dir=tlog_dir)
     frontend = Frontend(cfg.sources, cfg.origin, utc_anchor=anchor)
     nav = NavCore(engine.model, engine.params, engine.options, nav_settings(cfg.engine))
-    # The field log rotates at logging.max_file_mib (record's own setting is for `record`).
-    writer = (
-        None
-        if log_dir is None
-        else session_writer(
-            cfg, log_dir, monotonic_anchor_s=clock(), max_file_mib=cfg.logging.max_file_mib
+
+    def make_writer(directory: Path) -> SessionWriter:
+        # The field log rotates at logging.max_file_mib (record's own setting is for `record`).
+        return session_writer(
+            cfg, directory, monotonic_anchor_s=clock(), max_file_mib=cfg.logging.max_file_mib
         )
+
+    def tlog_state() -> tuple[int, str | None]:
+        assert adapter is not None
+        st = adapter.status()
+        return st.tlog_dropped, st.tlog_error
+
+    field_log = FieldLog(
+        run_dir,
+        make_writer,
+        min_free_mib=cfg.logging.min_free_mib,
+        clock=clock,
+        tlog=tlog_state if adapter is not None else None,
+        estimates_header=ESTIMATES_HEADER,
     )
-    acq = Acquisition(open_transports(cfg, clock), writer=writer)
-    estimates = None
-    if writer is not None:
-        # Closed in the finally below, after the loop that writes it.
-        estimates = open(writer.path / "estimates.csv", "w", encoding="utf-8", newline="\n")  # noqa: SIM115
+    acq = Acquisition(open_transports(cfg, clock), writer=field_log.writer)
     bridge = Bridge(
         frontend,
         nav,
@@ -106,69 +154,92 @@ def run_service(
         stale_after_s=cfg.service.stale_after_s,
         codecs={n: s.codec for n, s in cfg.sources.items()},
         clock=clock,
-        estimates=estimates,
+        estimates=field_log.estimates,
         engine_notes=engine.notes,
+        degraded_share=cfg.service.degraded_reject_share,
+        write_header=False,
     )
+    bridge.extra_health["logging"] = field_log.state
     acq.start()
     acq.wait_ready(5.0)
+    try:
+        acq.raise_fatal()
+    except ConfigError as e:
+        acq.stop()
+        field_log.close()
+        if adapter is not None:
+            adapter.close()
+        raise cfg.error(e) from None
     notifier.ready(
-        f"running: {', '.join(cfg.sources)}" + (f", log {log_dir}" if log_dir is not None else "")
+        f"running: {', '.join(cfg.sources)}" + (f", log {run_dir}" if run_dir is not None else "")
     )
     if on_ready is not None:
         on_ready(bridge)
     next_status = clock()
-    logging_paused = False
 
     def on_idle() -> None:
-        nonlocal next_status, logging_paused
+        nonlocal next_status
         pinger.tick()
         for change in bridge.tick(0.0):
             log.info("%s", change)
         now = clock()
         if now >= next_status:
             next_status = now + cfg.service.status_interval_s
+            for change in field_log.check():
+                log.warning("%s", change)
+            if acq.writer is None and field_log.writer is not None:
+                acq.writer = field_log.writer  # created late (the disk refused it at start)
             status = bridge.status()
-            status["logging"] = {
-                "dir": None if writer is None else str(writer.path),
-                "paused": logging_paused,
-            }
+            status["logging"] = field_log.status()
+            status["transports"] = transport_status(acq)
             status["t_monotonic_s"] = now
             status["updated_utc"] = _dt.datetime.now(_dt.UTC).isoformat()
             notifier.status(bridge.status_line())
             if cfg.service.status_file:
                 with contextlib.suppress(OSError):
                     write_status_file(cfg.service.status_file, status)
-            if (
-                writer is not None
-                and not logging_paused
-                and _free_mib(writer.path) < cfg.logging.min_free_mib
-            ):
-                logging_paused = True
-                acq.stop_logging()
-                if adapter is not None:
-                    adapter.announce(4, "companion: disk nearly full, field log stopped")
-                log.warning("disk guard: field log stopped")
-            if estimates is not None:
-                estimates.flush()
 
     try:
         while not stop.is_set():
-            for rec in acq.poll(POLL_S):
+            try:
+                recs = acq.poll(POLL_S)
+            except ConfigError as e:
+                raise cfg.error(e) from None
+            for rec in recs:
                 bridge.push(rec)
             on_idle()
     finally:
         notifier.stopping("stopping")
         acq.stop()
-        if estimates is not None:
-            estimates.close()
+        field_log.close()
         if adapter is not None:
             adapter.close()
         if cfg.service.status_file:
             with contextlib.suppress(OSError):
                 st = bridge.status()
+                st["logging"] = field_log.status()
+                st["transports"] = transport_status(acq)
                 st["stopped"] = True
                 write_status_file(cfg.service.status_file, st)
     return 0
+
+
+def transport_status(acq: Acquisition) -> dict[str, Any]:
+    """Per source: what its reader went through (errors by type, unreadable inputs, reopens,
+    seconds it could not read), for the status file."""
+    now = time.monotonic()
+    out: dict[str, Any] = {}
+    for t in acq.transports:
+        st = t.stats
+        out[t.source] = {
+            "open": t.is_open,
+            "errors": dict(st.errors),
+            "bad_input": dict(st.bad_input),
+            "reopens": st.reconnects,
+            "down_s": round(st.lost_s(now), 3),
+            "last_error": st.last_error,
+        }
+    return out
 
 
 def replay_to_mavlink(
