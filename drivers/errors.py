@@ -45,6 +45,14 @@ class InvalidMeasurementError(ParseError):
         super().__init__(message, raw=raw, reason=reason)
 
 
+class ImplausibleError(ParseError):
+    """A well-formed frame holding a value outside the sensor's physical range (yaw 540 deg, a
+    DVL at 30 m/s): rejected, never wrapped or clipped (``drivers/codecs/limits.py``)."""
+
+    def __init__(self, message: str, *, raw: bytes = b"") -> None:
+        super().__init__(message, raw=raw, reason="implausible")
+
+
 class UnsupportedError(ParseError):
     """A well-formed frame of a kind or variant this codec does not handle."""
 

@@ -209,6 +209,7 @@ class RejectReason(enum.Enum):
     DUPLICATE = "duplicate"
     NO_FIX = "no_fix"
     TORN_LINE = "torn_line"
+    IMPLAUSIBLE = "implausible"  # well-formed, but outside the sensor's physical range
 
 
 @dataclass(frozen=True, slots=True)

@@ -140,10 +140,18 @@ CONFIG_CASES: list[tuple[str, str, str]] = [
 ]  # fmt: skip
 
 
-@pytest.mark.parametrize("command", ["run", "record"])
-@pytest.mark.parametrize(
-    ("body", "match"), [c[1:] for c in CONFIG_CASES], ids=[c[0] for c in CONFIG_CASES]
-)
+def _config_params() -> list[Any]:
+    """Each case under run and record (record has no field log and no status file)."""
+    out = []
+    for name, body, match in CONFIG_CASES:
+        for command in ("run", "record"):
+            if command == "record" and ("[logging]" in body or "status_file" in body):
+                continue
+            out.append(pytest.param(command, body, match, id=f"{name}-{command}"))
+    return out
+
+
+@pytest.mark.parametrize(("command", "body", "match"), _config_params())
 def test_bad_config_is_one_line_and_exit_2(
     tmp_path: Path,
     capsys: pytest.CaptureFixture[str],
@@ -152,8 +160,6 @@ def test_bad_config_is_one_line_and_exit_2(
     body: str,
     match: str,
 ) -> None:
-    if command == "record" and ("logging" in body or "status_file" in body):
-        pytest.skip("record has no field log or status file")
     (tmp_path / "a-file").write_text("x")
     text = "version = 1\n" + body.replace("{port}", str(busy_udp_port)).replace(
         "{tmp}", str(tmp_path)

@@ -25,6 +25,7 @@ from drivers.codecs.dvl_can import (
     default_dbc_path,
     load_dbc,
 )
+from drivers.codecs.dvl_can import LIMITS as DVL_LIMITS
 from drivers.errors import ConfigError, ParseError
 from drivers.frames import (
     CanFrame,
@@ -552,12 +553,22 @@ def test_through_virtual_bus(enc: DvlCanEncoder) -> None:
 # starts from a flushed (empty) codec.
 
 SHARED_ENC = DvlCanEncoder()
-SHARED_CODEC = DvlCanCodec("dvl")
+#: The round trips cover each signal's whole DBC range, beyond what a DVL can physically report
+#: (the codec's plausibility LIMITS, tested in test_limits.py): these codecs take every value.
+WIDE = DVL_LIMITS.configured(
+    {"velocity_mps": [-1e3, 1e3], "altitude_m": [0.0, 1e6], "depth_m": [-1e6, 1e6]}
+)
+SHARED_CODEC = DvlCanCodec("dvl", limits=WIDE)
 FUZZ_CODEC = DvlCanCodec("dvl", max_pending=3)
 RHO, ATM = 1030.0, 100000.0
 USER_ENC = DvlCanEncoder(USER_DBC, USER_MAPPING, depth_density_kgpm3=RHO, atmospheric_pa=ATM)
 USER_CODEC = DvlCanCodec(
-    "gw", dbc=USER_DBC, mapping=USER_MAPPING, depth_density_kgpm3=RHO, atmospheric_pa=ATM
+    "gw",
+    dbc=USER_DBC,
+    mapping=USER_MAPPING,
+    depth_density_kgpm3=RHO,
+    atmospheric_pa=ATM,
+    limits=WIDE,
 )
 
 

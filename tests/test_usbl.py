@@ -153,12 +153,18 @@ def test_psimssb_status_v_names_its_error_code() -> None:
         ("PSIMSSB,180554.432,M44,A,Rej,C,N,M,-61.3,39.0,34.0,0.07,N,,", "Rej.*rejected by"),
         ("PSIMSSB,180554.432,M44,A,Xy1,C,N,M,-61.3,39.0,34.0,0.07,N,,", "error code 'Xy1'"),
         ("PSIMSSB,180554.432,M44,A,,C,N,P,-61.3,39.0,34.0,0.07,N,,", "predicted"),
-        (f"PSIMSSB,180554.432,M44,A,,C,N,M,{MAX_RANGE_M + 1:.1f},0.0,34.0,0.07,N,,", "beyond"),
     ],
 )
 def test_psimssb_invalid_measurements(body: str, match: str) -> None:
     with pytest.raises(InvalidMeasurementError, match=match):
         parse_psimssb(sentence(body), "usbl", 0.0, transceiver=FRAME)
+
+
+def test_psimssb_beyond_the_range_limit_is_implausible() -> None:
+    body = f"PSIMSSB,180554.432,M44,A,,C,N,M,{MAX_RANGE_M + 1:.1f},0.0,34.0,0.07,N,,"
+    with pytest.raises(ParseError, match="range_m") as e:
+        parse_psimssb(sentence(body), "usbl", 0.0, transceiver=FRAME)
+    assert e.value.reason == "implausible"
 
 
 @pytest.mark.parametrize(
@@ -255,8 +261,9 @@ def test_psimssb_radians_either_axis_order_near_the_transceiver() -> None:
     )
     assert (c.latitude_deg, c.longitude_deg) == pytest.approx((10.0, 120.0), abs=1e-8)
     far = sentence("PSIMSSB,180554.432,M44,A,,R,N,M,0.1,0.2,34,,N,,")
-    with pytest.raises(InvalidMeasurementError, match="either axis order"):
+    with pytest.raises(ParseError, match="either axis order") as e:
         parse_psimssb(far, "usbl", 0.0, transceiver=FRAME)
+    assert e.value.reason == "implausible"
 
 
 # --- the codec: captures, UDP, options ----------------------------------------------------------

@@ -320,8 +320,10 @@ def test_max_line_bytes_is_applied() -> None:
     line = EXAMPLE + b"\r\n"  # 120 bytes + CR before the LF
     assert _kinds(list(VectorNavCodec("s", max_line_bytes=128).feed(line, 0.0))) == ["frame"]
     long_line = _sentence(BODY + b"," + b"0" * 40) + b"\r\n"
-    out = list(VectorNavCodec("s", max_line_bytes=128).feed(long_line, 0.0))
-    assert _kinds(out) == ["oversize"]
+    codec = VectorNavCodec("s", max_line_bytes=128)
+    # A discard is reported when its garbage run ends: here at the next line.
+    out = list(codec.feed(long_line, 0.0)) + list(codec.feed(line, 1.0))
+    assert _kinds(out) == ["oversize", "frame"]
 
 
 # --- properties -----------------------------------------------------------------------------
@@ -343,8 +345,8 @@ FRAMES = st.builds(
     pitch_rad=_finite(-math.pi / 2, math.pi / 2),
     roll_rad=_finite(-math.pi, math.pi),
     angular_rate_body_radps=_vec(-30.0, 30.0),
-    specific_force_body_mps2=_vec(-200.0, 200.0),
-    magnetic_body_gauss=_vec(-10.0, 10.0),
+    specific_force_body_mps2=_vec(-156.0, 156.0),  # within the unit's +-16 g (LIMITS)
+    magnetic_body_gauss=_vec(-2.5, 2.5),
 )
 HALF_ANGLE = math.radians(0.0005) + 1e-12
 

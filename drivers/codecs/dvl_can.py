@@ -42,6 +42,7 @@ from drivers.codecs.dbc_layout import (
     load_dbc,
 )
 from drivers.codecs.dbc_plan import DecodePlan
+from drivers.codecs.limits import Limit, Limits
 from drivers.errors import ConfigError, InvalidMeasurementError, ParseError
 from drivers.frames import (
     CanFrame,
@@ -66,6 +67,17 @@ __all__ = [
     "default_dbc_path",
     "load_dbc",
 ]
+
+#: What a DVL and its depth sensor can report; a sample outside is IMPLAUSIBLE
+#: (``drivers/codecs/limits.py``). A velocity the DVL itself flags invalid is not checked.
+LIMITS = Limits(
+    "dvl_can",
+    {
+        "velocity_mps": Limit(-10.0, 10.0, "per axis; +-10 m/s is the range of common DVLs"),
+        "altitude_m": Limit(0.0, 1000.0, "no DVL tracks the bottom from farther"),
+        "depth_m": Limit(-20.0, 11_000.0, "surface (with its noise) to the deepest ocean"),
+    },
+)
 
 #: Frames received so far for one DVL sample: message name -> (decoded, raw). A plain dict
 #: (not a small class around one) because one is made per sample.
@@ -99,7 +111,9 @@ class DvlCanCodec:
     depth signal.
     """
 
-    OPTIONS = frozenset({"dbc", "mapping", "depth_density_kgpm3", "atmospheric_pa", "max_pending"})
+    OPTIONS = frozenset(
+        {"dbc", "mapping", "depth_density_kgpm3", "atmospheric_pa", "max_pending", "limits"}
+    )
 
     def __init__(
         self,
@@ -110,8 +124,10 @@ class DvlCanCodec:
         depth_density_kgpm3: float = 1025.0,
         atmospheric_pa: float = 101325.0,
         max_pending: int = 8,
+        limits: Limits = LIMITS,
     ) -> None:
         self.source = source
+        self.limits = limits
         self.depth_density_kgpm3 = _positive("depth_density_kgpm3", depth_density_kgpm3)
         if isinstance(atmospheric_pa, bool) or not isinstance(atmospheric_pa, int | float):
             raise ConfigError(
@@ -169,6 +185,7 @@ class DvlCanCodec:
         for key in ("depth_density_kgpm3", "atmospheric_pa", "max_pending"):
             if key in options:
                 kwargs[key] = options[key]
+        kwargs["limits"] = LIMITS.configured(options.get("limits"))
         return cls(source, **kwargs)
 
     @property
@@ -267,7 +284,7 @@ class DvlCanCodec:
         """One decoded DVL message into its sample; what that completes or rejects, in order."""
         modulus = self._modulus
         if modulus is None:
-            return [self._dvl_frame({name: (values, raw)}, t, None)]
+            return [self._checked_frame({name: (values, raw)}, t, None)]
         out: list[Frame | Rejection] = []
         counter = int(values["counter"] or 0)
         newest = self._newest
@@ -319,8 +336,17 @@ class DvlCanCodec:
         if len(parts) == len(self._dvl_names):
             del self._pending[counter]
             self._done.add(counter)
-            out.append(self._dvl_frame(parts, t, counter))
+            out.append(self._checked_frame(parts, t, counter))
         return out
+
+    def _checked_frame(
+        self, parts: Mapping[str, tuple[Decoded, bytes]], t: float, counter: int | None
+    ) -> Frame | Rejection:
+        """The sample as a DvlFrame, or its IMPLAUSIBLE rejection (the whole sample's raw)."""
+        try:
+            return self._dvl_frame(parts, t, counter)
+        except ParseError as e:
+            return rejection_from(e, self.source, t)
 
     def _advance(self, newest: int, counter: int, modulus: int, t: float) -> list[Rejection]:
         """Open sample ``counter``, newer than ``newest``; close the samples that fall out."""
@@ -394,6 +420,13 @@ class DvlCanCodec:
             and isfinite(velocity[2])
         )
         lock = values["bottom_lock"] == 1.0 if "bottom_lock" in values else valid
+        altitude = values.get("altitude")
+        if valid or altitude is not None:
+            raw = b"".join(raws)
+            if valid:
+                self.limits.check_all("velocity_mps", velocity, raw)
+            if altitude is not None and isfinite(altitude):
+                self.limits.check("altitude_m", altitude, raw)
         return DvlFrame(
             self.source,
             t,
@@ -418,6 +451,8 @@ class DvlCanCodec:
             depth = (pressure - self.atmospheric_pa) / (
                 self.depth_density_kgpm3 * STANDARD_GRAVITY_MPS2
             )
+        if math.isfinite(depth):
+            self.limits.check("depth_m", depth, raw)
         return DepthFrame(
             source=self.source,
             t_host_s=t,

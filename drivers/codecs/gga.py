@@ -26,6 +26,7 @@ from typing import Any
 
 from drivers.codecs.base import check_options
 from drivers.codecs.framing import LineFramer
+from drivers.codecs.limits import Limit, Limits
 from drivers.codecs.nmea import (
     build_sentence,
     decode_lines,
@@ -46,7 +47,15 @@ from drivers.frames import Frame, ReferenceFix, Rejection
 N_FIELDS = 14
 MINUTE_DECIMALS = 7
 MIN_LINE_BYTES = 82  # NMEA-0183's longest sentence, line ending included
-_OPTIONS = {"max_line_bytes"}
+_OPTIONS = {"max_line_bytes", "limits"}
+#: What a GNSS reference can report (``drivers/codecs/limits.py``); beyond is IMPLAUSIBLE.
+LIMITS = Limits(
+    "gga",
+    {
+        "altitude_m": Limit(-1000.0, 18_000.0, "below any shore, above the GNSS export limit"),
+        "hdop": Limit(0.0, 99.99, "the widest HDOP GGA prints"),
+    },
+)
 _TALKER = re.compile(r"[A-Z]{2}")
 _INT = re.compile(r"\d+")
 
@@ -89,7 +98,9 @@ def _parse_angle(
     return -deg if hemi == hemis[1] else deg
 
 
-def parse_gga(line: bytes, source: str, t_host_s: float) -> ReferenceFix:
+def parse_gga(
+    line: bytes, source: str, t_host_s: float, limits: Limits = LIMITS
+) -> ReferenceFix:
     """Decode one ``$--GGA`` sentence (no line ending) into a :class:`ReferenceFix`.
 
     Raises:
@@ -97,6 +108,7 @@ def parse_gga(line: bytes, source: str, t_host_s: float) -> ReferenceFix:
         ChecksumError: checksum malformed or wrong.
         UnsupportedError: another sentence (``$GPRMC`` ...), or altitude not in metres.
         InvalidMeasurementError: fix quality 0 (reason ``no_fix``), NaN/inf (``not_finite``).
+        ImplausibleError: altitude or HDOP outside ``limits``.
         ParseError: more than 14 fields, or a field that does not parse / is out of range.
     """
     address, f = split_sentence(line, require_checksum=True)
@@ -121,6 +133,10 @@ def parse_gga(line: bytes, source: str, t_host_s: float) -> ReferenceFix:
     alt = parse_decimal(f[8], "altitude", line) if f[8] else None
     if alt is not None and f[9] != "M":
         raise UnsupportedError(f"altitude unit {f[9]!r} is not M", raw=line)
+    if hdop is not None:
+        limits.check("hdop", hdop, line)
+    if alt is not None:
+        limits.check("altitude_m", alt, line)
     return ReferenceFix(
         source=source,
         t_host_s=t_host_s,
@@ -199,7 +215,9 @@ class GgaCodec:
     iterator is read.
     """
 
-    def __init__(self, source: str, *, max_line_bytes: int = 256) -> None:
+    def __init__(
+        self, source: str, *, max_line_bytes: int = 256, limits: Limits = LIMITS
+    ) -> None:
         """``max_line_bytes`` counts every byte before LF. ConfigError unless an int >= 82."""
         if isinstance(max_line_bytes, bool) or not isinstance(max_line_bytes, int):
             raise ConfigError(f"gga: max_line_bytes must be an int, got {max_line_bytes!r}")
@@ -208,18 +226,27 @@ class GgaCodec:
                 f"gga: max_line_bytes must be >= {MIN_LINE_BYTES}, got {max_line_bytes}"
             )
         self.source = source
+        self.limits = limits
         self._framer = LineFramer(starts=(b"$",), max_line_bytes=max_line_bytes)
 
     @classmethod
     def from_options(cls, source: str, options: Mapping[str, Any]) -> GgaCodec:
-        """Build from a config table; key ``max_line_bytes``. ConfigError on an unknown key."""
+        """Build from a config table; keys ``max_line_bytes``, ``limits``. ConfigError on an
+        unknown key."""
         check_options("gga", options, _OPTIONS)
-        return cls(source, max_line_bytes=options.get("max_line_bytes", 256))
+        return cls(
+            source,
+            max_line_bytes=options.get("max_line_bytes", 256),
+            limits=LIMITS.configured(options.get("limits")),
+        )
+
+    def _parse(self, line: bytes, source: str, t_host_s: float) -> ReferenceFix:
+        return parse_gga(line, source, t_host_s, self.limits)
 
     def feed(self, data: bytes, t_host_s: float) -> Iterator[Frame | Rejection]:
         """Push bytes received at ``t_host_s``; yield fixes and rejections completed by them."""
-        return iter(list(decode_lines(self._framer.feed(data, t_host_s), self.source, parse_gga)))
+        return iter(list(decode_lines(self._framer.feed(data, t_host_s), self.source, self._parse)))
 
     def flush(self, t_host_s: float) -> Iterator[Frame | Rejection]:
         """End of stream: an unfinished sentence becomes a ``TRUNCATED`` rejection."""
-        return iter(list(decode_lines(self._framer.flush(t_host_s), self.source, parse_gga)))
+        return iter(list(decode_lines(self._framer.flush(t_host_s), self.source, self._parse)))

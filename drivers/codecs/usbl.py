@@ -32,6 +32,7 @@ from typing import Any
 
 from drivers.codecs.base import check_options
 from drivers.codecs.framing import LineFramer
+from drivers.codecs.limits import Limit, Limits
 from drivers.codecs.nmea import (
     build_sentence,
     decode_lines,
@@ -42,6 +43,7 @@ from drivers.codecs.nmea import (
 )
 from drivers.errors import (
     ConfigError,
+    ImplausibleError,
     InvalidMeasurementError,
     ParseError,
     TruncatedError,
@@ -56,6 +58,17 @@ SENTENCES = ("PSONLLD", "PSIMSSB")
 #: Long-range USBL systems reach about 10 km; anything far beyond is not an acoustic fix.
 MAX_RANGE_M = 50_000.0
 MAX_LINE_BYTES = 256
+#: What a USBL fix can be (``drivers/codecs/limits.py``): a depth outside, or an offset from
+#: the transceiver (cartesian and radians $PSIMSSB) beyond the range, is IMPLAUSIBLE. A
+#: geodetic fix ($PSONLLD, UTM) is the USBL's own position solution from a moving ship: its
+#: range is not checked against the configured transceiver point.
+LIMITS = Limits(
+    "usbl",
+    {
+        "depth_m": Limit(-20.0, 11_000.0, "surface (with its noise) to the deepest ocean"),
+        "range_m": Limit(0.0, MAX_RANGE_M, "long-range USBL systems reach about 10 km"),
+    },
+)
 
 # Layout tables: (field name, encoder format) in wire order, after the sentence address.
 # Formats: "tN" time of day with N decimals, "s" text as given, else a float format spec.
@@ -122,6 +135,7 @@ _OPTIONS = {
     "transceiver_altitude_m",
     "utm_zone",
     "sentences",
+    "limits",
 }
 _COMPLETE_TAIL = re.compile(rb"\*[0-9A-Fa-f]{2}\r?\Z")
 
@@ -216,7 +230,9 @@ def parse_psonlld(line: bytes, source: str, t_host_s: float) -> UsblFix:
     return _decode_psonlld(fields, line, source, t_host_s)
 
 
-def _decode_psonlld(fields: list[str], raw: bytes, source: str, t_host_s: float) -> UsblFix:
+def _decode_psonlld(
+    fields: list[str], raw: bytes, source: str, t_host_s: float, limits: Limits = LIMITS
+) -> UsblFix:
     f = _named("PSONLLD", PSONLLD_LAYOUT, PSONLLD_MIN_FIELDS, fields, raw)
     if f["status"] == "V":
         spare = [f[f"spare_{i}"] for i in range(1, 5) if f[f"spare_{i}"]]
@@ -233,6 +249,8 @@ def _decode_psonlld(fields: list[str], raw: bytes, source: str, t_host_s: float)
         raw,
     )
     depth = _optional(f["depth_m"], "depth", raw)
+    if depth is not None:
+        limits.check("depth_m", depth, raw)
     major = _optional(f["ellipse_major_m"], "ellipse_major", raw, non_negative=True)
     minor = _optional(f["ellipse_minor_m"], "ellipse_minor", raw, non_negative=True)
     _optional(f["ellipse_direction_deg"], "ellipse_direction", raw)
@@ -348,6 +366,7 @@ def _decode_psimssb(
     t_host_s: float,
     frame: LocalFrame | None,
     utm: UtmZone | None,
+    limits: Limits = LIMITS,
 ) -> UsblFix:
     f = _named("PSIMSSB", PSIMSSB_LAYOUT, PSIMSSB_MIN_FIELDS, fields, raw)
     status, code = f["status"], f["error_code"]
@@ -374,15 +393,19 @@ def _decode_psimssb(
     x = parse_decimal(f["x"], "x", raw)
     y = parse_decimal(f["y"], "y", raw)
     depth = _optional(f["depth_m"], "depth", raw)
+    if depth is not None:
+        limits.check("depth_m", depth, raw)
     accuracy = _optional(f["expected_accuracy_m"], "expected_accuracy", raw, non_negative=True)
+    max_range_m = limits.bounds("range_m")[1]
     if system == "C":
         assert frame is not None  # _check_supported
-        lat, lon = _from_cartesian(frame, east_m=x, north_m=y, raw=raw)
+        limits.check("range_m", math.hypot(x, y), raw)
+        lat, lon = frame.to_geodetic(y, x)
     elif system == "U":
         assert utm is not None  # _check_supported
         lat, lon = _from_utm(utm, easting_m=x, northing_m=y, raw=raw)
     else:
-        lat, lon = _from_radians(x, y, frame, raw)
+        lat, lon = _from_radians(x, y, frame, raw, max_range_m)
     return UsblFix(
         source=source,
         t_host_s=t_host_s,
@@ -428,16 +451,6 @@ def _check_supported(
         raise ParseError(f"$PSIMSSB coordinate system {system!r} is not C, P, U or R", raw=raw)
 
 
-def _from_cartesian(
-    frame: LocalFrame, *, east_m: float, north_m: float, raw: bytes
-) -> tuple[float, float]:
-    if math.hypot(east_m, north_m) > MAX_RANGE_M:
-        raise InvalidMeasurementError(
-            f"$PSIMSSB offset ({east_m}, {north_m}) m is beyond {MAX_RANGE_M:.0f} m", raw=raw
-        )
-    return frame.to_geodetic(north_m, east_m)
-
-
 def _from_utm(
     utm: UtmZone, *, easting_m: float, northing_m: float, raw: bytes
 ) -> tuple[float, float]:
@@ -447,8 +460,11 @@ def _from_utm(
         raise ParseError(f"$PSIMSSB UTM zone {utm.zone}: {e}", raw=raw) from None
 
 
-def _from_radians(x: float, y: float, frame: LocalFrame | None, raw: bytes) -> tuple[float, float]:
-    """Latitude/longitude (deg) from X/Y radians, trying both axis orders (see parse_psimssb)."""
+def _from_radians(
+    x: float, y: float, frame: LocalFrame | None, raw: bytes, max_range_m: float = MAX_RANGE_M
+) -> tuple[float, float]:
+    """Latitude/longitude (deg) from X/Y radians, trying both axis orders (see parse_psimssb);
+    IMPLAUSIBLE when neither order is within ``max_range_m`` of the transceiver."""
     candidates = []
     for lat_rad, lon_rad in ((x, y), (y, x)):
         if abs(lat_rad) <= math.pi / 2 and abs(lon_rad) <= math.pi:
@@ -456,11 +472,11 @@ def _from_radians(x: float, y: float, frame: LocalFrame | None, raw: bytes) -> t
     if not candidates:
         raise ParseError(f"$PSIMSSB radians ({x}, {y}) are not a latitude and a longitude", raw=raw)
     if frame is not None:
-        near = [c for c in candidates if math.hypot(*frame.to_local(*c)) <= MAX_RANGE_M]
+        near = [c for c in candidates if math.hypot(*frame.to_local(*c)) <= max_range_m]
         if not near:
-            raise InvalidMeasurementError(
-                f"$PSIMSSB radians ({x}, {y}): beyond {MAX_RANGE_M:.0f} m of the transceiver "
-                "in either axis order",
+            raise ImplausibleError(
+                f"$PSIMSSB radians ({x}, {y}): range_m beyond {max_range_m:.0f} m of the "
+                "transceiver in either axis order",
                 raw=raw,
             )
         candidates = near
@@ -562,6 +578,7 @@ class UsblCodec:
         transceiver: GeoPoint | None = None,
         utm_zone: str | None = None,
         sentences: Sequence[str] = SENTENCES,
+        limits: Limits = LIMITS,
     ) -> None:
         """ConfigError on a transceiver that is not a GeoPoint, a bad UTM zone or an unknown
         or empty sentence list."""
@@ -581,6 +598,7 @@ class UsblCodec:
             raise ConfigError(f"usbl: utm_zone: {e}") from None
         self.source = source
         self.transceiver = transceiver
+        self.limits = limits
         self._frame = LocalFrame(transceiver) if transceiver is not None else None
         self._sentences = frozenset(sentences)
         self._framer = LineFramer(starts=(b"$",), max_line_bytes=MAX_LINE_BYTES)
@@ -613,7 +631,13 @@ class UsblCodec:
         sentences = options.get("sentences", SENTENCES)
         if not isinstance(sentences, list | tuple):
             raise ConfigError(f"usbl: sentences must be a list of names, got {sentences!r}")
-        return cls(source, transceiver=transceiver, utm_zone=zone, sentences=tuple(sentences))
+        return cls(
+            source,
+            transceiver=transceiver,
+            utm_zone=zone,
+            sentences=tuple(sentences),
+            limits=LIMITS.configured(options.get("limits")),
+        )
 
     def _parse(self, line: bytes, source: str, t_host_s: float) -> UsblFix:
         address, fields = split_sentence(line, require_checksum=True)
@@ -621,8 +645,10 @@ class UsblCodec:
             known = "not enabled for this source" if address in SENTENCES else "not a USBL fix"
             raise UnsupportedError(f"sentence ${address}: {known}", raw=line)
         if address == "PSONLLD":
-            return _decode_psonlld(fields, line, source, t_host_s)
-        return _decode_psimssb(fields, line, source, t_host_s, self._frame, self._utm)
+            return _decode_psonlld(fields, line, source, t_host_s, self.limits)
+        return _decode_psimssb(
+            fields, line, source, t_host_s, self._frame, self._utm, self.limits
+        )
 
     def feed(self, data: bytes, t_host_s: float) -> Iterator[Frame | Rejection]:
         """Push bytes received at ``t_host_s``; yield fixes and rejections completed by them."""

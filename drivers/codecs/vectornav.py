@@ -9,7 +9,8 @@ rad/s, all in the body frame. The checksum ``cs`` is one of (VectorNav register 
 * ``XX``   -- not computed by the unit (accepted unless ``checksum_required``).
 
 Units are converted once, here: degrees to radians, yaw (-180..180 deg) to a heading in
-[0, 2*pi). The unit prints fixed decimals (attitude 0.001 deg, mag 0.0001 G, accel 0.001
+[0, 2*pi). A value outside the unit's range (:data:`LIMITS`) is an IMPLAUSIBLE rejection, never
+wrapped: yaw 540 is a corrupt line, not a heading of 180. The unit prints fixed decimals (attitude 0.001 deg, mag 0.0001 G, accel 0.001
 m/s^2, gyro 1e-6 rad/s); :func:`encode_vnymr` writes the same layout, so re-encoding one of
 the unit's lines gives its bytes back (yaw ``-000.000`` decodes to heading ``-0.0`` to keep
 its sign). One spelling cannot survive: yaw ``-180.000`` is the same heading as ``+180.000``
@@ -24,6 +25,7 @@ from typing import Any, Literal
 
 from drivers.codecs.base import check_options
 from drivers.codecs.framing import Line, LineFramer, crc16_xmodem, nmea_xor
+from drivers.codecs.limits import Limit, Limits
 from drivers.codecs.nmea import decode_lines, is_hex, parse_decimal, split_body, split_checksum
 from drivers.errors import (
     ChecksumError,
@@ -58,7 +60,36 @@ FIELDS: tuple[tuple[str, int, int], ...] = (
 )
 
 MIN_LINE_BYTES = 128  # a $VNYMR line is about 120 bytes; a shorter limit rejects every line
-_OPTIONS = {"checksum_required", "max_line_bytes"}
+_OPTIONS = {"checksum_required", "max_line_bytes", "limits"}
+
+_VN100 = "VN-100/VN-200 datasheet"
+#: What a VectorNav unit can report (the ranges of its output and of its sensors); a line
+#: outside them is IMPLAUSIBLE (``drivers/codecs/limits.py``). Yaw is printed in -180..180:
+#: 540 is not a heading to wrap, it is a corrupt line. Per-axis limits for the vectors.
+LIMITS = Limits(
+    "vectornav",
+    {
+        "yaw_deg": Limit(-180.0, 180.0, "the unit prints yaw in -180..180 deg"),
+        "pitch_deg": Limit(-90.0, 90.0, "pitch is within +-90 deg"),
+        "roll_deg": Limit(-180.0, 180.0, "roll is within +-180 deg"),
+        "mag_gauss": Limit(-2.5, 2.5, f"+-2.5 G magnetometer range, {_VN100}"),
+        "accel_mps2": Limit(-16 * 9.80665, 16 * 9.80665, f"+-16 g accelerometer, {_VN100}"),
+        "gyro_radps": Limit(-math.radians(2000.0), math.radians(2000.0), f"+-2000 deg/s, {_VN100}"),
+    },
+)
+#: Field index -> limit name (the 12 values of a $VNYMR line, in FIELDS order).
+_LIMIT_OF_FIELD = ("yaw_deg", "pitch_deg", "roll_deg") + ("mag_gauss",) * 3 + (
+    "accel_mps2",
+) * 3 + ("gyro_radps",) * 3
+
+
+def _bounds(limits: Limits) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    lo = tuple(limits.bounds(n)[0] for n in _LIMIT_OF_FIELD)
+    hi = tuple(limits.bounds(n)[1] for n in _LIMIT_OF_FIELD)
+    return lo, hi
+
+
+_DEFAULT_BOUNDS = _bounds(LIMITS)
 
 
 def _verify_checksum(body: bytes, cs: bytes | None, line: bytes, required: bool) -> None:
@@ -90,11 +121,17 @@ _HEX_BYTES = b"0123456789abcdefABCDEF"
 
 
 def parse_vnymr(
-    line: bytes, source: str, t_host_s: float, *, checksum_required: bool = False
+    line: bytes,
+    source: str,
+    t_host_s: float,
+    *,
+    checksum_required: bool = False,
+    limits: Limits = LIMITS,
 ) -> InsFrame:
     """Decode one ``$VNYMR`` line (no line ending) into an :class:`InsFrame`.
 
-    ``t_sensor_s`` is None: the message carries no time. ``raw`` keeps ``line``.
+    ``t_sensor_s`` is None: the message carries no time. ``raw`` keeps ``line``. Every value
+    is checked against ``limits`` (:data:`LIMITS` by default).
 
     Raises:
         ChecksumError: XOR/CRC mismatch, malformed checksum, or ``*XX`` when
@@ -102,6 +139,7 @@ def parse_vnymr(
         TruncatedError: no ``*`` (line cut short) or fewer than 12 fields.
         UnsupportedError: another VectorNav/NMEA sentence (``$VNINS``, ``$VNERR``, ...).
         InvalidMeasurementError: reason ``not_finite`` for a NaN/inf field.
+        ImplausibleError: a value outside ``limits`` (yaw 540 deg, 1e6 m/s^2, ...).
         ParseError: more than 12 fields, a non-numeric field, non-ASCII bytes.
     """
     # Fast path: a well-formed line with a checksum that passes. Whatever it does not take
@@ -129,6 +167,10 @@ def parse_vnymr(
                     v = None
     if v is None:
         v = _parse_checked(line, checksum_required)
+    lo, hi = _DEFAULT_BOUNDS if limits is LIMITS else _bounds(limits)
+    for i, x in enumerate(v):
+        if not lo[i] <= x <= hi[i]:
+            limits.check(_LIMIT_OF_FIELD[i], x, line)
     # Yaw -> heading in [0, 2*pi); a signed zero keeps its sign (-0.0 is >= 0), and a
     # tiny negative yaw whose remainder rounds up to 2*pi becomes 0.
     yaw_rad = math.radians(v[0])
@@ -220,9 +262,15 @@ class VectorNavCodec:
     """
 
     def __init__(
-        self, source: str, *, checksum_required: bool = False, max_line_bytes: int = 256
+        self,
+        source: str,
+        *,
+        checksum_required: bool = False,
+        max_line_bytes: int = 256,
+        limits: Limits = LIMITS,
     ) -> None:
-        """``max_line_bytes`` counts every byte before LF ('$' and CR included).
+        """``max_line_bytes`` counts every byte before LF ('$' and CR included); ``limits``:
+        the plausible range of each value (:data:`LIMITS`).
 
         Raises ConfigError when ``max_line_bytes`` is not an int >= 128.
         """
@@ -238,11 +286,13 @@ class VectorNavCodec:
             )
         self.source = source
         self.checksum_required = checksum_required
+        self.limits = limits
         self._framer = LineFramer(starts=(b"$",), max_line_bytes=max_line_bytes)
 
     @classmethod
     def from_options(cls, source: str, options: Mapping[str, Any]) -> VectorNavCodec:
-        """Build from a config table; keys ``checksum_required``, ``max_line_bytes``.
+        """Build from a config table; keys ``checksum_required``, ``max_line_bytes``,
+        ``limits`` (``name = [lo, hi]`` over :data:`LIMITS`).
 
         Raises ConfigError on an unknown key or a value of the wrong type/range.
         """
@@ -251,10 +301,13 @@ class VectorNavCodec:
             source,
             checksum_required=options.get("checksum_required", False),
             max_line_bytes=options.get("max_line_bytes", 256),
+            limits=LIMITS.configured(options.get("limits")),
         )
 
     def _parse(self, line: bytes, source: str, t_host_s: float) -> InsFrame:
-        return parse_vnymr(line, source, t_host_s, checksum_required=self.checksum_required)
+        return parse_vnymr(
+            line, source, t_host_s, checksum_required=self.checksum_required, limits=self.limits
+        )
 
     def feed(self, data: bytes, t_host_s: float) -> Iterator[Frame | Rejection]:
         """Push bytes received at ``t_host_s``; yield frames and rejections completed by them."""
@@ -273,6 +326,7 @@ class VectorNavCodec:
                         self.source,
                         item.t_host_s,
                         checksum_required=self.checksum_required,
+                        limits=self.limits,
                     )
                 )
             else:

@@ -1,0 +1,223 @@
+"""Plausibility limits: absurd values with a valid checksum are counted rejections, never wrapped.
+
+The issue's cases, each through the codec that reads it: yaw 540 deg (was wrapped to 180),
+pitch -7e6 deg, 1e6 m/s^2, 1000 rad/s, a DVL at 30 m/s, a USBL depth of 195 km, a GGA altitude
+of 2e7 m; then the per-source configuration, and a source whose rejection share rises turning
+``degraded`` (with its reason) in the bridge's health.
+"""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from companion.config import EngineConfig
+from companion.service.bridge import Bridge, SourceState, load_engine, nav_settings
+from companion.service.nav import NavCore
+from drivers.codecs import dvl_can, gga, usbl, vectornav
+from drivers.codecs.dvl_can import DvlCanCodec, DvlCanEncoder
+from drivers.codecs.framing import nmea_xor
+from drivers.codecs.gga import GgaCodec
+from drivers.codecs.limits import Limit, Limits
+from drivers.codecs.nmea import build_sentence
+from drivers.codecs.registry import make_codec
+from drivers.codecs.usbl import UsblCodec
+from drivers.codecs.vectornav import VectorNavCodec
+from drivers.errors import ConfigError, ImplausibleError
+from drivers.frames import DvlFrame, Frame, InsFrame, Received, Rejection, RejectReason
+from drivers.frontend import Frontend
+from drivers.source import SourceSpec
+
+FIELDS = ["+100.949", "-007.330", "+000.715", "-00.0049", "-00.2449", "+00.5397"]
+FIELDS += ["-01.258", "-00.100", "-09.701", "-00.000018", "+00.001122", "-00.000551"]
+
+
+def vnymr(**changes: str) -> bytes:
+    """A $VNYMR line with fields replaced by index name (yaw, pitch, ..., gz), checksummed."""
+    names = ["yaw", "pitch", "roll", "mx", "my", "mz", "ax", "ay", "az", "gx", "gy", "gz"]
+    f = list(FIELDS)
+    for k, v in changes.items():
+        f[names.index(k)] = v
+    body = ("VNYMR," + ",".join(f)).encode()
+    return b"$" + body + b"*%02X" % nmea_xor(body) + b"\r\n"
+
+
+def feed(codec: object, data: bytes) -> list[Frame | Rejection]:
+    out = list(codec.feed(data, 1.0))  # type: ignore[attr-defined]
+    return out + list(codec.flush(2.0))  # type: ignore[attr-defined]
+
+
+@pytest.mark.parametrize(
+    ("field", "value", "name"),
+    [
+        ("yaw", "+540.000", "yaw_deg"),
+        ("yaw", "-180.001", "yaw_deg"),
+        ("pitch", "-7000000.000", "pitch_deg"),
+        ("pitch", "+090.001", "pitch_deg"),
+        ("roll", "+180.500", "roll_deg"),
+        ("ax", "+1000000.000", "accel_mps2"),
+        ("gz", "+1000.000000", "gyro_radps"),
+        ("mx", "+09.0000", "mag_gauss"),
+    ],
+)
+def test_vectornav_out_of_range_is_implausible_never_wrapped(
+    field: str, value: str, name: str
+) -> None:
+    (item,) = feed(VectorNavCodec("ins"), vnymr(**{field: value}))
+    assert isinstance(item, Rejection), item
+    assert item.reason is RejectReason.IMPLAUSIBLE
+    assert name in item.detail and item.raw.startswith(b"$VNYMR")
+
+
+def test_vectornav_edges_of_the_range_are_accepted() -> None:
+    line = vnymr(yaw="+180.000", pitch="-090.000", roll="-180.000", ax="+156.906")
+    (item,) = feed(VectorNavCodec("ins"), line)
+    assert isinstance(item, InsFrame)
+    assert item.heading_rad == pytest.approx(math.pi)
+
+
+def test_dvl_at_30_mps_is_implausible_and_a_flagged_invalid_one_is_not_checked() -> None:
+    enc = DvlCanEncoder()
+    codec = DvlCanCodec("dvl")
+    fast = DvlFrame("dvl", 1.0, (30.0, 0.0, 0.0), True, True, 5.0, 0.01, t_sensor_s=1.0)
+    out = [i for m in enc.encode_dvl(fast, 1) for i in codec.feed_message(m)]
+    assert [type(i) for i in out] == [Rejection]
+    assert out[0].reason is RejectReason.IMPLAUSIBLE and "velocity_mps = 30" in out[0].detail
+    assert len(out[0].raw) == sum(4 + len(m.data) for m in enc.encode_dvl(fast, 1))
+    flagged = DvlFrame("dvl", 1.0, (30.0, 0.0, 0.0), False, False, 5.0, 0.01, t_sensor_s=1.1)
+    out = [i for m in enc.encode_dvl(flagged, 2) for i in codec.feed_message(m)]
+    assert [type(i) for i in out] == [DvlFrame]  # the DVL says invalid: kept, not used
+    ok = DvlFrame("dvl", 1.0, (1.5, -0.2, 0.1), True, True, 5.0, 0.01, t_sensor_s=1.2)
+    assert [type(i) for m in enc.encode_dvl(ok, 3) for i in codec.feed_message(m)] == [DvlFrame]
+
+
+def test_usbl_depth_of_195_km_and_a_far_cartesian_offset_are_implausible() -> None:
+    deep = build_sentence(
+        "PSONLLD,170004.53,ALVIN 914,A,28.8114807,-87.80925696,195000.0,13.96,13.96,0.00,2.62,,,,"
+    )
+    (item,) = feed(UsblCodec("usbl"), deep)
+    assert isinstance(item, Rejection) and item.reason is RejectReason.IMPLAUSIBLE
+    assert "depth_m = 195000" in item.detail
+    codec = UsblCodec.from_options(
+        "usbl", {"transceiver_latitude_deg": 28.8, "transceiver_longitude_deg": -87.8}
+    )
+    far = build_sentence("PSIMSSB,180554.432,M44,A,,C,N,M,60000.0,0.0,34.0,0.07,N,,")
+    (item,) = feed(codec, far)
+    assert isinstance(item, Rejection) and "range_m = 60000" in item.detail
+
+
+def test_gga_altitude_of_2e7_m_is_implausible() -> None:
+    line = build_sentence(
+        "GPGGA,123519.000,4807.0380000,N,01131.0000000,E,4,12,0.80,20000000.000,M,,,,"
+    )
+    (item,) = feed(GgaCodec("rtk"), line)
+    assert isinstance(item, Rejection) and item.reason is RejectReason.IMPLAUSIBLE
+    assert "altitude_m" in item.detail
+
+
+def test_limits_are_configurable_per_source() -> None:
+    wide = VectorNavCodec.from_options("ins", {"limits": {"accel_mps2": [-2e6, 2e6]}})
+    (item,) = feed(wide, vnymr(ax="+1000000.000"))
+    assert isinstance(item, InsFrame)
+    narrow = make_codec("vectornav", "ins", {"limits": {"yaw_deg": [-10, 10]}})
+    (item,) = feed(narrow, vnymr())
+    assert isinstance(item, Rejection) and "configured" in item.detail
+    assert vectornav.LIMITS.bounds("yaw_deg") == (-180.0, 180.0)  # the defaults are untouched
+
+
+@pytest.mark.parametrize(
+    ("limits", "match"),
+    [
+        ({"yaw_deg": [10, -10]}, "limits.yaw_deg: lo must be below hi"),
+        ({"nope": [0, 1]}, "limits.nope: unknown"),
+        ({"yaw_deg": [0, float("inf")]}, "two finite numbers"),
+        ({"yaw_deg": 5}, "two finite numbers"),
+        ([1, 2], "must be a table"),
+    ],
+)
+def test_bad_limits_are_config_errors(limits: object, match: str) -> None:
+    with pytest.raises(ConfigError, match=match):
+        VectorNavCodec.from_options("ins", {"limits": limits})
+
+
+def test_every_codec_with_limits_takes_the_option() -> None:
+    tables = {
+        "vectornav": vectornav.LIMITS,
+        "dvl_can": dvl_can.LIMITS,
+        "usbl": usbl.LIMITS,
+        "gga": gga.LIMITS,
+    }
+    for codec, table in tables.items():
+        name = next(iter(table))
+        lo, hi = table.bounds(name)
+        opts: dict[str, object] = {"limits": {name: [lo, hi + 1.0]}}
+        assert make_codec(codec, "s", opts).limits.bounds(name) == (lo, hi + 1.0)  # type: ignore[union-attr]
+
+
+def test_limits_refuse_an_empty_range() -> None:
+    with pytest.raises(ValueError, match="lo must be below hi"):
+        Limits("x", {"a": Limit(1.0, 1.0)})
+    lim = Limits("x", {"a": Limit(0.0, 1.0, "why")})
+    with pytest.raises(ImplausibleError, match=r"a = 2 outside \[0, 1\] \(why\)"):
+        lim.check("a", 2.0)
+    with pytest.raises(ImplausibleError):
+        lim.check("a", math.nan)  # NaN is outside every range
+
+
+class Clock:
+    def __init__(self) -> None:
+        self.t = 0.0
+
+    def __call__(self) -> float:
+        return self.t
+
+
+def _bridge(clock: Clock) -> Bridge:
+    frontend = Frontend({"ins": SourceSpec("bytes", "vectornav")})
+    cfg = EngineConfig()
+    eng = load_engine(cfg)
+    nav = NavCore(eng.model, eng.params, eng.options, nav_settings(cfg))
+    return Bridge(frontend, nav, clock=clock, codecs={"ins": "vectornav"})
+
+
+def test_rising_rejection_share_turns_a_source_degraded_with_its_reason() -> None:
+    clock = Clock()
+    bridge = _bridge(clock)
+    changes: list[str] = []
+
+    def push(line: bytes) -> None:
+        clock.t += 0.05
+        bridge.push(Received("ins", clock.t, line))
+        changes.extend(bridge.tick())
+
+    for _ in range(100):
+        push(vnymr())
+    assert bridge.source_health()["ins"].state is SourceState.OK
+    for i in range(200):  # 10 % of the lines: yaw +540 (the issue's case)
+        push(vnymr(yaw="+540.000") if i % 10 == 0 else vnymr())
+    h = bridge.source_health()["ins"]
+    assert h.state is SourceState.DEGRADED and h.rejected == 20
+    text = [c for c in changes if "degraded" in c]
+    assert text and "implausible" in text[0] and "ins ok -> degraded" in text[0]
+    st = bridge.status()["sources"]["ins"]
+    assert st["rejected_by_reason"] == {"implausible": 20} and st["state"] == "degraded"
+    for _ in range(200):  # clean again: back to ok once the share is below half the limit
+        push(vnymr())
+    assert bridge.source_health()["ins"].state is SourceState.OK
+    assert any("degraded -> ok" in c for c in changes)
+
+
+def test_one_percent_corruption_stays_ok() -> None:
+    clock = Clock()
+    bridge = _bridge(clock)
+    states = set()
+    for i in range(2000):
+        clock.t += 0.05
+        line = vnymr()
+        if i % 100 == 50:
+            line = line[:20] + b"X" + line[21:]  # a bad checksum
+        bridge.push(Received("ins", clock.t, line))
+        bridge.tick()
+        states.add(bridge.source_health()["ins"].state)
+    assert states == {SourceState.OK}
