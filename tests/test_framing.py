@@ -29,14 +29,17 @@ def test_garbage_cut_line_and_oversize_are_discarded_and_stream_goes_on() -> Non
     out = _run(
         [b"\x00\xffnoise" + GOOD[:40], GOOD + b"\r\n", b"$" + b"A" * 300 + b"\n", GOOD + b"\n"]
     )
-    kinds = [(type(o).__name__, getattr(o, "reason", None)) for o in out]
-    assert kinds == [
-        ("Discard", RejectReason.GARBAGE),
-        ("Discard", RejectReason.TRUNCATED),
-        ("Line", None),
-        ("Discard", RejectReason.OVERSIZE),
-        ("Line", None),
+    kinds = [
+        (type(o).__name__, getattr(o, "reason", None), getattr(o, "fragments", None))
+        for o in out
     ]
+    assert kinds == [
+        ("Discard", RejectReason.GARBAGE, 2),  # noise + the cut line: one garbage run
+        ("Line", None, None),
+        ("Discard", RejectReason.OVERSIZE, 1),
+        ("Line", None, None),
+    ]
+    assert out[0].data == b"\x00\xffnoise" + GOOD[:40]
     lines = [o for o in out if isinstance(o, Line)]
     assert all(ln.data == GOOD for ln in lines)
     assert lines[0].t_host_s == 1.0  # the time of the chunk that completed the line

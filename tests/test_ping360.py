@@ -108,7 +108,7 @@ CAPTURES = {
     "truncated.bin": ["truncated", "ping"],
     "truncated_at_end.bin": ["ping", "truncated"],
     "garbage.bin": ["garbage", "ping"],
-    "garbage_with_false_sync.bin": ["garbage", "truncated", "ping"],
+    "garbage_with_false_sync.bin": ["garbage", "ping"],  # one garbage run: noise + cut message
     "oversize_length.bin": ["oversize", "ping"],
     "unknown_message_id.bin": ["unsupported", "ping"],
     "nack.bin": ["unsupported", "ping"],

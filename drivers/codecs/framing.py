@@ -4,6 +4,11 @@ A :class:`LineFramer` is pushed bytes as they arrive and yields complete lines, 
 it had to discard (garbage before a start marker, a line cut short by a new start marker, an
 over-long line). It never reads a clock or a port: the caller passes the host time of each
 chunk along, and every emitted line carries the time of the chunk that completed it.
+
+Discards next to each other make one *garbage run*, reported as ONE :class:`Discard` (its
+``fragments`` say how many pieces it joined) when the next line completes, at :meth:`flush`,
+or once it holds ``RUN_MAX_BYTES``: a flood of ``$`` costs one rejection per 64 KiB, not one
+per byte, and a framer never holds more than that (plus one line) whatever it is fed.
 """
 
 from __future__ import annotations
@@ -22,13 +27,91 @@ class Line:
     t_host_s: float
 
 
+#: A garbage run is reported (and a new one begun) once it holds this many bytes.
+RUN_MAX_BYTES = 64 * 1024
+
+
 @dataclass(frozen=True, slots=True)
 class Discard:
-    """Bytes the framer could not place in a line, and why."""
+    """Bytes the framer could not place in a line, and why. ``fragments`` > 1: a garbage run
+    of that many pieces (noise, cut or over-long lines) with no line between them; its
+    reason is that of the first piece."""
 
     data: bytes
     t_host_s: float
     reason: RejectReason
+    fragments: int = 1
+
+
+@dataclass(frozen=True, slots=True)
+class Run:
+    """A finished garbage run: its bytes, the time of its last byte, its reason (that of its
+    first piece: what went wrong first), how many pieces, the first piece's detail."""
+
+    data: bytes
+    t_host_s: float
+    reason: RejectReason
+    fragments: int
+    first_detail: str
+
+
+class GarbageRun:
+    """Adjacent rejected pieces joined into one report (shared by the byte framers).
+
+    Consecutive pieces of the same reason count as one piece (so the report does not depend on
+    how the bytes were chunked), and a run is cut at exactly ``cap`` bytes: a flood costs one
+    report per ``cap`` bytes and the run never holds more.
+    """
+
+    __slots__ = ("_cap", "_last", "data", "first_detail", "fragments", "reason", "t_host_s")
+
+    def __init__(self, cap: int = RUN_MAX_BYTES) -> None:
+        self._cap = cap
+        self.data = bytearray()
+        self.fragments = 0
+        self.reason: RejectReason | None = None
+        self.t_host_s = 0.0
+        self.first_detail = ""
+        self._last: RejectReason | None = None
+
+    def add(
+        self, data: bytes | bytearray, t_host_s: float, reason: RejectReason, detail: str = ""
+    ) -> list[Run]:
+        """Add one piece; the runs it filled up (each exactly ``cap`` bytes)."""
+        full: list[Run] = []
+        view = memoryview(bytes(data))
+        while True:
+            if reason is not self._last:
+                self.fragments += 1
+                if self.fragments == 1:
+                    self.first_detail = detail
+            self._last = reason
+            if self.reason is None:
+                self.reason = reason
+            self.t_host_s = t_host_s
+            room = self._cap - len(self.data)
+            self.data += view[:room]
+            view = view[room:]
+            if len(self.data) < self._cap:
+                return full
+            run = self.take()
+            assert run is not None
+            full.append(run)
+            if not view:
+                return full
+
+    def take(self) -> Run | None:
+        """The run so far (None if empty), and start a new one."""
+        if not self.fragments:
+            return None
+        assert self.reason is not None
+        run = Run(bytes(self.data), self.t_host_s, self.reason, self.fragments, self.first_detail)
+        self.data = bytearray()
+        self.fragments = 0
+        self.reason = None
+        self._last = None
+        self.first_detail = ""
+        return run
 
 
 class LineFramer:
@@ -61,6 +144,9 @@ class LineFramer:
         self._buf = bytearray()
         self._junk = bytearray()
         self._state = self._IDLE
+        self._run = GarbageRun()
+        # One single-byte start marker: a run of them ($$$$...) is cut in one step.
+        self._single = starts[0] if len(starts) == 1 and len(starts[0]) == 1 else None
 
     def _find_start(self, begin: int, end: int) -> int:
         best = -1
@@ -76,14 +162,37 @@ class LineFramer:
 
     def _take_junk(self, out: list[Line | Discard], t_host_s: float, reason: RejectReason) -> None:
         if self._junk and not self._noise_only(self._junk):
-            out.append(Discard(bytes(self._junk), t_host_s, reason))
+            self._discard(out, self._junk, t_host_s, reason)
         self._junk.clear()
+
+    def _discard(
+        self, out: list[Line | Discard], data: bytes | bytearray, t_host_s: float, reason: RejectReason
+    ) -> None:
+        """Add to the garbage run; report it once it is full."""
+        for run in self._run.add(data, t_host_s, reason):
+            out.append(Discard(run.data, run.t_host_s, run.reason, run.fragments))
+
+    def _take_run(self, out: list[Line | Discard]) -> None:
+        run = self._run.take()
+        if run is not None:
+            out.append(Discard(run.data, run.t_host_s, run.reason, run.fragments))
+
+    def _line(self, out: list[Line | Discard], line: Line) -> None:
+        """A complete line: the garbage run before it is reported first."""
+        self._take_run(out)
+        out.append(line)
 
     def feed(self, data: bytes, t_host_s: float) -> list[Line | Discard]:
         """Push received bytes; return every line completed and every discard made."""
         out: list[Line | Discard] = []
         buf = self._buf
-        if not buf and self._state == self._IDLE and not self._junk and type(data) is bytes:
+        if (
+            not buf
+            and self._state == self._IDLE
+            and not self._junk
+            and not self._run.fragments
+            and type(data) is bytes
+        ):
             # Fast path: from the idle state with nothing held, take the complete lines at
             # the start of ``data`` that need no resynchronisation (a start marker first, no
             # other marker before the LF, not over-long). The state machine below then
@@ -116,6 +225,8 @@ class LineFramer:
                     if cut > 0:
                         self._junk += buf[:cut]
                         del buf[:cut]
+                    if len(self._junk) >= RUN_MAX_BYTES:  # bounded, however long the line
+                        self._take_junk(out, t_host_s, RejectReason.OVERSIZE)
                     return out
                 cut = stop if stop != -1 else lf + 1
                 self._junk += buf[:cut]
@@ -140,13 +251,22 @@ class LineFramer:
             lf = buf.find(b"\n")
             end = lf if lf != -1 else len(buf)
             restart = self._find_start(1, end)
+            if restart == 1 and self._single is not None:
+                # A run of start markers: each would cut the one before. Cut them all at once,
+                # up to the last (which may begin a line).
+                run = len(buf) - len(buf.lstrip(self._single))
+                if run == len(buf):
+                    self._discard(out, buf[: run - 1], t_host_s, RejectReason.TRUNCATED)
+                    del buf[: run - 1]
+                    return out
+                restart = run - 1
             if restart != -1 and restart <= self._max:
-                out.append(Discard(bytes(buf[:restart]), t_host_s, RejectReason.TRUNCATED))
+                self._discard(out, buf[:restart], t_host_s, RejectReason.TRUNCATED)
                 del buf[:restart]
                 continue
             if end > self._max:
                 if lf != -1:
-                    out.append(Discard(bytes(buf[: lf + 1]), t_host_s, RejectReason.OVERSIZE))
+                    self._discard(out, buf[: lf + 1], t_host_s, RejectReason.OVERSIZE)
                     del buf[: lf + 1]
                     self._state = self._IDLE
                 else:
@@ -161,7 +281,7 @@ class LineFramer:
             self._state = self._IDLE
             if line.endswith(b"\r"):
                 line = line[:-1]
-            out.append(Line(line, t_host_s))
+            self._line(out, Line(line, t_host_s))
         return out
 
     def flush(self, t_host_s: float) -> list[Discard]:
@@ -170,11 +290,12 @@ class LineFramer:
         if self._state == self._LINE:
             self._take_junk(out, t_host_s, RejectReason.GARBAGE)
             if self._buf:
-                out.append(Discard(bytes(self._buf), t_host_s, RejectReason.TRUNCATED))
+                self._discard(out, self._buf, t_host_s, RejectReason.TRUNCATED)
         else:
             self._junk += self._buf
             reason = RejectReason.OVERSIZE if self._state == self._SKIP else RejectReason.GARBAGE
             self._take_junk(out, t_host_s, reason)
+        self._take_run(out)
         self._buf.clear()
         self._state = self._IDLE
         return [d for d in out if isinstance(d, Discard)]

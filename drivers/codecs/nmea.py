@@ -198,6 +198,11 @@ def seconds_to_hhmmss(t_s: float, decimals: int = 3) -> str:
 
 
 def _discard_detail(d: Discard) -> str:
+    if d.fragments > 1:
+        return (
+            f"garbage run of {len(d.data)} bytes in {d.fragments} pieces (noise, cut or "
+            "over-long sentences) with no complete sentence between them"
+        )
     if d.reason is RejectReason.GARBAGE:
         return f"{len(d.data)} bytes outside any '$' sentence"
     if d.reason is RejectReason.TRUNCATED:

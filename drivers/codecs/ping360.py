@@ -42,6 +42,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from drivers.codecs.base import check_options, rejection_from
+from drivers.codecs.framing import GarbageRun, Run
 from drivers.errors import (
     ChecksumError,
     ConfigError,
@@ -82,7 +83,11 @@ MESSAGE_NAMES: dict[int, str] = {
     2903: "motor_off",
 }
 
-_GARBAGE_CHUNK_BYTES = 1024  # garbage is reported in slices of this size at most
+#: Framing rejections (bytes that are no message) join one garbage run; these do not (a
+#: well-formed message that is not a ping is a rejection of its own).
+_FRAMING = frozenset(
+    {RejectReason.GARBAGE, RejectReason.OVERSIZE, RejectReason.CHECKSUM, RejectReason.TRUNCATED}
+)
 _B = SYNC[0]
 _R = SYNC[1]
 
@@ -126,6 +131,19 @@ LAYOUTS: dict[int, _Layout] = {
     ),
 }
 _STRUCTS: dict[int, struct.Struct] = {mid: lay.packer() for mid, lay in LAYOUTS.items()}
+
+
+_BR_BLOCK = SYNC * 2048
+
+
+def _br_prefix(buf: bytearray) -> int:
+    """How many leading bytes of ``buf`` are ``BR`` repeated (an even number)."""
+    n, size = 0, len(buf)
+    while n + len(_BR_BLOCK) <= size and buf[n : n + len(_BR_BLOCK)] == _BR_BLOCK:
+        n += len(_BR_BLOCK)
+    while n + 2 <= size and buf[n] == _B and buf[n + 1] == _R:
+        n += 2
+    return n
 
 
 def checksum(data: bytes | bytearray | memoryview) -> int:
@@ -278,15 +296,19 @@ class Ping360Codec:
     Every byte fed ends up in exactly one output, in order: the ``raw`` of a SonarPing or of a
     Rejection (so joining all ``raw`` gives back the stream). Resynchronisation:
 
-    * bytes before a ``BR`` sync are GARBAGE (reported when the next sync is found, at flush,
-      or in slices of 1024 bytes);
+    * bytes before a ``BR`` sync are GARBAGE;
     * a header whose payload_length exceeds ``max_payload_bytes`` is OVERSIZE;
     * a message whose checksum fails is CHECKSUM, or TRUNCATED when a complete valid message
       starts inside it (bytes were lost and the next message began early);
     * after OVERSIZE, CHECKSUM or TRUNCATED the rejection runs only up to the next ``BR``
       inside the bad candidate, and parsing resumes there: a good message that follows is never
       lost;
-    * at flush, an unfinished message is TRUNCATED.
+    * at flush, an unfinished message is TRUNCATED;
+    * framing rejections next to each other (garbage, oversize, checksum, truncated: bytes that
+      are no message) are ONE rejection, a garbage run (:class:`~drivers.codecs.framing.GarbageRun`),
+      reported before the next message, at flush, or every 64 KiB: a flood of ``BR`` or of
+      noise costs one rejection per 64 KiB, and the codec never holds more than that plus one
+      message. A run of one piece keeps that piece's reason and detail.
 
     Decisions depend only on the bytes, never on how they were chunked: feeding byte by byte
     gives the same outputs as feeding all at once (only ``t_host_s`` differs). A message is held
@@ -302,7 +324,7 @@ class Ping360Codec:
         self.source = source
         self.max_payload_bytes = max_payload_bytes
         self._buf = bytearray()
-        self._junk = bytearray()
+        self._run = GarbageRun()
         self._counts: dict[str, int] = {}
 
     @classmethod
@@ -327,7 +349,7 @@ class Ping360Codec:
     def flush(self, t_host_s: float) -> Iterator[SonarPing | Rejection]:
         """End of stream: decode what is complete, reject what can never complete."""
         yield from self._parse(t_host_s, final=True)
-        yield from self._emit_junk(t_host_s, everything=True)
+        yield from self._end_run()
 
     # -- internals -------------------------------------------------------------------------
     def _count(self, item: SonarPing | Rejection) -> SonarPing | Rejection:
@@ -337,8 +359,28 @@ class Ping360Codec:
 
     def _reject(
         self, reason: RejectReason, detail: str, raw: bytes, t_host_s: float
-    ) -> SonarPing | Rejection:
-        return self._count(Rejection(self.source, t_host_s, reason, detail, raw))
+    ) -> Iterator[SonarPing | Rejection]:
+        """A framing rejection joins the garbage run (yields the runs it fills up)."""
+        for run in self._run.add(raw, t_host_s, reason, detail):
+            yield self._count(self._run_rejection(run))
+
+    def _end_run(self) -> Iterator[SonarPing | Rejection]:
+        """The garbage run so far, as one rejection (before a message, at flush)."""
+        run = self._run.take()
+        if run is not None:
+            yield self._count(self._run_rejection(run))
+
+    def _run_rejection(self, run: Run) -> Rejection:
+        if run.fragments > 1:
+            detail = (
+                f"garbage run of {len(run.data)} bytes in {run.fragments} pieces (noise, cut, "
+                "corrupt or over-long messages) with no good message between them"
+            )
+        elif run.reason is RejectReason.GARBAGE:
+            detail = f"{len(run.data)} bytes outside any message"
+        else:
+            detail = run.first_detail
+        return Rejection(self.source, run.t_host_s, run.reason, detail, run.data)
 
     def _take(self, n: int) -> bytes:
         """Remove and return the first ``n`` buffered bytes (before yielding anything made from
@@ -346,15 +388,6 @@ class Ping360Codec:
         out = bytes(self._buf[:n])
         del self._buf[:n]
         return out
-
-    def _emit_junk(self, t_host_s: float, everything: bool) -> Iterator[SonarPing | Rejection]:
-        junk = self._junk
-        while len(junk) >= _GARBAGE_CHUNK_BYTES or (everything and junk):
-            piece = bytes(junk[:_GARBAGE_CHUNK_BYTES])
-            del junk[:_GARBAGE_CHUNK_BYTES]
-            yield self._reject(
-                RejectReason.GARBAGE, f"{len(piece)} bytes outside any message", piece, t_host_s
-            )
 
     def _next_sync(self, begin: int, end: int, final: bool) -> int | None:
         """First index in [begin, end) where a message may start; ``end`` if none; None if the
@@ -389,24 +422,35 @@ class Ping360Codec:
             i = buf.find(SYNC)
             if i == -1:
                 keep = 1 if (buf[-1] == _B and not final) else 0
-                self._junk += buf[: len(buf) - keep]
-                del buf[: len(buf) - keep]
-                yield from self._emit_junk(t_host_s, everything=False)
+                if len(buf) > keep:
+                    yield from self._reject(
+                        RejectReason.GARBAGE, "", self._take(len(buf) - keep), t_host_s
+                    )
                 return
             if i > 0:
-                self._junk += buf[:i]
-                del buf[:i]
-            yield from self._emit_junk(t_host_s, everything=True)
+                yield from self._reject(RejectReason.GARBAGE, "", self._take(i), t_host_s)
 
             # 2. The header: a length beyond the cap is a corrupt header, not a message to await.
             total = OVERHEAD_BYTES
             if len(buf) >= HEADER_BYTES:
                 _, payload_length, message_id, _, _ = HEADER.unpack_from(buf)
                 if payload_length > self.max_payload_bytes:
+                    bulk = _br_prefix(buf) - HEADER_BYTES
+                    if bulk >= 2:
+                        # "BRBR...": every sync's header is "BRBRBRBR", oversize, cut at the next
+                        # sync. Take all those whose header lies inside the run at once (the
+                        # same pieces, one by one, would cost a loop per two bytes of a flood).
+                        yield from self._reject(
+                            RejectReason.OVERSIZE,
+                            f"payload_length {payload_length} above cap {self.max_payload_bytes}",
+                            self._take(bulk & ~1),
+                            t_host_s,
+                        )
+                        continue
                     oversize_cut = self._next_sync(1, HEADER_BYTES, final)
                     if oversize_cut is None:  # byte 7 is a 'B': byte 8 tells if it is a sync
                         return
-                    yield self._reject(
+                    yield from self._reject(
                         RejectReason.OVERSIZE,
                         f"payload_length {payload_length} above cap {self.max_payload_bytes}",
                         self._take(oversize_cut),
@@ -420,7 +464,7 @@ class Ping360Codec:
                 if not final:
                     return
                 cut = self._next_sync(1, len(buf), final) or len(buf)  # final: never None
-                yield self._reject(
+                yield from self._reject(
                     RejectReason.TRUNCATED,
                     f"stream ended inside a message after {cut} bytes",
                     self._take(cut),
@@ -442,11 +486,12 @@ class Ping360Codec:
                     if inner
                     else f"checksum 0x{got:04x}, computed 0x{want:04x}"
                 )
-                yield self._reject(reason, detail, self._take(resync), t_host_s)
+                yield from self._reject(reason, detail, self._take(resync), t_host_s)
                 continue
 
-            # 4. A checked message: a ping, or a counted rejection.
+            # 4. A checked message: a ping, or a counted rejection (after the garbage before it).
             raw = self._take(total)
+            yield from self._end_run()
             try:
                 ping = _decode_payload(message_id, raw[HEADER_BYTES:-2], raw, self.source, t_host_s)
             except ParseError as err:
