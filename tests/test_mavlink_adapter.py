@@ -480,6 +480,63 @@ def test_a_gcs_heartbeat_at_the_autopilot_ids_is_not_an_autopilot(session_factor
     assert not s.adapter.status().link_up
 
 
+FAR = GeoPoint(45.9, 10.0, 0.0)  # a spoofed origin ~100 km away (the issue's jump)
+
+
+def test_udpin_spoofer_with_the_autopilot_ids_is_ignored_and_reported(
+    session_factory: Any,
+) -> None:
+    """The issue's hijack: on udpin, a second sender using ids 1/1 got all the position output
+    and moved the origin by ~100 km. Now the first address that heartbeats is the autopilot;
+    the other one gets nothing, changes nothing, and is reported (event, STATUSTEXT, status)."""
+    real = autopilot(origin=OURS)
+    s = session_factory(real, config(None))  # udpin:127.0.0.1:0
+    real.addr = s.adapter.link.local_address
+    s.run(1.0, moving)  # the real autopilot heartbeats first: it is pinned
+    spoofer = autopilot(origin=FAR)
+    spoofer.addr = s.adapter.link.local_address
+    vpe_before = len(real.of("VISION_POSITION_ESTIMATE"))
+    for _ in range(40):
+        spoofer.heartbeat()
+        spoofer.send(mav2.MAVLink_gps_global_origin_message(459000000, 100000000, 0, 0))
+        s.run(0.05, moving)
+        spoofer.pump()
+    st = s.adapter.status()
+    assert st.link_up and st.origin.vehicle_origin == OURS  # the spoofed origin is not taken
+    assert st.autopilot_address == f"127.0.0.1:{real.port}"
+    assert st.impostors == {f"127.0.0.1:{spoofer.port}": 80}
+    assert spoofer.of("VISION_POSITION_ESTIMATE") == [] and spoofer.of("GPS_INPUT") == []
+    assert len(real.of("VISION_POSITION_ESTIMATE")) > vpe_before + 15  # output goes on
+    impostor = [e for e in s.events if e.kind is EventKind.AUTOPILOT_IMPOSTOR]
+    assert len(impostor) == 1 and f"127.0.0.1:{spoofer.port}" in impostor[0].text  # once a minute
+    told = [m.text for m in real.of("STATUSTEXT")]
+    assert any("impostor" in t for t in told)
+    spoofer.close()
+
+
+def test_origin_change_is_taken_only_with_a_reboot(session_factory: Any) -> None:
+    peer = autopilot(origin=OURS)
+    s = session_factory(peer)
+    s.run(1.0, moving)
+    assert s.adapter.status().origin.vehicle_origin == OURS
+    peer.send(mav2.MAVLink_attitude_message(50_000, 0.0, 0.0, 0.1, 0.0, 0.0, 0.0))
+    s.run(0.1, moving)
+    reset = s.adapter.status().reset_counter
+    peer.send(mav2.MAVLink_gps_global_origin_message(459000000, 100000000, 0, 0))
+    s.run(0.5, moving)
+    st = s.adapter.status()
+    assert st.origin.vehicle_origin == OURS and st.origin_rejected == 1
+    assert st.reset_counter == reset and EventKind.ORIGIN_REJECTED in s.kinds()
+    assert "only with a reboot" in "".join(m.text for m in peer.of("STATUSTEXT"))  # chunks
+    # A reboot (time_boot_ms going back), then the vehicle has a new origin: taken.
+    peer.origin = (459000000, 100000000, 0)
+    peer.send(mav2.MAVLink_attitude_message(1_000, 0.0, 0.0, 0.1, 0.0, 0.0, 0.0))
+    s.run(1.5, moving)
+    st = s.adapter.status()
+    assert EventKind.AUTOPILOT_REBOOTED in s.kinds() and EventKind.ORIGIN_CHANGED in s.kinds()
+    assert st.origin.vehicle_origin == FAR and st.reset_counter > reset
+
+
 # ---------------------------------------------------------------- stale input
 
 
@@ -736,17 +793,26 @@ def test_signing_rejects_unsigned_and_wrongly_signed(
     assert st.received == {} and peer.of("VISION_POSITION_ESTIMATE") == []
 
 
-def test_signing_accept_unsigned_still_rejects_bad_signatures(
+def test_signing_accept_unsigned_takes_only_what_ardupilot_takes(
     tmp_path: Path, session_factory: Any
 ) -> None:
+    """ArduPilot's accept_unsigned_callback lets through RADIO_STATUS and RADIO (from radios
+    that cannot sign) and nothing else; so does ours: an unsigned "autopilot" (a spoofer on a
+    shared network) never brings the link up, whatever signing_accept_unsigned says."""
     key_file = tmp_path / "key"
     key_file.write_text("a passphrase")  # MAVProxy style: key = sha256(passphrase)
     unsigned = autopilot(origin=OURS)
     s = session_factory(
         unsigned, config(unsigned, signing_key_file=str(key_file), signing_accept_unsigned=True)
     )
+    s.run(0.5, moving)
+    for _ in range(3):
+        unsigned.send(mav2.MAVLink_radio_status_message(200, 190, 100, 50, 40, 0, 0))
     s.run(2.0, moving)
-    assert s.adapter.status().link_up
+    st = s.adapter.status()
+    assert not st.link_up and st.signature_rejected > 0
+    assert st.received.get("HEARTBEAT", 0) == 0 and st.received["RADIO_STATUS"] == 3
+    assert unsigned.of("VISION_POSITION_ESTIMATE") == []
     wrong = autopilot(origin=OURS, signing_key=bytes(32))
     w = session_factory(
         wrong, config(wrong, signing_key_file=str(key_file), signing_accept_unsigned=True)

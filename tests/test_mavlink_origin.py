@@ -4,7 +4,13 @@ from __future__ import annotations
 
 import pytest
 
-from companion.mavlink.origin import OriginAction, OriginHandshake, OriginPhase, same_origin
+from companion.mavlink.origin import (
+    OriginAction,
+    OriginHandshake,
+    OriginPhase,
+    OriginUpdate,
+    same_origin,
+)
 from drivers.geodesy import GeoPoint
 
 OURS = GeoPoint(45.0, 10.0, 0.0)
@@ -32,7 +38,7 @@ def test_vehicle_with_origin_is_used_and_never_set() -> None:
     assert h.phase is OriginPhase.IDLE and h.tick(5.0) == []
     assert h.start(0.0) == [R]
     assert run(h, 0.0, 0.5) == []
-    assert h.on_origin(0.5, THEIRS) is False
+    assert h.on_origin(0.5, THEIRS) is OriginUpdate.NEW
     assert h.phase is OriginPhase.ESTABLISHED and h.vehicle_origin == THEIRS
     assert run(h, 0.5, 30.0) == []  # established: nothing more, and never a SET
     st = h.status()
@@ -48,7 +54,7 @@ def test_vehicle_without_origin_gets_ours_after_retries() -> None:
     # Two more requests 1 s apart, then (after the third timeout) SET + read-back request.
     assert actions == [(1.0, R), (2.0, R), (3.0, S), (3.0, R)]
     assert h.phase is OriginPhase.SETTING
-    assert h.on_origin(3.2, GeoPoint(45.0, 10.0, 0.0)) is False
+    assert h.on_origin(3.2, GeoPoint(45.0, 10.0, 0.0)) is OriginUpdate.NEW
     st = h.status()
     assert st.phase is OriginPhase.ESTABLISHED and st.source == "ours" and not st.mismatch
     assert (st.requests_sent, st.sets_sent) == (4, 1)
@@ -91,14 +97,22 @@ def test_cannot_set_without_local_origin_or_when_not_allowed() -> None:
         assert h.phase is OriginPhase.ESTABLISHED
 
 
-def test_origin_change_is_reported() -> None:
+def test_a_different_origin_is_taken_only_after_a_reboot() -> None:
     h = machine()
     h.start(0.0)
-    assert h.on_origin(0.1, OURS) is False
-    assert h.on_origin(0.2, OURS) is False
-    assert h.on_origin(0.3, THEIRS) is True
+    assert h.on_origin(0.1, OURS) is OriginUpdate.NEW
+    assert h.on_origin(0.2, OURS) is OriginUpdate.SAME
+    assert h.on_origin(0.3, THEIRS) is OriginUpdate.REJECTED  # once per boot: a spoof
+    assert h.vehicle_origin == OURS and h.rejected == 1
     h.link_lost()
     assert h.vehicle_origin is None  # not to be relied on until the vehicle answers again
+    h.start(1.0)
+    assert h.on_origin(1.1, THEIRS) is OriginUpdate.REJECTED  # link loss is no reboot
+    assert h.on_origin(1.2, OURS) is OriginUpdate.SAME and h.vehicle_origin == OURS
+    h.vehicle_rebooted()
+    h.start(2.0)
+    assert h.on_origin(2.1, THEIRS) is OriginUpdate.CHANGED  # a new boot, a new origin
+    assert h.vehicle_origin == THEIRS
 
 
 def test_same_origin_tolerance() -> None:

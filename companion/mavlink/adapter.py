@@ -17,7 +17,16 @@ stale solution is either not sent (``stop``) or sent as a statement about *now* 
 uncertainty (``inflate``). The adapter never fabricates a fix.
 
 Only the configured autopilot (system *and* component id) can change our state; other
-senders are counted and ignored (their packets are still logged in the tlog).
+senders are counted and ignored (their packets are still logged in the tlog). On UDP the
+autopilot is also *pinned* to an address: the first one whose HEARTBEAT carries its ids. Any
+other address claiming those ids is an impostor: its packets are ignored and counted
+(``status().impostors``), an ``AUTOPILOT_IMPOSTOR`` event is raised and the vehicle told by
+STATUSTEXT (once per address and minute). The pin is released only when the pinned autopilot
+has been silent for ``heartbeat_timeout_s`` (it may come back from another port). Messages
+with the autopilot's ids arriving before any heartbeat are ignored. A different
+GPS_GLOBAL_ORIGIN is believed only after a detected reboot (:mod:`companion.mavlink.origin`).
+MAVLink 2 signing (``signing_key_file``) is what makes a shared network safe: pinning only
+keeps a second sender out while the real autopilot talks.
 """
 
 from __future__ import annotations
@@ -64,6 +73,7 @@ from companion.mavlink.origin import (
     OriginHandshake,
     OriginPhase,
     OriginStatus,
+    OriginUpdate,
     same_origin,
 )
 from companion.mavlink.tlog import TlogWriter
@@ -80,6 +90,12 @@ _SIGNING_EPOCH_UNIX_S = 1420070400
 _POSITION_OUTPUTS = (Output.GPS_INPUT, Output.VISION_POSITION_ESTIMATE)
 #: "We are sending positions" means: one went out within this many seconds.
 _SENDING_WINDOW_S = 2.0
+#: An impostor address is reported (event, STATUSTEXT) at most this often.
+_IMPOSTOR_REPORT_S = 60.0
+#: What ``signing_accept_unsigned`` lets through unsigned: exactly ArduPilot's own list
+#: (GCS_Signing.cpp, accept_unsigned_callback): RADIO_STATUS and RADIO, which SiK telemetry
+#: radios inject and cannot sign. The adapter uses neither; every other message must be signed.
+UNSIGNED_ACCEPTED = frozenset({mav2.MAVLINK_MSG_ID_RADIO_STATUS, mav2.MAVLINK_MSG_ID_RADIO})
 
 
 class EventKind(enum.Enum):
@@ -99,6 +115,8 @@ class EventKind(enum.Enum):
     STALE = "stale"
     FRESH = "fresh"
     COMMAND_RESULT = "command_result"
+    AUTOPILOT_IMPOSTOR = "autopilot_impostor"
+    ORIGIN_REJECTED = "origin_rejected"
 
 
 @dataclass(frozen=True, slots=True)
@@ -143,6 +161,9 @@ class MavlinkStatus:
     skipped: Mapping[str, int]
     message_intervals: Mapping[str, str]
     ignored_foreign: int
+    autopilot_address: str | None
+    impostors: Mapping[str, int]
+    origin_rejected: int
     own_echoes: int
     bad_data: int
     signature_rejected: int
@@ -284,6 +305,9 @@ class MavlinkAdapter:
         self._received: Counter[str] = Counter()
         self._skipped: Counter[str] = Counter()
         self._ignored_foreign = 0
+        self._pin: Any = None  # the autopilot's address (UDP), once it heartbeats
+        self._impostors: Counter[str] = Counter()
+        self._impostor_told: dict[str, float] = {}
         self._own_echoes = 0
         self._bad_data = 0
         self._sig_rejected = 0
@@ -391,6 +415,9 @@ class MavlinkAdapter:
             skipped=MappingProxyType(dict(self._skipped)),
             message_intervals=MappingProxyType(dict(self._intervals)),
             ignored_foreign=self._ignored_foreign,
+            autopilot_address=None if self._pin is None else _address(self._pin),
+            impostors=MappingProxyType(dict(self._impostors)),
+            origin_rejected=self._handshake.rejected,
             own_echoes=self._own_echoes,
             bad_data=self._bad_data,
             signature_rejected=self._sig_rejected,
@@ -607,6 +634,7 @@ class MavlinkAdapter:
 
     def _lose_link(self, now: float, silent_s: float) -> None:
         self._link_up = False
+        self._pin = None  # it may come back from another address (a router restarted)
         self._handshake.link_lost()
         self._vframe = None
         self._commands.clear()
@@ -749,8 +777,34 @@ class MavlinkAdapter:
             if kind == "HEARTBEAT" and m.autopilot == mav2.MAV_AUTOPILOT_INVALID:
                 self._ignored_foreign += 1  # not an autopilot, whatever its ids say
                 continue
-            self._link.pin_peer(source)
+            if self._datagrams and source is not None:
+                if self._pin is None:
+                    if kind != "HEARTBEAT":
+                        self._ignored_foreign += 1  # the autopilot is known by its heartbeat
+                        continue
+                    self._pin = source
+                    self._link.pin_peer(source)
+                elif source != self._pin:
+                    self._impostor(source, kind, now)
+                    continue
             self._from_autopilot(m, kind, now)
+
+    def _impostor(self, source: Any, kind: str, now: float) -> None:
+        """A second address claiming the autopilot's ids: ignored, counted, reported."""
+        addr = _address(source)
+        self._impostors[addr] += 1
+        told = self._impostor_told.get(addr)
+        if told is not None and now - told < _IMPOSTOR_REPORT_S:
+            return
+        self._impostor_told[addr] = now
+        cfg = self._cfg
+        text = (
+            f"MAVLink impostor: {addr} claims autopilot {cfg.autopilot_system_id}/"
+            f"{cfg.autopilot_component_id} ({self._impostors[addr]} packets, last {kind}); "
+            f"ignored, the autopilot is {_address(self._pin)}"
+        )
+        self._emit(EventKind.AUTOPILOT_IMPOSTOR, now, text, 2)
+        self.announce(2, f"companion: {text}")  # MAV_SEVERITY_CRITICAL
 
     def _from_autopilot(self, m: Any, kind: str, now: float) -> None:
         text, rebooted = self._tracker.handle(m, now)
@@ -779,11 +833,20 @@ class MavlinkAdapter:
             self._bad_data += 1
             return
         was = self._handshake.phase
-        changed = self._handshake.on_origin(now, origin)
+        update = self._handshake.on_origin(now, origin)
+        where = f"{origin.latitude_deg:.7f}, {origin.longitude_deg:.7f}, {origin.altitude_m:.3f} m"
+        if update is OriginUpdate.REJECTED:
+            text = (
+                f"GPS_GLOBAL_ORIGIN {where} differs from the vehicle's origin of this boot; "
+                "ignored (an origin changes only with a reboot)"
+            )
+            self._emit(EventKind.ORIGIN_REJECTED, now, text, 4)
+            self.announce(4, f"companion: {text}")
+            return
         self._origin_phase = self._handshake.phase
         self._rebuild_vehicle_frame()
         st = self._handshake.status()
-        where = f"{origin.latitude_deg:.7f}, {origin.longitude_deg:.7f}, {origin.altitude_m:.3f} m"
+        changed = update is OriginUpdate.CHANGED
         if changed:
             self._reset_counter += 1
             self._emit(EventKind.ORIGIN_CHANGED, now, f"vehicle EKF origin changed to {where}")
@@ -813,4 +876,13 @@ class MavlinkAdapter:
 
 
 def _accept_unsigned(mav: Any, msg_id: int) -> bool:
-    return True
+    """pymavlink's allow_unsigned_callback: only the messages ArduPilot itself accepts."""
+    return msg_id in UNSIGNED_ACCEPTED
+
+
+def _address(source: Any) -> str:
+    """A datagram sender as ``host:port``."""
+    if isinstance(source, tuple) and len(source) >= 2:
+        host, port = source[0], source[1]
+        return f"[{host}]:{port}" if ":" in str(host) else f"{host}:{port}"
+    return str(source)

@@ -14,6 +14,11 @@ ArduPilot accepts SET_GPS_GLOBAL_ORIGIN once per boot (ArduPilot#20991), so:
 Once we sent an origin in a vehicle boot, no different origin is ever sent in that boot; a
 detected reboot (:meth:`vehicle_rebooted`) clears that memory. Link loss restarts at 1, since
 the vehicle may have rebooted unseen; the origin is then "not established" until it answers.
+
+ArduPilot takes an EKF origin once per boot, so once the vehicle's origin is known a *different*
+GPS_GLOBAL_ORIGIN is only believed together with a detected reboot: without one it is
+:attr:`OriginUpdate.REJECTED` (a spoofed or corrupt message would otherwise move every position
+we send, by 100 km in the issue's test), reported and ignored.
 """
 
 from __future__ import annotations
@@ -33,6 +38,15 @@ class OriginPhase(enum.Enum):
     SETTING = "setting"
     ESTABLISHED = "established"
     FAILED = "failed"
+
+
+class OriginUpdate(enum.Enum):
+    """What a GPS_GLOBAL_ORIGIN from the autopilot did (:meth:`OriginHandshake.on_origin`)."""
+
+    NEW = "new"  # the first origin known (in this boot)
+    SAME = "same"  # the one already known
+    CHANGED = "changed"  # different from the last boot's, after a detected reboot: taken
+    REJECTED = "rejected"  # different, with no reboot seen: not taken
 
 
 class OriginAction(enum.Enum):
@@ -94,6 +108,8 @@ class OriginHandshake:
         self._tolerance_m = tolerance_m
         self._phase = OriginPhase.IDLE
         self._vehicle: GeoPoint | None = None
+        self._last_boot: GeoPoint | None = None
+        self._rejected = 0
         self._sent_this_boot: GeoPoint | None = None
         self._attempts = 0
         self._deadline = 0.0
@@ -154,20 +170,36 @@ class OriginHandshake:
         """No heartbeat: what the vehicle holds is unknown until it answers again."""
         self._phase = OriginPhase.IDLE
 
+    @property
+    def rejected(self) -> int:
+        """GPS_GLOBAL_ORIGINs refused (different from the known one, no reboot seen)."""
+        return self._rejected
+
     def vehicle_rebooted(self) -> None:
         """The vehicle restarted: it has no origin and will accept one again."""
         self._sent_this_boot = None
+        if self._vehicle is not None:
+            self._last_boot = self._vehicle
         self._vehicle = None
         if self._phase is not OriginPhase.IDLE:
             self._phase = OriginPhase.IDLE
 
-    def on_origin(self, now: float, origin: GeoPoint) -> bool:
-        """GPS_GLOBAL_ORIGIN from the autopilot. True when it differs from the origin we were
-        using (an origin change: positions jump, so the caller bumps reset_counter)."""
-        previous = self._vehicle
+    def on_origin(self, now: float, origin: GeoPoint) -> OriginUpdate:
+        """GPS_GLOBAL_ORIGIN from the autopilot (see the module doc). CHANGED means positions
+        jump (the caller bumps reset_counter); REJECTED leaves everything as it was."""
+        known = self._vehicle
+        if known is not None:
+            if not same_origin(known, origin, 0.0):
+                self._rejected += 1
+                return OriginUpdate.REJECTED
+            self._phase = OriginPhase.ESTABLISHED
+            return OriginUpdate.SAME
         self._vehicle = origin
         self._phase = OriginPhase.ESTABLISHED
-        return previous is not None and not same_origin(previous, origin, 0.0)
+        before, self._last_boot = self._last_boot, None
+        if before is not None and not same_origin(before, origin, 0.0):
+            return OriginUpdate.CHANGED
+        return OriginUpdate.NEW
 
     def tick(self, now: float) -> list[OriginAction]:
         """Actions due at ``now`` (retries, the SET fallback, slow re-asking when FAILED)."""

@@ -377,6 +377,10 @@ class Bridge:
                 "last_statustext": None
                 if s.last_statustext is None
                 else str(s.last_statustext.text),
+                "autopilot_address": s.autopilot_address,
+                "impostors": dict(s.impostors),
+                "origin_rejected": s.origin_rejected,
+                "signature_rejected": s.signature_rejected,
             }
         return out
 
