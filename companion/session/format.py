@@ -24,6 +24,7 @@ import json
 import math
 import os
 import re
+import threading
 import time
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
@@ -133,8 +134,17 @@ class _RotatingFile:
     is a torn last line, which the reader skips and reports).
     """
 
-    def __init__(self, directory: Path, stem: str, suffix: str, max_bytes: int, index: int) -> None:
+    def __init__(
+        self,
+        directory: Path,
+        stem: str,
+        suffix: str,
+        max_bytes: int,
+        index: int,
+        fsyncer: _Fsyncer | None = None,
+    ) -> None:
         self._dir = directory
+        self._fsyncer = fsyncer
         self._stem = stem
         self._suffix = suffix
         self._max = max_bytes
@@ -153,7 +163,11 @@ class _RotatingFile:
     def write(self, line: bytes, payload_bytes: int) -> None:
         """Append one line; OSError when the file system refuses it (see :meth:`lost`)."""
         if self._size and self._size + len(line) > self._max:
-            self.sync()
+            if self._fsyncer is not None:  # the old file is synced in the background
+                self.flush()
+                self._fsyncer.submit([os.dup(self._fh.fileno())], queue=True)
+            else:
+                self.sync()
             self._fh.close()
             self._fh = None
             self.index += 1
@@ -166,6 +180,17 @@ class _RotatingFile:
     def pending(self) -> int:
         """Lines written since the last sync (not known to be on disk)."""
         return len(self._pending)
+
+    def flush(self) -> None:
+        """Hand the buffer to the OS (a ``kill -9`` loses nothing after this); OSError when the
+        file system refuses it (a full disk says so here)."""
+        self._fh.flush()
+        self._synced = self._size
+        self._pending.clear()
+
+    def dup(self) -> int:
+        """A new descriptor of the open file (for an fsync elsewhere; the caller closes it)."""
+        return os.dup(self._fh.fileno())
 
     def sync(self) -> None:
         """Flush and fsync; OSError when the file system refuses it."""
@@ -203,6 +228,72 @@ class _RotatingFile:
         self._fh = None
 
 
+class _Fsyncer:
+    """fsync in a thread of its own, so the writer's loop (the service's: navigation) never
+    waits for the disk, a slow or a hung one included.
+
+    :meth:`submit` hands over descriptors (``os.dup`` of the files: closing or rotating the
+    file meanwhile is safe); a periodic round is skipped while the previous one still runs
+    (``queue=False``), a rotated file's final sync is always queued. The first error is kept
+    for the writer (:meth:`take_error`).
+    """
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._fds: list[int] = []
+        self._busy = False
+        self._error: OSError | None = None
+        self._wake = threading.Event()
+        self._stop = False
+        self._thread: threading.Thread | None = None
+
+    def submit(self, fds: list[int], *, queue: bool = False) -> None:
+        with self._lock:
+            if self._busy and not queue:
+                for fd in fds:
+                    os.close(fd)
+                return
+            self._fds.extend(fds)
+            self._busy = True
+        if self._thread is None:
+            self._thread = threading.Thread(target=self._run, name="session-fsync", daemon=True)
+            self._thread.start()
+        self._wake.set()
+
+    def take_error(self) -> OSError | None:
+        with self._lock:
+            err, self._error = self._error, None
+        return err
+
+    def _run(self) -> None:
+        while True:
+            self._wake.wait()
+            self._wake.clear()
+            while True:
+                with self._lock:
+                    fds, self._fds = self._fds, []
+                    if not fds:
+                        self._busy = False
+                        break
+                for fd in fds:
+                    try:
+                        os.fsync(fd)
+                    except OSError as e:
+                        with self._lock:
+                            self._error = self._error or e
+                    finally:
+                        os.close(fd)
+            if self._stop:
+                return
+
+    def stop(self, timeout_s: float = 5.0) -> None:
+        """Finish what was handed over (waiting at most ``timeout_s`` for a slow disk)."""
+        self._stop = True
+        self._wake.set()
+        if self._thread is not None:
+            self._thread.join(timeout_s)
+
+
 #: How a field log degrades (:class:`SessionWriter`): first retry after this many seconds,
 #: doubling up to the maximum.
 RETRY_FIRST_S = 1.0
@@ -212,9 +303,10 @@ RETRY_MAX_S = 30.0
 class SessionWriter:
     """Writes a session directory. Not thread-safe: one writer thread owns it.
 
-    Writes reach the OS at least every ``flush_interval_s`` (flush + fsync), so a ``kill -9``
-    or a power cut loses at most that much; call :meth:`tick` from an idle loop so quiet
-    periods get flushed too.
+    Writes reach the OS at least every ``flush_interval_s``, so a ``kill -9`` loses at most
+    that much, and are then fsynced in a thread of the writer's own (a power cut loses at most
+    that much plus one fsync; the writing loop never waits for the disk); call :meth:`tick`
+    from an idle loop so quiet periods get flushed too. :meth:`close` fsyncs everything.
 
     A file system that refuses a write (a full disk, an I/O error, a removed medium) never
     raises out of :meth:`write` / :meth:`tick` / :meth:`close`: the writer *degrades*. Its
@@ -273,8 +365,9 @@ class SessionWriter:
             text = json.dumps(manifest, indent=2, sort_keys=True) + "\n"
             tmp.write_text(text, encoding="utf-8")
             os.replace(tmp, self.path / MANIFEST)
+            self._fsyncer = _Fsyncer()
             self._files: dict[str, _RotatingFile | None] = {
-                n: _RotatingFile(self.path, n, _SUFFIX[s.kind], max_file_bytes, 0)
+                n: _RotatingFile(self.path, n, _SUFFIX[s.kind], max_file_bytes, 0, self._fsyncer)
                 for n, s in self._sources.items()
             }
         except OSError as e:
@@ -447,14 +540,34 @@ class SessionWriter:
                 return False
         return True
 
+    def _flush_all(self) -> None:
+        """Every buffer to the OS, then an fsync round in the background."""
+        fds = []
+        for f in self._files.values():
+            if f is None:
+                continue
+            try:
+                f.flush()
+                fds.append(f.dup())
+            except OSError as e:
+                for fd in fds:
+                    os.close(fd)
+                self._fail(e, "write")
+                return
+        if fds:
+            self._fsyncer.submit(fds)
+
     def tick(self) -> None:
-        """Flush and fsync everything if the flush interval has passed (and retry a degraded
-        log when its back-off is over)."""
+        """Flush everything (fsync in the background) if the flush interval has passed, and
+        retry a degraded log when its back-off is over."""
         now = self._clock()
         if now - self._last_flush >= self._flush_interval:
             self._last_flush = now
+            err = self._fsyncer.take_error()
+            if err is not None and self.error is None:
+                self._fail(err, "fsync")
             if self._writable():
-                self._sync_all()
+                self._flush_all()
 
     def close(self) -> None:
         """Flush, fsync and close every file (a failure is counted, never raised). Records
@@ -470,6 +583,7 @@ class SessionWriter:
                         self._fail(e, "close")
                         break
         self._close_files()
+        self._fsyncer.stop()
         self.paused = "closed"
         self._retry_at = None
 
