@@ -1,0 +1,538 @@
+"""The service under load and abuse: a soak at 10x the nominal rates, and garbage floods.
+
+Run:  .venv/bin/python bench/bench_reliability.py [--minutes 30] [--flood-seconds 40]
+      [--skip-soak] [--skip-flood]
+
+``companion run`` runs as its own process, as systemd would start it, reading real transports:
+INS ``$VNYMR`` on a pty (serial), DVL as SLCAN over a pty read by python-can's ``slcan``
+interface, USBL over UDP on 127.0.0.1; a bench autopilot (:class:`BenchAutopilot`) takes its
+MAVLink. The sensors are a simulated dive (``companion.sim``) played in real time by this
+script's own player, which can spoil what it sends:
+
+* **soak** (issue 9's acceptance: 30 minutes by default, ``--minutes``): INS and DVL at 200 Hz
+  (10x the nominal 20 Hz), 1 % of the INS and USBL lines corrupted by the simulator's wire
+  model and 1 % of the SLCAN lines made unreadable (a non-hex identifier: python-can's slcan
+  backend raises ValueError on it). Measured every 10 s from ``/proc`` and the service's
+  status file: resident memory (growth after the first minute, the target is < 5 MB), every
+  source's health (alive = decoding: ``ok`` or ``degraded``, never ``stale``/``waiting``),
+  reader reopens (the target is 0: nothing else is injected), unreadable inputs, solutions and
+  MAVLink messages the autopilot received.
+* **flood**: the per-tick latency the service reports (reception of an INS record to its
+  solution handed to MAVLink, p50/p99 over the run's last ticks) without garbage, then with 50
+  kB/s of ``$`` on the INS port itself (the issue measured p50 492 ms at 46 kB/s), then with
+  50 kB/s of random bytes on a fourth, separate serial port; the target is within 2x of clean.
+  On a shared machine those wall-clock figures carry every other process's load, so the same
+  three cases are also run in process through the field log and the bridge (``offline_cost``):
+  the tick's own processing time and the main loop's CPU per second of session.
+
+Each figure printed is what was measured in this run, on this machine, for the duration given.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import random
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from collections import Counter
+from pathlib import Path
+from typing import Any
+
+RATE_HZ = 200.0  # 10x the nominal 20 Hz of INS and DVL
+CORRUPT = 0.01
+
+
+def _rss_kib(pid: int) -> tuple[int, int]:
+    vals = {}
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        k, _, v = line.partition(":")
+        if k in ("VmRSS", "VmHWM"):
+            vals[k] = int(v.split()[0])
+    return vals.get("VmRSS", 0), vals.get("VmHWM", 0)
+
+
+def make_session(path: Path, seconds: float) -> None:
+    from companion.sim.session_out import write_session
+    from companion.sim.simulator import SimConfig, simulate, with_overrides
+
+    cfg = with_overrides(
+        SimConfig(scenario="s1", duration_s=seconds, seed=17),
+        {
+            "ins.rate_hz": RATE_HZ,
+            "ins.baudrate": 921600,  # 200 Hz of $VNYMR is 24 kB/s: more than 115200 baud carry
+            "dvl.rate_hz": RATE_HZ,
+            "wire.corrupt_prob": CORRUPT,
+        },
+    )
+    write_session(simulate(cfg), path)
+
+
+class SensorPlayer:
+    """Plays a session's ins/dvl/usbl records in real time onto a pty, an SLCAN pty and UDP,
+    looping at its end; ``slcan_corrupt`` spoils that share of the SLCAN lines; ``flood``
+    writes garbage at ``flood_bps`` onto the INS pty (``"ins"``) or a separate pty
+    (``"aux"``), between whole lines."""
+
+    def __init__(
+        self,
+        session: Path,
+        links: dict[str, Path],
+        usbl_port: int,
+        *,
+        slcan_corrupt: float = 0.0,
+        flood: str | None = None,
+        flood_bps: float = 50_000.0,
+        flood_pattern: str = "dollar",
+    ) -> None:
+        from companion.session.format import SessionReader
+        from drivers.transports.pty import PtyOptions, PtyTransport
+
+        self.reader = SessionReader(session)
+        self.records = [
+            r for r in self.reader.iter_merged() if r.source in ("ins", "dvl", "usbl")
+        ]
+        self.ptys = {
+            name: PtyTransport(name, PtyOptions(link=str(link), grace_s=0.5))
+            for name, link in links.items()
+        }
+        for p in self.ptys.values():
+            p.open()
+        self.udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.usbl = ("127.0.0.1", usbl_port)
+        self.slcan_corrupt = slcan_corrupt
+        self.flood = flood
+        self.flood_bps = flood_bps
+        self.flood_pattern = flood_pattern
+        self.stop = threading.Event()
+        self.locks = {name: threading.Lock() for name in self.ptys}
+        self.sent: Counter[str] = Counter()
+        self.spoiled = 0
+        self.flood_bytes = 0
+        self.dropped = 0
+        self._rng = random.Random(5)
+        self._threads: list[threading.Thread] = []
+
+    def _write(self, name: str, data: bytes) -> None:
+        with self.locks[name]:
+            self.dropped += self.ptys[name].write(data)
+
+    def _play(self) -> None:
+        """Everything due is written at once, per output (one write per output and wake-up:
+        a Python writer cannot afford a system call per record at 1000 records/s)."""
+        from drivers.codecs.slcan import slcan_encode
+
+        recs = self.records
+        first = recs[0].t_host_s
+        span = recs[-1].t_host_s - first
+        offset = 0.0
+        t0 = time.monotonic()
+        i = 0
+        while not self.stop.is_set():
+            if i == len(recs):
+                i = 0
+                offset += span + 0.05  # loop: the session again, continuing the timeline
+            now = time.monotonic() - t0 - offset
+            due = recs[i].t_host_s - first
+            if due > now:
+                time.sleep(min(0.005, due - now))
+                continue
+            ins, dvl = bytearray(), bytearray()
+            while i < len(recs) and recs[i].t_host_s - first <= now:
+                r = recs[i]
+                i += 1
+                if r.source == "ins":
+                    ins += r.data
+                elif r.source == "usbl":
+                    self.udp.sendto(r.data, self.usbl)
+                elif r.can is not None and not r.can.is_error_frame:
+                    line = slcan_encode(r.can)
+                    if self._rng.random() < self.slcan_corrupt:
+                        line = line[:1] + b"G" + line[2:]  # not hex: python-can ValueError
+                        self.spoiled += 1
+                    dvl += line
+                self.sent[r.source] += 1
+            if ins:
+                self._write("ins", bytes(ins))
+            if dvl:
+                self._write("dvl", bytes(dvl))
+
+    def _flood(self) -> None:
+        assert self.flood is not None
+        piece = 1024
+        period = piece / self.flood_bps
+        next_t = time.monotonic()
+        while not self.stop.is_set():
+            data = b"$" * piece if self.flood_pattern == "dollar" else self._rng.randbytes(piece)
+            self._write(self.flood, data)
+            self.flood_bytes += piece
+            next_t += period
+            time.sleep(max(0.0, next_t - time.monotonic()))
+
+    def start(self) -> None:
+        self._threads.append(threading.Thread(target=self._play, daemon=True))
+        if self.flood is not None:
+            self._threads.append(threading.Thread(target=self._flood, daemon=True))
+        for t in self._threads:
+            t.start()
+
+    def close(self) -> None:
+        self.stop.set()
+        for t in self._threads:
+            t.join(5.0)
+        for p in self.ptys.values():
+            p.close()
+        self.udp.close()
+
+
+def _config(tmp: Path, links: dict[str, Path], usbl_port: int, ap_port: int) -> Path:
+    aux = ""
+    if "aux" in links:
+        aux = (
+            f'[sources.aux]\ncodec = "gga"\n'
+            f'transport = {{ type = "serial", port = "{links["aux"]}", baudrate = 115200 }}\n'
+        )
+    cfg = tmp / "bridge.toml"
+    cfg.write_text(f"""
+version = 1
+[sources.ins]
+codec = "vectornav"
+transport = {{ type = "serial", port = "{links["ins"]}", baudrate = 921600 }}
+[sources.dvl]
+codec = "dvl_can"
+transport = {{ type = "can", interface = "slcan", channel = "{links["dvl"]}", sleep_after_open = 0.2 }}
+[sources.usbl]
+codec = "usbl"
+transport = {{ type = "udp", host = "127.0.0.1", port = {usbl_port} }}
+{aux}
+[engine]
+alpha = 0.8
+[mavlink]
+connection = "udpout:127.0.0.1:{ap_port}"
+outputs = ["gps_input", "vision_position_estimate"]
+rates_hz = {{ gps_input = 10.0, vision_position_estimate = 20.0 }}
+[service]
+status_file = "{tmp / "status.json"}"
+status_interval_s = 1.0
+[logging]
+dir = "{tmp / "logs"}"
+max_file_mib = 16
+""")
+    return cfg
+
+
+def _free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+class Run:
+    """One ``companion run`` process with its player and bench autopilot."""
+
+    def __init__(self, tmp: Path, session: Path, **player_kw: Any) -> None:
+        from companion.mavlink.bench_autopilot import BenchAutopilot
+
+        tmp.mkdir(parents=True, exist_ok=True)
+        self.tmp = tmp
+        links = {"ins": tmp / "ins-pty", "dvl": tmp / "dvl-pty"}
+        if player_kw.get("flood") == "aux":
+            links["aux"] = tmp / "aux-pty"
+        usbl_port = _free_udp_port()
+        self.ap = BenchAutopilot()
+        self.player = SensorPlayer(session, links, usbl_port, **player_kw)
+        cfg = _config(tmp, links, usbl_port, self.ap.port)
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "companion", "run", "--config", str(cfg)],
+            stderr=open(tmp / "stderr.log", "w"),  # noqa: SIM115 (closed with the process)
+        )
+        time.sleep(2.0)  # the readers open their ports (SLCAN: open + 0.2 s)
+        self.player.start()
+        self.t_start = time.monotonic()
+
+    def status(self) -> dict[str, Any]:
+        try:
+            return dict(json.loads((self.tmp / "status.json").read_text()))
+        except (OSError, ValueError):
+            return {}
+
+    def pump_for(self, seconds: float) -> None:
+        t_end = time.monotonic() + seconds
+        while time.monotonic() < t_end:
+            self.ap.pump(time.monotonic())
+            time.sleep(0.005)
+
+    def close(self) -> int:
+        self.proc.terminate()
+        rc = self.proc.wait(30)
+        self.player.close()
+        self.ap.close()
+        return rc
+
+
+def soak(tmp: Path, minutes: float) -> dict[str, Any]:
+    seconds = minutes * 60.0
+    session = tmp / "soak-session"
+    length = min(seconds, 600.0) + 10.0
+    print(f"simulating {length:.0f} s at {RATE_HZ:g} Hz INS/DVL (looped if shorter) ...", flush=True)
+    make_session(session, length)
+    run = Run(tmp / "soak", session, slcan_corrupt=CORRUPT)
+    samples: list[tuple[float, int, dict[str, Any]]] = []
+    states: dict[str, Counter[str]] = {}
+    print(
+        f"{'t s':>6}{'RSS MiB':>9}{'ins':>10}{'dvl':>10}{'usbl':>8}{'VPE':>8}"
+        f"{'reopens':>9}{'bad SLCAN':>10}  states",
+        flush=True,
+    )
+    t0 = time.monotonic()
+    next_print = 60.0
+    while time.monotonic() - t0 < seconds:
+        run.pump_for(10.0)
+        el = time.monotonic() - t0
+        rss, _ = _rss_kib(run.proc.pid)
+        st = run.status()
+        samples.append((el, rss, st))
+        for name, src in st.get("sources", {}).items():
+            states.setdefault(name, Counter())[src["state"]] += 1
+        if el >= next_print or el >= seconds:
+            next_print += 60.0
+            tr = st.get("transports", {})
+            reopens = sum(t.get("reopens", 0) for t in tr.values())
+            bad = sum(tr.get("dvl", {}).get("bad_input", {}).values())
+            s = st.get("sources", {})
+            print(
+                f"{el:>6.0f}{rss / 1024:>9.1f}{s.get('ins', {}).get('decoded', 0):>10}"
+                f"{s.get('dvl', {}).get('decoded', 0):>10}{s.get('usbl', {}).get('decoded', 0):>8}"
+                f"{run.ap.counts['VISION_POSITION_ESTIMATE']:>8}{reopens:>9}{bad:>10}  "
+                + " ".join(f"{n}={v['state']}" for n, v in s.items()),
+                flush=True,
+            )
+    final = run.status()
+    _, hwm = _rss_kib(run.proc.pid)
+    vpe = run.ap.counts["VISION_POSITION_ESTIMATE"]
+    gps = run.ap.counts["GPS_INPUT"]
+    rc = run.close()
+    warm = [rss for el, rss, _ in samples if el >= 60.0]
+    tr = final.get("transports", {})
+    return {
+        "seconds": time.monotonic() - t0,
+        "rss_warm_mib": warm[0] / 1024 if warm else float("nan"),
+        "rss_end_mib": warm[-1] / 1024 if warm else float("nan"),
+        "rss_growth_mib": (warm[-1] - warm[0]) / 1024 if len(warm) > 1 else float("nan"),
+        "rss_max_after_warm_mib": max(warm) / 1024 if warm else float("nan"),
+        "peak_rss_mib": hwm / 1024,
+        "states": {n: dict(c) for n, c in states.items()},
+        "reopens": {n: t.get("reopens", 0) for n, t in tr.items()},
+        "errors": {n: t.get("errors", {}) for n, t in tr.items()},
+        "bad_input": {n: t.get("bad_input", {}) for n, t in tr.items()},
+        "spoiled_slcan": run.player.spoiled,
+        "sent": dict(run.player.sent),
+        "decoded": {n: s["decoded"] for n, s in final.get("sources", {}).items()},
+        "rejected": {n: s["rejected_by_reason"] for n, s in final.get("sources", {}).items()},
+        "solutions": final.get("solutions"),
+        "vpe": vpe,
+        "gps_input": gps,
+        "latency_ms": final.get("latency_ms"),
+        "logging": final.get("logging", {}).get("state"),
+        "exit_code": rc,
+    }
+
+
+def flood(tmp: Path, seconds: float) -> list[dict[str, Any]]:
+    session = tmp / "flood-session"
+    print(f"simulating {seconds + 10:.0f} s for the flood runs ...", flush=True)
+    make_session(session, seconds + 10.0)
+    out = []
+    cases = [
+        ("clean", {}),
+        ("50 kB/s '$' on the INS port", {"flood": "ins", "flood_pattern": "dollar"}),
+        ("50 kB/s random bytes on a 4th port", {"flood": "aux", "flood_pattern": "random"}),
+    ]
+    for label, kw in cases:
+        run = Run(tmp / f"flood-{len(out)}", session, **kw)
+        run.pump_for(seconds)
+        st = run.status()
+        el = time.monotonic() - run.t_start
+        vpe = run.ap.counts["VISION_POSITION_ESTIMATE"]
+        fb = run.player.flood_bytes
+        run.close()
+        lat = st.get("latency_ms", {})
+        out.append(
+            {
+                "case": label,
+                "p50_ms": lat.get("p50"),
+                "p99_ms": lat.get("p99"),
+                "max_ms": lat.get("max"),
+                "n": lat.get("n"),
+                "vpe_hz": vpe / el,
+                "flood_kBps": fb / el / 1000.0,
+                "ins": st.get("sources", {}).get("ins", {}),
+                "aux": st.get("sources", {}).get("aux"),
+                "seconds": el,
+            }
+        )
+        r = out[-1]
+        print(
+            f"  {label:<36} p50 {r['p50_ms']} ms  p99 {r['p99_ms']} ms  max {r['max_ms']} ms  "
+            f"(n {r['n']})  VPE {r['vpe_hz']:.1f} Hz  flood {r['flood_kBps']:.1f} kB/s  "
+            f"ins {r['ins'].get('state')} rejected {r['ins'].get('rejected_by_reason')}",
+            flush=True,
+        )
+    return out
+
+
+def offline_cost(tmp: Path, seconds: float) -> list[dict[str, Any]]:
+    """The main loop's own work, in one process, without the machine's other load: the flood
+    session's records (and 50 kB/s of garbage in session time, 1 KiB every 20 ms) through the
+    field log writer and the bridge (frontend, navigation core) exactly as ``run`` does them.
+    Per INS tick: the time from the push of the record to its solution (perf_counter, p50 and
+    p99); per session second: CPU spent (process_time), and on the garbage alone."""
+    import dataclasses
+
+    from companion.config import EngineConfig
+    from companion.service.bridge import Bridge, load_engine, nav_settings
+    from companion.service.nav import NavCore
+    from companion.session.format import SessionReader, SessionWriter
+    from drivers.frames import Received
+    from drivers.frontend import Frontend
+    from drivers.source import SourceSpec
+
+    session = tmp / "flood-session"
+    if not session.exists():
+        make_session(session, seconds + 10.0)
+    reader = SessionReader(session)
+    recs = [r for r in reader.iter_merged() if r.source in ("ins", "dvl", "usbl")]
+    rng = random.Random(3)
+    out = []
+    for label, where, pattern in (
+        ("clean", None, ""),
+        ("'$' on the INS port", "ins", "dollar"),
+        ("random bytes on a 4th port", "aux", "random"),
+    ):
+        sources = {n: reader.sources[n] for n in ("ins", "dvl", "usbl")}
+        dbc = reader.dbc_path("dvl")
+        sources["dvl"] = dataclasses.replace(
+            sources["dvl"], codec_options={**sources["dvl"].codec_options, "dbc": str(dbc)}
+        )
+        if where == "aux":
+            sources["aux"] = SourceSpec("bytes", "gga")
+        cfg = EngineConfig(alpha=0.8)
+        eng = load_engine(cfg)
+        clock = [0.0]
+        bridge = Bridge(
+            Frontend(sources, None, utc_anchor=reader.utc_anchor),
+            NavCore(eng.model, eng.params, eng.options, nav_settings(cfg)),
+            clock=lambda clock=clock: clock[0],
+            codecs={n: s.codec for n, s in sources.items()},
+        )
+        writer = SessionWriter(tmp / f"cost-{len(out)}", sources, flush_interval_s=1.0)
+        ticks: list[float] = []
+        garbage_cpu = 0.0
+        next_flood = recs[0].t_host_s
+        cpu0 = time.process_time()
+        for r in recs:
+            todo = [r]
+            if where is not None and r.t_host_s >= next_flood:
+                next_flood += 1024 / 50_000.0
+                junk = b"$" * 1024 if pattern == "dollar" else rng.randbytes(1024)
+                if where == "ins" and r.source == "ins":
+                    todo = [Received("ins", r.t_host_s, junk + r.data)]
+                elif where == "aux":
+                    g = Received("aux", r.t_host_s, junk)
+                    c = time.process_time()
+                    writer.write(g)
+                    bridge.push(g)
+                    garbage_cpu += time.process_time() - c
+            for rec in todo:
+                clock[0] = rec.t_host_s
+                before = bridge.solutions
+                t = time.perf_counter()
+                writer.write(rec)
+                bridge.push(rec)
+                dt = time.perf_counter() - t
+                if rec.source == "ins" and bridge.solutions != before:
+                    ticks.append(dt)
+        cpu = time.process_time() - cpu0
+        writer.close()
+        span = recs[-1].t_host_s - recs[0].t_host_s
+        ticks.sort()
+        h = bridge.source_health()
+        out.append(
+            {
+                "case": label,
+                "tick_p50_us": 1e6 * ticks[len(ticks) // 2],
+                "tick_p99_us": 1e6 * ticks[int(0.99 * len(ticks))],
+                "ticks": len(ticks),
+                "cpu_per_s_ms": 1e3 * cpu / span,
+                "garbage_cpu_per_s_ms": 1e3 * garbage_cpu / span,
+                "ins_state": h["ins"].state.value,
+                "ins_rejected": dict(bridge.frontend.pipelines["ins"].stats.rejected),
+            }
+        )
+        r0 = out[-1]
+        print(
+            f"  {label:<28} tick p50 {r0['tick_p50_us']:.0f} us  p99 {r0['tick_p99_us']:.0f} us "
+            f"({r0['ticks']} ticks)  main-loop CPU {r0['cpu_per_s_ms']:.0f} ms per session s"
+            + (
+                f" (aux garbage {r0['garbage_cpu_per_s_ms']:.1f} ms)"
+                if where == "aux"
+                else ""
+            )
+            + f"  ins {r0['ins_state']}",
+            flush=True,
+        )
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--minutes", type=float, default=30.0, help="soak duration (default 30)")
+    ap.add_argument("--flood-seconds", type=float, default=40.0, help="each flood run")
+    ap.add_argument("--skip-soak", action="store_true")
+    ap.add_argument("--skip-flood", action="store_true")
+    args = ap.parse_args()
+    with tempfile.TemporaryDirectory() as d:
+        tmp = Path(d)
+        if not args.skip_flood:
+            print(f"== flood: {args.flood_seconds:g} s per case ==", flush=True)
+            cases = flood(tmp, args.flood_seconds)
+            print("== flood, the main loop's own work (in process, same session) ==", flush=True)
+            cost = offline_cost(tmp, args.flood_seconds)
+            for c in cost[1:]:
+                print(
+                    f"  {c['case']}: tick p50 {c['tick_p50_us'] / cost[0]['tick_p50_us']:.2f}x, "
+                    f"p99 {c['tick_p99_us'] / cost[0]['tick_p99_us']:.2f}x of clean",
+                    flush=True,
+                )
+            clean = cases[0]["p50_ms"], cases[0]["p99_ms"]
+            for c in cases[1:]:
+                if None in (c["p50_ms"], c["p99_ms"]) or None in clean:
+                    print(f"  {c['case']}: no latency figures", flush=True)
+                    continue
+                print(
+                    f"  {c['case']}: p50 {c['p50_ms'] / clean[0]:.2f}x, "
+                    f"p99 {c['p99_ms'] / clean[1]:.2f}x of clean (target <= 2x)",
+                    flush=True,
+                )
+        if not args.skip_soak:
+            print(f"== soak: {args.minutes:g} min at {RATE_HZ:g} Hz, {CORRUPT:.0%} corrupt ==")
+            r = soak(tmp, args.minutes)
+            print(json.dumps(r, indent=2, sort_keys=True, default=str))
+            alive = all(
+                set(c) <= {"ok", "degraded"} for n, c in r["states"].items() if n != "aux"
+            )
+            print(
+                f"soak {r['seconds'] / 60:.1f} min: RSS growth after the first minute "
+                f"{r['rss_growth_mib']:.2f} MiB (target < 5 MB), every source alive: {alive}, "
+                f"reader reopens: {sum(r['reopens'].values())} (target 0), unreadable SLCAN "
+                f"lines counted {r['bad_input'].get('dvl')} of {r['spoiled_slcan']} spoiled, "
+                f"VPE {r['vpe']} GPS_INPUT {r['gps_input']}, exit code {r['exit_code']}"
+            )
+
+
+if __name__ == "__main__":
+    main()
