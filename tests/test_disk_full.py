@@ -232,3 +232,109 @@ def test_record_ends_cleanly_on_a_full_disk(tmp_path: Path) -> None:
     assert "Traceback" not in stderr
     assert "records not written to disk" in stdout
     SessionReader(out)  # the manifest is intact: a readable session
+
+
+@pytest.mark.slow
+def test_the_service_keeps_sending_positions_while_its_disk_is_full(small_fs: Path) -> None:
+    """companion run with its field log on a 1 MiB tmpfs that fills up mid-run: positions go
+    on, the status and a STATUSTEXT say the log is degraded, and once space is back the log
+    resumes and the session is readable."""
+    import json
+    import socket
+    import threading
+    import time
+    import uuid
+
+    from companion.config import load_config
+    from companion.mavlink.bench_autopilot import BenchAutopilot
+    from companion.service.run import run_service
+    from companion.session.play import play_session
+    from companion.sim.session_out import write_session
+    from companion.sim.simulator import SimConfig, simulate
+
+    tmp = small_fs.parent
+    session = tmp / "sim"
+    write_session(simulate(SimConfig(scenario="s1", duration_s=40.0, seed=4)), session)
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        usbl_port = s.getsockname()[1]
+    link, channel = tmp / "ins-pty", f"full-{uuid.uuid4().hex}"
+    ap = BenchAutopilot()
+    status_path = tmp / "status.json"
+    cfg_path = tmp / "bridge.toml"
+    cfg_path.write_text(f"""
+version = 1
+[sources.ins]
+codec = "vectornav"
+transport = {{ type = "serial", port = "{link}" }}
+[sources.dvl]
+codec = "dvl_can"
+transport = {{ type = "can", interface = "virtual", channel = "{channel}" }}
+[sources.usbl]
+codec = "usbl"
+transport = {{ type = "udp", host = "127.0.0.1", port = {usbl_port} }}
+[engine]
+alpha = 0.8
+[mavlink]
+connection = "udpout:127.0.0.1:{ap.port}"
+outputs = ["vision_position_estimate"]
+[service]
+status_file = "{status_path}"
+status_interval_s = 0.2
+[logging]
+dir = "{small_fs / "logs"}"
+min_free_mib = 0
+[record]
+flush_interval_s = 0.2
+""")
+    stop_play, stop_run = threading.Event(), threading.Event()
+    opened = threading.Event()
+    player = threading.Thread(
+        target=play_session,
+        args=(
+            session,
+            {"ins": f"pty:{link}", "dvl": f"can:virtual:{channel}", "usbl": f"udp:127.0.0.1:{usbl_port}"},
+        ),
+        kwargs={"speed": 2.0, "wait_ready_s": 1.5, "stop_event": stop_play, "on_open": lambda _d: opened.set()},
+    )
+    player.start()
+    assert opened.wait(10)
+    runner = threading.Thread(
+        target=run_service, args=(load_config(cfg_path, env={}),), kwargs={"stop": stop_run}
+    )
+    runner.start()
+
+    def pump(seconds: float) -> dict[str, object]:
+        t_end = time.monotonic() + seconds
+        while time.monotonic() < t_end:
+            ap.pump(time.monotonic())
+            time.sleep(0.01)
+        return dict(json.loads(status_path.read_text()))
+
+    try:
+        st = pump(6.0)
+        assert st["logging"]["state"] == "ok"  # type: ignore[index]
+        vpe_before = ap.counts["VISION_POSITION_ESTIMATE"]
+        filler = _fill(small_fs, 0)  # the disk is full now
+        st = pump(4.0)
+        log_state = st["logging"]
+        assert log_state["state"] == "degraded", log_state  # type: ignore[index]
+        assert sum(log_state["dropped_records"].values()) > 0  # type: ignore[index]
+        vpe_full = ap.counts["VISION_POSITION_ESTIMATE"]
+        assert vpe_full > vpe_before + 20  # positions keep going out (10 Hz)
+        told = "".join(m.text for m in ap.of("STATUSTEXT"))
+        assert "logging ok -> degraded (raw log: write: No space left on device)" in told
+        filler.unlink()  # space again
+        st = pump(5.0)
+        assert st["logging"]["state"] == "ok", st["logging"]  # type: ignore[index]
+        assert ap.counts["VISION_POSITION_ESTIMATE"] > vpe_full + 20
+    finally:
+        stop_play.set()
+        stop_run.set()
+        player.join(10)
+        runner.join(10)
+        ap.close()
+    run_dir = next((small_fs / "logs").iterdir())
+    r = SessionReader(run_dir)
+    assert sum(1 for _ in r.iter_source("ins")) > 0
+    assert len(r.files("ins")) >= 2  # the log went on in a new file after the failure

@@ -100,12 +100,6 @@ class Acquisition:
         """True when every transport has ended for good (the end of a recording)."""
         return len(self._done) == len(self.transports)
 
-    def stop_logging(self) -> None:
-        """Close the field log (disk guard); acquisition and decoding go on."""
-        if self.writer is not None:
-            self.writer.close()
-            self.writer = None
-
     def stop(self) -> None:
         """Stop the readers, close the transports, log what is still queued, close the log."""
         self._stop.set()
