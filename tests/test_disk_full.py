@@ -132,7 +132,7 @@ def test_tmpfs_filled_up_mid_session(small_fs: Path) -> None:
         clock.t += 0.01
         i += 1
     w.close()
-    assert w.writing is False  # closed
+    assert w.closed and not w.writing
     r = SessionReader(d)
     got = list(r.iter_source("ins"))
     assert len(got) + w.dropped == i

@@ -726,7 +726,8 @@ def fuzz_streams(draw: st.DrawFn) -> list[can.Message]:
 
 
 def pieces(raw: bytes) -> list[bytes]:
-    """Split the raw of a DVL frame or INCOMPLETE rejection into its CAN frames."""
+    """Split the raw of a DVL frame or of an INCOMPLETE / IMPLAUSIBLE rejection into its CAN
+    frames."""
     out, i = [], 0
     while i < len(raw):
         n = 4 + LENGTHS[int.from_bytes(raw[i : i + 4], "big")]
@@ -748,8 +749,8 @@ def check_output(msgs: Sequence[can.Message], out: Sequence[Out]) -> None:
         elif isinstance(o, DepthFrame):
             assert math.isfinite(o.depth_m)
             seen.append(o.raw)
-        elif o.reason is RejectReason.INCOMPLETE:
-            seen += pieces(o.raw)
+        elif o.reason in (RejectReason.INCOMPLETE, RejectReason.IMPLAUSIBLE):
+            seen += pieces(o.raw)  # a whole sample's frames (a DVL at an absurd velocity)
         else:
             seen.append(o.raw)
     assert Counter(seen) == Counter(frame_bytes(m) for m in msgs)

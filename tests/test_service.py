@@ -404,4 +404,8 @@ min_free_mib = 1e12
         runner.join(10)
     status = json.loads((tmp_path / "status.json").read_text())
     assert status["sources"]["usbl"]["decoded"] == 1  # still decoding
-    assert list((tmp_path / "logs").iterdir()) == []  # but no field log on a full disk
+    log = status["logging"]
+    assert log["state"] == "degraded" and "paused" in log["reason"]  # and says why
+    assert log["dropped_records"] == {"usbl": 1}  # what the raw log did not take is counted
+    (run_dir,) = list((tmp_path / "logs").iterdir())
+    assert list(SessionReader(run_dir).iter_source("usbl")) == []  # nothing written

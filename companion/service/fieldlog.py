@@ -157,6 +157,7 @@ class FieldLog:
         self.create_error: str | None = None
         self._announced = "off" if run_dir is None else "ok"
         self._reason: str | None = None
+        self._closed: tuple[str, str | None] | None = None
         if run_dir is not None:
             self.estimates = GuardedText(
                 run_dir / "estimates.csv", header=estimates_header, clock=clock
@@ -184,7 +185,7 @@ class FieldLog:
             free = free_mib(self.run_dir)
             if w.paused is None and free < self._min_free:
                 w.pause(f"{free:.0f} MiB free < logging.min_free_mib {self._min_free:g}")
-            elif w.paused not in (None, "closed") and free >= self._min_free + RESUME_MARGIN_MIB:
+            elif w.paused is not None and free >= self._min_free + RESUME_MARGIN_MIB:
                 w.resume()
             w.tick()  # retries a failed writer when its back-off is over
         if self.estimates is not None:
@@ -201,13 +202,16 @@ class FieldLog:
         return out
 
     def state(self) -> tuple[str, str | None]:
-        """(``ok`` | ``degraded`` | ``off``, the reason when degraded)."""
+        """(``ok`` | ``degraded`` | ``off``, the reason when degraded); after :meth:`close`,
+        the state it closed in."""
+        if self._closed is not None:
+            return self._closed
         if self.run_dir is None:
             return "off", None
         if self.writer is None:
             return "degraded", self.create_error or "field log not created"
         w = self.writer
-        if w.paused is not None and w.paused != "closed":
+        if w.paused is not None:
             return "degraded", f"raw log paused: {w.paused}"
         if w.error is not None:
             return "degraded", f"raw log: {w.error}"
@@ -226,7 +230,7 @@ class FieldLog:
             "dir": None if self.run_dir is None else str(self.run_dir),
             "state": state,
             "reason": reason,
-            "paused": self.writer is not None and self.writer.paused not in (None, "closed"),
+            "paused": reason is not None and reason.startswith("raw log paused"),
         }
         w = self.writer
         if w is not None:
@@ -242,7 +246,9 @@ class FieldLog:
         return out
 
     def close(self) -> None:
+        state = self.state()
         if self.estimates is not None:
             self.estimates.close()
         if self.writer is not None:
             self.writer.close()
+        self._closed = state

@@ -384,6 +384,8 @@ class SessionWriter:
         self.first_error: str | None = None
         self.failures = 0
         self.paused: str | None = None
+        #: True after :meth:`close` (later records are counted as dropped).
+        self.closed = False
         self._retry_at: float | None = None
         self._retry_delay = RETRY_FIRST_S
         self._next_index: dict[str, int] = dict.fromkeys(self._sources, 1)
@@ -391,8 +393,8 @@ class SessionWriter:
     # -- state -------------------------------------------------------------------------------
     @property
     def writing(self) -> bool:
-        """True while records reach the files (not degraded, not paused)."""
-        return self.error is None and self.paused is None
+        """True while records reach the files (not degraded, not paused, not closed)."""
+        return self.error is None and self.paused is None and not self.closed
 
     @property
     def dropped(self) -> int:
@@ -445,7 +447,7 @@ class SessionWriter:
 
     def pause(self, reason: str) -> None:
         """Stop writing on purpose (records are counted as dropped) until :meth:`resume`."""
-        if self.paused is None:
+        if self.paused is None and not self.closed:
             self.paused = reason
             self._sync_all()
             if self.error is None:
@@ -453,7 +455,7 @@ class SessionWriter:
 
     def resume(self) -> None:
         """Write again after :meth:`pause` (into the next file of each source)."""
-        if self.paused is not None:
+        if self.paused is not None and not self.closed:
             self.paused = None
             if self.error is None:
                 self._reopen()
@@ -463,7 +465,7 @@ class SessionWriter:
         self.dropped_bytes[source] += payload_bytes
 
     def _writable(self) -> bool:
-        if self.paused is not None:
+        if self.paused is not None or self.closed:
             return False
         if self.error is not None:
             if self._retry_at is None or self._clock() < self._retry_at:
@@ -572,7 +574,7 @@ class SessionWriter:
     def close(self) -> None:
         """Flush, fsync and close every file (a failure is counted, never raised). Records
         written after this are counted as dropped."""
-        if self.paused == "closed":
+        if self.closed:
             return
         if self._sync_all():
             for f in self._files.values():
@@ -584,7 +586,7 @@ class SessionWriter:
                         break
         self._close_files()
         self._fsyncer.stop()
-        self.paused = "closed"
+        self.closed = True
         self._retry_at = None
 
     def __enter__(self) -> SessionWriter:
