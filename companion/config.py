@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import math
 import os
 import re
 import tomllib
@@ -67,7 +68,6 @@ class BundledEngine:
 
     model: str
     fusion: Path
-    output_var_scale: float = 1.0
 
     @property
     def name(self) -> str:
@@ -77,13 +77,12 @@ class BundledEngine:
 
 #: THE default engine, chosen here and nowhere else (``companion run``, ``replay --mavlink``,
 #: ``demo`` and the example config all follow it): dead reckoning + our adaptive, gated fusion
-#: weight, fitted with ``companion calibrate`` on the simulator's paper preset, and the factor
-#: on its covariance that makes what is sent consistent (mean NEES 1 on the same training
-#: trajectories, ``bench/fit_output_scale.py``); ``companion/data/README.md`` says how each was
-#: fitted. To ship a better engine, put its files in ``companion/data/`` and change this line.
-BUNDLED = BundledEngine(
-    model=DEAD_RECKONING, fusion=DATA_DIR / "default_fusion.json", output_var_scale=1.40
-)
+#: weight, fitted with ``companion calibrate`` on the simulator's paper preset; its calibration
+#: file also carries the reported-variance scale (``output_var_scale``) fitted on the
+#: calibration's held-out folds (``bench/fit_output_scale.py``); ``companion/data/README.md``
+#: says how each was fitted. To ship a better engine, put its files in ``companion/data/`` and
+#: change this line.
+BUNDLED = BundledEngine(model=DEAD_RECKONING, fusion=DATA_DIR / "default_fusion.json")
 #: The bundled calibration file (kept as a name of its own for callers that need the file).
 BUNDLED_FUSION = BUNDLED.fusion
 
@@ -124,9 +123,9 @@ class EngineConfig:
     intervals, at least 1 s). ``correction_tau_s``: time constant (s) with which a fix's
     correction is spread over the following outputs (0: sent at once);
     ``reset_jump_m``: a pending correction larger than this is sent at once as a deliberate
-    jump (reset_counter bumped) instead (:mod:`companion.service.continuity`).
-    ``output_var_scale``: factor on the estimator's covariance in what is sent, unset: the
-    bundled engine's fitted factor when it runs the bundled calibration, else 1.
+    jump (reset_counter bumped) instead (:mod:`companion.service.continuity`). The factor on
+    the estimator's reported covariance is the fusion option ``output_var_scale`` (the
+    calibration's, overridable in ``[engine]`` like any option).
     """
 
     model: str = BUNDLED_CHOICE
@@ -138,16 +137,17 @@ class EngineConfig:
     max_sigma_m: float = opt(50.0, lo=0.0, lo_open=True)
     correction_tau_s: float = opt(1.0, lo=0.0, hi=60.0)
     reset_jump_m: float = opt(5.0, lo=0.0, lo_open=True)
-    output_var_scale: float | None = opt(None, lo=0.0, lo_open=True, hi=100.0)
 
 
 @dataclass(frozen=True)
 class ServiceConfig:
-    """``[service]``: status output and per-source staleness limits (seconds)."""
+    """``[service]``: status output, per-source staleness limits (seconds), and the share of
+    rejected inputs (of a source's last 200) at which its health turns ``degraded``."""
 
     status_interval_s: float = opt(1.0, lo=0.0, lo_open=True)
     status_file: str | None = None
     stale_after_s: Mapping[str, float] = opt(lo=0.0, lo_open=True, default_factory=dict)
+    degraded_reject_share: float = opt(0.05, lo=0.0, lo_open=True, hi=1.0)
 
 
 @dataclass(frozen=True)
@@ -173,6 +173,19 @@ class Config:
     service: ServiceConfig = ServiceConfig()
     logging: LoggingConfig = LoggingConfig()
 
+    def error(self, err: ConfigError | str) -> ConfigError:
+        """A problem found after loading (a log directory that cannot be made, a port in use)
+        as a ConfigError located like the loader's: ``FILE:LINE: key: message`` when the
+        message starts with a dotted key of this file."""
+        msg = str(err)
+        if msg.startswith(f"{self.path}:"):
+            return ConfigError(msg)
+        try:
+            text = Path(self.path).read_text(encoding="utf-8")
+        except (OSError, UnicodeDecodeError):
+            text = ""
+        return _Located(self.path, text).error(msg)
+
 
 # --------------------------------------------------------------------------------------------
 # Engine precedence
@@ -194,7 +207,6 @@ class EngineSetup:
     method: str
     notes: tuple[str, ...] = ()
     default: bool = False
-    output_var_scale: float = 1.0
 
     @property
     def name(self) -> str:
@@ -289,13 +301,7 @@ def resolve_engine(cfg: EngineConfig) -> EngineSetup:
         differs.extend(f"engine.{k} = {v!r}" for k, v in explicit.items())
     elif overridden:
         differs.append(f"{', '.join('engine.' + k for k in overridden)} overridden")
-    bundled = not differs
-    scale = BUNDLED.output_var_scale if bundled else 1.0
-    if cfg.output_var_scale is not None:
-        if cfg.output_var_scale != scale:
-            differs.append(f"engine.output_var_scale = {cfg.output_var_scale:g} (not {scale:g})")
-        scale = cfg.output_var_scale
-    setup = EngineSetup(model, params, options, fusion, method, output_var_scale=scale)
+    setup = EngineSetup(model, params, options, fusion, method)
     if differs:
         notes.insert(
             0,
@@ -431,8 +437,12 @@ def _source(name: str, table: Any, base: Path) -> SourceSpec | None:
     clock = dict(table.get("clock", {}))
     parse_table(ClockConfig, clock, f"{prefix}.clock")
     latency = table.get("latency_s", 0.0)
-    if isinstance(latency, bool) or not isinstance(latency, int | float) or not latency >= 0:
-        raise ConfigError(f"{prefix}.latency_s: must be a number >= 0, got {latency!r}")
+    if (
+        isinstance(latency, bool)
+        or not isinstance(latency, int | float)
+        or not 0 <= float(latency) < math.inf
+    ):
+        raise ConfigError(f"{prefix}.latency_s: must be a finite number >= 0, got {latency!r}")
     extra = dict(table.get("extra", {}))
     if "sonar_fix" in extra:
         from drivers.sonar import SonarFixConfig

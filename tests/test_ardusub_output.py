@@ -5,6 +5,7 @@ decoded there and read as ArduPilot reads it (issue 14's acceptance, on a 120-s 
 
 from __future__ import annotations
 
+import itertools
 import math
 import socket
 import threading
@@ -162,7 +163,7 @@ def test_a_jump_that_is_the_truth_bumps_the_reset_counter(dive: Path, tmp_path: 
     assert a.resets >= 1 and a.max_step_ratio <= 3.0
     bumped = [
         math.hypot(b.north_m - p.north_m, b.east_m - p.east_m)
-        for p, b in zip(vpe, vpe[1:], strict=False)
+        for p, b in itertools.pairwise(vpe)
         if b.reset_counter != p.reset_counter
     ]
     assert max(bumped) > 3 * a.median_sigma_m  # the jump was real, and announced

@@ -13,8 +13,6 @@ from companion.service.continuity import (
     ContinuitySettings,
     CorrectionSpreader,
     ResetReason,
-    fit_var_scale,
-    output_nees,
     worst_axis_sigma,
 )
 
@@ -104,28 +102,6 @@ def test_steps_stay_within_the_sent_sigma(tau_s: float, seed: int) -> None:
         assert correction_step <= out.sigma_m + 1e-12
         assert math.hypot(x[0] - out.north_m, x[1] - out.east_m) <= out.sigma_m + 1e-12
         prev = out
-
-
-def test_nees_and_the_fitted_factor() -> None:
-    # NEES of one output: e^T (s P + r r^T)^-1 e.
-    assert output_nees((0.2, 0.0), P, (0.0, 0.0), 1.0) == pytest.approx(1.0)
-    assert output_nees((0.2, 0.0), P, (0.0, 0.0), 4.0) == pytest.approx(0.25)
-    assert output_nees((0.0, 0.3), P, (0.3, 0.0), 1.0) == pytest.approx(1.0)
-    # Errors drawn from 1.7 P, with known pending corrections: the factor comes back.
-    rng = random.Random(3)
-    errors, covs, pendings = [], [], []
-    for _ in range(20_000):
-        s = rng.uniform(0.1, 1.0)
-        cov = ((s * s, 0.0), (0.0, 0.3 * s * s))
-        r = (rng.uniform(-0.3, 0.3) * s, 0.0)
-        # output error = estimator error (N(0, 1.7 P)) minus the known pending part
-        e = (rng.gauss(0, math.sqrt(1.7) * s) - r[0], rng.gauss(0, math.sqrt(1.7 * 0.3) * s))
-        errors.append(e)
-        covs.append(cov)
-        pendings.append(r)
-    assert fit_var_scale(errors, covs, pendings) == pytest.approx(1.7, rel=0.05)
-    with pytest.raises(ValueError):
-        fit_var_scale([], [], [])
 
 
 def test_worst_axis_sigma() -> None:

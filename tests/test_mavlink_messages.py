@@ -311,7 +311,8 @@ def test_vision_covariance_layout_and_what_ardupilot_reads() -> None:
     sq = vision_covariance(s, 0.05, PosErrRule.SQRT)
     assert math.sqrt(sq[0] + sq[6] + sq[11]) == pytest.approx(sigma)
     # The variances sent as they are (the old layout): ArduPilot 4.5 reads 1.02 m, not 0.925.
-    assert (0.81**2 + 0.64**2 + 0.0004**2) ** (1 / 3) == pytest.approx(1.0214, abs=1e-4)
+    as_is = (0.81**2 + 0.64**2 + 0.0004**2) ** (1 / 3)
+    assert as_is == pytest.approx(1.0214, abs=1e-4)
     assert sigma == pytest.approx(0.9253, abs=1e-4)
 
 

@@ -28,7 +28,9 @@ import pytest
 
 from companion.config import EngineConfig, load_config
 from companion.mavlink.bench_autopilot import BenchAutopilot
+from companion.mavlink.config import PosErrRule
 from companion.mavlink.geo import ardupilot_ne
+from companion.mavlink.messages import ardupilot_errors
 from companion.service.run import replay_to_mavlink, run_service
 from companion.session.format import SessionReader
 from companion.sim.session_out import write_session
@@ -52,12 +54,14 @@ def session(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return out
 
 
-def _replay(session: Path, ap: BenchAutopilot, **kw: Any) -> tuple[Any, list[Any]]:
+def _replay(
+    session: Path, ap: BenchAutopilot, engine: EngineConfig | None = None, **kw: Any
+) -> tuple[Any, list[Any]]:
     sols: list[Any] = []
     bridge = replay_to_mavlink(
         session,
         f"udpout:127.0.0.1:{ap.port}",
-        engine_cfg=EngineConfig(alpha=0.8, beta=0.5),
+        engine_cfg=engine or EngineConfig(alpha=0.8, beta=0.5),
         on_record=ap.pump,
         on_solution=sols.append,
         mavlink_overrides=OUTPUTS,
@@ -102,7 +106,9 @@ def test_origin_not_set_we_send_ours_and_messages_match_the_estimate(session: Pa
         s = by_t[m.usec]
         n, e = ardupilot_ne(vehicle, *frame.to_geodetic(s.north_m, s.east_m))
         assert abs(m.x - n) < 1e-3 and abs(m.y - e) < 1e-3
-        assert m.covariance[0] == pytest.approx(s.covariance_ned_m2[0][0], rel=1e-6)
+        # ArduPilot's posErr (cbrt(c0^2 + c6^2 + c11^2)) is the solution's horizontal sigma.
+        pos_err, _ = ardupilot_errors(m.covariance, PosErrRule.CBRT)
+        assert pos_err == pytest.approx(s.horizontal_sigma_m, rel=1e-5)
     # Rates in session time, within 10 % of the configured ones.
     t_first = min(s.t_valid_s for s in sols)
     span = max(s.t_valid_s for s in sols) - t_first
@@ -143,14 +149,17 @@ def test_stale_dvl_turns_into_growing_uncertainty_not_zero_deltas(
     keep = [ln for ln in lines if not gap[0] <= float(ln[1 : ln.index(")")]) < gap[1]]
     assert len(keep) < len(lines)
     log.write_text("".join(keep))
+    # correction_tau_s = 0: what is sent is the estimate itself (no correction being spread),
+    # so a position that holds is visible as zero steps.
+    engine = EngineConfig(alpha=0.8, beta=0.5, correction_tau_s=0.0)
     ap = BenchAutopilot()
     try:
-        _bridge, sols = _replay(cut, ap)
+        _bridge, sols = _replay(cut, ap, engine)
     finally:
         ap.close()
     ap0 = BenchAutopilot()
     try:
-        _b0, sols0 = _replay(session, ap0)
+        _b0, sols0 = _replay(session, ap0, engine)
     finally:
         ap0.close()
 
@@ -404,4 +413,8 @@ min_free_mib = 1e12
         runner.join(10)
     status = json.loads((tmp_path / "status.json").read_text())
     assert status["sources"]["usbl"]["decoded"] == 1  # still decoding
-    assert list((tmp_path / "logs").iterdir()) == []  # but no field log on a full disk
+    log = status["logging"]
+    assert log["state"] == "degraded" and "paused" in log["reason"]  # and says why
+    assert log["dropped_records"] == {"usbl": 1}  # what the raw log did not take is counted
+    (run_dir,) = list((tmp_path / "logs").iterdir())
+    assert list(SessionReader(run_dir).iter_source("usbl")) == []  # nothing written

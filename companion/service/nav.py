@@ -63,7 +63,6 @@ class NavSettings:
     max_sigma_m: float = 50.0
     reset_jump_m: float = 5.0
     correction_tau_s: float = 1.0
-    output_var_scale: float = 1.0
 
 
 class _LostAwareStepper:
@@ -225,11 +224,11 @@ class NavCore:
         return self._solution(f, est, self.output)
 
     def _cov2(self, est: Estimate) -> tuple[tuple[float, float], tuple[float, float]]:
-        """The estimate's north/east covariance (the engine keeps it diagonal) times
-        ``output_var_scale``: what the output's uncertainty starts from."""
-        k = self.settings.output_var_scale
+        """The estimate's north/east covariance as the engine reports it (diagonal, already
+        times the fusion option ``output_var_scale``): what the output's uncertainty starts
+        from."""
         vn, ve = est.variance_ne_m2
-        return ((k * vn, 0.0), (0.0, k * ve))
+        return ((vn, 0.0), (0.0, ve))
 
     def _truth(self, prior: Estimate) -> ResetReason | None:
         """Whether this step's correction is a jump that is the truth (see continuity)."""

@@ -256,6 +256,11 @@ def restamp_time_of_day(line: bytes, new_time: Callable[[float], float]) -> byte
 
 
 def _discard_detail(d: Discard) -> str:
+    if d.fragments > 1:
+        return (
+            f"garbage run of {len(d.data)} bytes in {d.fragments} pieces (noise, cut or "
+            "over-long sentences) with no complete sentence between them"
+        )
     if d.reason is RejectReason.GARBAGE:
         return f"{len(d.data)} bytes outside any '$' sentence"
     if d.reason is RejectReason.TRUNCATED:
