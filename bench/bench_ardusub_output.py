@@ -28,6 +28,37 @@ from typing import Any
 import numpy as np
 
 
+def offline(session: Path) -> None:
+    """The same engine run offline on the same session, scored as ``companion evaluate``
+    scores the online estimators (its 20 Hz rows against the session's RTK reference), and
+    dead reckoning alone (alpha = 1) beside it."""
+    import dataclasses
+
+    from calib.alpha_beta import load_calibration
+    from calib.blend import FusionParams
+    from companion.config import BUNDLED
+    from companion.fusion.engine import replay_trajectory
+    from companion.research.table import build_table
+    from models.dead_reckoning import DeadReckoning
+
+    traj, _ = build_table(session, name=session.name)
+    cal = load_calibration(BUNDLED.fusion)
+    pred = DeadReckoning().predict(traj.x)
+    ok = np.all(np.isfinite(traj.truth_ne), axis=1)
+    for label, params, opts in (
+        ("bundled engine offline", cal.params, cal.options),
+        (
+            "dead reckoning offline",
+            FusionParams(1.0, cal.params.beta),
+            dataclasses.replace(cal.options, adaptive_alpha=False),
+        ),
+    ):
+        fr = replay_trajectory(traj, pred, params, opts)
+        e = fr.positions_ne_m[ok] - traj.truth_ne[ok]
+        rmse = math.sqrt(float(np.mean(np.sum(e**2, axis=1))))
+        print(f"  {label:<24} RMSE {rmse:.3f} m vs the RTK reference ({int(ok.sum())} rows)")
+
+
 def main() -> None:
     from companion.config import EngineConfig
     from companion.mavlink.bench_autopilot import BenchAutopilot, assess_track
@@ -107,6 +138,7 @@ def main() -> None:
         f"  engine estimate (before the output) RMSE {math.sqrt(float(np.mean(e**2))):.3f} m, "
         f"beyond 3 sigma of its own covariance {100 * float(np.mean(e > 3 * s)):.2f} %"
     )
+    offline(session)
     m = st["mavlink"]
     for name, lat in m["latency_ms"].items():
         print(

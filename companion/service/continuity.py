@@ -163,4 +163,3 @@ class CorrectionSpreader:
         if reason is not None:
             self.resets[reason.value] = self.resets.get(reason.value, 0) + 1
         return SmoothedOutput(n - rn, e - re, c, (rn, re), reason is not None, reason)
-
