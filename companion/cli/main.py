@@ -22,6 +22,7 @@ from companion.cli.research_cmds import add_calibrate, add_evaluate, add_train
 from companion.cli.service_cmds import add_run, add_status
 from companion.cli.session_cmds import add_export, add_inspect, add_play, add_record, add_replay
 from companion.cli.simulate import add_simulate
+from companion.cli.smooth_cmds import add_smooth
 from drivers.errors import CompanionError
 
 Handler = Callable[[argparse.Namespace], int]
@@ -56,6 +57,7 @@ SUBCOMMANDS: tuple[Callable[[Any], None], ...] = (
     add_train,
     add_calibrate,
     add_evaluate,
+    add_smooth,
     add_run,
     add_status,
 )

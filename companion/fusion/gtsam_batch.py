@@ -106,12 +106,14 @@ def smooth_batch(
     prediction: Prediction | FloatArray | None = None,
     *,
     max_rounds: int = 10,
+    covariance: bool = True,
 ) -> BatchRun:
     """Smooth a whole trajectory (see the module docstring).
 
     ``prediction``: the propagation model's increments (default dead reckoning). Fixes are
-    attached at arrival time minus ``*_latency_s``. Raises EstimatorError on a shape mismatch,
-    ConfigError if ``max_rounds < 1``.
+    attached at arrival time minus ``*_latency_s``. ``covariance=False`` skips the marginals
+    (NaN covariances; for tuning). Raises EstimatorError on a shape mismatch, ConfigError if
+    ``max_rounds < 1``.
     """
     if max_rounds < 1:
         raise ConfigError(f"smooth_batch: max_rounds must be >= 1, got {max_rounds}")
@@ -210,17 +212,19 @@ def smooth_batch(
     else:
         values = _solve(graph_with(prm.robust_kernel), values)
 
-    final = graph_with(prm.robust_kernel)
-    try:
-        marg = gtsam.Marginals(final, values)
-    except RuntimeError as e:
-        raise EstimatorError(f"smooth_batch: marginals failed ({e})") from e
+    marg = None
+    if covariance:
+        try:
+            marg = gtsam.Marginals(graph_with(prm.robust_kernel), values)
+        except RuntimeError as e:
+            raise EstimatorError(f"smooth_batch: marginals failed ({e})") from e
     pos = np.empty((n, 2))
-    cov = np.empty((n, 2, 2))
+    cov = np.full((n, 2, 2), np.nan)
     cal = np.empty((n, 2))
     for i in range(1, n + 1):
         pos[i - 1] = values.atPoint2(X(i))
-        cov[i - 1] = marg.marginalCovariance(X(i))
+        if marg is not None:
+            cov[i - 1] = marg.marginalCovariance(X(i))
         cal[i - 1] = calibration_of(np.asarray(values.atPoint2(C(int(epoch[i])))))
 
     counts: Counter[str] = Counter()
@@ -250,3 +254,9 @@ def smooth_batch(
     return BatchRun(
         pos, cov, cal, tuple(verdicts), dict(counts), rounds, time.perf_counter() - started
     )
+
+
+def batch_positions(traj: Trajectory, params: SmootherParams, pred: Prediction) -> FloatArray:
+    """The batch smoother's track (the tuning runner for post-mission parameters:
+    ``tune_fixed_lag(..., runner=batch_positions)``)."""
+    return smooth_batch(traj, params, pred, covariance=False).positions_ne_m

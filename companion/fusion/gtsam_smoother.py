@@ -43,11 +43,13 @@ from __future__ import annotations
 
 import bisect
 import dataclasses
+import json
 import math
 import time
 from collections import Counter, deque
-from collections.abc import Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import gtsam
@@ -69,6 +71,7 @@ DOWNWEIGHTED = "downweighted"
 
 _I2 = np.eye(2)
 _I2.setflags(write=False)
+_UNIT2 = gtsam.noiseModel.Unit.Create(2)
 
 
 @dataclass(frozen=True)
@@ -85,7 +88,7 @@ class SmootherParams(FixGateSettings):
     level of the post-mission outlier rejection (2 dof). Raises ConfigError on a bad value.
     """
 
-    lag_s: float = 5.0
+    lag_s: float = 2.0
     calib_period_s: float = 1.0
     q_position_m2ps: float = 1e-3
     default_process_var_m2ps: float = 1e-3
@@ -100,7 +103,7 @@ class SmootherParams(FixGateSettings):
     init_position_var_m2: float = 0.01
     init_scale_sigma: float = 0.05
     init_bias_sigma_rad: float = math.radians(5.0)
-    relinearize_threshold_m: float = 0.01
+    relinearize_threshold_m: float = 0.1
     gate_probability: float = 0.999
 
     def __post_init__(self) -> None:
@@ -156,25 +159,31 @@ def motion_covariance(
 ) -> FloatArray:
     """``Q_i`` (2, 2) of one step: the model's variance (per axis (2,) or (2, 2); the default
     rate x dt when None or not finite) plus ``q_position_m2ps dt``."""
-    if variance is None:
-        q = params.default_process_var_m2ps * dt_s * _I2
-    else:
+    qp = params.q_position_m2ps * dt_s
+    if variance is not None:
         v = np.asarray(variance, dtype=np.float64)
-        q = np.diag(v) if v.shape == (2,) else np.array(v)
-        if q.shape != (2, 2):
+        if v.shape == (2,):
+            if math.isfinite(v[0]) and math.isfinite(v[1]):
+                return np.array([[v[0] + qp, 0.0], [0.0, v[1] + qp]])
+        elif v.shape == (2, 2):
+            if np.all(np.isfinite(v)):
+                return np.asarray(v + qp * _I2, dtype=np.float64)
+        else:
             raise EstimatorError(f"increment covariance must be (2,) or (2, 2), got {v.shape}")
-        if not np.all(np.isfinite(q)):
-            q = params.default_process_var_m2ps * dt_s * _I2
-    return np.asarray(q + params.q_position_m2ps * dt_s * _I2, dtype=np.float64)
+    q = params.default_process_var_m2ps * dt_s + qp
+    return np.array([[q, 0.0], [0.0, q]])
 
 
 def _whitener(cov: FloatArray) -> FloatArray:
-    """``W`` with ``W cov W^T = I`` (inverse Cholesky factor); EstimatorError if not PD."""
-    try:
-        chol = np.linalg.cholesky(0.5 * (cov + cov.T))
-    except np.linalg.LinAlgError as e:
-        raise EstimatorError(f"covariance is not positive definite: {cov.tolist()}") from e
-    return np.asarray(np.linalg.inv(chol), dtype=np.float64)
+    """``W`` with ``W cov W^T = I``: the inverse of the 2x2 Cholesky factor ``L`` (closed form,
+    this runs at 20 Hz). Raises EstimatorError if ``cov`` is not positive definite."""
+    a, b, d = float(cov[0, 0]), 0.5 * float(cov[0, 1] + cov[1, 0]), float(cov[1, 1])
+    if not (a > 0 and a * d - b * b > 0 and math.isfinite(a * d)):
+        raise EstimatorError(f"covariance is not positive definite: {np.asarray(cov).tolist()}")
+    l11 = math.sqrt(a)
+    l21 = b / l11
+    l22 = math.sqrt(d - l21 * l21)
+    return np.array([[1.0 / l11, 0.0], [-l21 / (l11 * l22), 1.0 / l22]])
 
 
 def motion_factor(
@@ -193,7 +202,7 @@ def motion_factor(
     linear). A non-finite ``d_ne`` (lost propagation) gives ``x_i - x_{i-1} ~ N(0, cov)``.
     """
     w = _whitener(cov)
-    unit = gtsam.noiseModel.Unit.Create(2)
+    unit = _UNIT2
     lin = gtsam.Values()
     lin.insert(X(i - 1), lin_prev)
     lin.insert(X(i), lin_cur)
@@ -583,16 +592,27 @@ def params_from(theta: FloatArray, base: SmootherParams) -> SmootherParams:
     )  # fmt: skip
 
 
+#: A smoother run for tuning: (trajectory, parameters, prediction) -> positions (N, 2).
+Runner = Callable[[Trajectory, SmootherParams, Prediction], FloatArray]
+
+
+def online_positions(traj: Trajectory, params: SmootherParams, pred: Prediction) -> FloatArray:
+    """The fixed-lag smoother's online output (the tuning runner of :func:`tune_fixed_lag`)."""
+    return run_fixed_lag(traj, params, pred, covariance=False).positions_ne_m
+
+
 class _Objective:
-    """Mean over folds of the pooled validation RMSE of the online output."""
+    """Mean over folds of the pooled validation RMSE of ``runner``'s positions."""
 
     def __init__(
         self,
         folds: Sequence[Sequence[tuple[Trajectory, Prediction]]],
         base: SmootherParams,
+        runner: Runner,
     ) -> None:
         self.folds = folds
         self.base = base
+        self.runner = runner
 
     def fold_scores(self, theta: FloatArray) -> list[float]:
         params = params_from(theta, self.base)
@@ -600,7 +620,7 @@ class _Objective:
         for fold in self.folds:
             sse, n = 0.0, 0
             for traj, pred in fold:
-                est = run_fixed_lag(traj, params, pred, covariance=False).positions_ne_m
+                est = self.runner(traj, params, pred)
                 ok = np.all(np.isfinite(traj.truth_ne), axis=1)
                 err = est[ok] - traj.truth_ne[ok]
                 sse += float(np.sum(err**2)) if np.all(np.isfinite(err)) else math.inf
@@ -622,14 +642,15 @@ def tune_fixed_lag(
     bounds: Sequence[tuple[float, float]] | None = None,
     maxiter: int = 6,
     popsize: int = 3,
+    runner: Runner = online_positions,
 ) -> SmootherTuneResult:
     """Tune the smoother's noise (log10 of :data:`TUNED`) by differential evolution on K folds.
 
     As :func:`companion.fusion.ekf.tune_ekf`: the objective is the mean over folds of the pooled
-    RMSE of the online output on each fold's held-out trajectories. Only the trajectories given
-    are used (pass training trajectories only). ``predictions``: one per trajectory (default
-    dead reckoning). Raises ConfigError on a bad split or bounds, EstimatorError if a fold has
-    no reference rows.
+    RMSE of ``runner``'s positions (default: the online output; the batch smoother passes its
+    own) on each fold's held-out trajectories. Only the trajectories given are used (pass
+    training trajectories only). ``predictions``: one per trajectory (default dead reckoning).
+    Raises ConfigError on a bad split or bounds, EstimatorError if a fold has no reference rows.
     """
     started = time.perf_counter()
     prm = base if base is not None else SmootherParams()
@@ -654,7 +675,7 @@ def tune_fixed_lag(
         raise ConfigError(
             f"tune_fixed_lag: need {len(TUNED)} bounds ({', '.join(n for n, _ in TUNED)})"
         )
-    objective = _Objective(fold_data, prm)
+    objective = _Objective(fold_data, prm, runner)
     found = run_de(
         objective, b, seed=seed, maxiter=maxiter, popsize=popsize, tol=1e-3, polish=False
     )
@@ -668,3 +689,49 @@ def tune_fixed_lag(
         seed=seed,
         folds=split,
     )
+
+
+# --------------------------------------------------------------------------------------------
+# Parameter files
+# --------------------------------------------------------------------------------------------
+PARAMS_FORMAT = "companion-smoother-params"
+PARAMS_VERSION = 1
+
+
+def save_params(
+    path: str | Path, params: SmootherParams, info: Mapping[str, object] | None = None
+) -> Path:
+    """Write ``params`` (and what they were fitted on, ``info``) as JSON; returns the path."""
+    out = Path(path)
+    doc = {
+        "format": PARAMS_FORMAT,
+        "version": PARAMS_VERSION,
+        "params": params.to_dict(),
+        "info": dict(info or {}),
+    }
+    out.write_text(json.dumps(doc, indent=2, sort_keys=True) + "\n", encoding="utf-8")
+    return out
+
+
+def load_params(path: str | Path) -> SmootherParams:
+    """Read a file of :func:`save_params`. Raises ConfigError naming the file if it is
+    missing, not JSON, of another format or a newer version, or has a bad parameter."""
+    p = Path(path)
+    try:
+        doc = json.loads(p.read_text(encoding="utf-8"))
+    except OSError as e:
+        raise ConfigError(f"{p}: cannot read smoother parameters ({e.strerror or e})") from e
+    except json.JSONDecodeError as e:
+        raise ConfigError(f"{p}: not JSON ({e.msg}, line {e.lineno})") from e
+    if not isinstance(doc, dict) or doc.get("format") != PARAMS_FORMAT:
+        raise ConfigError(f"{p}: not a {PARAMS_FORMAT} file")
+    version = doc.get("version")
+    if not isinstance(version, int) or version > PARAMS_VERSION:
+        raise ConfigError(f"{p}: version {version!r} is not supported (<= {PARAMS_VERSION})")
+    params = doc.get("params")
+    if not isinstance(params, dict):
+        raise ConfigError(f"{p}: no 'params' object")
+    try:
+        return SmootherParams.from_dict(params)
+    except ConfigError as e:
+        raise ConfigError(f"{p}: {e}") from None
