@@ -300,3 +300,16 @@ def test_batch_beats_online_and_rejects_outliers() -> None:
     assert 0.5 < c.mean_nees < 4.0
     with pytest.raises(ConfigError, match="max_rounds"):
         smooth_batch(traj, TRUE, max_rounds=0)
+
+
+def test_deferred_updates_give_the_same_online_output() -> None:
+    """covariance=False defers iSAM2 updates between fixes; the mean is the same prediction
+    (exactly when every factor is linear, to the relinearisation threshold otherwise)."""
+    traj, _ = synth(600, outliers=2, seed=8, latency_steps=5)
+    for kernel, tol in (("none", 1e-9), ("cauchy", TRUE.relinearize_threshold_m)):
+        prm = dataclasses.replace(TRUE, robust_kernel=kernel)
+        eager = run_fixed_lag(traj, prm, covariance=True)
+        lazy = run_fixed_lag(traj, prm, covariance=False)
+        assert np.all(np.isnan(lazy.covariance_ne_m2))
+        assert np.abs(eager.positions_ne_m - lazy.positions_ne_m).max() <= tol
+        assert eager.counts == lazy.counts

@@ -68,6 +68,8 @@ from models.trajectory import Trajectory, has_fix
 ROBUST_KERNELS: tuple[str, ...] = ("huber", "cauchy", "none")
 #: Count key suffix of a fix used with a robust weight (whitened residual > robust_k).
 DOWNWEIGHTED = "downweighted"
+#: Most estimates answered from the prediction before the queued steps are sent to iSAM2.
+MAX_DEFERRED_STEPS = 20
 
 _I2 = np.eye(2)
 _I2.setflags(write=False)
@@ -324,6 +326,7 @@ class FixedLagSmoother:
         self._values = gtsam.Values()
         self._stamps: dict[Any, float] = {}  # key -> time (s); Any: GTSAM's Key protocol
         self._fixes: list[_PendingFix] = []
+        self._deferred = 0  # estimates answered without an update since the last one
         self._counts: Counter[str] = Counter()
         self._step = 0
         self._t_s = float(t0_s)
@@ -430,9 +433,17 @@ class FixedLagSmoother:
 
     def estimate(self, *, covariance: bool = True) -> SmootherEstimate:
         """Update the smoother with what :meth:`step`/:meth:`fix` queued (one iSAM2 update) and
-        return the current state; ``covariance=False`` skips the marginal (returns the last
-        one computed)."""
-        if self._graph.size() or self._values.size():
+        return the current state.
+
+        ``covariance=False`` skips the marginal (the last one computed is returned) and, while
+        no fix is queued, defers the update (at most :data:`MAX_DEFERRED_STEPS` steps): the mean
+        is then exactly the prediction ``x_{i-1} + D_i c`` from the last update, because a new
+        state whose only factor is its motion factor moves no other state.
+        """
+        deferrable = not covariance and not self._fixes and self._deferred < MAX_DEFERRED_STEPS
+        if deferrable:
+            self._deferred += 1
+        elif self._graph.size() or self._values.size():
             self._flush()
         if covariance:
             self._cov = np.asarray(self._smoother.marginalCovariance(X(self._step)))
@@ -462,6 +473,7 @@ class FixedLagSmoother:
         return self._first + k
 
     def _flush(self) -> None:
+        self._deferred = 0
         self._smoother.update(self._graph, self._values, self._stamps)
         self._graph = gtsam.NonlinearFactorGraph()
         self._values = gtsam.Values()
