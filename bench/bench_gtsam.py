@@ -5,8 +5,10 @@ Run:  .venv/bin/python bench/bench_gtsam.py [--session DIR] [--params FILE] [--r
 Without ``--session`` a 120 s dive (the demo's: scenario s1, 0.3 m, seed 1; USBL ~1 Hz, sonar
 ~0.7 Hz) is simulated into a temporary directory and decoded through the drivers. Each 20 Hz
 tick is what the service would do: ``step`` (one motion factor, a calibration epoch every
-second), ``fix`` for each fix that arrived during the tick, ``estimate`` (one iSAM2 update,
-the current state and its 2x2 marginal covariance).
+second), ``fix`` for each fix that arrived during the tick, ``estimate`` (the current state
+and its 2x2 covariance). The smoother sends its queued factors to iSAM2 in one update when a
+fix is queued (or 20 steps are), and answers the other ticks with the exact prediction from
+its last update (see ``FixedLagSmoother.estimate``), so the "fix tick" lines carry the update.
 
 The floor is measured in the same run, interleaved tick by tick so that both see the same
 load: a bare :class:`gtsam.IncrementalFixedLagSmoother` with the same lag and iSAM2 settings,
@@ -130,6 +132,7 @@ def run(session: Path, params_path: str | None, repeat: int) -> int:
             print(f"  smoother  wall  all      {_stats(wall[keep])}")
             print(f"  smoother  wall  fix tick {_stats(wall[fx])}   ({int(fx.sum())} ticks)")
             print(f"  smoother  cpu   all      {_stats(cpu[keep])}")
+            print(f"  smoother  cpu   fix tick {_stats(cpu[fx])}")
             print(f"  floor     wall  all      {_stats(f_wall[keep])}")
             print(f"  floor     cpu   all      {_stats(f_cpu[keep])}")
             p99 = float(np.percentile(wall[keep], 99) * 1e3)

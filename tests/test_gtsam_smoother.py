@@ -302,14 +302,41 @@ def test_batch_beats_online_and_rejects_outliers() -> None:
         smooth_batch(traj, TRUE, max_rounds=0)
 
 
+def _eager(traj: Trajectory, prm: SmootherParams) -> tuple[np.ndarray, np.ndarray, dict[str, int]]:
+    """Positions and covariances with an iSAM2 update and a marginal at every step."""
+    from companion.fusion.gtsam_smoother import fix_events
+
+    pred = default_prediction(traj)
+    sm = FixedLagSmoother(prm, traj.p0_ne)
+    events = fix_events(traj)
+    pos, cov = np.empty((traj.n_steps, 2)), np.empty((traj.n_steps, 2, 2))
+    for i, t in enumerate(traj.t_s):
+        sm.step(pred.increment_m[i], pred.variance_m2[i], float(t))
+        for kind, ne, var, lat in events.get(i, ()):
+            sm.fix(kind, ne, var, float(t) - lat)
+        est = sm.estimate(update=True)
+        pos[i] = (est.north_m, est.east_m)
+        cov[i] = sm._smoother.marginalCovariance(X(est.step))
+    return pos, cov, sm.counts
+
+
 def test_deferred_updates_give_the_same_online_output() -> None:
-    """covariance=False defers iSAM2 updates between fixes; the mean is the same prediction
-    (exactly when every factor is linear, to the relinearisation threshold otherwise)."""
+    """Between fixes the smoother answers with the prediction from its last update (mean and
+    covariance); that is exact when every factor is linear, and within the relinearisation
+    threshold with the robust kernel. It crosses calibration epochs and a lost increment."""
     traj, _ = synth(600, outliers=2, seed=8, latency_steps=5)
+    x = np.array(traj.x)
+    x[300:305, BASE_FEATURES.index("dvl_vx_mps")] = np.nan  # held, then usable again
+    x[400:440, BASE_FEATURES.index("dvl_vx_mps")] = np.nan  # 2 s: past the 1 s hold
+    traj = dataclasses.replace(traj, x=x)
     for kernel, tol in (("none", 1e-9), ("cauchy", TRUE.relinearize_threshold_m)):
-        prm = dataclasses.replace(TRUE, robust_kernel=kernel)
-        eager = run_fixed_lag(traj, prm, covariance=True)
-        lazy = run_fixed_lag(traj, prm, covariance=False)
-        assert np.all(np.isnan(lazy.covariance_ne_m2))
-        assert np.abs(eager.positions_ne_m - lazy.positions_ne_m).max() <= tol
-        assert eager.counts == lazy.counts
+        prm = dataclasses.replace(TRUE, robust_kernel=kernel, calib_period_s=0.3)
+        pos, cov, counts = _eager(traj, prm)
+        lazy = run_fixed_lag(traj, prm)
+        assert np.abs(pos - lazy.positions_ne_m).max() <= tol
+        assert lazy.counts == counts
+        if kernel == "none":
+            assert np.allclose(lazy.covariance_ne_m2, cov, rtol=1e-7, atol=1e-12)
+        mean_only = run_fixed_lag(traj, prm, covariance=False)
+        assert np.array_equal(mean_only.positions_ne_m, lazy.positions_ne_m)
+        assert np.all(np.isnan(mean_only.covariance_ne_m2))

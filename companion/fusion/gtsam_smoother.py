@@ -68,7 +68,7 @@ from models.trajectory import Trajectory, has_fix
 ROBUST_KERNELS: tuple[str, ...] = ("huber", "cauchy", "none")
 #: Count key suffix of a fix used with a robust weight (whitened residual > robust_k).
 DOWNWEIGHTED = "downweighted"
-#: Most estimates answered from the prediction before the queued steps are sent to iSAM2.
+#: Most steps answered from the prediction before the queued ones are sent to iSAM2.
 MAX_DEFERRED_STEPS = 20
 
 _I2 = np.eye(2)
@@ -302,8 +302,9 @@ class FixedLagSmoother:
     """Online 2-D fixed-lag smoother (iSAM2); see the module docstring for the model.
 
     Per 20 Hz step: :meth:`step` once, :meth:`fix` for each fix that arrived during it, then
-    :meth:`estimate` (one iSAM2 update for the whole tick). Bad fixes never raise; they are
-    rejected and counted in :attr:`counts` as ``"<kind>_<reason>"``.
+    :meth:`estimate` (at most one iSAM2 update for the whole tick; between fixes the exact
+    prediction, see :meth:`estimate`). Bad fixes never raise; they are rejected and counted
+    in :attr:`counts` as ``"<kind>_<reason>"``.
     """
 
     def __init__(
@@ -326,8 +327,13 @@ class FixedLagSmoother:
         self._values = gtsam.Values()
         self._stamps: dict[Any, float] = {}  # key -> time (s); Any: GTSAM's Key protocol
         self._fixes: list[_PendingFix] = []
-        self._deferred = 0  # estimates answered without an update since the last one
         self._counts: Counter[str] = Counter()
+        # Steps queued since the last update, for the predicted covariance (see estimate):
+        self._flushed = (0, 0)  # (step, epoch) of the newest state at the last update
+        self._joint: FloatArray | None = None  # cov of [x, c] there (4, 4), when asked for
+        self._acc_d = np.zeros((2, 2))  # sum of D_j since the update
+        self._acc_q = np.zeros((2, 2))  # sum of Q_j
+        self._acc_epochs: list[list[FloatArray]] = []  # [sum of D_j since epoch e, Qc_e]
         self._step = 0
         self._t_s = float(t0_s)
         self._k = 0
@@ -393,12 +399,23 @@ class FixedLagSmoother:
             )
         )
         if t - self._t_epoch_s >= prm.calib_period_s - 1e-9:
-            self._graph.add(calibration_drift(self._k, t - self._t_epoch_s, prm))
+            period = t - self._t_epoch_s
+            self._graph.add(calibration_drift(self._k, period, prm))
             self._k += 1
             self._values.insert(C(self._k), self._c)
             self._t_epoch_s = t
+            qc = np.diag([prm.q_scale_1ps * period, prm.q_bias_rad2ps * period])
+            self._acc_epochs.append([np.zeros((2, 2)), qc])
         i = self._step + 1
-        x_new = self._x if lost else self._x + increment_matrix(d) @ self._c
+        if lost:
+            x_new = self._x
+        else:
+            dmat = increment_matrix(d)
+            x_new = self._x + dmat @ self._c
+            self._acc_d += dmat
+            for acc in self._acc_epochs:
+                acc[0] += dmat
+        self._acc_q += cov
         self._graph.add(motion_factor(i, self._k, d, cov, self._x, x_new, self._c))
         self._values.insert(X(i), x_new)
         self._stamps[X(i)] = t
@@ -431,22 +448,28 @@ class FixedLagSmoother:
         self._fixes.append(_PendingFix(kind, j, z, r))
         return SmootherFix(kind, FixReason.ACCEPTED, j, r, assumed)
 
-    def estimate(self, *, covariance: bool = True) -> SmootherEstimate:
-        """Update the smoother with what :meth:`step`/:meth:`fix` queued (one iSAM2 update) and
-        return the current state.
+    def estimate(self, *, covariance: bool = True, update: bool = False) -> SmootherEstimate:
+        """The current state, after an iSAM2 update when one is due.
 
-        ``covariance=False`` skips the marginal (the last one computed is returned) and, while
-        no fix is queued, defers the update (at most :data:`MAX_DEFERRED_STEPS` steps): the mean
-        is then exactly the prediction ``x_{i-1} + D_i c`` from the last update, because a new
-        state whose only factor is its motion factor moves no other state.
+        The queued steps and fixes go to iSAM2 (one update) when a fix is queued, when
+        :data:`MAX_DEFERRED_STEPS` steps are queued, or when ``update`` is set. In between, the
+        answer is the prediction from the last update, which for these linear motion factors
+        is exactly what the update would give (a new state whose only factor is its motion
+        factor moves no other state)::
+
+            x_m = x_n + A c_k,             A = sum_j D_j               (j = n+1..m)
+            P_m = [I A] J [I A]^T + sum_e B_e Qc_e B_e^T + sum_j Q_j
+
+        with ``J`` the joint covariance of ``(x_n, c_k)`` at the update, ``B_e`` the sum of the
+        ``D_j`` from calibration epoch ``e`` on (each new epoch adds its drift ``Qc_e``).
+        ``covariance=False`` skips ``P`` (the last one computed is returned).
         """
-        deferrable = not covariance and not self._fixes and self._deferred < MAX_DEFERRED_STEPS
-        if deferrable:
-            self._deferred += 1
-        elif self._graph.size() or self._values.size():
+        pending = self._graph.size() > 0 or self._values.size() > 0
+        due = bool(self._fixes) or self._step - self._flushed[0] >= MAX_DEFERRED_STEPS
+        if pending and (due or update):
             self._flush()
         if covariance:
-            self._cov = np.asarray(self._smoother.marginalCovariance(X(self._step)))
+            self._cov = self._predicted_covariance()
         s, b = calibration_of(self._c)
         return SmootherEstimate(
             self._step, self._t_s, float(self._x[0]), float(self._x[1]), self._cov.copy(), s, b
@@ -472,9 +495,25 @@ class FixedLagSmoother:
             return FixReason.TOO_OLD
         return self._first + k
 
+    def _predicted_covariance(self) -> FloatArray:
+        if self._joint is None:
+            xk, ck = X(self._flushed[0]), C(self._flushed[1])
+            jm = self._smoother.getISAM2().jointMarginalCovariance([xk, ck])
+            self._joint = np.block([[jm.at(xk, xk), jm.at(xk, ck)], [jm.at(ck, xk), jm.at(ck, ck)]])
+        j = self._joint
+        a = self._acc_d
+        p = j[:2, :2] + a @ j[2:, :2] + j[:2, 2:] @ a.T + a @ j[2:, 2:] @ a.T + self._acc_q
+        for b, qc in self._acc_epochs:
+            p = p + b @ qc @ b.T
+        return np.asarray(0.5 * (p + p.T), dtype=np.float64)
+
     def _flush(self) -> None:
-        self._deferred = 0
         self._smoother.update(self._graph, self._values, self._stamps)
+        self._flushed = (self._step, self._k)
+        self._joint = None
+        self._acc_d = np.zeros((2, 2))
+        self._acc_q = np.zeros((2, 2))
+        self._acc_epochs = []
         self._graph = gtsam.NonlinearFactorGraph()
         self._values = gtsam.Values()
         self._stamps = {}
