@@ -7,7 +7,9 @@ A synthetic dive with a known DVL scale error, heading offset, fix noise, latenc
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
+from pathlib import Path
 
 import gtsam
 import numpy as np
@@ -340,3 +342,24 @@ def test_deferred_updates_give_the_same_online_output() -> None:
         mean_only = run_fixed_lag(traj, prm, covariance=False)
         assert np.array_equal(mean_only.positions_ne_m, lazy.positions_ne_m)
         assert np.all(np.isnan(mean_only.covariance_ne_m2))
+
+
+def test_parameter_files_round_trip_and_fail_clearly(tmp_path: Path) -> None:
+    from companion.fusion.gtsam_smoother import load_params, save_params
+
+    p = dataclasses.replace(TRUE, usbl_var_scale=2.5)
+    path = save_params(tmp_path / "p.json", p, {"fitted_on": ["a", "b"]})
+    assert load_params(path) == p
+    doc = json.loads(path.read_text())
+    assert doc["info"] == {"fitted_on": ["a", "b"]}
+    for text, message in (
+        ("{", "not JSON"),
+        ('{"format": "other"}', "not a companion-smoother-params file"),
+        ('{"format": "companion-smoother-params", "version": 9, "params": {}}', "version 9"),
+        ('{"format": "companion-smoother-params", "version": 1, "params": {"lag_s": -1}}', "lag_s"),
+    ):
+        path.write_text(text)
+        with pytest.raises(ConfigError, match=message):
+            load_params(path)
+    with pytest.raises(ConfigError, match="cannot read"):
+        load_params(tmp_path / "missing.json")
