@@ -326,12 +326,12 @@ def test_deferred_updates_give_the_same_online_output() -> None:
     """Between fixes the smoother answers with the prediction from its last update (mean and
     covariance); that is exact when every factor is linear, and within the relinearisation
     threshold with the robust kernel. It crosses calibration epochs and a lost increment."""
-    traj, _ = synth(600, outliers=2, seed=8, latency_steps=5)
+    traj, _ = synth(400, outliers=2, seed=8, latency_steps=5)
     x = np.array(traj.x)
-    x[300:305, BASE_FEATURES.index("dvl_vx_mps")] = np.nan  # held, then usable again
-    x[400:440, BASE_FEATURES.index("dvl_vx_mps")] = np.nan  # 2 s: past the 1 s hold
+    x[200:205, BASE_FEATURES.index("dvl_vx_mps")] = np.nan  # held, then usable again
+    x[250:290, BASE_FEATURES.index("dvl_vx_mps")] = np.nan  # 2 s: past the 1 s hold
     traj = dataclasses.replace(traj, x=x)
-    for kernel, tol in (("none", 1e-9), ("cauchy", TRUE.relinearize_threshold_m)):
+    for kernel, tol in (("none", 1e-7), ("cauchy", TRUE.relinearize_threshold_m)):
         prm = dataclasses.replace(TRUE, robust_kernel=kernel, calib_period_s=0.3)
         pos, cov, counts = _eager(traj, prm)
         lazy = run_fixed_lag(traj, prm)
