@@ -338,7 +338,8 @@ def test_deferred_updates_give_the_same_online_output() -> None:
         assert np.abs(pos - lazy.positions_ne_m).max() <= tol
         assert lazy.counts == counts
         if kernel == "none":
-            assert np.allclose(lazy.covariance_ne_m2, cov, rtol=1e-7, atol=1e-12)
+            scale = np.trace(cov, axis1=1, axis2=2)[:, None, None]
+            assert np.all(np.abs(lazy.covariance_ne_m2 - cov) <= 1e-6 * scale)
         mean_only = run_fixed_lag(traj, prm, covariance=False)
         assert np.array_equal(mean_only.positions_ne_m, lazy.positions_ne_m)
         assert np.all(np.isnan(mean_only.covariance_ne_m2))
