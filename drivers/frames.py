@@ -284,6 +284,7 @@ class RejectReason(enum.Enum):
     NO_FIX = "no_fix"
     TORN_LINE = "torn_line"
     REFUSED = "refused"
+    IMPLAUSIBLE = "implausible"  # well-formed, but outside the sensor's physical range
 
 
 @dataclass(frozen=True, slots=True)

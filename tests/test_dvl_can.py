@@ -25,6 +25,7 @@ from drivers.codecs.dvl_can import (
     default_dbc_path,
     load_dbc,
 )
+from drivers.codecs.dvl_can import LIMITS as DVL_LIMITS
 from drivers.errors import ConfigError, ParseError
 from drivers.frames import (
     CanFrame,
@@ -552,12 +553,22 @@ def test_through_virtual_bus(enc: DvlCanEncoder) -> None:
 # starts from a flushed (empty) codec.
 
 SHARED_ENC = DvlCanEncoder()
-SHARED_CODEC = DvlCanCodec("dvl")
+#: The round trips cover each signal's whole DBC range, beyond what a DVL can physically report
+#: (the codec's plausibility LIMITS, tested in test_limits.py): these codecs take every value.
+WIDE = DVL_LIMITS.configured(
+    {"velocity_mps": [-1e3, 1e3], "altitude_m": [0.0, 1e6], "depth_m": [-1e6, 1e6]}
+)
+SHARED_CODEC = DvlCanCodec("dvl", limits=WIDE)
 FUZZ_CODEC = DvlCanCodec("dvl", max_pending=3)
 RHO, ATM = 1030.0, 100000.0
 USER_ENC = DvlCanEncoder(USER_DBC, USER_MAPPING, depth_density_kgpm3=RHO, atmospheric_pa=ATM)
 USER_CODEC = DvlCanCodec(
-    "gw", dbc=USER_DBC, mapping=USER_MAPPING, depth_density_kgpm3=RHO, atmospheric_pa=ATM
+    "gw",
+    dbc=USER_DBC,
+    mapping=USER_MAPPING,
+    depth_density_kgpm3=RHO,
+    atmospheric_pa=ATM,
+    limits=WIDE,
 )
 
 
@@ -715,7 +726,8 @@ def fuzz_streams(draw: st.DrawFn) -> list[can.Message]:
 
 
 def pieces(raw: bytes) -> list[bytes]:
-    """Split the raw of a DVL frame or INCOMPLETE rejection into its CAN frames."""
+    """Split the raw of a DVL frame or of an INCOMPLETE / IMPLAUSIBLE rejection into its CAN
+    frames."""
     out, i = [], 0
     while i < len(raw):
         n = 4 + LENGTHS[int.from_bytes(raw[i : i + 4], "big")]
@@ -737,8 +749,8 @@ def check_output(msgs: Sequence[can.Message], out: Sequence[Out]) -> None:
         elif isinstance(o, DepthFrame):
             assert math.isfinite(o.depth_m)
             seen.append(o.raw)
-        elif o.reason is RejectReason.INCOMPLETE:
-            seen += pieces(o.raw)
+        elif o.reason in (RejectReason.INCOMPLETE, RejectReason.IMPLAUSIBLE):
+            seen += pieces(o.raw)  # a whole sample's frames (a DVL at an absurd velocity)
         else:
             seen.append(o.raw)
     assert Counter(seen) == Counter(frame_bytes(m) for m in msgs)

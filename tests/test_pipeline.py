@@ -19,6 +19,7 @@ import pytest
 import companion.fusion.ekf
 import companion.research.pipeline as pipeline
 import models.bsmslnn
+import models.residual
 import models.train_torch
 from calib.alpha_beta import load_calibration
 from companion.cli import research_cmds
@@ -100,6 +101,14 @@ def evaluated(data_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> dict[
 
         return f
 
+    def wrap_prep(orig: Any) -> Any:  # the residual models' training and selection data
+        def f(traj: Trajectory, *a: Any, **k: Any) -> Any:
+            seen["rows"] |= _row_keys([traj.x])
+            names("residual_inputs", [traj])
+            return orig(traj, *a, **k)
+
+        return f
+
     def wrap_ekf(orig: Any) -> Any:
         def f(trajs: Any, *a: Any, **k: Any) -> Any:
             names("tune_ekf", trajs)
@@ -124,6 +133,9 @@ def evaluated(data_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> dict[
         mp.setattr(pipeline, "fit_alpha_beta", wrap_fit("fit_alpha_beta", pipeline.fit_alpha_beta))
         mp.setattr(pipeline, "fit_adaptive", wrap_fit("fit_adaptive", pipeline.fit_adaptive))
         mp.setattr(companion.fusion.ekf, "tune_ekf", wrap_ekf(companion.fusion.ekf.tune_ekf))
+        mp.setattr(
+            models.residual, "prepare_trajectory", wrap_prep(models.residual.prepare_trajectory)
+        )
         result = evaluate.run_evaluation(data_dir, report, cfg)
     return {"result": result, "report": report, "seen": seen}
 
@@ -330,7 +342,8 @@ def test_report_has_every_table_and_row(evaluated: dict[str, Any]) -> None:
     report = evaluated["report"]
     data = json.loads((report / "report.json").read_text())
     t = data["tables"]
-    for model in ("dead_reckoning", "dnn", "lstm", "bsmslnn"):
+    faithful, residual = ("dnn", "lstm", "bsmslnn"), ("dnn_residual", "lstm_residual", "bsmslnn_residual")
+    for model in ("dead_reckoning", *faithful, *residual):
         for sc in ("s1", "s2", "all"):
             for table in ("table3", "table4"):
                 cell = t[table][model][sc]
@@ -349,6 +362,12 @@ def test_report_has_every_table_and_row(evaluated: dict[str, Any]) -> None:
     for row in (t["table6"]["bsmslnn"], t["table7"]["bsmslnn_depth"], t["table7"]["bsmslnn_multi"]):
         for c in cells:
             assert row[c]["corrected"]["rmse_m"] > 0 and row[c]["alpha1"]["rmse_m"] > 0
+    assert {"bsmslnn_residual", "dead_reckoning"} <= set(t["table6"])
+    assert "bsmslnn_residual_depth" in t["table7"]
+    for model in ("dead_reckoning", *faithful, *residual):
+        for sc in ("s1", "s2"):
+            cell = t["drift"][model][sc]["60"]  # the small set's dives are shorter than 60 s
+            assert cell["trajectories"] == 0 and cell["rms_error_m"] is None
     assert data["orderings"] and all(o["ours"] in (True, False) for o in data["orderings"])
     assert {"usbl", "sonar"} <= set(data["fix_quality"]["s1@0.6"])
     assert data["wall_time_s"] > 0 and data["machine"]["cpu_count"]
