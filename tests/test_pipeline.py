@@ -350,7 +350,27 @@ def test_report_has_every_table_and_row(evaluated: dict[str, Any]) -> None:
                 assert cell["rmse_m"] > 0 and cell["r2"] <= 1.0 and cell["per_trajectory"]
             for variant in ("algorithm1", "algorithm1+latency", "adaptive", "adaptive+gating"):
                 assert t["improvements"][model][variant][sc]["rmse_m"] > 0
-    assert set(t["table4"]["ekf"]) == {"s1", "s2", "all"} and t["table4"]["svin2"] is None
+    assert set(t["table4"]["ekf"]) == {"s1", "s2", "all"}
+    for row in ("raw_usbl", "ekf_on_arrival", "gtsam_fixed_lag", "smoother"):
+        assert t["table4"][row]["all"]["rmse_m"] > 0
+    est = t["estimators"]
+    cells = {"s1", "s2", "all", "s1@0.3", "s2@0.3", "s1@0.6", "s2@0.6", "s1@0.9", "s2@0.9"}
+    assert set(est["rows"]["smoother"]) == cells
+    for name, per in est["rows"].items():
+        for c in cells:
+            assert per[c]["rmse_m"] > 0 and per[c]["bound_ratio"] > 0
+            if name == "smoother":
+                assert per[c]["bound_ratio"] == 1.0
+        if name in est["online"] and name != "raw_usbl":
+            k = per["all"]["consistency"]
+            assert k["rows"] == per["all"]["rows"] and 0 <= k["beyond_3_sigma"] <= 1
+            lo, hi = k["nees_band_95"]
+            assert lo < 2.0 < hi
+            assert est["output_scales"][name] > 0
+    assert est["best_online"] in est["online"] and "smoother" not in est["online"]
+    assert {"dead_reckoning:adaptive+gating+latency", "ekf", "gtsam_fixed_lag"} <= set(
+        est["online"]
+    )
     for model in ("dead_reckoning", "dnn", "lstm", "bsmslnn", "bsmslnn_depth"):
         assert (
             0 < t["table5"][model]["stepper"]["mean_ms"] <= t["table5"][model]["stepper"]["p99_ms"]
@@ -372,11 +392,15 @@ def test_report_has_every_table_and_row(evaluated: dict[str, Any]) -> None:
     assert {"usbl", "sonar"} <= set(data["fix_quality"]["s1@0.6"])
     assert data["wall_time_s"] > 0 and data["machine"]["cpu_count"]
     md = (report / "report.md").read_text()
-    for title in ("Table 3", "Table 4", "Table 5", "Table 6", "Table 7", "improvements"):
+    for title in (
+        "Table 3", "Table 4", "Table 5", "Table 6", "Table 7", "improvements", "beside the bound",
+        "Consistency", "acceptance, measured",
+    ):  # fmt: skip
         assert title in md
     for f in data["figures"]:
         assert (report / f).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    assert len(data["figures"]) == 7
+    assert len(data["figures"]) == 9  # 7 of the paper's kind and two 3-sigma bands
+    assert "fig_s1_sigma_band.png" in data["figures"]
 
 
 def test_correction_improves_the_learned_models_on_the_test_set(

@@ -780,7 +780,7 @@ def _test_stage(run: _Run, ts: _TestSets) -> tuple[dict[str, Any], Positions]:
     table7_rows = ("bsmslnn_depth", "bsmslnn_multi", "bsmslnn_residual_depth")
     tables = {
         "table3": table3,
-        "table4": table4 | {"svin2": None},
+        "table4": table4,
         "table6": {k: depth[k] for k in table6_rows if k in depth},
         "table7": {k: depth[k] for k in table7_rows if k in depth},
         "improvements": improvements,
@@ -820,6 +820,64 @@ def _drift_table(
     return out
 
 
+#: Rows of the estimator comparison built on our fusion engine: (label, variant).
+ENGINE_ROWS: tuple[tuple[str, str], ...] = (
+    *(("dead_reckoning", name) for name, _, _ in VARIANTS),
+    ("bsmslnn_residual", "adaptive+gating+latency"),
+)
+
+
+def _estimator_stage(
+    run: _Run, ts: _TestSets
+) -> tuple[dict[str, Any], dict[tuple[str, str], tuple[FloatArray, FloatArray]]]:
+    """Every estimator beside the bound on the test cells (:mod:`companion.research.estimators`):
+    the scenario cells, ``all`` (both pooled) and the depth cells."""
+    from companion.research.estimators import classical_estimators, compare, fusion_estimator
+
+    cache: dict[tuple[str, str], Prediction] = {}
+
+    def predictor(label: str) -> Callable[[Trajectory], Prediction]:
+        def predict(traj: Trajectory) -> Prediction:
+            key = (label, traj.name)
+            if key not in cache:
+                cache[key] = run.models[label].predict(traj.x)
+            return cache[key]
+
+        return predict
+
+    methods = {name: (method, latency) for name, method, latency in VARIANTS}
+    engines = []
+    for label, variant in ENGINE_ROWS:
+        if label not in run.models:
+            continue
+        method, latency = methods[variant]
+        engines.append(
+            fusion_estimator(
+                f"{label}:{variant}",
+                run.calibrations[label][method],
+                predictor(label),
+                run.training_set(label),
+                latency_compensation=latency,
+            )
+        )
+    classical = classical_estimators(
+        _ekf_params(run.ekf["params"]),
+        predictor("dead_reckoning"),
+        run.training_set("dead_reckoning"),
+    )
+    cells: dict[str, list[Trajectory]] = dict(ts.by_scenario)
+    cells["all"] = [t for sc in ts.scenarios for t in ts.by_scenario[sc]]
+    for sc in ts.scenarios:
+        cells[ts.comparison_cells[sc]] = ts.by_scenario[sc]
+    cells.update(ts.depth_plain)
+    n_traj = len({t.name for g in cells.values() for t in g})
+    ests = [classical[0], *engines, *classical[1:]]
+    bar = run.prog.bar(len(ests) * n_traj, "estimators and bound")
+    table, runs = compare(ests, cells, on_run=lambda: bar.update(1))
+    bar.close()
+    return table, runs
+
+
 def _timing_stage(run: _Run, ts: _TestSets) -> dict[str, Any]:
     """Table 5: per-step inference time of every model, measured now, on one thread."""
     from companion.fusion.ekf import run_ekf
@@ -827,7 +885,9 @@ def _timing_stage(run: _Run, ts: _TestSets) -> dict[str, Any]:
     first = ts.scenarios[0]
     plain = max(ts.by_scenario[first], key=lambda t: t.n_steps)
     aware = max(ts.by_scenario_aware[first], key=lambda t: t.n_steps)
-    labels = [lbl for lbl in (*COMPARED, "bsmslnn_depth", "bsmslnn_residual_depth") if lbl in run.models]
+    labels = [
+        lbl for lbl in (*COMPARED, "bsmslnn_depth", "bsmslnn_residual_depth") if lbl in run.models
+    ]
     out: dict[str, Any] = {}
     bar = run.prog.bar(len(labels) + 1, "timing")
     with threadpool_limits(1):
@@ -929,6 +989,14 @@ def run_evaluation(
     stage("test_scoring", t0)
 
     t0 = time.perf_counter()
+    tables["estimators"], est_runs = _estimator_stage(run, ts)
+    for name in ("raw_usbl", "ekf_on_arrival", "gtsam_fixed_lag", "smoother"):
+        tables["table4"][name] = {
+            sc: tables["estimators"]["rows"][name][sc] for sc in (*ts.scenarios, "all")
+        }
+    stage("estimators", t0)
+
+    t0 = time.perf_counter()
     tables["table5"] = _timing_stage(run, ts)
     stage("timing", t0)
 
@@ -993,6 +1061,10 @@ def run_evaluation(
     result["figures"] = (
         write_figures(report, result, ts.by_scenario, positions) if cfg.figures else []
     )
+    if cfg.figures:
+        from companion.research.report_estimators import band_figures
+
+        result["figures"] += band_figures(report, result, ts.by_scenario, est_runs)
     stages["figures_s"] = time.perf_counter() - t0
     from companion.research.gis_out import write_test_tracks
 

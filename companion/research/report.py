@@ -15,6 +15,8 @@ from typing import Any
 
 import numpy as np
 
+from companion.research.report_estimators import bound_ratio, ratio_text
+from companion.research.report_estimators import markdown as estimator_markdown
 from models.trajectory import Trajectory
 
 NAMES = {
@@ -29,7 +31,10 @@ NAMES = {
     "bsmslnn_multi": "BSsMSLNN plain, multi-depth (control)",
     "bsmslnn_residual_depth": "BSsMSLNN (residual) depth-aware, multi-depth",
     "ekf": "EKF",
-    "svin2": "SVIn2",
+    "ekf_on_arrival": "EKF, fixes on arrival",
+    "raw_usbl": "raw USBL forwarding",
+    "gtsam_fixed_lag": "optimisation (GTSAM fixed-lag), SVIn2's row",
+    "smoother": "post-mission smoother (bound, offline)",
 }
 COLOURS = {
     "dead_reckoning": "tab:gray",
@@ -412,6 +417,11 @@ def _cell(c: dict[str, Any] | None) -> str:
     return f"{_f(c['rmse_m'])} / {_f(c['r2'], 3)}"
 
 
+def _bcell(result: dict[str, Any], cell: str, c: dict[str, Any] | None) -> str:
+    """RMSE / R^2 and, where the report has a bound, x its RMSE in that cell."""
+    return _cell(c) + (ratio_text(result, cell, c["rmse_m"]) if c else "")
+
+
 def _paper(p: Any) -> str:
     if p is None:
         return ""
@@ -527,28 +537,37 @@ def write_markdown(report: Path, result: dict[str, Any]) -> Path:
     w("")
     w(
         "| model | alpha | beta | "
-        + " | ".join(f"{sc} ours | {sc} paper" for sc in scen)
-        + " | pooled ours |"
+        + " | ".join(f"{sc} ours | {sc} x bound | {sc} paper" for sc in scen)
+        + " | pooled ours | pooled x bound |"
     )
-    w("|---|---|---|" + "---|---|" * len(scen) + "---|")
-    for mdl in ("ekf", "svin2", "dead_reckoning", "dnn", "lstm", "bsmslnn", *RESIDUAL):
+    w("|---|---|---|" + "---|---|---|" * len(scen) + "---|---|")
+    table4_rows = (
+        "raw_usbl", "ekf_on_arrival", "ekf", "gtsam_fixed_lag", "dead_reckoning", "dnn", "lstm",
+        "bsmslnn", *RESIDUAL, "smoother",
+    )  # fmt: skip
+    for mdl in table4_rows:
         if mdl not in t["table4"]:
             continue
         cal = result["calibration"].get(mdl, {}).get("algorithm1")
         row = [NAMES[mdl], _f(cal["alpha"], 3) if cal else "", _f(cal["beta"], 3) if cal else ""]
         for sc in [*scen, "all"]:
-            if mdl == "svin2":
-                row.append("not run" if sc != "all" else "")
-            else:
-                row.append(_cell(t["table4"][mdl].get(sc)))
+            c4 = t["table4"][mdl].get(sc)
+            row.append(_cell(c4))
+            r = bound_ratio(result, sc, c4["rmse_m"] if c4 else None)
+            row.append("" if r is None else f"x{r:.2f}")
             if sc != "all":
-                row.append(_paper(paper["table4"].get(mdl, {}).get(sc)) or "(not in paper)")
+                key = "svin2" if mdl == "gtsam_fixed_lag" else mdl
+                row.append(_paper(paper["table4"].get(key, {}).get(sc)) or "(not in paper)")
         w("| " + " | ".join(row) + " |")
     w("")
     w(
-        "SVIn2 needs a stereo camera and sonar imagery, which this vehicle class (and our "
-        "simulator) does not have; it is not run. beta only matters at the rare steps where a "
-        "USBL and a sonar fix arrive together, so its fitted value is poorly determined."
+        "x bound: the row's RMSE over the post-mission smoother's in the same cell (1 is the "
+        "best any estimator of these inputs reached). The paper's SVIn2 numbers stand beside "
+        "our optimisation row: SVIn2 needs a stereo camera and sonar imagery, which this "
+        "vehicle class (and our simulator) does not have, so it cannot run; the GTSAM fixed-lag "
+        "smoother is the optimisation-based estimator over the sensors we have. beta only "
+        "matters at the rare steps where a USBL and a sonar fix arrive together, so its fitted "
+        "value is poorly determined."
     )
     w("")
     w("## Table 5: inference time per 20 Hz step (this run, this machine, one thread)")
@@ -593,14 +612,16 @@ def write_markdown(report: Path, result: dict[str, Any]) -> Path:
             row = t["table6"][key]
             w(
                 f"| {NAMES[key]} ({at}) | {'Algorithm 1' if mode == 'corrected' else 'alpha = 1'} | "
-                + " | ".join(_cell(row.get(k, {}).get(mode)) for k in cells)
+                + " | ".join(_bcell(result, k, row.get(k, {}).get(mode)) for k in cells)
                 + " |"
             )
     ekf_row = t["table6"]["ekf"]
     w(
         f"| EKF (tuned at {at}) | EKF | "
         + " | ".join(
-            _cell(ekf_row.get(k, {}).get("corrected")) if k in ekf_row else "see Table 4"
+            _bcell(result, k, ekf_row.get(k, {}).get("corrected"))
+            if k in ekf_row
+            else "see Table 4"
             for k in cells
         )
         + " |"
@@ -624,7 +645,7 @@ def write_markdown(report: Path, result: dict[str, Any]) -> Path:
             row = t["table7"][k]
             w(
                 f"| {NAMES[k]} | {'Algorithm 1' if mode == 'corrected' else 'alpha = 1'} | "
-                + " | ".join(_cell(row.get(c2, {}).get(mode)) for c2 in cells)
+                + " | ".join(_bcell(result, c2, row.get(c2, {}).get(mode)) for c2 in cells)
                 + " |"
             )
     w("")
@@ -639,11 +660,7 @@ def write_markdown(report: Path, result: dict[str, Any]) -> Path:
         hz = drift["horizons_s"]
         w("## Drift: error after pure propagation (alpha = 1), RMS over test trajectories, m")
         w("")
-        w(
-            "| model | "
-            + " | ".join(f"{sc} {h:g} s" for sc in scen for h in hz)
-            + " |"
-        )
+        w("| model | " + " | ".join(f"{sc} {h:g} s" for sc in scen for h in hz) + " |")
         w("|---|" + "---|" * (len(scen) * len(hz)))
         for mdl in ("dead_reckoning", "dnn", "lstm", "bsmslnn", *RESIDUAL):
             if mdl not in drift:
@@ -679,7 +696,10 @@ def write_markdown(report: Path, result: dict[str, Any]) -> Path:
         for sc in [*scen, "all"]:
             w(
                 f"| {NAMES[mdl]} {sc} | "
-                + " | ".join(_f(rows[v][sc]["rmse_m"]) for v in variants)
+                + " | ".join(
+                    _f(rows[v][sc]["rmse_m"]) + ratio_text(result, sc, rows[v][sc]["rmse_m"])
+                    for v in variants
+                )
                 + " |"
             )
     for sc in scen:
@@ -688,6 +708,12 @@ def write_markdown(report: Path, result: dict[str, Any]) -> Path:
             + " |" * (len(variants) - 1)
         )
     w("")
+    w(
+        "In brackets: x the post-mission smoother's RMSE in the same cell (the bound; Tables 6 "
+        "and 7 likewise)."
+    )
+    w("")
+    lines += estimator_markdown(result, NAMES)
     w("## The paper's orderings on our data")
     w("")
     w("| claim (holds in the paper) | ours | numbers |")

@@ -1,0 +1,224 @@
+"""Every estimator beside the bound, on the test cells: accuracy and honesty of the covariance.
+
+Rows: what existing bridges do (forward each USBL fix, :mod:`companion.fusion.raw_fixes`); dead
+reckoning with each of our fusion variants; the EKF with fixes applied on arrival and at their
+time of validity; the GTSAM fixed-lag smoother (the optimisation row); and the post-mission
+batch smoother, the bound (it sees the fixes after each state too). For each: the pooled RMSE
+per cell, the ratio to the bound's RMSE, and the consistency of what it would report
+(:class:`calib.metrics.Consistency`: mean NEES and its band, shares beyond 1/2/3 sigma).
+
+Nothing here sees a test trajectory before scoring. The smoothers take the EKF's noise tuned on
+the training folds (the same four tuned quantities: position random walk, calibration drift,
+USBL and sonar variance scales): one noise model for the three classical estimators, and no
+second tuning. Each online estimator's reported covariance is scaled so that its mean NEES on
+training trajectories is 2 (an honest 2-D covariance): the fusion engine's on the held-out
+trajectories of its calibration folds (:func:`companion.research.pipeline.fit_output_scale`),
+the tuned EKF's by its tuning (``output_cov_scale``), the others' on the training
+trajectories. Raw USBL forwarding reports the fixes' own variance, unscaled: what such a bridge
+sends. The bound is not scaled either (it is offline).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from calib.alpha_beta import CalibrationResult
+from calib.metrics import consistency_pooled
+from companion.fusion.ekf import EkfParams, run_ekf
+from companion.fusion.engine import replay_trajectory
+from companion.fusion.gtsam_batch import smooth_batch
+from companion.fusion.gtsam_smoother import SmootherParams, run_fixed_lag
+from companion.fusion.raw_fixes import forward_usbl
+from companion.research.pipeline import fit_output_scale, fusion_setup, held_out_runs, score
+from drivers.errors import EstimatorError
+from models.base import FloatArray, Prediction
+from models.trajectory import Trajectory
+
+#: Name of the bound row.
+BOUND = "smoother"
+
+#: One estimator over one trajectory: positions (N, 2) and covariances (N, 2, 2).
+Runner = Callable[[Trajectory], tuple[FloatArray, FloatArray]]
+
+
+@dataclass(frozen=True)
+class Estimator:
+    """A row: ``name``, whether it runs online (what a bridge could send), how it is run,
+    and the factor its covariance was scaled by (``None``: reported as it comes)."""
+
+    name: str
+    online: bool
+    run: Runner
+    output_scale: float | None = None
+
+
+def diagonal(variance_ne_m2: FloatArray) -> FloatArray:
+    """Covariances (N, 2, 2) from per-axis variances (N, 2)."""
+    v = np.asarray(variance_ne_m2, dtype=np.float64)
+    out = np.zeros((v.shape[0], 2, 2))
+    out[:, 0, 0] = v[:, 0]
+    out[:, 1, 1] = v[:, 1]
+    return out
+
+
+def smoother_params_from_ekf(ekf: EkfParams, base: SmootherParams | None = None) -> SmootherParams:
+    """The smoothers' noise from the EKF's tuned noise (the quantities both tune), with the
+    same start uncertainty and gate; every other setting from ``base``."""
+    b = base if base is not None else SmootherParams()
+    floor = 1e-12  # the smoothers need strictly positive random walks
+    return dataclasses.replace(
+        b,
+        q_position_m2ps=max(ekf.q_position_m2ps, floor),
+        q_scale_1ps=max(ekf.q_scale_1ps, floor),
+        q_bias_rad2ps=max(ekf.q_bias_rad2ps, floor),
+        usbl_var_scale=max(ekf.usbl_var_scale, floor),
+        sonar_var_scale=max(ekf.sonar_var_scale, floor),
+        default_fix_var_m2=ekf.default_fix_var_m2,
+        init_position_var_m2=max(ekf.init_position_var_m2, floor),
+        init_scale_sigma=max(ekf.init_scale_sigma, floor),
+        init_bias_sigma_rad=max(ekf.init_bias_sigma_rad, floor),
+        gate_probability=ekf.gate_probability,
+    )
+
+
+def honest_scale(runs: Sequence[tuple[Trajectory, FloatArray, FloatArray]]) -> float:
+    """Covariance factor that makes the mean NEES of ``(trajectory, positions, covariances)``
+    equal 2 (1.0 when nothing can be scored)."""
+    try:
+        c = consistency_pooled((pos, cov, t.truth_ne) for t, pos, cov in runs)
+    except EstimatorError:
+        return 1.0
+    return c.mean_nees / 2.0 if math.isfinite(c.mean_nees) and c.mean_nees > 0 else 1.0
+
+
+def _scaled(runner: Runner, factor: float) -> Runner:
+    def run(traj: Trajectory) -> tuple[FloatArray, FloatArray]:
+        pos, cov = runner(traj)
+        return pos, cov * factor
+
+    return run
+
+
+def fusion_estimator(
+    name: str,
+    calibration: CalibrationResult,
+    predict: Callable[[Trajectory], Prediction],
+    training: Sequence[Trajectory],
+    *,
+    latency_compensation: bool = False,
+) -> Estimator:
+    """The online fusion engine with ``calibration``'s weights over ``predict``'s increments,
+    its reported variance scaled on the calibration's held-out folds."""
+    params, opts = fusion_setup(calibration, latency_compensation=latency_compensation)
+    runs = held_out_runs(calibration, training, [predict(t) for t in training])
+    opts = fit_output_scale(runs, params, opts)
+
+    def run(traj: Trajectory) -> tuple[FloatArray, FloatArray]:
+        fr = replay_trajectory(traj, predict(traj), params, opts)
+        return fr.positions_ne_m, diagonal(fr.variance_ne_m2)
+
+    return Estimator(name, True, run, opts.output_var_scale)
+
+
+def trained_scale(name: str, runner: Runner, training: Sequence[Trajectory]) -> Estimator:
+    """An online estimator whose covariance is scaled to mean NEES 2 on ``training``."""
+    factor = honest_scale([(t, *runner(t)) for t in training])
+    return Estimator(name, True, _scaled(runner, factor), factor)
+
+
+def classical_estimators(
+    ekf: EkfParams,
+    predict: Callable[[Trajectory], Prediction],
+    training: Sequence[Trajectory],
+    smoother_base: SmootherParams | None = None,
+) -> list[Estimator]:
+    """Raw USBL forwarding, the EKF on arrival and at validity time, the GTSAM fixed-lag
+    smoother and the batch smoother (the bound). ``predict``: the smoothers' propagation
+    model (dead reckoning, as the EKF's)."""
+    sp = smoother_params_from_ekf(ekf, smoother_base)
+
+    def raw(traj: Trajectory) -> tuple[FloatArray, FloatArray]:
+        r = forward_usbl(traj, default_var_m2=ekf.default_fix_var_m2)
+        return r.positions_ne_m, diagonal(r.variance_ne_m2)
+
+    def ekf_run(params: EkfParams) -> Runner:
+        def run(traj: Trajectory) -> tuple[FloatArray, FloatArray]:
+            r = run_ekf(traj, params)
+            return r.positions_ne_m, r.covariance_ne_m2
+
+        return run
+
+    def fixed_lag(traj: Trajectory) -> tuple[FloatArray, FloatArray]:
+        r = run_fixed_lag(traj, sp, predict(traj))
+        return r.positions_ne_m, r.covariance_ne_m2
+
+    def batch(traj: Trajectory) -> tuple[FloatArray, FloatArray]:
+        r = smooth_batch(traj, sp, predict(traj))
+        return r.positions_ne_m, r.covariance_ne_m2
+
+    on_arrival = dataclasses.replace(ekf, latency_compensation=False, output_cov_scale=1.0)
+    return [
+        Estimator("raw_usbl", True, raw),
+        trained_scale("ekf_on_arrival", ekf_run(on_arrival), training),
+        Estimator("ekf", True, ekf_run(ekf), ekf.output_cov_scale),
+        trained_scale("gtsam_fixed_lag", fixed_lag, training),
+        Estimator(BOUND, False, batch),
+    ]
+
+
+def compare(
+    estimators: Sequence[Estimator],
+    cells: Mapping[str, Sequence[Trajectory]],
+    *,
+    on_run: Callable[[], None] | None = None,
+) -> tuple[dict[str, Any], dict[tuple[str, str], tuple[FloatArray, FloatArray]]]:
+    """Score every estimator in every cell (each trajectory run once per estimator).
+
+    Returns the table ``{"rows": {name: {cell: {rmse_m, r2, rows, bound_ratio,
+    consistency}}}, "online": [...], "output_scales": {...}, "best_online": name,
+    "best_cell": cell}`` and every run by ``(estimator, trajectory)``. ``bound_ratio`` is the
+    row's RMSE over :data:`BOUND`'s in that cell (absent without a bound row). The best online
+    estimator is the one with the lowest RMSE in the cell ``"all"`` (else the first cell).
+    """
+    runs: dict[tuple[str, str], tuple[FloatArray, FloatArray]] = {}
+    rows: dict[str, dict[str, Any]] = {}
+    for est in estimators:
+        rows[est.name] = {}
+        for cell, group in cells.items():
+            for t in group:
+                if (est.name, t.name) not in runs:
+                    runs[(est.name, t.name)] = est.run(t)
+                    if on_run is not None:
+                        on_run()
+            pos = [runs[(est.name, t.name)] for t in group]
+            s = score([(t, p) for t, (p, _) in zip(group, pos, strict=True)])
+            s.pop("per_trajectory")
+            c: dict[str, Any]
+            try:
+                c = consistency_pooled(
+                    (p, cov, t.truth_ne) for t, (p, cov) in zip(group, pos, strict=True)
+                ).as_dict()  # fmt: skip
+            except EstimatorError as e:
+                c = {"error": str(e)}
+            rows[est.name][cell] = s | {"consistency": c}
+    if BOUND in rows:
+        for per in rows.values():
+            for cell, s in per.items():
+                s["bound_ratio"] = s["rmse_m"] / rows[BOUND][cell]["rmse_m"]
+    online = [e.name for e in estimators if e.online]
+    key = "all" if "all" in cells else next(iter(cells))
+    best = min(online, key=lambda n: rows[n][key]["rmse_m"]) if online else None
+    table = {
+        "rows": rows,
+        "online": online,
+        "output_scales": {e.name: e.output_scale for e in estimators},
+        "best_online": best,
+        "best_cell": key,
+    }
+    return table, runs

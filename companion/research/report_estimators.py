@@ -1,0 +1,289 @@
+"""The report's estimator sections: every estimator beside the bound, consistency, the checks of
+the estimators issue, and the error-over-time figure with the 3-sigma band.
+
+Reads the ``estimators`` table of :func:`companion.research.estimators.compare` in a report's
+``tables``; reports written before it existed give no section (empty lists).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from models.base import FloatArray
+from models.trajectory import Trajectory
+
+#: Display names of the estimator rows.
+ESTIMATOR_NAMES: dict[str, str] = {
+    "raw_usbl": "raw USBL forwarding (what existing bridges do)",
+    "ekf_on_arrival": "EKF, fixes applied on arrival",
+    "ekf": "EKF, fixes at their time of validity",
+    "gtsam_fixed_lag": "optimisation (GTSAM fixed-lag)",
+    "smoother": "post-mission smoother (GTSAM batch): the bound",
+}
+#: Shares beyond 1, 2, 3 sigma of an honest 2-D Gaussian.
+HONEST_BEYOND = (math.exp(-0.5), math.exp(-2.0), math.exp(-4.5))
+#: The estimators issue's acceptance levels.
+BOUND_RATIO_MAX = 1.25
+RAW_USBL_FACTOR_MIN = 5.0
+BEYOND_3_SIGMA_MAX = 0.015
+
+
+def estimator_name(row: str, names: Mapping[str, str]) -> str:
+    """``label:variant`` rows read "Dead reckoning + adaptive+gating"; the others by table."""
+    if row in ESTIMATOR_NAMES:
+        return ESTIMATOR_NAMES[row]
+    label, _, variant = row.partition(":")
+    return f"{names.get(label, label)} + {variant}" if variant else names.get(label, label)
+
+
+def bound_ratio(result: Mapping[str, Any], cell: str, rmse_m: float | None) -> float | None:
+    """``rmse_m`` over the bound's RMSE in ``cell`` (None without a bound)."""
+    est = result.get("tables", {}).get("estimators")
+    if not est or rmse_m is None:
+        return None
+    b = est["rows"].get("smoother", {}).get(cell)
+    if not b or not b["rmse_m"] > 0:
+        return None
+    return float(rmse_m) / float(b["rmse_m"])
+
+
+def ratio_text(result: Mapping[str, Any], cell: str, rmse_m: float | None) -> str:
+    """`` (x1.23)``: how far from the bound (empty without one)."""
+    r = bound_ratio(result, cell, rmse_m)
+    return "" if r is None else f" (x{r:.2f})"
+
+
+def _cells(result: Mapping[str, Any]) -> list[str]:
+    return [
+        *result["scenarios"],
+        "all",
+        *[c for c in result["depth_cells"][len(result["scenarios"]) :]],
+    ]
+
+
+def checks(result: Mapping[str, Any]) -> list[dict[str, Any]]:
+    """The estimators issue's acceptance, measured: one entry per check with ``ok`` and the
+    numbers (empty without an estimator table)."""
+    est = result.get("tables", {}).get("estimators")
+    if not est:
+        return []
+    rows = est["rows"]
+    cells = _cells(result)
+    out: list[dict[str, Any]] = []
+
+    def rm(name: str, cell: str) -> float:
+        return float(rows[name][cell]["rmse_m"]) if cell in rows.get(name, {}) else math.nan
+
+    dr = "dead_reckoning:algorithm1"
+    if "ekf" in rows and dr in rows:
+        pairs = [(c, rm("ekf", c), rm(dr, c)) for c in cells]
+        out.append(
+            {
+                "check": "EKF (delayed fixes) beats dead reckoning + Algorithm 1 in every cell",
+                "ok": all(a < b for _, a, b in pairs),
+                "detail": ", ".join(f"{c} {a:.2f} vs {b:.2f}" for c, a, b in pairs),
+            }
+        )
+    best = est.get("best_online")
+    if best and "smoother" in rows:
+        ratios = [(c, rm(best, c) / rm("smoother", c)) for c in cells]
+        out.append(
+            {
+                "check": f"best online estimator within {BOUND_RATIO_MAX}x of the bound in "
+                "every cell",
+                "ok": all(r <= BOUND_RATIO_MAX for _, r in ratios),
+                "detail": f"{best}: " + ", ".join(f"{c} x{r:.2f}" for c, r in ratios),
+            }
+        )
+    if best and "raw_usbl" in rows:
+        f = [(c, rm("raw_usbl", c) / rm(best, c)) for c in cells]
+        out.append(
+            {
+                "check": f"best online estimator >= {RAW_USBL_FACTOR_MIN:g}x better than raw "
+                "USBL forwarding in every cell",
+                "ok": all(v >= RAW_USBL_FACTOR_MIN for _, v in f),
+                "detail": ", ".join(f"{c} {v:.1f}x" for c, v in f),
+            }
+        )
+    if best:
+        scen = [*result["scenarios"], "all"]
+        cons = [(c, rows[best][c]["consistency"]) for c in scen]
+        ok3 = all(k.get("beyond_3_sigma", 1.0) <= BEYOND_3_SIGMA_MAX for _, k in cons)
+        out.append(
+            {
+                "check": f"best online estimator: <= {BEYOND_3_SIGMA_MAX:.1%} of outputs beyond "
+                "3 sigma (0.3 m test cells)",
+                "ok": ok3,
+                "detail": ", ".join(
+                    f"{c} {k.get('beyond_3_sigma', math.nan):.2%}" for c, k in cons
+                ),
+            }
+        )
+        out.append(
+            {
+                "check": "best online estimator: mean NEES inside its 95 % band",
+                "ok": all(bool(k.get("inside_band")) for _, k in cons),
+                "detail": ", ".join(
+                    f"{c} {k.get('mean_nees', math.nan):.2f} in "
+                    f"[{k['nees_band_95'][0]:.2f}, {k['nees_band_95'][1]:.2f}]"
+                    if "nees_band_95" in k
+                    else f"{c} n/a"
+                    for c, k in cons
+                ),
+            }
+        )
+    return out
+
+
+def markdown(result: Mapping[str, Any], names: Mapping[str, str]) -> list[str]:
+    """The report's sections on the estimators, the bound and consistency (markdown lines)."""
+    est = result.get("tables", {}).get("estimators")
+    if not est:
+        return []
+    rows = est["rows"]
+    cells = _cells(result)
+    lines: list[str] = []
+    w = lines.append
+    w("## Every estimator beside the bound, RMSE m (x the bound's RMSE in that cell)")
+    w("")
+    w(
+        "The bound is the post-mission GTSAM batch smoother over the same inputs (dead "
+        "reckoning's increments, every fix at its time of validity, robust loss, iterative "
+        "chi-square rejection): it also sees the fixes after each state, which no online "
+        "estimator can. The EKF, the fixed-lag and the batch smoother share one noise model, "
+        "the EKF's tuned on the training folds. `all`: both 0.3 m scenario cells pooled."
+    )
+    w("")
+    w("| estimator | online | " + " | ".join(cells) + " |")
+    w("|---|---|" + "---|" * len(cells))
+    for name, per in rows.items():
+        online = "yes" if name in est["online"] else "no"
+        w(
+            f"| {estimator_name(name, names)} | {online} | "
+            + " | ".join(
+                f"{per[c]['rmse_m']:.2f}"
+                + (f" (x{per[c]['bound_ratio']:.2f})" if "bound_ratio" in per[c] else "")
+                if c in per
+                else "n/a"
+                for c in cells
+            )
+            + " |"
+        )
+    w("")
+    w(
+        "SVIn2 (the paper's optimisation baseline) fuses a stereo camera and sonar imagery with "
+        "the inertial data; this vehicle class and our simulator have no camera, so it cannot "
+        "run. Its place is taken by an optimisation-based estimator over the sensors we have: "
+        "the GTSAM fixed-lag smoother (iSAM2, DVL/INS between-factors at 20 Hz, robust "
+        "acoustic factors at their time of validity, DVL scale and heading-offset states)."
+    )
+    w("")
+    best = est.get("best_online")
+    w("## Consistency of what each online estimator reports (0.3 m test cells)")
+    w("")
+    w(
+        "Mean NEES of the 2-D position error against the reported covariance (2 for an honest "
+        "one) with its 95 % chi-square band for that many independent rows, and the share of "
+        "outputs beyond 1, 2 and 3 sigma (Mahalanobis radius; honest: "
+        + " / ".join(f"{v:.1%}" for v in HONEST_BEYOND)
+        + "). Covariance scale: the factor fitted on training trajectories (held-out folds for "
+        "the fusion engine) so that the mean NEES there is 2; none for raw USBL forwarding "
+        "(the fixes' own sigma, as such a bridge reports it). Errors are correlated in time, "
+        "so the band is narrower than the spread over dives: outside it is a hint, not proof."
+    )
+    w("")
+    scen = [*result["scenarios"], "all"]
+    w(
+        "| estimator | scale | "
+        + " | ".join(f"{c} NEES [band] | {c} >1/2/3 sigma" for c in scen)
+        + " |"
+    )
+    w("|---|---|" + "---|---|" * len(scen))
+    for name in est["online"]:
+        sc = est["output_scales"].get(name)
+        parts = [
+            estimator_name(name, names) + (" **(best)**" if name == best else ""),
+            "" if sc is None else f"{sc:.3g}",
+        ]
+        for c in scen:
+            k = rows[name][c]["consistency"]
+            if "mean_nees" not in k:
+                parts += ["n/a", "n/a"]
+                continue
+            lo, hi = k["nees_band_95"]
+            parts.append(f"{k['mean_nees']:.2f} [{lo:.2f}, {hi:.2f}]")
+            parts.append(
+                f"{k['beyond_1_sigma']:.1%} / {k['beyond_2_sigma']:.1%} / {k['beyond_3_sigma']:.1%}"
+            )
+        w("| " + " | ".join(parts) + " |")
+    w("")
+    ch = checks(result)
+    if ch:
+        w("## The estimators issue's acceptance, measured")
+        w("")
+        w("| check | holds | numbers |")
+        w("|---|---|---|")
+        for c in ch:
+            w(f"| {c['check']} | {'yes' if c['ok'] else '**no**'} | {c['detail']} |")
+        w("")
+    return lines
+
+
+def band_figures(
+    report: Path,
+    result: Mapping[str, Any],
+    test_tables: Mapping[str, Sequence[Trajectory]],
+    runs: Mapping[tuple[str, str], tuple[FloatArray, FloatArray]],
+) -> list[str]:
+    """Per scenario: the best online estimator's north and east error over time on the first
+    test trajectory, with its +-3 sigma band, beside the bound's error. Returns file names."""
+    from companion.research.report import _figure, _save
+
+    est = result.get("tables", {}).get("estimators")
+    if not est or not est.get("best_online"):
+        return []
+    best = est["best_online"]
+    files = []
+    for sc in result["scenarios"]:
+        traj = test_tables[sc][0]
+        if (best, traj.name) not in runs:
+            continue
+        pos, cov = runs[(best, traj.name)]
+        err = pos - traj.truth_ne
+        fig = _figure(7.0, 5.0)
+        for axis, label in enumerate(("north", "east")):
+            ax = fig.add_subplot(2, 1, axis + 1)
+            sd = 3.0 * np.sqrt(np.maximum(cov[:, axis, axis], 0.0))
+            ax.fill_between(
+                traj.t_s, -sd, sd, color="tab:blue", alpha=0.2, label="+-3 sigma (reported)"
+            )
+            ax.plot(
+                traj.t_s, err[:, axis], color="tab:blue", lw=0.9, label=estimator_name(best, {})
+            )
+            if ("smoother", traj.name) in runs:
+                sp, _ = runs[("smoother", traj.name)]
+                ax.plot(
+                    traj.t_s,
+                    (sp - traj.truth_ne)[:, axis],
+                    color="black",
+                    lw=0.7,
+                    alpha=0.7,
+                    label="bound (batch smoother)",
+                )
+            ax.axhline(0.0, color="gray", lw=0.5)
+            ax.set_ylabel(f"{label} error (m)")
+            ax.grid(alpha=0.3)
+            if axis == 0:
+                ax.set_title(
+                    f"{sc}, test trajectory {traj.name}: error with the reported 3-sigma band",
+                    fontsize=9,
+                )
+                ax.legend(fontsize=7, loc="upper right")
+        fig.axes[-1].set_xlabel("time (s)")
+        files.append(_save(fig, report / f"fig_{sc}_sigma_band.png"))
+    return files
