@@ -162,6 +162,18 @@ class _Beam:
         return float(self.values[self.peak])
 
 
+def median_u8(values: npt.NDArray[np.uint8]) -> float:
+    """``np.median`` of 8-bit intensities (0.0 when empty) from a 256-bin histogram: linear
+    time, no sort (the fixer takes one per ping, at tens of pings per second)."""
+    n = int(values.size)
+    if n == 0:
+        return 0.0
+    cum = np.cumsum(np.bincount(values, minlength=256))
+    lo = int(np.searchsorted(cum, (n - 1) // 2, side="right"))
+    hi = int(np.searchsorted(cum, n // 2, side="right"))
+    return (lo + hi) / 2.0
+
+
 class SonarFixer:
     """Turns sweeps of SonarPing frames into SonarFix frames (see the module docstring)."""
 
@@ -172,6 +184,11 @@ class SonarFixer:
         self._direction = 0
         self._span = 0.0
         self._stats = {"pings": 0, "no_navigation": 0, "sweeps": 0, "fixes": 0, "no_fix": 0}
+        self._cell_key: tuple[int, float] | None = None
+        self._cell_arrays: tuple[FloatArray, npt.NDArray[np.bool_]] = (
+            np.empty(0),
+            np.empty(0, bool),
+        )
 
     def reset(self) -> None:
         """Drop the sweep in progress (after a gap, or when the vehicle was repositioned)."""
@@ -247,17 +264,15 @@ class SonarFixer:
         self._last_angle = ping.angle_rad
 
         cfg = self.cfg
-        values = np.frombuffer(ping.intensities, dtype=np.uint8).astype(np.float64)
+        raw = np.frombuffer(ping.intensities, dtype=np.uint8)
+        values = raw.astype(np.float64)
         cell_m = ping.sample_period_s * cfg.speed_of_sound_mps / 2.0
-        ranges = (np.arange(values.size, dtype=np.float64) + 0.5) * cell_m
+        ranges, in_range = self._cells(raw.size, cell_m)
         bearing = heading_rad + self._body_angle(ping.angle_rad)
         nav_ok = math.isfinite(heading_rad) and math.isfinite(depth_m)
         if not nav_ok:
             self._stats["no_navigation"] += 1
-        in_range = ranges >= cfg.min_range_m
-        if cfg.max_range_m is not None:
-            in_range &= ranges <= cfg.max_range_m
-        background = float(np.median(values[in_range])) if in_range.any() else 0.0
+        background = median_u8(raw[in_range])
         peak: int | None = None
         if nav_ok and math.isfinite(cell_m) and cell_m > 0 and in_range.any():
             dz = cfg.landmark_depth_m - depth_m
@@ -282,6 +297,20 @@ class SonarFixer:
                 ping, bearing, heading_rad, depth_m, predicted_ne, values, ranges, background, peak
             )
         )
+
+    def _cells(self, n: int, cell_m: float) -> tuple[FloatArray, npt.NDArray[np.bool_]]:
+        """Range of each of ``n`` cells of ``cell_m`` and the in-range mask; a sonar keeps its
+        settings for many pings, so the last answer is reused (read-only arrays)."""
+        key = (n, cell_m)
+        if self._cell_key != key:
+            ranges = (np.arange(n, dtype=np.float64) + 0.5) * cell_m
+            in_range = ranges >= self.cfg.min_range_m
+            if self.cfg.max_range_m is not None:
+                in_range &= ranges <= self.cfg.max_range_m
+            ranges.setflags(write=False)
+            in_range.setflags(write=False)
+            self._cell_key, self._cell_arrays = key, (ranges, in_range)
+        return self._cell_arrays
 
     def _vehicle_at(self, rh: float, bearing: float, heading: float) -> tuple[float, float]:
         """Vehicle reference point given the landmark at horizontal range ``rh``, ``bearing``."""

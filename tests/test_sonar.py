@@ -372,3 +372,14 @@ def test_through_the_wire_codec() -> None:
 def test_config_rejects_bad_values(bad: dict[str, Any]) -> None:
     with pytest.raises(ConfigError):
         replace(CFG, **bad)
+
+
+def test_histogram_median_equals_numpy_median() -> None:
+    from drivers.sonar import median_u8
+
+    rng = np.random.default_rng(7)
+    assert median_u8(np.zeros(0, dtype=np.uint8)) == 0.0
+    for n in (1, 2, 3, 4, 255, 256, 1024, 1201):
+        for hi in (2, 256):
+            a = rng.integers(0, hi, n).astype(np.uint8)
+            assert median_u8(a) == float(np.median(a))
