@@ -14,7 +14,11 @@ from pymavlink.dialects.v20 import ardupilotmega as mav2
 
 from companion.fusion.solution import NavSolution
 from companion.mavlink.geo import VehicleFrame
-from companion.mavlink.messages import build_heartbeat, build_vision_position_estimate
+from companion.mavlink.messages import (
+    build_heartbeat,
+    build_vision_position_estimate,
+    vision_covariance,
+)
 from companion.mavlink.tlog import TlogWriter, iter_tlog_records
 from drivers.errors import TransportError
 from drivers.geodesy import GeoPoint, LocalFrame
@@ -94,7 +98,9 @@ def test_pymavlink_reads_it_back(tmp_path: Path) -> None:
     assert [g["t"] for g in got] == pytest.approx([T0 + 0.1 * k for k in range(40)], abs=1e-6)
     vpes = [g for g in got if g["type"] == "VISION_POSITION_ESTIMATE"]
     assert [g["reset"] for g in vpes] == list(range(1, 40, 2))  # extension field read back
-    assert all(g["cov0"] == pytest.approx(0.5) for g in vpes)
+    # covariance[0] as sent: scaled so that ArduPilot's posErr is sqrt(0.5) (vision_covariance)
+    sent = vision_covariance(NavSolution.from_variances(1.0, 0.0, 0.0, 2.0, (0.5, 0.5, 0.01)), 0.0)
+    assert all(g["cov0"] == pytest.approx(sent[0], rel=1e-6) for g in vpes)
 
 
 def test_rotation_by_size_keeps_every_record(tmp_path: Path) -> None:
