@@ -235,6 +235,22 @@ def test_holdout_calibrates_on_what_the_model_did_not_fit(
     assert k == 2
 
 
+def test_calibration_reports_an_honest_covariance_on_its_held_out_folds(
+    entries: list[pipeline.DatasetEntry],
+) -> None:
+    from models.dead_reckoning import DeadReckoning
+
+    trajs = pipeline.load_tables(
+        pipeline.default_training_entries(entries, depth_aware=False), depth_aware=False
+    )
+    dr = DeadReckoning(trajs[0].feature_names)
+    cal = pipeline.calibrate(dr, trajs, folds=2, seed=0, method="adaptive_gated")
+    assert cal.options.output_var_scale != 1.0
+    runs = pipeline.held_out_runs(cal, trajs, [dr.predict(t.x) for t in trajs])
+    mean, rows = pipeline.engine_nees(runs, cal.params, cal.options)
+    assert rows > 0 and mean == pytest.approx(2.0, rel=1e-9)
+
+
 # --------------------------------------------------------------------------------------------
 # commands
 # --------------------------------------------------------------------------------------------

@@ -657,7 +657,9 @@ def calibrate(
     """Fit the fusion weights of ``model`` by K-fold CV over the training trajectories.
 
     ``method``: ``algorithm1`` (alpha, beta: the paper), ``adaptive`` or ``adaptive_gated``
-    (the noise scales of our adaptive weight). Each fold's held-out trajectories are scored
+    (the noise scales of our adaptive weight); then the reported covariance's scale
+    (``options.output_var_scale``, :func:`fit_output_scale` on the folds' held-out
+    trajectories: the weights do not change). Each fold's held-out trajectories are scored
     with ``model``'s increments, or with ``fold_models[fold]``'s when given (strict protocol).
     ``predictions`` (one per trajectory) saves recomputing ``model``'s. The adaptive methods
     search the sonar variance scale in :data:`SONAR_SCALE_BOUNDS`. Raises ConfigError on a bad
@@ -681,15 +683,20 @@ def calibrate(
 
     with threadpool_limits(1):
         if method == "algorithm1":
-            return fit_alpha_beta(data, folds, seed, increments_for_fold=per_fold, options=opts)
-        return fit_adaptive(
-            data,
-            folds,
-            seed,
-            increments_for_fold=per_fold,
-            options=opts,
-            log10_sonar_scale_bounds=SONAR_SCALE_BOUNDS,
-        )
+            cal = fit_alpha_beta(data, folds, seed, increments_for_fold=per_fold, options=opts)
+        else:
+            cal = fit_adaptive(
+                data,
+                folds,
+                seed,
+                increments_for_fold=per_fold,
+                options=opts,
+                log10_sonar_scale_bounds=SONAR_SCALE_BOUNDS,
+            )
+    # What the engine reports must be honest on data the weights were not fitted on: the
+    # covariance scale comes from the folds' held-out trajectories (fit_output_scale).
+    runs = held_out_runs(cal, training, preds, fold_models)
+    return dataclasses.replace(cal, options=fit_output_scale(runs, cal.params, cal.options))
 
 
 def held_out_runs(
