@@ -93,9 +93,7 @@ class SensorPlayer:
         from drivers.transports.pty import PtyOptions, PtyTransport
 
         self.reader = SessionReader(session)
-        self.records = [
-            r for r in self.reader.iter_merged() if r.source in ("ins", "dvl", "usbl")
-        ]
+        self.records = [r for r in self.reader.iter_merged() if r.source in ("ins", "dvl", "usbl")]
         self.ptys = {
             name: PtyTransport(name, PtyOptions(link=str(link), grace_s=0.5))
             for name, link in links.items()
@@ -278,7 +276,9 @@ def soak(tmp: Path, minutes: float) -> dict[str, Any]:
     seconds = minutes * 60.0
     session = tmp / "soak-session"
     length = min(seconds, 600.0) + 10.0
-    print(f"simulating {length:.0f} s at {RATE_HZ:g} Hz INS/DVL (looped if shorter) ...", flush=True)
+    print(
+        f"simulating {length:.0f} s at {RATE_HZ:g} Hz INS/DVL (looped if shorter) ...", flush=True
+    )
     make_session(session, length)
     run = Run(tmp / "soak", session, slcan_corrupt=CORRUPT)
     samples: list[tuple[float, int, dict[str, Any]]] = []
@@ -477,11 +477,7 @@ def offline_cost(tmp: Path, seconds: float) -> list[dict[str, Any]]:
         print(
             f"  {label:<28} tick p50 {r0['tick_p50_us']:.0f} us  p99 {r0['tick_p99_us']:.0f} us "
             f"({r0['ticks']} ticks)  main-loop CPU {r0['cpu_per_s_ms']:.0f} ms per session s"
-            + (
-                f" (aux garbage {r0['garbage_cpu_per_s_ms']:.1f} ms)"
-                if where == "aux"
-                else ""
-            )
+            + (f" (aux garbage {r0['garbage_cpu_per_s_ms']:.1f} ms)" if where == "aux" else "")
             + f"  ins {r0['ins_state']}",
             flush=True,
         )
@@ -522,9 +518,7 @@ def main() -> None:
             print(f"== soak: {args.minutes:g} min at {RATE_HZ:g} Hz, {CORRUPT:.0%} corrupt ==")
             r = soak(tmp, args.minutes)
             print(json.dumps(r, indent=2, sort_keys=True, default=str))
-            alive = all(
-                set(c) <= {"ok", "degraded"} for n, c in r["states"].items() if n != "aux"
-            )
+            alive = all(set(c) <= {"ok", "degraded"} for n, c in r["states"].items() if n != "aux")
             print(
                 f"soak {r['seconds'] / 60:.1f} min: RSS growth after the first minute "
                 f"{r['rss_growth_mib']:.2f} MiB (target < 5 MB), every source alive: {alive}, "

@@ -19,6 +19,7 @@ kept, and whether the target is met. The machine is shared: load average is prin
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import sys
 import tempfile
@@ -28,7 +29,7 @@ from pathlib import Path
 TARGET_S = 120.0
 
 
-def _simulated(root: Path) -> Path:
+def _simulated(root: Path, hours: float, duration_s: float) -> Path:
     from companion.sim.dataset import TrajectorySpec, build_dataset
 
     specs = [
@@ -37,12 +38,12 @@ def _simulated(root: Path) -> Path:
             scenario=sc,
             depth_m=0.3,
             seed=7000 + 10 * k + (sc == "s2"),
-            duration_s=180.0,
+            duration_s=duration_s,
             speed_mps=0.8 + 0.05 * k,
             split="train",
             purpose="model_comparison",
         )
-        for k in range(10)
+        for k in range(max(3, math.ceil(hours * 3600.0 / duration_s / 2.0) + 1))
         for sc in ("s1", "s2")
     ]
     build_dataset(root, specs, preset="bench", workers=os.cpu_count() or 1)
@@ -53,6 +54,12 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", type=Path, default=None, help="data set (default: simulate one)")
     ap.add_argument("--hours", type=float, default=1.0, help="hours of 20 Hz rows (default 1)")
+    ap.add_argument(
+        "--duration-s", type=float, default=180.0, help="each simulated dive (default 180 s)"
+    )
+    ap.add_argument(
+        "--smoke", action="store_true", help="exit 0 whatever the time (CI's smoke run)"
+    )
     args = ap.parse_args(argv)
 
     from companion.research import pipeline
@@ -60,7 +67,7 @@ def main(argv: list[str] | None = None) -> int:
     from models.residual import prepare_trajectory
 
     with tempfile.TemporaryDirectory() as tmp:
-        data = args.data or _simulated(Path(tmp) / "bench_data")
+        data = args.data or _simulated(Path(tmp) / "bench_data", args.hours, args.duration_s)
         _, entries = pipeline.read_dataset(data)
         train = [e for e in entries if e.split == "train"]
         pipeline.warm_tables(train, workers=os.cpu_count() or 1)
@@ -97,7 +104,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"load average {load0[0]:.1f} at start, {load1[0]:.1f} at end on {os.cpu_count()} cores")
     ok = wall_s <= TARGET_S
     print(f"target <= {TARGET_S:.0f} s: {'met' if ok else 'NOT met'} ({wall_s / TARGET_S:.2f}x)")
-    return 0 if ok else 1
+    return 0 if ok or args.smoke else 1
 
 
 if __name__ == "__main__":

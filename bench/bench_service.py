@@ -57,6 +57,10 @@ def _train_bsmslnn(tmp: Path) -> Path:
     return path
 
 
+#: Longest wait for the service to start stepping (s).
+STARTUP_S = 30.0
+
+
 def run_one(tmp: Path, session: Path, model: str, seconds: float) -> dict[str, float]:
     import socket
 
@@ -110,13 +114,31 @@ dir = "{tmp / "logs"}"
             "wait_ready_s": 3.0,
             "stop_event": stop,
             "on_open": lambda _d: opened.set(),
-            "end_s": seconds + 5.0,
+            "end_s": seconds + STARTUP_S + 5.0,
         },
     )
     player.start()
     opened.wait(20)
     proc = subprocess.Popen([sys.executable, "-m", "companion", "run", "--config", str(cfg)])
-    t_end = time.monotonic() + seconds + 3.0
+    # The window starts once the service is up and stepping (start-up takes seconds on a
+    # loaded machine; a window that began at the launch measured nothing).
+    t_up = time.monotonic() + STARTUP_S
+    while time.monotonic() < t_up and proc.poll() is None:
+        ap.pump(time.monotonic())
+        try:
+            if json.loads(status.read_text()).get("engine", {}).get("steps", 0) > 0:
+                break
+        except (OSError, ValueError):
+            pass
+        time.sleep(0.005)
+    else:
+        proc.terminate()
+        proc.wait(15)
+        stop.set()
+        player.join(15)
+        ap.close()
+        raise SystemExit(f"companion run did not start stepping within {STARTUP_S:.0f} s")
+    t_end = time.monotonic() + seconds
     while time.monotonic() < t_end:
         ap.pump(time.monotonic())
         time.sleep(0.005)
@@ -152,7 +174,8 @@ def main() -> None:
         tmp = Path(d)
         session = tmp / "session"
         write_session(
-            simulate(SimConfig(scenario="s1", duration_s=args.seconds + 20, seed=5)), session
+            simulate(SimConfig(scenario="s1", duration_s=args.seconds + STARTUP_S + 20, seed=5)),
+            session,
         )
         print("training a BSsMSLNN for the benchmark (60 iterations)...", flush=True)
         bsm = _train_bsmslnn(tmp)

@@ -35,6 +35,10 @@ def main() -> int:
     ap.add_argument("--fixed-lag-params", default=None, help="tuned fixed-lag parameter file")
     ap.add_argument("--batch-params", default=None, help="tuned batch parameter file")
     ap.add_argument("--out", default=None, help="write every number as JSON here")
+    ap.add_argument("--folds", type=int, default=5, help="K trajectory-level folds (default 5)")
+    ap.add_argument(
+        "--generations", type=int, default=None, help="DE generations of every tuning (smoke)"
+    )
     args = ap.parse_args()
 
     from threadpoolctl import threadpool_limits
@@ -69,12 +73,14 @@ def main() -> int:
     out: dict[str, Any] = {"training": names, "tuning": {}, "cells": {}}
     with threadpool_limits(1):
         t0 = time.perf_counter()
-        a1 = fit_alpha_beta(data, 5, 0)
+        k = args.folds
+        gen = {} if args.generations is None else {"maxiter": args.generations}
+        a1 = fit_alpha_beta(data, k, 0, **gen)
         ad = fit_adaptive(
-            data, 5, 0, options=method_options("adaptive_gated"),
+            data, k, 0, options=method_options("adaptive_gated"), **gen,
             log10_sonar_scale_bounds=SONAR_SCALE_BOUNDS,
         )  # fmt: skip
-        ekf = tune_ekf(train, folds=5, seed=0, maxiter=8, popsize=4)
+        ekf = tune_ekf(train, folds=k, seed=0, **({"maxiter": 8} | gen), popsize=4)
         out["tuning"]["algorithm1"] = {
             "alpha": a1.alpha,
             "beta": a1.beta,
@@ -92,11 +98,11 @@ def main() -> int:
         if args.fixed_lag_params:
             fl = load_params(args.fixed_lag_params)
         else:
-            fl = tune_fixed_lag(train, 5, 0).params
+            fl = tune_fixed_lag(train, k, 0, **gen).params
         if args.batch_params:
             bp = load_params(args.batch_params)
         else:
-            bp = tune_fixed_lag(train, 5, 0, runner=batch_positions).params
+            bp = tune_fixed_lag(train, k, 0, runner=batch_positions, **gen).params
     out["tuning"]["fixed_lag"] = fl.to_dict()
     out["tuning"]["batch"] = bp.to_dict()
     lat_opts = dataclasses.replace(ad.options, latency_compensation=True)
