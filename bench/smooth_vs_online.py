@@ -1,6 +1,7 @@
 """``companion smooth`` on one session beside every online estimator on the same session.
 
-Run:  .venv/bin/python bench/smooth_vs_online.py [--session DIR] [--params FILE] [--out JSON]
+Run:  .venv/bin/python bench/smooth_vs_online.py [--session DIR] [--params FILE]
+      [--train-data DIR] [--out JSON]
 
 Without ``--session`` the demo's dive (``companion demo``: scenario s1, 0.3 m, 120 s, seed 1)
 is simulated into a temporary directory. The post-mission smoother runs exactly as
@@ -15,7 +16,11 @@ reckoning's increments:
 * the EKF (:func:`companion.fusion.ekf.run_ekf`: error-state, calibration states, fixes at
   their time of validity) with its default noise, and with its noise tuned by differential
   evolution *on this session* (an oracle again);
-* the GTSAM fixed-lag smoother's online output, with the same parameter file as the batch.
+* the GTSAM fixed-lag smoother's online output, with the same parameter file as the batch;
+* with ``--train-data DIR`` (sessions in subdirectories, e.g. those the bundled smoother file
+  was fitted on, ``bench/fit_default_smoother.py --data DIR``): Algorithm 1's alpha/beta
+  (``fit_alpha_beta``) and the EKF noise (``tune_ekf``, with its output covariance scale)
+  fitted on those trajectories (2 folds, seed 0): the fair rows, same training as the smoother.
 
 Printed: RMSE (m) against the session's RTK reference, each estimator's ratio to the
 smoother's, and the mean NEES / share beyond 3 sigma where an estimator reports a covariance.
@@ -51,16 +56,25 @@ def _demo_session(tmp: Path) -> Path:
     return out
 
 
-def compare(session: Path, params_path: str | None, out_dir: Path) -> dict[str, Any]:
+def compare(
+    session: Path, params_path: str | None, out_dir: Path, train_dir: Path | None = None
+) -> dict[str, Any]:
     """Every number of the module docstring, as a dict."""
     from scipy.optimize import minimize
 
     from calib.algorithm1 import algorithm1_vectorized
-    from calib.alpha_beta import load_calibration
+    from calib.alpha_beta import fit_alpha_beta, load_calibration
     from calib.metrics import consistency, covariance_from_variances, rmse
     from calib.search import run_de
     from companion.config import BUNDLED_FUSION
-    from companion.fusion.ekf import TUNED, EkfInputs, EkfParams, run_ekf, run_ekf_batch
+    from companion.fusion.ekf import (
+        TUNED,
+        EkfInputs,
+        EkfParams,
+        run_ekf,
+        run_ekf_batch,
+        tune_ekf,
+    )
     from companion.fusion.engine import replay_trajectory
     from companion.fusion.gtsam_smoother import default_prediction, load_params, run_fixed_lag
     from companion.research.smooth import BUNDLED_SMOOTHER, smooth_session
@@ -152,6 +166,26 @@ def compare(session: Path, params_path: str | None, out_dir: Path) -> dict[str, 
         f"{found.n_evals} evaluations in {time.perf_counter() - t0:.0f} s; "
         + ", ".join(f"{n} 10^{v:.2f}" for (n, _), v in zip(TUNED, found.x, strict=True)),
     )
+    if train_dir is not None:
+        sessions = sorted(p.parent for p in train_dir.glob("*/manifest.json"))
+        train = [build_table(p)[0] for p in sessions]
+        names = ", ".join(p.name for p in sessions)
+        a1 = fit_alpha_beta([(t, default_prediction(t)) for t in train], 2, 0)
+        entry(
+            "DR + Algorithm 1 (alpha/beta fitted on training)",
+            algorithm1_vectorized(inc, traj.p0_ne, traj.usbl_ne, traj.sonar_ne, a1.alpha, a1.beta),
+            None,
+            f"alpha {a1.alpha:.3f}, beta {a1.beta:.3f}; {names}",
+        )
+        ekf = tune_ekf(train, folds=2, seed=0)
+        e2 = run_ekf(traj, ekf.params)
+        entry(
+            "EKF (noise tuned on training)",
+            e2.positions_ne_m,
+            e2.covariance_ne_m2,
+            f"CV RMSE {ekf.mean_val_rmse:.3f} m; output_cov_scale "
+            f"{ekf.params.output_cov_scale:.2f}; {names}",
+        )
     fl_params = load_params(params_path if params_path is not None else BUNDLED_SMOOTHER)
     fl = run_fixed_lag(traj, fl_params, pred)
     entry(
@@ -183,11 +217,13 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--session", default=None, help="recorded session (default: the demo dive)")
     ap.add_argument("--params", default=None, help="smoother parameter file (default: bundled)")
+    ap.add_argument("--train-data", default=None, help="training sessions (subdirectories)")
     ap.add_argument("--out", default=None, help="write every number as JSON here")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         session = Path(args.session) if args.session else _demo_session(Path(tmp))
-        res = compare(session, args.params, Path(tmp) / "smoothed")
+        train = Path(args.train_data) if args.train_data else None
+        res = compare(session, args.params, Path(tmp) / "smoothed", train)
     s = res["smoother"]
     print(f"session {res['session']}")
     print(
