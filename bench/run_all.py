@@ -8,8 +8,8 @@ nothing is asserted about them). Without it, each runs with its defaults: those 
 figures docs/benchmarks.md quotes, and they want an idle machine (they print the load
 average they saw). A benchmark that fails makes the exit status 1; the others still run.
 Benchmarks that need a data set (``compare_smoothers.py``) get a small one simulated here.
-``fit_output_scale.py`` is not a benchmark (it fits the bundled calibration's covariance scale
-on that calibration's own data set) and is not run.
+``fit_output_scale.py`` and ``fit_default_smoother.py`` are not benchmarks (they fit bundled
+parameter files on their own data sets) and are not run.
 """
 
 from __future__ import annotations
@@ -44,6 +44,7 @@ BENCHES: tuple[Bench, ...] = (
     Bench("bench_service.py", ("--seconds", "3")),
     Bench("bench_gtsam.py", ("--repeat", "1")),
     Bench("bench_ardusub_output.py", ("--duration", "30")),
+    Bench("smooth_vs_online.py", ()),
     Bench("bench_residual_train.py", ("--hours", "0.1", "--duration-s", "60", "--smoke")),
     Bench(
         "bench_reliability.py",
