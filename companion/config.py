@@ -12,8 +12,9 @@ Precedence, decided here and nowhere else (lowest first):
    options), by default the bundled engine's (:data:`BUNDLED`), see :func:`resolve_engine`;
 3. the TOML file;
 4. the environment: ``COMPANION_<SECTION>_<KEY>`` for every scalar key of ``[origin]``,
-   ``[record]``, ``[engine]``, ``[mavlink]``, ``[service]`` and ``[logging]``
-   (``COMPANION_MAVLINK_CONNECTION=udpout:127.0.0.1:14550``; lists comma-separated; tables and
+   ``[record]``, ``[engine]``, ``[mavlink]``, ``[service]``, ``[logging]`` and
+   ``[status_page]`` (``COMPANION_MAVLINK_CONNECTION=udpout:127.0.0.1:14550``,
+   ``COMPANION_STATUS_PAGE_PORT=8091``; lists comma-separated; tables and
    the per-source ``[sources.NAME]`` tables cannot be set this way);
 5. command-line options (``overrides`` by section).
 
@@ -24,6 +25,7 @@ warning and a line in :attr:`EngineSetup.notes` (shown in the service status), n
 from __future__ import annotations
 
 import dataclasses
+import ipaddress
 import logging
 import math
 import os
@@ -47,7 +49,17 @@ from drivers.transports.registry import parse_transport
 log = logging.getLogger(__name__)
 
 CONFIG_VERSION = 1
-SECTIONS = ("version", "origin", "sources", "record", "engine", "mavlink", "service", "logging")
+SECTIONS = (
+    "version",
+    "origin",
+    "sources",
+    "record",
+    "engine",
+    "mavlink",
+    "service",
+    "logging",
+    "status_page",
+)
 _SOURCE_KEYS = ("codec", "codec_options", "transport", "clock", "latency_s", "extra", "enabled")
 #: The model name that needs no model file.
 DEAD_RECKONING = "dead_reckoning"
@@ -161,6 +173,37 @@ class LoggingConfig:
 
 
 @dataclass(frozen=True)
+class StatusPageConfig:
+    """``[status_page]``: the live status page ``companion run`` serves over HTTP.
+
+    ``bind``: an IP address (``127.0.0.1``, the default, reaches only this host; ``0.0.0.0``
+    every interface). ``port``: TCP port; ``0`` picks a free one (the URL is logged and in the
+    status file). ``interval_s``: how often the page's data is refreshed (server-sent events).
+    ``track_points``: how many points of the estimated track are kept (older points are
+    thinned, so memory stays bounded and the whole dive stays on the plot); ``fix_points``:
+    the same for the absolute fixes of each source (USBL, sonar, reference); ``max_clients``:
+    how many pages may follow the live stream at once.
+    """
+
+    enabled: bool = True
+    bind: str = "127.0.0.1"
+    port: int = opt(8090, lo=0, hi=65535)
+    interval_s: float = opt(0.5, lo=0.05, hi=60.0)
+    track_points: int = opt(1000, lo=10, hi=100_000)
+    fix_points: int = opt(300, lo=10, hi=100_000)
+    max_clients: int = opt(8, lo=1, hi=256)
+
+    def __post_init__(self) -> None:
+        try:
+            ipaddress.ip_address(self.bind)
+        except ValueError:
+            raise ConfigError(
+                f"status_page.bind: must be an IP address (127.0.0.1: this host only; 0.0.0.0: "
+                f"every interface), got {self.bind!r}"
+            ) from None
+
+
+@dataclass(frozen=True)
 class Config:
     """The whole validated configuration."""
 
@@ -172,6 +215,7 @@ class Config:
     mavlink: MavlinkConfig | None = None
     service: ServiceConfig = ServiceConfig()
     logging: LoggingConfig = LoggingConfig()
+    status_page: StatusPageConfig = StatusPageConfig()
 
     def error(self, err: ConfigError | str) -> ConfigError:
         """A problem found after loading (a log directory that cannot be made, a port in use)
@@ -569,6 +613,10 @@ def _load(
         "logging",
     )  # fmt: skip
     logging_cfg = dataclasses.replace(logging_cfg, dir=_path_relative_to(base, logging_cfg.dir))
+    page_t = _merged(
+        "status_page", data.get("status_page", {}), (StatusPageConfig,), env, overrides
+    )
+    status_page = parse_table(StatusPageConfig, page_t, "status_page")
     return Config(
         path=str(p),
         sources=sources,
@@ -578,4 +626,5 @@ def _load(
         mavlink=mavlink,
         service=service,
         logging=logging_cfg,
+        status_page=status_page,
     )

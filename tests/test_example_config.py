@@ -21,3 +21,5 @@ def test_example_config_is_valid() -> None:
     assert cfg.engine.correction_tau_s == 1.0
     assert cfg.mavlink is not None and cfg.mavlink.component_id == 197
     assert cfg.service.status_file == "/run/companion/status.json"
+    assert cfg.status_page.enabled and cfg.status_page.bind == "127.0.0.1"
+    assert cfg.status_page.port == 8090

@@ -77,6 +77,11 @@ def run_status(args: argparse.Namespace) -> int:
             f"  output   sigma {out['sigma_m']} m  pending correction {out['pending_m']} m  "
             f"(tau {out['correction_tau_s']:g} s)  resets {out['resets']}"
         )
+    page = st.get("status_page") or {}
+    if page.get("url"):
+        print(f"  page     {page['url']}")
+    elif page.get("enabled"):
+        print(f"  page     not listening: {page.get('last_error')}")
     m = st.get("mavlink")
     if m:
         print(

@@ -42,6 +42,7 @@ from companion.service.bridge import (
 from companion.service.fieldlog import DISK_ERRNOS, FieldLog
 from companion.service.nav import NavCore
 from companion.service.sdnotify import Notifier, WatchdogPinger
+from companion.service.statuspage import open_status_page, page_status
 from companion.session.acquire import Acquisition
 from companion.session.format import SessionReader, SessionWriter
 from companion.session.record import open_transports, session_writer
@@ -150,6 +151,7 @@ def run_service(
         estimates_header=ESTIMATES_HEADER,
     )
     acq = Acquisition(open_transports(cfg, clock), writer=field_log.writer)
+    page = open_status_page(cfg.status_page, clock=clock)  # served from its own threads
     bridge = Bridge(
         frontend,
         nav,
@@ -162,6 +164,8 @@ def run_service(
         engine_setup=engine.setup,
         degraded_share=cfg.service.degraded_reject_share,
         write_header=False,
+        on_frame=None if page is None else page.on_frame,
+        on_solution=None if page is None else page.on_solution,
     )
     bridge.extra_health["logging"] = field_log.state
     acq.start()
@@ -177,6 +181,9 @@ def run_service(
     notifier.ready(
         f"running: {', '.join(cfg.sources)}" + (f", log {run_dir}" if run_dir is not None else "")
     )
+    if page is not None:
+        page.start(bridge, lambda: {**bridge.status(), "logging": field_log.status(),
+                                    "transports": transport_status(acq)})  # fmt: skip
     if on_ready is not None:
         on_ready(bridge)
     next_status = clock()
@@ -184,8 +191,11 @@ def run_service(
     def on_idle() -> None:
         nonlocal next_status
         pinger.tick()
-        for change in bridge.tick(0.0):
+        changes = bridge.tick(0.0)
+        for change in changes:
             log.info("%s", change)
+        if page is not None:
+            page.tick(changes)
         now = clock()
         if now >= next_status:
             next_status = now + cfg.service.status_interval_s
@@ -196,6 +206,7 @@ def run_service(
             status = bridge.status()
             status["logging"] = field_log.status()
             status["transports"] = transport_status(acq)
+            status["status_page"] = page_status(page)
             status["t_monotonic_s"] = now
             status["updated_utc"] = _dt.datetime.now(_dt.UTC).isoformat()
             notifier.status(bridge.status_line())
@@ -214,6 +225,8 @@ def run_service(
             on_idle()
     finally:
         notifier.stopping("stopping")
+        if page is not None:
+            page.close()
         acq.stop()
         field_log.close()
         if adapter is not None:

@@ -1,0 +1,629 @@
+"""The live status page of ``companion run``: HTTP on a thread, fed by the service loop.
+
+What the page shows is the service status (:meth:`companion.service.bridge.Bridge.status`, the
+same data as the status file) plus what only a page needs: the estimated track (bounded and
+thinned, :class:`TrackHistory`), the last absolute fixes, per-source rates and clock health, the
+local origin, and the last STATUSTEXTs sent to and received from the vehicle.
+
+Threads and what they may do:
+
+* the **service loop** (the tick thread) calls :meth:`StatusPage.on_frame`,
+  :meth:`~StatusPage.on_solution` (from the bridge's hooks) and :meth:`~StatusPage.tick`. Every
+  ``interval_s`` the tick builds one snapshot (a new dict, never mutated afterwards) and swaps it
+  in under a lock that the server threads hold only for a reference copy, so the loop never
+  waits on a client. It also (re)opens the listening socket: a port in use is a logged,
+  counted error, retried every ``RETRY_S``; navigation goes on;
+* the **server thread** (:class:`http.server.ThreadingHTTPServer`) accepts connections, one
+  daemon thread each, at most ``max_clients`` event streams and ``4 * max_clients``
+  connections at once (more are refused and counted). Each connection's socket has a
+  ``CLIENT_TIMEOUT_S`` timeout: a client that stops reading (a full send buffer) or never
+  sends its request frees its thread; a client that goes away is counted. JSON encoding
+  happens here, once per snapshot.
+
+Endpoints (GET and HEAD): ``/`` the page, ``/static/NAME`` its bundled script and style (no
+internet needed), ``/status`` the latest snapshot as JSON, ``/events`` server-sent events
+(``event: status``, one per snapshot, a comment line as keep-alive).
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import ipaddress
+import json
+import logging
+import math
+import socket
+import socketserver
+import threading
+import time
+from collections import Counter, deque
+from collections.abc import Callable, Mapping, Sequence
+from http import HTTPStatus
+from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+from importlib import resources
+from typing import Any
+
+from companion.config import StatusPageConfig
+from drivers.frames import Frame, ReferenceFix, Rejection, SonarFix, UsblFix
+
+log = logging.getLogger(__name__)
+
+#: Seconds between two tries to open the listening socket after a failure (a port in use).
+RETRY_S = 10.0
+#: Socket timeout of every client connection (request read, every write), in seconds.
+CLIENT_TIMEOUT_S = 5.0
+#: An event stream with nothing new sends a comment this often (seconds), so proxies and
+#: browsers keep it open and a vanished client is noticed.
+KEEPALIVE_S = 10.0
+#: The browser reconnects this long after a stream ends (``retry:``), in milliseconds.
+SSE_RETRY_MS = 2000
+#: How many sent / received STATUSTEXTs (and link events) the page lists.
+MESSAGES_KEPT = 30
+#: Rates are measured over this window of snapshots (seconds).
+RATE_WINDOW_S = 5.0
+#: Fixes of one source closer than this in validity time are thinned to one (seconds).
+FIX_SPACING_S = 0.2
+#: What the plot calls each kind of absolute fix.
+_FIX_KINDS: dict[type, str] = {UsblFix: "usbl", SonarFix: "sonar", ReferenceFix: "reference"}
+
+#: The bundled assets: URL path -> (file under ``static/``, content type).
+ASSETS: dict[str, tuple[str, str]] = {
+    "/": ("index.html", "text/html; charset=utf-8"),
+    "/index.html": ("index.html", "text/html; charset=utf-8"),
+    "/static/statuspage.js": ("statuspage.js", "text/javascript; charset=utf-8"),
+    "/static/statuspage.css": ("statuspage.css", "text/css; charset=utf-8"),
+}
+#: Nothing from elsewhere: the page runs on a vehicle without internet.
+CSP = "default-src 'self'; img-src 'self' data:; style-src 'self'; script-src 'self'"
+
+
+def load_assets() -> dict[str, tuple[bytes, str]]:
+    """The page's files, read once from the package (``companion/service/static/``)."""
+    base = resources.files("companion.service").joinpath("static")
+    return {
+        path: (base.joinpath(name).read_bytes(), ctype) for path, (name, ctype) in ASSETS.items()
+    }
+
+
+def _r(x: float | None, nd: int) -> float | None:
+    return None if x is None or not math.isfinite(x) else round(x, nd)
+
+
+class TrackHistory:
+    """The estimated track, bounded: at most ``max_points`` points, evenly thinned.
+
+    A point is kept when at least ``spacing_s`` of validity time passed since the last kept
+    one. When the history is full, every second point is dropped and the spacing doubles, so
+    the whole run stays on the plot at a resolution that halves as it grows (memory and the
+    page's payload stay bounded). Points: ``(t_valid_s, north_m, east_m, sigma_m)``.
+    """
+
+    def __init__(self, max_points: int, spacing_s: float = 0.25) -> None:
+        if max_points < 2:
+            raise ValueError("TrackHistory: max_points must be at least 2")
+        self.max_points = max_points
+        self.spacing_s = spacing_s
+        self.points: list[tuple[float, float, float, float]] = []
+        self._last_t = -math.inf
+
+    def wants(self, t_s: float) -> bool:
+        """Whether a point at ``t_s`` would be kept (cheap: one subtraction)."""
+        return t_s - self._last_t >= self.spacing_s
+
+    def add(self, t_s: float, north_m: float, east_m: float, sigma_m: float) -> bool:
+        """Offer one point; True if it was kept."""
+        if t_s - self._last_t < self.spacing_s:
+            return False
+        if len(self.points) >= self.max_points:
+            self.points = self.points[::2]
+            self.spacing_s *= 2.0
+            if t_s - self.points[-1][0] < self.spacing_s:
+                self._last_t = self.points[-1][0]
+                return False
+        self.points.append((t_s, north_m, east_m, sigma_m))
+        self._last_t = t_s
+        return True
+
+
+class _Rates:
+    """Per-source decoded and rejected inputs per second over the last ``RATE_WINDOW_S``."""
+
+    def __init__(self) -> None:
+        self._hist: dict[str, deque[tuple[float, int, int]]] = {}
+
+    def update(self, now: float, name: str, decoded: int, rejected: int) -> tuple[float, float]:
+        h = self._hist.setdefault(name, deque())
+        h.append((now, decoded, rejected))
+        while len(h) > 2 and now - h[1][0] >= RATE_WINDOW_S:
+            h.popleft()
+        t0, d0, r0 = h[0]
+        dt = now - t0
+        if dt <= 0:
+            return 0.0, 0.0
+        return (decoded - d0) / dt, (rejected - r0) / dt
+
+
+class _Server(ThreadingHTTPServer):
+    """A threading HTTP server that never looks names up and bounds its connections."""
+
+    daemon_threads = True
+    request_queue_size = 16
+
+    def __init__(self, page: StatusPage, address: tuple[str, int]) -> None:
+        self.page = page
+        self.address_family = (
+            socket.AF_INET6 if ipaddress.ip_address(address[0]).version == 6 else socket.AF_INET
+        )
+        self._active = 0
+        self._active_lock = threading.Lock()
+        super().__init__(address, _Handler)
+
+    def server_bind(self) -> None:
+        # HTTPServer.server_bind resolves the host's FQDN (a DNS query that can stall the
+        # service loop where there is no network): bind only.
+        socketserver.TCPServer.server_bind(self)
+        host, port = self.server_address[:2]
+        self.server_name = str(host)
+        self.server_port = int(port)
+
+    def process_request(self, request: Any, client_address: Any) -> None:
+        with self._active_lock:
+            full = self._active >= 4 * self.page.cfg.max_clients
+            if not full:
+                self._active += 1
+        if full:
+            self.page.count("refused_busy", "too many connections")
+            self.shutdown_request(request)
+            return
+        try:
+            super().process_request(request, client_address)
+        except Exception:  # no thread could be started
+            with self._active_lock:
+                self._active -= 1
+            raise
+
+    def process_request_thread(self, request: Any, client_address: Any) -> None:
+        try:
+            super().process_request_thread(request, client_address)
+        finally:
+            with self._active_lock:
+                self._active -= 1
+
+    def handle_error(self, request: Any, client_address: Any) -> None:
+        # Instead of socketserver's traceback on stderr: one counted, logged line.
+        import sys
+
+        err = sys.exc_info()[1]
+        self.page.count(_error_kind(err), f"{client_address}: {err!r}")
+
+
+def _error_kind(err: BaseException | None) -> str:
+    if isinstance(err, BrokenPipeError | ConnectionResetError | ConnectionAbortedError):
+        return "client_gone"
+    if isinstance(err, TimeoutError):
+        return "client_timeout"
+    if isinstance(err, OSError):
+        return "socket"
+    return "handler"
+
+
+class _Handler(BaseHTTPRequestHandler):
+    server: _Server
+    timeout = CLIENT_TIMEOUT_S
+    server_version = "companion-status"
+    protocol_version = "HTTP/1.0"
+
+    def log_message(self, format: str, *args: Any) -> None:
+        log.debug("status page %s: " + format, self.client_address[0], *args)
+
+    def do_HEAD(self) -> None:
+        self._route(head=True)
+
+    def do_GET(self) -> None:
+        self._route(head=False)
+
+    def _route(self, *, head: bool) -> None:
+        page = self.server.page
+        path = self.path.split("?", 1)[0]
+        if path == "/events" and not head:
+            self._events(page)
+            return
+        if path == "/status":
+            body = page.encoded()[1]
+            self._send(HTTPStatus.OK, "application/json", body, head)
+            return
+        asset = page.assets.get(path)
+        if asset is None:
+            self._send(HTTPStatus.NOT_FOUND, "text/plain; charset=utf-8", b"not found\n", head)
+            return
+        self._send(HTTPStatus.OK, asset[1], asset[0], head)
+
+    def _send(self, code: HTTPStatus, ctype: str, body: bytes, head: bool) -> None:
+        self.send_response(code)
+        self.send_header("Content-Type", ctype)
+        self.send_header("Content-Length", str(len(body)))
+        self.send_header("Cache-Control", "no-cache")
+        self.send_header("Content-Security-Policy", CSP)
+        self.send_header("X-Content-Type-Options", "nosniff")
+        self.end_headers()
+        if not head:
+            self.wfile.write(body)
+
+    def _events(self, page: StatusPage) -> None:
+        if not page.open_stream():
+            self._send(
+                HTTPStatus.SERVICE_UNAVAILABLE,
+                "text/plain; charset=utf-8",
+                b"too many status page clients\n",
+                False,
+            )
+            return
+        try:
+            self.send_response(HTTPStatus.OK)
+            self.send_header("Content-Type", "text/event-stream")
+            self.send_header("Cache-Control", "no-cache")
+            self.send_header("X-Accel-Buffering", "no")
+            self.end_headers()
+            self.wfile.write(f"retry: {SSE_RETRY_MS}\n\n".encode())
+            seen = -1
+            while not page.closing.is_set():
+                got = page.wait_newer(seen, KEEPALIVE_S)
+                if got is None:
+                    self.wfile.write(b": keep-alive\n\n")
+                    continue
+                seen, body = got
+                self.wfile.write(b"id: %d\nevent: status\ndata: %s\n\n" % (seen, body))
+        except OSError as e:  # gone, stalled (timeout) or reset: this stream ends, others go on
+            page.count(_error_kind(e), f"{self.client_address[0]}: event stream: {e!r}")
+        finally:
+            page.close_stream()
+
+
+class StatusPage:
+    """Collects what the page shows (on the service loop) and serves it (on its own threads).
+
+    ``status``: the full service status (a new dict per call: the bridge's status plus the
+    field log and transports), called on the service loop every ``cfg.interval_s``.
+    ``bridge``: the :class:`~companion.service.bridge.Bridge` whose frontend (clocks, origin)
+    and adapter (received STATUSTEXTs) are read, on the service loop too.
+    """
+
+    def __init__(
+        self,
+        cfg: StatusPageConfig,
+        *,
+        clock: Callable[[], float] = time.monotonic,
+        wall_clock: Callable[[], float] = time.time,
+    ) -> None:
+        self.cfg = cfg
+        self._clock = clock
+        self._wall = wall_clock
+        self.assets = load_assets()
+        self.track = TrackHistory(cfg.track_points)
+        #: Per source, its absolute fixes (``sigma_m``: the fix's accuracy, NaN when unknown),
+        #: bounded and thinned like the track, so a 20 Hz reference never pushes out the
+        #: 1 Hz acoustic fixes.
+        self.fixes: dict[str, TrackHistory] = {}
+        self.fix_kinds: dict[str, str] = {}
+        self.messages: deque[dict[str, Any]] = deque(maxlen=MESSAGES_KEPT)
+        self._last_received_t = -math.inf
+        self._rates = _Rates()
+        self._bridge: Any = None
+        self._status: Callable[[], dict[str, Any]] | None = None
+        self._server: _Server | None = None
+        self._thread: threading.Thread | None = None
+        self._next_publish = -math.inf
+        self._next_bind = -math.inf
+        self._bind_failures = 0
+        self.closing = threading.Event()
+        # Shared with the server threads: the latest snapshot (lock held for a swap only).
+        self._cond = threading.Condition()
+        self._seq = 0
+        self._snap: dict[str, Any] = {"starting": True}
+        self._enc_lock = threading.Lock()
+        self._enc: tuple[int, bytes] = (-1, b"")
+        self._counts_lock = threading.Lock()
+        self._errors: Counter[str] = Counter()
+        self._last_error: str | None = None
+        self._streams = 0
+        self._requests_served = 0
+
+    # -- the service loop's side -------------------------------------------------------------
+    @property
+    def url(self) -> str | None:
+        """``http://HOST:PORT/`` while listening (the port chosen when ``port = 0``)."""
+        if self._server is None:
+            return None
+        host, port = self._server.server_address[:2]
+        host = str(host)
+        return f"http://[{host}]:{port}/" if ":" in host else f"http://{host}:{port}/"
+
+    def start(self, bridge: Any, status: Callable[[], dict[str, Any]]) -> None:
+        """Attach the bridge and the status source, open the socket, publish a first snapshot.
+        Never raises for a socket that cannot be opened (logged, counted, retried)."""
+        self._bridge = bridge
+        self._status = status
+        now = self._clock()
+        self._try_listen(now)
+        self._publish(now)
+
+    def on_frame(self, item: Frame | Rejection) -> None:
+        """The bridge's frame hook: keep absolute fixes (USBL, sonar, reference) for the plot."""
+        tp = type(item)
+        if tp is UsblFix or tp is SonarFix or tp is ReferenceFix:
+            fix: Any = item
+            if fix.north_m is None or fix.east_m is None:
+                return
+            hist = self.fixes.get(fix.source)
+            if hist is None:
+                hist = self.fixes[fix.source] = TrackHistory(self.cfg.fix_points, FIX_SPACING_S)
+                self.fix_kinds[fix.source] = _FIX_KINDS[tp]
+            acc = getattr(fix, "horizontal_accuracy_m", None)
+            hist.add(fix.t_valid_s, fix.north_m, fix.east_m, math.nan if acc is None else acc)
+
+    def on_solution(self, sol: Any) -> None:
+        """The bridge's solution hook: offer the solution to the track history."""
+        t = sol.t_valid_s
+        if not self.track.wants(t):
+            return  # the common case, cheap
+        try:
+            cov = sol.covariance_ned_m2
+            sigma = math.sqrt(max(cov[0][0], cov[1][1], 0.0))
+            self.track.add(t, sol.north_m, sol.east_m, sigma)
+        except Exception as e:  # never into the service loop
+            self.count("hook", f"track point not kept: {e!r}")
+
+    def tick(self, changes: Sequence[str] = ()) -> None:
+        """Once per service loop: note health changes; every ``interval_s`` a new snapshot;
+        after a failed listen, another try every ``RETRY_S``."""
+        if changes:
+            wall = self._wall()
+            sent = self._bridge is not None and self._bridge.adapter is not None
+            for text in changes:
+                kind = "sent" if sent and text.startswith("companion:") else "event"
+                self.messages.append({"utc": wall, "kind": kind, "severity": None, "text": text})
+        now = self._clock()
+        if self._server is None and now >= self._next_bind and not self.closing.is_set():
+            self._try_listen(now)
+        if now >= self._next_publish:
+            self._publish(now)
+
+    def status(self) -> dict[str, Any]:
+        """The server's own state, for the status file and the page: URL, clients, errors."""
+        with self._counts_lock:
+            return {
+                "enabled": True,
+                "url": self.url,
+                "listening": self._server is not None,
+                "interval_s": self.cfg.interval_s,
+                "streams": self._streams,
+                "snapshots_sent": self._requests_served,
+                "errors": dict(self._errors),
+                "last_error": self._last_error,
+            }
+
+    def close(self) -> None:
+        """Stop serving: streams end, the socket closes (waits at most ~0.5 s)."""
+        self.closing.set()
+        with self._cond:
+            self._cond.notify_all()
+        srv, self._server = self._server, None
+        if srv is not None:
+            srv.shutdown()
+            srv.server_close()
+        if self._thread is not None:
+            self._thread.join(2.0)
+            self._thread = None
+
+    def _try_listen(self, now: float) -> None:
+        address = (self.cfg.bind, self.cfg.port)
+        try:
+            srv = _Server(self, address)
+        except OSError as e:
+            self._next_bind = now + RETRY_S
+            self._bind_failures += 1
+            self.count(
+                "listen",
+                f"cannot listen on {self.cfg.bind}:{self.cfg.port}: {e.strerror or e}; "
+                f"retrying every {RETRY_S:g} s (navigation goes on)",
+                quiet=self._bind_failures > 1,
+            )
+            return
+        thread = threading.Thread(
+            target=srv.serve_forever, kwargs={"poll_interval": 0.25}, name="status-page"
+        )
+        thread.daemon = True
+        try:
+            thread.start()
+        except RuntimeError as e:  # no thread to be had: try again later
+            srv.server_close()
+            self._next_bind = now + RETRY_S
+            self.count("listen", f"cannot start the server thread: {e}")
+            return
+        self._server, self._thread = srv, thread
+        log.info("status page: %s", self.url)
+        if self._bind_failures:
+            log.warning("status page: listening at %s after %d failed tries",
+                        self.url, self._bind_failures)  # fmt: skip
+
+    def _publish(self, now: float) -> None:
+        self._next_publish = now + self.cfg.interval_s
+        try:
+            snap = self._snapshot(now)
+        except Exception as e:  # a page must never end the service loop
+            self.count("snapshot", f"building the page's data failed: {e!r}")
+            return
+        with self._cond:
+            self._seq += 1
+            self._snap = snap
+            self._cond.notify_all()
+
+    def _snapshot(self, now: float) -> dict[str, Any]:
+        snap: dict[str, Any] = self._status() if self._status is not None else {}
+        bridge = self._bridge
+        if bridge is not None:
+            pipes = bridge.frontend.pipelines
+            for name, src in snap.get("sources", {}).items():
+                rate, rej_rate = self._rates.update(now, name, src["decoded"], src["rejected"])
+                src["rate_hz"] = round(rate, 2)
+                src["rejected_rate_hz"] = round(rej_rate, 2)
+                pipe = pipes.get(name)
+                if pipe is not None:
+                    c = pipe.clock_stats()
+                    src["clock"] = {
+                        "samples": c.samples,
+                        "skew_ppm": _r(c.skew_ppm, 2),
+                        "jitter_ms": None if c.jitter_s is None else _r(1e3 * c.jitter_s, 3),
+                        "offset_s": _r(c.offset_s, 6),
+                        "max_delay_ms": None
+                        if c.max_delay_s is None
+                        else _r(1e3 * c.max_delay_s, 3),
+                        "dropped": c.dropped,
+                        "duplicates": c.duplicates,
+                        "out_of_order": c.out_of_order,
+                        "wraps": c.wraps,
+                        "jumps": c.jumps,
+                    }
+            origin = bridge.frontend.origin
+            snap["origin"] = (
+                None
+                if origin is None
+                else {
+                    "latitude_deg": origin.latitude_deg,
+                    "longitude_deg": origin.longitude_deg,
+                    "altitude_m": origin.altitude_m,
+                }
+            )
+            sol = bridge.last_solution
+            snap["now"] = (
+                None
+                if sol is None
+                else {
+                    "t_valid_s": round(sol.t_valid_s, 3),
+                    "north_m": round(sol.north_m, 3),
+                    "east_m": round(sol.east_m, 3),
+                    "heading_deg": None
+                    if sol.heading_rad is None
+                    else round(math.degrees(sol.heading_rad) % 360.0, 1),
+                    "fix_valid": sol.fix_valid,
+                }
+            )
+            self._take_received(now, bridge)
+        snap["track"] = [
+            [round(t, 3), round(n, 3), round(e, 3), round(s, 3)] for t, n, e, s in self.track.points
+        ]
+        snap["track_spacing_s"] = self.track.spacing_s
+        snap["fixes"] = [
+            [round(t, 3), src, round(n, 3), round(e, 3), _r(acc, 3), self.fix_kinds[src]]
+            for src, hist in self.fixes.items()
+            for t, n, e, acc in hist.points
+        ]
+        snap["messages"] = list(self.messages)
+        snap["status_page"] = self.status()
+        snap["t_monotonic_s"] = now
+        snap["updated_utc"] = _dt.datetime.fromtimestamp(self._wall(), _dt.UTC).isoformat()
+        return snap
+
+    def _take_received(self, now: float, bridge: Any) -> None:
+        """STATUSTEXTs the vehicle sent since the last snapshot, into the message list."""
+        adapter = bridge.adapter
+        if adapter is None:
+            return
+        wall = self._wall()
+        for st in adapter.status().autopilot.statustexts:
+            if st.t_s <= self._last_received_t:
+                continue
+            self._last_received_t = st.t_s
+            self.messages.append(
+                {
+                    "utc": wall - (now - st.t_s),
+                    "kind": "received",
+                    "severity": st.severity,
+                    "text": st.text,
+                }
+            )
+
+    # -- the server threads' side ------------------------------------------------------------
+    def count(self, kind: str, text: str, *, quiet: bool = False) -> None:
+        """Count one server error by kind and log it (a client that went away: info; a
+        repeated listen failure: debug; the rest: warning)."""
+        with self._counts_lock:
+            self._errors[kind] += 1
+            self._last_error = f"{kind}: {text}"
+        level = logging.INFO if kind == "client_gone" else logging.WARNING
+        log.log(logging.DEBUG if quiet else level, "status page: %s: %s", kind, text)
+
+    def encoded(self) -> tuple[int, bytes]:
+        """The latest snapshot as JSON bytes (encoded once per snapshot, on a server thread)."""
+        with self._cond:
+            seq, snap = self._seq, self._snap
+        with self._enc_lock:
+            if self._enc[0] != seq:
+                self._enc = (seq, encode_snapshot(snap))
+            with self._counts_lock:
+                self._requests_served += 1
+            return self._enc
+
+    def wait_newer(self, seen: int, timeout_s: float) -> tuple[int, bytes] | None:
+        """Block (a server thread) until a snapshot newer than ``seen``; None on timeout or
+        when closing."""
+        with self._cond:
+            if self._seq == seen and not self.closing.is_set():
+                self._cond.wait(timeout_s)
+            if self._seq == seen or self.closing.is_set():
+                return None
+        return self.encoded()
+
+    def open_stream(self) -> bool:
+        with self._counts_lock:
+            if self._streams >= self.cfg.max_clients:
+                full = True
+            else:
+                self._streams += 1
+                full = False
+        if full:
+            self.count("refused_busy", f"more than {self.cfg.max_clients} event streams")
+        return not full
+
+    def close_stream(self) -> None:
+        with self._counts_lock:
+            self._streams -= 1
+
+
+def _finite(value: Any) -> Any:
+    """``value`` with every non-finite float replaced by None (JSON has no NaN)."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, Mapping):
+        return {str(k): _finite(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_finite(v) for v in value]
+    return value
+
+
+def encode_snapshot(snap: Mapping[str, Any]) -> bytes:
+    """One line of JSON (no NaN: a non-finite number is null; odd types as strings)."""
+    try:
+        text = json.dumps(snap, separators=(",", ":"), allow_nan=False, default=str)
+    except ValueError:
+        text = json.dumps(_finite(snap), separators=(",", ":"), allow_nan=False, default=str)
+    return text.encode()
+
+
+def open_status_page(
+    cfg: StatusPageConfig, *, clock: Callable[[], float] = time.monotonic
+) -> StatusPage | None:
+    """A :class:`StatusPage` for the config, or None when ``status_page.enabled`` is false or
+    its bundled files cannot be read (a broken install: logged; the service runs without it)."""
+    if not cfg.enabled:
+        return None
+    try:
+        return StatusPage(cfg, clock=clock)
+    except OSError as e:
+        log.error("status page: its bundled files cannot be read (%s); running without it", e)
+        return None
+
+
+def page_status(page: StatusPage | None) -> Mapping[str, Any]:
+    """What the status file says about the page."""
+    return {"enabled": False} if page is None else page.status()
