@@ -645,8 +645,6 @@ extra = {_toml(sonar_extra)}
 codec = "gga"
 transport = {{ type = "serial", port = "{links["rtk"]}", baudrate = 115200 }}
 extra = {{ reference_only = true }}
-[engine]
-alpha = 0.8
 [mavlink]
 connection = "udpout:127.0.0.1:{ap.port}"
 outputs = ["vision_position_estimate"]
@@ -747,6 +745,11 @@ interval_s = 0.25
             " r.querySelector('.state').textContent, +r.querySelector('.rate').textContent])"
         )
         points = browser.evaluate("document.getElementById('track').getAttribute('points')")
+        # In the screenshot (900 px high): the plot and every source's row.
+        bottoms = browser.evaluate(
+            "[...document.querySelectorAll('tr.source'), document.getElementById('plot')]"
+            ".map(e => e.getBoundingClientRect().bottom)"
+        )
         mav = browser.evaluate("document.getElementById('mavlink').textContent")
         sigma = browser.evaluate("document.getElementById('engine').textContent")
     finally:
@@ -768,6 +771,7 @@ interval_s = 0.25
     for name, state, _rate in rows:
         assert state in ("ok", "stale", "degraded", "rejecting", "waiting"), (name, state)
         assert f'data-source="{name}"' in dom
+    assert max(bottoms) <= 900, bottoms
     by_name = {r[0]: r for r in rows}
     assert by_name["ins"][1] == "ok" and by_name["ins"][2] > 5  # the INS at ~20 Hz
     pairs = [tuple(map(float, p.split(","))) for p in points.split()]

@@ -156,9 +156,11 @@
   function dl(id, rows) {
     const d = $(id);
     d.replaceChildren();
-    for (const [k, v, state] of rows) {
+    for (const [k, v, state, title] of rows) {
       d.appendChild(el("dt", {}, k));
-      const dd = el("dd", state ? { "data-state": state } : {}, v);
+      const attrs = state ? { "data-state": state } : {};
+      if (title) attrs.title = title;
+      const dd = el("dd", attrs, v);
       d.appendChild(dd);
     }
   }
@@ -179,6 +181,10 @@
         : `N ${fmt(e.north_m)}  E ${fmt(e.east_m)} m`],
       ["heading", s.now && s.now.heading_deg !== null ? `${fmt(s.now.heading_deg, 1)}°` : "–"],
       ["model", `${e.model} (α ${fmt(e.alpha)}, β ${fmt(e.beta)})`],
+      ["engine", e.engine ? `${e.engine}${e.default ? " (bundled default)" : " (not the default)"}` +
+        (e.weight ? `, weight ${e.weight}` : "") : "–"],
+      ["sent", e.output ? `σ ${fmt(e.output.sigma_m)} m, pending correction ${fmt(e.output.pending_m)} m`
+        : "–"],
       ["steps", `${e.steps} (lost ${e.lost_steps})`],
       ["fixes used", counts(e.fixes)],
       ["solutions", s.solutions],
@@ -220,7 +226,8 @@
       ["local origin", o ? `${fmt(o.latitude_deg, 7)}°, ${fmt(o.longitude_deg, 7)}°` : "not set yet"],
       ["field log", `${lg.state || "–"}${lg.dir ? ` (${lg.dir})` : ""}`, lg.state],
       ["overrides", (s.engine && s.engine.overrides && s.engine.overrides.length)
-        ? s.engine.overrides.join("; ") : "none"],
+        ? `${s.engine.overrides.length}: ${s.engine.overrides[0]}${s.engine.overrides.length > 1 ? " …" : ""}`
+        : "none", null, s.engine && s.engine.overrides ? s.engine.overrides.join("\n") : null],
       ["page clients", `${p.streams ?? "–"} (errors: ${counts(p.errors)})`],
     ]);
   }
