@@ -441,3 +441,17 @@ def test_evaluate_command_prints_the_headline(
     assert research_cmds.run_evaluate(args) == 0
     out = capsys.readouterr().out
     assert "s1: RMSE" in out and "report ->" in out
+
+
+def test_smoother_parameter_file_must_name_its_training_trajectories(tmp_path: Path) -> None:
+    from companion.fusion.gtsam_smoother import SmootherParams, save_params
+
+    ok = tmp_path / "ok.json"
+    save_params(ok, SmootherParams(), info={"fitted_on": ["a", "b"]})
+    assert evaluate._fitted_on(str(ok)) == ["a", "b"]
+    bare = tmp_path / "bare.json"
+    save_params(bare, SmootherParams(), info={"note": "class defaults"})
+    with pytest.raises(ConfigError, match="fitted_on"):
+        evaluate._fitted_on(str(bare))
+    with pytest.raises(ConfigError, match="cannot read"):
+        evaluate._fitted_on(str(tmp_path / "missing.json"))

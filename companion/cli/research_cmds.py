@@ -218,6 +218,14 @@ def add_evaluate(sub: Any) -> None:
     sp.add_argument("--ekf-popsize", type=int, default=d.ekf_popsize)
     sp.add_argument("--timing-steps", type=int, default=d.timing_steps)
     sp.add_argument(
+        "--smoother-params",
+        metavar="FILE",
+        default=None,
+        help="the bound's (post-mission smoother's) parameters, fitted on training trajectories "
+        "(e.g. companion/data/default_smoother.json for the paper preset; default: the EKF's "
+        "tuned noise)",
+    )
+    sp.add_argument(
         "--no-depth-control",
         action="store_true",
         help="skip the plain multi-depth BSsMSLNN (the control of Table 7)",
@@ -251,6 +259,7 @@ def eval_config_from_args(args: argparse.Namespace) -> EvalConfig:
         progress=not args.quiet,
         adapt_folds=args.folds is None,
         adapt_protocol=args.protocol is None,
+        smoother_params=args.smoother_params,
     )
 
 

@@ -137,11 +137,15 @@ def classical_estimators(
     predict: Callable[[Trajectory], Prediction],
     training: Sequence[Trajectory],
     smoother_base: SmootherParams | None = None,
+    bound_params: SmootherParams | None = None,
 ) -> list[Estimator]:
     """Raw USBL forwarding, the EKF on arrival and at validity time, the GTSAM fixed-lag
     smoother and the batch smoother (the bound). ``predict``: the smoothers' propagation
-    model (dead reckoning, as the EKF's)."""
+    model (dead reckoning, as the EKF's). The smoothers take the EKF's noise
+    (:func:`smoother_params_from_ekf`), the bound ``bound_params`` instead when given
+    (parameters fitted for the batch objective on training trajectories)."""
     sp = smoother_params_from_ekf(ekf, smoother_base)
+    bp = bound_params if bound_params is not None else sp
 
     def raw(traj: Trajectory) -> tuple[FloatArray, FloatArray]:
         r = forward_usbl(traj, default_var_m2=ekf.default_fix_var_m2)
@@ -159,7 +163,7 @@ def classical_estimators(
         return r.positions_ne_m, r.covariance_ne_m2
 
     def batch(traj: Trajectory) -> tuple[FloatArray, FloatArray]:
-        r = smooth_batch(traj, sp, predict(traj))
+        r = smooth_batch(traj, bp, predict(traj))
         return r.positions_ne_m, r.covariance_ne_m2
 
     on_arrival = dataclasses.replace(ekf, latency_compensation=False, output_cov_scale=1.0)

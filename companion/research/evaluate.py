@@ -820,6 +820,22 @@ def _drift_table(
     return out
 
 
+def _fitted_on(path: str) -> list[str]:
+    """The trajectories a smoother parameter file says it was fitted on (``info.fitted_on``);
+    ConfigError when it does not say (the audit could not check it against the test set)."""
+    try:
+        info = json.loads(Path(path).read_text(encoding="utf-8")).get("info", {})
+    except (OSError, ValueError, AttributeError) as e:
+        raise ConfigError(f"{path}: cannot read the smoother parameter file: {e}") from None
+    names = info.get("fitted_on") if isinstance(info, dict) else None
+    if not isinstance(names, list) or not all(isinstance(n, str) for n in names):
+        raise ConfigError(
+            f"{path}: info.fitted_on (the training trajectories the parameters were fitted on) "
+            "is missing, so the run cannot check that no test trajectory was used"
+        )
+    return names
+
+
 #: Rows of the estimator comparison built on our fusion engine: (label, variant).
 ENGINE_ROWS: tuple[tuple[str, str], ...] = (
     *(("dead_reckoning", name) for name, _, _ in VARIANTS),
@@ -860,10 +876,18 @@ def _estimator_stage(
                 latency_compensation=latency,
             )
         )
+    bound = None
+    if run.cfg.smoother_params is not None:
+        from companion.fusion.gtsam_smoother import load_params
+
+        bound = load_params(run.cfg.smoother_params)
+        fitted = _fitted_on(run.cfg.smoother_params)
+        run.audit.record("tune:smoother_params", fitted)
     classical = classical_estimators(
         _ekf_params(run.ekf["params"]),
         predictor("dead_reckoning"),
         run.training_set("dead_reckoning"),
+        bound_params=bound,
     )
     cells: dict[str, list[Trajectory]] = dict(ts.by_scenario)
     cells["all"] = [t for sc in ts.scenarios for t in ts.by_scenario[sc]]
@@ -1035,6 +1059,7 @@ def run_evaluation(
             "ekf_maxiter": cfg.ekf_maxiter,
             "ekf_popsize": cfg.ekf_popsize,
             "timing_steps": cfg.timing_steps,
+            "smoother_params": cfg.smoother_params,
             "depth_control": cfg.depth_control,
         },
         "audit": run.audit.as_dict(),

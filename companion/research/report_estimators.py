@@ -155,8 +155,17 @@ def markdown(result: Mapping[str, Any], names: Mapping[str, str]) -> list[str]:
         "The bound is the post-mission GTSAM batch smoother over the same inputs (dead "
         "reckoning's increments, every fix at its time of validity, robust loss, iterative "
         "chi-square rejection): it also sees the fixes after each state, which no online "
-        "estimator can. The EKF, the fixed-lag and the batch smoother share one noise model, "
-        "the EKF's tuned on the training folds. `all`: both 0.3 m scenario cells pooled."
+        "estimator can. The EKF and the fixed-lag smoother share one noise model, the EKF's "
+        "tuned on the training folds; the bound "
+        + (
+            f"takes `{sp}` (fitted for the batch objective on training trajectories only; its "
+            "`fitted_on` names are in the audit)"
+            if (sp := result.get("config", {}).get("smoother_params"))
+            else "takes the same noise (no `--smoother-params`: a bound tuned for the batch "
+            "objective is tighter)"
+        )
+        + ". Where an online estimator beats the bound (x < 1), the bound's noise model is "
+        "what limits it, not the data. `all`: both 0.3 m scenario cells pooled."
     )
     w("")
     w("| estimator | online | " + " | ".join(cells) + " |")

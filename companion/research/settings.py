@@ -94,6 +94,9 @@ class EvalConfig:
     #: (:func:`companion.research.evaluate.adapt_to_data`).
     adapt_folds: bool = False
     adapt_protocol: bool = False
+    #: The bound's (post-mission smoother's) parameter file, fitted for the batch objective on
+    #: training trajectories (its ``info.fitted_on`` is audited); None: the EKF's tuned noise.
+    smoother_params: str | None = None
 
     def __post_init__(self) -> None:
         if self.protocol not in PROTOCOLS:
