@@ -37,16 +37,9 @@ WARMUP_TICKS = 100
 
 
 def _demo_session(tmp: Path) -> Path:
-    from companion.cli.demo import DEMO_DEPTH_M, DEMO_DURATION_S, DEMO_SCENARIO, DEMO_SEED
-    from companion.sim.session_out import write_session
-    from companion.sim.simulator import SimConfig, simulate
+    from companion.cli.demo import write_demo_session
 
-    out = tmp / "session"
-    cfg = SimConfig(
-        scenario=DEMO_SCENARIO, depth_m=DEMO_DEPTH_M, duration_s=DEMO_DURATION_S, seed=DEMO_SEED
-    )
-    write_session(simulate(cfg), out)
-    return out
+    return write_demo_session(tmp / "session")
 
 
 def _stats(a_s: np.ndarray) -> str:

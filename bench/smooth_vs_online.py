@@ -44,16 +44,9 @@ sys.path.insert(0, str(ROOT))
 
 
 def _demo_session(tmp: Path) -> Path:
-    from companion.cli.demo import DEMO_DEPTH_M, DEMO_DURATION_S, DEMO_SCENARIO, DEMO_SEED
-    from companion.sim.session_out import write_session
-    from companion.sim.simulator import SimConfig, simulate
+    from companion.cli.demo import write_demo_session
 
-    out = tmp / "session"
-    cfg = SimConfig(
-        scenario=DEMO_SCENARIO, depth_m=DEMO_DEPTH_M, duration_s=DEMO_DURATION_S, seed=DEMO_SEED
-    )
-    write_session(simulate(cfg), out)
-    return out
+    return write_demo_session(tmp / "session")
 
 
 def compare(
@@ -71,6 +64,7 @@ def compare(
         TUNED,
         EkfInputs,
         EkfParams,
+        params_from,
         run_ekf,
         run_ekf_batch,
         tune_ekf,
@@ -126,20 +120,7 @@ def compare(
     base = EkfParams()
 
     def sets(theta: np.ndarray) -> list[EkfParams]:
-        out = []
-        for th in np.atleast_2d(theta):
-            q_pos, q_drift, su, ss = (10.0 ** float(v) for v in th)
-            out.append(
-                dataclasses.replace(
-                    base,
-                    q_position_m2ps=q_pos,
-                    q_scale_1ps=q_drift,
-                    q_bias_rad2ps=q_drift,
-                    usbl_var_scale=su,
-                    sonar_var_scale=ss,
-                )
-            )
-        return out
+        return [params_from(th, base) for th in np.atleast_2d(theta)]
 
     ok = np.all(np.isfinite(truth), axis=1)
 

@@ -32,21 +32,28 @@ def _fresh_dir(path: Path) -> None:
     raise ConfigError(f"{path} exists and is not a demo session; choose another --out")
 
 
+def write_demo_session(session: Path) -> Path:
+    """Simulate the demo's dive into ``session`` (the benches use the same one); returns it."""
+    from companion.sim.session_out import write_session
+    from companion.sim.simulator import SimConfig, simulate
+
+    cfg = SimConfig(
+        scenario=DEMO_SCENARIO, depth_m=DEMO_DEPTH_M, duration_s=DEMO_DURATION_S, seed=DEMO_SEED
+    )
+    write_session(simulate(cfg), session)
+    return session
+
+
 def run_demo(out: Path, *, quiet: bool = False) -> int:
     """Simulate the default session into ``out/session``, replay it, report, plot."""
     from companion.session.inspect import format_report, inspect_session
     from companion.sim.plot import plot_session
-    from companion.sim.session_out import write_session
-    from companion.sim.simulator import SimConfig, simulate
 
     session = out / "session"
     _fresh_dir(session)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    cfg = SimConfig(
-        scenario=DEMO_SCENARIO, depth_m=DEMO_DEPTH_M, duration_s=DEMO_DURATION_S, seed=DEMO_SEED
-    )
-    write_session(simulate(cfg), session)
+    write_demo_session(session)
     t_sim = time.perf_counter() - t0
     print(
         f"1/3 simulated a {DEMO_DURATION_S:.0f} s dive (scenario {DEMO_SCENARIO}, "

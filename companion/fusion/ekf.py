@@ -802,7 +802,9 @@ TUNED: tuple[tuple[str, tuple[float, float]], ...] = (
 )
 
 
-def _params_from(theta: FloatArray, base: EkfParams) -> EkfParams:
+def params_from(theta: FloatArray, base: EkfParams) -> EkfParams:
+    """``base`` with the :data:`TUNED` quantities set to ``10 ** theta`` (one drift for the
+    scale and the heading bias)."""
     q_pos, q_drift, su, ss = (10.0 ** float(v) for v in theta)
     return dataclasses.replace(
         base,
@@ -833,7 +835,7 @@ class _EkfObjective:
 
     def fold_scores_batch(self, thetas: FloatArray) -> FloatArray:
         """(folds, S) pooled validation RMSE per fold and parameter vector."""
-        sets = [_params_from(th, self.base) for th in np.atleast_2d(thetas)]
+        sets = [params_from(th, self.base) for th in np.atleast_2d(thetas)]
         out = np.empty((len(self.folds), len(sets)))
         for f, fold in enumerate(self.folds):
             sse = np.zeros(len(sets))
@@ -914,7 +916,7 @@ def tune_ekf(
     )  # fmt: skip
     best = found.x
     scores = objective.fold_scores(best)
-    tuned = _params_from(best, objective.base)
+    tuned = params_from(best, objective.base)
     total, rows = 0.0, 0
     for fold in fold_inputs:
         for inp in fold:
