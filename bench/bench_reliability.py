@@ -248,7 +248,14 @@ class Run:
             [sys.executable, "-m", "companion", "run", "--config", str(cfg)],
             stderr=open(tmp / "stderr.log", "w"),  # noqa: SIM115 (closed with the process)
         )
-        time.sleep(2.0)  # the readers open their ports (SLCAN: open + 0.2 s)
+        # Start playing once the service is up (its status file lists the sources: the readers
+        # have opened their ports; on a loaded machine start-up takes seconds, not a fixed 2).
+        t_up = time.monotonic() + 30.0
+        while time.monotonic() < t_up and self.proc.poll() is None:
+            if self.status().get("sources"):
+                break
+            time.sleep(0.05)
+        time.sleep(0.5)  # SLCAN: open + 0.2 s
         self.player.start()
         self.t_start = time.monotonic()
 
