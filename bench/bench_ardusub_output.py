@@ -34,8 +34,8 @@ def offline(session: Path) -> None:
     dead reckoning alone (alpha = 1) beside it."""
     import dataclasses
 
-    from calib.alpha_beta import load_calibration
     from calib.blend import FusionParams
+    from calib.calibration import load_calibration
     from companion.config import BUNDLED
     from companion.fusion.engine import replay_trajectory
     from companion.research.table import build_table

@@ -54,7 +54,7 @@ def beyond_3sigma(
 
 
 def main() -> None:
-    from calib.alpha_beta import load_calibration
+    from calib.calibration import load_calibration
     from companion.config import BUNDLED_FUSION
     from companion.research.pipeline import (
         engine_nees,

@@ -56,7 +56,8 @@ def compare(
     from scipy.optimize import minimize
 
     from calib.algorithm1 import algorithm1_vectorized
-    from calib.alpha_beta import fit_alpha_beta, load_calibration
+    from calib.alpha_beta import fit_alpha_beta
+    from calib.calibration import load_calibration
     from calib.metrics import consistency, covariance_from_variances, rmse
     from calib.search import run_de
     from companion.config import BUNDLED_FUSION

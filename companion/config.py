@@ -286,7 +286,7 @@ def resolve_engine(cfg: EngineConfig) -> EngineSetup:
     Raises ConfigError for a missing or malformed calibration file, or options that do not
     combine (a FusionOptions rule).
     """
-    from calib.alpha_beta import load_calibration
+    from calib.calibration import load_calibration
 
     model = BUNDLED.model if cfg.model == BUNDLED_CHOICE else cfg.model
     if cfg.fusion == BUNDLED_CHOICE:

@@ -100,7 +100,9 @@ def test_bad_session_is_one_line_and_exit_2(
     match: str,
 ) -> None:
     d = _session(tmp_path, edit, data)
-    line = _one_line_exit_2(capsys, [command, str(d)] + (["--quiet"] * (command == "replay")), match)
+    line = _one_line_exit_2(
+        capsys, [command, str(d)] + (["--quiet"] * (command == "replay")), match
+    )
     assert str(d) in line  # names the file
 
 

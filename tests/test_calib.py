@@ -12,15 +12,14 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from calib.algorithm1 import algorithm1
-from calib.alpha_beta import (
+from calib.alpha_beta import fit_adaptive, fit_alpha_beta
+from calib.blend import FusionOptions
+from calib.calibration import (
     CALIBRATION_VERSION,
     calibration_to_dict,
-    fit_adaptive,
-    fit_alpha_beta,
     load_calibration,
     save_calibration,
 )
-from calib.blend import FusionOptions
 from calib.folds import Fold, kfold_trajectories
 from calib.metrics import rmse_pooled
 from companion.fusion.engine import run_trajectory

@@ -13,11 +13,7 @@ HEAVY = ("numpy", "scipy", "torch", "matplotlib", "cantools", "pymavlink", "seri
 
 
 def _modules_after(code: str) -> list[str]:
-    probe = (
-        "import sys\n"
-        + code
-        + f"\nprint(','.join(m for m in {HEAVY!r} if m in sys.modules))"
-    )
+    probe = "import sys\n" + code + f"\nprint(','.join(m for m in {HEAVY!r} if m in sys.modules))"
     out = subprocess.run(
         [sys.executable, "-c", probe], capture_output=True, text=True, check=True, cwd=ROOT
     )

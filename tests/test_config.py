@@ -58,7 +58,7 @@ def test_precedence_cli_over_env_over_file(tmp_path: Path) -> None:
 def test_nothing_said_runs_the_bundled_engine_and_says_it_is_the_default(
     tmp_path: Path, caplog: pytest.LogCaptureFixture
 ) -> None:
-    from calib.alpha_beta import load_calibration
+    from calib.calibration import load_calibration
     from companion.config import BUNDLED, resolve_engine
     from companion.service.bridge import load_engine
 
@@ -81,9 +81,21 @@ def test_nothing_said_runs_the_bundled_engine_and_says_it_is_the_default(
     ("engine", "env", "said"),
     [
         ('fusion = "none"\n', {}, ["no calibration file", "weight alpha 1 (fixes unused)"]),
-        ("", {"COMPANION_ENGINE_FUSION": "none"}, ["no calibration file", "alpha 1 (fixes unused)"]),
-        ('fusion = "none"\nalpha = 0.8\ngating = true\n', {}, ["engine.alpha = 0.8", "engine.gating = True"]),
-        ("gating = false\n", {}, ["engine.gating overridden", "engine.gating = False overrides True"]),
+        (
+            "",
+            {"COMPANION_ENGINE_FUSION": "none"},
+            ["no calibration file", "alpha 1 (fixes unused)"],
+        ),
+        (
+            'fusion = "none"\nalpha = 0.8\ngating = true\n',
+            {},
+            ["engine.alpha = 0.8", "engine.gating = True"],
+        ),
+        (
+            "gating = false\n",
+            {},
+            ["engine.gating overridden", "engine.gating = False overrides True"],
+        ),
         (
             "output_var_scale = 1.0\n",
             {},
@@ -218,13 +230,25 @@ def test_engine_keys_override_a_calibration_file_and_say_so(
     ("edit", "message"),
     [
         (("[record]\nmax_file_mib = 16", "[record]\nmax_file_mib = inf"), r"record.max_file_mib"),
-        (("[record]\nmax_file_mib = 16", "[engine]\ndvl_hold_s = inf"), r"engine.dvl_hold_s: must be a finite"),
+        (
+            ("[record]\nmax_file_mib = 16", "[engine]\ndvl_hold_s = inf"),
+            r"engine.dvl_hold_s: must be a finite",
+        ),
         (("[record]\nmax_file_mib = 16", "[engine]\nalpha = 1.5"), r"engine.alpha: must be <= 1"),
-        (("[record]\nmax_file_mib = 16", "[engine]\ngate_probability = 1.0"), r"engine.*gate_probability"),
+        (
+            ("[record]\nmax_file_mib = 16", "[engine]\ngate_probability = 1.0"),
+            r"engine.*gate_probability",
+        ),
         (("[record]\nmax_file_mib = 16", "[mavlink]\noutputs = []"), r"mavlink.outputs"),
-        (('channel = "nav"', 'channel = "nav", bitrate = -5'), r"sources.dvl.transport.bitrate: must be >= 1"),
+        (
+            ('channel = "nav"', 'channel = "nav", bitrate = -5'),
+            r"sources.dvl.transport.bitrate: must be >= 1",
+        ),
         (('interface = "virtual"', 'interface = "nosuchbus"'), r"not a python-can interface"),
-        (('baudrate = 115200', 'baudrate = "fast"'), r"sources.ins.transport.baudrate: must be an integer"),
+        (
+            ("baudrate = 115200", 'baudrate = "fast"'),
+            r"sources.ins.transport.baudrate: must be an integer",
+        ),
     ],
 )
 def test_values_are_checked_at_load(tmp_path: Path, edit: tuple[str, str], message: str) -> None:

@@ -293,9 +293,18 @@ flush_interval_s = 0.2
         target=play_session,
         args=(
             session,
-            {"ins": f"pty:{link}", "dvl": f"can:virtual:{channel}", "usbl": f"udp:127.0.0.1:{usbl_port}"},
+            {
+                "ins": f"pty:{link}",
+                "dvl": f"can:virtual:{channel}",
+                "usbl": f"udp:127.0.0.1:{usbl_port}",
+            },
         ),
-        kwargs={"speed": 2.0, "wait_ready_s": 1.5, "stop_event": stop_play, "on_open": lambda _d: opened.set()},
+        kwargs={
+            "speed": 2.0,
+            "wait_ready_s": 1.5,
+            "stop_event": stop_play,
+            "on_open": lambda _d: opened.set(),
+        },
     )
     player.start()
     assert opened.wait(10)

@@ -260,7 +260,10 @@ def test_delayed_fixes_at_their_validity_beat_fixes_on_arrival() -> None:
     traj = delayed(make_vehicle(rng, 4000, usbl_sigma=0.3), rng, lag_steps=16)
     on_time = run_ekf(traj, EkfParams())
     late = run_ekf(traj, EkfParams(latency_compensation=False))
-    e_on, e_late = rmse(on_time.positions_ne_m, traj.truth_ne), rmse(late.positions_ne_m, traj.truth_ne)
+    e_on, e_late = (
+        rmse(on_time.positions_ne_m, traj.truth_ne),
+        rmse(late.positions_ne_m, traj.truth_ne),
+    )
     assert e_on < 0.7 * e_late
     # a fix older than the history is refused and counted, never applied
     short = run_ekf(traj, EkfParams(history_s=0.5))

@@ -30,8 +30,7 @@ def test_garbage_cut_line_and_oversize_are_discarded_and_stream_goes_on() -> Non
         [b"\x00\xffnoise" + GOOD[:40], GOOD + b"\r\n", b"$" + b"A" * 300 + b"\n", GOOD + b"\n"]
     )
     kinds = [
-        (type(o).__name__, getattr(o, "reason", None), getattr(o, "fragments", None))
-        for o in out
+        (type(o).__name__, getattr(o, "reason", None), getattr(o, "fragments", None)) for o in out
     ]
     assert kinds == [
         ("Discard", RejectReason.GARBAGE, 2),  # noise + the cut line: one garbage run

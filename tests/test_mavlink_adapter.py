@@ -298,7 +298,9 @@ def test_sent_uncertainty_is_what_ardupilot_reads_for_every_solution(
     def growing(t: float) -> NavSolution:
         k = len(sols)
         sigma_n, sigma_e = 0.05 + 0.02 * k, 0.03 + 0.01 * k  # 5 cm .. over 1 m
-        sol = NavSolution.from_variances(t, 0.1 * k, -0.05 * k, 2.0, (sigma_n**2, sigma_e**2, 0.0025))
+        sol = NavSolution.from_variances(
+            t, 0.1 * k, -0.05 * k, 2.0, (sigma_n**2, sigma_e**2, 0.0025)
+        )
         sols[round(WALL0 + (t - 1000.0), 6)] = sol
         return sol
 

@@ -21,7 +21,7 @@ import companion.research.pipeline as pipeline
 import models.bsmslnn
 import models.residual
 import models.train_torch
-from calib.alpha_beta import load_calibration
+from calib.calibration import load_calibration
 from companion.cli import research_cmds
 from companion.cli.main import build_parser
 from companion.research import evaluate
@@ -358,7 +358,10 @@ def test_report_has_every_table_and_row(evaluated: dict[str, Any]) -> None:
     report = evaluated["report"]
     data = json.loads((report / "report.json").read_text())
     t = data["tables"]
-    faithful, residual = ("dnn", "lstm", "bsmslnn"), ("dnn_residual", "lstm_residual", "bsmslnn_residual")
+    faithful, residual = (
+        ("dnn", "lstm", "bsmslnn"),
+        ("dnn_residual", "lstm_residual", "bsmslnn_residual"),
+    )
     for model in ("dead_reckoning", *faithful, *residual):
         for sc in ("s1", "s2", "all"):
             for table in ("table3", "table4"):

@@ -260,9 +260,7 @@ def test_slcan_encoding_parses_back_in_python_can(
 ) -> None:
     ident = ident if ext else ident & 0x7FF
     dlc = rdlc if remote else len(data)
-    line = slcan_encode(
-        CanFrame(0.0, ident, ext, remote, False, dlc, b"" if remote else data)
-    )
+    line = slcan_encode(CanFrame(0.0, ident, ext, remote, False, dlc, b"" if remote else data))
     slcan_loop.serialPortOrig.write(line)  # type: ignore[attr-defined]
     msg = slcan_loop.recv(timeout=1.0)
     assert msg is not None
@@ -403,7 +401,10 @@ def test_wait_ready_gives_time_and_reports_outputs(bench: Bench, udp_rx: socket.
         ("pty", OutputSpec("pty", {"type": "pty", "link": None}, "pty")),
         ("pty:/tmp/ins", OutputSpec("pty", {"type": "pty", "link": "/tmp/ins"}, "pty:/tmp/ins")),
         ("slcan-pty", OutputSpec("slcan-pty", {"type": "pty", "link": None}, "slcan-pty")),
-        ("/dev/pts/5", OutputSpec("serial", {"type": "serial", "port": "/dev/pts/5"}, "/dev/pts/5")),
+        (
+            "/dev/pts/5",
+            OutputSpec("serial", {"type": "serial", "port": "/dev/pts/5"}, "/dev/pts/5"),
+        ),
         (
             "serial:/dev/ttyUSB0,115200,rtscts=true",
             OutputSpec(
@@ -438,7 +439,13 @@ def test_wait_ready_gives_time_and_reports_outputs(bench: Bench, udp_rx: socket.
             "udp:[::1]:9000",
             OutputSpec(
                 "udp",
-                {"type": "udp", "host": "::1", "port": 0, "send_to_host": "::1", "send_to_port": 9000},
+                {
+                    "type": "udp",
+                    "host": "::1",
+                    "port": 0,
+                    "send_to_host": "::1",
+                    "send_to_port": 9000,
+                },
                 "udp:[::1]:9000",
             ),
         ),

@@ -35,7 +35,7 @@ def _frame(i: int) -> bytes:
 def _cfg(tmp_path: Path, channel: str) -> Path:
     p = tmp_path / "rec.toml"
     p.write_text(
-        "version = 1\n[sources.dvl]\ncodec = \"dvl_can\"\n"
+        'version = 1\n[sources.dvl]\ncodec = "dvl_can"\n'
         f'transport = {{ type = "can", interface = "slcan", channel = "{channel}", '
         "sleep_after_open = 0 }\n[record]\nflush_interval_s = 0.1\n"
     )
@@ -146,7 +146,9 @@ def test_record_reports_what_was_lost_and_exits_3(
     th = threading.Thread(target=sensor)
     th.start()
     try:
-        rc = main(["record", "--config", str(cfg), "--out", str(out), "--duration", "1.5", "--quiet"])
+        rc = main(
+            ["record", "--config", str(cfg), "--out", str(out), "--duration", "1.5", "--quiet"]
+        )
     finally:
         stop.set()
         th.join()

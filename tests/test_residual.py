@@ -44,7 +44,9 @@ def _trajectory(seed: int, n: int = 2400, misalign_rad: float = 0.02) -> Traject
     x[:, IX["dvl_vx_mps"]] = v_dvl[:, 0]
     x[:, IX["dvl_vy_mps"]] = v_dvl[:, 1]
     cp, sp = np.cos(psi), np.sin(psi)
-    inc = np.stack([cp * v_true[:, 0] - sp * v_true[:, 1], sp * v_true[:, 0] + cp * v_true[:, 1]], 1)
+    inc = np.stack(
+        [cp * v_true[:, 0] - sp * v_true[:, 1], sp * v_true[:, 0] + cp * v_true[:, 1]], 1
+    )
     truth = np.cumsum(inc * dt, axis=0) + rng.normal(0.0, 0.01, (n, 2))
     nan = np.full((n, 2), np.nan)
     return Trajectory(
@@ -132,6 +134,4 @@ def test_torch_residuals_start_at_dead_reckoning_and_round_trip(kind: str, tmp_p
     back = load_model(tmp_path / "m.npz")
     np.testing.assert_allclose(back.predict(x).increment_m, model.predict(x).increment_m)
     st = back.stepper()
-    np.testing.assert_allclose(
-        [st.step(r)[0] for r in x], model.predict(x).increment_m, atol=1e-10
-    )
+    np.testing.assert_allclose([st.step(r)[0] for r in x], model.predict(x).increment_m, atol=1e-10)

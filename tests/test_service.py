@@ -25,6 +25,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from process_check import heavy_libraries
 
 from companion.config import EngineConfig, load_config
 from companion.mavlink.bench_autopilot import BenchAutopilot
@@ -350,6 +351,8 @@ dir = "{tmp_path / "logs"}"
                 ("127.0.0.1", usbl_port),
             )
         time.sleep(0.6)
+        # The live service stays lean: none of the study's or the smoothers' packages loaded.
+        loaded = heavy_libraries(proc.pid)
         proc.send_signal(signal.SIGTERM)
         rc = proc.wait(15)
         while True:
@@ -362,6 +365,7 @@ dir = "{tmp_path / "logs"}"
             proc.kill()
         ns.close()
     assert rc == 0, proc.stderr.read() if proc.stderr else ""
+    assert not loaded, f"companion run loaded {sorted(loaded)}"
     assert any(g.startswith("READY=1") for g in got)
     assert sum(g == "WATCHDOG=1" for g in got) >= 2
     assert any(g.startswith("STATUS=") and "usbl=" in g for g in got)

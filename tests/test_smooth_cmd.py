@@ -87,7 +87,7 @@ def _online_rmse(session: Path, *, fixed_lag: bool) -> dict[str, float]:
     """RMSE of the online estimators on ``session`` (bundled parameters, dead reckoning)."""
     import dataclasses
 
-    from calib.alpha_beta import load_calibration
+    from calib.calibration import load_calibration
     from calib.metrics import rmse
     from companion.config import BUNDLED_FUSION
     from companion.fusion.ekf import run_ekf

@@ -34,6 +34,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from process_check import heavy_libraries
 
 from companion.config import StatusPageConfig, load_config
 from companion.service import statuspage
@@ -719,6 +720,9 @@ interval_s = 0.25
         )
         url = st["status_page"]["url"]
         assert url.startswith("http://127.0.0.1:")
+        # Every source decoding, the engine stepping and sending: still no heavy package.
+        loaded = heavy_libraries(run.pid)
+        assert not loaded, f"companion run loaded {sorted(loaded)}"
         names = sorted(st["sources"])
         browser = DevTools(CHROMIUM, tmp_path / "chromium", 1200, 900)
         browser.call("Page.navigate", {"url": url})

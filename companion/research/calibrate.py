@@ -15,7 +15,7 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
-from calib.alpha_beta import CalibrationResult, save_calibration
+from calib.calibration import CalibrationResult, save_calibration
 from companion.research.pipeline import (
     calibrate,
     calibration_trajectories,

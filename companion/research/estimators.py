@@ -28,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from calib.alpha_beta import CalibrationResult
+from calib.calibration import CalibrationResult
 from calib.metrics import consistency_pooled
 from companion.fusion.ekf import EkfParams, run_ekf
 from companion.fusion.engine import replay_trajectory

@@ -39,8 +39,8 @@ from typing import Any
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from calib.alpha_beta import CalibrationResult, calibration_to_dict
 from calib.blend import FixKind, FusionOptions, FusionParams
+from calib.calibration import CalibrationResult, calibration_to_dict
 from companion.fusion.engine import FusionEngine
 from companion.research.pipeline import (
     Audit,

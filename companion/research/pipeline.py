@@ -39,8 +39,9 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from calib.algorithm1 import algorithm1_vectorized
-from calib.alpha_beta import CalibrationResult, fit_adaptive, fit_alpha_beta, load_calibration
+from calib.alpha_beta import fit_adaptive, fit_alpha_beta
 from calib.blend import FusionOptions, FusionParams
+from calib.calibration import CalibrationResult, load_calibration
 from calib.folds import Fold, kfold_trajectories
 from calib.metrics import r2, rmse
 from companion.fusion.engine import replay_trajectory

@@ -216,4 +216,3 @@ class Acquisition:
         finally:
             self._mark_tried(i)
             self._done.add(i)
-

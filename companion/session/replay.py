@@ -177,4 +177,3 @@ def decode_session(path: str | Path) -> Iterator[Frame | Rejection]:
 def write_dump_line(fh: IO[str], item: Frame | Rejection) -> None:
     """One JSON line per frame or rejection (stable key order: byte-identical across runs)."""
     fh.write(json.dumps(to_record(item), separators=(",", ":")) + "\n")
-
