@@ -8,7 +8,6 @@ pushes a recorded session's records, so a bench run goes through exactly the cod
 from __future__ import annotations
 
 import enum
-import json
 import math
 from collections import deque
 from collections.abc import Callable, Mapping
@@ -20,6 +19,7 @@ from calib.blend import FusionOptions, FusionParams
 from companion.config import DEAD_RECKONING, EngineConfig, EngineSetup, resolve_engine
 from companion.fusion.engine import Health
 from companion.service.nav import NavCore, NavSettings
+from companion.service.statusfile import encode_status, replace_file
 from drivers.errors import ConfigError
 from drivers.frames import Frame, Rejection
 from drivers.frontend import Frontend, Received
@@ -456,11 +456,9 @@ class Bridge:
 
 
 def write_status_file(path: str | Path, status: Mapping[str, Any]) -> None:
-    """Atomically replace the status file read by ``companion status``."""
-    p = Path(path)
-    tmp = p.with_suffix(p.suffix + ".tmp")
-    tmp.write_text(json.dumps(status, indent=2, sort_keys=True) + "\n", encoding="utf-8")
-    tmp.replace(p)
+    """Atomically replace the status file read by ``companion status`` (on the caller's thread;
+    the running service uses :class:`companion.service.statusfile.StatusFileWriter`)."""
+    replace_file(Path(path), encode_status(status))
 
 
 def nav_settings(cfg: EngineConfig) -> NavSettings:

@@ -16,7 +16,6 @@ status says ``logging: degraded`` and the vehicle gets a STATUSTEXT
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import datetime as _dt
 import errno
@@ -42,6 +41,7 @@ from companion.service.bridge import (
 from companion.service.fieldlog import DISK_ERRNOS, FieldLog
 from companion.service.nav import NavCore
 from companion.service.sdnotify import Notifier, WatchdogPinger
+from companion.service.statusfile import StatusFileWriter
 from companion.service.statuspage import open_status_page, page_status
 from companion.session.acquire import Acquisition
 from companion.session.format import SessionReader, SessionWriter
@@ -109,6 +109,7 @@ def run_service(
     engine = load_engine(cfg.engine)
     anchor = (time.time(), clock())
     _check_status_file(cfg)
+    status_writer = StatusFileWriter(cfg.service.status_file) if cfg.service.status_file else None
 
     run_dir: Path | None = None
     if cfg.logging.enabled:
@@ -210,9 +211,9 @@ def run_service(
             status["t_monotonic_s"] = now
             status["updated_utc"] = _dt.datetime.now(_dt.UTC).isoformat()
             notifier.status(bridge.status_line())
-            if cfg.service.status_file:
-                with contextlib.suppress(OSError):
-                    write_status_file(cfg.service.status_file, status)
+            if status_writer is not None:
+                status["status_file"] = status_writer.stats()
+                status_writer.submit(status)  # written by its own thread
 
     try:
         while not stop.is_set():
@@ -231,13 +232,12 @@ def run_service(
         field_log.close()
         if adapter is not None:
             adapter.close()
-        if cfg.service.status_file:
-            with contextlib.suppress(OSError):
-                st = bridge.status()
-                st["logging"] = field_log.status()
-                st["transports"] = transport_status(acq)
-                st["stopped"] = True
-                write_status_file(cfg.service.status_file, st)
+        if status_writer is not None:
+            st = bridge.status()
+            st["logging"] = field_log.status()
+            st["transports"] = transport_status(acq)
+            st["stopped"] = True
+            status_writer.close(final=st)
     return 0
 
 
