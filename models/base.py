@@ -27,8 +27,8 @@ FloatArray = npt.NDArray[np.float64]
 MODEL_FORMAT = "companion-model"
 MODEL_VERSION = 1
 
-#: Input columns of x_h, in order (paper: INS 9 + DVL 3). Units in the names.
-BASE_FEATURES: tuple[str, ...] = (
+#: The INS part of x_h: attitude, angular rates, specific force. Units in the names.
+INS_FEATURES: tuple[str, ...] = (
     "heading_rad",
     "pitch_rad",
     "roll_rad",
@@ -38,10 +38,9 @@ BASE_FEATURES: tuple[str, ...] = (
     "force_x_mps2",
     "force_y_mps2",
     "force_z_mps2",
-    "dvl_vx_mps",
-    "dvl_vy_mps",
-    "dvl_vz_mps",
 )
+#: Input columns of x_h, in order (paper: INS 9 + DVL 3). Units in the names.
+BASE_FEATURES: tuple[str, ...] = (*INS_FEATURES, "dvl_vx_mps", "dvl_vy_mps", "dvl_vz_mps")
 #: Extra column of the depth-aware variant (paper's Table 7).
 DEPTH_FEATURE = "depth_m"
 

@@ -749,7 +749,11 @@ def train_bsmslnn(
         if len(effects) != len(train_x):
             raise EstimatorError("effects: one (N_i, 2, E) array per labelled trajectory")
         u_raw = np.concatenate([np.asarray(e, dtype=np.float64) for e in effects])
-        if u_raw.ndim != 3 or u_raw.shape[:2] != (n_lab, N_OUTPUTS) or not np.all(np.isfinite(u_raw)):
+        if (
+            u_raw.ndim != 3
+            or u_raw.shape[:2] != (n_lab, N_OUTPUTS)
+            or not np.all(np.isfinite(u_raw))
+        ):
             raise EstimatorError("effects: rows must match the labelled rows, (N_i, 2, E), finite")
         groups = np.concatenate([np.full(len(a), i) for i, a in enumerate(train_x)])
         u_std = u_raw / y_scaler.std[None, :, None]

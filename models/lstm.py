@@ -318,7 +318,6 @@ class LstmStepper:
         out = h @ m._w_fc_t + m.b_fc
         return out * m.y_scaler.std + m.y_scaler.mean, None
 
-
     def _step_stateful(self, row: FloatArray) -> tuple[FloatArray, None]:
         m = self._model
         hh = m.hidden_units

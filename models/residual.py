@@ -40,7 +40,7 @@ from typing import Any
 import numpy as np
 
 from drivers.errors import EstimatorError
-from models.base import DEPTH_FEATURE, FloatArray, Prediction, write_model_file
+from models.base import DEPTH_FEATURE, INS_FEATURES, FloatArray, Prediction, write_model_file
 from models.dead_reckoning import DeadReckoning, DeadReckoningSettings, HeldInputs
 from models.trajectory import Trajectory
 
@@ -78,7 +78,9 @@ def residual_feature_names(depth_aware: bool) -> tuple[str, ...]:
     return (*RESIDUAL_FEATURES, DEPTH_FEATURE) if depth_aware else RESIDUAL_FEATURES
 
 
-def low_pass(x: FloatArray, dt_s: FloatArray, tau_s: float, start: FloatArray | None = None) -> FloatArray:
+def low_pass(
+    x: FloatArray, dt_s: FloatArray, tau_s: float, start: FloatArray | None = None
+) -> FloatArray:
     """First-order low-pass of rows ``x`` (N, k) with steps ``dt_s`` (N,), started at ``start``
     (default: the first row), the recursion the online stepper runs row by row."""
     out = np.empty_like(x)
@@ -95,18 +97,7 @@ class _Columns:
 
     def __init__(self, feature_names: Sequence[str]) -> None:
         index = {n: i for i, n in enumerate(feature_names)}
-        need = (
-            "heading_rad",
-            "pitch_rad",
-            "roll_rad",
-            "rate_x_radps",
-            "rate_y_radps",
-            "rate_z_radps",
-            "force_x_mps2",
-            "force_y_mps2",
-            "force_z_mps2",
-        )
-        missing = [n for n in need if n not in index]
+        missing = [n for n in INS_FEATURES if n not in index]
         if missing:
             raise EstimatorError(f"residual model needs input columns {missing}")
         self.pitch, self.roll = index["pitch_rad"], index["roll_rad"]

@@ -552,13 +552,8 @@ def _drift_pieces(
     return out
 
 
-class StatefulLstmNet(nn.Module):
-    """One LSTM layer run over a whole (B, T, d) stretch, the head applied at every step."""
-
-    def __init__(self, n_inputs: int, hidden_units: int = LSTM_HIDDEN_UNITS) -> None:
-        super().__init__()
-        self.lstm = nn.LSTM(n_inputs, hidden_units, num_layers=1, batch_first=True)
-        self.fc = nn.Linear(hidden_units, 2)
+class StatefulLstmNet(LstmNet):
+    """:class:`LstmNet`'s layers run over a whole (B, T, d) stretch, the head at every step."""
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """(B, T, d) standardised rows -> (B, T, 2) standardised corrections."""
@@ -567,7 +562,9 @@ class StatefulLstmNet(nn.Module):
         return out
 
 
-def _corrections(net: nn.Module, pieces: Sequence[_DriftPiece], stateful: bool) -> list[torch.Tensor]:
+def _corrections(
+    net: nn.Module, pieces: Sequence[_DriftPiece], stateful: bool
+) -> list[torch.Tensor]:
     """The network's standardised correction (n, 2) for each piece, batched where it can be."""
     if not stateful:
         c_all = net(torch.cat([p.inputs for p in pieces]))
