@@ -43,7 +43,7 @@ def offline(session: Path) -> None:
 
     traj, _ = build_table(session, name=session.name)
     cal = load_calibration(BUNDLED.fusion)
-    pred = DeadReckoning().predict(traj.x)
+    pred = DeadReckoning().predict(traj.x, traj.dt_s)
     ok = np.all(np.isfinite(traj.truth_ne), axis=1)
     for label, params, opts in (
         ("bundled engine offline", cal.params, cal.options),

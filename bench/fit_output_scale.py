@@ -80,7 +80,7 @@ def main() -> None:
         ap.error(f"{args.data} lacks the calibration's trajectories {sorted(missing)}")
     training = load_tables(chosen, depth_aware=False)
     model = DeadReckoning()
-    preds = [model.predict(t.x) for t in training]
+    preds = [model.predict(t.x, t.dt_s) for t in training]
     runs = held_out_runs(cal, training, preds)
     base = dataclasses.replace(cal.options, output_var_scale=1.0)
     fitted = fit_output_scale(runs, cal.params, base)

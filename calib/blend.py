@@ -112,7 +112,8 @@ class FusionOptions(FixGateSettings):
     ``default_fix_var_m2`` for a fix without a usable variance. ``process_noise_scale`` scales
     the model's variances, ``usbl_var_scale``/``sonar_var_scale`` the fixes' variances.
     ``gate_max_rejections``: gated fixes in a row before the next one is taken anyway (0: never).
-    ``history_steps`` bounds how far back latency compensation reaches. ``fix_timeout_s``: no
+    ``history_s`` bounds how far back latency compensation reaches (seconds, so it means the
+    same at every sensor rate). ``fix_timeout_s``: no
     accepted fix for longer -> the engine's health is ``no_recent_fix``. ``output_var_scale``
     multiplies the *reported* variance only (the blend is unchanged): the consistency
     correction fitted on training folds (mean NEES / 2), 1 when none was fitted. Raises
@@ -132,7 +133,7 @@ class FusionOptions(FixGateSettings):
     lost_process_var_m2ps: float = 1.0
     default_fix_var_m2: float = 1.0
     initial_var_m2: float = 0.0
-    history_steps: int = 200
+    history_s: float = 10.0
     fix_timeout_s: float = 30.0
     output_var_scale: float = 1.0
 
@@ -155,8 +156,8 @@ class FusionOptions(FixGateSettings):
             raise ConfigError(f"initial_var_m2 must be >= 0, got {self.initial_var_m2}")
         if self.gate_max_rejections < 0:
             raise ConfigError(f"gate_max_rejections must be >= 0, got {self.gate_max_rejections}")
-        if self.history_steps < 1:
-            raise ConfigError(f"history_steps must be >= 1, got {self.history_steps}")
+        if not (math.isfinite(self.history_s) and self.history_s > 0):
+            raise ConfigError(f"history_s must be finite and > 0, got {self.history_s}")
         if not (math.isfinite(self.fix_timeout_s) and self.fix_timeout_s > 0):
             raise ConfigError(f"fix_timeout_s must be finite and > 0, got {self.fix_timeout_s}")
 

@@ -18,6 +18,8 @@ from drivers.errors import ConfigError
 
 CALIBRATION_FORMAT = "companion-calibration"
 CALIBRATION_VERSION = 1
+#: The step rate of the files whose latency history was a number of steps (``history_steps``).
+LEGACY_STEP_RATE_HZ = 20.0
 
 
 @dataclass(frozen=True)
@@ -110,7 +112,10 @@ def calibration_from_dict(d: dict[str, Any], where: str = "calibration") -> Cali
     unknown = sorted(set(d) - known)
     if unknown:
         raise ConfigError(f"{where}: unknown key(s) {unknown}")
-    raw_opts = _need(d, "options", dict, where)
+    raw_opts = dict(_need(d, "options", dict, where))
+    if "history_steps" in raw_opts and "history_s" not in raw_opts:
+        # Files written before the history was in seconds: every one was fitted on 20 Hz rows.
+        raw_opts["history_s"] = float(raw_opts.pop("history_steps")) / LEGACY_STEP_RATE_HZ
     option_fields = {f.name for f in dataclasses.fields(FusionOptions)}
     bad = sorted(set(raw_opts) - option_fields)
     if bad:

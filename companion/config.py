@@ -37,6 +37,7 @@ from pathlib import Path
 from typing import Any
 
 from calib.blend import FusionOptions, FusionParams
+from companion.fusion.protocol import ESTIMATORS
 from companion.mavlink.config import MavlinkConfig
 from drivers.clock import ClockConfig
 from drivers.codecs.registry import codec_info, make_codec
@@ -75,16 +76,27 @@ DATA_DIR = Path(__file__).resolve().parent / "data"
 @dataclass(frozen=True)
 class BundledEngine:
     """The engine shipped with the package, which every command runs unless a config or the
-    command line names another: ``model`` (:data:`DEAD_RECKONING` or a model file in
-    ``companion/data/``) and ``fusion`` (its calibration file, from ``companion calibrate``)."""
+    command line names another: ``estimator`` (one of
+    :data:`~companion.fusion.protocol.ESTIMATORS`), ``model`` (:data:`DEAD_RECKONING` or a
+    model file in ``companion/data/``), ``fusion`` (the fusion engine's calibration file, from
+    ``companion calibrate``), ``ekf`` and ``smoother`` (the EKF's and the fixed-lag
+    smoother's parameter files, used when that estimator is chosen)."""
 
+    estimator: str
     model: str
     fusion: Path
+    ekf: Path
+    smoother: Path
 
     @property
     def name(self) -> str:
         model = self.model if self.model == DEAD_RECKONING else Path(self.model).name
-        return f"{model} + {self.fusion.name}"
+        return f"{self.estimator}: {model} + {self.parameter_file.name}"
+
+    @property
+    def parameter_file(self) -> Path:
+        """The file that calibrates the bundled estimator."""
+        return {"fusion": self.fusion, "ekf": self.ekf, "fixed_lag": self.smoother}[self.estimator]
 
 
 #: THE default engine, chosen here and nowhere else (``companion run``, ``replay --mavlink``,
@@ -94,7 +106,13 @@ class BundledEngine:
 #: calibration's held-out folds (``bench/fit_output_scale.py``); ``companion/data/README.md``
 #: says how each was fitted. To ship a better engine, put its files in ``companion/data/`` and
 #: change this line.
-BUNDLED = BundledEngine(model=DEAD_RECKONING, fusion=DATA_DIR / "default_fusion.json")
+BUNDLED = BundledEngine(
+    estimator="fusion",
+    model=DEAD_RECKONING,
+    fusion=DATA_DIR / "default_fusion.json",
+    ekf=DATA_DIR / "default_ekf.json",
+    smoother=DATA_DIR / "default_fixed_lag.json",
+)
 #: The bundled calibration file (kept as a name of its own for callers that need the file).
 BUNDLED_FUSION = BUNDLED.fusion
 
@@ -124,9 +142,14 @@ class RecordConfig:
 
 @dataclass(frozen=True)
 class EngineConfig:
-    """``[engine]``: which model and fusion the service runs.
+    """``[engine]``: which online estimator, model and fusion the service runs.
 
-    ``model``: ``"dead_reckoning"`` or a model file, ``"bundled"`` (default): the bundled
+    ``estimator``: ``"fusion"`` (the propagation model's increments blended with the fixes:
+    Algorithm 1 and our options), ``"ekf"`` (the error-state EKF, fixes at their time of
+    validity), ``"fixed_lag"`` (the GTSAM fixed-lag smoother over the model's increments), or
+    ``"bundled"`` (default): the bundled engine's (:data:`BUNDLED`). ``ekf_params`` /
+    ``smoother_params``: the EKF's / the smoother's parameter file (``"bundled"``: the bundled
+    one). ``model``: ``"dead_reckoning"`` or a model file, ``"bundled"`` (default): the bundled
     engine's (:data:`BUNDLED`); ``fusion``: a calibration file (from ``companion calibrate``),
     ``"bundled"`` (default): the bundled calibration, ``"none"``: no calibration file; ``alpha``/``beta`` and ``options``
     (any :class:`~calib.blend.FusionOptions` key, written flat in ``[engine]``) are the values
@@ -140,8 +163,11 @@ class EngineConfig:
     calibration's, overridable in ``[engine]`` like any option).
     """
 
+    estimator: str = opt(BUNDLED_CHOICE, choices=(BUNDLED_CHOICE, *ESTIMATORS))
     model: str = BUNDLED_CHOICE
     fusion: str = BUNDLED_CHOICE
+    ekf_params: str = BUNDLED_CHOICE
+    smoother_params: str = BUNDLED_CHOICE
     alpha: float | None = opt(None, lo=0.0, hi=1.0)
     beta: float | None = opt(None, lo=0.0, hi=1.0)
     options: Mapping[str, Any] = field(default_factory=dict)
@@ -236,12 +262,16 @@ class Config:
 # --------------------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class EngineSetup:
-    """What the engine runs, resolved: model, weights, options, where they came from.
+    """What the engine runs, resolved: estimator, model, weights, options, where they came
+    from.
 
-    ``method``: the calibration's method (``algorithm1``/``adaptive``), or ``"config"`` when no
-    calibration file is used. ``notes``: one line naming what differs from the bundled engine
-    (when anything does), then every ``[engine]`` value that overrode the file's. ``default``:
-    exactly the bundled engine (:data:`BUNDLED`), nothing overridden.
+    ``estimator``: one of :data:`~companion.fusion.protocol.ESTIMATORS`; ``ekf_params`` /
+    ``smoother_params``: the parameter files of the EKF and of the fixed-lag smoother (loaded
+    when that estimator runs). ``method``: the calibration's method
+    (``algorithm1``/``adaptive``), or ``"config"`` when no calibration file is used.
+    ``notes``: one line naming what differs from the bundled engine (when anything does),
+    then every ``[engine]`` value that overrode the file's. ``default``: exactly the bundled
+    engine (:data:`BUNDLED`), nothing overridden.
     """
 
     model: str
@@ -251,16 +281,31 @@ class EngineSetup:
     method: str
     notes: tuple[str, ...] = ()
     default: bool = False
+    estimator: str = "fusion"
+    ekf_params: str = str(BUNDLED.ekf)
+    smoother_params: str = str(BUNDLED.smoother)
 
     @property
     def name(self) -> str:
-        """``model + calibration`` in words (``dead_reckoning + default_fusion.json``)."""
+        """What runs, in words: ``estimator: model + its parameter file``
+        (``fusion: dead_reckoning + default_fusion.json``; the EKF propagates the DVL itself:
+        ``ekf: default_ekf.json``)."""
         model = self.model if self.model == DEAD_RECKONING else Path(self.model).name
-        return f"{model} + {Path(self.fusion).name if self.fusion else 'no calibration'}"
+        if self.estimator == "ekf":
+            return f"ekf: {Path(self.ekf_params).name}"
+        if self.estimator == "fixed_lag":
+            return f"fixed_lag: {model} + {Path(self.smoother_params).name}"
+        cal = Path(self.fusion).name if self.fusion else "no calibration"
+        return f"fusion: {model} + {cal}"
 
     @property
     def weight(self) -> str:
-        """How fixes are weighted: ``adaptive`` (per step, from the variances) or ``alpha X``."""
+        """How fixes are weighted: ``adaptive`` (per step, from the variances) or ``alpha X``
+        for the fusion engine; the EKF's gain or the smoother's factors for the others."""
+        if self.estimator == "ekf":
+            return "EKF gain"
+        if self.estimator == "fixed_lag":
+            return "fixed-lag factors"
         if self.options.adaptive_alpha:
             return "adaptive"
         return f"alpha {self.params.alpha:g}" + (
@@ -289,6 +334,15 @@ def resolve_engine(cfg: EngineConfig) -> EngineSetup:
     from calib.calibration import load_calibration
 
     model = BUNDLED.model if cfg.model == BUNDLED_CHOICE else cfg.model
+    estimator = BUNDLED.estimator if cfg.estimator == BUNDLED_CHOICE else cfg.estimator
+    ekf_params = str(BUNDLED.ekf) if cfg.ekf_params == BUNDLED_CHOICE else cfg.ekf_params
+    smoother_params = (
+        str(BUNDLED.smoother) if cfg.smoother_params == BUNDLED_CHOICE else cfg.smoother_params
+    )
+    for key, path in (("ekf_params", ekf_params), ("smoother_params", smoother_params)):
+        needed = {"ekf_params": "ekf", "smoother_params": "fixed_lag"}[key]
+        if estimator == needed and not Path(path).is_file():
+            raise ConfigError(f"engine.{key}: no parameter file {path}")
     if cfg.fusion == BUNDLED_CHOICE:
         fusion: str | None = str(BUNDLED.fusion)
     elif cfg.fusion == NO_CALIBRATION:
@@ -334,6 +388,12 @@ def resolve_engine(cfg: EngineConfig) -> EngineSetup:
             "(set adaptive_alpha = false for a fixed alpha)"
         )
     differs: list[str] = []
+    if estimator != BUNDLED.estimator:
+        differs.append(f"estimator {estimator}")
+    if estimator == "ekf" and not _same_file(ekf_params, BUNDLED.ekf):
+        differs.append(f"EKF parameters {Path(ekf_params).name}")
+    if estimator == "fixed_lag" and not _same_file(smoother_params, BUNDLED.smoother):
+        differs.append(f"smoother parameters {Path(smoother_params).name}")
     if model != BUNDLED.model:
         differs.append(f"model {model if model == DEAD_RECKONING else Path(model).name}")
     if fusion is None:
@@ -345,7 +405,16 @@ def resolve_engine(cfg: EngineConfig) -> EngineSetup:
         differs.extend(f"engine.{k} = {v!r}" for k, v in explicit.items())
     elif overridden:
         differs.append(f"{', '.join('engine.' + k for k in overridden)} overridden")
-    setup = EngineSetup(model, params, options, fusion, method)
+    setup = EngineSetup(
+        model,
+        params,
+        options,
+        fusion,
+        method,
+        estimator=estimator,
+        ekf_params=ekf_params,
+        smoother_params=smoother_params,
+    )
     if differs:
         notes.insert(
             0,
@@ -521,7 +590,11 @@ def _engine(t: Mapping[str, Any], base: Path) -> EngineConfig:
     fusion = cfg.fusion
     if fusion not in (BUNDLED_CHOICE, NO_CALIBRATION):
         fusion = _path_relative_to(base, fusion)
-    return dataclasses.replace(cfg, model=model, fusion=fusion, options=options)
+    files = {
+        k: v if v == BUNDLED_CHOICE else _path_relative_to(base, v)
+        for k, v in (("ekf_params", cfg.ekf_params), ("smoother_params", cfg.smoother_params))
+    }
+    return dataclasses.replace(cfg, model=model, fusion=fusion, options=options, **files)
 
 
 def load_config(

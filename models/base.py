@@ -1,11 +1,15 @@
 """The one protocol every propagation model implements, and the model file format.
 
 The fusion engine holds a :class:`PropagationModel` and never knows which kind it is (DNN,
-LSTM, BSsMSLNN, dead reckoning). A model maps the 20 Hz input rows ``x_h`` of one trajectory
-to 2-D position increments ``[d_north_m, d_east_m]`` per step, in the local metric frame.
+LSTM, BSsMSLNN, dead reckoning). A model maps the input rows ``x_h`` of one trajectory, one
+per INS frame, and the duration ``dt_s`` of each row's step (s) to 2-D position increments
+``[d_north_m, d_east_m]`` per step, in the local metric frame. The step duration is always
+given: nothing assumes a rate (real INS units stream at 10-400 Hz); how a model trained at one
+rate serves another is :mod:`models.rates`'.
 
 Model files are ``.npz`` archives: arrays by name plus ``meta``, a JSON string with
-``format = "companion-model"``, ``version``, ``kind``, ``feature_names`` and the model's own
+``format = "companion-model"``, ``version``, ``kind``, ``feature_names``, ``rate_hz`` (the rate
+a learned model was trained at; absent for dead reckoning, which has none) and the model's own
 settings. They load with numpy alone, so the bridge never pays torch's import.
 """
 
@@ -104,31 +108,46 @@ def as_prediction(predictions: Prediction | FloatArray, n: int) -> Prediction:
 
 @runtime_checkable
 class Stepper(Protocol):
-    """Online use of a model at 20 Hz: one input row in, one increment out."""
+    """Online use of a model: one input row and its step duration in, one increment out."""
 
-    def step(self, x: FloatArray) -> tuple[FloatArray, FloatArray | None]:
-        """Push one row ``x`` (d,); return the increment (2,) and its variance (2,) or None."""
+    def step(self, x: FloatArray, dt_s: float) -> tuple[FloatArray, FloatArray | None]:
+        """Push one row ``x`` (d,) ending a step of ``dt_s`` seconds; return the increment (2,)
+        in m and its per-axis variance (2,) in m^2, or None. A row with a NaN the model needs
+        gives a NaN increment (a lost step), never an exception. Raises EstimatorError on a
+        wrong row width or a ``dt_s`` that is not finite and > 0."""
         ...
 
 
 @runtime_checkable
 class PropagationModel(Protocol):
-    """What the fusion engine needs from any propagation model."""
+    """What the fusion engine needs from any propagation model.
+
+    ``rate_hz``: the rate the model was trained at, None when it has none (dead reckoning
+    integrates any step). :meth:`check_rate` raises EstimatorError for a rate it cannot serve
+    (:mod:`models.rates`), which callers check once the input rate is known.
+    """
 
     kind: str
     feature_names: tuple[str, ...]
     window: int
+    rate_hz: float | None
 
-    def predict(self, x: FloatArray) -> Prediction:
-        """Increments for the consecutive rows ``x`` (N, d) of ONE trajectory.
+    def predict(self, x: FloatArray, dt_s: FloatArray) -> Prediction:
+        """Increments for the consecutive rows ``x`` (N, d) of ONE trajectory, row ``i`` over
+        a step of ``dt_s[i]`` seconds.
 
-        Window models use the ``window`` rows ending at each step; the first rows, which have
-        fewer predecessors, repeat row 0 (the same padding :meth:`stepper` uses online).
+        Window models use the ``window`` rows ending at each step (on their training grid,
+        :mod:`models.rates`); the first rows, which have fewer predecessors, repeat row 0
+        (the same padding :meth:`stepper` uses online).
         """
         ...
 
     def stepper(self) -> Stepper:
         """A fresh online stepper whose outputs equal :meth:`predict` row by row."""
+        ...
+
+    def check_rate(self, rate_hz: float) -> None:
+        """Raise EstimatorError if rows at ``rate_hz`` cannot be served."""
         ...
 
     def save(self, path: str | Path) -> None:

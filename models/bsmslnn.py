@@ -80,6 +80,7 @@ import numpy.typing as npt
 
 from drivers.errors import EstimatorError
 from models.base import FloatArray, Prediction, Standardizer, write_model_file
+from models.rates import LEGACY_RATE_HZ, TrainedRateModel, parse_rate
 
 #: An array of any float dtype (the float32 training passes).
 AnyArray = npt.NDArray[np.floating[Any]]
@@ -683,8 +684,11 @@ def train_bsmslnn(
     select: Callable[[BsmslnnModel, FloatArray], float] | None = None,
     select_patience: int = 10,
     effects: list[np.ndarray] | None = None,
+    rate_hz: float = LEGACY_RATE_HZ,
 ) -> BsmslnnModel:
     """Fit a BSsMSLNN by variational Bayes + Adam (see the module docstring for the equations).
+
+    ``rate_hz``: the rate of the training rows (the increments are per step at that rate).
 
     ``train_x[i]`` (N_i, D) and ``train_y[i]`` (N_i, 2) are the input rows and the increments
     [d_north_m, d_east_m] of labelled trajectory i; ``unlabelled_x`` holds input rows without a
@@ -835,6 +839,7 @@ def train_bsmslnn(
             bar.close()
 
     settings: dict[str, Any] = {
+        "rate_hz": float(rate_hz),
         "n_experts_initial": n_experts,
         "hidden": hidden,
         "max_iter": max_iter,
@@ -933,8 +938,11 @@ _ARRAY_NAMES = (
 )
 
 
-class BsmslnnModel:
+class BsmslnnModel(TrainedRateModel):
     """A trained BSsMSLNN; implements :class:`models.base.PropagationModel` (window 1).
+
+    ``rate_hz`` (in ``settings``): the rate it was trained at; its per-step increments and
+    variances scale to any other step duration (:mod:`models.rates`).
 
     Everything used at prediction time is derived in ``__init__`` from the stored arrays, so a
     model read back from its file predicts bit for bit as the one that wrote it.
@@ -955,6 +963,7 @@ class BsmslnnModel:
             raise EstimatorError(f"bsmslnn model lacks arrays: {', '.join(missing)}")
         self.feature_names = tuple(feature_names)
         self.settings = dict(settings)
+        self.rate_hz = parse_rate(self.settings)
         self.converged = bool(converged)
         self._arrays = {n: np.asarray(arrays[n], dtype=np.float64) for n in _ARRAY_NAMES}
         a = self._arrays
@@ -1107,8 +1116,9 @@ class BsmslnnModel:
         """Gate probabilities delta_k(x) (N, K) at raw input rows ``x`` (N, D)."""
         return self._gates_std(self._check_rows(x))
 
-    def predict(self, x: FloatArray) -> Prediction:
-        """Increments (N, 2) in m per step and their predictive variance (N, 2) in m^2.
+    def kernel_predict(self, x: FloatArray) -> Prediction:
+        """Increments (N, 2) in m per training step and their predictive variance (N, 2) in
+        m^2, for finite rows.
 
         Raises EstimatorError if ``x`` is not (N, D) with this model's D or holds NaN/inf.
         """
@@ -1120,8 +1130,8 @@ class BsmslnnModel:
         mean, var = self._predict_std(self._check_rows(x))
         return np.asarray(mean * self._y_std + self._y_mean), np.asarray(var * self._y_std**2)
 
-    def stepper(self) -> BsmslnnStepper:
-        """A stepper: this model is memoryless, so step(x) == predict(x[None])[0]."""
+    def kernel_stepper(self) -> BsmslnnStepper:
+        """The kernel's online form: memoryless, so step(x) == kernel_predict(x[None])[0]."""
         return BsmslnnStepper(self)
 
     # ---- persistence
@@ -1145,7 +1155,7 @@ class BsmslnnModel:
 
 
 class BsmslnnStepper:
-    """Online use at 20 Hz: the same code path as :meth:`BsmslnnModel.predict` on a one-row batch
+    """The kernel online: the same code path as :meth:`BsmslnnModel.kernel_predict` on a one-row batch
     (equal to it up to BLAS rounding, ~1e-16 relative); the model is memoryless."""
 
     def __init__(self, model: BsmslnnModel) -> None:

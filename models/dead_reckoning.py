@@ -14,13 +14,15 @@ angles, the INS convention of :class:`drivers.frames.InsFrame`). The heading-onl
 the DVL velocity as horizontal; the full rotation also uses ``dvl_vz_mps`` and is worth it when
 the vehicle pitches or rolls by more than a few degrees.
 
-``dt`` is the ``dt_s`` input column when the model's feature names include one (irregular
-replays), otherwise the fixed ``DeadReckoningSettings.dt_s`` (0.05 s, the 20 Hz base rate).
+``dt`` is each row's own step duration (``dt_s``, given with the rows): dead reckoning
+integrates any rate, so it has no training rate (``rate_hz`` None).
 
 Invalid input rows (a NaN in a velocity or attitude column the rotation needs) are not turned
-into a silent zero: the last valid body velocity (and, separately, the last valid attitude) is
-held for at most ``hold_s`` seconds, and the reported per-axis increment variance grows with the
-age ``a`` of the oldest held value::
+into a silent zero. The DVL hold of the service and the training table is
+:mod:`models.rows`' (one rule): a row whose DVL is too old arrives here as NaN, and by default
+(``hold_s`` 0) such a row is a lost step. A positive ``hold_s`` holds the last valid body
+velocity (and, separately, the last valid attitude) for at most that long, and the reported
+per-axis increment variance grows with the age ``a`` of the oldest held value::
 
     var = dt^2 (sigma_v^2 + (accel_sigma * a)^2)        (m^2, same on north and east)
 
@@ -45,12 +47,13 @@ import numpy.typing as npt
 
 from drivers.errors import EstimatorError
 from models.base import BASE_FEATURES, FloatArray, Prediction, write_model_file
+from models.rates import check_dt, check_rate, check_step_dt
 
 KIND = "dead_reckoning"
 #: Layout of this kind's meta inside the model file; bump on incompatible change.
 LAYOUT_VERSION = 1
-#: Name of the optional per-row step-duration column.
-DT_FEATURE = "dt_s"
+#: Settings of older files that no longer exist (the step now comes with every row).
+_RETIRED_SETTINGS = ("dt_s",)
 
 IntArray = npt.NDArray[np.int64]
 #: Tolerance on the hold limit, so that N steps of dt summed in floating point still count as N*dt.
@@ -61,19 +64,30 @@ _HOLD_EPS_S = 1e-9
 class DeadReckoningSettings:
     """Settings of the dead-reckoning model (units in the names)."""
 
-    dt_s: float = 0.05
     full_rotation: bool = False
-    hold_s: float = 1.0
+    hold_s: float = 0.0
     velocity_sigma_mps: float = 0.02
     hold_accel_sigma_mps2: float = 0.2
 
     def __post_init__(self) -> None:
-        if not (self.dt_s > 0 and math.isfinite(self.dt_s)):
-            raise EstimatorError(f"dead reckoning dt_s must be > 0, got {self.dt_s}")
         if not self.hold_s >= 0:
             raise EstimatorError(f"dead reckoning hold_s must be >= 0, got {self.hold_s}")
         if not (self.velocity_sigma_mps >= 0 and self.hold_accel_sigma_mps2 >= 0):
             raise EstimatorError("dead reckoning noise sigmas must be >= 0")
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> DeadReckoningSettings:
+        """Settings from a model file's table; the retired ``dt_s`` of older files is dropped
+        (the step comes with every row now). EstimatorError naming an unknown key."""
+        known = set(cls.__dataclass_fields__)
+        given = {k: v for k, v in data.items() if k not in _RETIRED_SETTINGS}
+        unknown = sorted(set(given) - known)
+        if unknown:
+            raise EstimatorError(f"dead reckoning settings: unknown keys {unknown}")
+        try:
+            return cls(**given)
+        except TypeError as e:
+            raise EstimatorError(f"dead reckoning settings: {e}") from e
 
 
 @dataclass(frozen=True)
@@ -134,6 +148,7 @@ class DeadReckoning:
 
     kind = KIND
     window = 1
+    rate_hz: float | None = None
 
     def __init__(
         self,
@@ -154,21 +169,18 @@ class DeadReckoning:
             raise EstimatorError(f"dead reckoning needs input columns {missing}")
         self._vel_idx = [index[n] for n in self._vel_names]
         self._att_idx = [index[n] for n in self._att_names]
-        self._dt_idx = index.get(DT_FEATURE)
+
+    def check_rate(self, rate_hz: float) -> None:
+        """Any rate is served (dead reckoning integrates each step); EstimatorError only for a
+        rate that is not a positive number."""
+        check_rate(KIND, None, False, rate_hz)
 
     # -- batch -------------------------------------------------------------------------------
-    def _dt(self, x: FloatArray) -> FloatArray:
-        if self._dt_idx is None:
-            return np.full(x.shape[0], self.settings.dt_s)
-        dt = np.asarray(x[:, self._dt_idx], dtype=np.float64)
-        if not np.all(np.isfinite(dt) & (dt > 0)):
-            raise EstimatorError("dead reckoning: dt_s column must be finite and > 0")
-        return dt
+    def held_inputs(self, x: FloatArray, dt_s: FloatArray) -> HeldInputs:
+        """Apply the hold rule to the rows ``x`` (N, d) of one trajectory with step durations
+        ``dt_s`` (N,).
 
-    def held_inputs(self, x: FloatArray) -> HeldInputs:
-        """Apply the hold rule to the rows ``x`` (N, d) of one trajectory.
-
-        Raises EstimatorError on a wrong shape or a bad ``dt_s`` column.
+        Raises EstimatorError on a wrong shape or a duration that is not finite and > 0.
         """
         x = np.asarray(x, dtype=np.float64)
         if x.ndim != 2 or x.shape[1] != len(self.feature_names):
@@ -176,7 +188,7 @@ class DeadReckoning:
                 f"dead reckoning expects (N, {len(self.feature_names)}) rows, got {x.shape}"
             )
         n = x.shape[0]
-        dt = self._dt(x)
+        dt = check_dt(dt_s, n)
         t = np.cumsum(dt)
         vel_ok = np.all(np.isfinite(x[:, self._vel_idx]), axis=1)
         att_ok = np.all(np.isfinite(x[:, self._att_idx]), axis=1)
@@ -207,12 +219,13 @@ class DeadReckoning:
         var1 = np.where(held.usable, var1, np.inf)
         return inc, np.repeat(var1[:, None], 2, axis=1)
 
-    def predict(self, x: FloatArray) -> Prediction:
-        """Increments [d_north_m, d_east_m] (N, 2) and per-axis variances (N, 2) in m^2.
+    def predict(self, x: FloatArray, dt_s: FloatArray) -> Prediction:
+        """Increments [d_north_m, d_east_m] (N, 2) and per-axis variances (N, 2) in m^2, row
+        ``i`` over ``dt_s[i]`` seconds.
 
         NaN increment / +inf variance where no valid input is held (see the module docstring).
         """
-        inc, var = self._increments(self.held_inputs(x))
+        inc, var = self._increments(self.held_inputs(x, dt_s))
         return Prediction(inc, var)
 
     # -- online ------------------------------------------------------------------------------
@@ -245,10 +258,11 @@ class DeadReckoningStepper:
         self._t_vel_s: float | None = None
         self._t_att_s: float | None = None
 
-    def step(self, x: FloatArray) -> tuple[FloatArray, FloatArray]:
-        """Push one row ``x`` (d,); return the increment (2,) in m and its variance (2,) in m^2.
+    def step(self, x: FloatArray, dt_s: float) -> tuple[FloatArray, FloatArray]:
+        """Push one row ``x`` (d,) ending a step of ``dt_s`` seconds; return the increment (2,)
+        in m and its variance (2,) in m^2.
 
-        Raises EstimatorError on a wrong row width or a bad ``dt_s`` value.
+        Raises EstimatorError on a wrong row width or a ``dt_s`` that is not finite and > 0.
         """
         m = self._model
         row = np.asarray(x, dtype=np.float64)
@@ -256,12 +270,7 @@ class DeadReckoningStepper:
             raise EstimatorError(
                 f"dead reckoning expects a ({len(m.feature_names)},) row, got {row.shape}"
             )
-        if m._dt_idx is None:
-            dt = m.settings.dt_s
-        else:
-            dt = float(row[m._dt_idx])
-            if not (math.isfinite(dt) and dt > 0):
-                raise EstimatorError("dead reckoning: dt_s must be finite and > 0")
+        dt = check_step_dt(dt_s)
         self._t_s += dt
         vel = row[m._vel_idx]
         if np.all(np.isfinite(vel)):
@@ -305,12 +314,4 @@ def load_parts(meta: Mapping[str, Any], arrays: Mapping[str, FloatArray]) -> Dea
         raise EstimatorError("dead reckoning model file meta lacks feature_names")
     if not isinstance(settings, dict):
         raise EstimatorError("dead reckoning model file meta lacks settings")
-    known = {f for f in DeadReckoningSettings.__dataclass_fields__}
-    unknown = sorted(set(settings) - known)
-    if unknown:
-        raise EstimatorError(f"dead reckoning settings: unknown keys {unknown}")
-    try:
-        parsed = DeadReckoningSettings(**settings)
-    except TypeError as e:
-        raise EstimatorError(f"dead reckoning settings: {e}") from e
-    return DeadReckoning(names, parsed)
+    return DeadReckoning(names, DeadReckoningSettings.from_dict(settings))

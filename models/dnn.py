@@ -1,8 +1,9 @@
 """The paper's DNN propagation model (Table 1): numpy inference, no torch.
 
 Network: ``d_h -> 128 -> 64 -> 32 -> 2`` fully connected, ReLU on the hidden layers, linear
-output. One input row ``x_h`` (INS + DVL [+ depth]) maps to one 20 Hz position increment
-``[d_north_m, d_east_m]``::
+output. One input row ``x_h`` (INS + DVL [+ depth]) maps to the position increment
+``[d_north_m, d_east_m]`` of one step at the rate the model was trained at (``rate_hz``; a step
+of another duration scales it, :mod:`models.rates`)::
 
     z_0 = (x - x_mean) / x_std                      input standardisation (training rows)
     z_k = relu(W_k z_{k-1} + b_k)                   hidden layers
@@ -28,6 +29,7 @@ import numpy as np
 
 from drivers.errors import EstimatorError
 from models.base import FloatArray, Prediction, Standardizer, write_model_file
+from models.rates import LEGACY_RATE_HZ, TrainedRateModel, parse_rate
 
 KIND = "dnn"
 #: Layout of this kind's arrays and meta inside the model file; bump on incompatible change.
@@ -177,7 +179,7 @@ def check_layout(meta: Mapping[str, Any], kind: str, layout_version: int) -> Non
         )
 
 
-class DnnModel:
+class DnnModel(TrainedRateModel):
     """Fully connected ReLU network on one input row; implements PropagationModel.
 
     Raises EstimatorError at construction if the layer shapes do not chain from
@@ -191,6 +193,7 @@ class DnnModel:
         "feature_names",
         "history",
         "kind",
+        "rate_hz",
         "weights",
         "window",
         "x_scaler",
@@ -205,9 +208,11 @@ class DnnModel:
         weights: Sequence[FloatArray],
         biases: Sequence[FloatArray],
         history: TrainingHistory | None = None,
+        rate_hz: float = LEGACY_RATE_HZ,
     ) -> None:
         self.kind = KIND
         self.window = 1
+        self.rate_hz = parse_rate({"rate_hz": rate_hz})
         self.feature_names = tuple(feature_names)
         width = len(self.feature_names)
         check_scalers(x_scaler, y_scaler, width)
@@ -237,11 +242,9 @@ class DnnModel:
         """Widths of the hidden layers."""
         return tuple(int(w.shape[0]) for w in self.weights[:-1])
 
-    def predict(self, x: FloatArray) -> Prediction:
-        """Increments (N, 2) in metres for rows ``x`` (N, d); variance is None.
-
-        Raises EstimatorError if ``x`` is not (N, d) or holds NaN/inf.
-        """
+    def kernel_predict(self, x: FloatArray) -> Prediction:
+        """Training-step increments (N, 2) in metres for finite rows ``x`` (N, d); variance
+        None. Raises EstimatorError if ``x`` is not (N, d) or holds NaN/inf."""
         z = self.x_scaler.apply(check_rows(x, len(self.feature_names)))
         last = len(self._weights_t) - 1
         for k, (wt, b) in enumerate(zip(self._weights_t, self.biases, strict=True)):
@@ -250,8 +253,8 @@ class DnnModel:
                 np.maximum(z, 0.0, out=z)
         return Prediction(z * self.y_scaler.std + self.y_scaler.mean, None)
 
-    def stepper(self) -> DnnStepper:
-        """A fresh online stepper (the DNN is memoryless, so only its buffers are new)."""
+    def kernel_stepper(self) -> DnnStepper:
+        """The kernel's online form (the DNN is memoryless, so only its buffers are new)."""
         return DnnStepper(self)
 
     def parts(self) -> tuple[dict[str, Any], dict[str, FloatArray]]:
@@ -264,6 +267,7 @@ class DnnModel:
             "layout": LAYOUT_VERSION,
             "feature_names": list(self.feature_names),
             "window": self.window,
+            "rate_hz": self.rate_hz,
             "n_layers": len(self.weights),
             "hidden_units": list(self.hidden_units),
             "activation": "relu",
@@ -324,4 +328,4 @@ def load_parts(meta: dict[str, Any], arrays: dict[str, FloatArray]) -> DnnModel:
         weights.append(np.asarray(arrays[f"w{k}"], dtype=np.float64))
         biases.append(np.asarray(arrays[f"b{k}"], dtype=np.float64))
     history = TrainingHistory.from_meta(meta["training"]) if "training" in meta else None
-    return DnnModel(names, x_scaler, y_scaler, weights, biases, history)
+    return DnnModel(names, x_scaler, y_scaler, weights, biases, history, parse_rate(meta))

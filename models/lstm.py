@@ -3,8 +3,9 @@
 (``window = STATEFUL`` (0) is the stateful form the residual models use: the same cell run once
 over all rows of a trajectory, ``h`` and ``c`` carried from row to row, output at every row.)
 
-Input: the window of the last ``L`` (default 10) rows ``x_h`` ending at the current 20 Hz step;
-at a trajectory's start the missing predecessors repeat row 0. Network: one LSTM layer with
+Input: the window of the last ``L`` (default 10) rows ``x_h`` ending at the current step, on the
+grid of the rate the model was trained at (``rate_hz``; rows at another rate are resampled onto
+it, :mod:`models.rates`); at a trajectory's start the missing predecessors repeat row 0. Network: one LSTM layer with
 ``H`` (64) units run over the window from a zero state, then a linear layer from the last
 hidden state to the standardised increment. Per window step t, with torch's gate order
 (i, f, g, o) and both of its bias vectors::
@@ -13,7 +14,7 @@ hidden state to the standardised increment. Per window step t, with torch's gate
     a_t = W_ih z_t + b_ih + W_hh h_{t-1} + b_hh          (4H,)  = [a_i, a_f, a_g, a_o]
     i, f, o = sigmoid(a_i), sigmoid(a_f), sigmoid(a_o);  g = tanh(a_g)
     c_t = f * c_{t-1} + i * g;   h_t = o * tanh(c_t)      h_0 = c_0 = 0
-    dp  = (W_fc h_L + b_fc) * y_std + y_mean              metres per step
+    dp  = (W_fc h_L + b_fc) * y_std + y_mean              metres per training step
 
 Targets are standardised in training exactly as for :mod:`models.dnn` (``y_mean``/``y_std``
 in the file, undone at prediction). The file keeps torch's layout and gate order. Internally
@@ -47,6 +48,7 @@ from models.dnn import (
     scalers_from_arrays,
     scalers_to_arrays,
 )
+from models.rates import LEGACY_RATE_HZ, TrainedRateModel, parse_rate
 
 KIND = "lstm"
 #: Layout of this kind's arrays and meta inside the model file; bump on incompatible change.
@@ -84,7 +86,7 @@ def window_indices(n_rows: int, window: int) -> np.ndarray:
     return np.maximum(np.arange(n_rows)[:, None] + offsets[None, :], 0)
 
 
-class LstmModel:
+class LstmModel(TrainedRateModel):
     """One-layer LSTM over a window of rows plus a linear head; implements PropagationModel.
 
     Arrays are in torch's layout: ``w_ih`` (4H, d), ``w_hh`` (4H, H), ``b_ih``/``b_hh`` (4H,),
@@ -104,6 +106,7 @@ class LstmModel:
         "hidden_units",
         "history",
         "kind",
+        "rate_hz",
         "w_fc",
         "w_hh",
         "w_ih",
@@ -125,8 +128,10 @@ class LstmModel:
         b_fc: FloatArray,
         window: int = PAPER_WINDOW,
         history: TrainingHistory | None = None,
+        rate_hz: float = LEGACY_RATE_HZ,
     ) -> None:
         self.kind = KIND
+        self.rate_hz = parse_rate({"rate_hz": rate_hz})
         self.feature_names = tuple(feature_names)
         d = len(self.feature_names)
         check_scalers(x_scaler, y_scaler, d)
@@ -164,8 +169,9 @@ class LstmModel:
         self._b = np.ascontiguousarray((self.b_ih[order] + self.b_hh[order]) * scale[:, 0])
         self._w_fc_t = np.ascontiguousarray(self.w_fc.T)  # (H, 2)
 
-    def predict(self, x: FloatArray) -> Prediction:
-        """Increments (N, 2) in metres for the consecutive rows ``x`` (N, d) of one trajectory.
+    def kernel_predict(self, x: FloatArray) -> Prediction:
+        """Training-step increments (N, 2) in metres for consecutive finite rows ``x`` (N, d)
+        of one trajectory on the training grid.
 
         Each row's window ends at that row and is padded with row 0 at the start; variance is
         None. Raises EstimatorError if ``x`` is not (N, d) or holds NaN/inf.
@@ -226,8 +232,8 @@ class LstmModel:
             h = a[:, 2 * hh : 3 * hh] * tanh_c
         return np.asarray(h @ self._w_fc_t + self.b_fc, dtype=np.float64)
 
-    def stepper(self) -> LstmStepper:
-        """A fresh online stepper with an empty window (its first row fills the padding)."""
+    def kernel_stepper(self) -> LstmStepper:
+        """The kernel's online form, with an empty window (its first row fills the padding)."""
         return LstmStepper(self)
 
     def parts(self) -> tuple[dict[str, Any], dict[str, FloatArray]]:
@@ -239,6 +245,7 @@ class LstmModel:
             "layout": LAYOUT_VERSION,
             "feature_names": list(self.feature_names),
             "window": self.window,
+            "rate_hz": self.rate_hz,
             "hidden_units": self.hidden_units,
             "gate_order": "ifgo",
             "target_standardised": True,
@@ -253,7 +260,7 @@ class LstmModel:
 
 
 class LstmStepper:
-    """Online LSTM at 20 Hz with a ring buffer of the window's input projections.
+    """Online LSTM kernel (one row per training-grid instant) with a ring buffer of the window's input projections.
 
     Each pushed row is standardised and projected (``W_ih z + b``) once, into a buffer of
     length 2L where slot j and j+L hold the same row, so the current window is always one
@@ -374,4 +381,5 @@ def load_parts(meta: dict[str, Any], arrays: dict[str, FloatArray]) -> LstmModel
         arrays["b_fc"],
         window=window,
         history=history,
+        rate_hz=parse_rate(meta),
     )

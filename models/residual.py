@@ -1,7 +1,8 @@
 """Physics-informed residual propagation: dead reckoning's geometry plus a learned correction.
 
-The known geometry is not learned. Per 20 Hz step, with the DVL body velocity ``v`` (held as
-:mod:`models.dead_reckoning` holds it) and the INS heading ``psi``::
+The known geometry is not learned. Per step of ``dt_t`` seconds (each row's own duration: any
+rate), with the DVL body velocity ``v`` (as :mod:`models.dead_reckoning` uses it) and the INS
+heading ``psi``::
 
     dp_t = R(psi_t) (v_t + c_t) dt_t            R(a) = [[cos a, -sin a], [sin a, cos a]]
     c_t  = g(phi_t)                              learned body-frame correction, m/s (forward, right)
@@ -14,7 +15,8 @@ vehicle does while a DVL sample is held. ``phi`` holds inputs that do not wrap
 angle), pitch, roll, body rates, specific force and its low-passed horizontal part (time constant
 :data:`LOW_PASS_TAU_S`: the sustained acceleration that pulls an AHRS's gravity reference), and
 the depth for the depth-aware variant. Inputs are standardised on training rows only (inside
-the inner model).
+the inner model). The correction is a velocity, so a memoryless ``g`` (DNN, BSsMSLNN) serves any
+rate; the stateful LSTM's recurrence runs on its training grid (:mod:`models.rates`).
 
 The inner regressor ``g`` is one of the project's networks (:class:`~models.dnn.DnnModel`,
 :class:`~models.lstm.LstmModel`, :class:`~models.bsmslnn.BsmslnnModel`) whose two outputs are
@@ -42,6 +44,7 @@ import numpy as np
 from drivers.errors import EstimatorError
 from models.base import DEPTH_FEATURE, INS_FEATURES, FloatArray, Prediction, write_model_file
 from models.dead_reckoning import DeadReckoning, DeadReckoningSettings, HeldInputs
+from models.rates import check_step_dt
 from models.trajectory import Trajectory
 
 KIND = "residual"
@@ -150,6 +153,7 @@ class ResidualInputs:
 
 def prepare(
     x: FloatArray,
+    dt_s: FloatArray,
     feature_names: Sequence[str],
     *,
     depth_aware: bool,
@@ -157,17 +161,18 @@ def prepare(
     truth_ne: FloatArray | None = None,
     p0_ne: FloatArray | None = None,
 ) -> ResidualInputs:
-    """Features, rotation, dead reckoning and (optionally) the reference of one trajectory."""
+    """Features, rotation, dead reckoning and (optionally) the reference of one trajectory
+    whose row ``i`` ends a step of ``dt_s[i]`` seconds."""
     x = np.asarray(x, dtype=np.float64)
     dr = DeadReckoning(feature_names, dr_settings)
-    held = dr.held_inputs(x)
+    held = dr.held_inputs(x, dt_s)
     cols = _Columns(feature_names)
     if depth_aware and cols.depth is None:
         raise EstimatorError("depth-aware residual model needs the depth_m column")
     force = np.nan_to_num(x[:, cols.force[:2]])
     force_lp = low_pass(force, held.dt_s, LOW_PASS_TAU_S) if len(force) else force
     phi = _phi(x, held, cols, force_lp, depth_aware)
-    pred = dr.predict(x)
+    pred = dr.predict(x, held.dt_s)
     base = np.where(held.usable[:, None], np.nan_to_num(pred.increment_m), 0.0)
     assert pred.variance_m2 is not None  # dead reckoning always gives one
     var = np.where(held.usable[:, None], pred.variance_m2, np.inf)
@@ -196,6 +201,7 @@ def prepare_trajectory(
     """:func:`prepare` of a table, with its reference (training and validation)."""
     return prepare(
         traj.x,
+        traj.dt_s,
         traj.feature_names,
         depth_aware=depth_aware,
         dr_settings=dr_settings,
@@ -305,6 +311,8 @@ class ResidualModel:
         self.depth_aware = depth_aware
         self.dr_settings = dr_settings if dr_settings is not None else DeadReckoningSettings()
         self.window: int = int(inner.window)
+        #: The rate the correction network was trained at (its rows' rate).
+        self.rate_hz: float | None = getattr(inner, "rate_hz", None)
         self.effect = (float(effect[0]), float(effect[1]))
         if not all(math.isfinite(v) for v in self.effect):
             raise EstimatorError("residual model: effect must be finite")
@@ -319,9 +327,15 @@ class ResidualModel:
         """The model's form, for reports: ``residual``."""
         return "residual"
 
-    def correction(self, phi: FloatArray) -> tuple[FloatArray, FloatArray | None]:
-        """The body-frame correction (N, 2) in m/s for feature rows, and its variance or None."""
-        pred = self.inner.predict(phi)
+    def check_rate(self, rate_hz: float) -> None:
+        """Raise EstimatorError if rows at ``rate_hz`` cannot be served: dead reckoning and a
+        memoryless correction serve any rate, the stateful LSTM's the rates its grid serves."""
+        self.inner.check_rate(rate_hz)
+
+    def correction(self, phi: FloatArray, dt_s: FloatArray) -> tuple[FloatArray, FloatArray | None]:
+        """The body-frame correction (N, 2) in m/s for feature rows with step durations
+        ``dt_s``, and its variance or None."""
+        pred = self.inner.outputs(phi, dt_s)
         c = pred.increment_m
         if self.effect != (0.0, 0.0):
             c = c + effect_shift(phi, self.effect)
@@ -344,12 +358,13 @@ class ResidualModel:
         var[~inp.usable] = np.inf
         return Prediction(inc, var)
 
-    def predict(self, x: FloatArray) -> Prediction:
-        """Increments (N, 2) and per-axis variances (N, 2) for the rows of ONE trajectory."""
+    def predict(self, x: FloatArray, dt_s: FloatArray) -> Prediction:
+        """Increments (N, 2) and per-axis variances (N, 2) for the rows of ONE trajectory, row
+        ``i`` over ``dt_s[i]`` seconds."""
         inp = prepare(
-            x, self.feature_names, depth_aware=self.depth_aware, dr_settings=self.dr_settings
+            x, dt_s, self.feature_names, depth_aware=self.depth_aware, dr_settings=self.dr_settings
         )
-        c, var_c = self.correction(inp.phi)
+        c, var_c = self.correction(inp.phi, inp.dt_s)
         return self.increments(inp, c, var_c)
 
     def stepper(self) -> ResidualStepper:
@@ -392,16 +407,18 @@ class ResidualStepper:
         self._psi = 0.0
         self._have_vel = self._have_att = False
 
-    def step(self, x: FloatArray) -> tuple[FloatArray, FloatArray | None]:
-        """Increment (2,) in m and its variance (2,) in m^2 for one raw row (NaN when DR
-        has none). Raises EstimatorError on a wrong row width."""
+    def step(self, x: FloatArray, dt_s: float) -> tuple[FloatArray, FloatArray | None]:
+        """Increment (2,) in m and its variance (2,) in m^2 for one raw row ending a step of
+        ``dt_s`` seconds (NaN when DR has none). Raises EstimatorError on a wrong row width or
+        a ``dt_s`` that is not finite and > 0."""
         m = self._m
         row = np.asarray(x, dtype=np.float64)
         if row.shape != (len(m.feature_names),):
             raise EstimatorError(
                 f"residual model expects a ({len(m.feature_names)},) row, got {row.shape}"
             )
-        base, base_var = self._dr.step(row)
+        dt = check_step_dt(dt_s)
+        base, base_var = self._dr.step(row, dt)
         dr = m._dr
         vel = row[dr._vel_idx]
         if np.all(np.isfinite(vel)):
@@ -411,7 +428,6 @@ class ResidualStepper:
         if math.isfinite(psi):
             self._psi = float(psi)
             self._have_att = True
-        dt = m.dr_settings.dt_s if dr._dt_idx is None else float(row[dr._dt_idx])
         cols = m._cols
         force = np.nan_to_num(row[cols.force[:2]])
         if self._lp is None:
@@ -428,7 +444,7 @@ class ResidualStepper:
             np.array([True]),
         )
         phi = _phi(row[None, :], held, cols, self._lp[None, :], m.depth_aware)
-        c, var_c = self._inner.step(phi[0])
+        c, var_c = self._inner.outputs(phi[0], dt)
         if m.effect != (0.0, 0.0):
             c = c + effect_shift(phi, m.effect)[0]
         if not (math.isfinite(base[0]) and math.isfinite(base[1])):
@@ -460,10 +476,9 @@ def load_parts(meta: Mapping[str, Any], arrays: Mapping[str, FloatArray]) -> Res
     inner_arrays = {k[len("inner/") :]: v for k, v in arrays.items() if k.startswith("inner/")}
     inner = load_parts_of(str(inner_kind), inner_meta, inner_arrays)
     settings = meta.get("dr_settings", {})
-    try:
-        dr = DeadReckoningSettings(**settings)
-    except TypeError as e:
-        raise EstimatorError(f"residual model dr_settings: {e}") from e
+    if not isinstance(settings, dict):
+        raise EstimatorError("residual model file: dr_settings must be a table")
+    dr = DeadReckoningSettings.from_dict(settings)
     names = meta.get("feature_names")
     if not isinstance(names, list):
         raise EstimatorError("residual model file lacks feature_names")
@@ -637,7 +652,9 @@ def train_residual_bsmslnn(
     # judged on what they add within a dive, each validation dive's own biases removed.
     def score(model: Any, mean: FloatArray) -> float:
         del mean
-        return drift_loss(lambda phi: model.predict(phi).increment_m, val, per_dive_effect=True)
+        return drift_loss(
+            lambda phi: model.kernel_predict(phi).increment_m, val, per_dive_effect=True
+        )
 
     return train_bsmslnn(
         xs,

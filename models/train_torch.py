@@ -35,6 +35,7 @@ from models.base import FloatArray, Standardizer
 from models.dnn import PAPER_HIDDEN_UNITS, DnnModel, TrainingHistory
 from models.lstm import PAPER_HIDDEN_UNITS as LSTM_HIDDEN_UNITS
 from models.lstm import PAPER_WINDOW, STATEFUL, LstmModel, window_indices
+from models.rates import LEGACY_RATE_HZ
 from models.residual import ResidualInputs
 
 NetT = TypeVar("NetT", bound=nn.Module)
@@ -89,8 +90,10 @@ def dnn_from_torch(
     x_scaler: Standardizer,
     y_scaler: Standardizer,
     history: TrainingHistory | None = None,
+    rate_hz: float = LEGACY_RATE_HZ,
 ) -> DnnModel:
-    """Export a trained :class:`DnnNet` to the numpy :class:`DnnModel` (float64)."""
+    """Export a trained :class:`DnnNet` to the numpy :class:`DnnModel` (float64), trained on
+    rows at ``rate_hz``."""
     linears = [m for m in net.body if isinstance(m, nn.Linear)]
     return DnnModel(
         feature_names,
@@ -99,6 +102,7 @@ def dnn_from_torch(
         [_np(m.weight) for m in linears],
         [_np(m.bias) for m in linears],
         history,
+        rate_hz,
     )
 
 
@@ -109,8 +113,10 @@ def lstm_from_torch(
     y_scaler: Standardizer,
     window: int,
     history: TrainingHistory | None = None,
+    rate_hz: float = LEGACY_RATE_HZ,
 ) -> LstmModel:
-    """Export a trained :class:`LstmNet` to the numpy :class:`LstmModel` (float64)."""
+    """Export a trained :class:`LstmNet` to the numpy :class:`LstmModel` (float64), trained on
+    rows at ``rate_hz``."""
     lstm = net.lstm
     return LstmModel(
         feature_names,
@@ -124,6 +130,7 @@ def lstm_from_torch(
         _np(net.fc.bias),
         window=window,
         history=history,
+        rate_hz=rate_hz,
     )
 
 
@@ -369,8 +376,11 @@ def train_dnn(
     progress: bool = False,
     threads: int | None = None,
     hidden_units: Sequence[int] = PAPER_HIDDEN_UNITS,
+    rate_hz: float = LEGACY_RATE_HZ,
 ) -> DnnModel:
     """Train the paper's DNN on trajectories; return the numpy model with ``history`` set.
+
+    ``rate_hz``: the rate of the rows (the targets are increments of one step at that rate).
 
     ``threads``: torch intra-op threads during training (None: :data:`DEFAULT_THREADS`); the
     previous setting is restored afterwards. Raises EstimatorError on inconsistent data or
@@ -393,7 +403,7 @@ def train_dnn(
         {"hidden_units": list(hidden_units)},
         t0,
     )
-    return dnn_from_torch(net, feature_names, data.x_scaler, data.y_scaler, history)
+    return dnn_from_torch(net, feature_names, data.x_scaler, data.y_scaler, history, rate_hz)
 
 
 def train_lstm(
@@ -412,12 +422,13 @@ def train_lstm(
     threads: int | None = None,
     window: int = PAPER_WINDOW,
     hidden_units: int = LSTM_HIDDEN_UNITS,
+    rate_hz: float = LEGACY_RATE_HZ,
 ) -> LstmModel:
     """Train the paper's LSTM on windows of ``window`` rows; return the numpy model.
 
     Windows are precomputed as row indices per trajectory (never crossing one, start padded
     with row 0) and gathered per batch into (B, L, d) for one batched ``nn.LSTM`` call.
-    Same settings, ``history`` and errors as :func:`train_dnn`.
+    Same settings, ``history``, ``rate_hz`` and errors as :func:`train_dnn`.
     """
     _check_settings(max_epochs, patience, batch_size, lr, threads)
     if window < 1 or hidden_units < 1:
@@ -442,7 +453,9 @@ def train_lstm(
         {"window": window, "hidden_units": hidden_units},
         t0,
     )
-    return lstm_from_torch(net, feature_names, data.x_scaler, data.y_scaler, window, history)
+    return lstm_from_torch(
+        net, feature_names, data.x_scaler, data.y_scaler, window, history, rate_hz
+    )
 
 
 def _settings(
@@ -464,14 +477,15 @@ def _settings(
 # --------------------------------------------------------------------------------------------
 # Physics-informed residual form: trained on drift
 # --------------------------------------------------------------------------------------------
-#: Steps per training chunk of a trajectory (windows live inside a chunk) and chunk stride.
-_CHUNK_STEPS = 2400
-_CHUNK_STRIDE = 1200
+#: Duration (s) of a training chunk of a trajectory (windows live inside a chunk) and its stride;
+#: in seconds, not rows, so the objective is the same at every rate.
+_CHUNK_S = 120.0
+_CHUNK_STRIDE_S = 60.0
 
 
-#: Steps at the start of a mid-trajectory chunk left out of the stateful LSTM's loss: its state
-#: starts from zero there, unlike online, and needs a few seconds to forget that.
-_BURN_IN_STEPS = 200
+#: Seconds at the start of a mid-trajectory chunk left out of the stateful LSTM's loss: its
+#: state starts from zero there, unlike online, and needs a few seconds to forget that.
+_BURN_IN_S = 10.0
 
 
 class _DriftPiece:
@@ -496,7 +510,7 @@ class _DriftPiece:
         truth = inp.truth[start : stop + 1] - np.nan_to_num(inp.truth[start])
         ok = np.all(np.isfinite(truth), axis=1)
         self.truth = torch.from_numpy(np.nan_to_num(truth).astype(np.float32))
-        dt = float(np.median(inp.dt_s[start:stop])) if n else 0.05
+        dt = float(np.median(inp.dt_s[start:stop])) if n else 1.0
         self.pairs: list[tuple[torch.Tensor, torch.Tensor, float]] = []
         for steps in windows_steps:
             if steps + burn_in > n:
@@ -537,15 +551,18 @@ def _drift_pieces(
     for inp in inputs:
         phi_std = _f32(x_scaler.apply(inp.phi))
         n = inp.phi.shape[0]
-        if chunked and n > _CHUNK_STEPS:
-            starts = list(range(0, n - _CHUNK_STEPS + 1, _CHUNK_STRIDE))
-            if starts[-1] + _CHUNK_STEPS < n:
-                starts.append(n - _CHUNK_STEPS)
-            spans = [slice(s, s + _CHUNK_STEPS) for s in starts]
+        dt = float(np.median(inp.dt_s)) if n else 1.0
+        chunk = max(1, round(_CHUNK_S / dt))
+        stride = max(1, round(_CHUNK_STRIDE_S / dt))
+        if chunked and n > chunk:
+            starts = list(range(0, n - chunk + 1, stride))
+            if starts[-1] + chunk < n:
+                starts.append(n - chunk)
+            spans = [slice(s, s + chunk) for s in starts]
         else:
             spans = [slice(0, n)]
         for sp in spans:
-            burn = _BURN_IN_STEPS if stateful and sp.start > 0 else 0
+            burn = round(_BURN_IN_S / dt) if stateful and sp.start > 0 else 0
             piece = _DriftPiece(inp, sp, phi_std, windows_steps, burn)
             if piece.pairs:
                 out.append(piece)
@@ -617,7 +634,7 @@ def train_residual(
 
     ``kind`` is ``dnn`` (one row in) or ``lstm`` (the stateful LSTM: one recurrence over the
     trajectory, :data:`models.lstm.STATEFUL`; training runs it over stretches of
-    ``_CHUNK_STEPS`` rows and leaves each mid-trajectory stretch's first ``_BURN_IN_STEPS`` out
+    ``_CHUNK_S`` seconds and leaves each mid-trajectory stretch's first ``_BURN_IN_S`` out
     of the loss, since its state starts from zero there). The loss of a batch is, per stretch of trajectory and per
     window length ``W`` in ``windows_s``, the mean over every window of ``W`` seconds of
     ``|integrated displacement error|^2 / W^2``, where the integrated displacement is dead
@@ -641,6 +658,7 @@ def train_residual(
     x_scaler = Standardizer.fit(np.concatenate([inp.phi for inp in train]))
     y_scaler = Standardizer(np.zeros(2), np.full(2, float(out_std_mps)))
     dt = float(np.median(np.concatenate([inp.dt_s for inp in train])))
+    rate_hz = 1.0 / dt  # the stateful LSTM's recurrence runs once per row at this rate
     steps = [max(1, round(w / dt)) for w in windows_s]
     stateful = kind == "lstm"
     tr = _drift_pieces(train, x_scaler, steps, chunked=True, stateful=stateful)
@@ -731,6 +749,6 @@ def train_residual(
     history = TrainingHistory(tuple(loss), val_rmse, best, stopped, val_rmse[0], settings)
     if kind == "dnn":
         assert isinstance(net, DnnNet)
-        return dnn_from_torch(net, feature_names, x_scaler, y_scaler, history)
+        return dnn_from_torch(net, feature_names, x_scaler, y_scaler, history, rate_hz)
     assert isinstance(net, StatefulLstmNet)
-    return lstm_from_torch(net, feature_names, x_scaler, y_scaler, STATEFUL, history)
+    return lstm_from_torch(net, feature_names, x_scaler, y_scaler, STATEFUL, history, rate_hz)

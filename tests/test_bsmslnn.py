@@ -36,7 +36,7 @@ def two_clusters(seed: int = 0, n: int = N_PER) -> tuple[list[np.ndarray], list[
 
 
 def rmse(model: bs.BsmslnnModel, xs: list[np.ndarray], ys: list[np.ndarray]) -> float:
-    pred = model.predict(np.vstack(xs)).increment_m
+    pred = model.kernel_predict(np.vstack(xs)).increment_m
     return float(np.sqrt(np.mean((pred - np.vstack(ys)) ** 2)))
 
 
@@ -286,7 +286,7 @@ def test_unlabelled_rows_reach_only_the_gates(
     one = bs.train_bsmslnn(data[0], data[1], NAMES, **kw)
     one_semi = bs.train_bsmslnn(data[0], data[1], NAMES, unlabelled_x=[extra], **kw)
     x = np.vstack(data[0])
-    np.testing.assert_array_equal(one.predict(x).increment_m, one_semi.predict(x).increment_m)
+    np.testing.assert_array_equal(one.kernel_predict(x).increment_m, one_semi.kernel_predict(x).increment_m)
     np.testing.assert_array_equal(one.noise_variance_m2, one_semi.noise_variance_m2)
     assert np.abs(one.gate_means - one_semi.gate_means).max() > 0.1
 
@@ -297,18 +297,18 @@ def test_variance_grows_where_gates_are_unsure(
     """Between the clusters (no data, gates split, experts disagree) the variance is far larger
     than at the data. Beyond a single cluster it is only that expert's noise: no weight
     uncertainty is modelled (point-estimate experts), so it does not grow there."""
-    near = mixture.predict(np.vstack(data[0])).variance_m2
+    near = mixture.kernel_predict(np.vstack(data[0])).variance_m2
     assert near is not None
     rng = np.random.default_rng(11)
     gap = rng.normal(size=(200, D))
     gap[:, 0] = 0.0
-    between = mixture.predict(gap).variance_m2
+    between = mixture.kernel_predict(gap).variance_m2
     assert between is not None
     assert np.median(between.sum(axis=1)) > 20 * np.median(near.sum(axis=1))
     beyond = np.zeros((1, D))
     beyond[0, 0] = 25.0
     k = int(mixture.gates(beyond).argmax())
-    var_beyond = mixture.predict(beyond).variance_m2
+    var_beyond = mixture.kernel_predict(beyond).variance_m2
     assert var_beyond is not None
     np.testing.assert_allclose(var_beyond[0], mixture.noise_variance_m2[k], rtol=1e-6)
     assert np.all(near > 0)
@@ -323,11 +323,14 @@ def test_protocol_and_stepper_matches_predict(
     assert isinstance(mixture, PropagationModel)
     assert mixture.kind == "bsmslnn" and mixture.window == 1 and mixture.feature_names == NAMES
     x = data[0][0][:150]
-    pred = mixture.predict(x)
+    dt = np.full(len(x), 1.0 / mixture.rate_hz)
+    pred = mixture.predict(x, dt)
+    kernel = mixture.kernel_predict(x)
+    np.testing.assert_allclose(pred.increment_m, kernel.increment_m, rtol=1e-12)
     assert pred.variance_m2 is not None
     stepper = mixture.stepper()
     assert isinstance(stepper, Stepper)
-    rows = [stepper.step(row) for row in x]
+    rows = [stepper.step(row, d) for row, d in zip(x, dt, strict=True)]
     np.testing.assert_allclose(
         np.array([r[0] for r in rows]), pred.increment_m, rtol=1e-12, atol=1e-15
     )
@@ -344,8 +347,9 @@ def test_save_and_load_round_trip(
     loaded = load_model(path)
     assert isinstance(loaded, bs.BsmslnnModel)
     assert loaded.kind == "bsmslnn" and loaded.feature_names == NAMES and loaded.window == 1
+    assert loaded.rate_hz == mixture.rate_hz == 20.0
     x = np.vstack(data[0])
-    a, b = mixture.predict(x), loaded.predict(x)
+    a, b = mixture.kernel_predict(x), loaded.kernel_predict(x)
     np.testing.assert_array_equal(a.increment_m, b.increment_m)
     assert a.variance_m2 is not None and b.variance_m2 is not None
     np.testing.assert_array_equal(a.variance_m2, b.variance_m2)
@@ -373,15 +377,15 @@ def test_wrong_inputs_raise(
 ) -> None:
     x, y = data
     with pytest.raises(EstimatorError):
-        mixture.predict(np.zeros((4, D + 1)))
+        mixture.kernel_predict(np.zeros((4, D + 1)))
     with pytest.raises(EstimatorError):
-        mixture.predict(np.zeros(D))
+        mixture.kernel_predict(np.zeros(D))
     with pytest.raises(EstimatorError):
-        mixture.stepper().step(np.zeros(D - 1))
+        mixture.stepper().step(np.zeros(D - 1), 0.05)
     bad = np.zeros((2, D))
     bad[1, 3] = np.nan
     with pytest.raises(EstimatorError):
-        mixture.predict(bad)
+        mixture.kernel_predict(bad)
     with pytest.raises(EstimatorError):
         bs.train_bsmslnn(x, y, NAMES[:-1], max_iter=1)
     with pytest.raises(EstimatorError):
@@ -398,7 +402,7 @@ def test_deterministic_for_a_seed(data: tuple[list[np.ndarray], list[np.ndarray]
     x = np.vstack(data[0])
     runs = [bs.train_bsmslnn(data[0], data[1], NAMES, max_iter=12, seed=s) for s in (4, 4, 5)]
     np.testing.assert_array_equal(runs[0].elbo_steps, runs[1].elbo_steps)
-    np.testing.assert_array_equal(runs[0].predict(x).increment_m, runs[1].predict(x).increment_m)
+    np.testing.assert_array_equal(runs[0].kernel_predict(x).increment_m, runs[1].kernel_predict(x).increment_m)
     assert not np.array_equal(runs[0].elbo_history, runs[2].elbo_history)
 
 

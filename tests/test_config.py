@@ -110,13 +110,13 @@ def test_any_other_engine_is_named_in_the_notes_and_the_log(
     env: dict[str, str],
     said: list[str],
 ) -> None:
-    from companion.config import resolve_engine
+    from companion.config import BUNDLED, resolve_engine
 
     cfg = load_config(_write(tmp_path, GOOD + "\n[engine]\n" + engine), env=env)
     with caplog.at_level("WARNING"):
         setup = resolve_engine(cfg.engine)
     assert not setup.default
-    assert setup.notes[0].startswith("engine: not the bundled default (dead_reckoning + ")
+    assert setup.notes[0].startswith(f"engine: not the bundled default ({BUNDLED.name}): ")
     text = " | ".join(setup.notes)
     for words in said:
         assert words in text, (words, text)

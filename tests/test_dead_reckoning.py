@@ -1,4 +1,5 @@
-"""Dead reckoning: rotation conventions, hold rule, stepper == predict, model file."""
+"""Dead reckoning: rotation conventions, hold rule, every step its own dt, stepper == predict,
+model file."""
 
 from __future__ import annotations
 
@@ -13,7 +14,6 @@ from hypothesis import strategies as st
 from drivers.errors import EstimatorError
 from models.base import BASE_FEATURES, PropagationModel, Stepper, feature_names
 from models.dead_reckoning import (
-    DT_FEATURE,
     DeadReckoning,
     DeadReckoningSettings,
     load_parts,
@@ -22,6 +22,11 @@ from models.dead_reckoning import (
 from models.registry import load_model
 
 COL = {n: i for i, n in enumerate(BASE_FEATURES)}
+DT = 0.05
+
+
+def dts(n: int, dt: float = DT) -> np.ndarray:
+    return np.full(n, dt)
 
 
 def rows(
@@ -40,6 +45,11 @@ def test_is_a_propagation_model() -> None:
     assert isinstance(m, PropagationModel)
     assert isinstance(m.stepper(), Stepper)
     assert m.kind == "dead_reckoning" and m.window == 1
+    assert m.rate_hz is None  # integrates any step: no training rate
+    for rate in (1.0, 10.0, 400.0):
+        m.check_rate(rate)
+    with pytest.raises(EstimatorError):
+        m.check_rate(0.0)
 
 
 @pytest.mark.parametrize(
@@ -55,7 +65,7 @@ def test_is_a_propagation_model() -> None:
 def test_heading_rotation(
     heading_deg: float, vx: float, vy: float, expected: tuple[float, float]
 ) -> None:
-    p = DeadReckoning().predict(rows(3, math.radians(heading_deg), vx, vy))
+    p = DeadReckoning().predict(rows(3, math.radians(heading_deg), vx, vy), dts(3))
     np.testing.assert_allclose(p.increment_m, np.tile(expected, (3, 1)), atol=1e-12)
     assert p.variance_m2 is not None
     np.testing.assert_allclose(p.variance_m2, (0.05 * 0.02) ** 2)
@@ -67,13 +77,13 @@ def test_full_rotation_pitch() -> None:
     x[:, COL["pitch_rad"]] = theta
     full = DeadReckoning(settings=DeadReckoningSettings(full_rotation=True))
     np.testing.assert_allclose(
-        full.predict(x).increment_m, [[0.05 * math.cos(theta), 0.0]], atol=1e-12
+        full.predict(x, dts(1)).increment_m, [[0.05 * math.cos(theta), 0.0]], atol=1e-12
     )
     # nose up: the body's down axis tilts forward, so a downward DVL velocity moves north
     x = rows(1, 0.0, 0.0, 0.0, 1.0)
     x[:, COL["pitch_rad"]] = theta
     np.testing.assert_allclose(
-        full.predict(x).increment_m, [[0.05 * math.sin(theta), 0.0]], atol=1e-12
+        full.predict(x, dts(1)).increment_m, [[0.05 * math.sin(theta), 0.0]], atol=1e-12
     )
 
 
@@ -100,7 +110,7 @@ def test_hold_rule() -> None:
     x = rows(30, 0.0, 1.0, 0.0)
     x[:3, COL["dvl_vx_mps"]] = np.nan  # before the first valid row: nothing to hold
     x[10:25, COL["dvl_vx_mps"]] = np.nan  # 15 steps = 0.75 s of DVL dropout
-    p = m.predict(x)
+    p = m.predict(x, dts(30))
     var = p.variance_m2
     assert var is not None
     assert np.all(np.isnan(p.increment_m[:3])) and np.all(np.isinf(var[:3]))
@@ -118,55 +128,72 @@ def test_hold_rule() -> None:
 def test_heading_held_separately_from_velocity() -> None:
     x = rows(6, math.radians(90.0), 1.0, 0.0)
     x[3:, COL["heading_rad"]] = np.nan
-    p = DeadReckoning().predict(x)
+    p = DeadReckoning(settings=DeadReckoningSettings(hold_s=1.0)).predict(x, dts(6))
     np.testing.assert_allclose(p.increment_m, np.tile([0.0, 0.05], (6, 1)), atol=1e-12)
+
+
+def test_default_holds_nothing() -> None:
+    """The DVL hold is the row builder's (models.rows): by default a NaN row is a lost step."""
+    x = rows(4, 0.0, 1.0, 0.0)
+    x[2, COL["dvl_vx_mps"]] = np.nan
+    p = DeadReckoning().predict(x, dts(4))
+    assert np.all(np.isnan(p.increment_m[2])) and np.all(np.isfinite(p.increment_m[[0, 1, 3]]))
 
 
 def random_rows(rng: np.random.Generator, n: int, names: tuple[str, ...]) -> np.ndarray:
     x = rng.normal(size=(n, len(names)))
     x[rng.random((n, len(names))) < 0.2] = np.nan
-    if DT_FEATURE in names:
-        x[:, names.index(DT_FEATURE)] = rng.uniform(0.01, 0.2, n)
     return x
 
 
-@given(st.integers(0, 2**32 - 1), st.booleans(), st.booleans())
+@given(st.integers(0, 2**32 - 1), st.booleans(), st.floats(0.002, 1.0))
 @settings(max_examples=60, deadline=None)
-def test_stepper_equals_predict(seed: int, full: bool, with_dt: bool) -> None:
-    names = (*BASE_FEATURES, DT_FEATURE) if with_dt else BASE_FEATURES
-    m = DeadReckoning(names, DeadReckoningSettings(full_rotation=full, hold_s=0.15))
-    x = random_rows(np.random.default_rng(seed), 40, names)
-    batch = m.predict(x)
+def test_stepper_equals_predict(seed: int, full: bool, dt_max: float) -> None:
+    m = DeadReckoning(BASE_FEATURES, DeadReckoningSettings(full_rotation=full, hold_s=0.15))
+    rng = np.random.default_rng(seed)
+    x = random_rows(rng, 40, BASE_FEATURES)
+    dt = rng.uniform(0.001, dt_max, 40)
+    batch = m.predict(x, dt)
     stepper = m.stepper()
-    got = [stepper.step(row) for row in x]
+    got = [stepper.step(row, d) for row, d in zip(x, dt, strict=True)]
     inc = np.array([g[0] for g in got])
     var = np.array([g[1] for g in got])
     np.testing.assert_array_equal(inc, batch.increment_m)
     np.testing.assert_array_equal(var, batch.variance_m2)
 
 
-def test_dt_column_is_used() -> None:
-    names = (*BASE_FEATURES, DT_FEATURE)
-    x = np.zeros((2, len(names)))
+@pytest.mark.parametrize("rate_hz", [10.0, 20.0, 50.0, 100.0, 200.0, 400.0])
+def test_every_rate_covers_the_same_distance(rate_hz: float) -> None:
+    """1 m/s north for 2 s is 2 m at every INS rate (the bug of a fixed 20 Hz step)."""
+    n = round(2.0 * rate_hz)
+    p = DeadReckoning().predict(rows(n, 0.0, 1.0), dts(n, 1.0 / rate_hz))
+    np.testing.assert_allclose(p.increment_m.sum(axis=0), [2.0, 0.0], atol=1e-9)
+
+
+def test_each_row_uses_its_own_dt() -> None:
+    x = np.zeros((2, len(BASE_FEATURES)))
     x[:, COL["dvl_vx_mps"]] = 1.0
-    x[:, -1] = [0.1, 0.2]
     np.testing.assert_allclose(
-        DeadReckoning(names).predict(x).increment_m, [[0.1, 0.0], [0.2, 0.0]]
+        DeadReckoning().predict(x, np.array([0.1, 0.2])).increment_m, [[0.1, 0.0], [0.2, 0.0]]
     )
-    x[1, -1] = 0.0
-    with pytest.raises(EstimatorError):
-        DeadReckoning(names).predict(x)
+    for bad in (0.0, -0.1, math.nan, math.inf):
+        with pytest.raises(EstimatorError, match="dt_s"):
+            DeadReckoning().predict(x, np.array([0.1, bad]))
+        with pytest.raises(EstimatorError, match="dt_s"):
+            DeadReckoning().stepper().step(x[0], bad)
+    with pytest.raises(EstimatorError, match="dt_s"):
+        DeadReckoning().predict(x, np.array([0.1]))
 
 
 def test_missing_column_and_bad_shape() -> None:
     with pytest.raises(EstimatorError, match="dvl_vx_mps"):
         DeadReckoning(("heading_rad", "dvl_vy_mps"))
     with pytest.raises(EstimatorError):
-        DeadReckoning().predict(np.zeros((3, 5)))
+        DeadReckoning().predict(np.zeros((3, 5)), dts(3))
     with pytest.raises(EstimatorError):
-        DeadReckoning().stepper().step(np.zeros(5))
+        DeadReckoning().stepper().step(np.zeros(5), DT)
     with pytest.raises(EstimatorError):
-        DeadReckoningSettings(dt_s=0.0)
+        DeadReckoningSettings(hold_s=-1.0)
 
 
 def test_model_file_round_trip(tmp_path: Path) -> None:
@@ -178,7 +205,19 @@ def test_model_file_round_trip(tmp_path: Path) -> None:
     assert isinstance(loaded, DeadReckoning)
     assert loaded.feature_names == names and loaded.settings == m.settings
     x = random_rows(np.random.default_rng(3), 50, names)
-    np.testing.assert_array_equal(loaded.predict(x).increment_m, m.predict(x).increment_m)
+    np.testing.assert_array_equal(
+        loaded.predict(x, dts(50)).increment_m, m.predict(x, dts(50)).increment_m
+    )
+
+
+def test_older_files_with_a_fixed_dt_still_load() -> None:
+    """Files of releases that stored a fixed 20 Hz step: the setting is dropped (the step
+    now comes with every row), nothing else changes."""
+    meta = DeadReckoning().to_meta()
+    meta["settings"] = {**meta["settings"], "dt_s": 0.05}
+    loaded = load_parts(meta, {})
+    x = rows(3, 0.0, 1.0)
+    np.testing.assert_allclose(loaded.predict(x, dts(3, 0.02)).increment_m[:, 0], 0.02)
 
 
 def test_load_parts_rejects_bad_meta() -> None:

@@ -29,6 +29,12 @@ from models.train_torch import (
 FEATURES = feature_names(depth_aware=False)
 D = len(FEATURES)
 L = 10
+#: The models here are built at the default (legacy) training rate, 20 Hz: rows at that rate.
+DT = 0.05
+
+
+def dts(n: int) -> np.ndarray:
+    return np.full(n, DT)
 REPO = Path(__file__).resolve().parents[1]
 
 
@@ -81,7 +87,7 @@ def test_dnn_numpy_equals_torch() -> None:
     with torch.no_grad():
         z = torch.from_numpy(m.x_scaler.apply(x))
         ref = net(z).numpy() * m.y_scaler.std + m.y_scaler.mean
-    got = m.predict(x).increment_m
+    got = m.kernel_predict(x).increment_m
     assert got.shape == (300, 2)
     np.testing.assert_allclose(got, ref, rtol=0, atol=1e-6)
     assert np.std(ref) > 0.1  # the comparison is not between two near-constant outputs
@@ -100,7 +106,7 @@ def test_lstm_numpy_equals_torch_with_start_padding(n_rows: int) -> None:
     windows = _padded_windows(m.x_scaler.apply(x), L)
     with torch.no_grad():
         ref = net(torch.from_numpy(windows)).numpy() * m.y_scaler.std + m.y_scaler.mean
-    got = m.predict(x).increment_m
+    got = m.kernel_predict(x).increment_m
     assert got.shape == (n_rows, 2)
     np.testing.assert_allclose(got, ref, rtol=0, atol=1e-6)
 
@@ -108,19 +114,21 @@ def test_lstm_numpy_equals_torch_with_start_padding(n_rows: int) -> None:
 def test_lstm_padding_matters_and_window_is_bounded() -> None:
     _, m = _lstm_pair()
     x = _rows(np.random.default_rng(7), 30)
-    full = m.predict(x).increment_m
+    full = m.kernel_predict(x).increment_m
     # Rows after the first window do not depend on rows older than the window...
-    np.testing.assert_allclose(m.predict(x[5:]).increment_m[L:], full[5 + L :], atol=1e-12)
+    np.testing.assert_allclose(
+        m.kernel_predict(x[5:]).increment_m[L:], full[5 + L :], atol=1e-12
+    )
     # ...but the first rows of a trajectory do see the padding (row 0 repeated).
-    assert not np.allclose(m.predict(x[5:]).increment_m[: L - 1], full[5 : 5 + L - 1])
+    assert not np.allclose(m.kernel_predict(x[5:]).increment_m[: L - 1], full[5 : 5 + L - 1])
 
 
 def test_lstm_chunked_prediction_matches_short_calls() -> None:
     _, m = _lstm_pair()
     x = _rows(np.random.default_rng(8), lstm._CHUNK_ROWS + 37)
-    full = m.predict(x).increment_m
+    full = m.kernel_predict(x).increment_m
     tail_start = lstm._CHUNK_ROWS - 20
-    tail = m.predict(x[tail_start - L + 1 :]).increment_m[L - 1 :]
+    tail = m.kernel_predict(x[tail_start - L + 1 :]).increment_m[L - 1 :]
     np.testing.assert_allclose(full[tail_start:], tail, atol=1e-12)
 
 
@@ -138,17 +146,19 @@ def test_models_implement_the_protocol(model: DnnModel | LstmModel) -> None:
     assert model.kind in {"dnn", "lstm"}
     assert model.feature_names == FEATURES
     assert model.window == (1 if model.kind == "dnn" else L)
-    assert model.predict(_rows(np.random.default_rng(0), 4)).variance_m2 is None
+    assert model.rate_hz == 20.0
+    assert model.predict(_rows(np.random.default_rng(0), 4), dts(4)).variance_m2 is None
 
 
 @pytest.mark.parametrize("n_rows", [1, 9, 25])
 def test_stepper_equals_predict_row_by_row(model: DnnModel | LstmModel, n_rows: int) -> None:
     x = _rows(np.random.default_rng(11), n_rows)
-    batch = model.predict(x).increment_m
+    batch = model.predict(x, dts(n_rows)).increment_m
+    np.testing.assert_allclose(batch, model.kernel_predict(x).increment_m, atol=1e-15)
     stepper = model.stepper()
     outputs = []
     for row in x:
-        inc, var = stepper.step(row)
+        inc, var = stepper.step(row, DT)
         assert inc.shape == (2,)
         assert var is None
         outputs.append(inc)
@@ -157,20 +167,28 @@ def test_stepper_equals_predict_row_by_row(model: DnnModel | LstmModel, n_rows: 
     np.testing.assert_array_equal(outputs[0], first)  # results are not reused buffers
     # A new stepper starts from an empty window again.
     np.testing.assert_allclose(
-        model.stepper().step(x[-1])[0], model.predict(x[-1:]).increment_m[0], atol=1e-12
+        model.stepper().step(x[-1], DT)[0],
+        model.predict(x[-1:], dts(1)).increment_m[0],
+        atol=1e-12,
     )
 
 
-def test_bad_row_leaves_stepper_window_unchanged() -> None:
+def test_nan_row_is_a_lost_step_and_leaves_the_window_unchanged() -> None:
+    """A row with a NaN (the DVL past its hold) is a lost step: NaN out, not an exception, and
+    the window holds the rows around it as if it had not been there."""
     _, m = _lstm_pair()
     x = _rows(np.random.default_rng(12), 15)
     stepper = m.stepper()
     for k, row in enumerate(x):
         if k == 6:
-            with pytest.raises(EstimatorError):
-                stepper.step(np.full(D, np.nan))
-        out, _ = stepper.step(row)
-    np.testing.assert_allclose(out, m.predict(x).increment_m[-1], atol=1e-12)
+            inc, _ = stepper.step(np.full(D, np.nan), DT)
+            assert np.all(np.isnan(inc))
+        out, _ = stepper.step(row, DT)
+    np.testing.assert_allclose(out, m.kernel_predict(x).increment_m[-1], atol=1e-12)
+    with_gap = np.vstack([x[:6], np.full((1, D), np.nan), x[6:]])
+    batch = m.predict(with_gap, dts(16)).increment_m
+    assert np.all(np.isnan(batch[6]))
+    np.testing.assert_allclose(batch[-1], out, atol=1e-12)
 
 
 def test_save_load_round_trip(model: DnnModel | LstmModel, tmp_path: Path) -> None:
@@ -183,8 +201,11 @@ def test_save_load_round_trip(model: DnnModel | LstmModel, tmp_path: Path) -> No
         model.feature_names,
         model.window,
     )
+    assert loaded.rate_hz == model.rate_hz
     x = _rows(np.random.default_rng(13), 40)
-    np.testing.assert_array_equal(loaded.predict(x).increment_m, model.predict(x).increment_m)
+    np.testing.assert_array_equal(
+        loaded.predict(x, dts(40)).increment_m, model.predict(x, dts(40)).increment_m
+    )
     assert path.stat().st_size < 200_000  # small files: the paper's nets are tiny
 
 
@@ -197,7 +218,7 @@ def test_inference_modules_do_not_import_torch(tmp_path: Path) -> None:
         "from models.registry import load_model\n"
         f"for name in ('d.npz', 'l.npz'):\n"
         f"    m = load_model({str(tmp_path)!r} + '/' + name)\n"
-        f"    m.predict(np.zeros((3, {D}))); m.stepper().step(np.zeros({D}))\n"
+        f"    m.predict(np.zeros((3, {D})), np.full(3, 0.05)); m.stepper().step(np.zeros({D}), 0.05)\n"
         "assert 'torch' not in sys.modules, 'torch was imported'\n"
         "print('ok')\n"
     )
@@ -213,20 +234,35 @@ def test_inference_modules_do_not_import_torch(tmp_path: Path) -> None:
 
 @pytest.mark.parametrize(
     "bad",
-    [np.zeros((5, D + 1)), np.zeros((5, D - 1)), np.zeros(D), np.full((2, D), np.inf)],
-    ids=["too_wide", "too_narrow", "one_dim", "non_finite"],
+    [np.zeros((5, D + 1)), np.zeros((5, D - 1)), np.zeros(D)],
+    ids=["too_wide", "too_narrow", "one_dim"],
 )
 def test_bad_predict_input_raises(model: DnnModel | LstmModel, bad: np.ndarray) -> None:
     with pytest.raises(EstimatorError):
-        model.predict(bad)
+        model.predict(bad, dts(5))
 
 
-@pytest.mark.parametrize(
-    "bad", [np.zeros(D + 1), np.zeros((1, D)), np.array([np.nan] * D)], ids=["wide", "2d", "nan"]
-)
+def test_non_finite_rows_are_lost_steps(model: DnnModel | LstmModel) -> None:
+    x = _rows(np.random.default_rng(3), 5)
+    x[2, 4] = np.inf
+    p = model.predict(x, dts(5))
+    assert np.all(np.isnan(p.increment_m[2])) and np.all(np.isfinite(p.increment_m[[0, 1, 3, 4]]))
+    with pytest.raises(EstimatorError):
+        model.kernel_predict(x)  # the kernel itself refuses them
+
+
+@pytest.mark.parametrize("bad", [np.zeros(D + 1), np.zeros((1, D))], ids=["wide", "2d"])
 def test_bad_step_input_raises(model: DnnModel | LstmModel, bad: np.ndarray) -> None:
     with pytest.raises(EstimatorError):
-        model.stepper().step(bad)
+        model.stepper().step(bad, DT)
+
+
+@pytest.mark.parametrize("bad_dt", [0.0, -0.05, np.nan, np.inf])
+def test_bad_step_duration_raises(model: DnnModel | LstmModel, bad_dt: float) -> None:
+    with pytest.raises(EstimatorError, match="dt_s"):
+        model.stepper().step(np.zeros(D), bad_dt)
+    with pytest.raises(EstimatorError, match="dt_s"):
+        model.predict(np.zeros((2, D)), np.array([DT, bad_dt]))
 
 
 def test_inconsistent_model_parts_raise(tmp_path: Path) -> None:
@@ -275,7 +311,9 @@ def _synthetic(n_traj: int, n_rows: int, seed: int) -> tuple[list[np.ndarray], l
 
 
 def _rmse_m(m: PropagationModel, xs: list[np.ndarray], ys: list[np.ndarray]) -> float:
-    err = np.concatenate([m.predict(x).increment_m - y for x, y in zip(xs, ys, strict=True)])
+    err = np.concatenate(
+        [m.predict(x, dts(len(x))).increment_m - y for x, y in zip(xs, ys, strict=True)]
+    )
     return float(np.sqrt(np.mean(np.sum(err**2, axis=1))))
 
 
@@ -335,7 +373,7 @@ def test_training_is_deterministic_for_a_seed(synthetic: tuple[list[np.ndarray],
         np.testing.assert_array_equal(wa, wb)
         assert not np.array_equal(wa, wc)
     x = np.concatenate(vx)
-    np.testing.assert_array_equal(a.predict(x).increment_m, b.predict(x).increment_m)
+    np.testing.assert_array_equal(a.kernel_predict(x).increment_m, b.kernel_predict(x).increment_m)
 
 
 def test_training_stores_training_set_scalers(synthetic: tuple[list[np.ndarray], ...]) -> None:
@@ -368,9 +406,9 @@ def test_stateful_lstm_stepper_equals_predict_and_carries_its_state() -> None:
         window=lstm.STATEFUL,
     )  # fmt: skip
     x = np.random.default_rng(4).normal(size=(60, D))
-    batch = sf.predict(x).increment_m
+    batch = sf.predict(x, dts(60)).increment_m
     st = sf.stepper()
-    np.testing.assert_allclose([st.step(r)[0] for r in x], batch, atol=1e-10)
+    np.testing.assert_allclose([st.step(r, DT)[0] for r in x], batch, atol=1e-10)
     # The state is carried: the same row later gives another output than at the start.
-    again = sf.predict(np.vstack([x[:1], x[:1]])).increment_m
+    again = sf.kernel_predict(np.vstack([x[:1], x[:1]])).increment_m
     assert not np.allclose(again[0], again[1])

@@ -218,7 +218,7 @@ def test_fast_run_equals_reference() -> None:
     rng = np.random.default_rng(2)
     traj = delayed(make_vehicle(rng, 1500), rng)
     x = np.array(traj.x)
-    x[300:340, COL["dvl_vx_mps"]] = np.nan  # 2 s gap: held for 1 s, then lost
+    x[300:340, COL["dvl_vx_mps"]] = np.nan  # 2 s gap: lost steps (the rows hold, not the EKF)
     x[700:705, COL["heading_rad"]] = np.nan
     usbl = np.array(traj.usbl_ne)
     usbl[[431, 831, 851, 871]] += 60.0  # outliers, three in a row
@@ -226,7 +226,7 @@ def test_fast_run_equals_reference() -> None:
     for latency in (True, False):
         params = EkfParams(gate_max_rejections=2, latency_compensation=latency)
         inp = EkfInputs(traj, latency_compensation=latency)
-        assert not inp.usable[330] and inp.usable[310] and inp.hold_var[310] > 0
+        assert not inp.usable[330] and not inp.usable[310] and inp.usable[299]
         fast, ref = run_ekf(inp, params), run_ekf_reference(inp, params)
         np.testing.assert_allclose(fast.states, ref.states, atol=1e-9)
         np.testing.assert_allclose(fast.covariance_ne_m2, ref.covariance_ne_m2, rtol=1e-9)
@@ -273,7 +273,7 @@ def test_delayed_fixes_at_their_validity_beat_fixes_on_arrival() -> None:
 
 def test_ekf_beats_dead_reckoning_and_learns_scale_and_heading_error() -> None:
     traj = make_vehicle(np.random.default_rng(3), 6000)
-    dr = run_trajectory(traj, DeadReckoning().predict(traj.x), FusionParams(alpha=1.0))
+    dr = run_trajectory(traj, DeadReckoning().predict(traj.x, traj.dt_s), FusionParams(alpha=1.0))
     run = run_ekf(traj, EkfParams(q_position_m2ps=1e-3))
     e_ekf, e_dr = rmse(run.positions_ne_m, traj.truth_ne), rmse(dr, traj.truth_ne)
     assert e_ekf < 1.0 and e_ekf < 0.1 * e_dr
@@ -298,7 +298,7 @@ def test_tune_ekf_on_folds() -> None:
         assert rmse(run_ekf(t, res.params).positions_ne_m, t.truth_ne) == pytest.approx(
             score, rel=1e-9
         )
-        dr = run_trajectory(t, DeadReckoning().predict(t.x), FusionParams(alpha=1.0))
+        dr = run_trajectory(t, DeadReckoning().predict(t.x, t.dt_s), FusionParams(alpha=1.0))
         assert score < rmse(dr, t.truth_ne)
     assert res.n_evals > 0
     with pytest.raises(ConfigError):
@@ -328,17 +328,17 @@ def test_output_scale_fitted_on_held_out_runs_makes_the_engine_honest() -> None:
     dr = DeadReckoning()
     params = FusionParams()
     opts = FusionOptions(adaptive_alpha=True, beta_from_variance=True)
-    runs = [(t, dr.predict(t.x)) for t in fit]
-    before, _ = engine_nees([(t, dr.predict(t.x)) for t in new], params, opts)
+    runs = [(t, dr.predict(t.x, t.dt_s)) for t in fit]
+    before, _ = engine_nees([(t, dr.predict(t.x, t.dt_s)) for t in new], params, opts)
     fitted = fit_output_scale(runs, params, opts)
     assert fitted.output_var_scale > 2.0
     on_fit, rows = engine_nees(runs, params, fitted)
     assert on_fit == pytest.approx(2.0, rel=1e-9) and rows > 0
-    after, _ = engine_nees([(t, dr.predict(t.x)) for t in new], params, fitted)
+    after, _ = engine_nees([(t, dr.predict(t.x, t.dt_s)) for t in new], params, fitted)
     assert before > 4.0 and abs(math.log(after / 2.0)) < abs(math.log(before / 2.0))
     # positions are untouched: only the reported variance changes
-    a = run_trajectory(new[0], dr.predict(new[0].x), params, opts)
-    b = run_trajectory(new[0], dr.predict(new[0].x), params, fitted)
+    a = run_trajectory(new[0], dr.predict(new[0].x, new[0].dt_s), params, opts)
+    b = run_trajectory(new[0], dr.predict(new[0].x, new[0].dt_s), params, fitted)
     np.testing.assert_array_equal(a, b)
 
 

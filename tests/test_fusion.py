@@ -301,7 +301,7 @@ def test_latency_compensation_corrects_the_past_and_beats_uncompensated() -> Non
     traj, inc, valid = delayed_case(delay_steps=30)
     params = FusionParams(0.3, 0.5)
     plain = run_trajectory(traj, inc, params)
-    comp_opts = FusionOptions(latency_compensation=True, history_steps=100)
+    comp_opts = FusionOptions(latency_compensation=True, history_s=5.0)
     comp = run_trajectory(traj, inc, params, comp_opts)
     assert rmse(comp, traj.truth_ne) < 0.5 * rmse(plain, traj.truth_ne)
     # correcting the past: when fix k arrives, the present equals Algorithm 1 run with fixes
@@ -317,7 +317,7 @@ def test_latency_compensation_corrects_the_past_and_beats_uncompensated() -> Non
 
 def test_latency_lookup_by_step_and_rejections() -> None:
     inc = np.full((50, 2), 0.1)
-    opts = FusionOptions(latency_compensation=True, history_steps=10)
+    opts = FusionOptions(latency_compensation=True, history_s=0.5)
     eng = FusionEngine(ReplayStepper(Prediction(inc, None)), FusionParams(0.0, 0.5), opts)
     for _ in range(20):
         eng.step(np.zeros(1), 0.05)

@@ -328,8 +328,8 @@ def test_deferred_updates_give_the_same_online_output() -> None:
     threshold with the robust kernel. It crosses calibration epochs and a lost increment."""
     traj, _ = synth(400, outliers=2, seed=8, latency_steps=5)
     x = np.array(traj.x)
-    x[200:205, BASE_FEATURES.index("dvl_vx_mps")] = np.nan  # held, then usable again
-    x[250:290, BASE_FEATURES.index("dvl_vx_mps")] = np.nan  # 2 s: past the 1 s hold
+    x[200:205, BASE_FEATURES.index("dvl_vx_mps")] = np.nan  # a short DVL gap: lost steps
+    x[270:290, BASE_FEATURES.index("dvl_vx_mps")] = np.nan  # 1 s of lost propagation
     traj = dataclasses.replace(traj, x=x)
     for kernel, tol in (("none", 1e-7), ("cauchy", TRUE.relinearize_threshold_m)):
         prm = dataclasses.replace(TRUE, robust_kernel=kernel, calib_period_s=0.3)

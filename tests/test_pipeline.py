@@ -246,7 +246,7 @@ def test_calibration_reports_an_honest_covariance_on_its_held_out_folds(
     dr = DeadReckoning(trajs[0].feature_names)
     cal = pipeline.calibrate(dr, trajs, folds=2, seed=0, method="adaptive_gated")
     assert cal.options.output_var_scale != 1.0
-    runs = pipeline.held_out_runs(cal, trajs, [dr.predict(t.x) for t in trajs])
+    runs = pipeline.held_out_runs(cal, trajs, [dr.predict(t.x, t.dt_s) for t in trajs])
     mean, rows = pipeline.engine_nees(runs, cal.params, cal.options)
     assert rows > 0 and mean == pytest.approx(2.0, rel=1e-9)
 

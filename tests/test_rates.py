@@ -35,6 +35,7 @@ def test_nav_core_holds_a_1hz_dvl_between_samples() -> None:
     assert abs(auto.dvl_hold_s - 2.5) < 1e-9
     assert fixed.dvl_hold_s == 0.5
     for core in (auto, fixed):
-        core._row(_ins(5.9))
+        core.push(_ins(5.8))
+        core.push(_ins(5.9))
     assert auto.dvl_stale is False
     assert fixed.dvl_stale is True

@@ -25,6 +25,11 @@ from models.trajectory import Trajectory
 
 NAMES = feature_names(False)
 IX = {n: i for i, n in enumerate(NAMES)}
+DT = 0.05
+
+
+def dts(n: int, dt: float = DT) -> np.ndarray:
+    return np.full(n, dt)
 
 
 def _trajectory(seed: int, n: int = 2400, misalign_rad: float = 0.02) -> Trajectory:
@@ -74,13 +79,13 @@ def test_residual_bsmslnn_learns_the_misalignment_and_beats_dead_reckoning() -> 
     # The DVL is turned +0.02 rad: the correction turns its velocity back by the same angle.
     assert model.effect[0] == pytest.approx(-0.02, abs=0.005)
     test = _trajectory(20)
-    dr = DeadReckoning(NAMES).predict(test.x).increment_m
-    res = model.predict(test.x).increment_m
+    dr = DeadReckoning(NAMES).predict(test.x, test.dt_s).increment_m
+    res = model.predict(test.x, test.dt_s).increment_m
     err_dr = np.linalg.norm(np.cumsum(dr, 0)[-1] - test.truth_ne[-1])
     err_res = np.linalg.norm(np.cumsum(res, 0)[-1] - test.truth_ne[-1])
     assert err_res < 0.5 * err_dr
     inp = prepare_trajectory(test, depth_aware=False)
-    assert drift_loss(lambda phi: model.correction(phi)[0], [inp]) < drift_loss(
+    assert drift_loss(lambda phi: model.correction(phi, inp.dt_s)[0], [inp]) < drift_loss(
         lambda phi: np.zeros((len(phi), 2)), [inp]
     )
 
@@ -93,23 +98,30 @@ def test_stepper_equals_predict_and_file_round_trip(tmp_path: Path) -> None:
     )
     model = ResidualModel(inner, NAMES, effect=(0.01, -0.002))
     x = _trajectory(3, 300).x.copy()
-    x[100:110, IX["dvl_vx_mps"]] = np.nan  # a DVL dropout: the hold rule applies
-    batch = model.predict(x)
+    x[100:110, IX["dvl_vx_mps"]] = np.nan  # a DVL dropout: lost steps
+    batch = model.predict(x, dts(300))
+    assert np.all(np.isnan(batch.increment_m[100:110]))
     st = model.stepper()
-    rows = [st.step(r) for r in x]
+    rows = [st.step(r, DT) for r in x]
     np.testing.assert_allclose(np.array([r[0] for r in rows]), batch.increment_m, atol=1e-12)
     assert batch.variance_m2 is not None
     np.testing.assert_allclose(np.array([r[1] for r in rows]), batch.variance_m2, rtol=1e-9)
     model.save(tmp_path / "m.npz")
     back = load_model(tmp_path / "m.npz")
     assert back.kind == "residual"
-    np.testing.assert_array_equal(back.predict(x).increment_m, batch.increment_m)
+    np.testing.assert_array_equal(back.predict(x, dts(300)).increment_m, batch.increment_m)
+    # Any rate: the correction is a velocity, each row integrated over its own step.
+    fast = model.predict(x, dts(300, 0.01)).increment_m
+    ok = np.all(np.isfinite(fast), axis=1)
+    np.testing.assert_allclose(fast[ok], batch.increment_m[ok] * 0.2, rtol=1e-6, atol=1e-12)
+    model.check_rate(200.0)
+    model.check_rate(1.0)
 
 
 def test_prepare_rows_without_any_valid_dvl_are_not_usable() -> None:
     x = _trajectory(1, 50).x.copy()
     x[:5, IX["dvl_vx_mps"]] = np.nan
-    inp = prepare(x, NAMES, depth_aware=False)
+    inp = prepare(x, dts(50), NAMES, depth_aware=False)
     assert not inp.usable[:5].any() and inp.usable[5:].all()
     assert np.all(np.isfinite(inp.phi))
 
@@ -129,9 +141,14 @@ def test_torch_residuals_start_at_dead_reckoning_and_round_trip(kind: str, tmp_p
     assert h is not None and h.val_rmse_m[0] == h.baseline_val_rmse_m  # epoch 0: DR itself
     assert h.best_val_rmse_m < h.baseline_val_rmse_m  # the misalignment is learnt
     model = ResidualModel(inner, NAMES)
+    assert model.rate_hz == pytest.approx(20.0)
     x = _trajectory(4, 200).x
+    dt = dts(200)
     model.save(tmp_path / "m.npz")
     back = load_model(tmp_path / "m.npz")
-    np.testing.assert_allclose(back.predict(x).increment_m, model.predict(x).increment_m)
+    assert back.rate_hz == model.rate_hz
+    np.testing.assert_allclose(back.predict(x, dt).increment_m, model.predict(x, dt).increment_m)
     st = back.stepper()
-    np.testing.assert_allclose([st.step(r)[0] for r in x], model.predict(x).increment_m, atol=1e-10)
+    np.testing.assert_allclose(
+        [st.step(r, DT)[0] for r in x], model.predict(x, dt).increment_m, atol=1e-10
+    )

@@ -57,14 +57,16 @@ import dataclasses
 import math
 import time
 from collections import Counter
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
 from calib.blend import FixGateSettings, FixKind, FixReason
 from calib.folds import Fold, kfold_trajectories
-from calib.search import run_de
+from companion.fusion.delayed import nearest_step
+from companion.fusion.paramfile import load_params_file, save_params_file
 from drivers.errors import ConfigError, EstimatorError
 from models.base import FloatArray
 from models.dead_reckoning import DeadReckoning, DeadReckoningSettings
@@ -423,7 +425,7 @@ class EkfInputs:
         settings = dr_settings if dr_settings is not None else DeadReckoningSettings()
         settings = dataclasses.replace(settings, full_rotation=False)
         dr = DeadReckoning(traj.feature_names, settings)
-        held = dr.held_inputs(traj.x)
+        held = dr.held_inputs(traj.x, traj.dt_s)
         self.traj = traj
         dt = traj.dt_s  # the trajectory's own step durations
         with np.errstate(invalid="ignore"):
@@ -435,10 +437,17 @@ class EkfInputs:
         self.hold_var = np.where(held.usable, hold, 0.0)
         self.usable = held.usable
         self.latency_compensation = latency_compensation
-        self.history_steps = max(1, math.ceil(history_s / float(np.median(dt)))) if len(dt) else 1
+        t = traj.t_s
+        #: Per step: the oldest step still in the history (end time within ``history_s``).
+        self.history_start = np.minimum(
+            np.searchsorted(t, t - history_s, side="right"), np.arange(len(t))
+        ).astype(np.int64)
+        #: Most steps the history ever holds (the ring buffers' depth).
+        self.history_steps = (
+            int(np.max(np.arange(len(t)) - self.history_start)) + 1 if len(t) else 1
+        )
         self.has_usbl = has_fix(traj.usbl_ne)
         self.has_sonar = has_fix(traj.sonar_ne)
-        t = traj.t_s
         self._fixes: dict[int, list[Arrival]] = {}
         sources = (
             (FixKind.USBL, traj.usbl_ne, traj.usbl_var_m2, traj.usbl_latency_s, self.has_usbl),
@@ -456,18 +465,16 @@ class EkfInputs:
     def _arrival(self, fix: PositionFix, i: int, t: FloatArray, latency_s: float | None) -> Arrival:
         if not self.latency_compensation or latency_s is None or not math.isfinite(latency_s):
             return Arrival(fix, i)
-        tau = float(t[i]) - latency_s
-        if tau > float(t[i]) + 0.5 * float(self.dt[i]):
-            return Arrival(fix, None, FixReason.FUTURE)
-        lo = max(0, i - self.history_steps + 1)
-        if tau < float(t[lo]) - 0.5 * float(self.dt[lo]):
-            return Arrival(fix, None, FixReason.TOO_OLD)
-        k = int(np.searchsorted(t[lo : i + 1], tau)) + lo
-        if k > i:
-            k = i
-        elif k > lo and tau - float(t[k - 1]) < float(t[k]) - tau:
-            k -= 1
-        return Arrival(fix, k)
+        lo = int(self.history_start[i])
+        k = nearest_step(
+            t[lo : i + 1].tolist(),
+            float(t[i]) - latency_s,
+            0.5 * float(self.dt[lo]),
+            0.5 * float(self.dt[i]),
+        )
+        if isinstance(k, FixReason):
+            return Arrival(fix, None, k)
+        return Arrival(fix, lo + k)
 
     def dvl_step(self, i: int) -> DvlStep:
         """Propagation input of step ``i``."""
@@ -502,56 +509,41 @@ def _inputs(traj: Trajectory | EkfInputs, params: EkfParams) -> EkfInputs:
 
 
 def run_ekf_reference(traj: Trajectory | EkfInputs, params: EkfParams | None = None) -> EkfRun:
-    """Run the EKF with :func:`predict` / :func:`update` and an explicit history (slow, the
-    reference for :func:`run_ekf_batch`)."""
+    """Run the EKF through the online estimator
+    (:class:`companion.fusion.ekf_online.OnlineEkf`, :func:`predict` / :func:`update` with an
+    explicit history): slow, clear, and the reference for :func:`run_ekf_batch`. Fixes are
+    offered at their arrival step with their time of validity, USBL first."""
+    from companion.fusion.ekf_online import OnlineEkf
+
     prm = params if params is not None else EkfParams()
     inp = _inputs(traj, prm)
-    n = inp.traj.n_steps
+    tr = inp.traj
+    n = tr.n_steps
     states = np.empty((n, N_STATES))
     cov_out = np.empty((n, 2, 2))
-    counts: Counter[str] = Counter()
-    hist: dict[int, EkfState] = {}
-    taken: dict[int, list[tuple[PositionFix, bool]]] = {}  # step -> (fix, forced)
-    st = initial_state(inp.traj.p0_ne, prm)
-    in_row = 0
+    t = tr.t_s
+    ekf = OnlineEkf(prm, tr.p0_ne, float(t[0] - tr.dt_s[0]) if n else 0.0, tr.feature_names)
+    sources = (
+        (FixKind.USBL, tr.usbl_ne, tr.usbl_var_m2, tr.usbl_latency_s, inp.has_usbl),
+        (FixKind.SONAR, tr.sonar_ne, tr.sonar_var_m2, tr.sonar_latency_s, inp.has_sonar),
+    )
     for i in range(n):
-        st = predict(st, inp.dvl_step(i), prm)
-        arrivals = inp.arrivals(i)
-        for a in arrivals:
-            if a.valid_step is None:
-                counts[f"{a.fix.kind.value}_{a.reason.value}"] += 1
-        live = [a for a in arrivals if a.valid_step is not None]
-        if live:
-            k0 = min(a.valid_step for a in live if a.valid_step is not None)
-            if k0 < i:
-                st = hist[k0]
-            for j in range(k0, i + 1):
-                if j > k0:
-                    st = predict(st, inp.dvl_step(j), prm)
-                    for fx, forced in taken.get(j, []):
-                        st = update(st, fx, prm, force=forced, gate=False).state
-                for a in live:
-                    if a.valid_step != j:
-                        continue
-                    force = bool(prm.gate_max_rejections) and in_row >= prm.gate_max_rejections
-                    res = update(st, a.fix, prm, force=force)
-                    counts[f"{a.fix.kind.value}_{res.reason.value}"] += 1
-                    if res.reason is FixReason.GATED:
-                        in_row += 1
-                    elif res.accepted:
-                        in_row = 0
-                        taken.setdefault(j, []).append((a.fix, res.reason is FixReason.REACQUIRED))
-                    st = res.state
-                if j < i:
-                    hist[j] = st
-        hist[i] = st
-        hist.pop(i - inp.history_steps - 1, None)
-        taken.pop(i - inp.history_steps - 1, None)
+        ekf.step(tr.x[i], float(tr.dt_s[i]))
+        for kind, ne, var, lat, present in sources:
+            if present[i]:
+                latency = None if lat is None else float(lat[i])
+                valid = (
+                    float(t[i]) - latency
+                    if prm.latency_compensation and latency is not None and math.isfinite(latency)
+                    else None
+                )
+                ekf.fix(kind, ne[i], float(var[i]), valid_time_s=valid)
+        st = ekf.state
         states[i] = st.mean
         cov_out[i] = st.covariance[:2, :2]
     cov_out *= prm.output_cov_scale
-    var = np.stack([cov_out[:, 0, 0], cov_out[:, 1, 1]], axis=1)
-    return EkfRun(states[:, :2].copy(), var, cov_out, states, dict(counts))
+    var_out = np.stack([cov_out[:, 0, 0], cov_out[:, 1, 1]], axis=1)
+    return EkfRun(states[:, :2].copy(), var_out, cov_out, states, ekf.counts)
 
 
 @dataclass(frozen=True)
@@ -726,39 +718,33 @@ def run_ekf_batch(traj: Trajectory | EkfInputs, params: Sequence[EkfParams]) -> 
     names = (FixReason.ACCEPTED.value, FixReason.REACQUIRED.value, FixReason.GATED.value)
     for i in range(n):
         step(i)
-        live = []
+        h_mean[i % depth], h_cov[i % depth] = mean, cov
         for a in inp.arrivals(i):
             if a.valid_step is None:
                 for cnt in counts:
                     cnt[f"{a.fix.kind.value}_{a.reason.value}"] += 1
-            else:
-                live.append(a)
-        if live:
-            k0 = min(int(a.valid_step) for a in live if a.valid_step is not None)
+                continue
+            # One fix at a time, each with its own walk back (as the online EKF does).
+            k0 = int(a.valid_step)
             if k0 < i:
                 mean, cov = h_mean[k0 % depth].copy(), h_cov[k0 % depth].copy()
-            for j in range(k0, i + 1):
-                if j > k0:
-                    step(j)
-                    for z, r, apply, force in taken.get(j, []):
-                        blend(z, r, apply, force)
-                for a in live:
-                    if a.valid_step != j:
-                        continue
-                    z = np.asarray(a.fix.ne, dtype=np.float64)
-                    var_ok = math.isfinite(a.fix.var_m2) and a.fix.var_m2 > 0
-                    base = np.full(m, a.fix.var_m2) if var_ok else pm.default_fix_var_m2
-                    scale = pm.usbl_var_scale if a.fix.kind is FixKind.USBL else pm.sonar_var_scale
-                    r = base * scale
-                    apply, force, code = decide(z, r)
-                    tag = a.fix.kind.value
-                    for k, c in enumerate(code.tolist()):
-                        counts[k][f"{tag}_{names[c]}"] += 1
-                    blend(z, r, apply, force)
-                    taken.setdefault(j, []).append((z, r, apply, force))
-                if j < i:
-                    h_mean[j % depth], h_cov[j % depth] = mean, cov
-        h_mean[i % depth], h_cov[i % depth] = mean, cov
+            z = np.asarray(a.fix.ne, dtype=np.float64)
+            var_ok = math.isfinite(a.fix.var_m2) and a.fix.var_m2 > 0
+            base = np.full(m, a.fix.var_m2) if var_ok else pm.default_fix_var_m2
+            scale = pm.usbl_var_scale if a.fix.kind is FixKind.USBL else pm.sonar_var_scale
+            r = base * scale
+            apply, force, code = decide(z, r)
+            tag = a.fix.kind.value
+            for k, c in enumerate(code.tolist()):
+                counts[k][f"{tag}_{names[c]}"] += 1
+            blend(z, r, apply, force)
+            taken.setdefault(k0, []).append((z, r, apply, force))
+            h_mean[k0 % depth], h_cov[k0 % depth] = mean, cov
+            for j in range(k0 + 1, i + 1):
+                step(j)
+                for zj, rj, applyj, forcej in taken.get(j, []):
+                    blend(zj, rj, applyj, forcej)
+                h_mean[j % depth], h_cov[j % depth] = mean, cov
         taken.pop(i - depth, None)
         out_state[i] = mean
         out_cov[i] = cov[:2, :2]
@@ -909,6 +895,8 @@ def tune_ekf(
     b = list(bounds) if bounds is not None else [bnd for _, bnd in TUNED]
     if len(b) != len(TUNED):
         raise ConfigError(f"tune_ekf: need {len(TUNED)} bounds ({', '.join(n for n, _ in TUNED)})")
+    from calib.search import run_de  # SciPy: only where tuning happens
+
     objective = _EkfObjective(fold_inputs, dataclasses.replace(prm, output_cov_scale=1.0))
     found = run_de(
         objective, b, seed=seed, maxiter=maxiter, popsize=popsize, tol=1e-3, polish=False,
@@ -934,3 +922,22 @@ def tune_ekf(
         folds=split,
         mean_val_nees=mean_nees,
     )
+
+
+# --------------------------------------------------------------------------------------------
+# Parameter files
+# --------------------------------------------------------------------------------------------
+PARAMS_FORMAT = "companion-ekf-params"
+PARAMS_VERSION = 1
+
+
+def save_ekf_params(
+    path: str | Path, params: EkfParams, info: Mapping[str, object] | None = None
+) -> Path:
+    """Write ``params`` (and what they were fitted on, ``info``) as JSON; returns the path."""
+    return save_params_file(path, PARAMS_FORMAT, PARAMS_VERSION, params, info)
+
+
+def load_ekf_params(path: str | Path) -> EkfParams:
+    """Read a file of :func:`save_ekf_params`; ConfigError naming the file on any fault."""
+    return load_params_file(path, PARAMS_FORMAT, PARAMS_VERSION, EkfParams)

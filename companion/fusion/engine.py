@@ -1,10 +1,12 @@
-"""The online 20 Hz fusion engine: one propagation stepper, Algorithm 1 and our options.
+"""The online fusion engine: one propagation stepper, Algorithm 1 and our options.
 
-Per base-rate step the model's increment is added to the last output (the paper's Algorithm 1);
-each fix that arrived during the step is gated and blended with :mod:`calib.blend` (the same
-functions calibration evaluates, so a fitted alpha means the same thing here). With latency
-compensation a fix valid at an earlier step is blended into that step's state and the stored
-increments since then are re-propagated (a history of ``history_steps`` steps).
+Per INS step (of its own duration ``dt_s``: any rate) the model's increment is added to the
+last output (the paper's Algorithm 1); each fix that arrived during the step is gated and
+blended with :mod:`calib.blend` (the same functions calibration evaluates, so a fitted alpha
+means the same thing here). With latency compensation a fix valid at an earlier step is
+blended into that step's state (:mod:`companion.fusion.delayed`: the one time-of-validity rule)
+and the stored increments since then are re-propagated (a history of ``history_s`` seconds).
+It implements :class:`companion.fusion.protocol.OnlineEstimator` (``estimator = "fusion"``).
 
 The variance carried by every estimate is honest for whichever weight is used, assuming the
 increment errors and fix errors are independent::
@@ -16,15 +18,13 @@ and what is reported is ``output_var_scale * P``: the independence assumption ma
 small when increment errors are correlated (a learned model's bias, a DVL scale error), so the
 scale is fitted on training folds (:func:`companion.research.pipeline.fit_output_scale`).
 
-The 2-D state is kept as plain floats per axis (north, east): it is the 20 Hz hot path.
+The 2-D state is kept as plain floats per axis (north, east): it is the per-row hot path.
 """
 
 from __future__ import annotations
 
-import bisect
-import enum
 import math
-from collections import Counter, deque
+from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -41,62 +41,29 @@ from calib.blend import (
     combine_fixes,
     innovation_d2,
 )
+from companion.fusion.delayed import DelayedFixBuffer
+from companion.fusion.protocol import (
+    Estimate,
+    EstimateSource,
+    FixDecision,
+    Health,
+    health_of,
+)
 from drivers.errors import EstimatorError
 from models.base import FloatArray, Prediction, Stepper, as_prediction
 from models.trajectory import Trajectory, has_fix
 
-
-class EstimateSource(enum.Enum):
-    """What produced the current position."""
-
-    PROPAGATED = "propagated"
-    FIXED = "fixed"  # at least one fix was blended at this step
-    HELD = "held"  # the model gave no increment; position held
-
-
-class Health(enum.Enum):
-    """Navigation health for the bridge (worst condition wins)."""
-
-    OK = "ok"
-    NO_RECENT_FIX = "no_recent_fix"
-    PROPAGATION_LOST = "propagation_lost"
-
-
-@dataclass(frozen=True)
-class Estimate:
-    """The fused position after one step (and the fixes blended into it).
-
-    ``variance_ne_m2``: per-axis variance (north, east) in m^2; ``alpha_ne``: the weight kept on
-    the prediction at this step (1 where nothing was blended).
-    """
-
-    step: int
-    t_s: float
-    north_m: float
-    east_m: float
-    variance_ne_m2: tuple[float, float]
-    alpha_ne: tuple[float, float]
-    source: EstimateSource
-    health: Health
-
-
-@dataclass(frozen=True)
-class FixDecision:
-    """What :meth:`FusionEngine.fix` did with one fix.
-
-    ``mahalanobis_d2`` is NaN when no innovation was formed; ``var_assumed`` says the fix came
-    without a usable variance and ``FusionOptions.default_fix_var_m2`` was used.
-    """
-
-    kind: FixKind
-    accepted: bool
-    reason: FixReason
-    valid_step: int
-    mahalanobis_d2: float
-    gate_d2: float
-    var_m2: float
-    var_assumed: bool
-    estimate: Estimate
+__all__ = [
+    "Estimate",
+    "EstimateSource",
+    "FixDecision",
+    "FusionEngine",
+    "FusionRun",
+    "Health",
+    "ReplayStepper",
+    "replay_trajectory",
+    "run_trajectory",
+]
 
 
 class _Record:
@@ -152,11 +119,13 @@ class _Record:
 
 
 class FusionEngine:
-    """Call :meth:`step` once per base-rate row, then :meth:`fix` for each fix that arrived
-    during that step; the blend of a step follows Algorithm 1 (both fixes of a step are combined
+    """Call :meth:`step` once per INS row, then :meth:`fix` for each fix that arrived during
+    that step; the blend of a step follows Algorithm 1 (both fixes of a step are combined
     with ``beta`` before blending; a second fix of the same kind replaces the first). The
     current output is :attr:`estimate`.
     """
+
+    name = "fusion"
 
     def __init__(
         self,
@@ -177,8 +146,10 @@ class FusionEngine:
         self._start = _Record(-1, float(t0_s), 0.0, 0.0, 0.0, 0.0, 0.0, False)
         self._start.n, self._start.e = float(p0[0]), float(p0[1])
         self._start.var_n = self._start.var_e = float(o.initial_var_m2)
-        depth = o.history_steps if o.latency_compensation else 1
-        self._history: deque[_Record] = deque(maxlen=depth)
+        self._history: DelayedFixBuffer[_Record] = DelayedFixBuffer(
+            None if o.latency_compensation else 1
+        )
+        self._history_s = float(o.history_s)
         self._t_last_fix_s = float(t0_s)
         self._counts: Counter[str] = Counter()
         self._gate = Gate(o.gating, o.gate_d2, o.gate_max_rejections)
@@ -188,7 +159,7 @@ class FusionEngine:
     # -- public state ------------------------------------------------------------------------
     @property
     def _current(self) -> _Record:
-        return self._history[-1] if self._history else self._start
+        return self._history.newest if len(self._history) else self._start
 
     @property
     def estimate(self) -> Estimate:
@@ -202,7 +173,8 @@ class FusionEngine:
 
     # -- stepping ----------------------------------------------------------------------------
     def step(self, x_row: FloatArray, dt_s: float) -> Estimate:
-        """Propagate one base-rate step with the model's increment for row ``x_row``.
+        """Propagate one step of ``dt_s`` seconds with the model's increment for row ``x_row``
+        (a NaN increment, as a model gives for a row with a NaN it needs, is a lost step).
 
         Raises EstimatorError if ``dt_s`` is not finite and > 0 (and whatever the stepper
         raises on a malformed row).
@@ -213,7 +185,7 @@ class FusionEngine:
         dt = float(dt_s)
         if not (math.isfinite(dt) and dt > 0):
             raise EstimatorError(f"FusionEngine.step: dt_s must be finite and > 0, got {dt_s}")
-        inc, var = self._stepper.step(np.asarray(x_row, dtype=np.float64))
+        inc, var = self._stepper.step(np.asarray(x_row, dtype=np.float64), dt)
         o = self.options
         dp = np.asarray(inc, dtype=np.float64).reshape(2)
         dn, de = float(dp[0]), float(dp[1])
@@ -229,7 +201,9 @@ class FusionEngine:
         prev = self._current
         rec = _Record(prev.step + 1, prev.t_s + dt, dt, dn, de, qn, qe, lost)
         self._propagate(prev, rec)
-        self._history.append(rec)
+        self._history.push(rec.t_s, dt, rec)
+        if o.latency_compensation:
+            self._history.drop_through(rec.t_s - self._history_s)
         return rec
 
     def fix(
@@ -244,9 +218,10 @@ class FusionEngine:
         """Offer one absolute fix ``ne`` = [north_m, east_m] with per-axis variance ``var_m2``.
 
         Without latency compensation the fix is blended at the latest step whatever its
-        validity; with it, at ``valid_step`` (engine step index) or the step nearest to
-        ``valid_time_s``, followed by re-propagation to the present. Bad fixes never raise:
-        they are rejected and counted. Raises ValueError only for an unknown ``kind``.
+        validity; with it, at ``valid_step`` (engine step index) or the step
+        :mod:`companion.fusion.delayed` finds for ``valid_time_s``, followed by re-propagation
+        to the present. Bad fixes never raise: they are rejected and counted. Raises
+        ValueError only for an unknown ``kind``.
         """
         kind = FixKind(kind)
         o = self.options
@@ -288,27 +263,11 @@ class FusionEngine:
         """The history record a fix belongs to, or why there is none."""
         hist = self._history
         if valid_step is not None:
-            j = int(valid_step) - hist[0].step
-        else:
-            assert valid_time_s is not None
-            tau = float(valid_time_s)
-            if not math.isfinite(tau) or tau > hist[-1].t_s + 0.5 * hist[-1].dt_s:
-                return FixReason.FUTURE
-            if tau < hist[0].t_s - 0.5 * hist[0].dt_s:
-                return FixReason.TOO_OLD
-            times = [r.t_s for r in hist]
-            k = bisect.bisect_left(times, tau)
-            if k == len(times):
-                j = k - 1
-            elif k == 0:
-                j = 0
-            else:
-                j = k if times[k] - tau <= tau - times[k - 1] else k - 1
-        if j < 0:
-            return FixReason.TOO_OLD
-        if j >= len(hist):
-            return FixReason.FUTURE
-        return hist[j]
+            j = hist.position_of(int(valid_step))
+            return j if isinstance(j, FixReason) else hist[j]
+        assert valid_time_s is not None
+        found = hist.find(valid_time_s)
+        return found if isinstance(found, FixReason) else found[1]
 
     def _propagate(self, prev: _Record, rec: _Record) -> None:
         rec.act_n = prev.n + rec.dn
@@ -319,7 +278,7 @@ class FusionEngine:
 
     def _repropagate_after(self, rec: _Record) -> None:
         hist = self._history
-        j = rec.step - hist[0].step
+        j = rec.step - hist.first_step
         for k in range(j + 1, len(hist)):
             self._propagate(hist[k - 1], hist[k])
 
@@ -345,11 +304,7 @@ class FusionEngine:
         )
 
     def _health(self, rec: _Record) -> Health:
-        if rec.lost:
-            return Health.PROPAGATION_LOST
-        if rec.t_s - self._t_last_fix_s > self.options.fix_timeout_s:
-            return Health.NO_RECENT_FIX
-        return Health.OK
+        return health_of(rec.lost, rec.t_s, self._t_last_fix_s, self.options.fix_timeout_s)
 
     def _estimate(self, rec: _Record) -> Estimate:
         source = (
@@ -399,9 +354,9 @@ class ReplayStepper:
         )
         self._i = 0
 
-    def step(self, x: FloatArray) -> tuple[FloatArray, FloatArray | None]:
+    def step(self, x: FloatArray, dt_s: float) -> tuple[FloatArray, FloatArray | None]:
         """Return the next stored increment; raises EstimatorError when they run out."""
-        del x
+        del x, dt_s
         if self._i >= self._inc.shape[0]:
             raise EstimatorError("ReplayStepper: no more stored increments")
         i = self._i

@@ -32,6 +32,7 @@ import numpy as np
 from gtsam.symbol_shorthand import C, X
 
 from calib.blend import FixKind, FixReason, chi2_quantile_2dof
+from companion.fusion.delayed import nearest_step
 from companion.fusion.gtsam_smoother import (
     DOWNWEIGHTED,
     SmootherParams,
@@ -160,18 +161,19 @@ def smooth_batch(
 
     # Fixes: attach each to the state nearest its time of validity.
     offered: list[BatchFix] = []
-    half = 0.5 * float(np.min(traj.dt_s))
+    times = t.tolist()
+    half_first = 0.5 * float(t[1] - t[0])
+    half_last = 0.5 * float(t[-1] - t[-2])
     for i_arr, evs in sorted(fix_events(traj).items()):
         for kind, ne, fvar, lat in evs:
             r, _ = fix_variance(kind, fvar, prm)
             tau = float(t[i_arr + 1]) - lat
             status, j = USED, -1
-            if tau < t[0] - half:
-                status = FixReason.TOO_OLD.value
-            elif tau > t[-1] + half:
-                status = FixReason.FUTURE.value
+            found = nearest_step(times, tau, half_first, half_last)
+            if isinstance(found, FixReason):
+                status = found.value
             else:
-                j = int(np.argmin(np.abs(t - tau)))
+                j = found
             offered.append(
                 BatchFix(kind, i_arr, j, float(ne[0]), float(ne[1]), r, status, 0, math.nan)
             )

@@ -41,12 +41,10 @@ The post-mission (batch) smoother over the same factors is :mod:`companion.fusio
 
 from __future__ import annotations
 
-import bisect
 import dataclasses
-import json
 import math
 import time
-from collections import Counter, deque
+from collections import Counter
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -58,7 +56,8 @@ from gtsam.symbol_shorthand import C, X
 
 from calib.blend import FixGateSettings, FixKind, FixReason
 from calib.folds import Fold, kfold_trajectories
-from calib.search import run_de
+from companion.fusion.delayed import DelayedFixBuffer
+from companion.fusion.paramfile import load_params_file, save_params_file
 from drivers.errors import ConfigError, EstimatorError
 from models.base import FloatArray, Prediction, as_prediction
 from models.dead_reckoning import DeadReckoning
@@ -87,7 +86,9 @@ class SmootherParams(FixGateSettings):
     (``default_fix_var_m2`` when a fix has none); ``robust_kernel`` in :data:`ROBUST_KERNELS`
     with width ``robust_k`` (whitened units); ``lag_s``: the fixed-lag window;
     ``calib_period_s``: length of one calibration epoch; ``gate_probability``: chi-square
-    level of the post-mission outlier rejection (2 dof). Raises ConfigError on a bad value.
+    level of the post-mission outlier rejection (2 dof); ``output_cov_scale``: the factor on
+    the covariance the online estimator reports (fitted so that its mean NEES on training
+    trajectories is 2; the smoothers themselves ignore it). Raises ConfigError on a bad value.
     """
 
     lag_s: float = 2.0
@@ -107,6 +108,7 @@ class SmootherParams(FixGateSettings):
     init_bias_sigma_rad: float = math.radians(5.0)
     relinearize_threshold_m: float = 0.1
     gate_probability: float = 0.999
+    output_cov_scale: float = 1.0
 
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
@@ -340,8 +342,9 @@ class FixedLagSmoother:
         self._t_epoch_s = float(t0_s)
         self._x = p0.copy()  # current value of the newest state (estimate or initial guess)
         self._c = np.array([1.0, 0.0])
-        self._times: deque[float] = deque([float(t0_s)])  # times of states X(first..step)
-        self._first = 0  # oldest state still in the smoother
+        # The states X(first..step) still in the smoother: (step, time), for delayed fixes.
+        self._states: DelayedFixBuffer[tuple[int, float]] = DelayedFixBuffer()
+        self._states.push(float(t0_s), 0.0, (0, float(t0_s)))
         self._cutoff_s = -math.inf  # states before this were marginalised
         self._cov = np.diag([prm.init_position_var_m2] * 2)
         self._graph.add(
@@ -421,7 +424,7 @@ class FixedLagSmoother:
         self._stamps[X(i)] = t
         self._stamps[C(self._k)] = t  # the current epoch stays in the window while in use
         self._step, self._t_s, self._x = i, t, x_new
-        self._times.append(t)
+        self._states.push(t, dt, (i, t))
 
     def fix(
         self,
@@ -481,19 +484,15 @@ class FixedLagSmoother:
         return SmootherFix(kind, reason, -1, r, assumed)
 
     def _nearest(self, tau: float) -> int | FixReason:
-        """The step of the state nearest ``tau`` still in the window, or why there is none."""
-        times = self._times
-        if not math.isfinite(tau):
-            return FixReason.INVALID
-        half = 0.5 * (times[-1] - times[-2]) if len(times) > 1 else 0.0
-        if tau > times[-1] + half:
-            return FixReason.FUTURE
-        k = bisect.bisect_left(times, tau)
-        if k == len(times) or (k > 0 and tau - times[k - 1] < times[k] - tau):
-            k -= 1
-        if times[k] <= self._cutoff_s or (k == 0 and tau < times[0] - half):
+        """The step of the state nearest ``tau`` still in the window
+        (:mod:`companion.fusion.delayed`'s rule), or why there is none."""
+        found = self._states.find(tau)
+        if isinstance(found, FixReason):
+            return found
+        step, t = found[1]
+        if t <= self._cutoff_s:
             return FixReason.TOO_OLD
-        return self._first + k
+        return step
 
     def _predicted_covariance(self) -> FloatArray:
         if self._joint is None:
@@ -522,9 +521,7 @@ class FixedLagSmoother:
         # States older than (newest - lag) are marginalised by this update (GTSAM: strictly
         # before the cutoff); keep only the times of those that remain attachable.
         self._cutoff_s = self._t_s - self.params.lag_s
-        while len(self._times) > 1 and self._times[0] <= self._cutoff_s:
-            self._times.popleft()
-            self._first += 1
+        self._states.drop_through(self._cutoff_s)
         k = self.params.robust_k
         for f in self._fixes:
             x = np.asarray(self._smoother.calculateEstimatePoint2(X(f.step)))
@@ -557,7 +554,7 @@ class SmootherRun:
 
 def default_prediction(traj: Trajectory) -> Prediction:
     """Dead reckoning's increments and variances for ``traj`` (heading-only rotation)."""
-    return DeadReckoning(traj.feature_names).predict(traj.x)
+    return DeadReckoning(traj.feature_names).predict(traj.x, traj.dt_s)
 
 
 def fix_events(traj: Trajectory) -> dict[int, list[tuple[FixKind, FloatArray, float, float]]]:
@@ -726,6 +723,8 @@ def tune_fixed_lag(
         raise ConfigError(
             f"tune_fixed_lag: need {len(TUNED)} bounds ({', '.join(n for n, _ in TUNED)})"
         )
+    from calib.search import run_de  # SciPy: only where tuning happens
+
     objective = _Objective(fold_data, prm, runner)
     found = run_de(
         objective, b, seed=seed, maxiter=maxiter, popsize=popsize, tol=1e-3, polish=False
@@ -753,36 +752,10 @@ def save_params(
     path: str | Path, params: SmootherParams, info: Mapping[str, object] | None = None
 ) -> Path:
     """Write ``params`` (and what they were fitted on, ``info``) as JSON; returns the path."""
-    out = Path(path)
-    doc = {
-        "format": PARAMS_FORMAT,
-        "version": PARAMS_VERSION,
-        "params": params.to_dict(),
-        "info": dict(info or {}),
-    }
-    out.write_text(json.dumps(doc, indent=2, sort_keys=True) + "\n", encoding="utf-8")
-    return out
+    return save_params_file(path, PARAMS_FORMAT, PARAMS_VERSION, params, info)
 
 
 def load_params(path: str | Path) -> SmootherParams:
     """Read a file of :func:`save_params`. Raises ConfigError naming the file if it is
     missing, not JSON, of another format or a newer version, or has a bad parameter."""
-    p = Path(path)
-    try:
-        doc = json.loads(p.read_text(encoding="utf-8"))
-    except OSError as e:
-        raise ConfigError(f"{p}: cannot read smoother parameters ({e.strerror or e})") from e
-    except json.JSONDecodeError as e:
-        raise ConfigError(f"{p}: not JSON ({e.msg}, line {e.lineno})") from e
-    if not isinstance(doc, dict) or doc.get("format") != PARAMS_FORMAT:
-        raise ConfigError(f"{p}: not a {PARAMS_FORMAT} file")
-    version = doc.get("version")
-    if not isinstance(version, int) or version > PARAMS_VERSION:
-        raise ConfigError(f"{p}: version {version!r} is not supported (<= {PARAMS_VERSION})")
-    params = doc.get("params")
-    if not isinstance(params, dict):
-        raise ConfigError(f"{p}: no 'params' object")
-    try:
-        return SmootherParams.from_dict(params)
-    except ConfigError as e:
-        raise ConfigError(f"{p}: {e}") from None
+    return load_params_file(path, PARAMS_FORMAT, PARAMS_VERSION, SmootherParams)

@@ -32,6 +32,7 @@ from calib.calibration import CalibrationResult
 from calib.metrics import consistency_pooled
 from companion.fusion.ekf import EkfParams, run_ekf
 from companion.fusion.engine import replay_trajectory
+from companion.fusion.fixed_lag import smoother_params_from_ekf
 from companion.fusion.gtsam_batch import smooth_batch
 from companion.fusion.gtsam_smoother import SmootherParams, run_fixed_lag
 from companion.fusion.raw_fixes import forward_usbl
@@ -65,26 +66,6 @@ def diagonal(variance_ne_m2: FloatArray) -> FloatArray:
     out[:, 0, 0] = v[:, 0]
     out[:, 1, 1] = v[:, 1]
     return out
-
-
-def smoother_params_from_ekf(ekf: EkfParams, base: SmootherParams | None = None) -> SmootherParams:
-    """The smoothers' noise from the EKF's tuned noise (the quantities both tune), with the
-    same start uncertainty and gate; every other setting from ``base``."""
-    b = base if base is not None else SmootherParams()
-    floor = 1e-12  # the smoothers need strictly positive random walks
-    return dataclasses.replace(
-        b,
-        q_position_m2ps=max(ekf.q_position_m2ps, floor),
-        q_scale_1ps=max(ekf.q_scale_1ps, floor),
-        q_bias_rad2ps=max(ekf.q_bias_rad2ps, floor),
-        usbl_var_scale=max(ekf.usbl_var_scale, floor),
-        sonar_var_scale=max(ekf.sonar_var_scale, floor),
-        default_fix_var_m2=ekf.default_fix_var_m2,
-        init_position_var_m2=max(ekf.init_position_var_m2, floor),
-        init_scale_sigma=max(ekf.init_scale_sigma, floor),
-        init_bias_sigma_rad=max(ekf.init_bias_sigma_rad, floor),
-        gate_probability=ekf.gate_probability,
-    )
 
 
 def honest_scale(runs: Sequence[tuple[Trajectory, FloatArray, FloatArray]]) -> float:

@@ -253,7 +253,7 @@ def time_model(
 ) -> dict[str, Any]:
     """Per-step wall time of the model's online stepper and of the whole engine step.
 
-    Stepper: one ``step(x_row)`` per 20 Hz row. Engine: :class:`FusionEngine` ``step`` plus the
+    Stepper: one ``step(x_row, dt_s)`` per row. Engine: :class:`FusionEngine` ``step`` plus the
     ``fix`` calls of the fixes that arrived at that step (Algorithm 1 with ``params``). The
     first ``min(20, n // 4)`` steps warm up and are not counted.
     """
@@ -263,9 +263,9 @@ def time_model(
     clock = time.perf_counter_ns
     st = model.stepper()
     ns: list[int] = []
-    for r in rows:
+    for i, r in enumerate(rows):
         t0 = clock()
-        st.step(r)
+        st.step(r, float(traj.dt_s[i]))
         ns.append(clock() - t0)
     engine = FusionEngine(model.stepper(), params, FusionOptions(), traj.p0_ne)
     hu = np.all(np.isfinite(traj.usbl_ne), axis=1)
@@ -572,7 +572,7 @@ def _calibration_stage(run: _Run) -> dict[str, Any]:
             run.cfg.protocol,
         )
         if label not in preds:
-            preds[label] = [run.models[label].predict(t.x) for t in chosen]
+            preds[label] = [run.models[label].predict(t.x, t.dt_s) for t in chosen]
         run.calibrations.setdefault(label, {})[method] = calibrate(
             run.models[label],
             chosen,
@@ -696,7 +696,7 @@ def _test_stage(run: _Run, ts: _TestSets) -> tuple[dict[str, Any], Positions]:
     def predict(label: str, traj: Trajectory) -> Prediction:
         key = (label, traj.name)
         if key not in cache:
-            cache[key] = run.models[label].predict(traj.x)
+            cache[key] = run.models[label].predict(traj.x, traj.dt_s)
         return cache[key]
 
     def cell(
@@ -856,7 +856,7 @@ def _estimator_stage(
         def predict(traj: Trajectory) -> Prediction:
             key = (label, traj.name)
             if key not in cache:
-                cache[key] = run.models[label].predict(traj.x)
+                cache[key] = run.models[label].predict(traj.x, traj.dt_s)
             return cache[key]
 
         return predict

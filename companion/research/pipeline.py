@@ -58,6 +58,7 @@ from companion.sim.dataset import load_dataset
 from drivers.errors import ConfigError, EstimatorError
 from models.base import DEPTH_FEATURE, FloatArray, Prediction, PropagationModel, feature_names
 from models.dead_reckoning import DeadReckoning
+from models.rates import rate_of
 from models.trajectory import Trajectory, reference_increments
 
 #: log10 bounds of the sonar variance scale fitted by the adaptive methods. Wider than
@@ -262,13 +263,20 @@ def _audit(audit: Audit | None, stage: str, trajectories: Iterable[Trajectory | 
 # --------------------------------------------------------------------------------------------
 # Training
 # --------------------------------------------------------------------------------------------
-def labelled_runs(traj: Trajectory) -> tuple[list[FloatArray], list[FloatArray], FloatArray]:
+def labelled_runs(
+    traj: Trajectory, period_s: float | None = None
+) -> tuple[list[FloatArray], list[FloatArray], FloatArray]:
     """Contiguous runs of labelled rows (inputs, reference increments) and the unlabelled rows.
 
     A row is labelled when its target ``reference_increments(truth, p0)`` and its inputs are
     finite. Runs of a single row are dropped (no LSTM context; negligible for the others).
+    ``period_s``: the training step ``T`` the model's increments are per (default: this
+    trajectory's median step); each target is the reference increment over its own step times
+    ``T / dt_s``, so a step that was longer or shorter than ``T`` (jitter, another rate) teaches
+    the per-``T`` increment, as :mod:`models.rates` serves it.
     """
-    y = reference_increments(traj.truth_ne, traj.p0_ne)
+    period = float(np.median(traj.dt_s)) if period_s is None else float(period_s)
+    y = reference_increments(traj.truth_ne, traj.p0_ne) * (period / traj.dt_s)[:, None]
     ok = np.all(np.isfinite(y), axis=1) & np.all(np.isfinite(traj.x), axis=1)
     xs: list[FloatArray] = []
     ys: list[FloatArray] = []
@@ -282,13 +290,13 @@ def labelled_runs(traj: Trajectory) -> tuple[list[FloatArray], list[FloatArray],
 
 
 def _stack_runs(
-    trajectories: Sequence[Trajectory],
+    trajectories: Sequence[Trajectory], period_s: float
 ) -> tuple[list[FloatArray], list[FloatArray], list[FloatArray]]:
     xs: list[FloatArray] = []
     ys: list[FloatArray] = []
     unl: list[FloatArray] = []
     for t in trajectories:
-        a, b, u = labelled_runs(t)
+        a, b, u = labelled_runs(t, period_s)
         xs.extend(a)
         ys.extend(b)
         if len(u):
@@ -296,6 +304,29 @@ def _stack_runs(
     if not xs:
         raise EstimatorError("no labelled training rows (the trajectories have no reference)")
     return xs, ys, unl
+
+
+#: A window model's training trajectories may differ from their pooled rate by this share.
+RATE_TOLERANCE = 0.1
+
+
+def training_rate(trajectories: Sequence[Trajectory], *, one_rate: bool) -> float:
+    """The rate (Hz) of training rows: 1 / the median step over every trajectory. With
+    ``one_rate`` (a model whose window or state spans rows), every trajectory must be within
+    :data:`RATE_TOLERANCE` of it: EstimatorError naming the ones that are not."""
+    rate = rate_of(np.concatenate([t.dt_s for t in trajectories]))
+    if one_rate:
+        off = [
+            f"{t.name} {rate_of(t.dt_s):.3g} Hz"
+            for t in trajectories
+            if abs(rate_of(t.dt_s) / rate - 1.0) > RATE_TOLERANCE
+        ]
+        if off:
+            raise EstimatorError(
+                f"training rows at {rate:.3g} Hz, but {', '.join(off)}: a model with memory "
+                "is trained on one rate (train on sessions recorded at the same INS rate)"
+            )
+    return rate
 
 
 def _check_features(trajectories: Sequence[Trajectory], depth_aware: bool) -> tuple[str, ...]:
@@ -373,6 +404,9 @@ def train_model(
         info["fit_rows"] = int(sum(t.n_steps for t in trajectories))
         es = tuple(t.name for t in early_stopping)
         return TrainedModel(model, tuple(t.name for t in trajectories), es, seconds, info)
+    rate = training_rate(trajectories, one_rate=kind == "lstm")
+    info["rate_hz"] = rate
+    period = 1.0 / rate
     with threadpool_limits(1):
         if kind == "dead_reckoning":
             model = DeadReckoning(names)
@@ -382,8 +416,8 @@ def train_model(
             _check_features(early_stopping, depth_aware)
             _audit(audit, f"early_stopping:{tag}", early_stopping)
             es_names = tuple(t.name for t in early_stopping)
-            xs, ys, _ = _stack_runs(trajectories)
-            vx, vy, _ = _stack_runs(early_stopping)
+            xs, ys, _ = _stack_runs(trajectories, period)
+            vx, vy, _ = _stack_runs(early_stopping, period)
             from models.train_torch import train_dnn, train_lstm
 
             fn = train_dnn if kind == "dnn" else train_lstm
@@ -399,6 +433,7 @@ def train_model(
                 lr=settings.lr,
                 seed=settings.seed,
                 progress=progress,
+                rate_hz=rate,
             )
             h = m.history
             if h is not None:
@@ -413,7 +448,7 @@ def train_model(
         else:
             from models.bsmslnn import train_bsmslnn
 
-            xs, ys, unl = _stack_runs(trajectories)
+            xs, ys, unl = _stack_runs(trajectories, period)
             b = train_bsmslnn(
                 xs,
                 ys,
@@ -424,6 +459,7 @@ def train_model(
                 lambda_u=settings.lambda_u,
                 seed=settings.seed,
                 progress=progress,
+                rate_hz=rate,
             )
             info |= {
                 "iterations": b.n_iter,
@@ -462,7 +498,8 @@ def _train_residual(
     fit_in = [prepare_trajectory(t, depth_aware=depth_aware) for t in fit]
     held_in = [prepare_trajectory(t, depth_aware=depth_aware) for t in held]
     rf = residual_feature_names(depth_aware)
-    info: dict[str, Any] = {}
+    rate = training_rate(fit, one_rate=kind == "lstm")
+    info: dict[str, Any] = {"rate_hz": rate}
     if kind == "bsmslnn":
         inner = train_residual_bsmslnn(
             fit_in,
@@ -474,6 +511,7 @@ def _train_residual(
             lambda_u=settings.lambda_u,
             seed=settings.seed,
             progress=progress,
+            rate_hz=rate,
         )
         effect = effect_of(inner)
         info |= {
@@ -668,7 +706,11 @@ def calibrate(
     """
     opts = method_options(method)
     _audit(audit, f"calibrate:{label or model.kind}:{method}", training)
-    preds = list(predictions) if predictions is not None else [model.predict(t.x) for t in training]
+    preds = (
+        list(predictions)
+        if predictions is not None
+        else [model.predict(t.x, t.dt_s) for t in training]
+    )
     if len(preds) != len(training):
         raise EstimatorError("calibrate: one prediction per trajectory is needed")
     data = list(zip(training, preds, strict=True))
@@ -679,7 +721,7 @@ def calibrate(
         def per_fold(fold: Fold, traj: Trajectory) -> Prediction:
             key = (fold.index, traj.name)
             if key not in cache:
-                cache[key] = fold_models[fold.index].predict(traj.x)
+                cache[key] = fold_models[fold.index].predict(traj.x, traj.dt_s)
             return cache[key]
 
     with threadpool_limits(1):
@@ -715,7 +757,7 @@ def held_out_runs(
         for name in fold.validation:
             traj, pred = by_name[name]
             if fold_models is not None:
-                pred = fold_models[fold.index].predict(traj.x)
+                pred = fold_models[fold.index].predict(traj.x, traj.dt_s)
             out.append((traj, pred))
     return out
 
@@ -827,7 +869,7 @@ def increment_rmse(model: PropagationModel, trajectories: Sequence[Trajectory]) 
     n = 0
     for t in trajectories:
         y = reference_increments(t.truth_ne, t.p0_ne)
-        inc = model.predict(t.x).increment_m
+        inc = model.predict(t.x, t.dt_s).increment_m
         ok = np.all(np.isfinite(y), axis=1) & np.all(np.isfinite(inc), axis=1)
         sse += float(np.sum((inc[ok] - y[ok]) ** 2))
         n += int(ok.sum())
@@ -861,7 +903,8 @@ def replay_with_model(
         raise EstimatorError(
             f"model {model_path} takes {model.feature_names}, session gives {traj.feature_names}"
         )
-    pred = model.predict(traj.x)
+    model.check_rate(rate_of(traj.dt_s))
+    pred = model.predict(traj.x, traj.dt_s)
     params, options = fusion_setup(cal)
     run = replay_trajectory(traj, pred, params, options)
     ok = np.all(np.isfinite(traj.truth_ne), axis=1)

@@ -594,7 +594,7 @@ def write_markdown(report: Path, result: dict[str, Any]) -> Path:
     w(f"| EKF (whole-run mean) | | | {_f(e['whole_run_mean_ms'], 4)} | n/a | |")
     w("")
     w(
-        f"Model step: `stepper().step(x)` on {t['table5']['dnn']['steps']} consecutive rows of "
+        f"Model step: `stepper().step(x, dt_s)` on {t['table5']['dnn']['steps']} consecutive rows of "
         f"test trajectory {t['table5']['dnn']['trajectory']}; engine step: `FusionEngine.step` plus "
         "the `fix` calls of that step (Algorithm 1). Budget: 50 ms per step."
     )

@@ -40,6 +40,7 @@ from companion.fusion.gtsam_smoother import SmootherParams, default_prediction, 
 from drivers.errors import ConfigError, EstimatorError
 from drivers.geodesy import GeoPoint, LocalFrame
 from models.base import DEPTH_FEATURE, FloatArray, Prediction
+from models.rates import rate_of
 from models.trajectory import Trajectory
 
 #: The bundled parameters (tuned on the paper preset's training trajectories, see data/README.md).
@@ -333,7 +334,8 @@ def smooth_session(
             raise EstimatorError(
                 f"model {model_path} takes {model.feature_names}, session gives {traj.feature_names}"
             )
-        prediction = model.predict(traj.x)
+        model.check_rate(rate_of(traj.dt_s))
+        prediction = model.predict(traj.x, traj.dt_s)
     else:
         prediction = default_prediction(traj)
     run = smooth_batch(traj, params, prediction)

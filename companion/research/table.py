@@ -1,28 +1,28 @@
-"""The aligned 20 Hz table of a session: model inputs, reference increments and fixes.
+"""The aligned table of a session: model inputs, reference increments and fixes, one row per
+INS frame (at whatever rate the INS streams).
 
-Built through :class:`companion.session.replay.SessionDecoder`, i.e. the very drivers, clock and local
-frame the bridge runs, so a model is trained on what it will see in the water.
+Built through :class:`companion.session.replay.SessionDecoder`, i.e. the very drivers, clock and
+local frame the bridge runs, and through the service's own row builder
+(:class:`models.rows.RowBuilder`, fed the frames in the order they were received), so a model
+is trained on exactly the rows it will see in the water.
 
 Alignment (all times are times of *validity* on the host clock, ``t_valid_s``):
 
-* the base clock is the INS: step ``i`` ends at INS frame ``i`` (20 Hz); ``dt_s[i]`` is the
-  interval since the previous INS frame;
-* DVL velocity: the latest *valid* DVL sample at or before the step (zero-order hold). A step
-  with no valid sample for more than ``dvl_hold_s`` is counted in ``dvl_stale_rows`` (the row
-  keeps the last value: a learned model must see the inputs the service would give it). Rows
-  before the first valid DVL sample are dropped;
-* depth: the latest depth frame (same rule);
+* the base clock is the INS: step ``i`` ends at INS frame ``i``; ``dt_s[i]`` is the interval
+  since the previous INS frame (any rate: nothing assumes 20 Hz);
+* DVL velocity and depth: :mod:`models.rows`' rules (the newest valid sample received, held
+  for ``dvl_hold_s``, by default 2.5 of the DVL's own median intervals and at least 1 s; past
+  the hold the row's DVL columns are NaN, counted in ``dvl_stale_rows``: a lost step, exactly
+  as the service treats it). Rows before the first valid DVL sample are dropped;
 * reference: the RTK track interpolated linearly at each step time (NaN across gaps longer
-  than ``ref_gap_s``); its differences are the training targets. The first row is the first
+  than ``ref_gap_s``, by default 2.5 of its median intervals and at least 0.5 s,
+  :func:`hold_for`); its differences are the training targets. The first row is the first
   INS step after a DVL sample at whose *previous* INS time the reference can be interpolated:
   that interpolated position is ``p0``, the start of every propagation;
-* rates are not assumed: by default ``dvl_hold_s`` and ``ref_gap_s`` follow the session's own
-  measured sample intervals (:func:`hold_for`: 2.5 median intervals, at least 1 s / 0.5 s), so
-  a 1 Hz DVL or a 1 Hz reference gives a table as a 20 Hz one does;
-* fixes: a USBL or sonar fix is placed at the step at which it *arrived* (``t_host_s``: when an
-  online system can first use it), with ``*_latency_s`` = arrival - validity, so that latency
-  compensation can move it back; its per-axis variance is ``horizontal_accuracy_m**2 / 2``
-  (the drivers report a 1-sigma radial DRMS figure).
+* fixes: a USBL or sonar fix is placed at the first row built after it *arrived* (the step at
+  which the service first blends it), with ``*_latency_s`` = arrival - validity, so that
+  latency compensation can move it back; its per-axis variance is
+  ``horizontal_accuracy_m**2 / 2`` (the drivers report a 1-sigma radial DRMS figure).
 """
 
 from __future__ import annotations
@@ -40,11 +40,12 @@ from companion import __version__
 from companion.session.replay import SessionDecoder
 from drivers.errors import EstimatorError, SessionError
 from drivers.frames import DepthFrame, DvlFrame, InsFrame, ReferenceFix, SonarFix, UsblFix
-from models.base import FloatArray, feature_names
-from models.features import fix_variance_m2, ins_features
+from models.base import FloatArray
+from models.features import fix_variance_m2
+from models.rows import Row, RowBuilder
 from models.trajectory import Trajectory
 
-TABLE_VERSION = 2
+TABLE_VERSION = 3
 #: A gap longer than this many median sample intervals is a gap (one lost sample is not).
 GAP_INTERVALS = 2.5
 
@@ -92,17 +93,6 @@ def _interp(t: FloatArray, ts: FloatArray, vs: FloatArray, gap_s: float) -> Floa
     return out
 
 
-def _hold(t: FloatArray, ts: FloatArray, vs: FloatArray) -> tuple[FloatArray, FloatArray]:
-    """Latest value at or before each t, and its age (inf before the first)."""
-    idx = np.searchsorted(ts, t, side="right") - 1
-    out = np.full((len(t), vs.shape[1]), np.nan)
-    age = np.full(len(t), np.inf)
-    ok = idx >= 0
-    out[ok] = vs[idx[ok]]
-    age[ok] = t[ok] - ts[idx[ok]]
-    return out, age
-
-
 def build_table(
     path: str | Path,
     *,
@@ -114,44 +104,40 @@ def build_table(
 ) -> tuple[Trajectory, TableStats]:
     """Decode a session and build its aligned table (see the module docstring).
 
-    ``dvl_hold_s`` / ``ref_gap_s``: None follows the session's measured rates.
+    ``dvl_hold_s`` None follows the DVL's measured rate (:class:`models.rows.RowBuilder`, the
+    service's rule); ``ref_gap_s`` None follows the reference's measured rate.
     """
-    ins: list[InsFrame] = []
-    dvl: list[DvlFrame] = []
-    depth: list[DepthFrame] = []
+    builder = RowBuilder(depth_aware=depth_aware, dvl_hold_s=dvl_hold_s)
+    rows: list[Row] = []
     ref: list[ReferenceFix] = []
-    fixes: dict[str, list[UsblFix | SonarFix]] = {"usbl": [], "sonar": []}
+    # Each fix with the number of rows built before it arrived: it is blended at the next row.
+    fixes: dict[str, list[tuple[int, UsblFix | SonarFix]]] = {"usbl": [], "sonar": []}
+    ins_frames = 0
     for item in SessionDecoder(path):
         if isinstance(item, InsFrame):
-            ins.append(item)
-        elif isinstance(item, DvlFrame):
-            if item.velocity_valid and all(math.isfinite(v) for v in item.velocity_body_mps):
-                dvl.append(item)
-        elif isinstance(item, DepthFrame):
-            depth.append(item)
-        elif isinstance(item, ReferenceFix):
-            if item.north_m is not None and item.east_m is not None:
+            ins_frames += 1
+            row = builder.push(item)
+            if row is not None:
+                rows.append(row)
+        elif isinstance(item, DvlFrame | DepthFrame):
+            builder.push(item)
+        elif isinstance(item, ReferenceFix | UsblFix | SonarFix):
+            if item.north_m is None or item.east_m is None:
+                continue
+            if isinstance(item, ReferenceFix):
                 ref.append(item)
-        elif isinstance(item, UsblFix):
-            if item.north_m is not None and item.east_m is not None:
-                fixes["usbl"].append(item)
-        elif isinstance(item, SonarFix):
-            fixes["sonar"].append(item)
-    if len(ins) < 3:
-        raise SessionError(f"{path}: {len(ins)} INS frames; a table needs at least 3")
-    if not dvl:
+            else:
+                kind = "usbl" if isinstance(item, UsblFix) else "sonar"
+                fixes[kind].append((len(rows), item))
+    if len(rows) < 3:
+        raise SessionError(f"{path}: {len(rows)} INS rows; a table needs at least 3")
+    if builder.dvl is None:
         raise SessionError(f"{path}: no valid DVL sample; a table needs DVL velocity")
 
-    ins.sort(key=lambda f: f.t_valid_s)
-    t_all = np.array([f.t_valid_s for f in ins])
-    ins_cols = np.array([ins_features(f) for f in ins])
-    dvl.sort(key=lambda f: f.t_valid_s)
-    dvl_t = np.array([f.t_valid_s for f in dvl])
-    dvl_v = np.array([f.velocity_body_mps for f in dvl])
-    hold = hold_for(dvl_t, 1.0) if dvl_hold_s is None else dvl_hold_s
-    v_all, v_age = _hold(t_all, dvl_t, dvl_v)
-    first = int(np.argmax(np.isfinite(v_age)))  # first step with any valid DVL before it
-    first = max(first, 1)  # step 0 is the start point p0, rows start at step 1
+    t_all = np.array([r.t_s for r in rows])
+    ages = np.array([r.dvl_age_s for r in rows])
+    first = int(np.argmax(np.isfinite(ages)))  # first row with any valid DVL sample before it
+    first = max(first, 1)  # row 0 is the start point p0, the table starts at row 1
     truth_all: FloatArray | None = None
     gap = 0.5 if ref_gap_s is None else ref_gap_s
     if ref:
@@ -165,20 +151,8 @@ def build_table(
             first += int(known[0])
         if first >= len(t_all):
             raise SessionError(f"{path}: the reference never overlaps the INS and DVL rows")
+    x = np.array([r.x for r in rows[first:]])
     t = t_all[first:]
-    cols = [ins_cols[first:], v_all[first:]]
-    if depth_aware:
-        if not depth:
-            raise SessionError(f"{path}: depth-aware table but the session has no depth frames")
-        depth.sort(key=lambda f: f.t_valid_s)
-        d_hold, _ = _hold(
-            t, np.array([f.t_valid_s for f in depth]), np.array([[f.depth_m] for f in depth])
-        )
-        d0 = depth[0].depth_m
-        d_hold[np.isnan(d_hold[:, 0])] = d0
-        cols.append(d_hold)
-    x = np.hstack(cols)
-
     no_ref = np.full((len(t) + 1, 2), np.nan)
     truth = truth_all[first - 1 :] if truth_all is not None else no_ref
     p0 = truth[0] if np.all(np.isfinite(truth[0])) else np.zeros(2)
@@ -192,9 +166,9 @@ def build_table(
     counts = {}
     for kind, lst in fixes.items():
         placed = 0
-        for f in sorted(lst, key=lambda f: f.t_host_s):
-            i = int(np.searchsorted(t, f.t_host_s, side="left"))
-            if i >= n or f.t_valid_s < t_all[first - 1]:
+        for before, f in lst:
+            i = before - first  # the row after its arrival, in the table's numbering
+            if i < 0 or i >= n or f.t_valid_s < t_all[first - 1]:
                 continue
             # Two fixes of one kind arriving within one step: keep the later one.
             fix_ne[kind][i] = (f.north_m, f.east_m)
@@ -204,7 +178,7 @@ def build_table(
         counts[kind] = placed
     traj = Trajectory(
         x=x,
-        feature_names=feature_names(depth_aware),
+        feature_names=builder.feature_names,
         dt_s=dt,
         truth_ne=truth,
         p0_ne=p0,
@@ -218,14 +192,14 @@ def build_table(
         sonar_latency_s=fix_lat["sonar"],
     )
     stats = TableStats(
-        ins_frames=len(ins),
+        ins_frames=ins_frames,
         rows=n,
         dropped_before_dvl=first - 1,
-        dvl_stale_rows=int(np.sum(v_age[first:] > hold)),
+        dvl_stale_rows=int(sum(r.dvl_stale for r in rows[first:])),
         rows_without_reference=int(np.sum(~np.all(np.isfinite(truth), axis=1))),
         usbl_fixes=counts["usbl"],
         sonar_fixes=counts["sonar"],
-        dvl_hold_s=hold,
+        dvl_hold_s=builder.dvl_hold_s,
         ref_gap_s=gap,
     )
     return traj, stats

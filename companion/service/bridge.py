@@ -17,7 +17,8 @@ from typing import Any, Protocol
 
 from calib.blend import FusionOptions, FusionParams
 from companion.config import DEAD_RECKONING, EngineConfig, EngineSetup, resolve_engine
-from companion.fusion.engine import Health
+from companion.fusion.protocol import Health
+from companion.fusion.select import EstimatorSpec
 from companion.service.nav import NavCore, NavSettings
 from companion.service.statusfile import encode_status, replace_file
 from drivers.errors import ConfigError
@@ -98,20 +99,27 @@ class _Window:
 
 @dataclass(frozen=True)
 class Engine:
-    """The engine the service runs: the model loaded, and the resolved settings."""
+    """The engine the service runs: the model loaded, the resolved settings, and the online
+    estimator they make (:class:`companion.fusion.select.EstimatorSpec`)."""
 
     model: PropagationModel
     params: FusionParams
     options: FusionOptions
     notes: tuple[str, ...]
     setup: EngineSetup | None = None
+    spec: EstimatorSpec | None = None
+
+    def nav(self, settings: NavSettings | None = None) -> NavCore:
+        """A navigation core running this engine's estimator."""
+        return NavCore(self.model, self.params, self.options, settings, spec=self.spec)
 
 
 def load_engine(cfg: EngineConfig) -> Engine:
-    """Model, weights and options the config names (numpy only: no torch at run time).
+    """Estimator, model, weights and options the config names (numpy only: no torch at run
+    time; the EKF's and GTSAM's modules only for the estimator that needs them).
 
     The precedence between a calibration file and ``[engine]`` keys is
-    :func:`companion.config.resolve_engine`'s.
+    :func:`companion.config.resolve_engine`'s. Raises ConfigError for a missing or bad file.
     """
     from models.registry import load_model
 
@@ -124,7 +132,17 @@ def load_engine(cfg: EngineConfig) -> Engine:
         if not Path(setup.model).is_file():
             raise ConfigError(f"engine.model: no model file {setup.model}")
         model = load_model(setup.model)
-    return Engine(model, setup.params, setup.options, setup.notes, setup)
+    ekf = smoother = None
+    if setup.estimator == "ekf":
+        from companion.fusion.ekf import load_ekf_params
+
+        ekf = load_ekf_params(setup.ekf_params)
+    elif setup.estimator == "fixed_lag":
+        from companion.fusion.gtsam_smoother import load_params
+
+        smoother = load_params(setup.smoother_params)
+    spec = EstimatorSpec(setup.estimator, model, setup.params, setup.options, ekf, smoother)
+    return Engine(model, setup.params, setup.options, setup.notes, setup, spec)
 
 
 class TextSink(Protocol):
@@ -284,7 +302,7 @@ class Bridge:
     def engine_state(self) -> str:
         est = self.nav.estimate
         if est is None:
-            return "waiting_for_fix"
+            return "rate_unsupported" if self.nav.rate_error else "waiting_for_fix"
         if self.nav.dvl_stale:
             return "dvl_stale"
         return est.health.value
@@ -354,7 +372,13 @@ class Bridge:
             },
             "engine": {
                 "state": self.engine_state(),
+                "estimator": self.nav.estimator,
                 "model": self.nav.model.kind,
+                "ins_rate_hz": (
+                    None if self.nav.ins_rate_hz is None else round(self.nav.ins_rate_hz, 3)
+                ),
+                "rate_error": self.nav.rate_error,
+                "dvl_hold_s": round(self.nav.dvl_hold_s, 3),
                 **self._engine_choice(),
                 "alpha": self.nav.params.alpha,
                 "beta": self.nav.params.beta,

@@ -1,23 +1,26 @@
 """The navigation core of the service: frames in, navigation solutions out. No I/O.
 
-It turns the frontend's frames into the model's 20 Hz input rows, runs the
-:class:`~companion.fusion.engine.FusionEngine`, and produces :class:`NavSolution` records for the
-MAVLink adapter. The rules are those of the training table (:mod:`companion.research.table`), so the
-service sees what the model was trained on:
+It turns the frontend's frames into the model's input rows with the training table's own row
+builder (:class:`models.rows.RowBuilder`: the same DVL hold, the same rows, fed in the same
+order), runs the configured online estimator (:mod:`companion.fusion.protocol`: the fusion
+engine, the EKF or the GTSAM fixed-lag smoother) and produces :class:`NavSolution` records for
+the MAVLink adapter:
 
-* one engine step per INS frame (the 20 Hz base rate), ``dt`` = interval between INS frames;
-* DVL velocity: the latest valid sample, held; depth likewise;
-* fixes are blended at the first INS step after their arrival (with their time of validity
-  for latency compensation).
+* one estimator step per INS frame, with ``dt_s`` = the interval between INS frames (any
+  rate; nothing assumes the simulator's 20 Hz);
+* fixes are offered at the first INS step after their arrival, with their time of validity
+  (the estimator attaches them to that past step when it compensates latency).
 
 What only the live service does (documented, never silent):
 
-* the engine starts at the first absolute fix (USBL or sonar): before it there is no position
-  to send, and none is invented;
-* when no valid DVL sample came for ``dvl_hold_s``, the model's increment is not trusted: the
-  step is *lost* (zero increment, variance growing at ``lost_process_var_m2ps``) until DVL comes
-  back, so a DVL that lost bottom lock turns into honest, growing uncertainty, never into zero
-  deltas;
+* the estimator starts at the first absolute fix (USBL or sonar): before it there is no
+  position to send, and none is invented;
+* before starting, the INS rate is measured and checked against the propagation model
+  (:meth:`models.base.PropagationModel.check_rate`): a model that cannot serve it is a logged
+  error and no solution, never a silently scaled one (:attr:`NavCore.rate_error`);
+* a row whose DVL is past the hold is a *lost* step (the position is held and its variance
+  grows at the estimator's lost-propagation rate) until DVL comes back, so a DVL that lost
+  bottom lock turns into honest, growing uncertainty, never into zero deltas;
 * a solution whose horizontal sigma exceeds ``max_sigma_m`` is marked not valid (not sent);
 * what is sent is continuous: each fix's correction is spread over the following steps with
   the pending part inside the sent covariance, or sent at once as a deliberate reset when the
@@ -26,15 +29,21 @@ What only the live service does (documented, never silent):
 
 from __future__ import annotations
 
+import logging
 import math
 import statistics
 from collections import Counter, deque
 from dataclasses import dataclass, field
 
-import numpy as np
-
 from calib.blend import FixKind, FixReason, FusionOptions, FusionParams
-from companion.fusion.engine import Estimate, FixDecision, FusionEngine, Health
+from companion.fusion.protocol import (
+    Estimate,
+    EstimatorFactory,
+    FixDecision,
+    Health,
+    OnlineEstimator,
+)
+from companion.fusion.select import EstimatorSpec, make_factory
 from companion.fusion.solution import NavSolution
 from companion.service.continuity import (
     ContinuitySettings,
@@ -42,19 +51,22 @@ from companion.service.continuity import (
     ResetReason,
     SmoothedOutput,
 )
+from drivers.errors import EstimatorError
 from drivers.frames import DepthFrame, DvlFrame, Frame, InsFrame, SonarFix, UsblFix
-from models.base import DEPTH_FEATURE, FloatArray, PropagationModel, Stepper
-from models.features import fix_variance_m2, ins_features
+from models.base import DEPTH_FEATURE, PropagationModel
+from models.features import fix_variance_m2
+from models.rows import Row, RowBuilder
 
-#: The measured-rate rule of the DVL hold: this many median intervals, at least the floor.
-DVL_HOLD_INTERVALS = 2.5
-DVL_HOLD_FLOOR_S = 1.0
+log = logging.getLogger(__name__)
+
+#: INS intervals measured before the rate is checked against the model (at the first fix).
+RATE_INTERVALS = 10
 
 
 @dataclass(frozen=True)
 class NavSettings:
     """Settings of the navigation core (SI units). ``dvl_hold_s`` None: follow the DVL's own
-    measured rate (:meth:`NavCore.dvl_hold_s`)."""
+    measured rate (:class:`models.rows.RowBuilder`)."""
 
     dvl_hold_s: float | None = None
     depth_sigma_m: float = 0.05
@@ -63,18 +75,6 @@ class NavSettings:
     max_sigma_m: float = 50.0
     reset_jump_m: float = 5.0
     correction_tau_s: float = 1.0
-
-
-class _LostAwareStepper:
-    """Wraps a model stepper: a row with NaN inputs is a lost step (NaN increment)."""
-
-    def __init__(self, inner: Stepper) -> None:
-        self._inner = inner
-
-    def step(self, x: FloatArray) -> tuple[FloatArray, FloatArray | None]:
-        if not np.all(np.isfinite(x)):
-            return np.full(2, np.nan), None
-        return self._inner.step(x)
 
 
 @dataclass
@@ -89,7 +89,13 @@ class NavCounters:
 
 
 class NavCore:
-    """Frames -> engine steps and fixes -> navigation solutions."""
+    """Frames -> estimator steps and fixes -> navigation solutions.
+
+    ``model`` (and, for the fusion engine, ``params`` / ``options``) or a full ``spec``
+    (:class:`companion.fusion.select.EstimatorSpec`: which estimator, with its parameters).
+    ``rows``, when given, receives every row built (the rows test compares them with the
+    training table's).
+    """
 
     def __init__(
         self,
@@ -97,22 +103,29 @@ class NavCore:
         params: FusionParams | None = None,
         options: FusionOptions | None = None,
         settings: NavSettings | None = None,
+        *,
+        spec: EstimatorSpec | None = None,
+        rows: list[Row] | None = None,
     ) -> None:
         self.model = model
         self.params = params or FusionParams()
         self.options = options or FusionOptions()
         self.settings = settings or NavSettings()
-        self._depth_aware = DEPTH_FEATURE in model.feature_names
-        self.engine: FusionEngine | None = None
-        self._dvl: DvlFrame | None = None
-        self._dvl_dt: deque[float] = deque(maxlen=32)
-        self._depth: DepthFrame | None = None
-        self._ins_t: float | None = None
+        self.spec = spec or EstimatorSpec("fusion", model, self.params, self.options)
+        self._make: EstimatorFactory = make_factory(self.spec)
+        self.builder = RowBuilder(
+            depth_aware=DEPTH_FEATURE in model.feature_names, dvl_hold_s=self.settings.dvl_hold_s
+        )
+        self.engine: OnlineEstimator | None = None
+        self._ins_dt: deque[float] = deque(maxlen=RATE_INTERVALS)
         self._pending: list[UsblFix | SonarFix] = []
         self._last: Estimate | None = None
+        self._rows = rows
         self.last_decisions: list[FixDecision] = []
         self.counters = NavCounters()
         self.dvl_stale = False
+        #: Why the estimator cannot start (a rate the model cannot serve), or None.
+        self.rate_error: str | None = None
         self.spreader = CorrectionSpreader(
             ContinuitySettings(self.settings.correction_tau_s, self.settings.reset_jump_m)
         )
@@ -120,88 +133,87 @@ class NavCore:
         self.output: SmoothedOutput | None = None
 
     @property
+    def estimator(self) -> str:
+        """The online estimator's name (``fusion``, ``ekf``, ``fixed_lag``)."""
+        return self.spec.name
+
+    @property
     def estimate(self) -> Estimate | None:
         return self._last
 
     @property
     def dvl_hold_s(self) -> float:
-        """How long a DVL sample is held: the configured value, else 2.5 median intervals of the
-        last valid samples (at least 1 s), so a 1 Hz DVL is not stale between its samples."""
-        if self.settings.dvl_hold_s is not None:
-            return self.settings.dvl_hold_s
-        if len(self._dvl_dt) < 3:
-            return DVL_HOLD_FLOOR_S
-        return max(DVL_HOLD_FLOOR_S, DVL_HOLD_INTERVALS * statistics.median(self._dvl_dt))
+        """How long a DVL sample is held (:attr:`models.rows.RowBuilder.dvl_hold_s`)."""
+        return self.builder.dvl_hold_s
 
-    def _row(self, f: InsFrame) -> FloatArray:
-        dvl = self._dvl
-        fresh = dvl is not None and f.t_valid_s - dvl.t_valid_s <= self.dvl_hold_s
-        self.dvl_stale = not fresh
-        v = dvl.velocity_body_mps if (dvl is not None and fresh) else (math.nan,) * 3
-        cols = [*ins_features(f), *v]
-        if self._depth_aware:
-            cols.append(self._depth.depth_m if self._depth is not None else math.nan)
-        return np.array(cols, dtype=np.float64)
+    @property
+    def ins_rate_hz(self) -> float | None:
+        """The INS rate measured over the last intervals (None before two frames)."""
+        if not self._ins_dt:
+            return None
+        return 1.0 / statistics.median(self._ins_dt)
 
     def _start(self, fix: UsblFix | SonarFix, t_s: float) -> None:
         assert fix.north_m is not None and fix.east_m is not None
-        var = fix_variance_m2(fix)
-        if not math.isfinite(var):
-            var = self.options.default_fix_var_m2
-        opts = self.options
-        if opts.initial_var_m2 < var:
-            from dataclasses import replace
+        self.engine = self._make((fix.north_m, fix.east_m), fix_variance_m2(fix), t_s)
 
-            opts = replace(opts, initial_var_m2=var)
-        self.engine = FusionEngine(
-            _LostAwareStepper(self.model.stepper()),
-            self.params,
-            opts,
-            p0_ne=(fix.north_m, fix.east_m),
-            t0_s=t_s,
-        )
+    def _rate_ok(self) -> bool:
+        """Check the measured INS rate against the model once, before the first start."""
+        if self.rate_error is not None:
+            return False
+        rate = self.ins_rate_hz
+        if rate is None:
+            return True
+        try:
+            self.model.check_rate(rate)
+        except EstimatorError as e:
+            self.rate_error = str(e)
+            log.error("navigation cannot start: %s", e)
+            return False
+        return True
 
     def push(self, frame: Frame) -> NavSolution | None:
-        """Take one frame; return a new solution when an engine step was made."""
-        if isinstance(frame, DvlFrame):
-            if frame.velocity_valid and all(math.isfinite(v) for v in frame.velocity_body_mps):
-                if self._dvl is not None and frame.t_valid_s > self._dvl.t_valid_s:
-                    self._dvl_dt.append(frame.t_valid_s - self._dvl.t_valid_s)
-                self._dvl = frame
-            return None
-        if isinstance(frame, DepthFrame):
-            self._depth = frame
+        """Take one frame; return a new solution when an estimator step was made."""
+        if isinstance(frame, DvlFrame | DepthFrame):
+            self.builder.push(frame)
             return None
         if isinstance(frame, UsblFix | SonarFix):
             if frame.north_m is not None and frame.east_m is not None:
                 self._pending.append(frame)
             return None
         if isinstance(frame, InsFrame):
-            return self._on_ins(frame)
+            row = self.builder.push(frame)
+            if row is None:
+                return None  # out-of-order or repeated INS time: no step (counted)
+            if self._rows is not None:
+                self._rows.append(row)
+            if row.dt_s is not None:
+                self._ins_dt.append(row.dt_s)
+            return self._on_row(frame, row)
         return None
 
-    def _on_ins(self, f: InsFrame) -> NavSolution | None:
-        prev_t, self._ins_t = self._ins_t, f.t_valid_s
+    def _on_row(self, f: InsFrame, row: Row) -> NavSolution | None:
+        self.dvl_stale = row.dvl_stale
         if self.engine is None:
             if not self._pending:
                 self.counters.waiting_for_fix += 1
                 return None
-            if self._dvl is None:
+            if self.builder.dvl is None:
                 self.counters.waiting_for_dvl += 1
                 return None
+            if len(self._ins_dt) < min(3, RATE_INTERVALS) or not self._rate_ok():
+                return None  # the rate is not known yet, or the model cannot serve it
             self._start(self._pending[-1], f.t_valid_s)
             self._pending.clear()
             assert self.engine is not None
             self._last = est = self.engine.estimate
-            self.output = self.spreader.start(est.north_m, est.east_m, self._cov2(est))
+            self.output = self.spreader.start(est.north_m, est.east_m, est.covariance_ne_m2)
             return self._solution(f, est, self.output)
-        if prev_t is None or f.t_valid_s <= prev_t:
-            return None  # out-of-order or repeated INS time: no step (counted by the clock)
-        x = self._row(f)
-        dt = f.t_valid_s - prev_t
-        prior = self.engine.step(x, dt)
+        assert row.dt_s is not None  # a started engine has seen an earlier INS frame
+        dt = row.dt_s
+        prior = self.engine.step(row.x, dt)
         self.counters.steps += 1
-        if not np.all(np.isfinite(x)):
+        if prior.health is Health.PROPAGATION_LOST:
             self.counters.lost_steps += 1
         self.last_decisions = []
         for fix in self._pending:
@@ -218,17 +230,10 @@ class NavCore:
             dt,
             (prior.north_m, prior.east_m),
             (est.north_m, est.east_m),
-            self._cov2(est),
+            est.covariance_ne_m2,
             truth=self._truth(prior),
         )
         return self._solution(f, est, self.output)
-
-    def _cov2(self, est: Estimate) -> tuple[tuple[float, float], tuple[float, float]]:
-        """The estimate's north/east covariance as the engine reports it (diagonal, already
-        times the fusion option ``output_var_scale``): what the output's uncertainty starts
-        from."""
-        vn, ve = est.variance_ne_m2
-        return ((vn, 0.0), (0.0, ve))
 
     def _truth(self, prior: Estimate) -> ResetReason | None:
         """Whether this step's correction is a jump that is the truth (see continuity)."""
@@ -243,11 +248,12 @@ class NavCore:
         s = self.settings
         c = out.covariance_ne_m2
         vn, ve = c[0][0], c[1][1]
-        depth = self._depth.depth_m if self._depth is not None else None
+        depth_frame = self.builder.depth
+        depth = depth_frame.depth_m if depth_frame is not None else None
         dvar = s.depth_sigma_m**2 if depth is not None else math.nan
         cov = ((vn, c[0][1], 0.0), (c[1][0], ve, 0.0), (0.0, 0.0, dvar))
         vel = var_v = None
-        dvl = self._dvl
+        dvl = self.builder.dvl
         if dvl is not None and not self.dvl_stale:
             ch, sh = math.cos(f.heading_rad), math.sin(f.heading_rad)
             vx, vy, vz = dvl.velocity_body_mps

@@ -39,7 +39,6 @@ from companion.service.bridge import (
     write_status_file,
 )
 from companion.service.fieldlog import DISK_ERRNOS, FieldLog
-from companion.service.nav import NavCore
 from companion.service.sdnotify import Notifier, WatchdogPinger
 from companion.service.statusfile import StatusFileWriter
 from companion.service.statuspage import open_status_page, page_status
@@ -130,7 +129,7 @@ def run_service(
                 log.warning("tlog: %s: %s; no tlog this run", run_dir, e.strerror or e)
         adapter = MavlinkAdapter(cfg.mavlink, cfg.origin, clock=clock, tlog_dir=tlog_dir)
     frontend = Frontend(cfg.sources, cfg.origin, utc_anchor=anchor)
-    nav = NavCore(engine.model, engine.params, engine.options, nav_settings(cfg.engine))
+    nav = engine.nav(nav_settings(cfg.engine))
 
     def make_writer(directory: Path) -> SessionWriter:
         # The field log rotates at logging.max_file_mib (record's own setting is for `record`).
@@ -316,7 +315,7 @@ def replay_to_mavlink(
     adapter = MavlinkAdapter(
         mcfg, frontend.origin, clock=session_clock, tlog_dir=tlog_dir, wall_clock=session_wall
     )
-    nav = NavCore(engine.model, engine.params, engine.options, nav_settings(ecfg))
+    nav = engine.nav(nav_settings(ecfg))
     bridge = Bridge(
         frontend,
         nav,
@@ -411,7 +410,7 @@ def replay_track(
             )
         )
 
-    nav = NavCore(engine.model, engine.params, engine.options, nav_settings(ecfg))
+    nav = engine.nav(nav_settings(ecfg))
     bridge = Bridge(
         frontend,
         nav,

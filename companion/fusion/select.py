@@ -1,0 +1,99 @@
+"""Choosing the online estimator: one spec, one factory, for the service, replay and evaluate.
+
+:class:`EstimatorSpec` holds everything an estimator needs (the propagation model, the fusion
+weights and options, the EKF's or the smoother's parameters); :func:`make_factory` turns it
+into the :data:`~companion.fusion.protocol.EstimatorFactory` the navigation core calls at the
+first fix. The EKF and GTSAM modules are imported only for the estimator that needs them, so
+a service running the fusion engine loads neither SciPy nor GTSAM.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+from typing import Any
+
+from calib.blend import FusionOptions, FusionParams
+from companion.fusion.protocol import ESTIMATORS, EstimatorFactory, OnlineEstimator
+from drivers.errors import ConfigError
+from models.base import PropagationModel
+
+
+@dataclass(frozen=True)
+class EstimatorSpec:
+    """What one online estimator runs.
+
+    ``name``: one of :data:`~companion.fusion.protocol.ESTIMATORS`. ``model``: the propagation
+    model (the fusion engine's and the fixed-lag smoother's increments; the EKF propagates the
+    DVL itself and uses only the row's heading and DVL columns). ``params`` / ``options``: the
+    fusion engine's weights and options (``options.fix_timeout_s`` is every estimator's
+    no-recent-fix limit). ``ekf``: :class:`~companion.fusion.ekf.EkfParams` (for ``ekf``);
+    ``smoother``: :class:`~companion.fusion.gtsam_smoother.SmootherParams` (for ``fixed_lag``).
+    """
+
+    name: str
+    model: PropagationModel
+    params: FusionParams
+    options: FusionOptions
+    ekf: Any = None
+    smoother: Any = None
+
+    def __post_init__(self) -> None:
+        if self.name not in ESTIMATORS:
+            raise ConfigError(
+                f"engine.estimator: unknown estimator {self.name!r}; "
+                f"choose one of {', '.join(ESTIMATORS)}"
+            )
+        if self.name == "ekf" and self.ekf is None:
+            raise ConfigError("engine.estimator = ekf needs EKF parameters (engine.ekf_params)")
+        if self.name == "fixed_lag" and self.smoother is None:
+            raise ConfigError(
+                "engine.estimator = fixed_lag needs smoother parameters (engine.smoother_params)"
+            )
+
+
+def make_factory(spec: EstimatorSpec) -> EstimatorFactory:
+    """The factory of ``spec``'s estimator: (start [north, east], its per-axis variance (NaN:
+    unknown), start time) -> a fresh estimator."""
+    timeout = spec.options.fix_timeout_s
+    if spec.name == "fusion":
+        from companion.fusion.engine import FusionEngine
+
+        def fusion(p0: tuple[float, float], var0: float, t0: float) -> OnlineEstimator:
+            opts = spec.options
+            var = var0 if math.isfinite(var0) else opts.default_fix_var_m2
+            if opts.initial_var_m2 < var:
+                opts = dataclasses.replace(opts, initial_var_m2=var)
+            return FusionEngine(spec.model.stepper(), spec.params, opts, p0_ne=p0, t0_s=t0)
+
+        return fusion
+    if spec.name == "ekf":
+        from companion.fusion.ekf_online import OnlineEkf
+
+        ekf_params = spec.ekf
+
+        def ekf(p0: tuple[float, float], var0: float, t0: float) -> OnlineEstimator:
+            var = var0 if math.isfinite(var0) else ekf_params.default_fix_var_m2
+            return OnlineEkf.with_start_variance(
+                ekf_params, p0, var, t0, spec.model.feature_names, fix_timeout_s=timeout
+            )
+
+        return ekf
+    from companion.fusion.fixed_lag import FixedLagEstimator
+
+    sm = spec.smoother
+
+    def fixed_lag(p0: tuple[float, float], var0: float, t0: float) -> OnlineEstimator:
+        var = var0 if math.isfinite(var0) else sm.default_fix_var_m2
+        return FixedLagEstimator.with_start_variance(
+            spec.model.stepper(),
+            sm,
+            p0,
+            var,
+            t0,
+            output_cov_scale=sm.output_cov_scale,
+            fix_timeout_s=timeout,
+        )
+
+    return fixed_lag

@@ -1,0 +1,166 @@
+"""The one row builder: frames in arrival order -> model input rows, for training and service.
+
+The training table (:mod:`companion.research.table`) and the live navigation core
+(:mod:`companion.service.nav`) both feed the frames of a session to a :class:`RowBuilder` in
+the order they were received, so the service runs exactly the rows a model was trained on
+(a test replays a recorded session through the service path and compares them row by row).
+
+The rules, all causal (nothing looks ahead, as online):
+
+* one row per INS frame, at its time of validity ``t_s``; ``dt_s`` is the interval since the
+  previous row's INS frame (an INS frame whose time does not advance makes no row: it is
+  counted in :attr:`RowCounts.ins_not_advancing`);
+* DVL velocity: the newest valid sample received so far (zero-order hold). The **DVL hold**:
+  a sample older than ``dvl_hold_s`` at the row's time is stale, and the row's DVL columns are
+  NaN (a lost step: a DVL that lost bottom lock is honest, growing uncertainty, never a stale
+  velocity integrated on). ``dvl_hold_s`` None follows the DVL's own measured rate:
+  :data:`DVL_HOLD_INTERVALS` median intervals of the last :data:`DVL_RATE_WINDOW` valid
+  samples, at least :data:`DVL_HOLD_FLOOR_S` (so a 1 Hz DVL is not stale between its samples);
+* depth (depth-aware rows): the newest depth frame; NaN before the first;
+* a DVL sample or depth frame whose time of validity is not newer than the one held is counted
+  and ignored (a repeated or out-of-order sample must not move the hold backwards).
+"""
+
+from __future__ import annotations
+
+import math
+import statistics
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+from drivers.frames import DepthFrame, DvlFrame, Frame, InsFrame
+from models.base import FloatArray, feature_names
+from models.features import ins_features
+
+#: The measured-rate rule of the DVL hold: this many median intervals, at least the floor.
+DVL_HOLD_INTERVALS = 2.5
+DVL_HOLD_FLOOR_S = 1.0
+#: How many of the latest valid DVL intervals the measured rate is taken over.
+DVL_RATE_WINDOW = 32
+
+
+@dataclass(frozen=True, slots=True)
+class Row:
+    """One model input row.
+
+    ``t_s``: the INS frame's time of validity (host clock, s), the end of the step; ``dt_s``:
+    the step's duration (None for the first row, which has no previous INS frame); ``x``: the
+    feature row (:func:`models.base.feature_names`); ``dvl_stale``: no valid DVL sample within
+    the hold (the DVL columns are NaN); ``dvl_age_s``: age of the newest DVL sample at ``t_s``
+    (inf before any).
+    """
+
+    t_s: float
+    dt_s: float | None
+    x: FloatArray
+    dvl_stale: bool
+    dvl_age_s: float
+
+
+@dataclass
+class RowCounts:
+    """What the builder did, for the status and the table's statistics."""
+
+    rows: int = 0
+    stale_rows: int = 0
+    ins_not_advancing: int = 0
+    dvl_invalid: int = 0
+    dvl_not_newer: int = 0
+    depth_not_newer: int = 0
+
+
+def dvl_valid(frame: DvlFrame) -> bool:
+    """A DVL sample the hold may use: flagged valid, with a finite body velocity."""
+    return frame.velocity_valid and all(math.isfinite(v) for v in frame.velocity_body_mps)
+
+
+class RowBuilder:
+    """Frames pushed in arrival order; :meth:`push` returns a :class:`Row` for each INS frame."""
+
+    def __init__(self, *, depth_aware: bool = False, dvl_hold_s: float | None = None) -> None:
+        if dvl_hold_s is not None and not (math.isfinite(dvl_hold_s) and dvl_hold_s > 0):
+            raise ValueError(f"RowBuilder: dvl_hold_s must be > 0 or None, got {dvl_hold_s!r}")
+        self.depth_aware = depth_aware
+        self.feature_names = feature_names(depth_aware)
+        self._hold = dvl_hold_s
+        self._dvl: DvlFrame | None = None
+        self._dvl_dt: deque[float] = deque(maxlen=DVL_RATE_WINDOW)
+        self._depth: DepthFrame | None = None
+        self._ins_t: float | None = None
+        self.counts = RowCounts()
+
+    @property
+    def dvl(self) -> DvlFrame | None:
+        """The DVL sample held (the newest valid one), or None before any."""
+        return self._dvl
+
+    @property
+    def depth(self) -> DepthFrame | None:
+        """The newest depth frame, or None before any."""
+        return self._depth
+
+    @property
+    def last_ins_t_s(self) -> float | None:
+        """Time of validity of the last INS frame that made a row."""
+        return self._ins_t
+
+    @property
+    def dvl_hold_s(self) -> float:
+        """How long a DVL sample is held: the configured value, else the measured-rate rule."""
+        if self._hold is not None:
+            return self._hold
+        if len(self._dvl_dt) < 3:
+            return DVL_HOLD_FLOOR_S
+        return max(DVL_HOLD_FLOOR_S, DVL_HOLD_INTERVALS * statistics.median(self._dvl_dt))
+
+    def push(self, frame: Frame) -> Row | None:
+        """Take one frame; return the row an INS frame makes (None for any other frame and
+        for an INS frame whose time does not advance)."""
+        if isinstance(frame, InsFrame):
+            return self._row(frame)
+        if isinstance(frame, DvlFrame):
+            self._take_dvl(frame)
+        elif isinstance(frame, DepthFrame):
+            if self._depth is not None and frame.t_valid_s <= self._depth.t_valid_s:
+                self.counts.depth_not_newer += 1
+            else:
+                self._depth = frame
+        return None
+
+    def _take_dvl(self, frame: DvlFrame) -> None:
+        if not dvl_valid(frame):
+            self.counts.dvl_invalid += 1
+            return
+        held = self._dvl
+        if held is not None:
+            if frame.t_valid_s <= held.t_valid_s:
+                self.counts.dvl_not_newer += 1
+                return
+            self._dvl_dt.append(frame.t_valid_s - held.t_valid_s)
+        self._dvl = frame
+
+    def _row(self, f: InsFrame) -> Row | None:
+        prev = self._ins_t
+        if prev is not None and not f.t_valid_s > prev:
+            self.counts.ins_not_advancing += 1
+            return None
+        self._ins_t = f.t_valid_s
+        dvl = self._dvl
+        age = math.inf if dvl is None else f.t_valid_s - dvl.t_valid_s
+        fresh = dvl is not None and age <= self.dvl_hold_s
+        v = dvl.velocity_body_mps if (dvl is not None and fresh) else (math.nan,) * 3
+        cols = [*ins_features(f), *v]
+        if self.depth_aware:
+            cols.append(self._depth.depth_m if self._depth is not None else math.nan)
+        self.counts.rows += 1
+        if not fresh:
+            self.counts.stale_rows += 1
+        return Row(
+            f.t_valid_s,
+            None if prev is None else f.t_valid_s - prev,
+            np.array(cols, dtype=np.float64),
+            not fresh,
+            age,
+        )
