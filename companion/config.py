@@ -37,7 +37,7 @@ from pathlib import Path
 from typing import Any
 
 from calib.blend import FusionOptions, FusionParams
-from companion.fusion.protocol import ESTIMATORS
+from companion.fusion.names import ESTIMATORS
 from companion.mavlink.config import MavlinkConfig
 from drivers.clock import ClockConfig
 from drivers.codecs.registry import codec_info, make_codec
@@ -506,6 +506,22 @@ def _merged(
     out.update(_env_for(section, classes, env))
     out.update(overrides.get(section, {}))
     return out
+
+
+def engine_and_mavlink_without_file(
+    overrides: Mapping[str, Mapping[str, Any]] | None = None,
+    *,
+    env: Mapping[str, str] | None = None,
+) -> tuple[EngineConfig, MavlinkConfig | None]:
+    """``[engine]`` and ``[mavlink]`` for a command run without a config file (``replay``,
+    ``demo``): the defaults, then the environment, then the command line, the same precedence
+    ``run`` applies to its file. ``[mavlink]`` is None unless the environment or ``overrides``
+    set one of its keys. Raises ConfigError naming the variable or key that is wrong."""
+    env = os.environ if env is None else env
+    over = overrides or {}
+    engine = _engine(_merged("engine", {}, (EngineConfig, FusionOptions), env, over), Path.cwd())
+    mav_t = _merged("mavlink", {}, (MavlinkConfig,), env, over)
+    return engine, (MavlinkConfig.from_mapping(mav_t) if mav_t else None)
 
 
 def _path_relative_to(base: Path, value: str) -> str:

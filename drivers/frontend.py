@@ -3,8 +3,11 @@
 Per source, a :class:`SourcePipeline` pushes each received record through its codec, maps the
 sensor's own time onto the host clock (:mod:`drivers.clock`) and counts everything. The
 :class:`Frontend` holds all pipelines plus the steps that need more than one source: the local
-metric frame (origin from the configuration, else the first geodetic fix) and the sonar-fix
-extraction, which needs the vehicle's heading and depth at each ping.
+metric frame (origin from the configuration, else the first geodetic fix), the lever arm of a
+position source (a USBL transponder or an RTK antenna is not at the vehicle's reference point:
+``extra.lever_arm_body_m = [forward, right, down]`` moves each fix there with the INS heading
+at the fix's time of validity) and the sonar-fix extraction, which needs the vehicle's heading
+and depth at each ping.
 
 Live transports and recorded sessions deliver the same records, so replay runs exactly the
 code that runs in the water.
@@ -12,8 +15,10 @@ code that runs in the water.
 
 from __future__ import annotations
 
+import bisect
 import dataclasses
-from collections import Counter
+import math
+from collections import Counter, deque
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from operator import attrgetter
@@ -86,6 +91,31 @@ class _Rebuild:
 _WITH_T_VALID = {cls: _Rebuild(cls, ("t_valid_s",)) for cls in FRAME_KINDS}
 _WITH_LOCAL = {cls: _Rebuild(cls, ("north_m", "east_m")) for cls in (UsblFix, ReferenceFix)}
 _GEODETIC = (UsblFix, ReferenceFix)
+#: ``extra`` keys of a position source's lever arm (body frame: forward, right, down, metres);
+#: the second is the name older simulated sessions wrote for an RTK antenna.
+LEVER_ARM_KEYS = ("lever_arm_body_m", "antenna_lever_arm_body_m")
+#: INS headings kept for the lever arm of late fixes (their time of validity), in seconds.
+HEADING_HISTORY_S = 10.0
+
+
+def lever_arm_of(name: str, extra: Mapping[str, Any]) -> tuple[float, float] | None:
+    """The horizontal (forward, right) lever arm of a source's ``extra``, or None when it has
+    none (or it is zero). Raises ConfigError on a value that is not three finite numbers."""
+    key = next((k for k in LEVER_ARM_KEYS if k in extra), None)
+    if key is None:
+        return None
+    value = extra[key]
+    try:
+        arm = [float(v) for v in value]
+    except (TypeError, ValueError, OverflowError):
+        arm = []
+    if len(arm) != 3 or not all(math.isfinite(v) for v in arm):
+        raise ConfigError(
+            f"source {name!r}: extra.{key} must be [forward_m, right_m, down_m], got {value!r}"
+        )
+    if arm[0] == 0.0 and arm[1] == 0.0:
+        return None
+    return arm[0], arm[1]
 
 
 def _with_t_valid(item: Frame, t_valid_s: float) -> Frame:
@@ -231,11 +261,15 @@ class Frontend:
         """
         self.pipelines: dict[str, SourcePipeline] = {}
         self._fixers: dict[str, Any] = {}
+        self._levers: dict[str, tuple[float, float]] = {}
         for name, spec in sources.items():
             self.pipelines[name] = SourcePipeline(
                 name, spec.codec, spec.codec_options, spec.clock, spec.latency_s, utc_anchor
             )
             extra = spec.extra or {}
+            arm = lever_arm_of(name, extra)
+            if arm is not None:
+                self._levers[name] = arm
             if "sonar_fix" in extra:
                 from drivers.sonar import SonarFixConfig, SonarFixer
 
@@ -246,6 +280,7 @@ class Frontend:
         self.local = LocalFrame(origin) if origin is not None else None
         self.origin = origin
         self._heading_rad: float | None = None
+        self._headings: deque[tuple[float, float]] = deque()  # (t_valid_s, heading_rad)
         self._depth_m: float | None = None
         self.derived: Counter[str] = Counter()
 
@@ -275,8 +310,12 @@ class Frontend:
             if not isinstance(item, Rejection):
                 if isinstance(item, InsFrame):
                     self._heading_rad = item.heading_rad
+                    if self._levers:
+                        self._keep_heading(item)
                 elif isinstance(item, _GEODETIC):
                     item = self._localise(item)
+                    if name in self._levers:
+                        item = self._lever(name, item)
                 elif isinstance(item, DepthFrame):
                     self._depth_m = item.depth_m
             stats.count(item)
@@ -287,6 +326,43 @@ class Frontend:
                     stats.count(derived)
                     out.append(derived)
         return out
+
+    def _keep_heading(self, f: InsFrame) -> None:
+        h = self._headings
+        if h and not f.t_valid_s > h[-1][0]:
+            return  # not newer: the history stays sorted
+        h.append((f.t_valid_s, f.heading_rad))
+        while h[0][0] < f.t_valid_s - HEADING_HISTORY_S:
+            h.popleft()
+
+    def heading_at(self, t_s: float) -> float | None:
+        """The INS heading (rad) at host time ``t_s``: the last INS frame at or before it (the
+        first one kept if ``t_s`` is older), None before any INS frame."""
+        h = self._headings
+        if not h:
+            return None
+        k = bisect.bisect_right(h, (t_s, math.inf)) - 1
+        return h[max(k, 0)][1]
+
+    def _lever(self, name: str, item: Frame) -> Frame | Rejection:
+        """Move a fix from its antenna or transponder to the vehicle's reference point."""
+        assert isinstance(item, UsblFix | ReferenceFix) and self.local is not None
+        psi = self.heading_at(item.t_valid_s)
+        if psi is None:
+            return Rejection(
+                name,
+                item.t_host_s,
+                RejectReason.NO_FIX,
+                "lever arm: no INS heading yet to move the fix to the vehicle",
+                item.raw,
+            )
+        fwd, right = self._levers[name]
+        assert item.north_m is not None and item.east_m is not None
+        c, s = math.cos(psi), math.sin(psi)
+        n = item.north_m - (c * fwd - s * right)
+        e = item.east_m - (s * fwd + c * right)
+        lat, lon = self.local.to_geodetic(n, e)
+        return dataclasses.replace(item, latitude_deg=lat, longitude_deg=lon, north_m=n, east_m=e)
 
     def _sonar(self, name: str, ping: SonarPing) -> Frame | Rejection | None:
         if self._heading_rad is None or self._depth_m is None:

@@ -108,13 +108,25 @@ def test_decoded_values_match_the_model_within_wire_resolution(
     fixes = [i for i in items if isinstance(i, UsblFix)]
     by_t = {round(float(t), 2): k for k, t in enumerate(u.t_valid_s)}
     assert len(fixes) > 20
+    # The transponder's lever arm (in the manifest) moves each fix to the vehicle's reference
+    # point, with the heading at the fix's time of validity.
+    fwd, right = res.config.usbl.transponder_lever_arm_m[:2]
+    t_sim = u.t_valid_s - res.timebase.host_start_s
+    tr = res.trajectory
+    near = np.clip(np.searchsorted(tr.t_s, t_sim), 0, len(tr.t_s) - 1)
+    psi = tr.att_rad[near, 0]  # heading, pitch, roll: the nearest sample (no wrap to mind)
+    arm_n = np.cos(psi) * fwd - np.sin(psi) * right
+    arm_e = np.sin(psi) * fwd + np.cos(psi) * right
     for f in fixes:
         k = min(by_t.items(), key=lambda kv: abs(kv[0] - f.t_valid_s))[1]
         assert abs(f.t_valid_s - u.t_valid_s[k]) < 0.015
         latency = f.t_host_s - f.t_valid_s
         assert latency >= u.slant_range_m[k] / 1500.0 + res.config.usbl.processing_latency_s - 0.01
         assert f.north_m is not None and f.east_m is not None
-        assert math.hypot(f.north_m - u.meas_ned_m[k, 0], f.east_m - u.meas_ned_m[k, 1]) < 0.01
+        n_veh, e_veh = u.meas_ned_m[k, 0] - arm_n[k], u.meas_ned_m[k, 1] - arm_e[k]
+        # The bridge turns the arm with the INS heading, whose own error (a few degrees of
+        # AHRS heading error) moves the arm's end by |arm| x that angle.
+        assert math.hypot(f.north_m - n_veh, f.east_m - e_veh) < 0.01 + math.hypot(fwd, right) * 0.1
 
 
 def test_sonar_fixes_come_out_of_replay(

@@ -44,8 +44,11 @@ def write_demo_session(session: Path) -> Path:
     return session
 
 
-def run_demo(out: Path, *, quiet: bool = False) -> int:
-    """Simulate the default session into ``out/session``, replay it, report, plot."""
+def run_demo(out: Path, *, quiet: bool = False, estimator: str | None = None) -> int:
+    """Simulate the default session into ``out/session``, replay it, report, plot.
+
+    ``estimator``: run this online estimator instead of the bundled engine's (with its bundled
+    parameters; the environment's ``COMPANION_ENGINE_*`` apply as for ``run``)."""
     from companion.session.inspect import format_report, inspect_session
     from companion.sim.plot import plot_session
 
@@ -73,7 +76,7 @@ def run_demo(out: Path, *, quiet: bool = False) -> int:
     png = plot_session(session, out / "trajectory.png")
     print(f"3/4 trajectory with USBL/sonar fixes and the RTK reference: {png}")
 
-    summary = bridge_to_autopilot(session, out)
+    summary = bridge_to_autopilot(session, out, estimator=estimator)
     print(
         "4/4 the whole bridge (drivers -> engine -> MAVLink) into a local bench autopilot "
         f"on udp 127.0.0.1:{summary['port']}:"
@@ -96,25 +99,42 @@ def run_demo(out: Path, *, quiet: bool = False) -> int:
     return 0
 
 
-def _describe_engine(kind: str, p: Any, o: Any, fusion: str | None) -> str:
+def _describe_engine(kind: str, p: Any, o: Any, fusion: str | None, setup: Any = None) -> str:
+    if setup is not None and setup.estimator == "ekf":
+        return (
+            "EKF (DVL dead reckoning with scale, heading-bias and misalignment states; fixes "
+            f"at their time of validity), parameters in {Path(setup.ekf_params).name}"
+        )
+    if setup is not None and setup.estimator == "fixed_lag":
+        return (
+            f"GTSAM fixed-lag smoother over {kind} (fixes at their time of validity), "
+            f"parameters in {Path(setup.smoother_params).name}"
+        )
+    latency = ", fixes at their time of validity" if o.latency_compensation else ""
     if fusion is None:
         return f"{kind}, alpha {p.alpha:.3f} (no calibration file)"
     if o.adaptive_alpha:
         how = (
             f"adaptive weight (process-noise scale {o.process_noise_scale:.3g}"
             + (", innovation gating" if o.gating else "")
+            + latency
             + ")"
         )
     else:
-        how = f"Algorithm 1, alpha {p.alpha:.3f}, beta {p.beta:.3f}"
+        how = f"Algorithm 1, alpha {p.alpha:.3f}, beta {p.beta:.3f}{latency}"
     return f"{kind} + {how}, calibrated in {Path(fusion).name}"
 
 
-def bridge_to_autopilot(session: Path, out: Path) -> dict[str, Any]:
-    """Replay ``session`` through the bridge into a :class:`BenchAutopilot`; measure errors."""
+def bridge_to_autopilot(
+    session: Path, out: Path, *, estimator: str | None = None
+) -> dict[str, Any]:
+    """Replay ``session`` through the bridge into a :class:`BenchAutopilot`; measure errors.
+
+    The engine is the bundled default (``estimator`` replaces its estimator), with the
+    environment's ``COMPANION_ENGINE_*`` over it as for ``run``."""
     import numpy as np
 
-    from companion.config import EngineConfig
+    from companion.config import engine_and_mavlink_without_file
     from companion.mavlink.bench_autopilot import BenchAutopilot
     from companion.mavlink.geo import ardupilot_offset
     from companion.service.run import replay_to_mavlink
@@ -125,7 +145,8 @@ def bridge_to_autopilot(session: Path, out: Path) -> dict[str, Any]:
     reader = SessionReader(session)
     anchor = reader.utc_anchor
     assert anchor is not None
-    engine = EngineConfig()  # the bundled default engine (companion.config.BUNDLED)
+    over = {"engine": {"estimator": estimator}} if estimator else {}
+    engine, _ = engine_and_mavlink_without_file(over)  # the bundled engine unless told
     ref: list[tuple[float, float, float]] = []
 
     def on_frame(item: Any) -> None:
@@ -186,6 +207,7 @@ def bridge_to_autopilot(session: Path, out: Path) -> dict[str, Any]:
             p,
             bridge.nav.options,
             None if bridge.engine_setup is None else bridge.engine_setup.fusion,
+            bridge.engine_setup,
         ),
         "received": dict(sorted(ap.counts.items())),
         "origin": "set by the bridge (the vehicle had none)"

@@ -23,6 +23,7 @@ from companion.cli.service_cmds import add_run, add_status
 from companion.cli.session_cmds import add_export, add_inspect, add_play, add_record, add_replay
 from companion.cli.simulate import add_simulate
 from companion.cli.smooth_cmds import add_smooth
+from companion.fusion.names import ESTIMATORS
 from drivers.errors import CompanionError
 
 Handler = Callable[[argparse.Namespace], int]
@@ -36,13 +37,19 @@ def _add_demo(sub: Any) -> None:
         "--out", default="out/demo", help="where the demo session goes (default out/demo)"
     )
     sp.add_argument("--quiet", action="store_true")
+    sp.add_argument(
+        "--estimator",
+        default=None,
+        choices=ESTIMATORS,
+        help="the online estimator (default: the bundled engine's)",
+    )
     sp.set_defaults(func=_run_demo)
 
 
 def _run_demo(args: argparse.Namespace) -> int:
     from companion.cli.demo import run_demo
 
-    return run_demo(Path(args.out), quiet=args.quiet)
+    return run_demo(Path(args.out), quiet=args.quiet, estimator=args.estimator)
 
 
 #: Every subcommand, in the order ``--help`` lists them.

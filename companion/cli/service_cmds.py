@@ -8,12 +8,19 @@ import sys
 import threading
 from typing import Any
 
+from companion.fusion.names import ESTIMATORS
 from companion.service.signals import stop_on_signals
 
 
 def add_run(sub: Any) -> None:
     sp = sub.add_parser("run", help="run the bridge service (sensors -> fusion -> MAVLink)")
     sp.add_argument("--config", required=True, help="TOML config file")
+    sp.add_argument(
+        "--estimator",
+        default=None,
+        choices=ESTIMATORS,
+        help="the online estimator (over the config's [engine] estimator and the environment)",
+    )
     sp.set_defaults(func=run_run)
 
 
@@ -21,7 +28,8 @@ def run_run(args: argparse.Namespace) -> int:
     from companion.config import load_config
     from companion.service.run import run_service
 
-    cfg = load_config(args.config)
+    over = {"engine": {"estimator": args.estimator}} if args.estimator else {}
+    cfg = load_config(args.config, overrides=over)
     stop = threading.Event()
     # The service is this process: hand the GIL over sooner than CPython's 5 ms default, so a
     # reader thread's read never waits behind the main loop (and vice versa) for a whole slice.

@@ -10,6 +10,7 @@ import threading
 from collections.abc import Mapping, Sequence
 from typing import Any
 
+from companion.fusion.names import ESTIMATORS as ESTIMATOR_CHOICES
 from companion.service.signals import stop_on_signals
 
 #: ``companion record``'s exit status when the recording finished but something was lost.
@@ -121,6 +122,12 @@ def add_replay(sub: Any) -> None:
         "--fusion",
         default=None,
         help="calibration file for the engine (default: the bundled one; 'none': no calibration)",
+    )
+    sp.add_argument(
+        "--estimator",
+        default=None,
+        choices=ESTIMATOR_CHOICES,
+        help="the online estimator (default: the bundled engine's, or --config's)",
     )
     sp.add_argument(
         "--config",
@@ -245,10 +252,9 @@ def _replay_settings(args: argparse.Namespace) -> tuple[Any, Any]:
         BUNDLED_CHOICE,
         DEAD_RECKONING,
         NO_CALIBRATION,
-        EngineConfig,
+        engine_and_mavlink_without_file,
         load_config,
     )
-    from companion.mavlink import MavlinkConfig
 
     def cli_path(v: str | None) -> str | None:
         if v is None or v in (NO_CALIBRATION, DEAD_RECKONING, BUNDLED_CHOICE):
@@ -257,7 +263,11 @@ def _replay_settings(args: argparse.Namespace) -> tuple[Any, Any]:
 
     engine_over = {
         k: v
-        for k, v in (("model", cli_path(args.model)), ("fusion", cli_path(args.fusion)))
+        for k, v in (
+            ("model", cli_path(args.model)),
+            ("fusion", cli_path(args.fusion)),
+            ("estimator", getattr(args, "estimator", None)),
+        )
         if v is not None
     }
     mav_over: dict[str, Any] = {}
@@ -265,17 +275,14 @@ def _replay_settings(args: argparse.Namespace) -> tuple[Any, Any]:
         mav_over["connection"] = args.mavlink
     if getattr(args, "outputs", None):
         mav_over["outputs"] = [o.strip() for o in args.outputs.split(",") if o.strip()]
+    overrides: dict[str, dict[str, Any]] = {"engine": engine_over}
+    if mav_over:
+        overrides["mavlink"] = mav_over
     if args.config:
-        overrides: dict[str, dict[str, Any]] = {"engine": engine_over}
-        if mav_over:
-            overrides["mavlink"] = mav_over
         cfg = load_config(args.config, overrides=overrides)
         return cfg.engine, cfg.mavlink
-    engine = EngineConfig(
-        model=engine_over.get("model", BUNDLED_CHOICE),
-        fusion=engine_over.get("fusion", BUNDLED_CHOICE),
-    )
-    return engine, MavlinkConfig.from_mapping(mav_over) if mav_over else None
+    # No file: the defaults, then COMPANION_ENGINE_* / COMPANION_MAVLINK_*, then the options.
+    return engine_and_mavlink_without_file(overrides)
 
 
 def _replay_mavlink(args: argparse.Namespace) -> int:

@@ -26,10 +26,21 @@ from dataclasses import dataclass
 from typing import Protocol, runtime_checkable
 
 from calib.blend import FixKind, FixReason
+from companion.fusion.names import ESTIMATORS
 from models.base import FloatArray
 
-#: The estimators ``[engine] estimator`` / ``--estimator`` may name.
-ESTIMATORS: tuple[str, ...] = ("fusion", "ekf", "fixed_lag")
+__all__ = [
+    "ESTIMATORS",
+    "Estimate",
+    "EstimateSource",
+    "EstimatorFactory",
+    "FixDecision",
+    "Health",
+    "OnlineEstimator",
+    "check_estimator_name",
+    "finite_pair",
+    "health_of",
+]
 
 
 class EstimateSource(enum.Enum):

@@ -403,6 +403,8 @@ def write_session(res: SimResult, out_dir: str | Path) -> Path:
             transport={**serial, "port": "/dev/ttyUSB1", "baudrate": cfg.usbl.baudrate},
             # A GNSS-disciplined top-side: its UTC stamps give the time of validity directly.
             clock={"reference": "utc", "nominal_period_s": cfg.usbl.interval_s},
+            # The transponder is not at the vehicle's reference point: the install's survey.
+            extra={"lever_arm_body_m": list(cfg.usbl.transponder_lever_arm_m)},
         ),
         "sonar": SourceSpec(
             kind="bytes",
@@ -417,7 +419,7 @@ def write_session(res: SimResult, out_dir: str | Path) -> Path:
             transport={**serial, "port": "/dev/ttyUSB2", "baudrate": cfg.rtk.baudrate},
             clock={"reference": "utc", "nominal_period_s": _r(1.0 / cfg.rtk.rate_hz)},
             extra={
-                "antenna_lever_arm_body_m": list(cfg.rtk.antenna_lever_arm_m),
+                "lever_arm_body_m": list(cfg.rtk.antenna_lever_arm_m),
                 "reference_only": True,
             },
         ),
