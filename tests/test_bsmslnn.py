@@ -286,7 +286,9 @@ def test_unlabelled_rows_reach_only_the_gates(
     one = bs.train_bsmslnn(data[0], data[1], NAMES, **kw)
     one_semi = bs.train_bsmslnn(data[0], data[1], NAMES, unlabelled_x=[extra], **kw)
     x = np.vstack(data[0])
-    np.testing.assert_array_equal(one.kernel_predict(x).increment_m, one_semi.kernel_predict(x).increment_m)
+    np.testing.assert_array_equal(
+        one.kernel_predict(x).increment_m, one_semi.kernel_predict(x).increment_m
+    )
     np.testing.assert_array_equal(one.noise_variance_m2, one_semi.noise_variance_m2)
     assert np.abs(one.gate_means - one_semi.gate_means).max() > 0.1
 
@@ -402,7 +404,9 @@ def test_deterministic_for_a_seed(data: tuple[list[np.ndarray], list[np.ndarray]
     x = np.vstack(data[0])
     runs = [bs.train_bsmslnn(data[0], data[1], NAMES, max_iter=12, seed=s) for s in (4, 4, 5)]
     np.testing.assert_array_equal(runs[0].elbo_steps, runs[1].elbo_steps)
-    np.testing.assert_array_equal(runs[0].kernel_predict(x).increment_m, runs[1].kernel_predict(x).increment_m)
+    np.testing.assert_array_equal(
+        runs[0].kernel_predict(x).increment_m, runs[1].kernel_predict(x).increment_m
+    )
     assert not np.array_equal(runs[0].elbo_history, runs[2].elbo_history)
 
 

@@ -35,6 +35,8 @@ DT = 0.05
 
 def dts(n: int) -> np.ndarray:
     return np.full(n, DT)
+
+
 REPO = Path(__file__).resolve().parents[1]
 
 
@@ -116,9 +118,7 @@ def test_lstm_padding_matters_and_window_is_bounded() -> None:
     x = _rows(np.random.default_rng(7), 30)
     full = m.kernel_predict(x).increment_m
     # Rows after the first window do not depend on rows older than the window...
-    np.testing.assert_allclose(
-        m.kernel_predict(x[5:]).increment_m[L:], full[5 + L :], atol=1e-12
-    )
+    np.testing.assert_allclose(m.kernel_predict(x[5:]).increment_m[L:], full[5 + L :], atol=1e-12)
     # ...but the first rows of a trajectory do see the padding (row 0 repeated).
     assert not np.allclose(m.kernel_predict(x[5:]).increment_m[: L - 1], full[5 : 5 + L - 1])
 

@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from companion.fusion.names import ESTIMATORS
 from companion.research.settings import (
     CALIBRATION_METHODS,
     FORMS,
@@ -226,6 +227,13 @@ def add_evaluate(sub: Any) -> None:
         "tuned noise)",
     )
     sp.add_argument(
+        "--estimator",
+        default=None,
+        choices=ESTIMATORS,
+        help="the online estimator whose service path (companion run's object, row by row) "
+        "is scored beside its study row (default: the bundled engine's)",
+    )
+    sp.add_argument(
         "--no-depth-control",
         action="store_true",
         help="skip the plain multi-depth BSsMSLNN (the control of Table 7)",
@@ -260,6 +268,7 @@ def eval_config_from_args(args: argparse.Namespace) -> EvalConfig:
         adapt_folds=args.folds is None,
         adapt_protocol=args.protocol is None,
         smoother_params=args.smoother_params,
+        estimator=args.estimator,
     )
 
 

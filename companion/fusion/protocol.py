@@ -152,9 +152,10 @@ class OnlineEstimator(Protocol):
         ...
 
 
-#: Builds an estimator at the first fix: (start position [north_m, east_m], its per-axis
-#: variance m^2, start time s) -> estimator.
-EstimatorFactory = Callable[[tuple[float, float], float, float], OnlineEstimator]
+#: Builds an estimator: (start position [north_m, east_m], its per-axis variance m^2 -- None:
+#: the estimator's own initial variance, NaN: a fix without an accuracy --, start time s)
+#: -> estimator (:func:`companion.fusion.select.make_factory`).
+EstimatorFactory = Callable[[tuple[float, float], float | None, float], OnlineEstimator]
 
 
 def check_estimator_name(name: str) -> str:

@@ -54,17 +54,21 @@ class EstimatorSpec:
 
 
 def make_factory(spec: EstimatorSpec) -> EstimatorFactory:
-    """The factory of ``spec``'s estimator: (start [north, east], its per-axis variance (NaN:
-    unknown), start time) -> a fresh estimator."""
+    """The factory of ``spec``'s estimator: (start [north, east], its per-axis variance, start
+    time) -> a fresh estimator. The variance: None keeps the estimator's own initial
+    variance (a start at the reference); NaN (a first fix without an accuracy) takes the
+    default fix variance; a number widens the initial variance to it (the service starts at
+    its first fix)."""
     timeout = spec.options.fix_timeout_s
     if spec.name == "fusion":
         from companion.fusion.engine import FusionEngine
 
-        def fusion(p0: tuple[float, float], var0: float, t0: float) -> OnlineEstimator:
+        def fusion(p0: tuple[float, float], var0: float | None, t0: float) -> OnlineEstimator:
             opts = spec.options
-            var = var0 if math.isfinite(var0) else opts.default_fix_var_m2
-            if opts.initial_var_m2 < var:
-                opts = dataclasses.replace(opts, initial_var_m2=var)
+            if var0 is not None:
+                var = var0 if math.isfinite(var0) else opts.default_fix_var_m2
+                if opts.initial_var_m2 < var:
+                    opts = dataclasses.replace(opts, initial_var_m2=var)
             return FusionEngine(spec.model.stepper(), spec.params, opts, p0_ne=p0, t0_s=t0)
 
         return fusion
@@ -73,7 +77,11 @@ def make_factory(spec: EstimatorSpec) -> EstimatorFactory:
 
         ekf_params = spec.ekf
 
-        def ekf(p0: tuple[float, float], var0: float, t0: float) -> OnlineEstimator:
+        def ekf(p0: tuple[float, float], var0: float | None, t0: float) -> OnlineEstimator:
+            if var0 is None:
+                return OnlineEkf(
+                    ekf_params, p0, t0, spec.model.feature_names, fix_timeout_s=timeout
+                )
             var = var0 if math.isfinite(var0) else ekf_params.default_fix_var_m2
             return OnlineEkf.with_start_variance(
                 ekf_params, p0, var, t0, spec.model.feature_names, fix_timeout_s=timeout
@@ -84,7 +92,16 @@ def make_factory(spec: EstimatorSpec) -> EstimatorFactory:
 
     sm = spec.smoother
 
-    def fixed_lag(p0: tuple[float, float], var0: float, t0: float) -> OnlineEstimator:
+    def fixed_lag(p0: tuple[float, float], var0: float | None, t0: float) -> OnlineEstimator:
+        if var0 is None:
+            return FixedLagEstimator(
+                spec.model.stepper(),
+                sm,
+                p0,
+                t0,
+                output_cov_scale=sm.output_cov_scale,
+                fix_timeout_s=timeout,
+            )
         var = var0 if math.isfinite(var0) else sm.default_fix_var_m2
         return FixedLagEstimator.with_start_variance(
             spec.model.stepper(),

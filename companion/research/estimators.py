@@ -28,17 +28,20 @@ from typing import Any
 
 import numpy as np
 
+from calib.blend import FusionOptions, FusionParams
 from calib.calibration import CalibrationResult
 from calib.metrics import consistency_pooled
+from companion.fusion.drive import run_online
 from companion.fusion.ekf import EkfParams, run_ekf
 from companion.fusion.engine import replay_trajectory
 from companion.fusion.fixed_lag import smoother_params_from_ekf
 from companion.fusion.gtsam_batch import smooth_batch
 from companion.fusion.gtsam_smoother import SmootherParams, run_fixed_lag
 from companion.fusion.raw_fixes import forward_usbl
+from companion.fusion.select import EstimatorSpec, make_factory
 from companion.research.pipeline import fit_output_scale, fusion_setup, held_out_runs, score
 from drivers.errors import EstimatorError
-from models.base import FloatArray, Prediction
+from models.base import FloatArray, Prediction, PropagationModel
 from models.trajectory import Trajectory
 
 #: Name of the bound row.
@@ -51,12 +54,19 @@ Runner = Callable[[Trajectory], tuple[FloatArray, FloatArray]]
 @dataclass(frozen=True)
 class Estimator:
     """A row: ``name``, whether it runs online (what a bridge could send), how it is run,
-    and the factor its covariance was scaled by (``None``: reported as it comes)."""
+    and the factor its covariance was scaled by (``None``: reported as it comes). ``spec``:
+    for the rows ``companion run`` can run, the :class:`~companion.fusion.select.EstimatorSpec`
+    that runs them online (the service row is built from it)."""
 
     name: str
     online: bool
     run: Runner
     output_scale: float | None = None
+    spec: EstimatorSpec | None = None
+
+
+#: The name of the service-path row (:func:`service_estimator`).
+SERVICE = "service"
 
 
 def diagonal(variance_ne_m2: FloatArray) -> FloatArray:
@@ -93,9 +103,11 @@ def fusion_estimator(
     training: Sequence[Trajectory],
     *,
     latency_compensation: bool = False,
+    model: PropagationModel | None = None,
 ) -> Estimator:
     """The online fusion engine with ``calibration``'s weights over ``predict``'s increments,
-    its reported variance scaled on the calibration's held-out folds."""
+    its reported variance scaled on the calibration's held-out folds. ``model``: the model
+    ``predict`` runs (for the row's online spec)."""
     params, opts = fusion_setup(calibration, latency_compensation=latency_compensation)
     runs = held_out_runs(calibration, training, [predict(t) for t in training])
     opts = fit_output_scale(runs, params, opts)
@@ -104,7 +116,25 @@ def fusion_estimator(
         fr = replay_trajectory(traj, predict(traj), params, opts)
         return fr.positions_ne_m, diagonal(fr.variance_ne_m2)
 
-    return Estimator(name, True, run, opts.output_var_scale)
+    spec = None if model is None else EstimatorSpec("fusion", model, params, opts)
+    return Estimator(name, True, run, opts.output_var_scale, spec)
+
+
+def service_estimator(twin: Estimator) -> Estimator:
+    """The service path of ``twin``'s estimator: the object ``companion run`` holds
+    (:func:`companion.fusion.select.make_factory` of its spec), driven row by row through the
+    online protocol (:func:`companion.fusion.drive.run_online`) with the same parameters and
+    output scale. It must score what its twin scores (the batch and whole-run code paths are
+    the same estimator); the report shows both. Raises EstimatorError without a spec."""
+    if twin.spec is None:
+        raise EstimatorError(f"{twin.name}: no online spec to run as the service does")
+    make = make_factory(twin.spec)
+
+    def run(traj: Trajectory) -> tuple[FloatArray, FloatArray]:
+        r = run_online(traj, make)
+        return r.positions_ne_m, r.covariance_ne_m2
+
+    return Estimator(SERVICE, True, run, twin.output_scale, twin.spec)
 
 
 def trained_scale(name: str, runner: Runner, training: Sequence[Trajectory]) -> Estimator:
@@ -119,6 +149,7 @@ def classical_estimators(
     training: Sequence[Trajectory],
     smoother_base: SmootherParams | None = None,
     bound_params: SmootherParams | None = None,
+    model: PropagationModel | None = None,
 ) -> list[Estimator]:
     """Raw USBL forwarding, the EKF on arrival and at validity time, the GTSAM fixed-lag
     smoother and the batch smoother (the bound). ``predict``: the smoothers' propagation
@@ -148,11 +179,20 @@ def classical_estimators(
         return r.positions_ne_m, r.covariance_ne_m2
 
     on_arrival = dataclasses.replace(ekf, latency_compensation=False, output_cov_scale=1.0)
+    fl = trained_scale("gtsam_fixed_lag", fixed_lag, training)
+    ekf_spec = fl_spec = None
+    if model is not None:
+        ekf_spec = EstimatorSpec("ekf", model, FusionParams(), FusionOptions(), ekf=ekf)
+        assert fl.output_scale is not None
+        sp_scaled = dataclasses.replace(sp, output_cov_scale=fl.output_scale)
+        fl_spec = EstimatorSpec(
+            "fixed_lag", model, FusionParams(), FusionOptions(), smoother=sp_scaled
+        )
     return [
         Estimator("raw_usbl", True, raw),
         trained_scale("ekf_on_arrival", ekf_run(on_arrival), training),
-        Estimator("ekf", True, ekf_run(ekf), ekf.output_cov_scale),
-        trained_scale("gtsam_fixed_lag", fixed_lag, training),
+        Estimator("ekf", True, ekf_run(ekf), ekf.output_cov_scale, ekf_spec),
+        dataclasses.replace(fl, spec=fl_spec),
         Estimator(BOUND, False, batch),
     ]
 
@@ -198,7 +238,9 @@ def compare(
                 s["bound_ratio"] = s["rmse_m"] / rows[BOUND][cell]["rmse_m"]
     online = [e.name for e in estimators if e.online]
     key = "all" if "all" in cells else next(iter(cells))
-    best = min(online, key=lambda n: rows[n][key]["rmse_m"]) if online else None
+    # The service row is another code path of one of the others, not a contender of its own.
+    contenders = [n for n in online if n != SERVICE]
+    best = min(contenders, key=lambda n: rows[n][key]["rmse_m"]) if contenders else None
     table = {
         "rows": rows,
         "online": online,

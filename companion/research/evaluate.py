@@ -836,6 +836,14 @@ def _fitted_on(path: str) -> list[str]:
     return names
 
 
+#: The study row each service estimator runs as (same estimator, same parameters): the
+#: fusion engine's is the bundled engine's variant.
+SERVICE_TWINS: dict[str, str] = {
+    "fusion": "dead_reckoning:adaptive+gating+latency",
+    "ekf": "ekf",
+    "fixed_lag": "gtsam_fixed_lag",
+}
+
 #: Rows of the estimator comparison built on our fusion engine: (label, variant).
 ENGINE_ROWS: tuple[tuple[str, str], ...] = (
     *(("dead_reckoning", name) for name, _, _ in VARIANTS),
@@ -848,7 +856,12 @@ def _estimator_stage(
 ) -> tuple[dict[str, Any], dict[tuple[str, str], tuple[FloatArray, FloatArray]]]:
     """Every estimator beside the bound on the test cells (:mod:`companion.research.estimators`):
     the scenario cells, ``all`` (both pooled) and the depth cells."""
-    from companion.research.estimators import classical_estimators, compare, fusion_estimator
+    from companion.research.estimators import (
+        classical_estimators,
+        compare,
+        fusion_estimator,
+        service_estimator,
+    )
 
     cache: dict[tuple[str, str], Prediction] = {}
 
@@ -874,6 +887,7 @@ def _estimator_stage(
                 predictor(label),
                 run.training_set(label),
                 latency_compensation=latency,
+                model=run.models[label],
             )
         )
     bound = None
@@ -888,6 +902,7 @@ def _estimator_stage(
         predictor("dead_reckoning"),
         run.training_set("dead_reckoning"),
         bound_params=bound,
+        model=run.models["dead_reckoning"],
     )
     cells: dict[str, list[Trajectory]] = dict(ts.by_scenario)
     cells["all"] = [t for sc in ts.scenarios for t in ts.by_scenario[sc]]
@@ -896,9 +911,15 @@ def _estimator_stage(
     cells.update(ts.depth_plain)
     n_traj = len({t.name for g in cells.values() for t in g})
     ests = [classical[0], *engines, *classical[1:]]
+    twin_name = SERVICE_TWINS[run.cfg.service_estimator]
+    twin = next((e for e in ests if e.name == twin_name), None)
+    if twin is not None:
+        ests.append(service_estimator(twin))
     bar = run.prog.bar(len(ests) * n_traj, "estimators and bound")
     table, runs = compare(ests, cells, on_run=lambda: bar.update(1))
     bar.close()
+    if twin is not None:
+        table["service"] = {"estimator": run.cfg.service_estimator, "twin": twin_name}
     return table, runs
 
 
@@ -1060,6 +1081,7 @@ def run_evaluation(
             "ekf_popsize": cfg.ekf_popsize,
             "timing_steps": cfg.timing_steps,
             "smoother_params": cfg.smoother_params,
+            "estimator": cfg.service_estimator,
             "depth_control": cfg.depth_control,
         },
         "audit": run.audit.as_dict(),

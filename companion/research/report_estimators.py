@@ -24,6 +24,7 @@ ESTIMATOR_NAMES: dict[str, str] = {
     "ekf": "EKF, fixes at their time of validity",
     "gtsam_fixed_lag": "optimisation (GTSAM fixed-lag)",
     "smoother": "post-mission smoother (GTSAM batch): the bound",
+    "service": "service path: `companion run`'s estimator object, row by row",
 }
 #: Shares beyond 1, 2, 3 sigma of an honest 2-D Gaussian.
 HONEST_BEYOND = (math.exp(-0.5), math.exp(-2.0), math.exp(-4.5))
@@ -184,6 +185,21 @@ def markdown(result: Mapping[str, Any], names: Mapping[str, str]) -> list[str]:
             + " |"
         )
     w("")
+    svc = est.get("service")
+    if svc and "service" in rows and svc["twin"] in rows:
+        diffs = [
+            abs(rows["service"][c]["rmse_m"] - rows[svc["twin"]][c]["rmse_m"])
+            for c in cells
+            if c in rows["service"] and c in rows[svc["twin"]]
+        ]
+        w(
+            f"The service path row is the `{svc['estimator']}` estimator as `companion run` "
+            "holds it (`companion.fusion.select.make_factory`), driven row by row through the "
+            f"online protocol with the parameters of the row `{estimator_name(svc['twin'], names)}`: "
+            f"the largest RMSE difference between the two over the cells is {max(diffs):.4f} m "
+            "(`evaluate --estimator NAME` chooses which estimator; default the bundled one)."
+        )
+        w("")
     w(
         "SVIn2 (the paper's optimisation baseline) fuses a stereo camera and sonar imagery with "
         "the inertial data; this vehicle class and our simulator have no camera, so it cannot "

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+from companion.fusion.names import ESTIMATORS
 from drivers.errors import ConfigError
 
 #: Learned propagation models (``companion train --model``).
@@ -97,6 +98,18 @@ class EvalConfig:
     #: The bound's (post-mission smoother's) parameter file, fitted for the batch objective on
     #: training trajectories (its ``info.fitted_on`` is audited); None: the EKF's tuned noise.
     smoother_params: str | None = None
+    #: The online estimator whose service path (``companion run``'s object, driven row by
+    #: row) is scored beside its study row; None: the bundled engine's.
+    estimator: str | None = None
+
+    @property
+    def service_estimator(self) -> str:
+        """:attr:`estimator`, or the bundled engine's."""
+        if self.estimator is not None:
+            return self.estimator
+        from companion.config import BUNDLED
+
+        return BUNDLED.estimator
 
     def __post_init__(self) -> None:
         if self.protocol not in PROTOCOLS:
@@ -105,3 +118,7 @@ class EvalConfig:
             raise ConfigError("workers, ekf_maxiter and ekf_popsize must be >= 1")
         if self.timing_steps < 40:
             raise ConfigError("timing_steps must be >= 40")
+        if self.estimator is not None and self.estimator not in ESTIMATORS:
+            raise ConfigError(
+                f"estimator must be one of {', '.join(ESTIMATORS)}, got {self.estimator!r}"
+            )

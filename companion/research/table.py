@@ -20,8 +20,9 @@ Alignment (all times are times of *validity* on the host clock, ``t_valid_s``):
   INS step after a DVL sample at whose *previous* INS time the reference can be interpolated:
   that interpolated position is ``p0``, the start of every propagation;
 * fixes: a USBL or sonar fix is placed at the first row built after it *arrived* (the step at
-  which the service first blends it), with ``*_latency_s`` = arrival - validity, so that
-  latency compensation can move it back; its per-axis variance is
+  which the service first blends it), with ``*_latency_s`` = that row's time - the fix's
+  validity (its arrival latency plus the wait for the row), so that latency compensation
+  moves it back to exactly its time of validity; its per-axis variance is
   ``horizontal_accuracy_m**2 / 2`` (the drivers report a 1-sigma radial DRMS figure).
 """
 
@@ -173,7 +174,9 @@ def build_table(
             # Two fixes of one kind arriving within one step: keep the later one.
             fix_ne[kind][i] = (f.north_m, f.east_m)
             fix_var[kind][i] = fix_variance_m2(f)
-            fix_lat[kind][i] = max(0.0, f.t_host_s - f.t_valid_s)
+            # From the row that blends it back to its validity (arrival latency + the wait
+            # for that row), so that row's time minus it is the fix's own time of validity.
+            fix_lat[kind][i] = max(0.0, float(t[i]) - f.t_valid_s)
             placed += 1
         counts[kind] = placed
     traj = Trajectory(

@@ -527,9 +527,7 @@ class DvlCanEncoder:
         return self._message(ml, ml.encode(values), frame.t_host_s, channel)
 
     @staticmethod
-    def _message(
-        ml: MessageLayout, data: bytes, t_host_s: float, channel: str | None
-    ) -> CanFrame:
+    def _message(ml: MessageLayout, data: bytes, t_host_s: float, channel: str | None) -> CanFrame:
         frame_id, extended = ml.key
         return CanFrame(
             timestamp=t_host_s,

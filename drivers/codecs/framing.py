@@ -166,7 +166,11 @@ class LineFramer:
         self._junk.clear()
 
     def _discard(
-        self, out: list[Line | Discard], data: bytes | bytearray, t_host_s: float, reason: RejectReason
+        self,
+        out: list[Line | Discard],
+        data: bytes | bytearray,
+        t_host_s: float,
+        reason: RejectReason,
     ) -> None:
         """Add to the garbage run; report it once it is full."""
         for run in self._run.add(data, t_host_s, reason):

@@ -98,9 +98,7 @@ def _parse_angle(
     return -deg if hemi == hemis[1] else deg
 
 
-def parse_gga(
-    line: bytes, source: str, t_host_s: float, limits: Limits = LIMITS
-) -> ReferenceFix:
+def parse_gga(line: bytes, source: str, t_host_s: float, limits: Limits = LIMITS) -> ReferenceFix:
     """Decode one ``$--GGA`` sentence (no line ending) into a :class:`ReferenceFix`.
 
     Raises:
@@ -215,9 +213,7 @@ class GgaCodec:
     iterator is read.
     """
 
-    def __init__(
-        self, source: str, *, max_line_bytes: int = 256, limits: Limits = LIMITS
-    ) -> None:
+    def __init__(self, source: str, *, max_line_bytes: int = 256, limits: Limits = LIMITS) -> None:
         """``max_line_bytes`` counts every byte before LF. ConfigError unless an int >= 82."""
         if isinstance(max_line_bytes, bool) or not isinstance(max_line_bytes, int):
             raise ConfigError(f"gga: max_line_bytes must be an int, got {max_line_bytes!r}")

@@ -646,9 +646,7 @@ class UsblCodec:
             raise UnsupportedError(f"sentence ${address}: {known}", raw=line)
         if address == "PSONLLD":
             return _decode_psonlld(fields, line, source, t_host_s, self.limits)
-        return _decode_psimssb(
-            fields, line, source, t_host_s, self._frame, self._utm, self.limits
-        )
+        return _decode_psimssb(fields, line, source, t_host_s, self._frame, self._utm, self.limits)
 
     def feed(self, data: bytes, t_host_s: float) -> Iterator[Frame | Rejection]:
         """Push bytes received at ``t_host_s``; yield fixes and rejections completed by them."""

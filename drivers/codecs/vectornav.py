@@ -78,9 +78,12 @@ LIMITS = Limits(
     },
 )
 #: Field index -> limit name (the 12 values of a $VNYMR line, in FIELDS order).
-_LIMIT_OF_FIELD = ("yaw_deg", "pitch_deg", "roll_deg") + ("mag_gauss",) * 3 + (
-    "accel_mps2",
-) * 3 + ("gyro_radps",) * 3
+_LIMIT_OF_FIELD = (
+    ("yaw_deg", "pitch_deg", "roll_deg")
+    + ("mag_gauss",) * 3
+    + ("accel_mps2",) * 3
+    + ("gyro_radps",) * 3
+)
 
 
 def _bounds(limits: Limits) -> tuple[tuple[float, ...], tuple[float, ...]]:

@@ -51,7 +51,9 @@ def transport_class(name: str) -> type[Transport]:
     """The backend class of ``type = name``; ConfigError listing the known ones."""
     info = TRANSPORTS.get(name)
     if info is None:
-        raise ConfigError(f"unknown transport type {name!r}; known: {', '.join(sorted(TRANSPORTS))}")
+        raise ConfigError(
+            f"unknown transport type {name!r}; known: {', '.join(sorted(TRANSPORTS))}"
+        )
     module_name, cls_name = info.target.split(":")
     cls: type[Transport] = getattr(importlib.import_module(module_name), cls_name)
     return cls
