@@ -66,6 +66,10 @@ _FILE_KEYS = (
 )
 
 
+#: Keys a file may carry for people, not read back: where it was fitted (data set, report).
+_OPTIONAL_KEYS = ("provenance",)
+
+
 def calibration_to_dict(result: CalibrationResult) -> dict[str, Any]:
     """JSON-serialisable form (versioned)."""
     return {
@@ -108,7 +112,7 @@ def calibration_from_dict(d: dict[str, Any], where: str = "calibration") -> Cali
         raise ConfigError(
             f"{where}: calibration version {version} is newer than {CALIBRATION_VERSION}"
         )
-    known = set(_FILE_KEYS)
+    known = {*_FILE_KEYS, *_OPTIONAL_KEYS}
     unknown = sorted(set(d) - known)
     if unknown:
         raise ConfigError(f"{where}: unknown key(s) {unknown}")

@@ -105,10 +105,12 @@ def lever_arm_of(name: str, extra: Mapping[str, Any]) -> tuple[float, float] | N
     if key is None:
         return None
     value = extra[key]
-    try:
-        arm = [float(v) for v in value]
-    except (TypeError, ValueError, OverflowError):
-        arm = []
+    arm: list[float] = []
+    if isinstance(value, list | tuple) and not any(isinstance(v, bool | str) for v in value):
+        try:
+            arm = [float(v) for v in value]
+        except (TypeError, ValueError, OverflowError):
+            arm = []
     if len(arm) != 3 or not all(math.isfinite(v) for v in arm):
         raise ConfigError(
             f"source {name!r}: extra.{key} must be [forward_m, right_m, down_m], got {value!r}"

@@ -24,10 +24,14 @@ into a silent zero. The DVL hold of the service and the training table is
 velocity (and, separately, the last valid attitude) for at most that long, and the reported
 per-axis increment variance grows with the age ``a`` of the oldest held value::
 
-    var = dt^2 (sigma_v^2 + (accel_sigma * a)^2)        (m^2, same on north and east)
+    var = dt tau_v (sigma_v^2 + (accel_sigma * a)^2)    (m^2, same on north and east)
 
-``sigma_v`` is the DVL velocity noise and ``accel_sigma`` how fast the true velocity may drift
-away from the held one. Past ``hold_s`` (and before the first valid row) the model does not
+``sigma_v`` is the DVL velocity noise, ``accel_sigma`` how fast the true velocity may drift
+away from the held one, and ``tau_v`` (``velocity_error_tau_s``) the correlation time of the
+velocity error: the variance grows linearly with each step's duration, so what accumulates
+over a second is the same at every INS rate (a ``dt^2`` per step would shrink it tenfold
+between 20 and 200 Hz and silently reweight the fixes). The default 0.05 s equals the former
+``dt^2`` form at 20 Hz. Past ``hold_s`` (and before the first valid row) the model does not
 know: the increment is NaN and its variance +inf. The fusion engine treats such a step as "no
 propagation" and flags it (see :mod:`companion.fusion.engine`).
 
@@ -68,12 +72,17 @@ class DeadReckoningSettings:
     hold_s: float = 0.0
     velocity_sigma_mps: float = 0.02
     hold_accel_sigma_mps2: float = 0.2
+    velocity_error_tau_s: float = 0.05
 
     def __post_init__(self) -> None:
         if not self.hold_s >= 0:
             raise EstimatorError(f"dead reckoning hold_s must be >= 0, got {self.hold_s}")
         if not (self.velocity_sigma_mps >= 0 and self.hold_accel_sigma_mps2 >= 0):
             raise EstimatorError("dead reckoning noise sigmas must be >= 0")
+        if not (math.isfinite(self.velocity_error_tau_s) and self.velocity_error_tau_s > 0):
+            raise EstimatorError(
+                f"dead reckoning velocity_error_tau_s must be > 0, got {self.velocity_error_tau_s}"
+            )
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> DeadReckoningSettings:
@@ -212,7 +221,7 @@ class DeadReckoning:
         )
         inc = v_ne * held.dt_s[:, None]
         with np.errstate(invalid="ignore"):
-            var1 = held.dt_s**2 * (
+            var1 = (held.dt_s * s.velocity_error_tau_s) * (
                 s.velocity_sigma_mps**2 + (s.hold_accel_sigma_mps2 * held.age_s) ** 2
             )
         inc[~held.usable] = np.nan

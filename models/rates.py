@@ -26,6 +26,7 @@ hold rule of the DVL lives in :mod:`models.rows`, so no model holds a value a se
 from __future__ import annotations
 
 import math
+import numbers
 from collections.abc import Mapping
 from typing import Any, Protocol
 
@@ -80,7 +81,7 @@ def parse_rate(meta: Mapping[str, Any]) -> float:
     """The training rate of a model file's meta (``rate_hz``), :data:`LEGACY_RATE_HZ` when the
     file predates it. Raises EstimatorError on a value that is not a positive number."""
     value = meta.get("rate_hz", LEGACY_RATE_HZ)
-    if isinstance(value, bool) or not isinstance(value, int | float) or not value > 0:
+    if isinstance(value, bool | np.bool_) or not isinstance(value, numbers.Real) or not value > 0:
         raise EstimatorError(f"model file: rate_hz must be a positive number, got {value!r}")
     if not math.isfinite(float(value)):
         raise EstimatorError(f"model file: rate_hz must be finite, got {value!r}")

@@ -27,8 +27,10 @@ velocity (:func:`smoothed_targets`; ``docs/bsmslnn.md`` derives why that is the 
 objective for slowly varying corrections).
 
 Variance per axis (m^2): dead reckoning's (hold rule) plus the correction's predictive
-variance rotated into north/east, ``dt^2 (cos^2 psi var_x + sin^2 psi var_y)`` (north) and
-``dt^2 (sin^2 psi var_x + cos^2 psi var_y)`` (east), when the inner model gives one (BSsMSLNN).
+variance rotated into north/east, ``dt tau_v (cos^2 psi var_x + sin^2 psi var_y)`` (north) and
+``dt tau_v (sin^2 psi var_x + cos^2 psi var_y)`` (east), when the inner model gives one
+(BSsMSLNN); ``tau_v`` is dead reckoning's velocity-error correlation time (linear in ``dt``,
+so the same per second at every rate; equal to the former ``dt^2`` at 20 Hz).
 """
 
 from __future__ import annotations
@@ -352,8 +354,9 @@ class ResidualModel:
         var = np.array(inp.base_var_m2, dtype=np.float64)
         if var_c is not None:
             c2, s2 = inp.cos**2, inp.sin**2
-            var[:, 0] += dt**2 * (c2 * var_c[:, 0] + s2 * var_c[:, 1])
-            var[:, 1] += dt**2 * (s2 * var_c[:, 0] + c2 * var_c[:, 1])
+            w = dt * self.dr_settings.velocity_error_tau_s  # per step, linear in dt
+            var[:, 0] += w * (c2 * var_c[:, 0] + s2 * var_c[:, 1])
+            var[:, 1] += w * (s2 * var_c[:, 0] + c2 * var_c[:, 1])
         inc[~inp.usable] = np.nan
         var[~inp.usable] = np.inf
         return Prediction(inc, var)
@@ -455,8 +458,9 @@ class ResidualStepper:
         )
         var = np.array(base_var, dtype=np.float64)
         if var_c is not None:
-            var[0] += dt**2 * (cs**2 * var_c[0] + sn**2 * var_c[1])
-            var[1] += dt**2 * (sn**2 * var_c[0] + cs**2 * var_c[1])
+            w = dt * m.dr_settings.velocity_error_tau_s
+            var[0] += w * (cs**2 * var_c[0] + sn**2 * var_c[1])
+            var[1] += w * (sn**2 * var_c[0] + cs**2 * var_c[1])
         return inc, var
 
 

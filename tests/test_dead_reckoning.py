@@ -228,3 +228,14 @@ def test_load_parts_rejects_bad_meta() -> None:
         load_parts({**good, "settings": {**good["settings"], "bogus": 1}}, {})
     with pytest.raises(EstimatorError, match="feature_names"):
         load_parts({k: v for k, v in good.items() if k != "feature_names"}, {})
+
+
+@pytest.mark.parametrize("rate_hz", [10.0, 50.0, 200.0])
+def test_variance_per_second_is_the_same_at_every_rate(rate_hz: float) -> None:
+    """The increment variance grows linearly with each step, so what accumulates over a
+    second (what weighs the fixes) does not depend on the INS rate."""
+    n = round(rate_hz)
+    p = DeadReckoning().predict(rows(n, 0.0, 1.0), dts(n, 1.0 / rate_hz))
+    ref = DeadReckoning().predict(rows(20, 0.0, 1.0), dts(20))
+    assert p.variance_m2 is not None and ref.variance_m2 is not None
+    np.testing.assert_allclose(p.variance_m2.sum(axis=0), ref.variance_m2.sum(axis=0), rtol=1e-9)

@@ -145,7 +145,7 @@ def test_empty_buffer_has_no_step() -> None:
     buf: DelayedFixBuffer[str] = DelayedFixBuffer()
     assert len(buf) == 0
     assert buf.find(1.0) is FixReason.NO_STEP
-    assert buf.find(math.nan) is FixReason.NO_STEP  # no step at all, whatever tau is
+    assert buf.find(math.nan) is FixReason.INVALID  # a bad time is bad before anything else
     assert buf.times_s == ()
     assert list(buf) == []
     assert buf.first_step == 0
@@ -163,13 +163,24 @@ def test_push_numbers_steps_from_first_step() -> None:
     assert buf.times_s == (1.0, 1.5)
 
 
-@pytest.mark.parametrize("t", [0.3, 0.2, -1.0, math.nan])
+@pytest.mark.parametrize("t", [0.3, 0.2, -1.0])
 def test_push_with_time_that_does_not_advance_raises(t: float) -> None:
     buf = filled(3)
     before = (buf.times_s, list(buf), buf.first_step)
     with pytest.raises(ValueError, match="does not advance"):
         buf.push(t, 0.1, "late")
     assert (buf.times_s, list(buf), buf.first_step) == before  # unchanged
+
+
+@pytest.mark.parametrize(
+    ("t", "dt"), [(math.nan, 0.1), (math.inf, 0.1), (1.0, math.nan), (1.0, -0.1)]
+)
+def test_push_of_a_non_finite_step_raises(t: float, dt: float) -> None:
+    for buf in (DelayedFixBuffer[str](), filled(3)):
+        before = (buf.times_s, list(buf))
+        with pytest.raises(ValueError, match="not finite"):
+            buf.push(t, dt, "bad")
+        assert (buf.times_s, list(buf)) == before
 
 
 def test_find_returns_position_and_payload() -> None:

@@ -96,7 +96,10 @@ class DelayedFixBuffer(Generic[T]):
 
     def push(self, t_s: float, dt_s: float, item: T) -> int:
         """Keep a new step ending at ``t_s`` after ``dt_s``; returns its step number. The oldest
-        step is forgotten once ``maxlen`` are kept. ValueError if time does not advance."""
+        step is forgotten once ``maxlen`` are kept. ValueError if time does not advance or a
+        value is not finite (a negative duration included)."""
+        if not (math.isfinite(t_s) and math.isfinite(dt_s) and dt_s >= 0):
+            raise ValueError(f"DelayedFixBuffer: step ({t_s}, {dt_s}) is not finite and >= 0")
         if self._t and not t_s > self._t[-1]:
             raise ValueError(f"DelayedFixBuffer: step time {t_s} does not advance")
         self._t.append(float(t_s))
@@ -112,6 +115,8 @@ class DelayedFixBuffer(Generic[T]):
     def find(self, tau_s: float) -> tuple[int, T] | FixReason:
         """``(position, payload)`` of the step a fix valid at ``tau_s`` belongs to (position 0 =
         the oldest kept), or the reason there is none."""
+        if not math.isfinite(tau_s):
+            return FixReason.INVALID
         if not self._t:
             return FixReason.NO_STEP
         k = nearest_step(self._t, tau_s, 0.5 * self._dt[0], 0.5 * self._dt[-1])

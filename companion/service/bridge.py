@@ -25,6 +25,7 @@ from drivers.errors import ConfigError
 from drivers.frames import Frame, Rejection
 from drivers.frontend import Frontend, Received
 from models.base import PropagationModel
+from models.rows import Row
 
 #: How long a source may be silent before it is "stale", by codec (override per source name).
 DEFAULT_STALE_S: dict[str, float] = {
@@ -109,9 +110,10 @@ class Engine:
     setup: EngineSetup | None = None
     spec: EstimatorSpec | None = None
 
-    def nav(self, settings: NavSettings | None = None) -> NavCore:
-        """A navigation core running this engine's estimator."""
-        return NavCore(self.model, self.params, self.options, settings, spec=self.spec)
+    def nav(self, settings: NavSettings | None = None, rows: list[Row] | None = None) -> NavCore:
+        """A navigation core running this engine's estimator (``rows`` receives every input
+        row it builds, see :class:`~companion.service.nav.NavCore`)."""
+        return NavCore(self.model, self.params, self.options, settings, spec=self.spec, rows=rows)
 
 
 def load_engine(cfg: EngineConfig) -> Engine:

@@ -369,6 +369,50 @@ def read_status(path: str | Path, max_age_s: float | None = None) -> dict[str, A
     return status
 
 
+def replay_bridge(
+    session: str | Path,
+    *,
+    engine_cfg: EngineConfig | None = None,
+    on_ready: Callable[[Bridge], None] | None = None,
+    on_frame: Callable[[Any], None] | None = None,
+    on_solution: Callable[[Any], None] | None = None,
+    rows: list[Any] | None = None,
+) -> Bridge:
+    """Run a recorded session through the bridge (drivers, clock, navigation core; no
+    MAVLink) as fast as possible. ``on_ready`` gets the bridge before the first record;
+    ``on_frame`` / ``on_solution`` see every frame and every solution; ``rows`` receives every
+    model input row the navigation core builds (:class:`models.rows.Row`). The engine is
+    ``engine_cfg``'s (default: the bundled engine). Returns the bridge (status, counters,
+    its navigation core)."""
+    reader = SessionReader(session)
+    frontend = frontend_for(reader)
+    ecfg = engine_cfg or EngineConfig()
+    engine = load_engine(ecfg)
+    t_now = [0.0]
+    bridge = Bridge(
+        frontend,
+        engine.nav(nav_settings(ecfg), rows),
+        codecs={n: s.codec for n, s in reader.sources.items()},
+        clock=lambda: t_now[0],
+        on_frame=on_frame,
+        on_solution=on_solution,
+        engine_notes=engine.notes,
+        engine_setup=engine.setup,
+    )
+    if on_ready is not None:
+        on_ready(bridge)
+    acq = Acquisition([SessionTransport(reader)], threaded=False)
+    try:
+        while not acq.finished:
+            for rec in acq.poll(POLL_S):
+                t_now[0] = rec.t_host_s
+                bridge.push(rec)
+        bridge.finish(t_now[0])
+    finally:
+        acq.stop()
+    return bridge
+
+
 def replay_track(
     session: str | Path, *, engine_cfg: EngineConfig | None = None
 ) -> tuple[list[Any], list[Any]]:
@@ -381,12 +425,8 @@ def replay_track(
     from companion.session.export import fix_point
     from companion.session.gis import GeoPointRecord
 
-    reader = SessionReader(session)
-    frontend = frontend_for(reader)
-    ecfg = engine_cfg or EngineConfig()
-    engine = load_engine(ecfg)
-    anchor = reader.utc_anchor
-    t_now = [0.0]
+    anchor = SessionReader(session).utc_anchor
+    held: list[Bridge] = []
 
     def unix(t: float) -> float:
         return anchor[0] + (t - anchor[1]) if anchor is not None else t
@@ -395,14 +435,15 @@ def replay_track(
     fixes: list[GeoPointRecord] = []
 
     def on_frame(item: Any) -> None:
-        p = fix_point(item, frontend.local) if not hasattr(item, "reason") else None
+        p = fix_point(item, held[0].frontend.local) if not hasattr(item, "reason") else None
         if p is not None:
             fixes.append(dataclasses.replace(p, t_s=unix(p.t_s)))
 
     def on_solution(sol: Any) -> None:
-        if frontend.local is None:
+        frame = held[0].frontend.local
+        if frame is None:
             return
-        lat, lon = frontend.local.to_geodetic(sol.north_m, sol.east_m)
+        lat, lon = frame.to_geodetic(sol.north_m, sol.east_m)
         vn, ve = sol.covariance_ned_m2[0][0], sol.covariance_ned_m2[1][1]
         estimates.append(
             GeoPointRecord(
@@ -410,24 +451,11 @@ def replay_track(
             )
         )
 
-    nav = engine.nav(nav_settings(ecfg))
-    bridge = Bridge(
-        frontend,
-        nav,
-        codecs={n: s.codec for n, s in reader.sources.items()},
-        clock=lambda: t_now[0],
+    replay_bridge(
+        session,
+        engine_cfg=engine_cfg,
+        on_ready=held.append,
         on_frame=on_frame,
         on_solution=on_solution,
-        engine_notes=engine.notes,
-        engine_setup=engine.setup,
     )
-    acq = Acquisition([SessionTransport(reader)], threaded=False)
-    try:
-        while not acq.finished:
-            for rec in acq.poll(POLL_S):
-                t_now[0] = rec.t_host_s
-                bridge.push(rec)
-        bridge.finish(t_now[0])
-    finally:
-        acq.stop()
     return estimates, fixes

@@ -97,6 +97,27 @@ class InsConfig:
         return self.accel_noise_density_mg_rthz * _MG * math.sqrt(self.rate_hz)
 
 
+#: Grid (s) of a sensor's slow error processes (correlation times of minutes): drawn on it and
+#: interpolated to the samples, so they do not depend on the output rate.
+SLOW_GRID_S = 0.1
+
+
+def slow_process(
+    rng: np.random.Generator,
+    t_s: FloatArray,
+    t_end_s: float,
+    sigma: float,
+    tau_s: float,
+    dims: int = 1,
+) -> FloatArray:
+    """A Gauss-Markov process (``(len(t_s), dims)``) drawn on the :data:`SLOW_GRID_S` grid over
+    [0, ``t_end_s``] and interpolated at ``t_s``: the same realisation whatever the sample
+    times (the number of draws depends on the span only)."""
+    grid = np.arange(0.0, t_end_s + 2 * SLOW_GRID_S, SLOW_GRID_S)
+    g = gauss_markov(rng, grid.size, SLOW_GRID_S, sigma, tau_s, dims)
+    return np.stack([np.interp(t_s, grid, g[:, d]) for d in range(dims)], axis=1)
+
+
 @dataclass(frozen=True)
 class InsSamples:
     """Reported INS values per sample (host clock); errors are ``reported - true``."""
@@ -119,7 +140,15 @@ class InsSamples:
 def simulate_ins(
     traj: Trajectory, cfg: InsConfig, rng: np.random.Generator, host_start_s: float
 ) -> InsSamples:
-    """VN-100-class AHRS at ``cfg.rate_hz``: rates, specific force, attitude, magnetic field."""
+    """VN-100-class AHRS at ``cfg.rate_hz``: rates, specific force, attitude, magnetic field.
+
+    The sensor's slow errors (turn-on biases, bias instabilities, heading drift and deviation,
+    tilt drift) are the unit's, not the output rate's: they come from their own generator on a
+    fixed :data:`SLOW_GRID_S` grid, interpolated to the sample times, so one seed is the same
+    dive at every INS rate (only the white noise, whose per-sample size follows the rate,
+    differs).
+    """
+    slow = np.random.default_rng(int(rng.integers(0, 2**63)))  # first draw, whatever the rate
     t_end = float(traj.t_s[-1])
     t, ppm = sample_times(rng, cfg.rate_hz, 0.0, t_end, cfg.clock_ppm)
     n = t.size
@@ -130,23 +159,27 @@ def simulate_ins(
     acc_ned = traj.sample("acc_ned_mps2", t)
     rot = rotation_nb(att)
 
-    # Fixed draw order (adding a term must append, not insert).
-    g_on = rng.normal(0.0, cfg.gyro_turn_on_bias_dps * _DEG, 3)
-    g_gm = gauss_markov(
-        rng, n, dt, cfg.gyro_bias_instability_dph * _DEG / 3600.0, cfg.gyro_bias_tau_s, 3
+    # Fixed draw order (adding a term must append, not insert). Slow terms, rate-independent:
+    g_on = slow.normal(0.0, cfg.gyro_turn_on_bias_dps * _DEG, 3)
+    a_on = slow.normal(0.0, cfg.accel_turn_on_bias_mg * _MG, 3)
+    h_on = slow.normal(0.0, cfg.heading_turn_on_deg * _DEG)
+    h_dev_phase = slow.uniform(0.0, 2.0 * math.pi)
+    tilt_on = slow.normal(0.0, cfg.tilt_turn_on_deg * _DEG, 2)
+    g_gm = slow_process(
+        slow, t, t_end, cfg.gyro_bias_instability_dph * _DEG / 3600.0, cfg.gyro_bias_tau_s, 3
     )
+    a_gm = slow_process(
+        slow, t, t_end, cfg.accel_bias_instability_mg * _MG, cfg.accel_bias_tau_s, 3
+    )
+    h_gm = slow_process(slow, t, t_end, cfg.heading_drift_deg * _DEG, cfg.heading_drift_tau_s)
+    tilt_gm = slow_process(slow, t, t_end, cfg.tilt_drift_deg * _DEG, cfg.tilt_drift_tau_s, 2)
+    # White noise, per sample:
     g_w = rng.standard_normal((n, 3)) * cfg.gyro_white_sigma_radps()
-    a_on = rng.normal(0.0, cfg.accel_turn_on_bias_mg * _MG, 3)
-    a_gm = gauss_markov(rng, n, dt, cfg.accel_bias_instability_mg * _MG, cfg.accel_bias_tau_s, 3)
     a_w = rng.standard_normal((n, 3)) * cfg.accel_white_sigma_mps2()
-    h_on = rng.normal(0.0, cfg.heading_turn_on_deg * _DEG)
-    h_gm = gauss_markov(rng, n, dt, cfg.heading_drift_deg * _DEG, cfg.heading_drift_tau_s)[:, 0]
-    h_dev_phase = rng.uniform(0.0, 2.0 * math.pi)
     h_w = rng.standard_normal(n) * cfg.heading_noise_deg * _DEG
-    tilt_on = rng.normal(0.0, cfg.tilt_turn_on_deg * _DEG, 2)
-    tilt_gm = gauss_markov(rng, n, dt, cfg.tilt_drift_deg * _DEG, cfg.tilt_drift_tau_s, 2)
     tilt_w = rng.standard_normal((n, 2)) * cfg.tilt_noise_deg * _DEG
     mag_w = rng.standard_normal((n, 3)) * cfg.mag_noise_gauss
+    h_gm = h_gm[:, 0]
 
     gyro_bias = g_on[None, :] + g_gm
     accel_bias = a_on[None, :] + a_gm
@@ -309,9 +342,11 @@ def simulate_dvl(
     alt_true = seabed.depth_m(head[:, 0], head[:, 1]) - head[:, 2]
 
     sigma = cfg.noise_sigma_mps(np.linalg.norm(v_true, axis=1), traj.commanded_depth_m)
-    white = rng.standard_normal((n, 3)) * sigma[:, None]
+    # Gaps (bottom lock lost) first: their draws depend on the span only, so one seed loses
+    # lock at the same times at every DVL rate; the per-sample noise follows.
     near = 1.0 + cfg.surface_gap_gain * math.exp(-traj.commanded_depth_m / cfg.surface_decay_m)
     gap = poisson_gaps(rng, t, cfg.gap_rate_per_s * near, cfg.gap_mean_s)
+    white = rng.standard_normal((n, 3)) * sigma[:, None]
     spike_u = rng.random(n)
     spike_axis = rng.integers(0, 3, n)
     spike_val = rng.standard_normal(n) * cfg.spike_sigma_mps
