@@ -38,8 +38,10 @@ def main(out: Path) -> None:
         for i in range(200):
             t = 100.0 + i * 0.05
             yaw = (10.0 + i * 0.2) % 360.0
-            body = (f"VNYMR,{yaw:+08.3f},+000.500,-001.000,+00.2000,+00.0100,+00.4000,"
-                    f"+00.100,-00.050,-09.790,+00.000100,-00.000200,+00.003500")
+            body = (
+                f"VNYMR,{yaw:+08.3f},+000.500,-001.000,+00.2000,+00.0100,+00.4000,"
+                f"+00.100,-00.050,-09.790,+00.000100,-00.000200,+00.003500"
+            )
             ins.write(f"{t + 0.004:.6f} {nmea(body).hex()}\n")  # received 4 ms after the sample
     with open(out / "usbl.000.chunks", "w") as usbl:
         for k in range(10):
