@@ -114,6 +114,9 @@ class SensorPlayer:
         self.dropped = 0
         self._rng = random.Random(5)
         self._threads: list[threading.Thread] = []
+        #: (wall monotonic time, session time, loop) of INS writes, every half second: what
+        #: maps the service's times of validity back onto the session's truth.
+        self.timeline: list[tuple[float, float, int]] = []
 
     def _write(self, name: str, data: bytes) -> None:
         with self.locks[name]:
@@ -130,9 +133,12 @@ class SensorPlayer:
         offset = 0.0
         t0 = time.monotonic()
         i = 0
+        loop = 0
+        next_mark = 0.0
         while not self.stop.is_set():
             if i == len(recs):
                 i = 0
+                loop += 1
                 offset += span + 0.05  # loop: the session again, continuing the timeline
             now = time.monotonic() - t0 - offset
             due = recs[i].t_host_s - first
@@ -156,6 +162,10 @@ class SensorPlayer:
                 self.sent[r.source] += 1
             if ins:
                 self._write("ins", bytes(ins))
+                wall = time.monotonic()
+                if wall >= next_mark:
+                    next_mark = wall + 0.5
+                    self.timeline.append((wall, recs[i - 1].t_host_s, loop))
             if dvl:
                 self._write("dvl", bytes(dvl))
 
@@ -187,7 +197,7 @@ class SensorPlayer:
         self.udp.close()
 
 
-def _config(tmp: Path, links: dict[str, Path], usbl_port: int, ap_port: int) -> Path:
+def _config(tmp: Path, links: dict[str, Path], usbl_port: int, ap_port: int, session: Path) -> Path:
     aux = ""
     if "aux" in links:
         aux = (
@@ -206,9 +216,10 @@ transport = {{ type = "can", interface = "slcan", channel = "{links["dvl"]}", sl
 [sources.usbl]
 codec = "usbl"
 transport = {{ type = "udp", host = "127.0.0.1", port = {usbl_port} }}
+extra = {{ lever_arm_body_m = {_usbl_lever(session)} }}
 {aux}
-[engine]
-alpha = 0.8
+[origin]
+{_origin(session)}
 [mavlink]
 connection = "udpout:127.0.0.1:{ap_port}"
 outputs = ["gps_input", "vision_position_estimate"]
@@ -243,7 +254,7 @@ class Run:
         usbl_port = _free_udp_port()
         self.ap = BenchAutopilot()
         self.player = SensorPlayer(session, links, usbl_port, **player_kw)
-        cfg = _config(tmp, links, usbl_port, self.ap.port)
+        cfg = _config(tmp, links, usbl_port, self.ap.port, session)
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "companion", "run", "--config", str(cfg)],
             stderr=open(tmp / "stderr.log", "w"),  # noqa: SIM115 (closed with the process)
@@ -277,6 +288,64 @@ class Run:
         self.player.close()
         self.ap.close()
         return rc
+
+
+def _usbl_lever(session: Path) -> str:
+    """The simulated USBL transponder's lever arm, as the install would configure it."""
+    sim = json.loads((session / "sim.json").read_text())
+    return json.dumps(sim["config"]["usbl"]["transponder_lever_arm_m"])
+
+
+def _origin(session: Path) -> str:
+    """The simulation's origin as ``[origin]`` keys (so the service's local frame is known)."""
+    c = json.loads((session / "sim.json").read_text())["config"]
+    return (
+        f"latitude_deg = {c['origin_latitude_deg']}\nlongitude_deg = {c['origin_longitude_deg']}"
+        f"\naltitude_m = {c['origin_altitude_m']}"
+    )
+
+
+#: Solutions in the first seconds of each pass over the looped session are not scored: the
+#: loop jumps the vehicle back to the start, and the estimator must reacquire.
+REACQUIRE_S = 30.0
+
+
+def position_error(run: Run, session: Path) -> dict[str, Any]:
+    """The service's estimates (its field log's ``estimates.csv``) against the simulator's
+    truth: each estimate's time of validity is mapped back to session time through the
+    player's timeline; the first :data:`REACQUIRE_S` of every pass are left out."""
+    import numpy as np
+
+    from drivers.geodesy import GeoPoint, LocalFrame
+
+    files = sorted((run.tmp / "logs").glob("*/estimates.csv"))
+    tl = run.player.timeline
+    if not files or len(tl) < 2:
+        return {"error": "no estimates.csv or no timeline"}
+    est = np.genfromtxt(files[-1], delimiter=",", names=True, usecols=(0, 1, 2))
+    tr = np.genfromtxt(session / "truth.csv", delimiter=",", names=True)
+    c = json.loads((session / "sim.json").read_text())["config"]
+    frame = LocalFrame(GeoPoint(c["origin_latitude_deg"], c["origin_longitude_deg"]))
+    truth = np.array([frame.to_local(a, b) for a, b in zip(tr["latitude_deg"], tr["longitude_deg"], strict=True)])  # fmt: skip
+    wall = np.array([w for w, _, _ in tl])
+    k = np.clip(np.searchsorted(wall, est["t_valid_s"], side="right") - 1, 0, len(tl) - 1)
+    sess = np.array([tl[j][1] for j in k]) + (est["t_valid_s"] - wall[k])
+    loops = np.array([tl[j][2] for j in k])
+    first = {lp: min(s for w, s, lq in tl if lq == lp) for lp in set(loops.tolist())}
+    keep = np.array([s - first[lp] >= REACQUIRE_S for s, lp in zip(sess, loops, strict=True)])
+    keep &= (sess >= tr["t_host_s"][0]) & (sess <= tr["t_host_s"][-1])
+    if not keep.any():
+        return {"error": "no estimate to score"}
+    rn = np.interp(sess[keep], tr["t_host_s"], truth[:, 0])
+    re_ = np.interp(sess[keep], tr["t_host_s"], truth[:, 1])
+    err = np.hypot(est["north_m"][keep] - rn, est["east_m"][keep] - re_)
+    return {
+        "n": int(err.size),
+        "passes": len(first),
+        "rmse_m": float(np.sqrt(np.mean(err**2))),
+        "p95_m": float(np.percentile(err, 95)),
+        "max_m": float(err.max()),
+    }
 
 
 def soak(tmp: Path, minutes: float) -> dict[str, Any]:
@@ -323,6 +392,18 @@ def soak(tmp: Path, minutes: float) -> dict[str, Any]:
     vpe = run.ap.counts["VISION_POSITION_ESTIMATE"]
     gps = run.ap.counts["GPS_INPUT"]
     rc = run.close()
+    pos = position_error(run, session)
+    print(
+        "position error of what the service sent against the simulator's truth "
+        f"({RATE_HZ:g} Hz INS/DVL, first {REACQUIRE_S:g} s of each pass left out): "
+        + (
+            f"RMSE {pos['rmse_m']:.3f} m, p95 {pos['p95_m']:.3f} m, max {pos['max_m']:.2f} m "
+            f"over {pos['n']} solutions, {pos['passes']} pass(es)"
+            if "rmse_m" in pos
+            else pos["error"]
+        ),
+        flush=True,
+    )
     warm = [rss for el, rss, _ in samples if el >= 60.0]
     tr = final.get("transports", {})
     return {
@@ -345,6 +426,7 @@ def soak(tmp: Path, minutes: float) -> dict[str, Any]:
         "gps_input": gps,
         "latency_ms": final.get("latency_ms"),
         "logging": final.get("logging", {}).get("state"),
+        "position_error": pos,
         "exit_code": rc,
     }
 

@@ -1,16 +1,20 @@
-"""The running service: per-tick latency and resident memory, against the issue's targets.
+"""The running service: per-tick latency and resident memory, against the issues' targets.
 
-Run:  .venv/bin/python bench/bench_service.py [--seconds 30]
+Run:  .venv/bin/python bench/bench_service.py [--seconds 30] [--estimators fusion ekf fixed_lag]
 
-For each engine (dead reckoning, and BSsMSLNN trained here on a separate simulated session):
-start ``companion run`` as its own process, exactly as systemd would; play a simulated
+For each online estimator (``[engine] estimator``: the fusion engine, the EKF, the GTSAM
+fixed-lag smoother, each at its bundled parameters over dead reckoning) and for the fusion
+engine over a BSsMSLNN trained here on a separate simulated session: start ``companion run``
+as its own process, exactly as systemd would; play a simulated
 session into it in real time with ``companion play`` machinery (INS on a pty, DVL as SLCAN
 over a pty, USBL over UDP on 127.0.0.1); a bench autopilot listens for its MAVLink. Then read
 the service's own status file (latency from the reception of the record that produced a
 solution to the MAVLink bytes written: p50 / p99) and its memory from /proc (VmHWM = peak RSS).
 
-Targets (issue 5): p99 <= 2 ms with BSsMSLNN, RSS <= 150 MB; the sample interval is 50 ms
-and the paper's inference times are 1.1 - 2.3 ms.
+Targets: p99 <= 2 ms with BSsMSLNN, RSS <= 150 MB (the sample interval is 50 ms and the
+paper's inference times are 1.1 - 2.3 ms); the fixed-lag smoother p99 <= 5 ms on an idle
+machine (the rates issue). The load average is printed: on a loaded machine the figures mean
+little.
 """
 
 from __future__ import annotations
@@ -61,7 +65,9 @@ def _train_bsmslnn(tmp: Path) -> Path:
 STARTUP_S = 30.0
 
 
-def run_one(tmp: Path, session: Path, model: str, seconds: float) -> dict[str, float]:
+def run_one(
+    tmp: Path, session: Path, model: str, seconds: float, estimator: str = "fusion"
+) -> dict[str, float]:
     import socket
 
     from companion.mavlink.bench_autopilot import BenchAutopilot
@@ -86,8 +92,8 @@ transport = {{ type = "can", interface = "slcan", channel = "{dvl_link}" }}
 codec = "usbl"
 transport = {{ type = "udp", host = "127.0.0.1", port = {usbl_port} }}
 [engine]
+estimator = "{estimator}"
 model = "{model}"
-alpha = 0.8
 [mavlink]
 connection = "udpout:127.0.0.1:{ap.port}"
 outputs = ["gps_input", "vision_position_estimate"]
@@ -166,7 +172,15 @@ dir = "{tmp / "logs"}"
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=30.0, help="real-time seconds per engine")
+    ap.add_argument(
+        "--estimators",
+        nargs="+",
+        default=["fusion", "ekf", "fixed_lag"],
+        help="online estimators over dead reckoning (the BSsMSLNN row is the fusion engine's)",
+    )
+    ap.add_argument("--no-bsmslnn", action="store_true", help="skip the BSsMSLNN row")
     args = ap.parse_args()
+    import os
     from companion.sim.session_out import write_session
     from companion.sim.simulator import SimConfig, simulate
 
@@ -177,23 +191,30 @@ def main() -> None:
             simulate(SimConfig(scenario="s1", duration_s=args.seconds + STARTUP_S + 20, seed=5)),
             session,
         )
-        print("training a BSsMSLNN for the benchmark (60 iterations)...", flush=True)
-        bsm = _train_bsmslnn(tmp)
+        runs = [(f"{e} (DR)", "dead_reckoning", e) for e in args.estimators]
+        if not args.no_bsmslnn:
+            print("training a BSsMSLNN for the benchmark (60 iterations)...", flush=True)
+            runs.append(("fusion (BSsMSLNN)", str(_train_bsmslnn(tmp)), "fusion"))
+        print(f"load average {os.getloadavg()[0]:.2f} at the start")
         print(
-            f"{'engine':<16}{'p50 ms':>8}{'p99 ms':>8}{'max ms':>8}{'n':>6}{'RSS MiB':>9}"
+            f"{'engine':<20}{'p50 ms':>8}{'p99 ms':>8}{'max ms':>8}{'n':>6}{'RSS MiB':>9}"
             f"{'peak MiB':>9}{'steps':>7}{'GPS_INPUT':>10}{'VPE':>6}"
         )
-        for name, model in (("dead_reckoning", "dead_reckoning"), ("bsmslnn", str(bsm))):
-            sub = tmp / name
+        for name, model, estimator in runs:
+            sub = tmp / name.replace(" ", "_").replace("(", "").replace(")", "")
             sub.mkdir()
-            r = run_one(sub, session, model, args.seconds)
+            r = run_one(sub, session, model, args.seconds, estimator)
             print(
-                f"{name:<16}{r['p50_ms']:>8.2f}{r['p99_ms']:>8.2f}{r['max_ms']:>8.2f}"
+                f"{name:<20}{r['p50_ms']:>8.2f}{r['p99_ms']:>8.2f}{r['max_ms']:>8.2f}"
                 f"{r['n']:>6}{r['rss_mib']:>9.1f}{r['peak_rss_mib']:>9.1f}{r['steps']:>7}"
                 f"{r['gps_input']:>10}{r['vpe']:>6}",
                 flush=True,
             )
-        print("targets: p99 <= 2 ms with BSsMSLNN (50 ms sample interval), RSS <= 150 MB")
+        print(f"load average {os.getloadavg()[0]:.2f} at the end")
+        print(
+            "targets: p99 <= 2 ms with BSsMSLNN (50 ms sample interval), RSS <= 150 MB; "
+            "fixed_lag p99 <= 5 ms on an idle machine"
+        )
 
 
 if __name__ == "__main__":

@@ -59,7 +59,7 @@ def main(argv: list[str] | None = None) -> int:
     audit = report["audit"]
     dataset = report["dataset"]
     where = {
-        "report": str(Path(args.report).resolve()),
+        "report": args.report,
         "created_utc": report["created_utc"],
         "data_set": {k: dataset.get(k) for k in ("preset", "base_seed", "path", "small")},
         "evaluate": report.get("command"),

@@ -44,6 +44,7 @@ BENCHES: tuple[Bench, ...] = (
     Bench("bench_service.py", ("--seconds", "3")),
     Bench("bench_gtsam.py", ("--repeat", "1")),
     Bench("bench_ardusub_output.py", ("--duration", "30")),
+    Bench("bench_rates.py", ("--quick",)),
     Bench("smooth_vs_online.py", ()),
     Bench("bench_residual_train.py", ("--hours", "0.1", "--duration-s", "60", "--smoke")),
     Bench(
