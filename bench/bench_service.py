@@ -181,6 +181,7 @@ def main() -> None:
     ap.add_argument("--no-bsmslnn", action="store_true", help="skip the BSsMSLNN row")
     args = ap.parse_args()
     import os
+
     from companion.sim.session_out import write_session
     from companion.sim.simulator import SimConfig, simulate
 
