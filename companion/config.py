@@ -606,11 +606,17 @@ def _engine(t: Mapping[str, Any], base: Path) -> EngineConfig:
     fusion = cfg.fusion
     if fusion not in (BUNDLED_CHOICE, NO_CALIBRATION):
         fusion = _path_relative_to(base, fusion)
-    files = {
-        k: v if v == BUNDLED_CHOICE else _path_relative_to(base, v)
-        for k, v in (("ekf_params", cfg.ekf_params), ("smoother_params", cfg.smoother_params))
-    }
-    return dataclasses.replace(cfg, model=model, fusion=fusion, options=options, **files)
+    def file_of(v: str) -> str:
+        return v if v == BUNDLED_CHOICE else _path_relative_to(base, v)
+
+    return dataclasses.replace(
+        cfg,
+        model=model,
+        fusion=fusion,
+        options=options,
+        ekf_params=file_of(cfg.ekf_params),
+        smoother_params=file_of(cfg.smoother_params),
+    )
 
 
 def load_config(

@@ -130,7 +130,11 @@ class PropagationModel(Protocol):
     kind: str
     feature_names: tuple[str, ...]
     window: int
-    rate_hz: float | None
+
+    @property
+    def rate_hz(self) -> float | None:
+        """The rate (Hz) the model was trained at; None when it has none."""
+        ...
 
     def predict(self, x: FloatArray, dt_s: FloatArray) -> Prediction:
         """Increments for the consecutive rows ``x`` (N, d) of ONE trajectory, row ``i`` over

@@ -81,11 +81,12 @@ def parse_rate(meta: Mapping[str, Any]) -> float:
     """The training rate of a model file's meta (``rate_hz``), :data:`LEGACY_RATE_HZ` when the
     file predates it. Raises EstimatorError on a value that is not a positive number."""
     value = meta.get("rate_hz", LEGACY_RATE_HZ)
-    if isinstance(value, bool | np.bool_) or not isinstance(value, numbers.Real) or not value > 0:
+    if isinstance(value, bool | np.bool_) or not isinstance(value, numbers.Real):
         raise EstimatorError(f"model file: rate_hz must be a positive number, got {value!r}")
-    if not math.isfinite(float(value)):
-        raise EstimatorError(f"model file: rate_hz must be finite, got {value!r}")
-    return float(value)
+    rate = float(value)
+    if not (math.isfinite(rate) and rate > 0):
+        raise EstimatorError(f"model file: rate_hz must be a positive number, got {value!r}")
+    return rate
 
 
 def check_rate(kind: str, trained_hz: float | None, has_memory: bool, rate_hz: float) -> None:
@@ -264,8 +265,14 @@ class TrainedRateStepper:
             outs.append(o)
             vars_.append(v)
         o = outs[0] if len(outs) == 1 else np.mean(outs, axis=0)
-        v0 = vars_[0]
-        v = v0 if len(vars_) == 1 or v0 is None else np.mean(vars_, axis=0)
+        given = [v for v in vars_ if v is not None]
+        v = (
+            None
+            if len(given) < len(vars_)
+            else given[0]
+            if len(given) == 1
+            else np.mean(given, axis=0)
+        )
         if self._clock is not None:
             self._last, self._last_var = o, v
         return o, v
