@@ -606,6 +606,7 @@ def _engine(t: Mapping[str, Any], base: Path) -> EngineConfig:
     fusion = cfg.fusion
     if fusion not in (BUNDLED_CHOICE, NO_CALIBRATION):
         fusion = _path_relative_to(base, fusion)
+
     def file_of(v: str) -> str:
         return v if v == BUNDLED_CHOICE else _path_relative_to(base, v)
 

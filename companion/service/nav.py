@@ -112,7 +112,8 @@ class NavCore:
         self.options = options or FusionOptions()
         self.settings = settings or NavSettings()
         self.spec = spec or EstimatorSpec("fusion", model, self.params, self.options)
-        self._make: EstimatorFactory = make_factory(self.spec)
+        #: The factory of the configured estimator (called at the first fix).
+        self.make_estimator: EstimatorFactory = make_factory(self.spec)
         self.builder = RowBuilder(
             depth_aware=DEPTH_FEATURE in model.feature_names, dvl_hold_s=self.settings.dvl_hold_s
         )
@@ -155,7 +156,7 @@ class NavCore:
 
     def _start(self, fix: UsblFix | SonarFix, t_s: float) -> None:
         assert fix.north_m is not None and fix.east_m is not None
-        self.engine = self._make((fix.north_m, fix.east_m), fix_variance_m2(fix), t_s)
+        self.engine = self.make_estimator((fix.north_m, fix.east_m), fix_variance_m2(fix), t_s)
 
     def _rate_ok(self) -> bool:
         """Check the measured INS rate against the model once, before the first start."""
