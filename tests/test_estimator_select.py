@@ -53,7 +53,7 @@ def test_every_estimator_implements_the_protocol(name: str) -> None:
     make = nav.make_estimator  # the factory the navigation core calls at the first fix
     est = make((0.0, 0.0), 0.5, 100.0)
     assert isinstance(est, OnlineEstimator) and est.name == name
-    for k in range(40):
+    for _ in range(40):
         e = est.step(_row(), 0.05)
     assert e.north_m == pytest.approx(2.0, abs=0.3)  # 1 m/s north for 2 s
     d = est.fix(FixKind.USBL, (2.1, 0.0), 0.25, valid_time_s=100.0 + 1.9)
@@ -86,7 +86,7 @@ def test_config_key_is_checked_and_located(tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match=r"bridge.toml:\d+: engine.estimator"):
         load_config(_write(tmp_path, GOOD + '[engine]\nestimator = "kalman"\n'), env={})
     bad = GOOD + '[engine]\nestimator = "ekf"\nekf_params = "missing.json"\n'
-    with pytest.raises(ConfigError, match="engine.ekf_params: no parameter file"):
+    with pytest.raises(ConfigError, match=r"engine\.ekf_params: no parameter file"):
         resolve_engine(load_config(_write(tmp_path, bad), env={}).engine)
     # A file named but not needed by the chosen estimator is not read.
     fine = GOOD + '[engine]\nestimator = "fusion"\nekf_params = "missing.json"\n'
