@@ -5,8 +5,8 @@ Run:  .venv/bin/python bench/bench_rates.py [--ins 10 20 50 100 200] [--dvl 1 5 
       [--out JSON] [--quick]
 
 For each (INS, DVL) rate the dive (the same vehicle, track and sensor errors: the simulator
-draws the slow errors on a fixed time grid, so only the output rates change) is written as a
-recorded session with ``companion simulate``'s own code, then replayed through the path of
+draws the slow errors on a fixed time grid, so only the output rates change; the INS on a
+921600 Bd link, which carries 200 Hz) is written as a recorded session with ``companion simulate``'s own code, then replayed through the path of
 ``companion replay --csv`` (drivers, clock, row builder, estimator, continuous output;
 :func:`companion.service.track_score.score_session`) with each estimator at its bundled
 parameters. Printed per cell: the RMSE and max horizontal error of the solutions against the
@@ -40,7 +40,8 @@ def _session(tmp: Path, args: argparse.Namespace, ins_hz: float, dvl_hz: float) 
 
     cfg = with_overrides(
         SimConfig(scenario=args.scenario, depth_m=0.3, duration_s=args.duration, seed=args.seed),
-        {"ins.rate_hz": ins_hz, "dvl.rate_hz": dvl_hz},
+        # 921600 Bd: what a unit streaming 100-200 Hz is set to (115200 cannot carry it).
+        {"ins.rate_hz": ins_hz, "ins.baudrate": 921600, "dvl.rate_hz": dvl_hz},
     )
     return write_session(simulate(cfg), tmp / f"ins{ins_hz:g}_dvl{dvl_hz:g}")
 

@@ -42,8 +42,9 @@ from companion.mavlink.config import MavlinkConfig
 from drivers.clock import ClockConfig
 from drivers.codecs.registry import codec_info, make_codec
 from drivers.errors import ConfigError, SessionError
+from drivers.frontend import LEVER_ARM_KEYS, lever_arm_of
 from drivers.geodesy import GeoPoint
-from drivers.options import opt, parse_table, parse_text, scalar_fields
+from drivers.options import check_field, opt, parse_table, parse_text, scalar_fields
 from drivers.source import NAME_RE, SourceSpec
 from drivers.transports.registry import parse_transport
 
@@ -382,6 +383,23 @@ def resolve_engine(cfg: EngineConfig) -> EngineSetup:
         params = FusionParams(weights["alpha"], weights["beta"])
     except ConfigError as e:
         raise ConfigError(f"engine: {e}") from None
+    if estimator != "fusion" and (cfg.options or cfg.alpha is not None or cfg.beta is not None):
+        unused = [*(k for k in ("alpha", "beta") if given[k] is not None), *cfg.options]
+        notes.append(
+            f"{', '.join('engine.' + k for k in unused)} apply to the fusion engine only: "
+            f"the {estimator} estimator does not use them"
+        )
+    if (
+        estimator == "fusion"
+        and model != BUNDLED.model
+        and fusion is not None
+        and _same_file(fusion, BUNDLED.fusion)
+    ):
+        notes.append(
+            f"engine.model {Path(model).name if model != DEAD_RECKONING else model} runs with "
+            f"the bundled calibration, fitted for {BUNDLED.model}: calibrate it "
+            "(companion calibrate --model ...) and give engine.fusion"
+        )
     if options.adaptive_alpha and cfg.alpha is not None:
         notes.append(
             f"engine.alpha = {cfg.alpha:g} is not used: the weight is adaptive "
@@ -477,8 +495,11 @@ class _Located:
 def _env_for(section: str, classes: tuple[type, ...], env: Mapping[str, str]) -> dict[str, Any]:
     """``COMPANION_<SECTION>_<KEY>`` values of one section, parsed by the field's type."""
     fields: dict[str, Any] = {}
+    owner: dict[str, type] = {}
     for cls in classes:
-        fields.update(scalar_fields(cls))
+        for k, tp in scalar_fields(cls).items():
+            fields[k] = tp
+            owner.setdefault(k, cls)
     prefix = f"COMPANION_{section.upper()}_"
     out: dict[str, Any] = {}
     for var, text in env.items():
@@ -490,7 +511,9 @@ def _env_for(section: str, classes: tuple[type, ...], env: Mapping[str, str]) ->
                 f"environment: {var}: unknown setting; known: "
                 + ", ".join(f"{prefix}{k.upper()}" for k in sorted(fields))
             )
-        out[key] = parse_text(f"environment: {var}", text, fields[key])
+        value = parse_text(f"environment: {var}", text, fields[key])
+        # Its range and choices, checked here so that the error names the variable.
+        out[key] = check_field(owner[key], key, value, f"environment: {var}")
     return out
 
 
@@ -573,6 +596,11 @@ def _source(name: str, table: Any, base: Path) -> SourceSpec | None:
     ):
         raise ConfigError(f"{prefix}.latency_s: must be a finite number >= 0, got {latency!r}")
     extra = dict(table.get("extra", {}))
+    try:
+        lever_arm_of(name, extra)
+    except ConfigError as e:
+        key = next(k for k in LEVER_ARM_KEYS if k in extra)
+        raise ConfigError(f"{prefix}.extra.{key}: {str(e).split(': ', 1)[-1]}") from None
     if "sonar_fix" in extra:
         from drivers.sonar import SonarFixConfig
 

@@ -94,6 +94,8 @@ _GEODETIC = (UsblFix, ReferenceFix)
 #: ``extra`` keys of a position source's lever arm (body frame: forward, right, down, metres);
 #: the second is the name older simulated sessions wrote for an RTK antenna.
 LEVER_ARM_KEYS = ("lever_arm_body_m", "antenna_lever_arm_body_m")
+#: A lever arm longer than this (m, any axis) is a unit or sign mistake, not a vehicle.
+MAX_LEVER_ARM_M = 100.0
 #: INS headings kept for the lever arm of late fixes (their time of validity), in seconds.
 HEADING_HISTORY_S = 10.0
 
@@ -114,6 +116,11 @@ def lever_arm_of(name: str, extra: Mapping[str, Any]) -> tuple[float, float] | N
     if len(arm) != 3 or not all(math.isfinite(v) for v in arm):
         raise ConfigError(
             f"source {name!r}: extra.{key} must be [forward_m, right_m, down_m], got {value!r}"
+        )
+    if any(abs(v) > MAX_LEVER_ARM_M for v in arm):
+        raise ConfigError(
+            f"source {name!r}: extra.{key} {arm} is beyond {MAX_LEVER_ARM_M:g} m of the vehicle: "
+            "give the arm in metres, forward/right/down of the reference point"
         )
     if arm[0] == 0.0 and arm[1] == 0.0:
         return None

@@ -200,6 +200,14 @@ def parse_table(cls: type[T], table: Mapping[str, Any], prefix: str) -> T:
         raise ConfigError(f"{prefix}: {e}") from None
 
 
+def check_field(cls: type, name: str, value: Any, key: str) -> Any:
+    """``value`` converted and checked as the field ``name`` of ``cls`` (its type, range and
+    choices), alone: a value from the environment is checked where it came from; ConfigError
+    naming ``key``."""
+    field = next(f for f in dataclasses.fields(cls) if f.name == name)  # type: ignore[arg-type]
+    return convert(key, value, _hints(cls)[name], _opt_of(field))
+
+
 def check_instance(obj: Any, prefix: str) -> None:
     """Check every field of a dataclass instance as :func:`parse_table` would (for a settings
     object built directly in code: a test, ``replay``); ConfigError naming ``prefix.key``."""

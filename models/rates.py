@@ -38,8 +38,11 @@ from models.base import FloatArray, Prediction
 
 IntArray = npt.NDArray[np.int64]
 
-#: Kernels with memory serve rates down to this fraction of their training rate.
+#: Kernels with memory serve rates down to this fraction of their training rate...
 MIN_RATE_RATIO = 0.5
+#: ... less this share (a measured rate wanders by oscillator ppm and jitter: 10 Hz for a 20 Hz
+#: model is half, even when it measures 9.998 Hz).
+RATE_TOLERANCE = 0.02
 #: A step longer than this many grid periods restarts the grid (a gap, not a rate).
 GAP_PERIODS = 10.0
 #: The training rate assumed for model files written before the rate was recorded (every
@@ -97,11 +100,11 @@ def check_rate(kind: str, trained_hz: float | None, has_memory: bool, rate_hz: f
     if trained_hz is None or not has_memory:
         return
     lowest = MIN_RATE_RATIO * trained_hz
-    if rate_hz < lowest * (1.0 - 1e-6):
+    if rate_hz < lowest * (1.0 - RATE_TOLERANCE):
         raise EstimatorError(
-            f"{kind} model was trained at {trained_hz:g} Hz and keeps a memory of its rows; "
-            f"inputs at {rate_hz:.3g} Hz are below the lowest rate it serves "
-            f"({lowest:g} Hz): train it on sessions recorded at this rate"
+            f"{kind} model was trained at {trained_hz:.4g} Hz and keeps a memory of its rows; "
+            f"inputs at {rate_hz:.4g} Hz are below the lowest rate it serves "
+            f"({lowest:.4g} Hz): train it on sessions recorded at this rate"
         )
 
 

@@ -49,9 +49,13 @@ def run_demo(out: Path, *, quiet: bool = False, estimator: str | None = None) ->
 
     ``estimator``: run this online estimator instead of the bundled engine's (with its bundled
     parameters; the environment's ``COMPANION_ENGINE_*`` apply as for ``run``)."""
+    from companion.config import engine_and_mavlink_without_file
     from companion.session.inspect import format_report, inspect_session
     from companion.sim.plot import plot_session
 
+    # The engine's settings first (COMPANION_ENGINE_*, --estimator): a mistake is one line
+    # before the dive is simulated.
+    engine_and_mavlink_without_file({"engine": {"estimator": estimator}} if estimator else {})
     session = out / "session"
     _fresh_dir(session)
     out.mkdir(parents=True, exist_ok=True)
@@ -59,7 +63,7 @@ def run_demo(out: Path, *, quiet: bool = False, estimator: str | None = None) ->
     write_demo_session(session)
     t_sim = time.perf_counter() - t0
     print(
-        f"1/3 simulated a {DEMO_DURATION_S:.0f} s dive (scenario {DEMO_SCENARIO}, "
+        f"1/4 simulated a {DEMO_DURATION_S:.0f} s dive (scenario {DEMO_SCENARIO}, "
         f"{DEMO_DEPTH_M} m) as a recorded session in {t_sim:.1f} s -> {session}"
     )
 
@@ -67,7 +71,7 @@ def run_demo(out: Path, *, quiet: bool = False, estimator: str | None = None) ->
     rep = inspect_session(session)
     t_rep = time.perf_counter() - t0
     print(
-        f"2/3 replayed it through the drivers and clock in {t_rep:.1f} s "
+        f"2/4 replayed it through the drivers and clock in {t_rep:.1f} s "
         f"({rep['duration_s'] / t_rep:.0f}x real time); what every sensor delivered:"
     )
     print(format_report(rep))
@@ -94,7 +98,8 @@ def run_demo(out: Path, *, quiet: bool = False, estimator: str | None = None) ->
     )
     if not quiet:
         print(
-            f"\nnext: companion inspect {session} --json | companion replay {session} --dump frames.jsonl"
+            f"\nnext: companion inspect {session} --json; "
+            f"companion replay {session} --dump frames.jsonl --csv track.csv"
         )
     return 0
 

@@ -187,6 +187,9 @@ def _track_outputs(args: argparse.Namespace, tlog_dir: str | None = None) -> Non
 
 
 def run_replay(args: argparse.Namespace) -> int:
+    # Settings first (the config, COMPANION_ENGINE_* / COMPANION_MAVLINK_*, the options): a
+    # mistake there is one line before any work, not after the whole session was decoded.
+    _replay_settings(args)
     if args.mavlink:
         rc = _replay_mavlink(args)
         _track_outputs(args)
@@ -242,6 +245,15 @@ def run_export(args: argparse.Namespace) -> int:
 
 
 def _replay_settings(args: argparse.Namespace) -> tuple[Any, Any]:
+    cached = getattr(args, "_settings", None)
+    if cached is not None:
+        return cached  # type: ignore[no-any-return]
+    settings = _read_replay_settings(args)
+    args._settings = settings
+    return settings
+
+
+def _read_replay_settings(args: argparse.Namespace) -> tuple[Any, Any]:
     """The engine settings and MAVLink config of a replay: ``--config``'s ``[engine]`` and
     ``[mavlink]`` (with its environment overrides, as ``run`` reads them), then ``--model``,
     ``--fusion``, ``--mavlink`` and ``--outputs`` over them. Without ``--config``: the bundled

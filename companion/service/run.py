@@ -46,7 +46,7 @@ from companion.session.acquire import Acquisition
 from companion.session.format import SessionReader, SessionWriter
 from companion.session.record import open_transports, session_writer
 from companion.session.replay import SessionTransport, frontend_for
-from drivers.errors import ConfigError
+from drivers.errors import ConfigError, EstimatorError
 from drivers.frontend import Frontend
 
 log = logging.getLogger(__name__)
@@ -105,7 +105,10 @@ def run_service(
     stop = stop or threading.Event()
     notifier = notifier or Notifier.from_env()
     pinger = WatchdogPinger(notifier, clock=clock)
-    engine = load_engine(cfg.engine)
+    try:
+        engine = load_engine(cfg.engine)
+    except ConfigError as e:  # a missing parameter file: located in the config like the rest
+        raise cfg.error(e) from None
     anchor = (time.time(), clock())
     _check_status_file(cfg)
     status_writer = StatusFileWriter(cfg.service.status_file) if cfg.service.status_file else None
@@ -331,7 +334,11 @@ def replay_to_mavlink(
     if on_ready is not None:
         on_ready(bridge)
     try:
-        while not acq.finished and not (stop is not None and stop.is_set()):
+        while (
+            not acq.finished
+            and not (stop is not None and stop.is_set())
+            and bridge.nav.rate_error is None
+        ):
             recs = acq.poll(POLL_S)
             if not recs:
                 adapter.poll(0.0)  # a paced replay waits for its next record: serve the link
@@ -353,6 +360,7 @@ def replay_to_mavlink(
     finally:
         acq.stop()
         adapter.close()
+    _raise_rate_error(bridge, session)
     return bridge
 
 
@@ -403,14 +411,22 @@ def replay_bridge(
         on_ready(bridge)
     acq = Acquisition([SessionTransport(reader)], threaded=False)
     try:
-        while not acq.finished:
+        while not acq.finished and bridge.nav.rate_error is None:
             for rec in acq.poll(POLL_S):
                 t_now[0] = rec.t_host_s
                 bridge.push(rec)
         bridge.finish(t_now[0])
     finally:
         acq.stop()
+    _raise_rate_error(bridge, session)
     return bridge
+
+
+def _raise_rate_error(bridge: Bridge, session: str | Path) -> None:
+    """A replay whose model cannot serve the session's INS rate is an error (exit 2), not a
+    replay that quietly produced nothing."""
+    if bridge.nav.rate_error is not None:
+        raise EstimatorError(f"{session}: {bridge.nav.rate_error}")
 
 
 def replay_track(

@@ -87,6 +87,14 @@ class InsConfig:
             raise ValueError("ins: rate_hz and baudrate must be > 0")
         if self.checksum not in ("xor", "crc16", "none"):
             raise ValueError(f"ins: checksum must be xor, crc16 or none, got {self.checksum!r}")
+        need = self.rate_hz * VNYMR_LINE_BYTES * 10 / SERIAL_MAX_LOAD
+        if need > self.baudrate:
+            # A real unit set like this queues its output: the frames arrive later and later.
+            raise ValueError(
+                f"ins: {self.rate_hz:g} Hz of $VNYMR (~{VNYMR_LINE_BYTES} bytes each) needs at "
+                f"least {need:.0f} Bd on the serial link, {self.baudrate} is set: give "
+                "ins.baudrate (230400, 460800 or 921600, as the unit is configured)"
+            )
 
     def gyro_white_sigma_radps(self) -> float:
         """Per-sample white-noise std: noise density x sqrt(output rate)."""
@@ -116,6 +124,12 @@ def slow_process(
     grid = np.arange(0.0, t_end_s + 2 * SLOW_GRID_S, SLOW_GRID_S)
     g = gauss_markov(rng, grid.size, SLOW_GRID_S, sigma, tau_s, dims)
     return np.stack([np.interp(t_s, grid, g[:, d]) for d in range(dims)], axis=1)
+
+
+#: Bytes of one simulated ``$VNYMR`` line (with a CRC-16) and the share of a serial link's
+#: capacity it may use (start + 8 data + stop bits: 10 bits a byte).
+VNYMR_LINE_BYTES = 126
+SERIAL_MAX_LOAD = 0.9
 
 
 @dataclass(frozen=True)

@@ -98,33 +98,58 @@ class SimConfig:
 def with_overrides(cfg: SimConfig, overrides: dict[str, Any]) -> SimConfig:
     """A copy of ``cfg`` with dotted keys replaced (``{"dvl.noise_rel": 0.01}``).
 
-    Raises ConfigError naming an unknown key.
+    The keys of one group are replaced together, so settings that are only valid together
+    (``ins.rate_hz`` with the ``ins.baudrate`` that carries it) may be given in any order.
+    Raises ConfigError naming an unknown key or the settings a group refuses.
     """
+    tree: dict[str, Any] = {}
     for key, value in overrides.items():
+        node = tree
         parts = key.split(".")
-        cfg = _replace_path(cfg, parts, value, key)
-    return cfg
-
-
-def _replace_path(obj: Any, parts: list[str], value: Any, key: str) -> Any:
-    names = {f.name: f for f in dataclasses.fields(obj)}
-    if parts[0] not in names:
-        raise ConfigError(
-            f"simulate: unknown setting {key!r} (no {parts[0]!r} in {type(obj).__name__})"
-        )
-    current = getattr(obj, parts[0])
-    if len(parts) == 1:
-        if dataclasses.is_dataclass(current):
+        for p in parts[:-1]:
+            sub = node.setdefault(p, {})
+            if not isinstance(sub, dict):
+                raise ConfigError(f"simulate: setting {key!r}: {p!r} is a value, not a group")
+            node = sub
+        if isinstance(node.get(parts[-1]), dict):
             raise ConfigError(f"simulate: setting {key!r} is a group; name one of its fields")
-        if isinstance(current, tuple):
-            value = tuple(value)
-        try:
-            return dataclasses.replace(obj, **{parts[0]: value})
-        except (TypeError, ValueError) as e:
-            raise ConfigError(f"simulate: setting {key!r}: {e}") from None
-    if not dataclasses.is_dataclass(current):
-        raise ConfigError(f"simulate: setting {key!r}: {parts[0]!r} has no fields")
-    return dataclasses.replace(obj, **{parts[0]: _replace_path(current, parts[1:], value, key)})
+        node[parts[-1]] = _Leaf(key, value)
+    result: SimConfig = _apply(cfg, tree)
+    return result
+
+
+@dataclass(frozen=True)
+class _Leaf:
+    key: str
+    value: Any
+
+
+def _apply(obj: Any, tree: dict[str, Any]) -> Any:
+    names = {f.name for f in dataclasses.fields(obj)}
+    changes: dict[str, Any] = {}
+    keys: list[str] = []
+    for name, sub in tree.items():
+        key = sub.key if isinstance(sub, _Leaf) else f"{name}.*"
+        if name not in names:
+            raise ConfigError(
+                f"simulate: unknown setting {key!r} (no {name!r} in {type(obj).__name__})"
+            )
+        current = getattr(obj, name)
+        if isinstance(sub, _Leaf):
+            if dataclasses.is_dataclass(current):
+                raise ConfigError(f"simulate: setting {key!r} is a group; name one of its fields")
+            value = tuple(sub.value) if isinstance(current, tuple) else sub.value
+            changes[name] = value
+            keys.append(sub.key)
+        else:
+            if not dataclasses.is_dataclass(current):
+                raise ConfigError(f"simulate: setting {key!r}: {name!r} has no fields")
+            changes[name] = _apply(current, sub)
+    try:
+        return dataclasses.replace(obj, **changes)
+    except (TypeError, ValueError) as e:
+        which = ", ".join(repr(k) for k in keys) or type(obj).__name__
+        raise ConfigError(f"simulate: setting {which}: {e}") from None
 
 
 @dataclass(frozen=True)
