@@ -8,8 +8,8 @@ nothing is asserted about them). Without it, each runs with its defaults: those 
 figures docs/benchmarks.md quotes, and they want an idle machine (they print the load
 average they saw). A benchmark that fails makes the exit status 1; the others still run.
 Benchmarks that need a data set (``compare_smoothers.py``) get a small one simulated here.
-``fit_output_scale.py`` and ``fit_default_smoother.py`` are not benchmarks (they fit bundled
-parameter files on their own data sets) and are not run.
+``fit_output_scale.py``, ``fit_default_smoother.py`` and ``bundle_defaults.py`` are not
+benchmarks (they fit or copy bundled parameter files) and are not run.
 """
 
 from __future__ import annotations

@@ -15,7 +15,9 @@ The rules, all causal (nothing looks ahead, as online):
   measured specific force, gravity from the INS pitch and roll, and the body rates,
   ``dv/dt = f + g_b(pitch, roll) - b - omega x v``, where ``b`` (the accelerometer bias and
   the gravity a tilt error leaks) is learnt from how far the carried velocity was from each
-  new sample (``b += K (v_carried - v_new) / T_held``, :data:`AID_GAIN`). A DVL at the INS
+  new sample, ``b += (v_carried - v_new) / tau_b`` (:data:`AID_BIAS_TAU_S`: the estimate
+  follows a bias within ``tau_b`` seconds whatever the DVL rate, and the noise of one short
+  carry does not move it). A DVL at the INS
   rate gives every row its own sample and is unchanged; a 1 Hz DVL in waves gets the motion
   between its samples that a plain hold loses (on a simulated 1 Hz dive the pooled error of
   the fusion engine fell from 0.50 to 0.44 m). The **DVL hold**: a sample older than
@@ -47,8 +49,8 @@ DVL_HOLD_INTERVALS = 2.5
 DVL_HOLD_FLOOR_S = 1.0
 #: How many of the latest valid DVL intervals the measured rate is taken over.
 DVL_RATE_WINDOW = 32
-#: Gain of the aided hold's acceleration-bias estimate (per sample, on the carried drift).
-AID_GAIN = 0.5
+#: Time constant (s) of the aided hold's acceleration-bias estimate.
+AID_BIAS_TAU_S = 5.0
 #: The aided hold's bias estimate never exceeds this (m/s^2, per axis): a bias that large is a
 #: fault (a wrong mounting, a saturated sensor), not one to carry.
 AID_MAX_BIAS_MPS2 = 0.5
@@ -160,9 +162,10 @@ class RowBuilder:
             self._dvl_dt.append(frame.t_valid_s - held.t_valid_s)
         v = np.array(frame.velocity_body_mps, dtype=np.float64)
         if self._aid_v is not None and self._aid_held_s > 0:  # how far the carry drifted
-            drift = (self._aid_v - v) / self._aid_held_s
             self._aid_b = np.clip(
-                self._aid_b + AID_GAIN * drift, -AID_MAX_BIAS_MPS2, AID_MAX_BIAS_MPS2
+                self._aid_b + (self._aid_v - v) / AID_BIAS_TAU_S,
+                -AID_MAX_BIAS_MPS2,
+                AID_MAX_BIAS_MPS2,
             )
         self._aid_v = v
         self._aid_held_s = 0.0

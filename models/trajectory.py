@@ -1,4 +1,4 @@
-"""One run at the 20 Hz base rate as arrays: model inputs, reference track and fixes.
+"""One run as arrays, one row per INS frame (any rate): model inputs, reference track, fixes.
 
 The table every offline step works on (training labels, calibration, evaluation): built from a
 recorded session by :mod:`companion.research.table`, consumed by the models' training, by
@@ -31,14 +31,15 @@ def _frozen_array(a: object, shape: tuple[int | None, ...], what: str) -> FloatA
 
 @dataclass(frozen=True, eq=False)
 class Trajectory:
-    """One run at the 20 Hz base rate, N steps, in the local metric frame [north, east] (m).
+    """One run of N steps (one per INS frame), in the local metric frame [north, east] (m).
 
     ``x`` (N, d): model inputs, columns ``feature_names``. ``dt_s`` (N,): step durations.
     ``truth_ne`` (N, 2): reference (RTK) position after step i, NaN where missing; evaluation
     only. ``p0_ne`` (2,): position before step 0. ``usbl_ne``/``sonar_ne`` (N, 2): fix available
     at step i (NaN where none); ``usbl_var_m2``/``sonar_var_m2`` (N,): its per-axis variance (NaN
     where none or unknown). ``usbl_latency_s``/``sonar_latency_s`` (N,) or None: how long before
-    its arrival the fix was valid (for latency compensation; None = no latency information).
+    the row that blends it the fix was valid (``t_s[i] - latency`` is its time of validity;
+    None = no latency information).
     ``depth_m``: the run's nominal immersion depth (the per-row depth is the ``depth_m`` column
     of ``x`` when present). Arrays are stored as read-only float64 copies.
 
@@ -89,7 +90,7 @@ class Trajectory:
 
     @property
     def n_steps(self) -> int:
-        """Number of 20 Hz steps N."""
+        """Number of steps N."""
         return int(self.x.shape[0])
 
     @property
