@@ -204,7 +204,7 @@ def check_field(cls: type, name: str, value: Any, key: str) -> Any:
     """``value`` converted and checked as the field ``name`` of ``cls`` (its type, range and
     choices), alone: a value from the environment is checked where it came from; ConfigError
     naming ``key``."""
-    field = next(f for f in dataclasses.fields(cls) if f.name == name)  # type: ignore[arg-type]
+    field = next(f for f in dataclasses.fields(cls) if f.name == name)
     return convert(key, value, _hints(cls)[name], _opt_of(field))
 
 

@@ -247,7 +247,7 @@ def run_export(args: argparse.Namespace) -> int:
 def _replay_settings(args: argparse.Namespace) -> tuple[Any, Any]:
     cached = getattr(args, "_settings", None)
     if cached is not None:
-        return cached  # type: ignore[no-any-return]
+        return cached
     settings = _read_replay_settings(args)
     args._settings = settings
     return settings

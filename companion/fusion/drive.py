@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 import numpy as np
@@ -20,6 +21,36 @@ from calib.blend import FixKind
 from companion.fusion.protocol import EstimatorFactory
 from models.base import FloatArray
 from models.trajectory import Trajectory, has_fix
+
+#: The fixes of one kind in a trajectory: (kind, positions (N, 2), variances (N,), latencies
+#: (N,) or None, where one is present (N,)).
+FixArrays = tuple[FixKind, FloatArray, FloatArray, FloatArray | None, np.ndarray]
+
+
+def fix_arrays(traj: Trajectory) -> tuple[FixArrays, FixArrays]:
+    """The USBL and the sonar fixes of ``traj``, USBL first (the order the service offers the
+    fixes of one step in)."""
+    return (
+        (FixKind.USBL, traj.usbl_ne, traj.usbl_var_m2, traj.usbl_latency_s, has_fix(traj.usbl_ne)),
+        (
+            FixKind.SONAR,
+            traj.sonar_ne,
+            traj.sonar_var_m2,
+            traj.sonar_latency_s,
+            has_fix(traj.sonar_ne),
+        ),
+    )
+
+
+def fixes_at(
+    arrays: tuple[FixArrays, ...], i: int, t_s: float
+) -> Iterator[tuple[FixKind, FloatArray, float, float | None]]:
+    """The fixes that arrived at row ``i`` (ending at ``t_s``): kind, [north, east], per-axis
+    variance and time of validity (``t_s`` minus its latency; None when unknown)."""
+    for kind, ne, var, lat, present in arrays:
+        if present[i]:
+            latency = math.nan if lat is None else float(lat[i])
+            yield kind, ne[i], float(var[i]), t_s - latency if math.isfinite(latency) else None
 
 
 @dataclass(frozen=True)
@@ -44,16 +75,7 @@ def run_online(
     t = traj.t_s
     t0 = float(t[0] - traj.dt_s[0]) if n else 0.0
     est = make((float(traj.p0_ne[0]), float(traj.p0_ne[1])), start_var_m2, t0)
-    sources = (
-        (FixKind.USBL, traj.usbl_ne, traj.usbl_var_m2, traj.usbl_latency_s, has_fix(traj.usbl_ne)),
-        (
-            FixKind.SONAR,
-            traj.sonar_ne,
-            traj.sonar_var_m2,
-            traj.sonar_latency_s,
-            has_fix(traj.sonar_ne),
-        ),
-    )
+    sources = fix_arrays(traj)
     pos = np.empty((n, 2))
     cov = np.empty((n, 2, 2))
     tick = np.empty(n)
@@ -62,11 +84,8 @@ def run_online(
     for i in range(n):
         c0 = clock()
         est.step(x[i], float(dt[i]))
-        for kind, ne, var, lat, present in sources:
-            if present[i]:
-                latency = math.nan if lat is None else float(lat[i])
-                valid = float(t[i]) - latency if math.isfinite(latency) else None
-                est.fix(kind, ne[i], float(var[i]), valid_time_s=valid)
+        for kind, ne, var, valid in fixes_at(sources, i, float(t[i])):
+            est.fix(kind, ne, var, valid_time_s=valid)
         e = est.estimate
         tick[i] = clock() - c0
         pos[i] = (e.north_m, e.east_m)

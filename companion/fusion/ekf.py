@@ -513,6 +513,7 @@ def run_ekf_reference(traj: Trajectory | EkfInputs, params: EkfParams | None = N
     (:class:`companion.fusion.ekf_online.OnlineEkf`, :func:`predict` / :func:`update` with an
     explicit history): slow, clear, and the reference for :func:`run_ekf_batch`. Fixes are
     offered at their arrival step with their time of validity, USBL first."""
+    from companion.fusion.drive import fix_arrays, fixes_at
     from companion.fusion.ekf_online import OnlineEkf
 
     prm = params if params is not None else EkfParams()
@@ -523,21 +524,11 @@ def run_ekf_reference(traj: Trajectory | EkfInputs, params: EkfParams | None = N
     cov_out = np.empty((n, 2, 2))
     t = tr.t_s
     ekf = OnlineEkf(prm, tr.p0_ne, float(t[0] - tr.dt_s[0]) if n else 0.0, tr.feature_names)
-    sources = (
-        (FixKind.USBL, tr.usbl_ne, tr.usbl_var_m2, tr.usbl_latency_s, inp.has_usbl),
-        (FixKind.SONAR, tr.sonar_ne, tr.sonar_var_m2, tr.sonar_latency_s, inp.has_sonar),
-    )
+    sources = fix_arrays(tr)
     for i in range(n):
         ekf.step(tr.x[i], float(tr.dt_s[i]))
-        for kind, ne, var, lat, present in sources:
-            if present[i]:
-                latency = None if lat is None else float(lat[i])
-                valid = (
-                    float(t[i]) - latency
-                    if prm.latency_compensation and latency is not None and math.isfinite(latency)
-                    else None
-                )
-                ekf.fix(kind, ne[i], float(var[i]), valid_time_s=valid)
+        for kind, ne, var, valid in fixes_at(sources, i, float(t[i])):
+            ekf.fix(kind, ne, var, valid_time_s=valid)  # used only with latency compensation
         st = ekf.state
         states[i] = st.mean
         cov_out[i] = st.covariance[:2, :2]

@@ -42,6 +42,7 @@ from calib.blend import (
     innovation_d2,
 )
 from companion.fusion.delayed import DelayedFixBuffer
+from companion.fusion.drive import fix_arrays, fixes_at
 from companion.fusion.protocol import (
     Estimate,
     EstimateSource,
@@ -51,7 +52,7 @@ from companion.fusion.protocol import (
 )
 from drivers.errors import EstimatorError
 from models.base import FloatArray, Prediction, Stepper, as_prediction
-from models.trajectory import Trajectory, has_fix
+from models.trajectory import Trajectory
 
 __all__ = [
     "Estimate",
@@ -392,22 +393,11 @@ def replay_trajectory(
     engine = FusionEngine(ReplayStepper(pred), params, options, traj.p0_ne)
     t = traj.t_s
     out = np.empty((n, 6))
-    sources = (
-        (FixKind.USBL, traj.usbl_ne, traj.usbl_var_m2, traj.usbl_latency_s, has_fix(traj.usbl_ne)),
-        (
-            FixKind.SONAR,
-            traj.sonar_ne,
-            traj.sonar_var_m2,
-            traj.sonar_latency_s,
-            has_fix(traj.sonar_ne),
-        ),
-    )
+    sources = fix_arrays(traj)
     for i in range(n):
         engine._advance(traj.x[i], traj.dt_s[i])
-        for kind, ne, fvar, lat, present in sources:
-            if present[i]:
-                valid = None if lat is None or not math.isfinite(lat[i]) else float(t[i] - lat[i])
-                engine.fix(kind, ne[i], float(fvar[i]), valid_time_s=valid)
+        for kind, ne, fvar, valid in fixes_at(sources, i, float(t[i])):
+            engine.fix(kind, ne, fvar, valid_time_s=valid)
         rec = engine._current
         out[i] = (rec.n, rec.e, rec.var_n, rec.var_e, rec.alpha_n, rec.alpha_e)
     var = out[:, 2:4] * engine.options.output_var_scale
