@@ -67,7 +67,7 @@ def test_the_bias_is_learnt_from_each_sample() -> None:
     b.push(dvl(0.0, 1.0))
     drift = []
     t = 0.0
-    for s in range(1, 12):
+    for _sample in range(1, 12):
         peak = 0.0
         for _ in range(20):
             t += 0.05
