@@ -15,9 +15,11 @@ The rules, all causal (nothing looks ahead, as online):
   measured specific force, gravity from the INS pitch and roll, and the body rates,
   ``dv/dt = f + g_b(pitch, roll) - b - omega x v``, where ``b`` (the accelerometer bias and
   the gravity a tilt error leaks) is learnt from how far the carried velocity was from each
-  new sample, ``b += (v_carried - v_new) / tau_b`` (:data:`AID_BIAS_TAU_S`: the estimate
-  follows a bias within ``tau_b`` seconds whatever the DVL rate, and the noise of one short
-  carry does not move it). A DVL at the INS
+  new sample, ``b += min(1 / tau_b, K / T_held) (v_carried - v_new)`` (:data:`AID_BIAS_TAU_S`
+  0.2 s, :data:`AID_MAX_GAIN` ``K`` 0.5: a slow DVL's carries teach half of their drift rate
+  each, a fast DVL's short carries, whose drift is mostly the DVL's own noise, at most
+  ``1 / tau_b`` per second; what is learnt is mostly the gravity a tilt error leaks, which
+  changes with the vehicle's accelerations within seconds). A DVL at the INS
   rate gives every row its own sample and is unchanged; a 1 Hz DVL in waves gets the motion
   between its samples that a plain hold loses (on a simulated 1 Hz dive the pooled error of
   the fusion engine fell from 0.50 to 0.44 m). The **DVL hold**: a sample older than
@@ -49,8 +51,10 @@ DVL_HOLD_INTERVALS = 2.5
 DVL_HOLD_FLOOR_S = 1.0
 #: How many of the latest valid DVL intervals the measured rate is taken over.
 DVL_RATE_WINDOW = 32
-#: Time constant (s) of the aided hold's acceleration-bias estimate.
-AID_BIAS_TAU_S = 5.0
+#: Time constant (s) of the aided hold's acceleration-bias estimate, and the largest share of
+#: one carry's drift rate it takes in at a time.
+AID_BIAS_TAU_S = 0.2
+AID_MAX_GAIN = 0.5
 #: The aided hold's bias estimate never exceeds this (m/s^2, per axis): a bias that large is a
 #: fault (a wrong mounting, a saturated sensor), not one to carry.
 AID_MAX_BIAS_MPS2 = 0.5
@@ -162,8 +166,9 @@ class RowBuilder:
             self._dvl_dt.append(frame.t_valid_s - held.t_valid_s)
         v = np.array(frame.velocity_body_mps, dtype=np.float64)
         if self._aid_v is not None and self._aid_held_s > 0:  # how far the carry drifted
+            gain = min(1.0 / AID_BIAS_TAU_S, AID_MAX_GAIN / self._aid_held_s)
             self._aid_b = np.clip(
-                self._aid_b + (self._aid_v - v) / AID_BIAS_TAU_S,
+                self._aid_b + gain * (self._aid_v - v),
                 -AID_MAX_BIAS_MPS2,
                 AID_MAX_BIAS_MPS2,
             )

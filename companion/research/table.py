@@ -46,7 +46,7 @@ from models.features import fix_variance_m2
 from models.rows import Row, RowBuilder
 from models.trajectory import Trajectory
 
-TABLE_VERSION = 5
+TABLE_VERSION = 6
 #: A gap longer than this many median sample intervals is a gap (one lost sample is not).
 GAP_INTERVALS = 2.5
 
