@@ -97,7 +97,10 @@ class LocalFrame:
             )
         except ProjError as e:
             raise ValueError(f"inverse projection failed: {e}") from e
-        return lon, lat
+        # Near the antimeridian PROJ may answer a hair beyond +-180 deg: wrap into the range
+        # (what to_local accepts back), keeping +-180 itself.
+        wrapped = np.where(np.abs(lon) > 180.0, (np.asarray(lon) + 180.0) % 360.0 - 180.0, lon)
+        return (float(wrapped) if np.ndim(wrapped) == 0 else wrapped), lat
 
     @property
     def origin(self) -> GeoPoint:

@@ -63,7 +63,7 @@ def params_from_table(cls: type[P], data: Mapping[str, object], where: str) -> P
     known = {f.name for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
     unknown = sorted(set(data) - known)
     if unknown:
-        raise ConfigError(f"{where}: unknown parameter keys {unknown}")
+        raise ConfigError(f"{where}: unknown keys {unknown}")
     try:
         return cls(**data)
     except TypeError as e:
