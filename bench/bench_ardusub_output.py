@@ -30,7 +30,7 @@ import numpy as np
 
 def offline(session: Path) -> None:
     """The same engine run offline on the same session, scored as ``companion evaluate``
-    scores the online estimators (its 20 Hz rows against the session's RTK reference), and
+    scores the online estimators (its rows against the session's RTK reference), and
     dead reckoning alone (alpha = 1) beside it."""
     import dataclasses
 

@@ -9,8 +9,11 @@ are never simulated, so they cannot leak in), decodes them through the drivers, 
 post-mission smoother's noise on them with :func:`companion.fusion.gtsam_smoother.tune_fixed_lag`
 and the batch runner (trajectory-level folds, seed 0): log10 of the position random walk, the
 calibration drift, and the USBL / sonar variance scales. The fixed-lag window and the other
-settings stay at the :class:`~companion.fusion.gtsam_smoother.SmootherParams` defaults. The
-file records what it was fitted on, the fold scores and the time taken.
+settings stay at the :class:`~companion.fusion.gtsam_smoother.SmootherParams` defaults. Then
+the reported covariance's scale (``output_cov_scale``, what ``companion smooth`` multiplies the
+marginals by): the mean NEES / 2 of the tuned smoother on the same trajectories (in-sample: the
+noise was tuned on them too). The file records what it was fitted on, the fold scores, the
+training NEES and the time taken.
 
 Sized for a 2-core machine: every evaluation is a whole batch solve of every trajectory, so the
 budget (trajectories x DE evaluations) is kept small; raise it where there is time.
@@ -38,8 +41,11 @@ def main() -> int:
     ap.add_argument("--data", default=None, help="where the sessions go (default: temporary)")
     args = ap.parse_args()
 
-    from companion.fusion.gtsam_batch import batch_positions
-    from companion.fusion.gtsam_smoother import save_params, tune_fixed_lag
+    import dataclasses
+
+    from companion.fusion.gtsam_batch import batch_positions, smooth_batch
+    from companion.fusion.gtsam_smoother import default_prediction, save_params, tune_fixed_lag
+    from companion.research.estimators import honest_scale
     from companion.research.table import build_table
     from companion.sim.dataset import build_dataset, paper_specs
 
@@ -71,11 +77,21 @@ def main() -> int:
             popsize=args.popsize,
             runner=batch_positions,
         )
+        t1 = time.perf_counter()
+        runs = []
+        for traj in trajs:
+            run = smooth_batch(traj, res.params, default_prediction(traj))
+            runs.append((traj, run.positions_ne_m, run.covariance_ne_m2))
+        scale = honest_scale(runs)
+        scale_seconds = time.perf_counter() - t1
     print(
         f"CV RMSE {res.mean_val_rmse:.3f} m (folds {[round(v, 3) for v in res.fold_scores]}), "
         f"{res.n_evals} evaluations in {res.seconds:.0f} s"
     )
-    p = res.params
+    p = dataclasses.replace(res.params, output_cov_scale=scale)
+    print(
+        f"output_cov_scale {scale:.3g} (training mean NEES {2 * scale:.2f}, {scale_seconds:.0f} s)"
+    )
     print(
         f"q_position_m2ps {p.q_position_m2ps:.3g}, q_scale_1ps = q_bias_rad2ps {p.q_scale_1ps:.3g}, "
         f"usbl_var_scale {p.usbl_var_scale:.3g}, sonar_var_scale {p.sonar_var_scale:.3g}"
@@ -92,6 +108,8 @@ def main() -> int:
         "fold_scores_m": list(res.fold_scores),
         "n_evals": res.n_evals,
         "seconds": round(res.seconds, 1),
+        "training_mean_nees": 2.0 * scale,
+        "scale_seconds": round(scale_seconds, 1),
         "rows": rows,
     }
     path = save_params(args.out, p, info)

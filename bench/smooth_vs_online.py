@@ -6,7 +6,7 @@ Run:  .venv/bin/python bench/smooth_vs_online.py [--session DIR] [--params FILE]
 Without ``--session`` the demo's dive (``companion demo``: scenario s1, 0.3 m, 120 s, seed 1)
 is simulated into a temporary directory. The post-mission smoother runs exactly as
 ``companion smooth`` does (:func:`companion.research.smooth.smooth_session`, every file
-written); the online estimators run on the 20 Hz table of the same session, with dead
+written); the online estimators run on the table of the same session, with dead
 reckoning's increments:
 
 * dead reckoning + Algorithm 1: alpha/beta that minimise the RMSE *on this session*

@@ -6,14 +6,14 @@ import argparse
 from typing import Any
 
 SMOOTH_DESCRIPTION = """\
-Smooth a whole recorded dive after the mission: the best position of every 20 Hz epoch.
+Smooth a whole recorded dive after the mission: the best position of every INS epoch.
 
-companion smooth SESSION --out DIR decodes the session through the drivers, builds its 20 Hz
-table, and solves every state of the dive at once (GTSAM Levenberg-Marquardt over positions and
-DVL scale / heading-offset states, robust loss on the USBL and sonar fixes at their time of
-validity, fixes whose whitened residual exceeds the chi-square threshold rejected and the
-problem re-solved until none is left). It writes DIR/smoothed.csv (t_valid_s, north/east,
-lat/lon, covariance, sigma per epoch), DIR/fixes.csv (every fix and its verdict),
+companion smooth SESSION --out DIR decodes the session through the drivers, builds its table
+(one row per INS sample), and solves every state of the dive at once (GTSAM Levenberg-Marquardt
+over positions and DVL scale / heading-offset states, robust loss on the USBL and sonar fixes
+at their time of validity, fixes whose whitened residual exceeds the chi-square threshold
+rejected and the problem re-solved until none is left). It writes DIR/smoothed.csv (t_valid_s,
+north/east, lat/lon, covariance, sigma per epoch), DIR/fixes.csv (every fix and its verdict),
 DIR/smoothed.geojson, DIR/smoothed.png (track, fixes, 2-sigma ellipses and error band) and
 DIR/summary.json (with the RMSE against the RTK reference when the session has one).
 --model M uses a propagation model file's increments instead of DVL dead reckoning; --params F

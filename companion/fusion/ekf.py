@@ -4,7 +4,7 @@ The strongest classical filter a navigation engineer would build on these sensor
 learned models are compared against something fair.
 
 Nominal state ``x = [north_m, east_m, dvl_scale, heading_bias_rad, dvl_yaw_misalignment_rad]``;
-the filter's covariance is that of the error ``dx`` of the nominal state. Per 20 Hz step, with
+the filter's covariance is that of the error ``dx`` of the nominal state. Per INS step, with
 the INS heading ``psi``, the DVL body velocity ``v = [vx, vy]`` (forward, starboard) and ``dt``::
 
     nominal:  p' = p + dt * s * R(psi + b + m) v        R(a) = [[cos a, -sin a], [sin a, cos a]]

@@ -87,8 +87,9 @@ class SmootherParams(FixGateSettings):
     with width ``robust_k`` (whitened units); ``lag_s``: the fixed-lag window;
     ``calib_period_s``: length of one calibration epoch; ``gate_probability``: chi-square
     level of the post-mission outlier rejection (2 dof); ``output_cov_scale``: the factor on
-    the covariance the online estimator reports (fitted so that its mean NEES on training
-    trajectories is 2; the smoothers themselves ignore it). Raises ConfigError on a bad value.
+    the covariance the online estimator and ``companion smooth`` report (fitted so that the
+    mean NEES on training trajectories is 2; the solves themselves, and the evaluation's
+    bound, ignore it). Raises ConfigError on a bad value.
     """
 
     lag_s: float = 2.0
@@ -303,7 +304,7 @@ class _PendingFix:
 class FixedLagSmoother:
     """Online 2-D fixed-lag smoother (iSAM2); see the module docstring for the model.
 
-    Per 20 Hz step: :meth:`step` once, :meth:`fix` for each fix that arrived during it, then
+    Per INS step: :meth:`step` once, :meth:`fix` for each fix that arrived during it, then
     :meth:`estimate` (at most one iSAM2 update for the whole tick; between fixes the exact
     prediction, see :meth:`estimate`). Bad fixes never raise; they are rejected and counted
     in :attr:`counts` as ``"<kind>_<reason>"``.

@@ -217,7 +217,7 @@ def warm_tables(
 
 
 def load_tables(entries: Sequence[DatasetEntry], *, depth_aware: bool) -> list[Trajectory]:
-    """The aligned 20 Hz tables of these entries (cached in the session directories)."""
+    """The aligned tables (one row per INS sample) of these entries (cached in the session directories)."""
     return [_load_one(e, depth_aware) for e in entries]
 
 

@@ -570,7 +570,7 @@ def write_markdown(report: Path, result: dict[str, Any]) -> Path:
         "value is poorly determined."
     )
     w("")
-    w("## Table 5: inference time per 20 Hz step (this run, this machine, one thread)")
+    w("## Table 5: inference time per INS step (this run, this machine, one thread)")
     w("")
     w(
         "| model | model step mean ms | model step p99 ms | engine step mean ms | "

@@ -1,16 +1,17 @@
 """``companion smooth``: the best track of a whole dive, for surveys and as the accuracy bound.
 
-A recorded session is decoded through the drivers into its 20 Hz table
+A recorded session is decoded through the drivers into its table, one row per INS sample
 (:func:`companion.research.table.build_table`, not cached: a recorded session is never written
 to), smoothed over the whole dive by :func:`companion.fusion.gtsam_batch.smooth_batch` (GTSAM
 Levenberg-Marquardt, robust loss, iterative chi-square outlier rejection, marginals), and
 written to ``OUT``:
 
-* ``smoothed.csv``: one row per 20 Hz epoch: ``t_valid_s`` (host clock, time of validity),
+* ``smoothed.csv``: one row per INS epoch: ``t_valid_s`` (host clock, time of validity),
   ``north_m``, ``east_m`` (the session's local frame), ``latitude_deg``, ``longitude_deg``
   (WGS84, from the local frame's origin), the covariance ``cov_nn_m2``, ``cov_ne_m2``,
-  ``cov_ee_m2``, ``sigma_north_m``, ``sigma_east_m``, ``drms_m = sqrt(cov_nn + cov_ee)``, and
-  the calibration ``dvl_scale``, ``heading_offset_deg``;
+  ``cov_ee_m2`` (the marginal times the parameter file's ``output_cov_scale``),
+  ``sigma_north_m``, ``sigma_east_m``, ``drms_m = sqrt(cov_nn + cov_ee)``, and the calibration
+  ``dvl_scale``, ``heading_offset_deg``;
 * ``fixes.csv``: every USBL/sonar fix with its verdict (used / rejected / too_old ...) and
   its whitened squared residual ``d2``;
 * ``smoothed.geojson``: the track as a LineString, every epoch as a Point with the CSV's
@@ -27,6 +28,7 @@ written to ``OUT``:
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import math
 from pathlib import Path
@@ -339,6 +341,9 @@ def smooth_session(
     else:
         prediction = default_prediction(traj)
     run = smooth_batch(traj, params, prediction)
+    # What is written is the solve's marginal covariance times the file's output_cov_scale,
+    # fitted so that the mean NEES on its training dives is 2 (bench/fit_default_smoother.py).
+    run = dataclasses.replace(run, covariance_ne_m2=run.covariance_ne_m2 * params.output_cov_scale)
     t_valid, origin = _times_and_origin(sdir, stats.dropped_before_dvl, traj)
     t_state = np.concatenate([[t_valid[0] - traj.dt_s[0]], t_valid])  # x_0 .. x_N
 
