@@ -132,3 +132,63 @@ def test_settings_the_service_relies_on() -> None:
     assert "@system-service" in svc["SystemCallFilter"]
     assert one("MemoryMax").endswith(("M", "G"))
     assert d["Install"]["WantedBy"] == ["multi-user.target"]
+
+
+EXAMPLE = UNIT.parent.parent / "companion" / "configs" / "bridge.example.toml"
+
+
+def _writable_roots(svc: dict[str, list[str]]) -> list[Path]:
+    """What a ``ProtectSystem=strict`` unit may write: its managed directories, its
+    ``ReadWritePaths=`` and, with ``PrivateTmp=``, its own /tmp."""
+    bases = {
+        "StateDirectory": "/var/lib",
+        "LogsDirectory": "/var/log",
+        "RuntimeDirectory": "/run",
+        "CacheDirectory": "/var/cache",
+    }
+    roots = [Path(bases[k]) / name for k in bases for v in svc.get(k, []) for name in v.split()]
+    roots += [Path(p.lstrip("-")) for v in svc.get("ReadWritePaths", []) for p in v.split()]
+    if svc.get("PrivateTmp") == ["yes"]:
+        roots += [Path("/tmp"), Path("/var/tmp")]
+    return roots
+
+
+def _unwritable(config: Path, unit_text: str) -> dict[str, str]:
+    """The paths ``config`` makes the service write that the unit's sandbox does not allow."""
+    from companion.config import load_config
+
+    svc = _directives(unit_text)["Service"]
+    assert svc.get("ProtectSystem") == ["strict"]  # else the check below would mean nothing
+    workdir = Path(svc["WorkingDirectory"][0])
+    cfg = load_config(config, env={})
+    written = {"logging.dir": cfg.logging.dir}
+    if cfg.service.status_file is not None:
+        written["service.status_file"] = cfg.service.status_file
+    roots = _writable_roots(svc)
+    out = {}
+    for key, value in written.items():
+        path = Path(value) if Path(value).is_absolute() else workdir / value
+        if not any(path.is_relative_to(r) for r in roots):
+            out[key] = str(path)
+    return out
+
+
+def test_every_path_the_example_config_writes_is_writable_under_the_unit() -> None:
+    """The documented install (this unit, the example config) must be able to start: a status
+    file in /run/companion without ``RuntimeDirectory=`` made ``companion run`` exit 2."""
+    assert _unwritable(EXAMPLE, UNIT.read_text(encoding="utf-8")) == {}
+
+
+def test_the_path_check_finds_a_path_outside_the_sandbox(tmp_path: Path) -> None:
+    """Control for the test above: the unit without ``RuntimeDirectory=`` fails it."""
+    text = re.sub(r"(?m)^RuntimeDirectory.*\n", "", UNIT.read_text(encoding="utf-8"))
+    assert _unwritable(EXAMPLE, text) == {"service.status_file": "/run/companion/status.json"}
+
+
+def test_the_operator_group_can_read_what_the_service_writes() -> None:
+    """``companion status`` as a member of the companion group: directories 0750, files 0640."""
+    svc = _directives(UNIT.read_text(encoding="utf-8"))["Service"]
+    assert svc["UMask"] == ["0027"]
+    for kind in ("State", "Logs", "Runtime", "Configuration"):
+        assert svc[f"{kind}DirectoryMode"] == ["0750"], kind
+    assert svc["RuntimeDirectoryPreserve"] == ["restart"]

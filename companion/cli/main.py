@@ -77,21 +77,62 @@ def build_parser() -> argparse.ArgumentParser:
         description="Underwater navigation bridge: drivers on one clock, fusion, MAVLink to ArduSub.",
     )
     p.add_argument("--version", action="version", version=f"companion {__version__}")
-    p.add_argument("-v", "--verbose", action="store_true", help="log debug messages")
+    p.add_argument("-v", "--verbose", action="count", default=0, dest="verbose_top",
+                   help=_VERBOSE_HELP)  # fmt: skip
+    p.add_argument("-q", "--quiet", action="store_true", dest="quiet_top", help=_QUIET_HELP)
     sub = p.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for add in SUBCOMMANDS:
         add(sub)
+    for sp in sub.choices.values():
+        _add_log_options(sp)
     return p
+
+
+_VERBOSE_HELP = "more log: -v the bridge's debug messages, -vv every library's as well"
+_QUIET_HELP = "warnings and errors only"
+
+
+def _add_log_options(sp: argparse.ArgumentParser) -> None:
+    """``-v``/``-q`` after any subcommand too (``companion run -v``), as users type them.
+
+    A subcommand with its own ``--quiet`` (no progress output) keeps it, and ``-q`` is the same
+    switch: quiet then means both no progress and warnings only.
+    """
+    sp.add_argument("-v", "--verbose", action="count", default=0, help=_VERBOSE_HELP)
+    if "--quiet" in sp._option_string_actions:
+        sp.add_argument("-q", action="store_true", dest="quiet", help="the same as --quiet")
+    else:
+        sp.add_argument("-q", "--quiet", action="store_true", help=_QUIET_HELP)
+
+
+#: The project's own loggers: INFO by default (page URL, health changes, estimator, origin).
+_OWN_LOGGERS = ("companion", "drivers", "models", "calib")
+
+
+def configure_logging(verbose: int, quiet: bool) -> None:
+    """INFO from the bridge and WARNING from libraries by default; ``-q`` warnings only,
+    ``-v`` the bridge's DEBUG, ``-vv`` every library's DEBUG too."""
+    if quiet:
+        own, other = logging.WARNING, logging.WARNING
+    elif verbose <= 0:
+        own, other = logging.INFO, logging.WARNING
+    elif verbose == 1:
+        own, other = logging.DEBUG, logging.INFO
+    else:
+        own, other = logging.DEBUG, logging.DEBUG
+    logging.basicConfig(level=other, format="%(levelname)s %(name)s: %(message)s")
+    logging.getLogger().setLevel(other)
+    for name in _OWN_LOGGERS:
+        logging.getLogger(name).setLevel(own)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``companion`` console script."""
     parser = build_parser()
     args = parser.parse_args(argv)
-    logging.basicConfig(
-        level=logging.DEBUG if args.verbose else logging.WARNING,
-        format="%(levelname)s %(name)s: %(message)s",
-    )
+    args.verbose = args.verbose_top + args.verbose
+    args.quiet = args.quiet_top or args.quiet
+    configure_logging(args.verbose, args.quiet)
     func: Handler = args.func
     try:
         return func(args)
