@@ -43,10 +43,22 @@ def add_status(sub: Any) -> None:
     sp.add_argument("--config", default=None, help="the service's config (to find its status file)")
     sp.add_argument("--file", default=None, help="the status file itself")
     sp.add_argument("--json", action="store_true")
+    sp.add_argument(
+        "--max-age",
+        type=float,
+        default=None,
+        metavar="S",
+        help="the file is stale when older (default: 3 of the service's status intervals, >= 5 s)",
+    )
     sp.set_defaults(func=run_status)
 
 
 def run_status(args: argparse.Namespace) -> int:
+    """Print the status file; exit 0 when the bridge is live, 3 when it stopped, its process
+    is gone or the file is stale, 2 when there is no readable file."""
+    import datetime as _dt
+
+    from companion.service.liveness import assess, pid_exists
     from companion.service.run import read_status
 
     path = args.file
@@ -60,22 +72,41 @@ def run_status(args: argparse.Namespace) -> int:
         )
         return 2
     st = read_status(path)
+    pid = st.get("pid")
+    live = assess(
+        st,
+        _dt.datetime.now(_dt.UTC),
+        pid_exists(pid) if isinstance(pid, int) else None,
+        args.max_age,
+    )
+    # Exit 0 only for a live bridge: scripts and health checks must not read a dead one as ok.
+    rc = 0 if live.running else 3
     if args.json:
-        print(json.dumps(st, indent=2, sort_keys=True))
-        return 0
-    print(f"updated {st.get('updated_utc', '?')}" + ("  (stopped)" if st.get("stopped") else ""))
+        print(json.dumps({**st, "liveness": live.state}, indent=2, sort_keys=True))
+        return rc
+    print(f"{live.line}  (updated {st.get('updated_utc', '?')})")
+    if not live.running:
+        print(f"companion status: {path}: {live.line}", file=sys.stderr)
+    transports = st.get("transports") or {}
     for name, src in st.get("sources", {}).items():
-        print(
-            f"  {name:<8} {src['state']:<10} decoded {src['decoded']:>8}  rejected {src['rejected']:>6}"
+        state = src["state"] if live.running else f"({src['state']})"
+        line = (
+            f"  {name:<8} {state:<10} decoded {src['decoded']:>8}  rejected {src['rejected']:>6}"
             + (f"  age {src['age_s']:.2f} s" if src.get("age_s") is not None else "")
         )
+        tr = transports.get(name) or {}
+        if tr.get("last_error") and (not tr.get("open", True) or src["state"] != "ok"):
+            line += f"  last error: {tr['last_error']}"
+        print(line)
     e = st.get("engine", {})
     which = ""
     if e.get("engine"):
         which = f"  {e['engine']} ({'bundled default' if e.get('default') else 'NOT the default'})"
+    sigma = e.get("sigma_m")
     print(
         f"  engine   {e.get('state')}{which}  weight {e.get('weight', '?')}  steps "
-        f"{e.get('steps')}  sigma {e.get('sigma_m')} m  fixes {e.get('fixes')}"
+        f"{e.get('steps')}  sigma {'waiting' if sigma is None else f'{sigma} m'}  "
+        f"fixes {e.get('fixes')}"
     )
     for note in e.get("overrides") or []:
         print(f"           {note}")
@@ -108,4 +139,4 @@ def run_status(args: argparse.Namespace) -> int:
                 + "  ".join(f"{k} = {v}" for k, v in sorted(rec.items()))
                 + "  (the minimum latency: ArduPilot corrects the jitter itself)"
             )
-    return 0
+    return rc
