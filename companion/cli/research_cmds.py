@@ -94,8 +94,10 @@ def add_train(sub: Any) -> None:
 
 def run_train(args: argparse.Namespace) -> int:
     """``companion train``: fit, write the model and its training record, print a summary."""
+    from companion.cli.outputs import prepare_file
     from companion.research.train import train_to_file
 
+    prepare_file(args.out, "--out")
     settings = TrainSettings(
         folds=args.folds,
         seed=args.seed,
@@ -146,8 +148,10 @@ def add_calibrate(sub: Any) -> None:
 
 def run_calibrate(args: argparse.Namespace) -> int:
     """``companion calibrate``: fit, write the fusion file, print the weights and fold scores."""
+    from companion.cli.outputs import prepare_file
     from companion.research.calibrate import calibrate_to_file
 
+    prepare_file(args.out, "--out")
     done = calibrate_to_file(
         args.data,
         args.model,
@@ -274,12 +278,16 @@ def eval_config_from_args(args: argparse.Namespace) -> EvalConfig:
 
 def run_evaluate(args: argparse.Namespace) -> int:
     """``companion evaluate``: run, write the report, print where it is and the headline."""
+    from companion.cli.outputs import prepare_dir
     from companion.research.evaluate import COMPARED, run_evaluation
 
+    config = eval_config_from_args(args)
+    prepare_dir(args.report, "--report")
+    prepare_dir(args.work, "--work")
     result = run_evaluation(
         args.data,
         args.report,
-        eval_config_from_args(args),
+        config,
         work_dir=args.work,
         on_note=lambda note: print(note, file=sys.stderr, flush=True),
     )

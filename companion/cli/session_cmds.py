@@ -10,6 +10,7 @@ import threading
 from collections.abc import Mapping, Sequence
 from typing import Any
 
+from companion.cli.outputs import prepare_file
 from companion.fusion.names import ESTIMATORS as ESTIMATOR_CHOICES
 from companion.service.signals import stop_on_signals
 
@@ -187,9 +188,12 @@ def _track_outputs(args: argparse.Namespace, tlog_dir: str | None = None) -> Non
 
 
 def run_replay(args: argparse.Namespace) -> int:
-    # Settings first (the config, COMPANION_ENGINE_* / COMPANION_MAVLINK_*, the options): a
-    # mistake there is one line before any work, not after the whole session was decoded.
+    # Settings first (the config, COMPANION_ENGINE_* / COMPANION_MAVLINK_*, the options) and
+    # every output path: a mistake there is one line before any work, not after the whole
+    # session was decoded.
     _replay_settings(args)
+    for option in ("dump", "mcap", "geojson", "csv"):
+        prepare_file(getattr(args, option), f"--{option}")
     if args.mavlink:
         rc = _replay_mavlink(args)
         _track_outputs(args)
@@ -237,6 +241,7 @@ def add_export(sub: Any) -> None:
 def run_export(args: argparse.Namespace) -> int:
     from companion.session.export import export_mcap
 
+    prepare_file(args.mcap, "--mcap")
     counts = export_mcap(args.session, args.mcap)
     print(f"wrote {sum(counts.values())} messages on {len(counts)} channels -> {args.mcap}")
     for topic in sorted(counts):

@@ -38,8 +38,10 @@ def add_smooth(sub: Any) -> None:
 
 def run_smooth(args: argparse.Namespace) -> int:
     """``companion smooth``: smooth, write the files, print the summary."""
+    from companion.cli.outputs import prepare_dir
     from companion.research.smooth import format_summary, smooth_session
 
+    prepare_dir(args.out, "--out")
     summary = smooth_session(
         args.session,
         args.out,
