@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import random
 import signal
@@ -534,6 +535,32 @@ def test_pty_without_reader_drops_instead_of_stalling() -> None:
         dropped = line.write(bytes(1 << 20))
         assert time.monotonic() - t < 1.0
         assert 0 < dropped < 1 << 20
+    finally:
+        line.close()
+
+
+def test_pty_waits_its_grace_once_then_drops_at_once_until_the_reader_is_back() -> None:
+    """`companion play` with a reader gone: every write used to wait its grace (0.2 s) once
+    the buffer was full, so a 200 Hz source fell minutes behind its timeline."""
+    line = PtyTransport("ins", PtyOptions(grace_s=0.05))
+    line.open()
+    try:
+        line.write(bytes(1 << 20))  # fills the buffer: the one grace
+        assert line.congested
+        t = time.monotonic()
+        dropped = sum(line.write(b"$VNYMR,1,2,3*00\r\n") for _ in range(1000))
+        assert time.monotonic() - t < 1.0  # 1000 graces would be 50 s
+        assert dropped == 1000 * 17
+        assert line.path is not None
+        reader = os.open(line.path, os.O_RDONLY | os.O_NONBLOCK)
+        try:  # the reader comes back and drains the buffer: writes go through again
+            with contextlib.suppress(BlockingIOError):
+                while os.read(reader, 1 << 16):
+                    pass
+            assert line.write(b"$VNYMR,1,2,3*00\r\n") == 0
+            assert not line.congested
+        finally:
+            os.close(reader)
     finally:
         line.close()
 

@@ -4,7 +4,10 @@ We hold the master side; a reader (``companion run``, minicom, a test) opens :at
 slave. The slave is put in raw mode (no echo, no CR/LF translation: SLCAN ends lines with CR)
 and kept open by us, so a reader that closes and reopens it (a service restart) finds the same
 pty and writes never fail with EIO while nobody is attached. A reader that does not keep up
-costs dropped bytes (counted) after ``grace_s``, never a stalled timeline, as a real UART.
+costs dropped bytes (counted) after ``grace_s``, never a stalled timeline, as a real UART:
+the grace is waited once, when the buffer first stays full; until a write goes through whole
+again (the reader is back) every write takes what fits at once and drops the rest, so a
+reader that stopped, or never came, costs drops and no time.
 """
 
 from __future__ import annotations
@@ -52,6 +55,8 @@ class PtyTransport(Transport):
         self._master = self._slave = -1
         self.path: str | None = None
         self.link: Path | None = None
+        # The reader has not kept up: no more grace until a write goes through whole.
+        self._congested = False
 
     def describe(self) -> str:
         if self.path is None:
@@ -108,13 +113,22 @@ class PtyTransport(Transport):
                 continue
             except BlockingIOError:
                 pass
+            if self._congested:
+                return len(view)
             now = time.monotonic()
             if deadline is None:
                 deadline = now + self.options.grace_s
             if now >= deadline:
+                self._congested = True
                 return len(view)
             select.select([], [self._master], [], deadline - now)
+        self._congested = False
         return 0
+
+    @property
+    def congested(self) -> bool:
+        """Whether the reader has stopped keeping up (writes drop at once until it does)."""
+        return self._congested
 
     def _close_fds(self) -> None:
         for fd in (self._master, self._slave):
