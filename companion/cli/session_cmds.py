@@ -418,6 +418,13 @@ def add_play(sub: Any) -> None:
         help="write the UTC time-of-day stamps of UTC-referenced sources (USBL, GGA) as "
         "recorded (default: moved to the playback time)",
     )
+    sp.add_argument(
+        "--write-config",
+        default=None,
+        metavar="FILE",
+        help="write the run/record config that reads these outputs (codecs, clocks and lever "
+        "arms from the session) once they are open",
+    )
     sp.add_argument("--quiet", action="store_true", help="print only the summary")
     sp.set_defaults(func=run_play)
 
@@ -460,7 +467,21 @@ def run_play(args: argparse.Namespace) -> int:
 
     mapping = parse_mapping(args.maps)
     stop = threading.Event()
-    sources = list(SessionReader(args.session).sources)
+    specs = SessionReader(args.session).sources
+    sources = list(specs)
+    config_path = prepare_file(args.write_config, "--write-config")
+
+    def on_outputs(outputs: Mapping[str, Any]) -> None:
+        if config_path is None:
+            return
+        from companion.session.benchconfig import bench_config, reader_transport
+
+        readers = {
+            name: reader_transport(out.spec.kind, out.spec.table, out.path)
+            for name, out in outputs.items()
+        }
+        config_path.write_text(bench_config(args.session, specs, readers), encoding="utf-8")
+        print(f"config -> {config_path}", flush=True)
 
     def on_open(opened: Mapping[str, str]) -> None:
         for name, desc in opened.items():
@@ -483,6 +504,7 @@ def run_play(args: argparse.Namespace) -> int:
             stop_event=stop,
             on_open=on_open,
             utc="recorded" if args.keep_utc else "playback",
+            on_outputs=on_outputs,
         )
     print(format_play_summary(stats, [n for n in sources if n in mapping]), flush=True)
     return 0

@@ -605,8 +605,10 @@ def play_session(
     stop_event: threading.Event | None = None,
     on_open: Callable[[Mapping[str, str]], None] | None = None,
     utc: Literal["playback", "recorded"] = "playback",
+    on_outputs: Callable[[Mapping[str, Output]], None] | None = None,
 ) -> PlayStats:
-    """Open the outputs, call ``on_open(source -> description)``, wait ``wait_ready_s``, play.
+    """Open the outputs, call ``on_outputs(source -> Output)`` and ``on_open(source ->
+    description)``, wait ``wait_ready_s``, play.
 
     Raises ConfigError (bad mapping), SessionError (bad session), TransportError (an output
     that cannot be opened). Errors while writing are counted in the returned stats instead.
@@ -616,6 +618,8 @@ def play_session(
         path, mapping, speed=speed, loop=loop, start_s=start_s, end_s=end_s, utc=utc
     ) as player:
         opened = player.open()
+        if on_outputs is not None:
+            on_outputs(player.outputs)
         if on_open is not None:
             on_open(opened)
         if wait_ready_s > 0 and stop.wait(wait_ready_s):
