@@ -65,7 +65,10 @@ class SourceSpec:
         raw_latency = d.get("latency_s", 0.0)
         if isinstance(raw_latency, bool) or not isinstance(raw_latency, int | float):
             raise SessionError(f"manifest: source {name!r}: latency_s must be a number")
-        latency = float(raw_latency)
+        try:
+            latency = float(raw_latency)
+        except OverflowError:  # a 400-digit integer
+            latency = math.inf
         if not 0.0 <= latency < math.inf:
             raise SessionError(
                 f"manifest: source {name!r}: latency_s must be a finite number >= 0, got {latency!r}"

@@ -8,6 +8,7 @@ of 2e7 m; then the per-source configuration, and a source whose rejection share 
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import pytest
@@ -15,7 +16,17 @@ import pytest
 from companion.config import EngineConfig
 from companion.service.bridge import Bridge, SourceState, load_engine, nav_settings
 from companion.service.nav import NavCore
-from drivers.codecs import dvl_can, gga, usbl, vectornav
+from drivers.codecs import (
+    dvl_can,
+    gga,
+    nortek_dvl,
+    pd6,
+    usbl,
+    vectornav,
+    wl_dvl_json,
+    wl_dvl_serial,
+    wl_ugps,
+)
 from drivers.codecs.dvl_can import DvlCanCodec, DvlCanEncoder
 from drivers.codecs.framing import nmea_xor
 from drivers.codecs.gga import GgaCodec
@@ -25,7 +36,15 @@ from drivers.codecs.registry import make_codec
 from drivers.codecs.usbl import UsblCodec
 from drivers.codecs.vectornav import VectorNavCodec
 from drivers.errors import ConfigError, ImplausibleError
-from drivers.frames import DvlFrame, Frame, InsFrame, Received, Rejection, RejectReason
+from drivers.frames import (
+    DvlDeadReckoning,
+    DvlFrame,
+    Frame,
+    InsFrame,
+    Received,
+    Rejection,
+    RejectReason,
+)
 from drivers.frontend import Frontend
 from drivers.source import SourceSpec
 
@@ -116,6 +135,128 @@ def test_gga_altitude_of_2e7_m_is_implausible() -> None:
     assert "altitude_m" in item.detail
 
 
+# --- the newer codecs (issue 18): every value the issue saw accepted, through its codec --------
+def _dvl(
+    valid: bool = True, v: tuple[float, float, float] = (0.4, 0.0, 0.0), **kw: object
+) -> DvlFrame:
+    args: dict[str, object] = {"altitude_m": 2.0, "figure_of_merit_mps": 0.002}
+    args.update(kw)
+    return DvlFrame(
+        "dvl",
+        1.0,
+        v,
+        valid,
+        valid,
+        velocity_covariance_body_m2ps2=(0.0,) * 9,
+        t_sensor_s=1.7e9,
+        **args,  # type: ignore[arg-type]
+    )
+
+
+def _reason(codec: str, data: bytes, **opts: object) -> str:
+    items = feed(make_codec(codec, "s", opts), data)
+    frames = [i for i in items if isinstance(i, DvlFrame)]
+    rejected = [i for i in items if isinstance(i, Rejection)]
+    if rejected:
+        return f"{rejected[0].reason.value}: {rejected[0].detail}"
+    return "frame" if frames and frames[0].velocity_valid else "invalid frame"
+
+
+@pytest.mark.parametrize(
+    ("frame", "expected"),
+    [
+        (_dvl(v=(1e300, 0.0, 0.0)), "implausible: velocity_mps = 1e+300"),
+        (_dvl(v=(0.0, 30.0, 0.0)), "implausible: velocity_mps = 30"),
+        (_dvl(v=(0.0, 0.0, -10.5)), "implausible: velocity_mps = -10.5"),
+        (_dvl(altitude_m=30000.0), "implausible: altitude_m = 30000"),
+        (_dvl(figure_of_merit_mps=50.0), "implausible: fom_mps = 50"),
+        (_dvl(v=(10.0, -10.0, 0.0), altitude_m=1000.0), "frame"),  # the edges are accepted
+        (_dvl(valid=False, v=(30.0, 0.0, 0.0)), "invalid frame"),  # the DVL says invalid
+    ],
+)
+def test_water_linked_dvl_json_and_serial_limits(frame: DvlFrame, expected: str) -> None:
+    assert _reason("wl_dvl_json", wl_dvl_json.encode_velocity(frame)).startswith(expected)
+    assert _reason("wl_dvl_serial", wl_dvl_serial.encode_wrz(frame)).startswith(expected)
+
+
+@pytest.mark.parametrize("token", [b"Infinity", b"-Infinity", b"1e999", b"NaN"])
+def test_water_linked_json_infinite_velocity_is_not_finite(token: bytes) -> None:
+    line = wl_dvl_json.encode_velocity(_dvl()).replace(b'"vx": 0.4', b'"vx": ' + token)
+    assert _reason("wl_dvl_json", line).startswith("not_finite")
+
+
+def test_water_linked_dead_reckoning_attitude_is_checked() -> None:
+    dr = DvlDeadReckoning("dvl", 1.0, (1.0, 2.0, 3.0), 0.1, 0.0, 0.0, math.radians(720.0), True)
+    (item,) = feed(make_codec("wl_dvl_json", "s", {}), wl_dvl_json.encode_position(dr))
+    assert isinstance(item, Rejection) and "attitude_deg = 720" in item.detail
+
+
+@pytest.mark.parametrize(
+    ("frame", "expected"),
+    [
+        (_dvl(v=(-34500.0, 0.0, 0.0)), "implausible: velocity_mps = -34500"),
+        (_dvl(v=(0.0, 12.0, 0.0)), "implausible: velocity_mps = 12"),
+        (_dvl(altitude_m=30000.0), "implausible: altitude_m = 30000"),
+        (_dvl(v=(10.0, -10.0, 0.0), altitude_m=999.0), "frame"),
+        (_dvl(valid=False), "invalid frame"),  # -32.768 is Nortek's marker, not a velocity
+    ],
+)
+def test_nortek_limits(frame: DvlFrame, expected: str) -> None:
+    assert _reason("nortek_dvl", nortek_dvl.encode_frame(frame)).startswith(expected)
+
+
+@pytest.mark.parametrize(
+    ("frame", "expected"),
+    [
+        (_dvl(v=(99.999, 0.0, 0.0)), "implausible: velocity_mps = 99.999"),
+        (_dvl(v=(0.0, -11.0, 0.0)), "implausible: velocity_mps = -11"),
+        (_dvl(altitude_m=3000.0), "implausible: altitude_m = 3000"),
+        (_dvl(v=(10.0, -10.0, 0.0), altitude_m=999.0), "frame"),
+        (_dvl(valid=False), "invalid frame"),  # -32768 (PD6's invalid marker) with V
+    ],
+)
+def test_pd6_limits(frame: DvlFrame, expected: str) -> None:
+    ensemble = pd6.encode_ensemble(dataclasses.replace(frame, t_sensor_s=36000.0))
+    assert _reason("pd6", ensemble).startswith(expected)
+
+
+def test_pd6_99999_mm_per_s_marked_v_is_an_invalid_frame_not_a_rejection() -> None:
+    f = dataclasses.replace(_dvl(v=(99.999, 0.0, 0.0)), t_sensor_s=36000.0)
+    ensemble = pd6.encode_ensemble(f).replace(b",A\r\n", b",V\r\n")
+    assert _reason("pd6", ensemble) == "invalid frame"
+
+
+def _ugps(**acoustic: object) -> bytes:
+    ans: dict[str, object] = {"x": 10.0, "y": -3.0, "z": 12.0, "std": 0.4, "position_valid": True}
+    ans.update(acoustic)
+    master = {"lat": 43.1, "lon": -70.7, "orientation": 45.0}
+    return wl_ugps.encode_poll(1.0, ans, master)
+
+
+@pytest.mark.parametrize(
+    ("acoustic", "expected"),
+    [
+        ({"z": 1.8e19}, "implausible: depth_m = 1.8e+19"),
+        ({"std": 0.0}, "implausible: std_m = 0"),
+        ({"std": 5000.0}, "implausible: std_m = 5000"),
+        ({"x": 6000.0}, "implausible: range_m = 6000"),
+        ({"std": -1.0}, "invalid"),
+        ({"z": 10999.0, "std": 0.001}, "frame"),
+    ],
+)
+def test_ugps_limits(acoustic: dict[str, object], expected: str) -> None:
+    (item,) = feed(make_codec("wl_ugps", "u", {}), _ugps(**acoustic))
+    got = f"{item.reason.value}: {item.detail}" if isinstance(item, Rejection) else "frame"
+    assert got.startswith(expected), got
+
+
+def test_ugps_infinite_std_is_not_finite() -> None:
+    line = _ugps().replace(b'\\"std\\": 0.4', b'\\"std\\": Infinity')
+    assert b"Infinity" in line
+    (item,) = feed(make_codec("wl_ugps", "u", {}), line)
+    assert isinstance(item, Rejection) and item.reason is RejectReason.NOT_FINITE
+
+
 def test_limits_are_configurable_per_source() -> None:
     wide = VectorNavCodec.from_options("ins", {"limits": {"accel_mps2": [-2e6, 2e6]}})
     (item,) = feed(wide, vnymr(ax="+1000000.000"))
@@ -147,6 +288,11 @@ def test_every_codec_with_limits_takes_the_option() -> None:
         "dvl_can": dvl_can.LIMITS,
         "usbl": usbl.LIMITS,
         "gga": gga.LIMITS,
+        "wl_dvl_json": wl_dvl_json.LIMITS,
+        "wl_dvl_serial": wl_dvl_serial.LIMITS,
+        "nortek_dvl": nortek_dvl.LIMITS,
+        "pd6": pd6.LIMITS,
+        "wl_ugps": wl_ugps.LIMITS,
     }
     for codec, table in tables.items():
         name = next(iter(table))

@@ -288,14 +288,15 @@ def test_wrz_round_trip(v: tuple, valid: bool, alt: float | None, fom: float, to
 
 
 finite = st.floats(-1e6, 1e6, allow_nan=False)
+velocity = st.floats(-10, 10)  # the plausible domain (drivers/codecs/dvl_common.DVL_LIMITS)
 
 
 @settings(max_examples=150, deadline=None)
 @given(
-    v=st.tuples(finite, finite, finite),
+    v=st.tuples(velocity, velocity, velocity),
     valid=st.booleans(),
     alt=st.one_of(st.none(), st.floats(0, 200)),
-    fom=st.floats(0, 20),
+    fom=st.floats(0, 10),
     cov=st.tuples(*[finite] * 9),
     tov=st.integers(0, 2**52),
     beams=st.lists(
@@ -348,7 +349,7 @@ def test_json_dead_reckoning_round_trip(pos, std, yaw) -> None:  # type: ignore[
 
 @settings(max_examples=150, deadline=None)
 @given(
-    v=st.tuples(_q(-30, 30, 0.0001), _q(-30, 30, 0.0001), _q(-30, 30, 0.0001)),
+    v=st.tuples(_q(-10, 10, 0.0001), _q(-10, 10, 0.0001), _q(-10, 10, 0.0001)),
     alt=_q(0.01, 200, 0.01),
     fom=_q(0, 9.99, 0.01),
     t=_q(1e9, 2e9, 0.0001),
@@ -364,7 +365,7 @@ def test_pnorbt_round_trip(v: tuple, alt: float, fom: float, t: float, nine: boo
 
 @settings(max_examples=150, deadline=None)
 @given(
-    v=st.tuples(_q(-30, 30, 0.001), _q(-30, 30, 0.001), _q(-30, 30, 0.001)),
+    v=st.tuples(_q(-10, 10, 0.001), _q(-10, 10, 0.001), _q(-10, 10, 0.001)),
     alt=_q(0.01, 999, 0.01),
     fom=_q(0.001, 30, 0.001),
     t=_q(0, 86399.99, 0.01),

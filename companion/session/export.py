@@ -26,6 +26,7 @@ from typing import IO, Any
 
 from companion.session.gis import GeoPointRecord
 from companion.session.replay import SessionDecoder
+from drivers.errors import SessionError
 from drivers.frames import Frame, ReferenceFix, Rejection, SonarFix, UsblFix, frame_kind, to_record
 from drivers.geodesy import LocalFrame
 
@@ -61,9 +62,23 @@ COVARIANCE_DIAGONAL_KNOWN = 2
 _OBJECT_SCHEMA = {"type": "object"}
 
 
+#: MCAP times are unsigned 64-bit nanoseconds: a time outside (a manifest created in the year
+#: 9999, a tlog stamp of 2**64 us, a non-finite one) is written at the nearest end, never raised.
+_MAX_NS = 2**64 - 1
+
+
+def _ns(unix_s: float) -> int:
+    """Unix seconds as MCAP nanoseconds, clamped to [0, 2**64 - 1] (NaN -> 0)."""
+    if not unix_s > 0.0:
+        return 0
+    if unix_s >= _MAX_NS / 1e9:
+        return _MAX_NS
+    return min(_MAX_NS, round(unix_s * 1e9))
+
+
 def _stamp(unix_s: float) -> dict[str, int]:
-    sec = math.floor(unix_s)
-    return {"sec": int(sec), "nsec": min(999_999_999, round((unix_s - sec) * 1e9))}
+    ns = _ns(unix_s)
+    return {"sec": ns // 1_000_000_000, "nsec": ns % 1_000_000_000}
 
 
 class McapLog:
@@ -100,7 +115,7 @@ class McapLog:
         schema: Mapping[str, Any] = _OBJECT_SCHEMA,
     ) -> None:
         ch = self._channel(topic, schema_name, schema)
-        t = max(0, round(unix_s * 1e9))
+        t = _ns(unix_s)
         data = json.dumps(obj, separators=(",", ":"), default=str, allow_nan=False).encode()
         self._w.add_message(channel_id=ch, log_time=t, publish_time=t, data=data)
         self.counts[topic] += 1
@@ -177,17 +192,35 @@ def fix_point(item: Frame, local: LocalFrame | None) -> GeoPointRecord | None:
 def read_estimates_csv(path: str | Path, local: LocalFrame) -> list[GeoPointRecord]:
     """The ``estimates.csv`` of a field log (``companion run``) as geodetic points."""
     out = []
-    with open(path, encoding="utf-8", newline="") as fh:
-        for row in csv.DictReader(fh):
+    # errors="replace" and NULs dropped: a binary or NUL-filled file (a torn write, a disk that
+    # filled up) reads as rows to skip, as does a field longer than csv's limit
+    with open(path, encoding="utf-8", errors="replace", newline="") as fh:
+        rows = csv.DictReader(line.replace("\0", "") for line in fh)
+        while True:
             try:
-                t = float(row["t_valid_s"])
-                n, e = float(row["north_m"]), float(row["east_m"])
-                sigma = math.sqrt(max(float(row["var_north_m2"]), float(row["var_east_m2"])))
-            except (KeyError, ValueError):
-                continue  # a torn last line of a killed run
-            lat, lon = local.to_geodetic(n, e)
-            out.append(GeoPointRecord("estimate", "estimate", t, lat, lon, sigma))
+                row = next(rows)
+            except StopIteration:
+                break
+            except csv.Error:
+                continue
+            point = _estimate_point(row, local)
+            if point is not None:
+                out.append(point)
     return out
+
+
+def _estimate_point(row: Mapping[str, Any], local: LocalFrame) -> GeoPointRecord | None:
+    """One ``estimates.csv`` row as a point; None for a row that does not read as one."""
+    try:
+        t = float(row["t_valid_s"])
+        n, e = float(row["north_m"]), float(row["east_m"])
+        sigma = math.sqrt(max(float(row["var_north_m2"]), float(row["var_east_m2"])))
+        if not all(math.isfinite(v) for v in (t, n, e, sigma)):
+            raise ValueError("not finite")
+        lat, lon = local.to_geodetic(n, e)
+    except (KeyError, TypeError, ValueError, OverflowError):
+        return None  # a torn last line of a killed run, or a value no map can show
+    return GeoPointRecord("estimate", "estimate", t, lat, lon, sigma)
 
 
 def tlog_messages(path: Path) -> Iterable[tuple[float, str, dict[str, Any]]]:
@@ -284,9 +317,13 @@ def export_mcap(
                 p.sigma_m,
                 "estimate",
             )
-        for path in sorted(tlogs if tlogs is not None else root.glob("*.tlog")):
-            for t, kind, fields in tlog_messages(Path(path)):
-                log.message(f"/mavlink/{kind}", f"mavlink.{kind}", fields, t)
+        found = tlogs if tlogs is not None else (p for p in root.glob("*.tlog") if p.is_file())
+        for path in sorted(found):
+            try:
+                for t, kind, fields in tlog_messages(Path(path)):
+                    log.message(f"/mavlink/{kind}", f"mavlink.{kind}", fields, t)
+            except OSError as e:
+                raise SessionError(f"{path}: cannot read the tlog: {e.strerror or e}") from None
         log.finish()
     return log.counts
 

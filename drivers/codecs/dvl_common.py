@@ -17,11 +17,40 @@ from typing import Any
 
 from drivers.codecs.base import rejection_from
 from drivers.codecs.framing import Discard, Line
+from drivers.codecs.limits import Limit, Limits
 from drivers.errors import ConfigError, ParseError
 from drivers.frames import Frame, Rejection, RejectReason, Vec3
 
 Matrix3 = tuple[Vec3, Vec3, Vec3]
 IDENTITY: Matrix3 = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
+
+#: What a bottom-tracking DVL can report (``drivers/codecs/limits.py``), shared by the serial
+#: and TCP DVL codecs (each declares its table from these and adds its own). Velocity, figure
+#: of merit are checked when the DVL says the velocity is valid (an invalid frame keeps its
+#: markers, e.g. Nortek's -32.768, and is never used); altitude when present. Covariances are
+#: only required finite: Water Linked's own example carries a variance of 1e9.
+DVL_LIMITS: dict[str, Limit] = {
+    "velocity_mps": Limit(-10.0, 10.0, "per axis; +-10 m/s is the range of common DVLs"),
+    "altitude_m": Limit(0.0, 1000.0, "no DVL tracks the bottom from farther"),
+    "fom_mps": Limit(0.0, 10.0, "a figure of merit above 10 m/s says nothing of a velocity"),
+}
+
+
+def check_dvl(
+    limits: Limits,
+    raw: bytes,
+    velocity: Sequence[float],
+    valid: bool,
+    altitude_m: float | None,
+    fom_mps: float | None = None,
+) -> None:
+    """ImplausibleError when a DVL frame's values are outside ``limits`` (see DVL_LIMITS)."""
+    if valid:
+        limits.check_all("velocity_mps", velocity, raw)
+        if fom_mps is not None:
+            limits.check("fom_mps", fom_mps, raw)
+    if altitude_m is not None:
+        limits.check("altitude_m", altitude_m, raw)
 
 
 def rotation_option(codec: str, value: Any) -> Matrix3:

@@ -18,12 +18,20 @@ Every codec's table and its sources are listed in ``docs/reliability.md``.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
-from drivers.errors import ConfigError, ImplausibleError
+from drivers.codecs.numbers import finite_number, show
+from drivers.errors import ConfigError, ImplausibleError, ParseError
+
+
+def _finite(value: Any) -> bool:
+    try:
+        finite_number(value, "limit")
+    except ParseError:  # not a number, NaN, inf, or an integer beyond the float range
+        return False
+    return True
 
 
 @dataclass(frozen=True, slots=True)
@@ -82,12 +90,9 @@ class Limits:
             if (
                 not isinstance(pair, list | tuple)
                 or len(pair) != 2
-                or not all(
-                    isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
-                    for v in pair
-                )
+                or not all(_finite(v) for v in pair)
             ):
-                raise ConfigError(f"{key}: must be [lo, hi], two finite numbers, got {pair!r}")
+                raise ConfigError(f"{key}: must be [lo, hi], two finite numbers, got {show(pair)}")
             lo, hi = float(pair[0]), float(pair[1])
             if not lo < hi:
                 raise ConfigError(f"{key}: lo must be below hi, got [{lo:g}, {hi:g}]")

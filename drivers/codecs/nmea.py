@@ -138,24 +138,34 @@ def parse_decimal(text: str, name: str, raw: bytes) -> float:
     """Parse a fixed-point field (``+012.340``, ``-1``, ``.5``): no spaces, exponents or ``_``.
 
     Raises:
-        InvalidMeasurementError: reason ``not_finite`` for ``nan`` / ``inf`` spellings.
+        InvalidMeasurementError: reason ``not_finite`` for ``nan`` / ``inf`` spellings and for
+            a digit run too long for a float (it would be inf).
         ParseError: empty or anything else that is not a plain decimal number.
     """
     # Fast path: made only of ASCII digits, signs and points, a field is a plain decimal
     # exactly when float() takes it (float's grammar needs a letter, a space or '_' for
     # anything else), so float() alone decides; the rest goes through the full checks.
+    v: float | None = None
     if type(text) is str and not text.lstrip(_DECIMAL_CHARS):
         try:
-            return float(text)
+            v = float(text)
         except ValueError:
-            pass
-    if _DECIMAL.fullmatch(text):
-        return float(text)
+            v = None
+    if v is None and _DECIMAL.fullmatch(text):
+        v = float(text)
+    if v is not None:
+        if v - v == 0.0:  # finite: a run of 400 digits is inf, and inf - inf is NaN
+            return v
+        raise InvalidMeasurementError(
+            f"field {name}: not finite: a {len(text)}-character number",
+            raw=raw,
+            reason="not_finite",
+        )
     if _NON_FINITE.fullmatch(text):
         raise InvalidMeasurementError(
-            f"field {name}: not finite: {text!r}", raw=raw, reason="not_finite"
+            f"field {name}: not finite: {text[:40]!r}", raw=raw, reason="not_finite"
         )
-    raise ParseError(f"field {name}: not a number: {text!r}", raw=raw)
+    raise ParseError(f"field {name}: not a number: {text[:40]!r}", raw=raw)
 
 
 def hhmmss_to_seconds(text: str, raw: bytes = b"") -> float:

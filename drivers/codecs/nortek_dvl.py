@@ -21,8 +21,17 @@ from collections.abc import Iterator, Mapping, Sequence
 from typing import Any
 
 from drivers.codecs.base import check_options
-from drivers.codecs.dvl_common import IDENTITY, Matrix3, decode_many, rotate, rotation_option
+from drivers.codecs.dvl_common import (
+    DVL_LIMITS,
+    IDENTITY,
+    Matrix3,
+    check_dvl,
+    decode_many,
+    rotate,
+    rotation_option,
+)
 from drivers.codecs.framing import LineFramer
+from drivers.codecs.limits import Limits
 from drivers.codecs.nmea import build_sentence, parse_decimal, split_sentence
 from drivers.errors import ParseError, TruncatedError, UnsupportedError
 from drivers.frames import DvlFrame, Frame, Rejection
@@ -56,16 +65,24 @@ _FORMATS = {
     "pressure_dbar": ".1f",
     "temperature_c": ".1f",
 }
-_OPTIONS = {"body_from_instrument"}
+_OPTIONS = {"body_from_instrument", "limits"}
+#: What the DVL can report (``drivers/codecs/limits.py``): the common DVL ranges. Checked
+#: after the invalid markers: a -32.768 velocity or a 10.0 FOM is a marker, not a value.
+LIMITS = Limits("nortek_dvl", DVL_LIMITS)
 
 
 def decode_pnorbt(
-    line: bytes, source: str, t_host_s: float, mounting: Matrix3 = IDENTITY
+    line: bytes,
+    source: str,
+    t_host_s: float,
+    mounting: Matrix3 = IDENTITY,
+    limits: Limits = LIMITS,
 ) -> DvlFrame:
     """One ``$PNORBT7`` / ``$PNORBT9`` line (no line ending) -> :class:`DvlFrame`.
 
     Raises TruncatedError (too few fields / no checksum), ChecksumError, UnsupportedError
-    (another sentence), InvalidMeasurementError (``not_finite``), ParseError (bad field).
+    (another sentence), InvalidMeasurementError (``not_finite``), ImplausibleError (a value
+    outside ``limits``: -34,500 m/s), ParseError (bad field).
     """
     address, fields = split_sentence(line, require_checksum=True)
     names = {"PNORBT7": BT7_FIELDS, "PNORBT9": BT9_FIELDS}.get(address)
@@ -90,13 +107,15 @@ def decode_pnorbt(
     dists = [num[k] for k in ("d1", "d2", "d3", "d4") if num[k] > 0.0]
     if num["fom"] < 0 or any(num[k] < 0 for k in ("d1", "d2", "d3", "d4")):
         raise ParseError(f"${address}: negative figure of merit or distance", raw=line)
+    altitude = sum(dists) / len(dists) if dists else None
+    check_dvl(limits, line, v, valid, altitude, None if no_lock else num["fom"])
     return DvlFrame(
         source,
         t_host_s,
         rotate(mounting, v),
         valid,
         bool(dists) and not no_lock,
-        sum(dists) / len(dists) if dists else None,
+        altitude,
         None if no_lock else num["fom"],
         t_sensor_s=num["time"] + num["dt1"],
         raw=line,
@@ -151,21 +170,27 @@ class NortekDvlCodec:
     """Byte-stream codec of a Nortek DVL's ``$PNORBT7`` / ``$PNORBT9`` (implements ByteCodec);
     other Nortek sentences are counted ``unsupported`` rejections."""
 
-    def __init__(self, source: str, *, mounting: Matrix3 = IDENTITY) -> None:
+    def __init__(
+        self, source: str, *, mounting: Matrix3 = IDENTITY, limits: Limits = LIMITS
+    ) -> None:
         self.source = source
         self.mounting = mounting
+        self.limits = limits
         self._framer = LineFramer(starts=(b"$",), max_line_bytes=MAX_LINE_BYTES)
 
     @classmethod
     def from_options(cls, source: str, options: Mapping[str, Any]) -> NortekDvlCodec:
-        """``body_from_instrument``: 3x3 rotation from the DVL's XYZ to body axes."""
+        """``body_from_instrument``: 3x3 rotation from the DVL's XYZ to body axes; ``limits``
+        (``name = [lo, hi]`` over :data:`LIMITS`)."""
         check_options("nortek_dvl", options, _OPTIONS)
         return cls(
-            source, mounting=rotation_option("nortek_dvl", options.get("body_from_instrument"))
+            source,
+            mounting=rotation_option("nortek_dvl", options.get("body_from_instrument")),
+            limits=LIMITS.configured(options.get("limits")),
         )
 
     def _parse(self, line: bytes, t_host_s: float) -> Sequence[Frame]:
-        return [decode_pnorbt(line, self.source, t_host_s, self.mounting)]
+        return [decode_pnorbt(line, self.source, t_host_s, self.mounting, self.limits)]
 
     def feed(self, data: bytes, t_host_s: float) -> Iterator[Frame | Rejection]:
         """Push bytes received at ``t_host_s``; yield the frames and rejections they complete."""

@@ -28,8 +28,17 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from drivers.codecs.base import check_options
-from drivers.codecs.dvl_common import IDENTITY, Matrix3, decode_many, rotate, rotation_option
+from drivers.codecs.dvl_common import (
+    DVL_LIMITS,
+    IDENTITY,
+    Matrix3,
+    decode_many,
+    rotate,
+    rotation_option,
+)
 from drivers.codecs.framing import LineFramer
+from drivers.codecs.limits import Limits
+from drivers.codecs.numbers import finite_text
 from drivers.errors import ConfigError, ParseError, TruncatedError, UnsupportedError
 from drivers.frames import DvlFrame, Frame, Rejection
 
@@ -40,7 +49,11 @@ _INT = re.compile(r"[+-]?\d{1,6}")
 _DEC = re.compile(r"[+-]?\d+(?:\.\d*)?")
 _TS = re.compile(r"(\d{2})(\d{2})(\d{2})(\d{2})(\d{2})(\d{2})(\d{2})")
 _FIELDS = {"TS": 6, "BI": 5, "BS": 4, "BE": 4, "BD": 5}
-_OPTIONS = {"body_from_instrument", "velocity_from"}
+_OPTIONS = {"body_from_instrument", "velocity_from", "limits"}
+#: What the DVL can report (``drivers/codecs/limits.py``): the common DVL ranges. Velocities
+#: are checked when their record says ``A`` and are not -32768 (PD6's only invalid marker, so
+#: +99999 mm/s with ``A`` is a value, and an implausible one); the range when not 0 (none).
+LIMITS = Limits("pd6", DVL_LIMITS)
 
 
 @dataclass
@@ -65,7 +78,13 @@ def _int(text: str, name: str, raw: bytes) -> int:
 def _dec(text: str, name: str, raw: bytes) -> float:
     if not _DEC.fullmatch(text):
         raise ParseError(f"{name}: not a number: {text!r}", raw=raw)
-    return float(text)
+    return finite_text(text, name, raw)
+
+
+def _check_velocity(limits: Limits, values: Sequence[int], ok: bool, raw: bytes) -> None:
+    """ImplausibleError for a measured (``A``, not -32768) velocity outside ``limits``."""
+    if ok:
+        limits.check_all("velocity_mps", [v / 1000.0 for v in values if v != INVALID_MMPS], raw)
 
 
 def _status(text: str, raw: bytes) -> bool:
@@ -154,7 +173,12 @@ class Pd6Codec:
     """
 
     def __init__(
-        self, source: str, *, mounting: Matrix3 = IDENTITY, velocity_from: str = "ship"
+        self,
+        source: str,
+        *,
+        mounting: Matrix3 = IDENTITY,
+        velocity_from: str = "ship",
+        limits: Limits = LIMITS,
     ) -> None:
         if velocity_from not in ("ship", "instrument"):
             raise ConfigError(
@@ -163,6 +187,7 @@ class Pd6Codec:
         self.source = source
         self.mounting = mounting
         self.velocity_from = velocity_from
+        self.limits = limits
         self._framer = LineFramer(starts=(b":",), max_line_bytes=MAX_LINE_BYTES)
         self._ens = _Ensemble()
         self._last_t = 0.0
@@ -170,7 +195,8 @@ class Pd6Codec:
     @classmethod
     def from_options(cls, source: str, options: Mapping[str, Any]) -> Pd6Codec:
         """``velocity_from`` (``"ship"``: :BS, default; ``"instrument"``: :BI through
-        ``body_from_instrument``), ``body_from_instrument``."""
+        ``body_from_instrument``), ``body_from_instrument``, ``limits`` (``name = [lo, hi]``
+        over :data:`LIMITS`)."""
         check_options("pd6", options, _OPTIONS)
         vf = options.get("velocity_from", "ship")
         if not isinstance(vf, str):
@@ -179,6 +205,7 @@ class Pd6Codec:
             source,
             mounting=rotation_option("pd6", options.get("body_from_instrument")),
             velocity_from=vf,
+            limits=LIMITS.configured(options.get("limits")),
         )
 
     def _emit(self, t_host_s: float) -> list[Frame]:
@@ -225,14 +252,18 @@ class Pd6Codec:
             self._ens.t_sensor_s = t
         elif name == "BI":
             vals = tuple(_int(f[i], "velocity", line) for i in range(4))
+            ok = _status(f[4], line)
+            _check_velocity(self.limits, vals[:3], ok, line)
             if e.bi is not None:
                 out = self._emit(t_host_s)
-            self._ens.bi = ((vals[0], vals[1], vals[2], vals[3]), _status(f[4], line))
+            self._ens.bi = ((vals[0], vals[1], vals[2], vals[3]), ok)
         elif name == "BS":
             vals = tuple(_int(f[i], "velocity", line) for i in range(3))
+            ok = _status(f[3], line)
+            _check_velocity(self.limits, vals, ok, line)
             if e.bs is not None:
                 out = self._emit(t_host_s)
-            self._ens.bs = ((vals[0], vals[1], vals[2]), _status(f[3], line))
+            self._ens.bs = ((vals[0], vals[1], vals[2]), ok)
         elif name == "BE":
             for i in range(3):
                 _int(f[i], "velocity", line)
@@ -242,6 +273,8 @@ class Pd6Codec:
                 _dec(f[i], "distance", line)
             rng = _dec(f[3], "range", line)
             _dec(f[4], "time since good", line)
+            if rng:
+                self.limits.check("altitude_m", rng, line)
             self._ens.range_m = rng
             self._ens.raw.append(line)
             return [*out, *self._emit(t_host_s)]

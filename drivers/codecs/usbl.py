@@ -72,7 +72,7 @@ LIMITS = Limits(
 
 # Layout tables: (field name, encoder format) in wire order, after the sentence address.
 # Formats: "tN" time of day with N decimals, "s" text as given, else a float format spec.
-# The decimals reproduce the checked examples of ../shared/protocols.md byte for byte.
+# The decimals reproduce the checked example sentences of docs/usbl.md byte for byte.
 PSONLLD_LAYOUT: tuple[tuple[str, str], ...] = (
     ("time", "t2"),
     ("beacon", "s"),

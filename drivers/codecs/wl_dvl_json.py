@@ -32,15 +32,19 @@ from typing import Any
 
 from drivers.codecs.base import check_options
 from drivers.codecs.dvl_common import (
+    DVL_LIMITS,
     IDENTITY,
     Matrix3,
     NewlineFramer,
+    check_dvl,
     decode_many,
     option_bool,
     rotate,
     rotate_covariance,
     rotation_option,
 )
+from drivers.codecs.limits import Limit, Limits
+from drivers.codecs.numbers import finite_int, finite_number, show
 from drivers.errors import (
     ConfigError,
     InvalidMeasurementError,
@@ -82,7 +86,16 @@ VELOCITY_KEYS = (
     "time_of_validity",
 )
 POSITION_KEYS = ("x", "y", "z", "std", "roll", "pitch", "yaw", "status")
-_OPTIONS = {"body_from_instrument", "set_config", "reset_dead_reckoning_on_connect"}
+_OPTIONS = {"body_from_instrument", "set_config", "reset_dead_reckoning_on_connect", "limits"}
+#: What the DVL can report (``drivers/codecs/limits.py``): the common DVL ranges, plus the
+#: dead-reckoning attitude (logged, never fused, but a 1e300 degree yaw is still corruption).
+LIMITS = Limits(
+    "wl_dvl_json",
+    {
+        **DVL_LIMITS,
+        "attitude_deg": Limit(-360.0, 360.0, "roll, pitch, yaw in either sign convention"),
+    },
+)
 
 
 def _reject_constant(name: str) -> Any:
@@ -104,24 +117,23 @@ def loads_strict(line: bytes) -> dict[str, Any]:
 
 
 def _number(obj: Mapping[str, Any], key: str, raw: bytes) -> float:
-    v = obj.get(key)
-    if isinstance(v, bool) or not isinstance(v, int | float):
-        raise ParseError(f"{key!r} must be a number, got {v!r}", raw=raw)
-    return float(v)
+    return finite_number(obj.get(key), repr(key), raw)
 
 
 def _flag(obj: Mapping[str, Any], key: str, raw: bytes) -> bool:
     v = obj.get(key)
     if not isinstance(v, bool):
-        raise ParseError(f"{key!r} must be true or false, got {v!r}", raw=raw)
+        raise ParseError(f"{key!r} must be true or false, got {show(v)}", raw=raw)
     return v
 
 
 def _int(obj: Mapping[str, Any], key: str, raw: bytes) -> int:
-    v = obj.get(key)
-    if isinstance(v, bool) or not isinstance(v, int):
-        raise ParseError(f"{key!r} must be an integer, got {v!r}", raw=raw)
-    return v
+    return finite_int(obj.get(key), repr(key), raw)
+
+
+def _printable(text: str) -> str:
+    """A peer's text made safe for a log line: no control characters, no lone surrogates."""
+    return "".join(c if c.isprintable() else repr(c)[1:-1] for c in text)
 
 
 def _require(obj: Mapping[str, Any], keys: Sequence[str], what: str, raw: bytes) -> None:
@@ -137,13 +149,7 @@ def _covariance(value: Any, raw: bytes) -> tuple[float, ...]:
         or not all(isinstance(r, list) and len(r) == 3 for r in value)
     ):
         raise ParseError("'covariance' must be a 3x3 list of lists", raw=raw)
-    out = []
-    for r in value:
-        for v in r:
-            if isinstance(v, bool) or not isinstance(v, int | float):
-                raise ParseError(f"covariance entry {v!r} is not a number", raw=raw)
-            out.append(float(v))
-    return tuple(out)
+    return tuple(finite_number(v, "covariance entry", raw) for r in value for v in r)
 
 
 def _beams(value: Any, raw: bytes) -> tuple[DvlBeam, ...]:
@@ -168,11 +174,16 @@ def _beams(value: Any, raw: bytes) -> tuple[DvlBeam, ...]:
 
 
 def decode_report(
-    line: bytes, source: str, t_host_s: float, mounting: Matrix3 = IDENTITY
+    line: bytes,
+    source: str,
+    t_host_s: float,
+    mounting: Matrix3 = IDENTITY,
+    limits: Limits = LIMITS,
 ) -> list[Frame]:
     """Frames of one JSON line (see the module docstring). ParseError subclasses on bad input:
-    TruncatedError (a required key missing), InvalidMeasurementError (NaN/Infinity, a status
-    that marks the report unusable), UnsupportedError (another report type), ParseError."""
+    TruncatedError (a required key missing), InvalidMeasurementError (NaN/Infinity or a number
+    beyond the float range, a status that marks the report unusable), ImplausibleError (a value
+    outside ``limits``), UnsupportedError (another report type), ParseError."""
     obj = loads_strict(line)
     kind = obj.get("type")
     if kind == "velocity":
@@ -185,7 +196,9 @@ def decode_report(
         _int(obj, "status", line)
         if fom < 0:
             raise ParseError(f"negative figure of merit {fom!r}", raw=line)
-        cov = rotate_covariance(mounting, _covariance(obj["covariance"], line))
+        raw_cov = _covariance(obj["covariance"], line)
+        check_dvl(limits, line, v, valid, altitude if altitude >= 0 else None, fom)
+        cov = rotate_covariance(mounting, raw_cov)
         beams = _beams(obj.get("transducers", []), line)
         t_sensor = tov_us / 1e6
         return [
@@ -207,15 +220,17 @@ def decode_report(
         _require(obj, POSITION_KEYS, "position_local", line)
         pos = (_number(obj, "x", line), _number(obj, "y", line), _number(obj, "z", line))
         std = _number(obj, "std", line)
+        att = (_number(obj, "roll", line), _number(obj, "pitch", line), _number(obj, "yaw", line))
+        limits.check_all("attitude_deg", att, line)
         return [
             DvlDeadReckoning(
                 source,
                 t_host_s,
                 pos,
                 std if std >= 0 else None,
-                math.radians(_number(obj, "roll", line)),
-                math.radians(_number(obj, "pitch", line)),
-                math.radians(_number(obj, "yaw", line)),
+                math.radians(att[0]),
+                math.radians(att[1]),
+                math.radians(att[2]),
                 _int(obj, "status", line) == 0,
                 raw=line,
             )
@@ -227,13 +242,19 @@ def decode_report(
         success = _flag(obj, "success", line)
         message = obj.get("error_message") or ""
         if not success:
+            text = _printable(message[:200]) if isinstance(message, str) else show(message)
             raise InvalidMeasurementError(
-                f"the DVL refused {to}: {message or '(no message)'}", raw=line, reason="refused"
+                f"the DVL refused {_printable(to[:80])}: {text or '(no message)'}",
+                raw=line,
+                reason="refused",
             )
         result = obj.get("result")
-        detail = "" if result is None else json.dumps(result, sort_keys=True)
+        try:
+            detail = "" if result is None else json.dumps(result, sort_keys=True)
+        except (ValueError, TypeError, RecursionError):  # nested too deep to write back
+            raise ParseError("response result nested too deeply", raw=line) from None
         return [DeviceResponse(source, t_host_s, to, detail, raw=line)]
-    raise UnsupportedError(f"report type {kind!r} is not decoded", raw=line)
+    raise UnsupportedError(f"report type {show(kind)} is not decoded", raw=line)
 
 
 # --- encoders (the simulator, the tests' DVL, commands) ----------------------------------------
@@ -360,9 +381,11 @@ class WlDvlJsonCodec:
         mounting: Matrix3 = IDENTITY,
         set_config: Mapping[str, Any] | None = None,
         reset_dead_reckoning_on_connect: bool = False,
+        limits: Limits = LIMITS,
     ) -> None:
         self.source = source
         self.mounting = mounting
+        self.limits = limits
         self.set_config = dict(set_config or {})
         self.reset_on_connect = reset_dead_reckoning_on_connect
         if self.set_config:
@@ -375,7 +398,8 @@ class WlDvlJsonCodec:
     @classmethod
     def from_options(cls, source: str, options: Mapping[str, Any]) -> WlDvlJsonCodec:
         """``body_from_instrument`` (3x3 rotation), ``set_config`` (a table of json_v3.1
-        parameters, written at every connect), ``reset_dead_reckoning_on_connect``."""
+        parameters, written at every connect), ``reset_dead_reckoning_on_connect``, ``limits``
+        (``name = [lo, hi]`` over :data:`LIMITS`)."""
         check_options("wl_dvl_json", options, _OPTIONS)
         cfg = options.get("set_config", {})
         if not isinstance(cfg, Mapping):
@@ -387,6 +411,7 @@ class WlDvlJsonCodec:
             reset_dead_reckoning_on_connect=option_bool(
                 "wl_dvl_json", options, "reset_dead_reckoning_on_connect", False
             ),
+            limits=LIMITS.configured(options.get("limits")),
         )
 
     def startup_commands(self) -> bytes:
@@ -399,7 +424,7 @@ class WlDvlJsonCodec:
         return out
 
     def _parse(self, line: bytes, t_host_s: float) -> list[Frame]:
-        return decode_report(line, self.source, t_host_s, self.mounting)
+        return decode_report(line, self.source, t_host_s, self.mounting, self.limits)
 
     def feed(self, data: bytes, t_host_s: float) -> Iterator[Frame | Rejection]:
         """Push bytes received at ``t_host_s``; yield the frames and rejections they complete."""

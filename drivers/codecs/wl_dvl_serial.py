@@ -30,8 +30,10 @@ from typing import Any
 
 from drivers.codecs.base import check_options
 from drivers.codecs.dvl_common import (
+    DVL_LIMITS,
     IDENTITY,
     Matrix3,
+    check_dvl,
     decode_many,
     option_bool,
     rotate,
@@ -39,7 +41,9 @@ from drivers.codecs.dvl_common import (
     rotation_option,
 )
 from drivers.codecs.framing import LineFramer
+from drivers.codecs.limits import Limit, Limits
 from drivers.codecs.nmea import parse_decimal
+from drivers.codecs.numbers import finite_int, finite_text, show
 from drivers.errors import (
     ChecksumError,
     InvalidMeasurementError,
@@ -62,7 +66,16 @@ _NON_PRINTABLE = re.compile(rb"[^\x20-\x7e]")
 _INT = re.compile(r"[+-]?\d+")
 _FLOAT = re.compile(r"[+-]?(?:\d+(?:\.\d*)?|\.\d+)(?:[eE][+-]?\d+)?")
 _NON_FINITE = re.compile(r"[+-]?(?:nan|inf|infinity)", re.IGNORECASE)
-_OPTIONS = {"body_from_instrument", "reset_dead_reckoning_on_connect"}
+_OPTIONS = {"body_from_instrument", "reset_dead_reckoning_on_connect", "limits"}
+#: What the DVL can report (``drivers/codecs/limits.py``): the common DVL ranges, plus the
+#: dead-reckoning attitude of ``wrp`` (logged, never fused).
+LIMITS = Limits(
+    "wl_dvl_serial",
+    {
+        **DVL_LIMITS,
+        "attitude_deg": Limit(-360.0, 360.0, "roll, pitch, yaw in either sign convention"),
+    },
+)
 
 #: Field layouts after the sentence name: (field name, encoder format).
 WRZ_LAYOUT: tuple[tuple[str, str], ...] = (
@@ -135,18 +148,25 @@ def split(line: bytes) -> tuple[str, list[str]]:
 
 def _float(text: str, name: str, raw: bytes) -> float:
     if _FLOAT.fullmatch(text):
-        v = float(text)
-        if math.isfinite(v):
-            return v
-    if _NON_FINITE.fullmatch(text) or _FLOAT.fullmatch(text):
-        raise InvalidMeasurementError(f"{name}: not finite: {text!r}", raw=raw, reason="not_finite")
+        return finite_text(text, name, raw)  # a digit run or exponent too big: not_finite
+    if _NON_FINITE.fullmatch(text):
+        raise InvalidMeasurementError(
+            f"{name}: not finite: {show(text)}", raw=raw, reason="not_finite"
+        )
     return parse_decimal(text, name, raw)  # raises the right error for anything else
 
 
 def _int(text: str, name: str, raw: bytes) -> int:
+    """An integer field whose float image is finite (a 310-digit time of validity is not)."""
     if not _INT.fullmatch(text):
-        raise ParseError(f"{name}: not an integer: {text!r}", raw=raw)
-    return int(text)
+        raise ParseError(f"{name}: not an integer: {show(text)}", raw=raw)
+    try:
+        value = int(text)
+    except ValueError:  # more digits than sys.int_max_str_digits
+        raise InvalidMeasurementError(
+            f"{name}: {len(text)}-digit integer", raw=raw, reason="not_finite"
+        ) from None
+    return finite_int(value, name, raw)
 
 
 def _fields(name: str, fields: list[str], raw: bytes) -> dict[str, str]:
@@ -159,9 +179,14 @@ def _fields(name: str, fields: list[str], raw: bytes) -> dict[str, str]:
 
 
 def decode_sentence(
-    line: bytes, source: str, t_host_s: float, mounting: Matrix3 = IDENTITY
+    line: bytes,
+    source: str,
+    t_host_s: float,
+    mounting: Matrix3 = IDENTITY,
+    limits: Limits = LIMITS,
 ) -> list[Frame]:
-    """Frames of one sentence without its line ending (see the module docstring)."""
+    """Frames of one sentence without its line ending (see the module docstring). ParseError
+    subclasses on bad input; ImplausibleError for a value outside ``limits``."""
     name, fields = split(line)
     if name == "wrz":
         f = _fields(name, fields, line)
@@ -181,6 +206,7 @@ def decode_sentence(
         _float(f["time"], "time", line)
         _int(f["status"], "status", line)
         valid = f["valid"] == "y"
+        check_dvl(limits, line, v, valid, altitude if altitude >= 0 else None, fom)
         return [
             DvlFrame(
                 source,
@@ -200,15 +226,17 @@ def decode_sentence(
         _float(f["time_stamp"], "time_stamp", line)
         pos = tuple(_float(f[k], k, line) for k in ("x", "y", "z"))
         std = _float(f["pos_std"], "pos_std", line)
+        att = tuple(_float(f[k], k, line) for k in ("roll", "pitch", "yaw"))
+        limits.check_all("attitude_deg", att, line)
         return [
             DvlDeadReckoning(
                 source,
                 t_host_s,
                 (pos[0], pos[1], pos[2]),
                 std if std >= 0 else None,
-                math.radians(_float(f["roll"], "roll", line)),
-                math.radians(_float(f["pitch"], "pitch", line)),
-                math.radians(_float(f["yaw"], "yaw", line)),
+                math.radians(att[0]),
+                math.radians(att[1]),
+                math.radians(att[2]),
                 _int(f["status"], "status", line) == 0,
                 raw=line,
             )
@@ -301,15 +329,18 @@ class WlDvlSerialCodec:
         *,
         mounting: Matrix3 = IDENTITY,
         reset_dead_reckoning_on_connect: bool = False,
+        limits: Limits = LIMITS,
     ) -> None:
         self.source = source
         self.mounting = mounting
+        self.limits = limits
         self.reset_on_connect = reset_dead_reckoning_on_connect
         self._framer = LineFramer(starts=(b"wr",), max_line_bytes=MAX_LINE_BYTES)
 
     @classmethod
     def from_options(cls, source: str, options: Mapping[str, Any]) -> WlDvlSerialCodec:
-        """``body_from_instrument`` (3x3 rotation), ``reset_dead_reckoning_on_connect``."""
+        """``body_from_instrument`` (3x3 rotation), ``reset_dead_reckoning_on_connect``,
+        ``limits`` (``name = [lo, hi]`` over :data:`LIMITS`)."""
         check_options("wl_dvl_serial", options, _OPTIONS)
         return cls(
             source,
@@ -317,6 +348,7 @@ class WlDvlSerialCodec:
             reset_dead_reckoning_on_connect=option_bool(
                 "wl_dvl_serial", options, "reset_dead_reckoning_on_connect", False
             ),
+            limits=LIMITS.configured(options.get("limits")),
         )
 
     def startup_commands(self) -> bytes:
@@ -324,7 +356,7 @@ class WlDvlSerialCodec:
         return encode_command("wcr") if self.reset_on_connect else b""
 
     def _parse(self, line: bytes, t_host_s: float) -> Sequence[Frame]:
-        return decode_sentence(line, self.source, t_host_s, self.mounting)
+        return decode_sentence(line, self.source, t_host_s, self.mounting, self.limits)
 
     def feed(self, data: bytes, t_host_s: float) -> Iterator[Frame | Rejection]:
         """Push bytes received at ``t_host_s``; yield the frames and rejections they complete."""

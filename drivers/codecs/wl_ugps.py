@@ -31,6 +31,8 @@ from typing import Any
 
 from drivers.codecs.base import check_options
 from drivers.codecs.dvl_common import NewlineFramer, decode_many
+from drivers.codecs.limits import Limit, Limits
+from drivers.codecs.numbers import finite_number, show
 from drivers.codecs.wl_dvl_json import loads_strict
 from drivers.errors import ConfigError, InvalidMeasurementError, ParseError, TruncatedError
 from drivers.frames import Frame, Rejection, UsblFix
@@ -41,16 +43,21 @@ MASTER_PATH = "/api/v1/position/master"
 MAX_LINE_BYTES = 65536
 #: Farthest a locator may be from the master (the UGPS G2 reaches a few hundred metres).
 MAX_RANGE_M = 5000.0
-_OPTIONS = {"acoustic_path", "master_path", "beacon"}
+_OPTIONS = {"acoustic_path", "master_path", "beacon", "limits"}
+#: What the UGPS can report (``drivers/codecs/limits.py``); beyond is IMPLAUSIBLE.
+LIMITS = Limits(
+    "wl_ugps",
+    {
+        "depth_m": Limit(-20.0, 11_000.0, "surface (with its noise) to the deepest ocean"),
+        "range_m": Limit(0.0, MAX_RANGE_M, "the UGPS G2 reaches a few hundred metres"),
+        "std_m": Limit(0.001, 1000.0, "a 1-sigma figure: > 0 (0 claims a perfect fix)"),
+        "heading_deg": Limit(-360.0, 360.0, "the master's heading, either sign convention"),
+    },
+)
 
 
 def _num(obj: Mapping[str, Any], key: str, what: str, raw: bytes) -> float:
-    v = obj.get(key)
-    if isinstance(v, bool) or not isinstance(v, int | float):
-        raise ParseError(f"{what}: {key!r} must be a number, got {v!r}", raw=raw)
-    if not math.isfinite(v):
-        raise InvalidMeasurementError(f"{what}: {key} not finite", raw=raw, reason="not_finite")
-    return float(v)
+    return finite_number(obj.get(key), f"{what}: {key!r}", raw)
 
 
 def _answer(responses: Mapping[str, Any], path: str, raw: bytes) -> dict[str, Any]:
@@ -59,12 +66,19 @@ def _answer(responses: Mapping[str, Any], path: str, raw: bytes) -> dict[str, An
         raise TruncatedError(f"the poll has no answer for {path}", raw=raw)
     status = r.get("status")
     if status != 200:
-        body = str(r.get("body", ""))[:80]
-        raise InvalidMeasurementError(f"{path}: HTTP {status} {body!r}", raw=raw)
+        body = r.get("body", "")
+        body = body[:80] if isinstance(body, str) else show(body)
+        raise InvalidMeasurementError(f"{path}: HTTP {show(status)} {body!r}", raw=raw)
     text = r.get("body")
+    if text is None and "body_omitted" in r:  # the poller refused a body over its cap
+        why = r["body_omitted"]
+        why = why[:120] if isinstance(why, str) else show(why)
+        raise InvalidMeasurementError(f"{path}: body not read: {why}", raw=raw)
     if not isinstance(text, str):
         raise ParseError(f"{path}: the body is not UTF-8 text", raw=raw)
-    return loads_strict(text.encode("utf-8"))
+    # surrogatepass: a body of "\ud800" (a lone surrogate, legal JSON) is bytes that are not
+    # UTF-8 for loads_strict to reject, not a UnicodeEncodeError out of the codec
+    return loads_strict(text.encode("utf-8", "surrogatepass"))
 
 
 def encode_poll(
@@ -118,8 +132,10 @@ class WlUgpsCodec:
         acoustic_path: str = ACOUSTIC_PATH,
         master_path: str = MASTER_PATH,
         beacon: str = "locator",
+        limits: Limits = LIMITS,
     ) -> None:
         self.source = source
+        self.limits = limits
         self.acoustic_path = acoustic_path
         self.master_path = master_path
         self.beacon = beacon
@@ -131,16 +147,17 @@ class WlUgpsCodec:
 
     @classmethod
     def from_options(cls, source: str, options: Mapping[str, Any]) -> WlUgpsCodec:
-        """``acoustic_path`` / ``master_path`` (the API paths, defaults above), ``beacon``."""
+        """``acoustic_path`` / ``master_path`` (the API paths, defaults above), ``beacon``,
+        ``limits`` (``name = [lo, hi]`` over :data:`LIMITS`)."""
         check_options("wl_ugps", options, _OPTIONS)
         kw: dict[str, str] = {}
-        for key in _OPTIONS:
+        for key in sorted(_OPTIONS - {"limits"}):
             if key in options:
                 v = options[key]
                 if not isinstance(v, str) or not v:
                     raise ConfigError(f"wl_ugps: {key} must be a non-empty string, got {v!r}")
                 kw[key] = v
-        return cls(source, **kw)
+        return cls(source, **kw, limits=LIMITS.configured(options.get("limits")))
 
     def _local(self, master: GeoPoint) -> LocalFrame:
         f = self._frame
@@ -159,7 +176,8 @@ class WlUgpsCodec:
             or not isinstance(responses, dict)
         ):
             raise ParseError("not an http_poll envelope (t_request_s, responses)", raw=line)
-        previous, self._last_request_s = self._last_request_s, float(t_req)
+        t_req = finite_number(t_req, "t_request_s", line)
+        previous, self._last_request_s = self._last_request_s, t_req
         acoustic = _answer(responses, self.acoustic_path, line)
         master = _answer(responses, self.master_path, line)
         if acoustic.get("position_valid") is not True:
@@ -174,10 +192,12 @@ class WlUgpsCodec:
             raise InvalidMeasurementError(
                 f"master position ({lat}, {lon}) is not a GPS fix", raw=line, reason="no_fix"
             )
-        if std < 0 or math.hypot(x, y) > MAX_RANGE_M:
-            raise InvalidMeasurementError(
-                f"acoustic offset ({x}, {y}) m / std {std} m out of range", raw=line
-            )
+        if std < 0:
+            raise InvalidMeasurementError(f"acoustic std {std} m is negative", raw=line)
+        self.limits.check("std_m", std, line)
+        self.limits.check("range_m", math.hypot(x, y), line)
+        self.limits.check("depth_m", z, line)
+        self.limits.check("heading_deg", heading, line)
         solution = (x, y, z, std)
         if solution == self._last_solution:
             self.repeats += 1
