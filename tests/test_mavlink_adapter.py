@@ -10,6 +10,7 @@ from __future__ import annotations
 import calendar
 import json
 import math
+import socket
 import subprocess
 import sys
 import time
@@ -33,11 +34,13 @@ from companion.mavlink import (
     StalePolicy,
     signing_timestamp,
 )
+from companion.mavlink.adapter import HEARTBEAT_LOG_PER_S
 from companion.mavlink.bench_autopilot import BenchAutopilot
 from companion.mavlink.geo import ardupilot_ne, ardupilot_offset
 from companion.mavlink.gpstime import gps_week_time
 from companion.mavlink.link import parse_connection
 from companion.mavlink.messages import vision_covariance
+from companion.mavlink.tlog import iter_tlog_records
 from drivers.errors import ConfigError
 from drivers.geodesy import GeoPoint, LocalFrame
 
@@ -106,13 +109,17 @@ class Session:
         seconds: float,
         solution: Callable[[float], NavSolution | None] | None = None,
         dt: float = 0.05,
+        each: Callable[[float], None] | None = None,
     ) -> None:
+        """Step ``seconds``; ``each(t)`` runs at every step (a peer's extra traffic)."""
         for _ in range(round(seconds / dt)):
             self.clock.t += dt
             due = self.clock.t >= self._next_hb - 1e-9
             if self.peer_heartbeats and due and self.peer.addr is not None:
                 self.peer.heartbeat()
                 self._next_hb = self.clock.t + 1.0
+            if each is not None:
+                each(self.clock.t)
             if solution is not None:
                 s = solution(self.clock.t)
                 if s is not None:
@@ -574,27 +581,326 @@ def test_udpin_spoofer_with_the_autopilot_ids_is_ignored_and_reported(
     spoofer.close()
 
 
-def test_origin_change_is_taken_only_with_a_reboot(session_factory: Any) -> None:
+class BootClock:
+    """The autopilot's ATTITUDE stream at 10 Hz of the fake clock: time_boot_ms runs from
+    ``boot_ms`` at ``t0``."""
+
+    def __init__(self, peer: BenchAutopilot, t0: float, boot_ms: int = 60_000) -> None:
+        self.peer, self.t0, self.boot_ms = peer, t0, boot_ms
+        self.on = True
+        self._next = t0
+
+    def ms(self, t: float) -> int:
+        return self.boot_ms + round((t - self.t0) * 1000)
+
+    def __call__(self, t: float) -> None:
+        if self.on and t >= self._next - 1e-9 and self.peer.addr is not None:
+            self.peer.send(mav2.MAVLink_attitude_message(self.ms(t), 0.0, 0.0, 0.1, 0, 0, 0))
+            self._next = t + 0.1
+
+
+def vpe_errors(s: Session, vehicle: GeoPoint = OURS, since: int = 0) -> list[float]:
+    """Horizontal error (m) of each VPE received, read as the autopilot does from its origin
+    ``vehicle``, against the track of :func:`moving`."""
+    out = []
+    for m in s.peer.of("VISION_POSITION_ESTIMATE")[since:]:
+        t = 1000.0 + (m.usec / 1e6 - s.wall0)
+        n, e = FRAME.to_local(*ardupilot_offset(vehicle, m.x, m.y))
+        out.append(math.hypot(n - 0.5 * (t - 1000.0), e - 0.2 * (t - 1000.0)))
+    return out
+
+
+def test_fake_reboot_leaves_the_origin_unchanged(session_factory: Any) -> None:
+    """Issue 18: from the pinned address (mavlink-router: every endpoint shares it) one
+    ATTITUDE with time_boot_ms = 5, then a GPS_GLOBAL_ORIGIN 100 km away, moved every position
+    by 100 km. Now: no heartbeat gap, no reboot; the origin is kept."""
+    peer = autopilot(origin=OURS)
+    s = session_factory(peer)
+    clock = BootClock(peer, s.clock.t)
+    s.run(1.0, moving, each=clock)
+    assert s.adapter.status().origin.vehicle_origin == OURS
+    reset = s.adapter.status().reset_counter
+    peer.send(mav2.MAVLink_attitude_message(5, 0.0, 0.0, 0.1, 0.0, 0.0, 0.0))
+    peer.send(mav2.MAVLink_gps_global_origin_message(459000000, 100000000, 0, 0))
+    s.run(0.5, moving, each=clock)
+    # Harder: a consistent fake boot clock over many messages, then the far origin, again.
+    for k in range(10):
+        peer.send(mav2.MAVLink_attitude_message(5 + 100 * k, 0.0, 0.0, 0.1, 0.0, 0.0, 0.0))
+        s.run(0.05, moving, each=clock)
+    peer.send(mav2.MAVLink_gps_global_origin_message(459000000, 100000000, 0, 0))
+    s.run(1.0, moving, each=clock)
+    st = s.adapter.status()
+    assert st.origin.vehicle_origin == OURS and st.origin.phase is OriginPhase.ESTABLISHED
+    assert st.origin_rejected == 2 and st.reset_counter == reset
+    assert st.reboot_claims_ignored == 11 and st.autopilot.reboots == 0
+    assert EventKind.AUTOPILOT_REBOOTED not in s.kinds()
+    assert {EventKind.ORIGIN_REJECTED, EventKind.REBOOT_CLAIM_IGNORED} <= set(s.kinds())
+    assert "only with a reboot" in "".join(m.text for m in peer.of("STATUSTEXT"))  # chunks
+    errors = vpe_errors(s)
+    assert len(errors) > 20 and max(errors) < 0.5  # every position still right (not 100 km)
+
+
+def _first_vpe_after(s: Session, n_before: int, limit_s: float, each: Any = None) -> float:
+    """Fake seconds from now until a VISION_POSITION_ESTIMATE beyond ``n_before`` arrives."""
+    t0 = s.clock.t
+    while s.clock.t - t0 < limit_s:
+        s.run(0.05, moving, each=each)
+        if len(s.peer.of("VISION_POSITION_ESTIMATE")) > n_before:
+            return s.clock.t - t0
+    return math.inf
+
+
+def _restart(s: Session, new_origin: GeoPoint | None, gap_s: float = 4.0) -> None:
+    """The autopilot goes silent for ``gap_s`` (rebooting) and comes back with a new origin."""
+    s.peer_heartbeats = False
+    s.run(gap_s, moving)
+    assert not s.adapter.status().link_up
+    s.peer.origin = (
+        None
+        if new_origin is None
+        else (
+            round(new_origin.latitude_deg * 1e7),
+            round(new_origin.longitude_deg * 1e7),
+            round(new_origin.altitude_m * 1000),
+        )
+    )
+    s.peer.origin_set_by_bridge = False
+    s.peer_heartbeats = True
+    s._next_hb = s.clock.t
+
+
+@pytest.mark.parametrize("stream", ["attitude_higher_boot_ms", "heartbeat_only"])
+def test_an_autopilot_restart_with_a_new_origin_has_vpe_again_within_5_s(
+    session_factory: Any, stream: str
+) -> None:
+    """Issue 18, point 4: a reboot the bridge did not notice stopped the output for good
+    (heartbeat gap, then the vehicle back with a new origin and a higher time_boot_ms: 0 VPE
+    for 30 s; an autopilot streaming HEARTBEAT only: 0 VPE for 15 s)."""
+    peer = autopilot(origin=OURS)
+    s = session_factory(peer, config(peer, origin_timeout_s=1.0))  # the defaults
+    clock = BootClock(peer, s.clock.t, boot_ms=2_000)
+    clock.on = stream != "heartbeat_only"
+    s.run(2.0, moving, each=clock)
+    assert s.adapter.status().origin.vehicle_origin == OURS
+    _restart(s, THEIRS)
+    n = len(peer.of("VISION_POSITION_ESTIMATE"))
+    reset = s.adapter.status().reset_counter
+    # The new boot has run longer than the old one had: time_boot_ms is *higher*.
+    new_clock = BootClock(peer, s.clock.t, boot_ms=30_000)
+    new_clock.on = clock.on
+    took = _first_vpe_after(s, n, 30.0, each=new_clock)
+    assert took <= 5.0, took
+    s.run(3.0, moving, each=new_clock)
+    st = s.adapter.status()
+    assert st.origin.vehicle_origin == THEIRS and st.origin.phase is OriginPhase.ESTABLISHED
+    assert st.reset_counter == reset + 1 and EventKind.ORIGIN_CHANGED in s.kinds()
+    assert s.kinds().count(EventKind.AUTOPILOT_REBOOTED) == 1 and st.autopilot.reboots == 1
+    errors = vpe_errors(s, THEIRS, n)
+    assert len(errors) > 25 and max(errors) < 0.5  # relative to the new origin, and right
+
+
+def test_an_autopilot_restart_without_origin_gets_ours_again_within_5_s(
+    session_factory: Any,
+) -> None:
+    peer = autopilot(origin=None)
+    s = session_factory(peer, config(peer, origin_timeout_s=1.0))
+    clock = BootClock(peer, s.clock.t, boot_ms=2_000)
+    s.run(5.0, moving, each=clock)
+    assert peer.origin_set_by_bridge and s.adapter.status().origin.source == "ours"
+    _restart(s, None)
+    n = len(peer.of("VISION_POSITION_ESTIMATE"))
+    sets = len(peer.of("SET_GPS_GLOBAL_ORIGIN"))
+    took = _first_vpe_after(s, n, 30.0, each=BootClock(peer, s.clock.t, boot_ms=900))
+    assert took <= 5.0, took
+    assert peer.origin_set_by_bridge and len(peer.of("SET_GPS_GLOBAL_ORIGIN")) == sets + 1
+    assert EventKind.AUTOPILOT_REBOOTED in s.kinds()
+
+
+@pytest.mark.parametrize("signed", [False, True])
+def test_a_far_origin_after_a_real_reboot_is_refused_unless_signed(
+    tmp_path: Path, session_factory: Any, signed: bool
+) -> None:
+    kw: dict[str, Any] = {}
+    if signed:
+        (tmp_path / "key").write_bytes(KEY)
+        kw = {"signing_key_file": str(tmp_path / "key")}
+    peer = autopilot(origin=OURS, signing_key=KEY if signed else None)
+    s = session_factory(peer, config(peer, **kw))
+    clock = BootClock(peer, s.clock.t)
+    s.run(2.0, moving, each=clock)
+    _restart(s, FAR)
+    n = len(peer.of("VISION_POSITION_ESTIMATE"))
+    s.run(5.0, moving, each=BootClock(peer, s.clock.t, boot_ms=1_000))
+    st = s.adapter.status()
+    assert st.autopilot.reboots == 1  # a real reboot (gap + new boot clock) ...
+    if signed:  # ... and the autopilot's own, signed origin: taken
+        assert st.origin.vehicle_origin == FAR and st.origin_refused == 0
+        assert len(peer.of("VISION_POSITION_ESTIMATE")) > n + 30
+        return
+    # ... but 100 km: refused, CRITICAL, and nothing is sent relative to it
+    assert st.origin.vehicle_origin is None and st.origin_refused >= 1
+    assert st.origin.phase is not OriginPhase.ESTABLISHED
+    assert len(peer.of("VISION_POSITION_ESTIMATE")) == n
+    refused = [e for e in s.events if e.kind is EventKind.ORIGIN_REFUSED]
+    assert refused and refused[0].severity == 2 and "origin_max_jump_m" in refused[0].text
+    crit = [m for m in peer.of("STATUSTEXT") if m.severity == mav2.MAV_SEVERITY_CRITICAL]
+    assert crit and "refused" in "".join(m.text for m in crit)
+    assert st.origin.phase is not OriginPhase.IDLE  # still asking, for ever
+
+
+def test_statustext_flood_from_refused_origins_is_rate_limited(session_factory: Any) -> None:
+    """Issue 18: 32 refused origins in 2 s became 128 STATUSTEXT packets. Now one global
+    limit (2 packets/s, burst 8) and repeats summarised as "(xN)"."""
     peer = autopilot(origin=OURS)
     s = session_factory(peer)
     s.run(1.0, moving)
-    assert s.adapter.status().origin.vehicle_origin == OURS
-    peer.send(mav2.MAVLink_attitude_message(50_000, 0.0, 0.0, 0.1, 0.0, 0.0, 0.0))
-    s.run(0.1, moving)
-    reset = s.adapter.status().reset_counter
-    peer.send(mav2.MAVLink_gps_global_origin_message(459000000, 100000000, 0, 0))
-    s.run(0.5, moving)
+    before = len(peer.of("STATUSTEXT"))
+    for k in range(32):
+        peer.send(mav2.MAVLink_gps_global_origin_message(459000000 + k, 100000000, 0, 0))
+        s.run(2.0 / 32, moving)
+    sent_2s = len(peer.of("STATUSTEXT")) - before
+    assert s.adapter.status().origin_rejected == 32
+    assert sent_2s <= 8 + 2 * 2  # burst + rate x 2 s (packets, chunks included)
+    assert s.kinds().count(EventKind.ORIGIN_REJECTED) == 1  # the service log is spared too
+    s.run(12.0, moving)
+    texts = peer.of("STATUSTEXT")[before:]
+    joined = "".join(m.text for m in texts)
+    assert "(x31)" in joined  # the 31 repeats, summarised once
+    assert len(texts) <= 8 + 2 * 14
+    st = s.adapter.status().statustext
+    assert st.offered == 32 and st.summarised == 31 and st.dropped == 0
+
+
+def test_impostor_flood_from_many_ports_is_rate_limited(session_factory: Any) -> None:
+    """Issue 18: the impostor warning was limited per address, so 300 source ports gave 900
+    STATUSTEXTs in 6 s. Now: one limit for all, addresses beyond 64 counted as "other"."""
+    real = autopilot(origin=OURS)
+    s = session_factory(real, config(None))  # udpin: anyone can send to it
+    real.addr = s.adapter.link.local_address
+    s.run(1.0, moving)
+    before = len(real.of("STATUSTEXT"))
+    hb = bytearray()
+    spoof = mav2.MAVLink(None, srcSystem=1, srcComponent=1)
+    hb += spoof.heartbeat_encode(12, 3, 0, 0, 4, 3).pack(spoof)
+    socks = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(300)]
+    try:
+        for k in range(120):  # 6 s: 300 ports, each sending 3 times
+            for sock in socks[(k * 300) // 120 : ((k + 1) * 300) // 120]:
+                for _ in range(3):
+                    sock.sendto(bytes(hb), s.adapter.link.local_address)
+            s.run(0.05, moving)
+    finally:
+        for sock in socks:
+            sock.close()
     st = s.adapter.status()
-    assert st.origin.vehicle_origin == OURS and st.origin_rejected == 1
-    assert st.reset_counter == reset and EventKind.ORIGIN_REJECTED in s.kinds()
-    assert "only with a reboot" in "".join(m.text for m in peer.of("STATUSTEXT"))  # chunks
-    # A reboot (time_boot_ms going back), then the vehicle has a new origin: taken.
-    peer.origin = (459000000, 100000000, 0)
-    peer.send(mav2.MAVLink_attitude_message(1_000, 0.0, 0.0, 0.1, 0.0, 0.0, 0.0))
-    s.run(1.5, moving)
+    assert sum(st.impostors.values()) == 900 and len(st.impostors) == 65  # 64 + "other"
+    texts = real.of("STATUSTEXT")[before:]
+    assert len(texts) <= 8 + 2 * 6  # packets: burst + 2/s
+    reports = [e for e in s.events if e.kind is EventKind.AUTOPILOT_IMPOSTOR]
+    assert 1 <= len(reports) <= 2  # the service log too: at most one every 5 s
+    assert st.link_up and st.origin.vehicle_origin == OURS
+
+
+def heartbeat_datagrams(peer: BenchAutopilot) -> list[bytes]:
+    """256 HEARTBEAT datagrams as the autopilot sends them (sequence numbers 0..255)."""
+    mav = mav2.MAVLink(None, srcSystem=1, srcComponent=1)
+    msg = mav2.MAVLink_heartbeat_message(mav2.MAV_TYPE_SUBMARINE, 3, 0, 0, 4, 3)
+    return [bytes(msg.pack(mav)) for _ in range(256)]
+
+
+def test_heartbeat_flood_with_the_autopilot_ids_costs_little(
+    tmp_path: Path, session_factory: Any
+) -> None:
+    """Issue 18: 10k HEARTBEATs/s with the autopilot's ids (from its address): 31 of 80 VPE in
+    8 s, handshake failed. On the fake clock: every datagram is read, the output schedule and
+    the handshake are untouched, the repeats take the cheap path and are not all logged."""
+    peer = autopilot(origin=OURS)
+    s = session_factory(peer, tlog_dir=tmp_path)
+    flood = heartbeat_datagrams(peer)
+    sent = [0]
+
+    def burst(t: float) -> None:  # 500 per 50 ms step: 10 000/s
+        if peer.addr is None or peer.sock is None:
+            return
+        for _ in range(500):
+            peer.sock.sendto(flood[sent[0] % 256], peer.addr)
+            sent[0] += 1
+
+    s.run(0.05)  # the peer learns our address
+    s.run(8.0, moving, each=burst)
     st = s.adapter.status()
-    assert EventKind.AUTOPILOT_REBOOTED in s.kinds() and EventKind.ORIGIN_CHANGED in s.kinds()
-    assert st.origin.vehicle_origin == FAR and st.reset_counter > reset
+    assert st.link_up and st.origin.phase is OriginPhase.ESTABLISHED
+    assert EventKind.ORIGIN_FAILED not in s.kinds()
+    assert len(peer.of("VISION_POSITION_ESTIMATE")) == pytest.approx(80, abs=2)
+    # (almost) none lost in the socket: 500 datagrams between two polls fit its buffer
+    assert st.received["HEARTBEAT"] >= 0.95 * sent[0]
+    assert st.heartbeats_coalesced >= st.received["HEARTBEAT"] - 8 * HEARTBEAT_LOG_PER_S - 10
+    s.adapter.close()
+    logged = sum(1 for p in tmp_path.glob("*.tlog") for _ in iter_tlog_records(p))
+    assert logged < 8 * (HEARTBEAT_LOG_PER_S + 1) + 3 * 160  # not 40 000 records
+
+
+FLOODER = r"""
+import socket, sys, time
+fd, host, port, rate, secs = int(sys.argv[1]), sys.argv[2], int(sys.argv[3]), float(sys.argv[4]), float(sys.argv[5])
+pkts = [bytes.fromhex(h) for h in sys.stdin.read().split()]
+sock = socket.socket(fileno=fd)
+t0 = time.monotonic(); n = 0
+while (now := time.monotonic()) - t0 < secs:
+    while n < (now - t0) * rate:
+        sock.sendto(pkts[n % len(pkts)], (host, port)); n += 1
+    time.sleep(0.0005)
+print(n)
+"""
+
+
+@pytest.mark.slow
+def test_heartbeat_flood_real_time_keeps_the_output_rate(tmp_path: Path) -> None:
+    """The issue's attack on the real clock: a child process sends 10 000 HEARTBEATs/s from
+    the autopilot's own socket for 8 s while the adapter runs its 20 Hz loop."""
+    peer = autopilot(origin=OURS)
+    cfg = config(peer, outputs=(Output.VISION_POSITION_ESTIMATE,), origin_timeout_s=1.0)
+    adapter = MavlinkAdapter(cfg, FRAME, tlog_dir=tmp_path)
+    assert peer.sock is not None
+    try:
+        host, port = adapter.link.local_address
+        hexes = " ".join(p.hex() for p in heartbeat_datagrams(peer))
+        t_start = time.monotonic()
+        child = subprocess.Popen(
+            [sys.executable, "-c", FLOODER, str(peer.sock.fileno()), host, str(port), "10000", "8"],
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            text=True,
+            pass_fds=(peer.sock.fileno(),),
+        )
+        assert child.stdin is not None
+        child.stdin.write(hexes)
+        child.stdin.close()
+        next_hb = next_sol = time.monotonic()
+        while time.monotonic() < t_start + 8.0:
+            now = time.monotonic()
+            if now >= next_hb:
+                peer.pump(timeout_s=0.0)
+                if peer.addr is None:
+                    peer.addr = (host, port)
+                peer.heartbeat()
+                next_hb = now + 1.0
+            if now >= next_sol:
+                adapter.submit(moving(now))
+                next_sol += 0.05
+            adapter.poll(max(0.0, min(0.01, next_sol - time.monotonic())))
+            peer.pump(timeout_s=0.0)
+        assert child.stdout is not None and child.wait(timeout=30) == 0
+        out = child.stdout.read()
+        st = adapter.status()
+        vpe = len(peer.of("VISION_POSITION_ESTIMATE"))
+        print(f"flood {out.strip()} heartbeats, VPE {vpe} in 8 s, phase {st.origin.phase.value}")
+        assert int(out) > 40_000  # at least 5k/s got out of the child on a loaded machine
+        assert st.link_up and st.origin.phase is OriginPhase.ESTABLISHED
+        assert vpe >= 0.95 * 80 - 2  # the first ~0.1 s goes to the handshake
+    finally:
+        adapter.close()
+        peer.close()
 
 
 # ---------------------------------------------------------------- stale input

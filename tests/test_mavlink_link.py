@@ -38,6 +38,11 @@ from drivers.errors import ConfigError
         ),
         ("loop://", Endpoint(LinkKind.SERIAL, device="loop://", baudrate=115200)),
         ("COM3,57600", Endpoint(LinkKind.SERIAL, device="COM3", baudrate=57600)),
+        ("com12", Endpoint(LinkKind.SERIAL, device="com12", baudrate=115200)),
+        (r"\\.\COM10", Endpoint(LinkKind.SERIAL, device=r"\\.\COM10", baudrate=115200)),
+        ("socket://127.0.0.1:7000", Endpoint(LinkKind.SERIAL, device="socket://127.0.0.1:7000")),
+        ("tcpin:0.0.0.0:5760", Endpoint(LinkKind.TCP_IN, host="0.0.0.0", port=5760)),
+        ("tcpin:127.0.0.1:0", Endpoint(LinkKind.TCP_IN, host="127.0.0.1", port=0)),
     ],
 )
 def test_parse_connection(text: str, want: Endpoint) -> None:
@@ -57,11 +62,61 @@ def test_parse_connection(text: str, want: Endpoint) -> None:
         "/dev/ttyACM0,0",
         "bogus:thing",
         ",115200",
+        "carrier-pigeon",  # issue 18: silently became a serial device
+        "carrier-pigeon,9600",
+        "ttyUSB0",  # a device without /dev/
+        "serial:carrier-pigeon",
+        "COM0",
+        "tcpin:127.0.0.1",
+        "tcp:127.0.0.1:0",
     ],
 )
 def test_parse_connection_rejects(text: str) -> None:
     with pytest.raises(ConfigError, match="connection"):
         parse_connection(text)
+
+
+def test_an_unknown_connection_names_the_key_and_the_forms() -> None:
+    from companion.mavlink.config import MavlinkConfig
+
+    with pytest.raises(ConfigError) as e:
+        MavlinkConfig.from_mapping({"connection": "carrier-pigeon"})
+    msg = str(e.value)
+    assert msg.startswith("mavlink.connection: 'carrier-pigeon'")
+    assert all(form in msg for form in ("udpout:", "udpin:", "tcp:", "tcpin:", "/dev/", "COMn"))
+
+
+def test_tcpin_serves_the_newest_client() -> None:
+    link = open_link("tcpin:127.0.0.1:0")
+    try:
+        host, port = link.local_address
+        assert not link.is_open and not link.write(b"x")
+        first = socket.create_connection((host, port), timeout=2.0)
+        first.sendall(b"hello")
+        got = b""
+        deadline = time.monotonic() + 3.0
+        while b"hello" not in got and time.monotonic() < deadline:
+            got += link.read(0.1)
+        assert got == b"hello" and link.is_open and link.opens == 1
+        assert link.write(b"back")
+        first.settimeout(2.0)
+        assert first.recv(16) == b"back"
+        second = socket.create_connection((host, port), timeout=2.0)  # the autopilot again
+        second.sendall(b"again")
+        got = b""
+        deadline = time.monotonic() + 3.0
+        while b"again" not in got and time.monotonic() < deadline:
+            got += link.read(0.1)
+        assert got == b"again" and link.opens == 2
+        assert link.write(b"to-second")
+        second.settimeout(2.0)
+        assert second.recv(16) == b"to-second"
+        link.reconnect()  # the heartbeat watchdog drops a silent client
+        assert not link.is_open
+        first.close()
+        second.close()
+    finally:
+        link.close()
 
 
 def test_udpout_sends_to_its_peer_only_and_reads_replies() -> None:
@@ -230,5 +285,28 @@ def test_missing_serial_device_retries_with_backoff() -> None:
             assert link.read(0.05) == b""
         assert not link.is_open and link.errors >= 1
         assert not link.write(b"x")
+    finally:
+        link.close()
+
+
+def test_a_missing_serial_device_is_logged_once_per_burst(
+    tmp_path: object, caplog: pytest.LogCaptureFixture
+) -> None:
+    """`connection = "/dev/ttyUSB9"` with nothing plugged in used to log nothing at all."""
+    import logging
+
+    from companion.mavlink.link import open_link
+
+    caplog.set_level(logging.INFO, logger="companion.mavlink.link")
+    link = open_link(f"{tmp_path}/no-such-tty,57600")
+    try:
+        deadline = time.monotonic() + 1.5
+        while time.monotonic() < deadline:
+            link.read(0.05)
+        assert link.errors >= 2  # retried, with back-off
+        warnings = [r for r in caplog.records if r.levelno == logging.WARNING]
+        assert len(warnings) == 1
+        assert "no-such-tty" in warnings[0].getMessage()
+        assert "retrying" in warnings[0].getMessage()
     finally:
         link.close()

@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import contextlib
 import io
+import itertools
 import json
 import struct
 import subprocess
 import sys
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -134,3 +137,122 @@ def test_unwritable_directory_is_a_transport_error(tmp_path: Path) -> None:
     blocker.write_text("not a directory")
     with pytest.raises(TransportError):
         TlogWriter(blocker / "sub")
+
+
+class StepClock:
+    def __init__(self) -> None:
+        self.t = 0.0
+
+    def __call__(self) -> float:
+        return self.t
+
+
+@pytest.fixture
+def full_fs(tmp_path: Path) -> Iterator[tuple[Path, Path]]:
+    """A 1 MiB tmpfs filled up (a real ENOSPC: creating a file still works, writing does
+    not), and the filler file that frees it again; skipped where no tmpfs can be mounted."""
+    mnt = tmp_path / "fs"
+    mnt.mkdir()
+    r = subprocess.run(
+        ["mount", "-t", "tmpfs", "-o", "size=1m", "tmpfs", str(mnt)],
+        capture_output=True,
+        text=True,
+    )
+    if r.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here: {r.stderr.strip()}")
+    try:
+        filler = mnt / "filler"
+        with open(filler, "wb") as f, contextlib.suppress(OSError):
+            while True:
+                f.write(b"\0" * 65536)
+                f.flush()
+        yield mnt, filler
+    finally:
+        subprocess.run(["umount", "-l", str(mnt)], capture_output=True)
+
+
+def test_full_disk_backs_off_and_makes_no_empty_files(full_fs: tuple[Path, Path]) -> None:
+    """Issue 18: on a full disk the tlog made a new empty file every second (27 in 27 s).
+    Now it retries the same file after 1, 2, 4, 8, 16 s."""
+    mnt, filler = full_fs
+    clock = StepClock()
+    w = TlogWriter(mnt / "tlog", wall_clock=lambda: T0, clock=clock)
+    raw = packets(2)
+    n = 0
+    opens_at: list[float] = []
+    while clock.t < 27.0:
+        before = w.opens
+        w.write(raw[n % 2])
+        n += 1
+        if w.opens != before:
+            opens_at.append(round(clock.t, 1))
+        w.flush()  # the adapter flushes every poll
+        clock.t += 0.1
+    assert w.error is not None and "No space left on device" in w.error
+    assert w.path is not None and list((mnt / "tlog").iterdir()) == [w.path] == w.paths
+    gaps = [b - a for a, b in itertools.pairwise(opens_at)]
+    assert len(opens_at) == 5  # not 27: 1 s doubling, never reset by a mere open
+    assert gaps == pytest.approx([1.0, 2.0, 4.0, 8.0], abs=0.15)
+    assert w.records == 0 and w.dropped == n
+    # The disk has room again: the next retry writes into the same name, and it reads back.
+    filler.unlink()
+    clock.t = 31.6
+    for k in range(10):
+        w.write(raw[k % 2])
+    w.flush()
+    assert w.error is None and w.records == 10 and len(w.paths) == 1
+    w.write(raw[0])
+    w.close()
+    assert len(list(iter_tlog_records(w.path))) == 11 == w.records
+    assert w.records + w.dropped == n + 11
+
+
+FSIZE_CHILD = r"""
+import json, resource, signal, sys
+from pathlib import Path
+from companion.mavlink.tlog import TlogWriter
+signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # a write past the limit fails with EFBIG
+soft, hard = resource.getrlimit(resource.RLIMIT_FSIZE)
+resource.setrlimit(resource.RLIMIT_FSIZE, (0, hard))  # no file may grow: every write fails
+t = [0.0]
+w = TlogWriter(Path(sys.argv[1]), wall_clock=lambda: 1.7e9, clock=lambda: t[0])
+pkt = bytes.fromhex(sys.argv[2])
+opens_at, n = [], 0
+while t[0] < 27.0:
+    before = w.opens
+    w.write(pkt)
+    n += 1
+    if w.opens != before:
+        opens_at.append(t[0])
+    w.flush()
+    t[0] += 0.1
+error = w.error
+resource.setrlimit(resource.RLIMIT_FSIZE, (soft, hard))  # room again
+t[0] = 31.6
+for _ in range(10):
+    w.write(pkt)
+w.close()
+files = sorted(p.name for p in Path(sys.argv[1]).iterdir())
+print(json.dumps({"opens_at": opens_at, "error": error, "n": n, "files": files,
+                  "records": w.records, "dropped": w.dropped, "after": w.error}))
+"""
+
+
+def test_refused_writes_back_off_without_root(tmp_path: Path) -> None:
+    """The same without a tmpfs (no root needed): a child whose RLIMIT_FSIZE is 0 has every
+    write refused by the OS (EFBIG) while files can still be created, as on a full disk."""
+    res = subprocess.run(
+        [sys.executable, "-c", FSIZE_CHILD, str(tmp_path / "tlog"), packets(1)[0].hex()],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=True,
+    )
+    r = json.loads(res.stdout)
+    assert r["error"] is not None and "too large" in r["error"].lower()
+    assert len(r["opens_at"]) == 5  # 1, 2, 4, 8 s apart: not one file a second
+    gaps = [b - a for a, b in itertools.pairwise(r["opens_at"])]
+    assert gaps == pytest.approx([1.0, 2.0, 4.0, 8.0], abs=0.15)
+    assert len(r["files"]) == 1  # the refused empty file was retried under its name
+    assert r["after"] is None and r["records"] == 10 and r["dropped"] == r["n"]
+    assert len(list(iter_tlog_records(tmp_path / "tlog" / r["files"][0]))) == 10

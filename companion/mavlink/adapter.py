@@ -24,9 +24,19 @@ other address claiming those ids is an impostor: its packets are ignored and cou
 STATUSTEXT (once per address and minute). The pin is released only when the pinned autopilot
 has been silent for ``heartbeat_timeout_s`` (it may come back from another port). Messages
 with the autopilot's ids arriving before any heartbeat are ignored. A different
-GPS_GLOBAL_ORIGIN is believed only after a detected reboot (:mod:`companion.mavlink.origin`).
-MAVLink 2 signing (``signing_key_file``) is what makes a shared network safe: pinning only
-keeps a second sender out while the real autopilot talks.
+GPS_GLOBAL_ORIGIN is believed only after a heartbeat gap, and not when it would move positions
+by more than ``origin_max_jump_m`` (:mod:`companion.mavlink.origin`); a reboot needs a gap and
+a new boot clock (:class:`~companion.mavlink.autopilot.BootWatch`). MAVLink 2 signing
+(``signing_key_file``) is what makes a shared network safe: pinning only keeps a second sender
+out while the real autopilot talks.
+
+What a peer can make the adapter do is bounded: every STATUSTEXT goes through one
+:class:`~companion.mavlink.statustext.StatusTextLimiter` (rate limit, repeats summarised);
+one poll reads for at most :data:`RECEIVE_BUDGET_S` (what is left waits in the socket or is
+dropped by the kernel, never the output schedule); on datagram links a HEARTBEAT identical to
+the autopilot's last one is recognised from its bytes without a full parse, and repeats
+beyond :data:`HEARTBEAT_LOG_PER_S` a second are counted, not logged, so a heartbeat flood
+costs little more than the reads.
 """
 
 from __future__ import annotations
@@ -43,7 +53,14 @@ from typing import Any
 
 from pymavlink.dialects.v20 import ardupilotmega as mav2
 
-from companion.mavlink.autopilot import Acceptance, AutopilotState, AutopilotTracker, StatusText
+from companion.mavlink.autopilot import (
+    Acceptance,
+    AutopilotState,
+    AutopilotTracker,
+    BootVerdict,
+    BootWatch,
+    StatusText,
+)
 from companion.mavlink.config import (
     MavlinkConfig,
     Output,
@@ -77,11 +94,23 @@ from companion.mavlink.origin import (
     OriginUpdate,
     same_origin,
 )
+from companion.mavlink.statustext import StatusTextLimiter, StatusTextStats
 from companion.mavlink.tlog import TlogWriter
 from drivers.geodesy import GeoPoint, LocalFrame
 
-#: Datagrams / chunks read without waiting after the first one in a poll.
-_MAX_DRAIN = 256
+#: Datagrams / chunks read without waiting after the first one in a poll ...
+_MAX_DRAIN = 4096
+#: ... and for at most this long (s, process time spent reading and handling).
+RECEIVE_BUDGET_S = 0.01
+#: Repeated autopilot heartbeats (the cheap path) written to the tlog, at most, per second.
+HEARTBEAT_LOG_PER_S = 5.0
+#: Distinct impostor addresses counted one by one; more are counted under "other".
+_MAX_IMPOSTOR_ADDRESSES = 64
+#: Impostor events (and STATUSTEXT offers) at most this often in all, new addresses included.
+_IMPOSTOR_REPORT_ANY_S = 5.0
+#: A MAVLink 2 HEARTBEAT datagram, unsigned: 10 header + 9 payload + 2 CRC bytes.
+_HB_LEN = 21
+_HB_CRC_EXTRA = bytes([mav2.MAVLink_heartbeat_message.crc_extra])
 #: A solution handed over by :meth:`MavlinkAdapter.submit` is sent up to this fraction of a
 #: period early ...
 _EARLY_FRACTION = 0.2
@@ -125,6 +154,8 @@ class EventKind(enum.Enum):
     COMMAND_RESULT = "command_result"
     AUTOPILOT_IMPOSTOR = "autopilot_impostor"
     ORIGIN_REJECTED = "origin_rejected"
+    ORIGIN_REFUSED = "origin_refused"
+    REBOOT_CLAIM_IGNORED = "reboot_claim_ignored"
 
 
 @dataclass(frozen=True, slots=True)
@@ -150,6 +181,11 @@ class MavlinkStatus:
     (:class:`~companion.mavlink.latency.LatencyStats`); ``recommended_params``: the ArduPilot
     delay parameters that follow (``VISO_DELAY_MS``, ``GPS1_DELAY_MS``: the minimum latency,
     see :mod:`companion.mavlink.latency`).
+    ``origin_refused``: new origins beyond ``origin_max_jump_m``; ``reboot_claims_ignored``:
+    boot clocks that went back (or ahead) with no heartbeat gap; ``heartbeats_coalesced``:
+    repeated heartbeats handled on the cheap path and not written to the tlog;
+    ``receive_budget_hits``: polls that stopped reading at :data:`RECEIVE_BUDGET_S`;
+    ``statustext``: the STATUSTEXT limit's counters.
     """
 
     connection: str
@@ -175,6 +211,11 @@ class MavlinkStatus:
     autopilot_address: str | None
     impostors: Mapping[str, int]
     origin_rejected: int
+    origin_refused: int
+    reboot_claims_ignored: int
+    heartbeats_coalesced: int
+    receive_budget_hits: int
+    statustext: StatusTextStats
     own_echoes: int
     bad_data: int
     signature_rejected: int
@@ -283,6 +324,15 @@ class MavlinkAdapter:
             retries=config.origin_retries,
             may_set=config.set_origin and Output.VISION_POSITION_ESTIMATE in config.outputs,
             tolerance_m=config.origin_tolerance_m,
+            max_jump_m=config.origin_max_jump_m,
+            trust_changes=self._signing,  # signed: a change is the autopilot's own
+        )
+        self._boot = BootWatch()
+        self._texts = StatusTextLimiter(
+            rate_hz=config.statustext_rate_hz,
+            burst=config.statustext_burst,
+            repeat_s=config.statustext_repeat_s,
+            cost=lambda text: len(build_statustext(6, text, 1)),
         )
         self._origin_phase = self._handshake.phase
         self._tracker = AutopilotTracker(
@@ -324,6 +374,12 @@ class MavlinkAdapter:
         self._pin: Any = None  # the autopilot's address (UDP), once it heartbeats
         self._impostors: Counter[str] = Counter()
         self._impostor_told: dict[str, float] = {}
+        self._impostor_any_at: float | None = None
+        self._throttled: dict[EventKind, tuple[float | None, int]] = {}
+        self._hb_bytes: bytes | None = None  # payload of the last fully parsed heartbeat
+        self._hb_logged_at: float | None = None
+        self._hb_coalesced = 0
+        self._budget_hits = 0
         self._own_echoes = 0
         self._bad_data = 0
         self._sig_rejected = 0
@@ -346,8 +402,12 @@ class MavlinkAdapter:
             return []
         data = self._link.read(max(0.0, timeout_s))
         if data:
+            stop = time.perf_counter() + RECEIVE_BUDGET_S
             self._receive(data)
             for _ in range(_MAX_DRAIN):
+                if time.perf_counter() >= stop:
+                    self._budget_hits += 1  # the rest waits: the output schedule comes first
+                    break
                 more = self._link.read(0.0)
                 if not more:
                     break
@@ -384,14 +444,22 @@ class MavlinkAdapter:
             self._reset_counter += 1
         self._send_due(self._clock(), submitted=True)
 
-    def announce(self, severity: int, text: str) -> None:
-        """Send a STATUSTEXT (severity 0..7, MAV_SEVERITY_*) to the vehicle.
+    def announce(self, severity: int, text: str, key: str | None = None) -> None:
+        """Send a STATUSTEXT (severity 0..7, MAV_SEVERITY_*) to the vehicle, through the one
+        rate limit (``statustext_rate_hz`` / ``statustext_burst``): repeats of the same text
+        (or ``key``) within ``statustext_repeat_s`` are counted and go out later as one
+        "text (xN)" (:mod:`companion.mavlink.statustext`).
 
         Text over 50 bytes goes out in chunks (MAVLink 2 ``id``/``chunk_seq``). Raises
         ValueError for a bad severity.
         """
+        build_statustext(int(severity), "", 0)  # ValueError now, not when it is due
+        for a in self._texts.offer(self._clock(), int(severity), str(text), key):
+            self._send_statustext(a.severity, a.text)
+
+    def _send_statustext(self, severity: int, text: str) -> None:
         self._statustext_id = self._statustext_id % 65535 + 1
-        for msg in build_statustext(int(severity), str(text), self._statustext_id):
+        for msg in build_statustext(severity, text, self._statustext_id):
             self._send(msg)
 
     def set_local_origin(self, origin: GeoPoint | LocalFrame) -> None:
@@ -436,6 +504,11 @@ class MavlinkAdapter:
             autopilot_address=None if self._pin is None else _address(self._pin),
             impostors=MappingProxyType(dict(self._impostors)),
             origin_rejected=self._handshake.rejected,
+            origin_refused=self._handshake.refused,
+            reboot_claims_ignored=self._boot.ignored,
+            heartbeats_coalesced=self._hb_coalesced,
+            receive_budget_hits=self._budget_hits,
+            statustext=self._texts.stats(),
             own_echoes=self._own_echoes,
             bad_data=self._bad_data,
             signature_rejected=self._sig_rejected,
@@ -514,6 +587,19 @@ class MavlinkAdapter:
         self, kind: EventKind, now: float, text: str = "", severity: int | None = None
     ) -> None:
         self._events.append(MavlinkEvent(kind, now, text, severity))
+
+    def _emit_throttled(
+        self, kind: EventKind, now: float, text: str, severity: int | None = None
+    ) -> None:
+        """An event a peer can repeat at will (a refused origin per packet): at most one per
+        ``statustext_repeat_s`` per kind, the next one saying how many were not reported."""
+        last, quiet = self._throttled.get(kind, (None, 0))
+        if last is not None and now - last < self._cfg.statustext_repeat_s:
+            self._throttled[kind] = (last, quiet + 1)
+            return
+        self._throttled[kind] = (now, 0)
+        more = f" ({quiet} more since the last report)" if quiet else ""
+        self._emit(kind, now, text + more, severity)
 
     def _send_due(self, now: float, submitted: bool = False) -> None:
         sol = self._latest
@@ -672,6 +758,8 @@ class MavlinkAdapter:
         self._do_origin(now, self._handshake.tick(now))
         self._check_origin_phase(now)
         self._run_commands(now)
+        for a in self._texts.due(now):
+            self._send_statustext(a.severity, a.text)
         acceptance = self._tracker.acceptance(now, self._sending_positions(now))
         if acceptance is not self._acceptance:
             self._acceptance = acceptance
@@ -688,7 +776,9 @@ class MavlinkAdapter:
     def _lose_link(self, now: float, silent_s: float) -> None:
         self._link_up = False
         self._pin = None  # it may come back from another address (a router restarted)
+        self._hb_bytes = None
         self._handshake.link_lost()
+        self._boot.link_lost(now)
         self._vframe = None
         self._commands.clear()
         self._inflight = None
@@ -787,8 +877,40 @@ class MavlinkAdapter:
 
     # ------------------------------------------------------------------ receiving
 
+    def _repeated_heartbeat(self, data: bytes, source: Any) -> bool:
+        """The cheap path: ``data`` is one unsigned HEARTBEAT datagram from the pinned
+        autopilot, byte for byte the last one handled (sequence number and CRC aside), with a
+        valid CRC. Handled here without pymavlink's parser (a 10k/s flood of them costs the
+        reads and little more); the first one, and any that differs, takes the full path."""
+        sig = self._hb_bytes
+        if (
+            sig is None
+            or len(data) != _HB_LEN
+            or data[1:3] + data[5:19] != sig
+            or data[0] != mav2.PROTOCOL_MARKER_V2
+            or source != self._pin
+        ):
+            return False
+        crc = mav2.x25crc(data[1:19])
+        crc.accumulate(_HB_CRC_EXTRA)
+        if crc.crc != data[19] | data[20] << 8:
+            return False
+        now = self._clock()
+        self._received["HEARTBEAT"] += 1
+        self._last_hb = now
+        self._tracker.heartbeat_again(now)
+        logged = self._hb_logged_at
+        if self._tlog is not None and (logged is None or now - logged >= 1 / HEARTBEAT_LOG_PER_S):
+            self._hb_logged_at = now
+            self._tlog.write(data, self._wall())
+        else:
+            self._hb_coalesced += 1
+        return True
+
     def _receive(self, data: bytes) -> None:
         source = self._link.last_source
+        if self._hb_bytes is not None and self._repeated_heartbeat(data, source):
+            return
         msgs = self._mav.parse_buffer(data) or []
         if self._datagrams and self._mav.buf_len() > 0:
             # A datagram ended inside a packet: drop the rest, so that the torn packet cannot
@@ -841,33 +963,51 @@ class MavlinkAdapter:
                     self._impostor(source, kind, now)
                     continue
             self._from_autopilot(m, kind, now)
+            if (
+                kind == "HEARTBEAT"
+                and self._datagrams
+                and not self._signing
+                and len(msgs) == 1
+                and len(data) == _HB_LEN
+                and self._link_up
+            ):
+                self._hb_bytes = bytes(data[1:3] + data[5:19])  # the cheap path's reference
 
     def _impostor(self, source: Any, kind: str, now: float) -> None:
         """A second address claiming the autopilot's ids: ignored, counted, reported."""
         addr = _address(source)
+        if addr not in self._impostors and len(self._impostors) >= _MAX_IMPOSTOR_ADDRESSES:
+            addr = "other"  # a spoofer cycling source ports cannot grow this without bound
         self._impostors[addr] += 1
         told = self._impostor_told.get(addr)
         if told is not None and now - told < _IMPOSTOR_REPORT_S:
             return
-        self._impostor_told[addr] = now
+        any_at = self._impostor_any_at
+        if any_at is not None and now - any_at < _IMPOSTOR_REPORT_ANY_S:
+            return  # reported later: its next packet after the pause
+        self._impostor_told[addr] = self._impostor_any_at = now
         cfg = self._cfg
+        others = len(self._impostors) - 1
         text = (
             f"MAVLink impostor: {addr} claims autopilot {cfg.autopilot_system_id}/"
-            f"{cfg.autopilot_component_id} ({self._impostors[addr]} packets, last {kind}); "
-            f"ignored, the autopilot is {_address(self._pin)}"
+            f"{cfg.autopilot_component_id} ({self._impostors[addr]} packets, last {kind}"
+            + (f"; {others} other addresses" if others else "")
+            + f"); ignored, the autopilot is {_address(self._pin)}"
         )
         self._emit(EventKind.AUTOPILOT_IMPOSTOR, now, text, 2)
-        self.announce(2, f"companion: {text}")  # MAV_SEVERITY_CRITICAL
+        self.announce(2, f"companion: {text}", key="impostor")  # MAV_SEVERITY_CRITICAL
 
     def _from_autopilot(self, m: Any, kind: str, now: float) -> None:
-        text, rebooted = self._tracker.handle(m, now)
-        if rebooted:
-            self._handshake.vehicle_rebooted()
-            self._vframe = None
-            self._emit(EventKind.AUTOPILOT_REBOOTED, now, "autopilot time_boot_ms went back")
-            if self._link_up:
-                self._do_origin(now, self._handshake.start(now))
-                self._queue_intervals()
+        text = self._tracker.handle(m, now)
+        boot_ms = getattr(m, "time_boot_ms", None)
+        if isinstance(boot_ms, int):
+            verdict = self._boot.observe(boot_ms, now)
+            if verdict is BootVerdict.REBOOTED:
+                self._vehicle_rebooted(
+                    now, f"autopilot rebooted: a new boot clock ({boot_ms} ms) after the gap"
+                )
+            elif verdict is BootVerdict.IGNORED:
+                self._reboot_claim_ignored(now, kind, boot_ms)
         if kind == "HEARTBEAT":
             self._last_hb = now
             if not self._link_up:
@@ -878,6 +1018,27 @@ class MavlinkAdapter:
             self._on_ack(m, now)
         elif kind == "STATUSTEXT" and text is not None:
             self._emit(EventKind.STATUSTEXT, now, text.text, text.severity)
+
+    def _vehicle_rebooted(self, now: float, why: str) -> None:
+        self._tracker.count_reboot()
+        self._handshake.vehicle_rebooted()
+        self._rebuild_vehicle_frame()
+        self._emit(EventKind.AUTOPILOT_REBOOTED, now, why)
+        if self._link_up and self._handshake.phase in (OriginPhase.IDLE, OriginPhase.FAILED):
+            self._do_origin(now, self._handshake.start(now))  # ask at once, back-off reset
+
+    def _reboot_claim_ignored(self, now: float, kind: str, boot_ms: int) -> None:
+        """time_boot_ms went back (or ahead) with no heartbeat gap: reported at the 1st,
+        10th, 100th ... time."""
+        n = self._boot.ignored
+        if str(n).rstrip("0") != "1":
+            return
+        text = (
+            f"{kind} time_boot_ms {boot_ms} is not the autopilot's boot clock and no heartbeat "
+            f"gap came before it: not a reboot ({n} so far; another sender at its address?)"
+        )
+        self._emit(EventKind.REBOOT_CLAIM_IGNORED, now, text, 4)
+        self.announce(4, f"companion: {text}", key="reboot_claim")
 
     def _on_origin(self, m: Any, now: float) -> None:
         try:
@@ -893,9 +1054,29 @@ class MavlinkAdapter:
                 f"GPS_GLOBAL_ORIGIN {where} differs from the vehicle's origin of this boot; "
                 "ignored (an origin changes only with a reboot)"
             )
-            self._emit(EventKind.ORIGIN_REJECTED, now, text, 4)
-            self.announce(4, f"companion: {text}")
+            self._emit_throttled(EventKind.ORIGIN_REJECTED, now, text, 4)
+            self.announce(4, f"companion: {text}", key="origin_rejected")
             return
+        if update is OriginUpdate.REFUSED:
+            jump = self._handshake.jump_m(origin) or 0.0
+            text = (
+                f"GPS_GLOBAL_ORIGIN {where} would move the vehicle by {jump:.0f} m "
+                f"(origin_max_jump_m {self._cfg.origin_max_jump_m:g}); refused, "
+                "VISION_POSITION_ESTIMATE waits for the vehicle's origin"
+            )
+            self._emit_throttled(EventKind.ORIGIN_REFUSED, now, text, 2)
+            self.announce(2, f"companion: {text}", key="origin_refused")  # CRITICAL
+            return
+        if update is OriginUpdate.CHANGED and self._boot.after_gap:
+            # After a heartbeat gap the vehicle's own origin reset: that is a reboot.
+            self._boot.reboot_confirmed()
+            self._tracker.count_reboot()
+            self._handshake.vehicle_rebooted()
+            self._emit(
+                EventKind.AUTOPILOT_REBOOTED,
+                now,
+                "autopilot rebooted: its origin reset after the gap",
+            )
         self._origin_phase = self._handshake.phase
         self._rebuild_vehicle_frame()
         st = self._handshake.status()

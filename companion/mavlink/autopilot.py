@@ -4,8 +4,15 @@
 (the configured autopilot system *and* component id), with the adapter's clock time. It keeps
 the latest ATTITUDE (the fallback heading source), depth (SCALED_PRESSURE2 through the water
 density, and VFR_HUD's altitude), GLOBAL_POSITION_INT, EKF_STATUS_REPORT flags (does the EKF
-use a horizontal position?), and STATUSTEXT (chunks joined). A ``time_boot_ms`` going backwards
-by more than a second is taken as a reboot of the vehicle.
+use a horizontal position?), and STATUSTEXT (chunks joined).
+
+:class:`BootWatch` decides whether the vehicle rebooted. One message is no evidence: behind
+mavlink-router every endpoint shares the autopilot's address, so anyone can send an ATTITUDE
+with ``time_boot_ms = 5`` (the issue's fake reboot). A reboot is believed only after a
+heartbeat gap (the real autopilot went silent: a live one cannot be made to) *and* when the
+boot clock after the gap is not where a clock that kept running would be, in the same way, over
+``confirm`` messages in a row. A boot clock going back with no gap is counted
+(:attr:`BootWatch.ignored`) and changes nothing.
 """
 
 from __future__ import annotations
@@ -22,7 +29,103 @@ from pymavlink.dialects.v20 import ardupilotmega as mav2
 G0_MPS2 = 9.80665
 #: EKF_STATUS_REPORT older than this (s) says nothing about acceptance.
 EKF_STATUS_TIMEOUT_S = 5.0
-_REBOOT_BACKSTEP_MS = 1000
+#: How far (ms) a boot clock may be from a continuous one and still be the same boot; plus
+#: this fraction of the time elapsed (crystal drift, message transport).
+_BOOT_SLACK_MS = 1000
+_BOOT_DRIFT = 1e-3
+#: Messages in a row with a consistent new boot clock that confirm a reboot after a gap.
+BOOT_CONFIRM_MESSAGES = 3
+
+
+class BootVerdict(enum.Enum):
+    """What one ``time_boot_ms`` told :class:`BootWatch`."""
+
+    SAME_BOOT = "same_boot"  # consistent with the clock so far (or the first one seen)
+    EVIDENCE = "evidence"  # after a gap, a new boot clock, not yet confirmed
+    REBOOTED = "rebooted"  # confirmed: the vehicle restarted
+    CONTINUED = "continued"  # after a gap, the same boot's clock: no reboot
+    IGNORED = "ignored"  # the clock went back with no heartbeat gap: not believed
+
+
+class BootWatch:
+    """Reboot detection from ``time_boot_ms`` and heartbeat gaps (see the module doc).
+
+    Pure: :meth:`link_lost` when the heartbeat timed out, :meth:`observe` for each
+    ``time_boot_ms`` from the autopilot, both with the adapter's clock (seconds).
+    """
+
+    def __init__(self, *, confirm: int = BOOT_CONFIRM_MESSAGES) -> None:
+        self._confirm = max(1, int(confirm))
+        self._ref: tuple[int, float] | None = None  # (boot ms, host s) of this boot's clock
+        self._gap_ref: tuple[int, float] | None = None  # the reference when a gap began
+        self._gap = False
+        self._evidence: list[tuple[int, float]] = []
+        self.ignored = 0
+        self.reboots = 0
+
+    @property
+    def after_gap(self) -> bool:
+        """A heartbeat gap was seen and not yet resolved (reboot or same boot)."""
+        return self._gap
+
+    def link_lost(self, now: float) -> None:
+        """No heartbeat for the timeout: the vehicle may be rebooting."""
+        self._gap = True
+        if self._ref is not None:
+            self._gap_ref = self._ref
+        self._evidence.clear()
+
+    def observe(self, boot_ms: int, now: float) -> BootVerdict:
+        """One ``time_boot_ms`` received at ``now``."""
+        if not self._gap:
+            ref = self._ref
+            if ref is None:
+                self._ref = (boot_ms, now)
+                return BootVerdict.SAME_BOOT
+            ahead = (now - ref[1]) * 1000.0 * (1.0 + _BOOT_DRIFT) + _BOOT_SLACK_MS
+            if ref[0] <= boot_ms <= ref[0] + ahead:
+                self._ref = (boot_ms, now)
+                return BootVerdict.SAME_BOOT
+            if ref[0] - _BOOT_SLACK_MS <= boot_ms < ref[0]:
+                return BootVerdict.SAME_BOOT  # reordered by a few ms: not a clock going back
+            self.ignored += 1  # back, or ahead of real time: not this boot's clock
+            return BootVerdict.IGNORED
+        ref = self._gap_ref
+        if ref is None:  # nothing known from before the gap: nothing to compare
+            self._end_gap(boot_ms, now)
+            return BootVerdict.SAME_BOOT
+        elapsed_ms = (now - ref[1]) * 1000.0
+        slack = _BOOT_SLACK_MS + _BOOT_DRIFT * elapsed_ms
+        if abs(boot_ms - (ref[0] + elapsed_ms)) <= slack:
+            self._end_gap(boot_ms, now)
+            return BootVerdict.CONTINUED
+        ev = self._evidence
+        if ev:
+            b0, t0 = ev[0]
+            if abs((boot_ms - b0) - (now - t0) * 1000.0) > slack:
+                ev.clear()  # two clocks disagree: start over from this one
+        ev.append((boot_ms, now))
+        if len(ev) < self._confirm:
+            return BootVerdict.EVIDENCE
+        self.reboots += 1
+        self._end_gap(boot_ms, now)
+        return BootVerdict.REBOOTED
+
+    def reboot_confirmed(self) -> None:
+        """The reboot was shown otherwise (after a gap, the vehicle's origin reset): the gap
+        is resolved and the new boot's clock is learnt from the next message."""
+        if self._gap:
+            self.reboots += 1
+        self._gap = False
+        self._gap_ref = None
+        self._ref = None
+        self._evidence.clear()
+
+    def _end_gap(self, boot_ms: int, now: float) -> None:
+        self._gap = False
+        self._gap_ref = None
+        self._evidence.clear()
+        self._ref = (boot_ms, now)
 
 
 class Acceptance(enum.Enum):
@@ -105,7 +208,6 @@ class AutopilotTracker:
         self._p0_hpa = surface_pressure_hpa
         self._texts: deque[StatusText] = deque(maxlen=keep_statustexts)
         self._chunks: dict[int, list[str]] = {}
-        self._last_boot_ms: int | None = None
         self._hb_s: float | None = None
         self._vehicle_type: int | None = None
         self._autopilot_type: int | None = None
@@ -119,11 +221,10 @@ class AutopilotTracker:
         self._ekf_t: float | None = None
         self._reboots = 0
 
-    def handle(self, msg: Any, now: float) -> tuple[StatusText | None, bool]:
-        """Take one message. Returns (a completed STATUSTEXT or None, reboot detected)."""
+    def handle(self, msg: Any, now: float) -> StatusText | None:
+        """Take one message. Returns a completed STATUSTEXT or None."""
         kind = msg.get_type()
         text: StatusText | None = None
-        rebooted = self._check_boot(msg)
         if kind == "HEARTBEAT":
             self._hb_s = now
             self._vehicle_type = int(msg.type)
@@ -158,18 +259,15 @@ class AutopilotTracker:
             self._ekf_t = now
         elif kind == "STATUSTEXT":
             text = self._statustext(msg, now)
-        return text, rebooted
+        return text
 
-    def _check_boot(self, msg: Any) -> bool:
-        boot_ms = getattr(msg, "time_boot_ms", None)
-        if not isinstance(boot_ms, int):
-            return False
-        last = self._last_boot_ms
-        self._last_boot_ms = boot_ms
-        if last is not None and boot_ms + _REBOOT_BACKSTEP_MS < last:
-            self._reboots += 1
-            return True
-        return False
+    def heartbeat_again(self, now: float) -> None:
+        """The same HEARTBEAT as the last one handled, again (the adapter's cheap path)."""
+        self._hb_s = now
+
+    def count_reboot(self) -> None:
+        """A reboot confirmed by the adapter's :class:`BootWatch` (``state().reboots``)."""
+        self._reboots += 1
 
     def _statustext(self, msg: Any, now: float) -> StatusText | None:
         severity = int(msg.severity)

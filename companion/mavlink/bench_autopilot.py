@@ -6,7 +6,7 @@ its origin if it has one, accepts SET_GPS_GLOBAL_ORIGIN once per "boot", acknowl
 signs and verifies when given a key, and keeps every message it receives. It listens on UDP
 (the bridge's ``udpout``) or, with ``tcp=True``, as a TCP server (like SITL's ``tcp:5760``).
 It does not run an EKF: it tells what the bridge sent, not what ArduSub would make of it
-(``../shared/ardusub.md`` and ``docs/mavlink.md`` say that).
+(``docs/mavlink.md`` says that).
 
 Used by ``companion demo``, the end-to-end tests and the adapter's tests; bound to 127.0.0.1.
 """

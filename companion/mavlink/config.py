@@ -139,6 +139,10 @@ class MavlinkConfig:
     water_density_kg_m3: float = opt(1025.0, lo=0.0, lo_open=True)
     surface_pressure_hpa: float = opt(1013.25, lo=0.0, lo_open=True)
     tlog_max_bytes: int = opt(64 * 1024 * 1024, lo=4096, hi=2**40)
+    origin_max_jump_m: float = opt(1000.0, lo=0.0)
+    statustext_rate_hz: float = opt(2.0, lo=0.0, lo_open=True, hi=50.0)
+    statustext_burst: int = opt(8, lo=4, hi=1000)
+    statustext_repeat_s: float = opt(10.0, lo=0.0, hi=3600.0)
 
     def __post_init__(self) -> None:
         # Direct construction (tests, replay) gets the same checks as a config table.

@@ -8,8 +8,12 @@ Connection strings follow pymavlink's spelling, parsed here (no mavutil):
   adapter pins (the sender of the autopilot's messages), until then nowhere;
 * ``tcp:HOST:PORT`` TCP client; non-blocking connect, reconnect with back-off after an error,
   end of stream or :meth:`reconnect`;
-* ``DEVICE[,BAUD]`` / ``serial:DEVICE[,BAUD]`` (``/dev/ttyACM0,115200``, default 115200) or a
-  pyserial URL (``loop://``); reopened with back-off after an error.
+* ``tcpin:HOST:PORT`` TCP server: listens on HOST:PORT and talks to the newest client (a
+  second connection replaces the first, as pymavlink's ``tcpin`` does);
+* ``DEVICE[,BAUD]`` / ``serial:DEVICE[,BAUD]`` (``/dev/ttyACM0,115200``, default 115200), a
+  Windows port (``COM3``) or a pyserial URL (``loop://``); reopened with back-off after an
+  error. A device is an absolute path, ``COMn`` or a URL: anything else (``carrier-pigeon``,
+  ``ttyUSB0``) is a ConfigError rather than a serial port that will never open.
 
 Every read waits at most ``timeout_s`` (no busy polling) and returns ``b""`` when nothing came;
 a broken stream is closed, counted and reopened later, so a read never raises for link loss.
@@ -24,8 +28,11 @@ heartbeat watchdog's request; they share the transports' :class:`~drivers.transp
 from __future__ import annotations
 
 import abc
+import contextlib
 import enum
 import errno
+import logging
+import re
 import select
 import socket
 import time
@@ -37,6 +44,10 @@ from drivers.transports.base import Backoff
 
 _DEFAULT_BAUD = 115200
 _READ_SIZE = 65535
+#: Receive buffer asked for on UDP sockets (bytes; the kernel's rmem_max caps it).
+_UDP_RCVBUF = 1 << 20
+
+log = logging.getLogger(__name__)
 
 
 class LinkKind(enum.Enum):
@@ -45,6 +56,7 @@ class LinkKind(enum.Enum):
     UDP_OUT = "udpout"
     UDP_IN = "udpin"
     TCP = "tcp"
+    TCP_IN = "tcpin"
     SERIAL = "serial"
 
 
@@ -73,27 +85,23 @@ def parse_connection(text: str) -> Endpoint:
     s = text.strip()
     scheme, sep, rest = s.partition(":")
     scheme_l = scheme.lower()
-    if sep and scheme_l in ("udpout", "udpin", "udp", "tcp"):
-        kind = {
-            "udpout": LinkKind.UDP_OUT,
-            "udpin": LinkKind.UDP_IN,
-            "udp": LinkKind.UDP_IN,
-            "tcp": LinkKind.TCP,
-        }[scheme_l]
+    if sep and scheme_l in _SCHEMES:
+        kind = _SCHEMES[scheme_l]
         host, port = _host_port(rest, s)
-        if kind is not LinkKind.UDP_IN and port == 0:
+        if kind in (LinkKind.UDP_OUT, LinkKind.TCP) and port == 0:
             raise ConfigError(f"mavlink.connection: {s!r} needs a destination port")
         return Endpoint(kind, host=host, port=port)
     if sep and scheme_l == "serial":
         s = rest
-    elif "://" not in s and (sep and not s.upper().startswith("COM")):
-        raise ConfigError(
-            f"mavlink.connection: {text!r} is not udpout:HOST:PORT, udpin:HOST:PORT, "
-            "tcp:HOST:PORT or DEVICE[,BAUD]"
-        )
     device, comma, baud_text = s.rpartition(",") if "," in s else (s, "", "")
     if not device:
         raise ConfigError(f"mavlink.connection: {text!r} names no serial device")
+    if not _is_device(device):
+        raise ConfigError(
+            f"mavlink.connection: {text!r} is not udpout:HOST:PORT, udpin:HOST:PORT, "
+            "udp:HOST:PORT, tcp:HOST:PORT, tcpin:HOST:PORT or a serial device "
+            "(/dev/..., COMn, serial:DEVICE, a pyserial URL such as loop://)[,BAUD]"
+        )
     baud = _DEFAULT_BAUD
     if comma:
         try:
@@ -105,6 +113,28 @@ def parse_connection(text: str) -> Endpoint:
         if baud <= 0:
             raise ConfigError(f"mavlink.connection: baud rate {baud} must be > 0")
     return Endpoint(LinkKind.SERIAL, device=device, baudrate=baud)
+
+
+_SCHEMES = {
+    "udpout": LinkKind.UDP_OUT,
+    "udpin": LinkKind.UDP_IN,
+    "udp": LinkKind.UDP_IN,
+    "tcp": LinkKind.TCP,
+    "tcpin": LinkKind.TCP_IN,
+}
+#: A Windows serial port: COM1 .. COM256, also as ``\\.\COM10``.
+_COM_PORT = re.compile(r"(\\\\\.\\)?COM[1-9][0-9]{0,2}", re.IGNORECASE)
+#: A pyserial URL (``loop://``, ``socket://host:port``, ``rfc2217://...``, ``spy://...``).
+_SERIAL_URL = re.compile(r"[a-z][a-z0-9+.-]*://", re.IGNORECASE)
+
+
+def _is_device(device: str) -> bool:
+    """What pyserial can open: an absolute device path, a COM port or a pyserial URL."""
+    return (
+        device.startswith("/")
+        or _COM_PORT.fullmatch(device) is not None
+        or _SERIAL_URL.match(device) is not None
+    )
 
 
 def _host_port(rest: str, whole: str) -> tuple[str, int]:
@@ -182,14 +212,17 @@ class Link(Protocol):
 def open_link(endpoint: Endpoint | str) -> Link:
     """The link for a connection string or endpoint (ConfigError for a bad string).
 
-    UDP sockets are bound at once (an OSError there, e.g. a port in use, is a ConfigError since
-    it will not fix itself); TCP and serial links start closed and open on the first read.
+    UDP sockets and the ``tcpin`` listener are bound at once (an OSError there, e.g. a port in
+    use, is a ConfigError since it will not fix itself); TCP client and serial links start
+    closed and open on the first read.
     """
     ep = parse_connection(endpoint) if isinstance(endpoint, str) else endpoint
     if ep.kind in (LinkKind.UDP_OUT, LinkKind.UDP_IN):
         return UdpLink(ep)
     if ep.kind is LinkKind.TCP:
         return TcpLink(ep)
+    if ep.kind is LinkKind.TCP_IN:
+        return TcpServerLink(ep)
     return SerialLink(ep)
 
 
@@ -207,6 +240,10 @@ class UdpLink:
         self._last_source: Any = None
         try:
             self._sock = socket.socket(_family(endpoint.host), socket.SOCK_DGRAM)
+            # Room for a burst of small datagrams (a flood must not push the autopilot's
+            # answers out of a 200 kB default buffer between two polls); the kernel caps it.
+            with contextlib.suppress(OSError):
+                self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, _UDP_RCVBUF)
             if endpoint.kind is LinkKind.UDP_IN:
                 self._sock.bind((endpoint.host, endpoint.port))
             else:
@@ -298,6 +335,7 @@ class _StreamLink(abc.ABC):
         self._closed_for_good = False
         self._next_attempt = 0.0
         self._backoff = Backoff()
+        self._failing = False
 
     @property
     def errors(self) -> int:
@@ -314,14 +352,28 @@ class _StreamLink(abc.ABC):
     def pin_peer(self, address: Any) -> None:  # noqa: B027  (a deliberate no-op for streams)
         """Streams have one peer: nothing to pin."""
 
-    def _failed(self) -> None:
+    def _failed(self, why: object = None) -> None:
         self._errors += 1
         self._drop()
-        self._next_attempt = time.monotonic() + self._backoff.next_delay()
+        delay = self._backoff.next_delay()
+        self._next_attempt = time.monotonic() + delay
+        if not self._failing:  # once per burst: an unplugged port must not flood the journal
+            self._failing = True
+            log.warning(
+                "MAVLink %s: %s; retrying every %.2g s or more until it opens",
+                self._where(), why or "failed", delay,
+            )  # fmt: skip
 
     def _opened(self) -> None:
         self._opens += 1
         self._backoff.reset()
+        if self._failing:
+            self._failing = False
+            log.info("MAVLink %s: open again after %d error(s)", self._where(), self._errors)
+
+    def _where(self) -> str:
+        e = self.endpoint
+        return e.device if e.device else f"{e.kind} {e.host}:{e.port}"
 
     def _wait_for_attempt(self, timeout_s: float) -> bool:
         """True if an open attempt is due now; else sleep (at most ``timeout_s``)."""
@@ -446,6 +498,126 @@ class TcpLink(_StreamLink):
         return True
 
 
+class TcpServerLink:
+    """``tcpin``: listen on ``host:port`` and talk to the newest client.
+
+    A new connection replaces the current one (the autopilot reconnected, as pymavlink's
+    ``tcpin`` takes it); :meth:`reconnect` drops the client and waits for the next one.
+    """
+
+    def __init__(self, endpoint: Endpoint) -> None:
+        self.endpoint = endpoint
+        self._errors = 0
+        self._opens = 0
+        self._client: socket.socket | None = None
+        self._closed = False
+        try:
+            self._server = socket.socket(_family(endpoint.host), socket.SOCK_STREAM)
+            self._server.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            self._server.bind((endpoint.host, endpoint.port))
+            self._server.listen(4)
+            self._server.setblocking(False)
+        except OSError as e:
+            raise ConfigError(f"mavlink.connection: {endpoint}: {e}") from e
+
+    @property
+    def is_open(self) -> bool:
+        return self._client is not None
+
+    @property
+    def local_address(self) -> Any:
+        try:
+            return self._server.getsockname()
+        except OSError:
+            return None
+
+    @property
+    def last_source(self) -> Any:
+        return None
+
+    @property
+    def errors(self) -> int:
+        return self._errors
+
+    @property
+    def opens(self) -> int:
+        """Clients accepted so far."""
+        return self._opens
+
+    def _accept(self) -> None:
+        try:
+            conn, _ = self._server.accept()
+        except (BlockingIOError, InterruptedError):
+            return
+        except OSError:
+            self._errors += 1
+            return
+        self._drop()
+        conn.setblocking(False)
+        self._client = conn
+        self._opens += 1
+
+    def _drop(self) -> None:
+        if self._client is not None:
+            self._client.close()
+        self._client = None
+
+    def read(self, timeout_s: float) -> bytes:
+        if self._closed:
+            time.sleep(max(0.0, timeout_s))
+            return b""
+        watch = [self._server] if self._client is None else [self._server, self._client]
+        try:
+            readable, _, _ = select.select(watch, [], [], max(0.0, timeout_s))
+        except (OSError, ValueError):
+            self._errors += 1
+            return b""
+        if self._server in readable:
+            self._accept()
+        client = self._client
+        if client is None or client not in readable:
+            return b""
+        try:
+            data = client.recv(_READ_SIZE)
+        except (BlockingIOError, InterruptedError):
+            return b""
+        except OSError:
+            self._errors += 1
+            self._drop()
+            return b""
+        if not data:  # the client went away: wait for the next one
+            self._drop()
+        return data
+
+    def write(self, data: bytes) -> bool:
+        client = self._client
+        if client is None:
+            return False
+        try:
+            client.settimeout(0.1)
+            client.sendall(data)
+        except OSError:
+            self._errors += 1
+            self._drop()
+            return False
+        finally:
+            if self._client is not None:
+                self._client.setblocking(False)
+        return True
+
+    def pin_peer(self, address: Any) -> None:
+        """One client at a time: nothing to pin."""
+
+    def reconnect(self) -> None:
+        """Drop a silent client (half-open); the next connection is taken."""
+        self._drop()
+
+    def close(self) -> None:
+        self._closed = True
+        self._drop()
+        self._server.close()
+
+
 class SerialLink(_StreamLink):
     """A serial port (or pyserial URL) at ``baudrate``, reopened after errors."""
 
@@ -476,8 +648,8 @@ class SerialLink(_StreamLink):
             self._port = serial.serial_for_url(
                 self.endpoint.device, baudrate=self.endpoint.baudrate, timeout=0, exclusive=None
             )
-        except (serial.SerialException, ValueError, OSError):
-            self._failed()
+        except (serial.SerialException, ValueError, OSError) as e:
+            self._failed(e)
             return
         self._opened()
 
@@ -497,8 +669,8 @@ class SerialLink(_StreamLink):
                 return b""
             waiting = self._port.in_waiting
             rest = self._port.read(min(waiting, _READ_SIZE)) if waiting else b""
-        except (serial.SerialException, OSError):
-            self._failed()
+        except (serial.SerialException, OSError) as e:
+            self._failed(e)
             return b""
         return bytes(first + rest)
 
@@ -509,7 +681,7 @@ class SerialLink(_StreamLink):
             return False
         try:
             self._port.write(data)
-        except (serial.SerialException, OSError):
-            self._failed()
+        except (serial.SerialException, OSError) as e:
+            self._failed(e)
             return False
         return True

@@ -33,9 +33,12 @@ class TlogWriter:
     ``wall_clock`` gives Unix seconds (the record times). Raises TransportError when the
     directory cannot be created. A file system that refuses a write later (a full disk) never
     raises out of :meth:`write` / :meth:`flush`: the file is closed, the packets not on disk
-    are counted (:attr:`dropped`), :attr:`error` says why, and a new file is tried after a
-    back-off (``RETRY_FIRST_S`` doubling to ``RETRY_MAX_S``): the MAVLink link never stops
-    for its log.
+    are counted (:attr:`dropped`), :attr:`error` says why, and the file is tried again after
+    a back-off (``RETRY_FIRST_S`` doubling to ``RETRY_MAX_S``): the MAVLink link never stops
+    for its log. The back-off is reset only when records reached the disk (a flush that
+    succeeded), not when a file could merely be opened (on a full file system creating a file
+    still works); a file the disk refused while still empty is retried under its own name, so
+    a full disk does not fill the directory with empty files (:attr:`opens` counts attempts).
     """
 
     def __init__(
@@ -65,6 +68,8 @@ class TlogWriter:
         self.error: str | None = None
         self._retry_at: float | None = None
         self._retry_delay = RETRY_FIRST_S
+        self._reuse: Path | None = None  # a refused, still empty file: retried in place
+        self.opens = 0
         try:
             self.directory.mkdir(parents=True, exist_ok=True)
         except OSError as e:
@@ -79,13 +84,18 @@ class TlogWriter:
         if self._file is not None:
             self._file.close()
             self._file = None
-        stamp = time.strftime("%Y%m%d-%H%M%S", time.gmtime(self._wall()))
-        self._index += 1
-        path = self.directory / f"{self.prefix}-{stamp}-{self._index:03d}.tlog"
-        self._file = path.open("xb")
+        self.opens += 1
+        reuse, self._reuse = self._reuse, None
+        if reuse is not None:
+            self._file = reuse.open("wb")  # empty anyway: no torn record to append to
+        else:
+            stamp = time.strftime("%Y%m%d-%H%M%S", time.gmtime(self._wall()))
+            self._index += 1
+            path = self.directory / f"{self.prefix}-{stamp}-{self._index:03d}.tlog"
+            self._file = path.open("xb")
+            self.paths.append(path)
         self._size = self._synced = 0
         self._pending.clear()
-        self.paths.append(path)
         return self._file
 
     def _fail(self, err: OSError) -> None:
@@ -97,6 +107,8 @@ class TlogWriter:
                 on_disk = os.fstat(f.fileno()).st_size
             with contextlib.suppress(OSError):
                 f.close()
+        if f is not None:
+            self._reuse = self.path if on_disk == 0 else None
         made = on_disk - self._synced
         for n in self._pending:
             if made >= n:
@@ -137,9 +149,6 @@ class TlogWriter:
                 self.dropped += 1
             self._fail(e)
             return
-        if self.error is not None:
-            self.error = None
-            self._retry_delay = RETRY_FIRST_S
         self._size += len(record)
         self.records += 1
 
@@ -151,6 +160,10 @@ class TlogWriter:
             except OSError as e:
                 self._fail(e)
                 return
+            if self.error is not None and self._size > self._synced:
+                self.error = None  # records reached the disk again: the log is back
+                self._retry_at = None
+                self._retry_delay = RETRY_FIRST_S
             self._synced = self._size
             self._pending.clear()
 
