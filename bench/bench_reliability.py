@@ -56,17 +56,19 @@ def _rss_kib(pid: int) -> tuple[int, int]:
     return vals.get("VmRSS", 0), vals.get("VmHWM", 0)
 
 
-def make_session(path: Path, seconds: float) -> None:
+def make_session(
+    path: Path, seconds: float, rate_hz: float = RATE_HZ, corrupt: float = CORRUPT
+) -> None:
     from companion.sim.session_out import write_session
     from companion.sim.simulator import SimConfig, simulate, with_overrides
 
     cfg = with_overrides(
         SimConfig(scenario="s1", duration_s=seconds, seed=17),
         {
-            "ins.rate_hz": RATE_HZ,
+            "ins.rate_hz": rate_hz,
             "ins.baudrate": 921600,  # 200 Hz of $VNYMR is 24 kB/s: more than 115200 baud carry
-            "dvl.rate_hz": RATE_HZ,
-            "wire.corrupt_prob": CORRUPT,
+            "dvl.rate_hz": rate_hz,
+            "wire.corrupt_prob": corrupt,
         },
     )
     write_session(simulate(cfg), path)
@@ -197,10 +199,17 @@ class SensorPlayer:
         self.udp.close()
 
 
-def _config(tmp: Path, links: dict[str, Path], usbl_port: int, ap_port: int, session: Path) -> Path:
-    aux = ""
+def _config(
+    tmp: Path,
+    links: dict[str, Path],
+    usbl_port: int,
+    ap_port: int,
+    session: Path,
+    extra_sources: str = "",
+) -> Path:
+    aux = extra_sources
     if "aux" in links:
-        aux = (
+        aux += (
             f'[sources.aux]\ncodec = "gga"\n'
             f'transport = {{ type = "serial", port = "{links["aux"]}", baudrate = 115200 }}\n'
         )
@@ -241,9 +250,18 @@ def _free_udp_port() -> int:
 
 
 class Run:
-    """One ``companion run`` process with its player and bench autopilot."""
+    """One ``companion run`` process with its player and bench autopilot (``extra_sources``:
+    more ``[sources.*]`` tables for the config; ``usbl_port``: the USBL's UDP port)."""
 
-    def __init__(self, tmp: Path, session: Path, **player_kw: Any) -> None:
+    def __init__(
+        self,
+        tmp: Path,
+        session: Path,
+        *,
+        extra_sources: str = "",
+        usbl_port: int | None = None,
+        **player_kw: Any,
+    ) -> None:
         from companion.mavlink.bench_autopilot import BenchAutopilot
 
         tmp.mkdir(parents=True, exist_ok=True)
@@ -251,10 +269,11 @@ class Run:
         links = {"ins": tmp / "ins-pty", "dvl": tmp / "dvl-pty"}
         if player_kw.get("flood") == "aux":
             links["aux"] = tmp / "aux-pty"
-        usbl_port = _free_udp_port()
+        usbl_port = usbl_port or _free_udp_port()
+        self.usbl_port = usbl_port
         self.ap = BenchAutopilot()
         self.player = SensorPlayer(session, links, usbl_port, **player_kw)
-        cfg = _config(tmp, links, usbl_port, self.ap.port, session)
+        cfg = _config(tmp, links, usbl_port, self.ap.port, session, extra_sources)
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "companion", "run", "--config", str(cfg)],
             stderr=open(tmp / "stderr.log", "w"),  # noqa: SIM115 (closed with the process)
@@ -275,6 +294,23 @@ class Run:
             return dict(json.loads((self.tmp / "status.json").read_text()))
         except (OSError, ValueError):
             return {}
+
+    def status_now(self) -> dict[str, Any]:
+        """The status written after this call (the service writes it every second)."""
+        path = self.tmp / "status.json"
+        try:
+            before = path.stat().st_mtime_ns
+        except OSError:
+            before = 0
+        t_end = time.monotonic() + 3.0
+        while time.monotonic() < t_end:
+            self.pump_for(0.05)
+            try:
+                if path.stat().st_mtime_ns != before:
+                    break
+            except OSError:
+                pass
+        return self.status()
 
     def pump_for(self, seconds: float) -> None:
         t_end = time.monotonic() + seconds
@@ -573,12 +609,415 @@ def offline_cost(tmp: Path, seconds: float) -> list[dict[str, Any]]:
     return out
 
 
+#: Issue 18's source floods run on a session at this INS/DVL rate (so the status's recent
+#: latency window holds enough ticks) without corruption: what changes is the flood alone.
+FLOOD_RATE_HZ = 50.0
+MB = 1_000_000
+
+
+class Flooder:
+    """Garbage onto one non-INS source of a running service, over that source's transport.
+
+    ``target``: ``udp`` (the USBL's own UDP port), ``tcp`` (a Water Linked DVL's TCP link: this
+    server is what the service's ``dvl2`` source connects to) or ``http`` (a UGPS API that the
+    service's ``ugps`` source polls at 20 Hz). ``pattern``: ``lines`` (short complete garbage
+    lines at ``bps``: ``$\n`` datagrams of 1 KiB, ``{}\n`` in 64 KiB sends, 50 kB bodies of
+    ``{}`` lines), ``long`` (TCP: ``size`` bytes of one line without a newline, as fast as the
+    link takes them), ``body`` / ``chunked`` (HTTP: a ``size``-byte body per poll, with a
+    Content-Length or streamed chunked). Nothing is sent until :meth:`start`; :meth:`stop`
+    ends the garbage (HTTP answers ``{}`` again).
+    """
+
+    def __init__(
+        self, target: str, pattern: str = "lines", bps: float = MB, size: int = 100 * MB
+    ) -> None:
+        self.target, self.pattern, self.bps, self.size = target, pattern, bps, size
+        self.active = threading.Event()
+        self.closed = threading.Event()
+        self.sent = 0
+        self.port = 0
+        self.usbl_port = 0
+        self._threads: list[threading.Thread] = []
+        self._server: Any = None
+        self._conn: socket.socket | None = None
+        if target == "tcp":
+            self._srv = socket.socket()
+            self._srv.bind(("127.0.0.1", 0))
+            self._srv.listen(4)
+            self._srv.settimeout(0.2)
+            self.port = int(self._srv.getsockname()[1])
+            self._threads.append(threading.Thread(target=self._tcp, daemon=True))
+        elif target == "http":
+            self._http()
+        elif target == "udp":
+            self.usbl_port = _free_udp_port()
+            self._threads.append(threading.Thread(target=self._udp, daemon=True))
+        else:
+            raise ValueError(f"no flood target {target!r}")
+        for t in self._threads:
+            t.start()
+
+    def extra_sources(self) -> str:
+        """The config tables of the flooded source (none for ``udp``: the USBL is flooded)."""
+        if self.target == "tcp":
+            return (
+                '[sources.dvl2]\ncodec = "wl_dvl_json"\n'
+                f'transport = {{ type = "tcp", host = "127.0.0.1", port = {self.port} }}\n'
+            )
+        if self.target == "http":
+            return (
+                '[sources.ugps]\ncodec = "wl_ugps"\n'
+                f'transport = {{ type = "http_poll", host = "127.0.0.1", port = {self.port}, '
+                "rate_hz = 20.0 }\n"
+            )
+        return ""
+
+    @property
+    def source(self) -> str:
+        return {"tcp": "dvl2", "http": "ugps", "udp": "usbl"}[self.target]
+
+    def start(self) -> None:
+        self.active.set()
+
+    def stop(self) -> None:
+        self.active.clear()
+
+    def close(self) -> None:
+        self.active.clear()
+        self.closed.set()
+        if self._server is not None:
+            self._server.shutdown()
+            self._server.server_close()
+        for t in self._threads:
+            t.join(2.0)
+
+    def _paced(self, send: Any, piece: bytes) -> None:
+        """``send(piece)`` at ``bps`` while active."""
+        period = len(piece) / self.bps
+        next_t = time.monotonic()
+        while self.active.is_set() and not self.closed.is_set():
+            send(piece)
+            self.sent += len(piece)
+            next_t += period
+            time.sleep(max(0.0, next_t - time.monotonic()))
+
+    def _udp(self) -> None:
+        tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        piece = b"$\n" * 512
+        while not self.closed.is_set():
+            if not self.active.wait(0.1):
+                continue
+            self._paced(lambda d: tx.sendto(d, ("127.0.0.1", self.usbl_port)), piece)
+        tx.close()
+
+    def _tcp(self) -> None:
+        import contextlib
+
+        while not self.closed.is_set():
+            try:
+                conn, _ = self._srv.accept()
+            except TimeoutError:
+                continue
+            except OSError:
+                return
+            conn.settimeout(5.0)
+            self._conn = conn
+            try:
+                while not self.closed.is_set():
+                    if not self.active.wait(0.1):
+                        continue
+                    if self.pattern == "long":
+                        piece = b"x" * 65536
+                        left = self.size
+                        while left > 0 and self.active.is_set():
+                            n = min(left, len(piece))
+                            conn.sendall(piece[:n])
+                            left -= n
+                            self.sent += n
+                        conn.sendall(b"\n")
+                        self.active.clear()  # one line, then done
+                    else:
+                        self._paced(conn.sendall, b"{}\n" * 21845)
+            except OSError:
+                pass
+            finally:
+                with contextlib.suppress(OSError):
+                    conn.close()
+
+    def _http(self) -> None:
+        import contextlib
+        import http.server
+
+        flooder = self
+
+        class Handler(http.server.BaseHTTPRequestHandler):
+            protocol_version = "HTTP/1.1"
+
+            def log_message(self, *args: Any) -> None:
+                pass
+
+            def do_GET(self) -> None:
+                mode = flooder.pattern if flooder.active.is_set() else "clean"
+                with contextlib.suppress(OSError):
+                    if mode in ("body", "chunked"):
+                        self.send_response(200)
+                        self.send_header("Content-Type", "application/json")
+                        piece = b" " * 65536
+                        if mode == "body":
+                            self.send_header("Content-Length", str(flooder.size))
+                            self.end_headers()
+                        else:
+                            self.send_header("Transfer-Encoding", "chunked")
+                            self.end_headers()
+                        left = flooder.size
+                        while left > 0 and not flooder.closed.is_set():
+                            n = min(left, len(piece))
+                            if mode == "body":
+                                self.wfile.write(piece[:n])
+                            else:
+                                self.wfile.write(b"%x\r\n" % n + piece[:n] + b"\r\n")
+                            left -= n
+                            flooder.sent += n
+                        if mode == "chunked":
+                            self.wfile.write(b"0\r\n\r\n")
+                        return
+                    # 50 kB of `{}` lines per path at 20 polls/s: about 2 MB/s for two paths,
+                    # each body under the 64 KiB cap (read, decoded, rejected)
+                    body = b"{}\n" * 16667 if mode == "lines" else b"{}"
+                    self.send_response(200)
+                    self.send_header("Content-Type", "application/json")
+                    self.send_header("Content-Length", str(len(body)))
+                    self.end_headers()
+                    self.wfile.write(body)
+                    if mode == "lines":
+                        flooder.sent += len(body)
+
+        class Server(http.server.ThreadingHTTPServer):
+            def handle_error(self, request: Any, client_address: Any) -> None:
+                pass  # the service closing a connection it will not read further
+
+        self._server = Server(("127.0.0.1", 0), Handler)
+        self._server.daemon_threads = True
+        self.port = int(self._server.server_address[1])
+        th = threading.Thread(target=self._server.serve_forever, daemon=True)
+        self._threads.append(th)
+
+
+def _dir_bytes(path: Path, glob: str = "**/*") -> int:
+    return sum(p.stat().st_size for p in path.glob(glob) if p.is_file())
+
+
+def _vpe_between(run: Run, t0: float, t1: float) -> int:
+    return sum(1 for t, _ in run.ap.timed("VISION_POSITION_ESTIMATE") if t0 <= t < t1)
+
+
+def source_flood(
+    tmp: Path,
+    session: Path,
+    target: str,
+    pattern: str = "lines",
+    *,
+    clean_s: float = 12.0,
+    flood_s: float = 12.0,
+    after_s: float = 3.0,
+    bps: float = MB,
+    size: int = 100 * MB,
+) -> dict[str, Any]:
+    """One ``companion run`` process, one flooded source (:class:`Flooder`): ``clean_s`` of
+    clean running, ``flood_s`` of flood, ``after_s`` after it, then SIGTERM under a fresh flood.
+
+    Measured: VPE received per second in each window (and in the first and second second after
+    the flood), the service's recent tick latency (p50/p99 over the last 10 s, read at the end
+    of the clean and of the flood window), its resident memory (before the flood and the most
+    while it ran), the flooded source's log files and the whole log's growth over each window,
+    the flooded source's health and queue counts, and how long SIGTERM took under the flood.
+    """
+    import signal as _signal
+
+    fl = Flooder(target, pattern, bps=bps, size=size)
+    run = Run(
+        tmp,
+        session,
+        extra_sources=fl.extra_sources(),
+        usbl_port=fl.usbl_port or None,
+    )
+    out: dict[str, Any] = {"target": target, "pattern": pattern, "source": fl.source}
+    try:
+        t_up = time.monotonic() + 60.0
+        while time.monotonic() < t_up and run.ap.counts["VISION_POSITION_ESTIMATE"] < 5:
+            run.pump_for(0.2)
+        run.pump_for(1.0)
+        logs = run.tmp / "logs"
+        flooded_glob = f"*/{fl.source}.*"
+
+        def window(seconds: float, sample_rss: bool) -> tuple[float, float, int]:
+            t0 = time.monotonic()
+            peak = 0
+            while time.monotonic() - t0 < seconds:
+                run.pump_for(0.1)
+                if sample_rss:
+                    peak = max(peak, _rss_kib(run.proc.pid)[0])
+            return t0, time.monotonic(), peak
+
+        rss0 = _rss_kib(run.proc.pid)[0]
+        log0 = _dir_bytes(logs)
+        a0, a1, rss_clean = window(clean_s, True)
+        st_clean = run.status_now()
+        log1 = _dir_bytes(logs)
+        src0 = _dir_bytes(logs, flooded_glob)
+        fl.start()
+        b0, b1, rss_flood = window(flood_s, True)
+        st_flood = run.status_now()
+        fl.stop()
+        log2 = _dir_bytes(logs)
+        src1 = _dir_bytes(logs, flooded_glob)
+        c0, _, _ = window(after_s, False)
+        st_after = run.status_now()
+        clean_rate = _vpe_between(run, a0, a1) / (a1 - a0)
+        flood_rate = _vpe_between(run, b0, b1) / (b1 - b0)
+        after1 = _vpe_between(run, c0, c0 + 1.0)
+        after2 = _vpe_between(run, c0 + 1.0, c0 + 2.0)
+        lat_c = st_clean.get("latency_ms", {}).get("recent", {})
+        lat_f = st_flood.get("latency_ms", {}).get("recent", {})
+        q = st_flood.get("transports", {}).get(fl.source, {}).get("queue") or {}
+        out.update(
+            {
+                "vpe_hz_clean": clean_rate,
+                "vpe_hz_flood": flood_rate,
+                "vpe_ratio": flood_rate / clean_rate if clean_rate else float("nan"),
+                "vpe_first_s_after": after1,
+                "vpe_second_s_after": after2,
+                "tick_p50_ms_clean": lat_c.get("p50"),
+                "tick_p99_ms_clean": lat_c.get("p99"),
+                "tick_p50_ms_flood": lat_f.get("p50"),
+                "tick_p99_ms_flood": lat_f.get("p99"),
+                "flood_MBps": fl.sent / (b1 - b0) / MB,
+                "flood_bytes": fl.sent,
+                "rss_start_mib": rss0 / 1024,
+                "rss_growth_clean_mib": (rss_clean - rss0) / 1024,
+                "rss_growth_flood_mib": (rss_flood - max(rss0, rss_clean)) / 1024,
+                "log_growth_clean_mib": (log1 - log0) / 2**20,
+                "log_growth_flood_mib": (log2 - log1) / 2**20,
+                "flooded_source_log_mib": (src1 - src0) / 2**20,
+                "state_flood": st_flood.get("sources", {}).get(fl.source, {}).get("state"),
+                "state_after": st_after.get("sources", {}).get(fl.source, {}).get("state"),
+                "ins_state_flood": st_flood.get("sources", {}).get("ins", {}).get("state"),
+                "queue": q,
+            }
+        )
+        # SIGTERM under a fresh flood.
+        fl.start()
+        run.pump_for(1.5)
+        t_term = time.monotonic()
+        run.proc.send_signal(_signal.SIGTERM)
+        try:
+            rc = run.proc.wait(30)
+        except subprocess.TimeoutExpired:
+            rc = None
+        out["sigterm_s"] = time.monotonic() - t_term
+        out["exit_code"] = rc
+        log = (run.tmp / "stderr.log").read_text(errors="replace")
+        out["statustext_flood"] = [
+            str(m.text) for m in run.ap.of("STATUSTEXT") if "flood" in str(m.text)
+        ][:3]
+        out["stderr_flood_lines"] = [ln for ln in log.splitlines() if "flood" in ln][:3]
+        out["replay"] = replay_matches(run)
+    finally:
+        fl.close()
+        if run.proc.poll() is None:
+            run.proc.kill()
+            run.proc.wait(10)
+        run.player.close()
+        run.ap.close()
+    return out
+
+
+def replay_matches(run: Run) -> dict[str, Any]:
+    """The service's field log replayed through the same drivers (``replay_bridge``): per
+    source, frames decoded and rejections by reason against the service's final status."""
+    from companion.service.run import replay_bridge
+
+    final = run.status()
+    (run_dir,) = list((run.tmp / "logs").iterdir())
+    replayed = replay_bridge(run_dir).status()["sources"]
+    live = final.get("sources", {})
+    diff = {
+        n: {
+            "live": (v["decoded"], v["rejected_by_reason"]),
+            "replay": (
+                replayed.get(n, {}).get("decoded"),
+                replayed.get(n, {}).get("rejected_by_reason"),
+            ),
+        }
+        for n, v in live.items()
+        if (v["decoded"], v["rejected_by_reason"])
+        != (replayed.get(n, {}).get("decoded"), replayed.get(n, {}).get("rejected_by_reason"))
+    }
+    return {"stopped": bool(final.get("stopped")), "sources": sorted(live), "differ": diff}
+
+
+def print_source_flood(r: dict[str, Any]) -> None:
+    print(
+        f"  {r['target']}/{r['pattern']} on {r['source']}: {r['flood_MBps']:.2f} MB/s  "
+        f"VPE {r['vpe_hz_clean']:.2f} -> {r['vpe_hz_flood']:.2f} Hz ({r['vpe_ratio']:.1%}), "
+        f"after: {r['vpe_first_s_after']} then {r['vpe_second_s_after']} in 1 s  "
+        f"tick p50/p99 {r['tick_p50_ms_clean']}/{r['tick_p99_ms_clean']} -> "
+        f"{r['tick_p50_ms_flood']}/{r['tick_p99_ms_flood']} ms  "
+        f"RSS +{r['rss_growth_flood_mib']:.1f} MiB  log +{r['log_growth_flood_mib']:.2f} MiB "
+        f"(clean +{r['log_growth_clean_mib']:.2f}; {r['source']} files "
+        f"+{r['flooded_source_log_mib']:.3f})  {r['source']} {r['state_flood']} -> "
+        f"{r['state_after']}, dropped {r['queue'].get('dropped_bytes', 0) / 2**20:.1f} MiB  "
+        f"SIGTERM {r['sigterm_s']:.2f} s rc {r['exit_code']}  replay of the field log: "
+        + ("same counts" if not r["replay"]["differ"] else f"DIFFERS {r['replay']['differ']}"),
+        flush=True,
+    )
+
+
+#: (target, pattern, size) of every source-flood case; the quick run takes the first of each
+#: target.
+SOURCE_FLOODS: tuple[tuple[str, str, int], ...] = (
+    ("udp", "lines", 0),
+    ("tcp", "lines", 0),
+    ("http", "lines", 0),
+    ("tcp", "long", 100 * MB),
+    ("http", "body", 50 * MB),
+    ("http", "chunked", 50 * MB),
+)
+
+
+def source_floods(tmp: Path, seconds: float) -> list[dict[str, Any]]:
+    """Issue 18's floods: 1 MB/s on each non-INS transport, a 100 MB line, 50 MB bodies."""
+    session = tmp / "source-flood-session"
+    clean_s = max(3.0, min(12.0, seconds))
+    flood_s = max(2.0, min(12.0, seconds))
+    print(f"simulating {clean_s + flood_s + 30:.0f} s at {FLOOD_RATE_HZ:g} Hz ...", flush=True)
+    make_session(session, clean_s + flood_s + 30.0, rate_hz=FLOOD_RATE_HZ, corrupt=0.0)
+    cases = SOURCE_FLOODS if seconds >= 10.0 else SOURCE_FLOODS[:1]
+    out = []
+    for target, pattern, size in cases:
+        r = source_flood(
+            tmp / f"src-{target}-{pattern}",
+            session,
+            target,
+            pattern,
+            clean_s=clean_s,
+            flood_s=flood_s,
+            size=size or 100 * MB,
+        )
+        print_source_flood(r)
+        out.append(r)
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--minutes", type=float, default=30.0, help="soak duration (default 30)")
     ap.add_argument("--flood-seconds", type=float, default=40.0, help="each flood run")
     ap.add_argument("--skip-soak", action="store_true")
     ap.add_argument("--skip-flood", action="store_true")
+    ap.add_argument(
+        "--skip-source-floods", action="store_true", help="skip issue 18's per-source floods"
+    )
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
@@ -601,6 +1040,26 @@ def main() -> None:
                 print(
                     f"  {c['case']}: p50 {c['p50_ms'] / clean[0]:.2f}x, "
                     f"p99 {c['p99_ms'] / clean[1]:.2f}x of clean (target <= 2x)",
+                    flush=True,
+                )
+        if not args.skip_source_floods:
+            print("== source floods (issue 18): one non-INS source flooded at a time ==")
+            floods = source_floods(tmp, args.flood_seconds)
+            for r in floods:
+                ok = (
+                    r["vpe_ratio"] >= 0.95
+                    and r["sigterm_s"] <= 2.0
+                    and r["exit_code"] == 0
+                    and r["rss_growth_flood_mib"] < 20.0
+                )
+                p99 = (r["tick_p99_ms_clean"], r["tick_p99_ms_flood"])
+                ratio = p99[1] / p99[0] if None not in p99 and p99[0] else float("nan")
+                print(
+                    f"  {r['target']}/{r['pattern']}: VPE {r['vpe_ratio']:.1%} of clean "
+                    f"(target >= 95 %), tick p99 {ratio:.2f}x of clean (target <= 2x), "
+                    f"SIGTERM {r['sigterm_s']:.2f} s (target <= 2), RSS "
+                    f"+{r['rss_growth_flood_mib']:.1f} MiB, log +{r['log_growth_flood_mib']:.2f} "
+                    f"MiB: {'ok' if ok else 'MISSED'}",
                     flush=True,
                 )
         if not args.skip_soak:

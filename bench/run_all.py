@@ -40,6 +40,7 @@ class Bench:
 
 BENCHES: tuple[Bench, ...] = (
     Bench("bench_decode.py", ("--seconds", "20")),
+    Bench("bench_fuzz.py", ("--quick",)),
     Bench("bench_frontend.py", ("--records", "200", "--repeat", "1")),
     Bench("bench_service.py", ("--seconds", "3")),
     Bench("bench_gtsam.py", ("--repeat", "1")),

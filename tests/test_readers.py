@@ -124,7 +124,10 @@ def test_closing_during_a_blocked_read_is_not_a_transport_error(tmp_path: Path) 
     _drain(acq, 0.3)
     acq.stop()
     st = stats_of(acq)
-    assert st.transport_errors["usbl"] == 0 and not st.lost
+    assert st.transport_errors["usbl"] == 0
+    # Nothing was sent to it: not an error, but a loss (a UDP socket opens with no sensor).
+    assert st.never_delivered == ["usbl"] and st.lost
+    assert st.loss_lines() == ["usbl: opened but never delivered a record (nothing arrived)"]
 
 
 def test_record_reports_what_was_lost_and_exits_3(

@@ -15,6 +15,11 @@ it resumes once there is ``RESUME_MARGIN`` more), and sums all three up as one h
 
 Every change of that state is returned by :meth:`FieldLog.check` as one line, which the service
 logs and sends to the vehicle as STATUSTEXT. Navigation and MAVLink output never wait for it.
+
+A flood is never logged whole: the raw session holds what the service decoded, and a flooding
+source is decoded at a trickle (:mod:`companion.session.budget`), so the log keeps a bounded
+sample of it; what its queue dropped unseen is counted in ``queue-drops.json`` beside the data
+files (:meth:`FieldLog.note_drops`, replaced at every status interval while it changes).
 """
 
 from __future__ import annotations
@@ -26,6 +31,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import IO, Any
 
+from companion.session.budget import write_drops
 from companion.session.format import SessionWriter
 from drivers.errors import SessionError
 from drivers.transports.base import Backoff
@@ -158,6 +164,7 @@ class FieldLog:
         self._announced = "off" if run_dir is None else "ok"
         self._reason: str | None = None
         self._closed: tuple[str, str | None] | None = None
+        self._drops_written: dict[str, tuple[int, int]] = {}
         if run_dir is not None:
             self.estimates = GuardedText(
                 run_dir / "estimates.csv", header=estimates_header, clock=clock
@@ -244,6 +251,19 @@ class FieldLog:
         if self.estimates is not None:
             out["estimates_dropped"] = self.estimates.dropped
         return out
+
+    def note_drops(self, queues: dict[str, Any]) -> None:
+        """Keep the session's ``queue-drops.json`` (per source: records and bytes its queue
+        dropped unseen, the floods) up to date; written only when a count changed, never
+        raises (:func:`companion.session.budget.write_drops`)."""
+        if self.run_dir is None or self.writer is None:
+            return
+        counts = {
+            n: (int(q.get("dropped_records", 0)), int(q.get("dropped_bytes", 0)))
+            for n, q in queues.items()
+        }
+        if counts != self._drops_written and write_drops(self.run_dir, queues):
+            self._drops_written = counts
 
     def close(self) -> None:
         state = self.state()

@@ -1,10 +1,14 @@
 """``companion run``: the bridge as a service, and ``replay --mavlink`` through the same code.
 
 Live: the acquisition loop (:class:`~companion.session.acquire.Acquisition`, one reader thread
-per source) stamps every read with host monotonic time and queues it; the main thread writes it
-to the field log, decodes it (:class:`~companion.service.bridge.Bridge`), sends MAVLink, pings
-the systemd watchdog every loop and writes the status. Nothing blocks longer than ``POLL_S``
-(20 ms) without data. ``replay --mavlink`` is the same loop over a recorded session.
+per source) stamps every read with host monotonic time and queues it, one bounded queue per
+source; the main thread takes records by the per-source budgets (INS first, then DVL, a
+flooding source at a trickle: :mod:`companion.session.budget`), writes each to the field log,
+decodes it (:class:`~companion.service.bridge.Bridge`) and charges its decode time to its
+source, sends MAVLink, pings the systemd watchdog every loop and writes the status. Nothing
+blocks longer than ``POLL_S`` (20 ms) without data, and no flood makes a loop longer than a few
+milliseconds of its decoding (so SIGTERM is honoured at once). ``replay --mavlink`` is the same
+loop over a recorded session.
 
 Field log per run: ``<logging.dir>/<UTC start>/`` holds the raw session (as ``record``),
 ``mavlink.tlog`` (every message sent and received) and ``estimates.csv``. A full or failing disk
@@ -29,7 +33,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from companion.config import Config, EngineConfig
+from companion.config import Config, EngineConfig, engine_file_error
 from companion.mavlink.config import MavlinkConfig
 from companion.service.bridge import (
     ESTIMATES_HEADER,
@@ -43,6 +47,7 @@ from companion.service.sdnotify import Notifier, WatchdogPinger
 from companion.service.statusfile import StatusFileWriter
 from companion.service.statuspage import open_status_page, page_status
 from companion.session.acquire import Acquisition
+from companion.session.budget import priorities_of
 from companion.session.format import SessionReader, SessionWriter
 from companion.session.record import open_transports, session_writer
 from companion.session.replay import SessionTransport, frontend_for
@@ -82,7 +87,16 @@ def _check_status_file(cfg: Config) -> None:
     if not path:
         return
     try:
-        write_status_file(path, {"starting": True})
+        # With the pid and time, `companion status` tells a start in progress from a failed one.
+        write_status_file(
+            path,
+            {
+                "starting": True,
+                "pid": os.getpid(),
+                "updated_utc": _dt.datetime.now(_dt.UTC).isoformat(),
+                "status_interval_s": cfg.service.status_interval_s,
+            },
+        )
     except OSError as e:
         if e.errno in DISK_ERRNOS:
             return
@@ -107,8 +121,8 @@ def run_service(
     pinger = WatchdogPinger(notifier, clock=clock)
     try:
         engine = load_engine(cfg.engine)
-    except ConfigError as e:  # a missing parameter file: located in the config like the rest
-        raise cfg.error(e) from None
+    except (ConfigError, EstimatorError) as e:  # a missing or bad file: located in the config
+        raise cfg.error(engine_file_error(cfg.engine, e)) from None
     anchor = (time.time(), clock())
     _check_status_file(cfg)
     status_writer = StatusFileWriter(cfg.service.status_file) if cfg.service.status_file else None
@@ -130,14 +144,21 @@ def run_service(
                 tlog_dir = run_dir
             except OSError as e:  # a full disk: no tlog this run, the field log retries
                 log.warning("tlog: %s: %s; no tlog this run", run_dir, e.strerror or e)
-        adapter = MavlinkAdapter(cfg.mavlink, cfg.origin, clock=clock, tlog_dir=tlog_dir)
+        try:  # an endpoint that cannot be opened, a signing key that cannot be read
+            adapter = MavlinkAdapter(cfg.mavlink, cfg.origin, clock=clock, tlog_dir=tlog_dir)
+        except ConfigError as e:
+            raise cfg.error(e) from None
     frontend = Frontend(cfg.sources, cfg.origin, utc_anchor=anchor)
     nav = engine.nav(nav_settings(cfg.engine))
 
     def make_writer(directory: Path) -> SessionWriter:
         # The field log rotates at logging.max_file_mib (record's own setting is for `record`).
         return session_writer(
-            cfg, directory, monotonic_anchor_s=clock(), max_file_mib=cfg.logging.max_file_mib
+            cfg,
+            directory,
+            monotonic_anchor_s=clock(),
+            max_file_mib=cfg.logging.max_file_mib,
+            clock=clock,
         )
 
     def tlog_state() -> tuple[int, str | None]:
@@ -153,16 +174,23 @@ def run_service(
         tlog=tlog_state if adapter is not None else None,
         estimates_header=ESTIMATES_HEADER,
     )
-    acq = Acquisition(open_transports(cfg, clock), writer=field_log.writer)
+    codecs = {n: s.codec for n, s in cfg.sources.items()}
+    acq = Acquisition(
+        open_transports(cfg, clock),
+        writer=field_log.writer,
+        priorities=priorities_of(codecs),
+        clock=clock,
+    )
     page = open_status_page(cfg.status_page, clock=clock)  # served from its own threads
     bridge = Bridge(
         frontend,
         nav,
         adapter=adapter,
         stale_after_s=cfg.service.stale_after_s,
-        codecs={n: s.codec for n, s in cfg.sources.items()},
+        codecs=codecs,
         clock=clock,
         estimates=field_log.estimates,
+        overload=acq.flood_detail,
         engine_notes=engine.notes,
         engine_setup=engine.setup,
         degraded_share=cfg.service.degraded_reject_share,
@@ -184,6 +212,7 @@ def run_service(
     notifier.ready(
         f"running: {', '.join(cfg.sources)}" + (f", log {run_dir}" if run_dir is not None else "")
     )
+    log.info("%s", startup_line(cfg, engine.setup, run_dir))
     if page is not None:
         page.start(bridge, lambda: {**bridge.status(), "logging": field_log.status(),
                                     "transports": transport_status(acq)})  # fmt: skip
@@ -194,6 +223,11 @@ def run_service(
     def on_idle() -> None:
         nonlocal next_status
         pinger.tick()
+        for source, flooding, detail in acq.take_flood_events():
+            if flooding:
+                log.warning("%s: %s", source, detail)
+            else:
+                log.info("%s: %s", source, detail)
         changes = bridge.tick(0.0)
         for change in changes:
             log.info("%s", change)
@@ -204,6 +238,7 @@ def run_service(
             next_status = now + cfg.service.status_interval_s
             for change in field_log.check():
                 log.warning("%s", change)
+            field_log.note_drops(acq.queue_status())
             if acq.writer is None and field_log.writer is not None:
                 acq.writer = field_log.writer  # created late (the disk refused it at start)
             status = bridge.status()
@@ -212,25 +247,36 @@ def run_service(
             status["status_page"] = page_status(page)
             status["t_monotonic_s"] = now
             status["updated_utc"] = _dt.datetime.now(_dt.UTC).isoformat()
+            # For `companion status`: is the writer alive, and how old may the file be.
+            status["pid"] = os.getpid()
+            status["status_interval_s"] = cfg.service.status_interval_s
             notifier.status(bridge.status_line())
             if status_writer is not None:
                 status["status_file"] = status_writer.stats()
                 status_writer.submit(status)  # written by its own thread
 
+    perf = time.perf_counter
+    stopped_cleanly = False
     try:
         while not stop.is_set():
             try:
-                recs = acq.poll(POLL_S)
+                for rec in acq.records(POLL_S):
+                    t0 = perf()
+                    bridge.push(rec)
+                    acq.charge(rec, perf() - t0)
             except ConfigError as e:
                 raise cfg.error(e) from None
-            for rec in recs:
-                bridge.push(rec)
             on_idle()
+        stopped_cleanly = True
     finally:
         notifier.stopping("stopping")
         if page is not None:
             page.close()
-        acq.stop()
+        # What is still queued is logged and, after a clean stop, decoded: the field log holds
+        # exactly what the service decoded, so its replay gives the same counts.
+        acq.stop(on_record=bridge.push if stopped_cleanly else None)
+        if stopped_cleanly:  # the end of every stream, as a replay of the log ends it
+            bridge.finish(clock())
         field_log.close()
         if adapter is not None:
             adapter.close()
@@ -239,14 +285,39 @@ def run_service(
             st["logging"] = field_log.status()
             st["transports"] = transport_status(acq)
             st["stopped"] = True
+            st["updated_utc"] = _dt.datetime.now(_dt.UTC).isoformat()
+            st["pid"] = os.getpid()
             status_writer.close(final=st)
     return 0
+
+
+def startup_line(cfg: Config, setup: Any, run_dir: Path | None) -> str:
+    """What the journal says once the service runs: sources, estimator, output, origin, log."""
+    if setup is None:
+        engine = "the bundled engine"
+    else:
+        engine = f"{setup.name} ({'bundled default' if setup.default else 'NOT the default'})"
+    if cfg.mavlink is None:
+        out = "no MAVLink output"
+    else:
+        outputs = ", ".join(o.value for o in cfg.mavlink.outputs)
+        out = f"MAVLink {cfg.mavlink.connection} ({outputs})"
+    o = cfg.origin
+    origin = (
+        f"origin {o.latitude_deg:.6f}, {o.longitude_deg:.6f} (config)"
+        if o is not None
+        else "origin from the vehicle or the first geodetic fix"
+    )
+    return f"running: sources {', '.join(cfg.sources)}; estimator {engine}; {out}; {origin}; " + (
+        f"field log {run_dir}" if run_dir is not None else "no field log"
+    )
 
 
 def transport_status(acq: Acquisition) -> dict[str, Any]:
     """Per source: what its reader went through (errors by type, unreadable inputs, reopens,
     seconds it could not read), for the status file."""
     now = time.monotonic()
+    queues = acq.queue_status()
     out: dict[str, Any] = {}
     for t in acq.transports:
         st = t.stats
@@ -257,6 +328,8 @@ def transport_status(acq: Acquisition) -> dict[str, Any]:
             "reopens": st.reconnects,
             "down_s": round(st.lost_s(now), 3),
             "last_error": st.last_error,
+            # The source's queue and budget: flooding or not, what it dropped (oldest first).
+            "queue": queues.get(t.source),
         }
     return out
 

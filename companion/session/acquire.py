@@ -9,20 +9,26 @@ The one loop through which every record reaches the frontend, in the water and o
   session as a transport (:class:`~companion.session.replay.SessionTransport`), read in the
   caller's thread (``threaded=False``) so the order of records is the recording's, exactly.
 
-:meth:`Acquisition.poll` hands out what arrived, after writing it to the field log (when there
-is one), so the service decodes exactly what the log holds.
+:meth:`Acquisition.poll` (or :meth:`Acquisition.records`, one at a time) hands out what arrived,
+after writing it to the field log (when there is one), so the service decodes exactly what the
+log holds. Live, every source has its own bounded queue and decode budget
+(:mod:`companion.session.budget`): a source that floods drops its oldest records (counted), is
+decoded and logged at a trickle, and cannot starve the others; the service charges each
+record's decode time (:meth:`Acquisition.charge`).
 """
 
 from __future__ import annotations
 
 import contextlib
 import logging
-import queue
 import threading
+import time
 from collections import Counter
-from collections.abc import Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
+from companion.session.budget import OTHER, BudgetSettings, Scheduler
 from companion.session.format import SessionWriter
 from drivers.errors import CompanionError, ConfigError, TransportClosed, TransportError
 from drivers.frames import Received
@@ -50,15 +56,23 @@ class Acquisition:
         threaded: bool = True,
         read_timeout_s: float = 0.2,
         batch: int = 256,
-        queue_size: int = 100_000,
+        priorities: Mapping[str, int] | None = None,
+        budget: BudgetSettings | None = None,
+        clock: Callable[[], float] = time.monotonic,
     ) -> None:
+        """``priorities``: source -> class (:data:`~companion.session.budget.PRIORITY_BY_CODEC`;
+        sources not named are ``OTHER``); ``budget``: the per-source limits (threaded mode)."""
         self.transports = list(transports)
         self.writer = writer
         self.threaded = threaded
         self.stats = AcquisitionStats()
         self._timeout = read_timeout_s
         self._batch = batch
-        self._queue: queue.Queue[Received] = queue.Queue(maxsize=queue_size)
+        self._clock = clock
+        prio = {t.source: OTHER for t in self.transports}
+        prio.update(priorities or {})
+        self._sched = Scheduler(prio, budget, now=clock())
+        self._cond = threading.Condition()
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
         self._tried: set[int] = set()
@@ -100,14 +114,19 @@ class Acquisition:
         """True when every transport has ended for good (the end of a recording)."""
         return len(self._done) == len(self.transports)
 
-    def stop(self) -> None:
-        """Stop the readers, close the transports, log what is still queued, close the log."""
+    def stop(self, on_record: Callable[[Received], None] | None = None) -> None:
+        """Stop the readers, close the transports, log what is still queued (bounded: every
+        queue is), close the log. ``on_record`` is given each of those records after it was
+        logged (the service decodes them: its log holds exactly what it decoded)."""
         self._stop.set()
         for t in self.transports:
             t.close()
+        with self._cond:
+            self._cond.notify_all()
+        deadline = time.monotonic() + 1.0  # all readers together: a stop never waits long
         for th in self._threads:
-            th.join(timeout=2.0)
-        self._deliver_queued()
+            th.join(timeout=max(0.0, deadline - time.monotonic()))
+        self._deliver_queued(on_record)
         if self.writer is not None:
             self.writer.close()
 
@@ -117,35 +136,85 @@ class Acquisition:
 
         Raises the ConfigError of a transport whose settings cannot work.
         """
+        return list(self.records(timeout_s))
+
+    def records(self, timeout_s: float) -> Iterator[Received]:
+        """:meth:`poll` one record at a time, each written to the log just before it is
+        handed out: a consumer that decodes them calls :meth:`charge` after each, and the
+        budgets decide the next one with what it cost (threaded mode)."""
         if not self._started:
             self.start()
         if self._fatal is not None:
             raise self._fatal
-        out = self._poll_threaded(timeout_s) if self.threaded else self._poll_inline(timeout_s)
         w = self.writer
         st = self.stats
-        for rec in out:
+        it = (
+            self._records_threaded(timeout_s)
+            if self.threaded
+            else iter(self._poll_inline(timeout_s))
+        )
+        for rec in it:
             if w is not None:
                 w.write(rec)
             st.records[rec.source] += 1
             st.bytes[rec.source] += len(rec.data) if rec.can is None else len(rec.can.data)
-        if not out and w is not None:
-            w.tick()
-        return out
+            yield rec
+        if w is not None:
+            w.tick()  # flushes by its deadline (the oldest record not yet handed to the OS)
 
-    def _poll_threaded(self, timeout_s: float) -> list[Received]:
-        try:
-            first = self._queue.get(timeout=max(0.0, timeout_s)) if timeout_s > 0 else None
-        except queue.Empty:
-            return []
-        out = [first] if first is not None else []
-        get = self._queue.get_nowait
-        while len(out) < self._batch:
-            try:
-                out.append(get())
-            except queue.Empty:
-                break
-        return out
+    def _records_threaded(self, timeout_s: float) -> Iterator[Received]:
+        clock = self._clock
+        sched = self._sched
+        deadline = clock() + max(0.0, timeout_s)
+        with self._cond:
+            while True:
+                now = clock()
+                sched.begin_poll(now)
+                rec = sched.next(now)
+                if rec is not None:
+                    break
+                left = deadline - now
+                w = self.writer
+                due = None if w is None else w.flush_due_in()
+                if due is not None:  # the log's flush deadline comes first: records() ticks it
+                    left = min(left, due)
+                if left <= 0.0 or self._stop.is_set():
+                    return
+                # Records waiting for their budget: look again in a few ms (a flooding queue
+                # never goes empty, so its reader does not wake this loop).
+                self._cond.wait(min(left, 0.005) if sched.queued() else left)
+        n = 1
+        while True:
+            yield rec
+            if n >= self._batch:
+                return
+            with self._cond:
+                nxt = sched.next(clock())
+            if nxt is None:
+                return
+            rec = nxt
+            n += 1
+
+    def charge(self, rec: Received, seconds: float) -> None:
+        """What decoding ``rec`` cost (seconds): charged to its source's budget."""
+        if self.threaded:
+            with self._cond:
+                self._sched.charge(rec, seconds)
+
+    def queue_status(self) -> dict[str, Any]:
+        """Per source: flood state, queued, dropped (oldest first), bytes in and decoded."""
+        with self._cond:
+            return self._sched.status()
+
+    def flood_detail(self, source: str) -> str | None:
+        """Why ``source`` is flooding (None when it is not)."""
+        with self._cond:
+            return self._sched.detail(source)
+
+    def take_flood_events(self) -> list[tuple[str, bool, str]]:
+        """Flood state changes since the last call: (source, flooding, detail)."""
+        with self._cond:
+            return self._sched.take_events()
 
     def _poll_inline(self, timeout_s: float) -> list[Received]:
         out: list[Received] = []
@@ -165,18 +234,18 @@ class Acquisition:
                 wait = 0.0
         return out
 
-    def _deliver_queued(self) -> None:
+    def _deliver_queued(self, on_record: Callable[[Received], None] | None) -> None:
         """At stop: what the readers queued still reaches the log (never lost data)."""
         if not self.threaded:
             return
-        while True:
-            batch = self._poll_threaded(0.0)
-            if not batch:
-                return
-            for rec in batch:
-                if self.writer is not None:
-                    self.writer.write(rec)
-                self.stats.records[rec.source] += 1
+        with self._cond:
+            batch = self._sched.drain()  # bounded: every queue is
+        for rec in batch:
+            if self.writer is not None:
+                self.writer.write(rec)
+            self.stats.records[rec.source] += 1
+            if on_record is not None:
+                on_record(rec)
 
     # -- reader threads ----------------------------------------------------------------------
     def _mark_tried(self, i: int) -> None:
@@ -191,17 +260,15 @@ class Acquisition:
             with contextlib.suppress(TransportError):
                 t.open()
             self._mark_tried(i)
-            put = self._queue.put
+            cond, put, clock = self._cond, self._sched.put, self._clock
             while not self._stop.is_set():
                 rec = t.read(self._timeout)
                 if rec is None:
                     continue
-                while not self._stop.is_set():
-                    try:
-                        put(rec, timeout=0.1)
-                        break
-                    except queue.Full:
-                        continue  # the consumer is behind: wait, never drop a record
+                # Never waits for the consumer: a full queue drops its oldest (counted).
+                with cond:
+                    if put(rec, clock()):
+                        cond.notify()
         except TransportClosed:
             pass
         except ConfigError as e:  # a setting that cannot work: the service must stop

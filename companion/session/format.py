@@ -33,7 +33,8 @@ from types import TracebackType
 from typing import Any
 
 from companion import __version__
-from drivers.errors import SessionError
+from drivers.codecs.numbers import finite_number, show
+from drivers.errors import ParseError, SessionError
 from drivers.frames import CanFrame, Received
 from drivers.source import NAME_RE, SourceSpec
 
@@ -120,6 +121,8 @@ def parse_can_line(source: str, line: str) -> Received:
     if len(data) > 8:
         raise ValueError("classic CAN carries at most 8 bytes")
     t = float(m["t"])
+    if not math.isfinite(t):  # a 400-digit time: float() gives inf
+        raise ValueError("time is not finite")
     frame = CanFrame(t, ident & 0x1FFFFFFF, is_ext, remote, is_error, dlc, data, m["ch"])
     return Received(source, t, b"", frame)
 
@@ -171,7 +174,11 @@ class _RotatingFile:
             self._fh.close()
             self._fh = None
             self.index += 1
-            self._open()
+            try:
+                self._open()
+            except OSError:  # not created: the next try reuses its number (no gap for readers)
+                self.index -= 1
+                raise
         self._pending.append((len(line), payload_bytes))
         self._fh.write(line)
         self._size += len(line)
@@ -298,13 +305,24 @@ class _Fsyncer:
 #: doubling up to the maximum.
 RETRY_FIRST_S = 1.0
 RETRY_MAX_S = 30.0
+#: With ``flush_by_receive``, a record is handed to the OS this much before it is
+#: ``flush_interval_s`` old (at most half the interval): the writing loop's own wake-up
+#: granularity (the service's loop runs at least every 20 ms), so the flush is never late.
+FLUSH_LEAD_S = 0.05
 
 
 class SessionWriter:
     """Writes a session directory. Not thread-safe: one writer thread owns it.
 
     Writes reach the OS at least every ``flush_interval_s``, so a ``kill -9`` loses at most
-    that much, and are then fsynced in a thread of the writer's own (a power cut loses at most
+    that much. Counted from the last flush, that bound does not hold for the records: a record
+    received just after a flush waited in the acquisition queue, then for the next flush,
+    which comes at the loop's first look after the interval. With ``flush_by_receive`` (the
+    records' ``t_host_s`` are times of ``clock``: ``record`` and ``run``), the deadline is the
+    oldest unflushed record's *reception* plus ``flush_interval_s`` less ``FLUSH_LEAD_S``, so
+    what a ``kill -9`` loses is at most ``flush_interval_s`` of receptions while the writing
+    loop calls :meth:`tick` at least every ``FLUSH_LEAD_S``. Writes are then fsynced in a
+    thread of the writer's own (a power cut loses at most
     that much plus one fsync; the writing loop never waits for the disk); call :meth:`tick`
     from an idle loop so quiet periods get flushed too. :meth:`close` fsyncs everything.
 
@@ -332,6 +350,7 @@ class SessionWriter:
         flush_interval_s: float = 1.0,
         dbc_files: Mapping[str, str | Path] | None = None,
         clock: Any = time.monotonic,
+        flush_by_receive: bool = False,
     ) -> None:
         self.path = Path(directory)
         if (self.path / MANIFEST).exists():
@@ -343,6 +362,10 @@ class SessionWriter:
         self._flush_interval = flush_interval_s
         self._clock = clock
         self._last_flush = self._clock()
+        self._flush_by_receive = flush_by_receive
+        self._flush_lead = min(FLUSH_LEAD_S, 0.5 * flush_interval_s)
+        #: Reception time of the oldest record not yet handed to the OS (flush_by_receive).
+        self._oldest_pending: float | None = None
         self._max_file_bytes = max_file_bytes
         anchor = time.monotonic() if monotonic_anchor_s is None else monotonic_anchor_s
         manifest: dict[str, Any] = {
@@ -416,6 +439,7 @@ class SessionWriter:
         self._retry_delay = min(RETRY_MAX_S, self._retry_delay * 2.0)
 
     def _close_files(self) -> None:
+        self._oldest_pending = None
         for name, f in self._files.items():
             if f is None:
                 continue
@@ -481,7 +505,7 @@ class SessionWriter:
         if spec.kind != kind:
             raise SessionError(f"source {source!r} is a {spec.kind} source, not {kind}")
 
-    def _put(self, source: str, line: str, payload_bytes: int) -> None:
+    def _put(self, source: str, line: str, payload_bytes: int, t_host_s: float) -> None:
         if not self._writable():
             self._drop(source, payload_bytes)
             return
@@ -498,6 +522,8 @@ class SessionWriter:
             self._fail(e, "write")
             return
         self.counts[source] += 1
+        if self._flush_by_receive and self._oldest_pending is None:
+            self._oldest_pending = t_host_s
         self.tick()
 
     def write_bytes(self, source: str, t_host_s: float, data: bytes) -> None:
@@ -505,7 +531,7 @@ class SessionWriter:
         if not data:
             return
         self._spec(source, "bytes")
-        self._put(source, f"{format_t(t_host_s)} {data.hex()}\n", len(data))
+        self._put(source, f"{format_t(t_host_s)} {data.hex()}\n", len(data), t_host_s)
 
     def write(self, rec: Received) -> None:
         """Record one received record (a chunk, or a CAN frame when ``rec.can`` is set)."""
@@ -529,7 +555,7 @@ class SessionWriter:
             dlc=int(msg.dlc),
             data=data,
         )
-        self._put(source, line, len(data))
+        self._put(source, line, len(data), float(msg.timestamp))
 
     def _sync_all(self) -> bool:
         for f in self._files.values():
@@ -556,14 +582,26 @@ class SessionWriter:
                     os.close(fd)
                 self._fail(e, "write")
                 return
+        self._oldest_pending = None
         if fds:
             self._fsyncer.submit(fds)
+
+    def flush_due_in(self) -> float | None:
+        """Seconds until :meth:`tick` flushes the oldest unflushed record (``flush_by_receive``;
+        None when nothing waits): a writing loop waits at most this long."""
+        oldest = self._oldest_pending
+        if oldest is None:
+            return None
+        return max(0.0, oldest + self._flush_interval - self._flush_lead - self._clock())
 
     def tick(self) -> None:
         """Flush everything (fsync in the background) if the flush interval has passed, and
         retry a degraded log when its back-off is over."""
         now = self._clock()
-        if now - self._last_flush >= self._flush_interval:
+        oldest = self._oldest_pending
+        if now - self._last_flush >= self._flush_interval or (
+            oldest is not None and now >= oldest + self._flush_interval - self._flush_lead
+        ):
             self._last_flush = now
             err = self._fsyncer.take_error()
             if err is not None and self.error is None:
@@ -608,11 +646,12 @@ _ORIGIN_KEYS = ("latitude_deg", "longitude_deg", "altitude_m")
 
 
 def _finite(value: Any) -> bool:
-    return (
-        isinstance(value, int | float)
-        and not isinstance(value, bool)
-        and math.isfinite(float(value))
-    )
+    """A JSON number whose float is finite (a 400-digit integer is not: float() overflows)."""
+    try:
+        finite_number(value, "value")
+    except ParseError:
+        return False
+    return True
 
 
 def _check_anchor(mpath: Path, manifest: Mapping[str, Any]) -> tuple[float, float] | None:
@@ -622,7 +661,9 @@ def _check_anchor(mpath: Path, manifest: Mapping[str, Any]) -> tuple[float, floa
     if created is not None and not isinstance(created, str):
         raise SessionError(f"{mpath}: 'created_utc' must be an ISO 8601 UTC time, got {created!r}")
     if mono is not None and not _finite(mono):
-        raise SessionError(f"{mpath}: 'monotonic_anchor_s' must be a finite number, got {mono!r}")
+        raise SessionError(
+            f"{mpath}: 'monotonic_anchor_s' must be a finite number, got {show(mono)}"
+        )
     if created is None or mono is None:
         return None
     try:
@@ -656,7 +697,7 @@ def _check_origin(mpath: Path, origin: Any) -> dict[str, float] | None:
             raise SessionError(f"{mpath}: origin.{key}: is required")
         if not _finite(origin[key]):
             raise SessionError(
-                f"{mpath}: origin.{key}: must be a finite number, got {origin[key]!r}"
+                f"{mpath}: origin.{key}: must be a finite number, got {show(origin[key])}"
             )
         out[key] = float(origin[key])
     for key, limit in (("latitude_deg", 90.0), ("longitude_deg", 180.0)):
@@ -706,7 +747,8 @@ class SessionReader:
         version = manifest.get("version")
         if not isinstance(version, int) or version < 1 or version > SESSION_VERSION:
             raise SessionError(
-                f"{mpath}: unsupported session version {version!r} (reader knows 1..{SESSION_VERSION})"
+                f"{mpath}: unsupported session version {show(version)} "
+                f"(reader knows 1..{SESSION_VERSION})"
             )
         sources = manifest.get("sources")
         if not isinstance(sources, dict) or not sources:
@@ -728,6 +770,8 @@ class SessionReader:
             _check_codec(mpath, n, parsed)
             self.sources[n] = parsed
         self.torn: list[TornLine] = []
+        for n in self.sources:
+            self._check_files(n)
 
     @property
     def origin(self) -> dict[str, float] | None:
@@ -739,23 +783,47 @@ class SessionReader:
         """(Unix UTC seconds, host monotonic seconds) that were read together at start."""
         return self._anchor
 
-    def files(self, source: str) -> list[Path]:
-        """The data files of one source in rotation order."""
-        spec = self.sources[source]
-        suffix = _SUFFIX[spec.kind]
+    def _indexed(self, source: str) -> list[tuple[int, Path]]:
+        """(rotation index, path) of every entry named like a data file of ``source``."""
+        suffix = _SUFFIX[self.sources[source].kind]
         pat = re.compile(rf"^{re.escape(source)}\.(\d{{3,}})\.{suffix}$")
-        found = []
         try:
             entries = list(self.path.iterdir())
         except OSError as e:
             raise SessionError(f"{self.path}: cannot list the session: {e.strerror or e}") from None
-        for p in entries:
-            m = pat.match(p.name)
-            if m:
-                if not p.is_file():
-                    raise SessionError(f"{p}: a data file of {source!r} that is not a regular file")
-                found.append((int(m.group(1)), p))
-        return [p for _, p in sorted(found)]
+        return sorted((int(m.group(1)), p) for p in entries if (m := pat.match(p.name)))
+
+    def files(self, source: str) -> list[Path]:
+        """The data files of one source in rotation order."""
+        found = self._indexed(source)
+        for _, p in found:
+            if not p.is_file():
+                raise SessionError(f"{p}: a data file of {source!r} that is not a regular file")
+        return [p for _, p in found]
+
+    def _check_files(self, source: str) -> None:
+        """SessionError naming the first data file missing from ``source``'s rotation: the
+        writer creates ``<source>.000`` at start and numbers the rest without gaps, so a
+        missing one was renamed or removed (reading on would be a silent "0 records")."""
+        suffix = _SUFFIX[self.sources[source].kind]
+        indices = [i for i, _ in self._indexed(source)]
+        for want, have in enumerate(indices):
+            if have != want:
+                break
+        else:
+            if indices:
+                return
+            want = 0
+        missing = self.path / f"{source}.{want:03d}.{suffix}"
+        raise SessionError(
+            f"{missing}: missing: source {source!r} of the manifest has "
+            + (
+                f"files up to index {indices[-1]:03d} but not this one"
+                if indices
+                else "no data file"
+            )
+            + " (renamed or removed? an empty file of that name lets the rest be read)"
+        )
 
     def dbc_path(self, source: str) -> Path | None:
         """The DBC a CAN source's codec options name, resolved inside the session."""
@@ -806,7 +874,10 @@ class SessionReader:
                         m = _CHUNK_LINE.match(text)
                         if m is None:
                             raise ValueError("not '<t_host_s> <hex>'")
-                        yield Received(source, float(m["t"]), bytes.fromhex(m["hex"]))
+                        t = float(m["t"])
+                        if not math.isfinite(t):  # a 400-digit time: float() gives inf
+                            raise ValueError("time is not finite")
+                        yield Received(source, t, bytes.fromhex(m["hex"]))
                     else:
                         yield parse_can_line(source, text)
                 except ValueError:

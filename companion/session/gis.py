@@ -1,11 +1,16 @@
 """GeoJSON and CSV of estimates and fixes, for GIS users (QGIS, ArcGIS, geojson.io).
 
-Both writers take the same points: the estimated track (one GeoJSON ``LineString`` per
-estimator, named by the points' ``source``, plus one ``Point`` per estimate; CSV rows of kind ``estimate``) and the fixes (``Point`` features /
-rows of kind ``fix``), WGS84 degrees (GeoJSON's order: longitude, latitude). ``t_s`` is the
-time of validity: UTC Unix seconds when the session knows its UTC anchor, else seconds from
-the start; ``sigma_m`` the 1-sigma horizontal figure (estimate: the engine's, fix: the
-sensor's own accuracy).
+One schema for every writer (``replay --geojson/--csv``, ``smooth``'s ``smoothed.geojson``,
+``evaluate``'s ``gis/``; docs/session-format.md, "GeoJSON and CSV"). Both writers take the same
+points: the estimated track (one GeoJSON ``LineString`` per estimator, named by the points'
+``source``, plus one ``Point`` per estimate; CSV rows of kind ``estimate``) and the fixes
+(``Point`` features / rows of kind ``fix``, ``source`` the sensor), WGS84 degrees (GeoJSON's
+order: longitude, latitude). ``t_s`` is the time of validity on the clock the collection's
+``clock`` names (:data:`CLOCKS`): UTC Unix seconds when the session knows its UTC anchor, else
+the session's host clock (or, for an evaluation's tables, seconds from the trajectory's
+start); ``sigma_m`` the 1-sigma horizontal figure, ``sqrt`` of the larger axis variance
+(estimate: the estimator's, fix: the sensor's own accuracy). A writer may add properties of its
+own after these (``extra``: the smoother's covariance, a fix's verdict), never rename them.
 """
 
 from __future__ import annotations
@@ -28,6 +33,15 @@ class GeoPointRecord:
     latitude_deg: float
     longitude_deg: float
     sigma_m: float | None
+    extra: tuple[tuple[str, float | str | None], ...] = ()
+
+
+#: What ``t_s`` counts, by the collection's ``clock``.
+CLOCKS: dict[str, str] = {
+    "utc": "UTC Unix seconds (the session's UTC anchor)",
+    "host": "seconds on the session's host (monotonic) clock: the session has no UTC anchor",
+    "trajectory": "seconds from the trajectory's first step (an evaluation's tables)",
+}
 
 
 def _num(v: float | None, nd: int) -> float | None:
@@ -35,9 +49,16 @@ def _num(v: float | None, nd: int) -> float | None:
 
 
 def write_geojson(
-    path: str | Path, points: Sequence[GeoPointRecord], *, name: str = "track"
+    path: str | Path,
+    points: Sequence[GeoPointRecord],
+    *,
+    name: str = "track",
+    clock: str = "utc",
 ) -> Path:
-    """A FeatureCollection: each estimator's track as a LineString, every point as a Point."""
+    """A FeatureCollection: each estimator's track as a LineString, every point as a Point.
+    ``clock`` (a key of :data:`CLOCKS`) says what every ``t_s`` counts; ValueError otherwise."""
+    if clock not in CLOCKS:
+        raise ValueError(f"clock {clock!r}: one of {', '.join(CLOCKS)}")
     features: list[dict[str, object]] = []
     tracks: dict[str, list[GeoPointRecord]] = {}
     for p in points:
@@ -76,12 +97,22 @@ def write_geojson(
                     "source": p.source,
                     "t_s": _num(p.t_s, 6),
                     "sigma_m": _num(p.sigma_m, 4),
+                    **dict(p.extra),
                 },
             }
         )
     out = Path(path)
     out.write_text(
-        json.dumps({"type": "FeatureCollection", "name": name, "features": features}) + "\n",
+        json.dumps(
+            {
+                "type": "FeatureCollection",
+                "name": name,
+                "clock": clock,
+                "clock_text": CLOCKS[clock],
+                "features": features,
+            }
+        )
+        + "\n",
         encoding="utf-8",
     )
     return out

@@ -21,6 +21,7 @@ from pathlib import Path
 
 from companion.config import Config
 from companion.session.acquire import Acquisition
+from companion.session.budget import priorities_of, write_drops
 from companion.session.format import SessionWriter
 from drivers.codecs.dvl_can import default_dbc_path
 from drivers.codecs.registry import codec_greeting
@@ -34,7 +35,9 @@ class RecordStats:
     """What the recorder saw, per source: records and bytes delivered, transport errors (each
     followed by a reopen) and their types, inputs the backend could not read (``bad_input``,
     by type), reopen attempts, seconds the source could not be read (``down_s``), records not
-    written to disk (``dropped``), and why the disk refused them (``log_error``)."""
+    written to disk (``dropped``), why the disk refused them (``log_error``), and the sources that
+    never opened or opened but never delivered a record (``never_delivered``: a UDP socket
+    opens whether or not anything sends to it)."""
 
     records: Counter[str] = field(default_factory=Counter)
     bytes: Counter[str] = field(default_factory=Counter)
@@ -44,6 +47,7 @@ class RecordStats:
     bad_input: dict[str, Counter[str]] = field(default_factory=dict)
     down_s: dict[str, float] = field(default_factory=dict)
     never_opened: list[str] = field(default_factory=list)
+    never_delivered: list[str] = field(default_factory=list)
     dropped: Counter[str] = field(default_factory=Counter)
     log_error: str | None = None
 
@@ -54,6 +58,7 @@ class RecordStats:
             sum(self.transport_errors.values())
             or any(sum(c.values()) for c in self.bad_input.values())
             or self.never_opened
+            or self.never_delivered
             or sum(self.dropped.values())
             or self.log_error
         )
@@ -65,6 +70,8 @@ class RecordStats:
             parts = []
             if name in self.never_opened:
                 parts.append("never opened")
+            if name in self.never_delivered:
+                parts.append("opened but never delivered a record (nothing arrived)")
             errs = self.error_types.get(name)
             if errs and sum(errs.values()):
                 kinds = ", ".join(f"{k} {v}" for k, v in errs.most_common())
@@ -103,8 +110,12 @@ def session_writer(
     *,
     monotonic_anchor_s: float,
     max_file_mib: float | None = None,
+    clock: Callable[[], float] = time.monotonic,
 ) -> SessionWriter:
-    """A session directory for ``config``'s sources (every CAN source's DBC copied into it)."""
+    """A session directory for ``config``'s sources (every CAN source's DBC copied into it).
+
+    ``clock`` is the one that stamps the records (the transports'): the writer flushes each
+    record within ``record.flush_interval_s`` of its reception (``flush_by_receive``)."""
     dbc_files = {
         n: str(s.codec_options.get("dbc") or default_dbc_path())
         for n, s in config.sources.items()
@@ -128,6 +139,8 @@ def session_writer(
         flush_interval_s=config.record.flush_interval_s,
         dbc_files=dbc_files,
         extra={"config_file": config.path},
+        clock=clock,
+        flush_by_receive=True,
     )
 
 
@@ -144,10 +157,17 @@ def stats_of(acq: Acquisition) -> RecordStats:
         st.down_s[t.source] = ts.lost_s(now)
         if ts.opens == 0:
             st.never_opened.append(t.source)
+        elif not st.records.get(t.source):
+            # Open is no proof of a sensor (a UDP socket opens with nothing sending to it).
+            st.never_delivered.append(t.source)
     w = acq.writer
+    queues = acq.queue_status()
     if w is not None:
         st.dropped = Counter({n: c for n, c in w.dropped_records.items() if c})
         st.log_error = w.first_error
+    for name, q in queues.items():  # dropped by a full queue (a flood): never written either
+        if q["dropped_records"]:
+            st.dropped[name] += q["dropped_records"]
     return st
 
 
@@ -166,8 +186,13 @@ def record(
     Raises SessionError when the session directory cannot be created, ConfigError (located in
     the config file) when a transport's settings can never work (a UDP port in use).
     """
-    writer = session_writer(config, out_dir, monotonic_anchor_s=clock())
-    acq = Acquisition(open_transports(config, clock), writer=writer)
+    writer = session_writer(config, out_dir, monotonic_anchor_s=clock(), clock=clock)
+    acq = Acquisition(
+        open_transports(config, clock),
+        writer=writer,
+        priorities=priorities_of({n: s.codec for n, s in config.sources.items()}),
+        clock=clock,
+    )
     t_end = None if duration_s is None else time.monotonic() + duration_s
     last_report = time.monotonic()
     try:
@@ -187,4 +212,5 @@ def record(
                 last_report = now
     finally:
         acq.stop()
+        write_drops(writer.path, acq.queue_status())  # a flood: what was never written
     return stats_of(acq)

@@ -11,6 +11,14 @@ so a session stores exactly what the device answered, and when (the codec derive
 validity from these times). A refused connection or a timeout is an ordinary failure: counted,
 reconnected after the base's back-off. HTTP errors (404, 500) are data, passed on in the
 envelope for the codec to count.
+
+A body is never read past ``max_body_bytes`` (64 KiB; a UGPS answer is a few hundred bytes):
+one whose ``Content-Length`` says more is not read at all, a streamed (chunked, or
+close-delimited) one is read up to the cap; either way the connection is closed (the rest is
+never read; the next poll reconnects) and the envelope carries ``"body_omitted"`` (why) and
+``"body_bytes"`` (the announced or read size) instead of ``"body"``, which the codec counts as
+a rejection. A body must also arrive within ``timeout_s`` in all (a server that drips one byte
+per second is a timeout, not a poll that lasts hours).
 """
 
 from __future__ import annotations
@@ -40,6 +48,7 @@ class HttpPollOptions:
     )
     rate_hz: float = opt(4.0, lo=0.0, lo_open=True, hi=50.0)
     timeout_s: float = opt(1.0, lo=0.0, lo_open=True, hi=30.0)
+    max_body_bytes: int = opt(64 * 1024, lo=1024, hi=16 * 1024 * 1024)
 
     def __post_init__(self) -> None:
         if not self.paths or not all(p.startswith("/") for p in self.paths):
@@ -77,14 +86,47 @@ class HttpPollTransport(Transport):
         self._conn = conn
 
     def _get(self, path: str) -> dict[str, Any]:
-        assert self._conn is not None
-        self._conn.request("GET", path, headers={"Accept": "application/json"})
-        resp = self._conn.getresponse()
-        body = resp.read()
+        conn = self._conn
+        assert conn is not None
+        conn.request("GET", path, headers={"Accept": "application/json"})
+        resp = conn.getresponse()
+        cap = self.options.max_body_bytes
+        if resp.length is not None and resp.length > cap:
+            self._abandon(resp)
+            return {
+                "status": resp.status,
+                "body_omitted": f"Content-Length {resp.length} is over max_body_bytes {cap}",
+                "body_bytes": resp.length,
+            }
+        deadline = time.monotonic() + self.options.timeout_s
+        body = bytearray()
+        while len(body) <= cap and resp.length != 0:
+            if time.monotonic() > deadline:
+                self._abandon(resp)
+                raise TimeoutError(f"{path}: the body took longer than {self.options.timeout_s} s")
+            piece = resp.read1(min(16384, cap + 1 - len(body)))
+            if not piece:
+                break
+            body += piece
+        if len(body) > cap:
+            self._abandon(resp)
+            return {
+                "status": resp.status,
+                "body_omitted": f"a streamed body over max_body_bytes {cap}",
+                "body_bytes": len(body),
+            }
+        resp.read()  # at the end of the body: completes the response (the connection stays)
         try:
             return {"status": resp.status, "body": body.decode("utf-8")}
         except UnicodeDecodeError:
             return {"status": resp.status, "body_hex": body.hex()}
+
+    def _abandon(self, resp: http.client.HTTPResponse) -> None:
+        """Leave the rest of a body unread: close the response and the connection (the next
+        request reconnects)."""
+        resp.close()
+        if self._conn is not None:
+            self._conn.close()
 
     def _read(self, timeout_s: float) -> Received | None:
         now = self.clock()
