@@ -199,6 +199,11 @@ class LoggingConfig:
     min_free_mib: float = opt(200.0, lo=0.0)
 
 
+#: A DNS name as a ``Host`` header carries it (letters, digits, '-', '_', dots; no port).
+_HOST_NAME_RE = re.compile(r"^(?=.{1,253}$)[A-Za-z0-9_]([A-Za-z0-9_-]*[A-Za-z0-9_])?"
+                           r"(\.[A-Za-z0-9_]([A-Za-z0-9_-]*[A-Za-z0-9_])?)*\.?$")  # fmt: skip
+
+
 @dataclass(frozen=True)
 class StatusPageConfig:
     """``[status_page]``: the live status page ``companion run`` serves over HTTP.
@@ -210,6 +215,14 @@ class StatusPageConfig:
     thinned, so memory stays bounded and the whole dive stays on the plot); ``fix_points``:
     the same for the absolute fixes of each source (USBL, sonar, reference); ``max_clients``:
     how many pages may follow the live stream at once.
+
+    Against hostile clients: ``header_timeout_s``: the whole request (line and headers) must
+    arrive within this many seconds of the connection (a client that trickles its headers is
+    dropped); ``max_per_address``: connections at once from one IP address (more are
+    refused, or take the place of one of its connections still slow to send its request);
+    ``allowed_hosts``: more names the page may be reached by (the ``Host`` header; an IP
+    address, ``localhost`` and this machine's name are always allowed, ``"*"``: any name),
+    anything else gets 421, so that a foreign site cannot read the page by DNS rebinding.
     """
 
     enabled: bool = True
@@ -219,6 +232,9 @@ class StatusPageConfig:
     track_points: int = opt(1000, lo=10, hi=100_000)
     fix_points: int = opt(300, lo=10, hi=100_000)
     max_clients: int = opt(8, lo=1, hi=256)
+    header_timeout_s: float = opt(5.0, lo=0.05, hi=60.0)
+    max_per_address: int = opt(16, lo=1, hi=1024)
+    allowed_hosts: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         try:
@@ -228,6 +244,12 @@ class StatusPageConfig:
                 f"status_page.bind: must be an IP address (127.0.0.1: this host only; 0.0.0.0: "
                 f"every interface), got {self.bind!r}"
             ) from None
+        for i, name in enumerate(self.allowed_hosts):
+            if name != "*" and not _HOST_NAME_RE.match(name):
+                raise ConfigError(
+                    f"status_page.allowed_hosts[{i}]: must be a host name without a port "
+                    f'(vehicle.example.org) or "*" (any name), got {name!r}'
+                )
 
 
 @dataclass(frozen=True)
@@ -444,13 +466,33 @@ def resolve_engine(cfg: EngineConfig) -> EngineSetup:
     return dataclasses.replace(setup, notes=tuple(notes), default=not differs)
 
 
+def engine_file_error(cfg: EngineConfig, err: Exception) -> ConfigError:
+    """A problem with one of the engine's files (a calibration that is not JSON, a model file
+    that is not one, found when the engine loads) as a ConfigError that starts with the
+    ``[engine]`` key naming that file (``engine.fusion: /x/cal.json: not JSON``), so that
+    :meth:`Config.error` can give its line; ``engine:`` when no key names it (a bundled
+    file)."""
+    msg = str(err)
+    if _KEY_AT_START.match(msg) and msg.startswith("engine"):
+        return ConfigError(msg)
+    for key in ("model", "fusion", "ekf_params", "smoother_params"):
+        value = getattr(cfg, key)
+        if value not in (BUNDLED_CHOICE, NO_CALIBRATION, DEAD_RECKONING) and value in msg:
+            return ConfigError(f"engine.{key}: {msg}")
+    return ConfigError(f"engine: {msg}")
+
+
 # --------------------------------------------------------------------------------------------
 # Loading
 # --------------------------------------------------------------------------------------------
 def line_of(text: str, dotted: str) -> int | None:
-    """Best-effort line number of ``a.b.key`` in a TOML text (for error messages)."""
-    parts = dotted.split(".")
-    key = re.sub(r"\[\d+\]$", "", parts[-1])
+    """Best-effort line number of ``a.b.key`` in a TOML text (for error messages).
+
+    Under the nearest ``[a.b]`` header, the line of ``key``; for a key that is not there (a
+    required one, missing), the line of its parent key (``transport = {...}`` for
+    ``sources.x.transport.type``), else the header's own line."""
+    parts = [re.sub(r"\[\d+\]$", "", part) for part in dotted.split(".")]
+    key = parts[-1]
     lines = text.splitlines()
     for depth in range(len(parts) - 1, 0, -1):
         section = ".".join(parts[:depth])
@@ -458,14 +500,17 @@ def line_of(text: str, dotted: str) -> int | None:
         start = next((i + 1 for i, ln in enumerate(lines) if hdr.match(ln)), None)
         if start is None:
             continue
-        pat = re.compile(r"^\s*" + re.escape(key) + r"\s*=|[{,]\s*" + re.escape(key) + r"\s*=")
-        for i in range(start, len(lines)):
-            if lines[i].lstrip().startswith("["):
-                break
-            if pat.search(lines[i]):
-                return i + 1
-        if depth == len(parts) - 1:
-            return start
+        end = next(
+            (i for i in range(start, len(lines)) if lines[i].lstrip().startswith("[")), len(lines)
+        )
+        for name in reversed(parts[depth:]):  # the key, then its parents under this header
+            pat = re.compile(
+                r"^\s*" + re.escape(name) + r"\s*=|[{,]\s*" + re.escape(name) + r"\s*="
+            )
+            for i in range(start, end):
+                if pat.search(lines[i]):
+                    return i + 1
+        return start
     for i, ln in enumerate(lines):
         if re.search(r"(?<![\w.])" + re.escape(key) + r"\s*=", ln):
             return i + 1
@@ -486,10 +531,26 @@ class _Located:
         self.text = text
 
     def error(self, e: ConfigError | str) -> ConfigError:
+        """``FILE:LINE: message``: the line of the message's key, else line 1 (a key that is
+        missing from the file, a problem of the file as a whole)."""
         msg = str(e)
         m = _KEY_AT_START.match(msg)
-        ln = line_of(self.text, m.group(1)) if m else None
-        return ConfigError(f"{self.path}:{ln}: {msg}" if ln else f"{self.path}: {msg}")
+        ln = (line_of(self.text, m.group(1)) if m else None) or 1
+        return ConfigError(f"{self.path}:{ln}: {msg}")
+
+
+def _toml_error_line(e: tomllib.TOMLDecodeError, text: str) -> int:
+    """The line tomllib's message names (``(at line 3, column 5)``; at the end of the
+    document: the last line)."""
+    m = re.search(r"\(at line (\d+), column \d+\)", str(e))
+    return int(m.group(1)) if m else max(1, len(text.splitlines()))
+
+
+def _deepest_line(text: str) -> int:
+    """The line with the most opening brackets (where TOML nested too deeply for the
+    parser)."""
+    counts = [ln.count("[") + ln.count("{") for ln in text.splitlines()] or [0]
+    return counts.index(max(counts)) + 1
 
 
 def _env_for(section: str, classes: tuple[type, ...], env: Mapping[str, str]) -> dict[str, Any]:
@@ -660,15 +721,21 @@ def load_config(
     """
     p = Path(path)
     try:
-        text = p.read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError) as e:
-        raise ConfigError(f"{p}: cannot read config: {getattr(e, 'strerror', None) or e}") from None
+        raw = p.read_bytes()
+    except OSError as e:
+        raise ConfigError(f"{p}: cannot read config: {e.strerror or e}") from None
+    try:  # newlines as read_text reads them (CR LF and CR: LF)
+        text = raw.decode("utf-8").replace("\r\n", "\n").replace("\r", "\n")
+    except UnicodeDecodeError as e:
+        ln = raw[: e.start].count(b"\n") + 1
+        raise ConfigError(f"{p}:{ln}: cannot read config: not UTF-8 ({e.reason})") from None
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
-        raise ConfigError(f"{p}: not valid TOML: {e}") from None
+        raise ConfigError(f"{p}:{_toml_error_line(e, text)}: not valid TOML: {e}") from None
     except RecursionError:
-        raise ConfigError(f"{p}: not valid TOML: nested too deeply") from None
+        ln = _deepest_line(text)
+        raise ConfigError(f"{p}:{ln}: not valid TOML: nested too deeply") from None
     loc = _Located(str(p), text)
     try:
         return _load(p, data, os.environ if env is None else env, overrides or {})
@@ -737,6 +804,10 @@ def _load(
         "logging",
     )  # fmt: skip
     logging_cfg = dataclasses.replace(logging_cfg, dir=_path_relative_to(base, logging_cfg.dir))
+    if service.status_file:  # relative to the config file, as every other path in it
+        service = dataclasses.replace(
+            service, status_file=_path_relative_to(base, service.status_file)
+        )
     page_t = _merged(
         "status_page", data.get("status_page", {}), (StatusPageConfig,), env, overrides
     )

@@ -256,3 +256,19 @@ def test_values_are_checked_at_load(tmp_path: Path, edit: tuple[str, str], messa
     assert text != GOOD
     with pytest.raises(ConfigError, match=message):
         load_config(_write(tmp_path, text), env={})
+
+
+def test_relative_paths_are_relative_to_the_config_file(tmp_path: Path) -> None:
+    """Every path a config names (logging.dir, service.status_file, DBC, model files) is read
+    relative to the config's folder, not to wherever `companion run` was started."""
+    cfg_dir = tmp_path / "etc"
+    cfg_dir.mkdir()
+    path = cfg_dir / "bridge.toml"
+    path.write_text(
+        'version = 1\n[sources.usbl]\ncodec = "usbl"\n'
+        'transport = { type = "udp", host = "127.0.0.1", port = 10110 }\n'
+        '[service]\nstatus_file = "run/status.json"\n[logging]\ndir = "logs"\n'
+    )
+    cfg = load_config(path, env={})
+    assert cfg.service.status_file == str((cfg_dir / "run" / "status.json").resolve())
+    assert cfg.logging.dir == str((cfg_dir / "logs").resolve())

@@ -2,18 +2,25 @@
 
 Fast lane: the ``[status_page]`` settings, the bounded track, the server over 127.0.0.1 (the
 page and its bundled assets, ``/status`` JSON, the ``/events`` stream, a client that goes away,
-one that stops reading, too many clients, a port in use) and the service serving it.
+one that stops reading, too many clients, a port in use), hostile clients (slow loris, one
+address taking every connection, a foreign Host: issue 18), the service serving it, and
+issue 19's page: the headline rule (green only when positions are sent and accepted), stale /
+fresh hysteresis (of a source and of the MAVLink solution), the snapshot's depth, lat/lon, DVL
+and last fix.
 
 Slow lane (the acceptance test of issue 13, part 3): ``companion play`` streams a simulated dive
 onto ptys, SLCAN and UDP, ``companion run`` reads it with the page on, and headless Chromium
 (driven over its DevTools pipe, so the page's own event stream keeps updating it) takes a
-screenshot and the DOM: the track and every source's health row must be there, and drawn.
+screenshot and the DOM: the track and every source's health row must be there, and drawn; the
+headline green once the (bench) vehicle's EKF_STATUS_REPORT says it uses the position. And the
+layout at 412 px (a phone) and 800 x 1280 (a tablet): no horizontal overflow (issue 19).
 """
 
 from __future__ import annotations
 
 import base64
 import contextlib
+import http.client
 import json
 import logging
 import math
@@ -74,16 +81,32 @@ def test_settings_file_environment_and_port_zero(tmp_path: Path) -> None:
     assert off.status_page.enabled is False
 
 
+def test_hostile_client_settings_from_file_and_environment(tmp_path: Path) -> None:
+    path = _cfg_file(tmp_path, 'header_timeout_s = 2.5\nallowed_hosts = ["rov.example.org"]')
+    cfg = load_config(path, env={"COMPANION_STATUS_PAGE_MAX_PER_ADDRESS": "4"}).status_page
+    assert (cfg.header_timeout_s, cfg.max_per_address) == (2.5, 4)
+    assert cfg.allowed_hosts == ("rov.example.org",)
+    env = {"COMPANION_STATUS_PAGE_ALLOWED_HOSTS": "boat.example.org, *"}
+    assert load_config(path, env=env).status_page.allowed_hosts == ("boat.example.org", "*")
+    assert StatusPageConfig().header_timeout_s == 5.0  # the defaults
+    assert StatusPageConfig().max_per_address == 16 and StatusPageConfig().allowed_hosts == ()
+
+
 @pytest.mark.parametrize(
     ("text", "message"),
     [
-        ("prot = 8080", "status_page.prot: unknown key; known here: bind, enabled"),
+        ("prot = 8080", "status_page.prot: unknown key; known here: allowed_hosts, bind"),
         ("port = 70000", "status_page.port"),
         ("port = -1", "status_page.port"),
         ('port = "8080"', "status_page.port"),
         ('bind = "localhots"', "status_page.bind: must be an IP address"),
         ("enabled = 1", "status_page.enabled"),
         ("interval_s = 0", "status_page.interval_s"),
+        ("header_timeout_s = 0", "status_page.header_timeout_s: must be >= 0.05"),
+        ("max_per_address = 0", "status_page.max_per_address: must be >= 1"),
+        ('allowed_hosts = "boat"', "status_page.allowed_hosts: must be a list"),
+        ('allowed_hosts = ["boat:8090"]', "status_page.allowed_hosts[0]: must be a host name"),
+        ('allowed_hosts = ["a b"]', "status_page.allowed_hosts[0]: must be a host name"),
     ],
 )
 def test_typos_and_bad_values_name_the_key_and_line(
@@ -224,7 +247,9 @@ class _Stream:
     def __init__(self, url: str) -> None:
         host, port = url.removeprefix("http://").rstrip("/").split(":")
         self.sock = socket.create_connection((host, int(port)), timeout=5)
-        self.sock.sendall(b"GET /events HTTP/1.1\r\nHost: x\r\nAccept: text/event-stream\r\n\r\n")
+        self.sock.sendall(
+            b"GET /events HTTP/1.1\r\nHost: 127.0.0.1\r\nAccept: text/event-stream\r\n\r\n"
+        )
         self.buf = b""
 
     def events(self, n: int, timeout_s: float = 5.0) -> tuple[bytes, list[Any]]:
@@ -253,9 +278,9 @@ def test_page_and_bundled_assets_need_no_internet(loop: Any) -> None:
     code, headers, html = _get(url)
     assert code == 200 and headers["Content-Type"].startswith("text/html")
     assert "default-src 'self'" in headers["Content-Security-Policy"]
-    for asset in ("/static/statuspage.js", "/static/statuspage.css"):
-        assert asset.encode() in html
-        code, _, body = _get(url.rstrip("/") + asset)
+    for asset in ("static/statuspage.js", "static/statuspage.css"):
+        assert f'"{asset}"'.encode() in html  # relative: the page may sit behind a prefix
+        code, _, body = _get(url + asset)
         assert code == 200 and body == (STATIC / asset.rsplit("/", 1)[1]).read_bytes()
     for f in STATIC.iterdir():  # nothing fetched from elsewhere: no CDN, no web font
         text = f.read_text()
@@ -322,7 +347,7 @@ def test_a_client_that_stops_reading_never_holds_up_the_loop(
     s = socket.socket()
     s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
     s.connect((host, int(port)))
-    s.sendall(b"GET /events HTTP/1.1\r\nHost: x\r\n\r\n")  # and never read
+    s.sendall(b"GET /events HTTP/1.1\r\nHost: localhost\r\n\r\n")  # and never read
     try:
         worst = 0.0
         t_end = time.monotonic() + 10
@@ -379,6 +404,271 @@ def test_port_in_use_is_counted_retried_and_navigation_goes_on(
         assert _get(f"http://127.0.0.1:{port}/status")[0] == 200
     finally:
         taken.close()
+        lp.page.close()
+
+
+# ---------------------------------------------------------------------------------------------
+# Hostile clients (issue 18): slow loris, one address's connections, a foreign Host
+
+
+def test_guard_caps_one_address_and_evicts_only_slow_requests() -> None:
+    g = statuspage.ConnectionGuard(max_total=4, max_per_address=2, evict_after_s=0.25)
+    a1, ev, why = g.admit("10.0.0.1", 0.0)
+    a2, _, _ = g.admit("10.0.0.1", 0.1)
+    assert a1 and a2 and ev == [] and why is None and g.per_address("10.0.0.1") == 2
+    # Full, and neither has been slow long enough: the new one is refused.
+    assert g.admit("10.0.0.1", 0.2) == (None, [], "refused_address")
+    # a1 has sent its request (an event stream now): never evicted; a2 still reading at
+    # 0.4 s: it gives its place.
+    assert g.request_read(a1)
+    a3, ev, why = g.admit("10.0.0.1", 0.4)
+    assert a3 and ev == [a2] and why is None and a2 not in g
+    assert not g.request_read(a2)  # the evicted one learns it must end
+    assert g.request_read(a3)
+    assert g.admit("10.0.0.1", 9.0) == (None, [], "refused_address")  # both serving
+    # Another address is not held up by this one; the total cap evicts any slow request.
+    b1, _, _ = g.admit("10.0.0.2", 9.0)
+    c1, _, _ = g.admit("10.0.0.3", 9.0)
+    assert b1 and c1 and len(g) == 4
+    d1, ev, _ = g.admit("10.0.0.4", 9.5)
+    assert d1 and ev == [b1] and len(g) == 4
+    g.release(c1)
+    g.release(c1)  # idempotent
+    assert len(g) == 3 and g.per_address("10.0.0.3") == 0
+
+
+@pytest.mark.parametrize(
+    ("host", "ok"),
+    [
+        (None, True),  # HTTP/1.0 without Host: not a browser
+        ("127.0.0.1:8090", True),
+        ("192.168.2.2:8090", True),  # any IP address: what the browser was pointed at
+        ("[::1]:8090", True),
+        ("[fe80::1]", True),
+        ("localhost:8090", True),
+        ("LocalHost.", True),
+        ("app.localhost", True),
+        ("boat", True),  # this machine's name (as given below)
+        ("boat.local:8090", True),  # and its mDNS name
+        ("vehicle.example.org", True),  # configured
+        ("evil.example.com", False),
+        ("evil.example.com:8090", False),
+        ("localhost.evil.com", False),
+        ("127.0.0.1.evil.com", False),
+        ("boat:http", False),
+        ("[::1", False),
+        ("[::1]x", False),
+        ("[127.0.0.1]", False),
+        ("", False),
+    ],
+)
+def test_host_allow_list(host: str | None, ok: bool) -> None:
+    cfg = StatusPageConfig(allowed_hosts=("Vehicle.Example.org",))
+    names = statuspage.allowed_names(cfg, hostname="boat")
+    assert statuspage.host_allowed(None if host is None else [host], names) is ok
+    assert not statuspage.host_allowed(["localhost", "evil.com"], names)  # two Host headers
+    assert statuspage.host_allowed(["evil.com"], statuspage.allowed_names(
+        StatusPageConfig(allowed_hosts=("*",)), hostname="boat"))  # fmt: skip
+
+
+def _raw(url: str, request: bytes, timeout_s: float = 5.0) -> bytes:
+    """Send ``request`` as is and read the whole answer (the server closes: HTTP/1.0)."""
+    host, port = url.removeprefix("http://").rstrip("/").split(":")
+    with socket.create_connection((host, int(port)), timeout=timeout_s) as s:
+        s.sendall(request)
+        out = b""
+        while chunk := s.recv(65536):
+            out += chunk
+        return out
+
+
+def test_a_foreign_host_gets_421_on_every_endpoint(loop: Any) -> None:
+    url = loop.page.url
+    port = url.rstrip("/").rsplit(":", 1)[1]
+    for path in ("/", "/status", "/events", "/static/statuspage.js", "/nope"):
+        answer = _raw(url, f"GET {path} HTTP/1.1\r\nHost: evil.example.com:{port}\r\n\r\n".encode())
+        assert answer.startswith(b"HTTP/1.0 421 "), answer[:80]
+        assert b'"sources"' not in answer and b"event: status" not in answer
+    head = _raw(url, b"HEAD /status HTTP/1.1\r\nHost: rebind.attacker.test\r\n\r\n")
+    assert head.startswith(b"HTTP/1.0 421 ")
+    st = loop.page.status()
+    assert st["errors"]["foreign_host"] == 6 and st["streams"] == 0
+    for host in (f"127.0.0.1:{port}", f"localhost:{port}", socket.gethostname()):
+        answer = _raw(url, f"GET /status HTTP/1.1\r\nHost: {host}\r\n\r\n".encode())
+        assert answer.startswith(b"HTTP/1.0 200 ") and b'"sources"' in answer, host
+    assert _raw(url, b"GET /status HTTP/1.0\r\n\r\n").startswith(b"HTTP/1.0 200 ")
+
+
+def test_a_configured_name_is_served() -> None:
+    lp = _Loop(StatusPageConfig(port=0, allowed_hosts=("rov.example.org",)))
+    try:
+        ok = _raw(lp.page.url, b"GET /status HTTP/1.1\r\nHost: rov.example.org:8090\r\n\r\n")
+        assert ok.startswith(b"HTTP/1.0 200 ")
+        bad = _raw(lp.page.url, b"GET /status HTTP/1.1\r\nHost: rov.example.com\r\n\r\n")
+        assert bad.startswith(b"HTTP/1.0 421 ")
+    finally:
+        lp.page.close()
+
+
+def test_oversize_traversal_and_other_methods_still_refused(loop: Any) -> None:
+    url = loop.page.url
+    assert _raw(url, b"GET /" + b"a" * 70_000 + b" HTTP/1.1\r\n\r\n").startswith(b"HTTP/1.0 414")
+    for path in ("/../../etc/passwd", "/static/../statuspage.py", "/static/%2e%2e/x"):
+        assert _raw(url, f"GET {path} HTTP/1.1\r\n\r\n".encode()).startswith(b"HTTP/1.0 404")
+    for method in ("POST", "PUT", "DELETE", "OPTIONS"):
+        answer = _raw(url, f"{method} /status HTTP/1.1\r\nContent-Length: 0\r\n\r\n".encode())
+        assert answer.startswith(b"HTTP/1.0 501"), method
+    many = b"".join(b"X-%d: y\r\n" % i for i in range(200))
+    assert _raw(url, b"GET /status HTTP/1.1\r\n" + many + b"\r\n").startswith(b"HTTP/1.0 431")
+
+
+class _Loris:
+    """``n`` slow-loris clients: each opens a connection and sends its request one byte every
+    ``every_s`` seconds, and opens a new one when the page drops it (an attacker's loop)."""
+
+    def __init__(self, url: str, n: int, every_s: float) -> None:
+        host, port = url.removeprefix("http://").rstrip("/").split(":")
+        self.address = (host, int(port))
+        self.every_s = every_s
+        self.request = b"GET /status HTTP/1.1\r\nHost: 127.0.0.1\r\nX-Pad: " + b"a" * 4096
+        self.stop = threading.Event()
+        self.dropped = 0
+        self.socks: list[socket.socket | None] = [None] * n
+        self.sent = [0] * n
+        for i in range(n):
+            self._open(i)
+        self.thread = threading.Thread(target=self._run, daemon=True)
+        self.thread.start()
+
+    def _open(self, i: int) -> None:
+        s = socket.create_connection(self.address, timeout=5)
+        s.setblocking(False)
+        s.send(self.request[:1])
+        self.socks[i], self.sent[i] = s, 1
+
+    def _run(self) -> None:
+        while not self.stop.wait(self.every_s):
+            for i, s in enumerate(self.socks):
+                try:
+                    assert s is not None
+                    if s.recv(1) == b"":
+                        raise ConnectionResetError
+                except BlockingIOError:  # still open: one more byte
+                    with contextlib.suppress(OSError):
+                        s.send(self.request[self.sent[i] : self.sent[i] + 1])
+                        self.sent[i] += 1
+                    continue
+                except OSError:
+                    pass
+                self.dropped += 1
+                if s is not None:
+                    s.close()
+                with contextlib.suppress(OSError):
+                    self._open(i)
+
+    def close(self) -> None:
+        self.stop.set()
+        self.thread.join(5)
+        for s in self.socks:
+            if s is not None:
+                s.close()
+
+
+def test_real_requests_are_answered_under_32_slow_connections() -> None:
+    """Issue 18 point 8: 32 connections sending one byte every 3 s took every connection
+    slot (0 of 30 requests answered). Slow requests now give their place to new ones."""
+    lp = _Loop(StatusPageConfig(port=0))  # the defaults: 32 connections, 16 per address
+    loris = _Loris(lp.page.url, 32, every_s=3.0)
+    try:
+        time.sleep(0.2)  # each has sent its first byte
+        answered, t_worst = 0, 0.0
+        for _ in range(30):
+            t0 = time.perf_counter()
+            code, _, body = _get(lp.page.url + "status")
+            t_worst = max(t_worst, time.perf_counter() - t0)
+            answered += code == 200 and b'"sources"' in body
+        assert answered == 30, lp.page.status()["errors"]
+        errors = lp.page.status()["errors"]
+        assert errors.get("refused_address", 0) + errors.get("evicted_slow", 0) > 0, errors
+        print(f"30 of 30 answered under 32 slow connections, worst {1e3 * t_worst:.1f} ms")
+    finally:
+        loris.close()
+        t0 = time.monotonic()
+        lp.page.close()
+        assert time.monotonic() - t0 < 2.0  # slow connections do not hold up the close
+
+
+@pytest.mark.slow
+def test_slow_loris_that_keeps_coming_back_for_several_deadlines() -> None:
+    """The attack as it runs for real: 32 clients sending one byte every 3 s, each opening a
+    new connection when dropped, for three header deadlines; real requests spread over it."""
+    lp = _Loop(StatusPageConfig(port=0, header_timeout_s=2.0))
+    loris = _Loris(lp.page.url, 32, every_s=3.0)
+    try:
+        answered = 0
+        for _ in range(30):  # one every 0.25 s for 7.5 s
+            time.sleep(0.25)
+            code, _, body = _get(lp.page.url + "status")
+            answered += code == 200 and b'"sources"' in body
+        errors = lp.page.status()["errors"]
+        assert answered == 30, errors
+        assert errors.get("request_timeout", 0) >= 16, errors  # dropped at their deadline
+        assert loris.dropped >= 16  # ... and they came back
+    finally:
+        loris.close()
+        lp.page.close()
+
+
+def test_a_trickled_request_is_dropped_at_its_deadline() -> None:
+    lp = _Loop(StatusPageConfig(port=0, header_timeout_s=0.3))
+    host, port = lp.page.url.removeprefix("http://").rstrip("/").split(":")
+    s = socket.create_connection((host, int(port)), timeout=5)
+    try:
+        t0 = time.monotonic()
+        closed = False
+        for byte in b"GET /status HTTP/1.1\r\nHost: 127.0.0.1\r\nX-Pad: " + b"a" * 200:
+            try:  # one byte every 50 ms: each read is quick, the request is not
+                s.send(bytes([byte]))
+            except OSError:
+                closed = True
+                break
+            readable, _, _ = select.select([s], [], [], 0.05)
+            if readable:
+                closed = True
+                break
+            if time.monotonic() - t0 > 5.0:
+                break
+        assert closed, "the trickled request was never dropped"
+        assert time.monotonic() - t0 < 3.0
+        with contextlib.suppress(OSError):
+            assert s.recv(100) == b""  # closed without an answer
+        st = lp.page.status()
+        assert st["errors"].get("request_timeout") == 1, st
+        assert _get(lp.page.url + "status")[0] == 200  # the rest goes on
+    finally:
+        s.close()
+        lp.page.close()
+
+
+def test_one_address_cannot_take_every_connection() -> None:
+    lp = _Loop(StatusPageConfig(port=0, max_clients=4, max_per_address=2))
+    streams = [_Stream(lp.page.url), _Stream(lp.page.url)]
+    try:
+        for st in streams:
+            st.events(1)  # two event streams: their requests are in, never evicted
+        with pytest.raises((urllib.error.URLError, OSError, http.client.HTTPException)):
+            urllib.request.urlopen(lp.page.url + "status", timeout=5).read()
+        assert lp.page.status()["errors"]["refused_address"] == 1
+        streams.pop().close()
+        t_end = time.monotonic() + 5
+        while lp.page.status()["connections"] > 1:
+            assert time.monotonic() < t_end
+            lp.publish()
+            time.sleep(0.02)
+        assert _get(lp.page.url + "status")[0] == 200
+    finally:
+        for st in streams:
+            st.close()
         lp.page.close()
 
 
@@ -477,6 +767,334 @@ def test_run_serves_the_page_or_navigates_without_it(tmp_path: Path, port_taken:
     if not port_taken:  # the socket is closed with the service
         with pytest.raises(OSError):
             urllib.request.urlopen(page["url"] + "status", timeout=1)
+
+
+# ---------------------------------------------------------------------------------------------
+# The headline (issue 19): green only when positions are sent and accepted
+
+
+def _green() -> dict[str, Any]:
+    """A status in which positions go out and the vehicle's EKF uses them."""
+    return {
+        "sources": {n: {"state": "ok"} for n in ("ins", "dvl", "usbl")},
+        "engine": {"state": "ok"},
+        "mavlink": {
+            "link_up": True,
+            "origin": "established",
+            "origin_source": "vehicle",
+            "position_accepted": "yes",
+            "ekf_flags": 0x33F,
+            "sent": {"HEARTBEAT": 60, "VISION_POSITION_ESTIMATE": 600},
+            "skipped": {"vision_position_estimate:no_vehicle_origin": 40, "submit:not_newer": 3},
+            "recent": {
+                "s": 5.0,
+                "sent": {"VISION_POSITION_ESTIMATE": 50},
+                "skipped": {"submit:not_newer": 1},
+            },
+        },
+    }
+
+
+def _with(**mavlink: Any) -> dict[str, Any]:
+    s = _green()
+    s["mavlink"].update(mavlink)
+    return s
+
+
+def _engine(state: str) -> dict[str, Any]:
+    s = _green()
+    s["engine"] = {"state": state, "rate_error": "model trained at 20 Hz"}
+    return s
+
+
+def _source(state: str) -> dict[str, Any]:
+    s = _green()
+    s["sources"]["dvl"] = {"state": state}
+    return s
+
+
+#: The issue's page: engine ok, MAVLink up, origin failed, 1712 VPE skipped (no_vehicle_origin).
+ISSUE_19 = _with(
+    origin="failed",
+    position_accepted="unknown",
+    ekf_flags=None,
+    sent={"HEARTBEAT": 120},
+    skipped={"vision_position_estimate:no_vehicle_origin": 1712},
+    recent={
+        "s": 5.0,
+        "sent": {"HEARTBEAT": 5},
+        "skipped": {"vision_position_estimate:no_vehicle_origin": 50},
+    },
+)
+
+
+@pytest.mark.parametrize(
+    ("status", "level", "words"),
+    [
+        (_green(), "ok", ["sent and used"]),
+        (ISSUE_19, "bad", ["origin failed", "no_vehicle_origin", "no position sent"]),
+        (
+            _with(recent=None),
+            "warn",
+            ["positions skipped so far", "estimate 40 (no_vehicle_origin)"],
+        ),
+        (_with(recent=None, skipped={}), "ok", ["sent and used"]),  # cumulative: no loss
+        (
+            _with(
+                recent={
+                    "s": 5.0,
+                    "sent": {"VISION_POSITION_ESTIMATE": 40},
+                    "skipped": {"vision_position_estimate:no_depth": 9},
+                }
+            ),
+            "warn",
+            ["positions skipped", "no_depth"],
+        ),
+        (
+            _with(
+                recent={
+                    "s": 5.0,
+                    "sent": {"VISION_POSITION_ESTIMATE": 40},
+                    "skipped": {"vision_speed_estimate:no_velocity": 9},
+                }
+            ),
+            "warn",
+            ["skipped", "no_velocity"],
+        ),
+        (_with(position_accepted="no", ekf_flags=0x400), "bad", ["not using", "0x0400"]),
+        (_with(position_accepted="unknown", ekf_flags=None), "warn", ["EKF_STATUS_REPORT"]),
+        (_with(link_up=False, position_accepted="unknown"), "bad", ["link down"]),
+        (_with(origin="requesting"), "warn", ["origin requesting"]),
+        (_with(origin="failed"), "bad", ["origin failed"]),
+        (
+            _with(recent={"s": 5.0, "sent": {"HEARTBEAT": 5}, "skipped": {}}),
+            "bad",
+            ["no position sent in the last 5 s"],
+        ),
+        (_engine("propagation_lost"), "bad", ["propagation_lost"]),
+        (_engine("rate_unsupported"), "bad", ["INS rate", "20 Hz"]),
+        (_engine("dvl_stale"), "warn", ["DVL stale"]),
+        (_engine("no_recent_fix"), "warn", ["no recent absolute fix"]),
+        (_source("stale"), "warn", ["source dvl stale"]),
+        (_source("rejecting"), "warn", ["source dvl rejecting"]),
+        ({**_green(), "stopped": True}, "bad", ["service stopped"]),
+        ({**_green(), "mavlink": None}, "warn", ["MAVLink not configured"]),
+        ({"starting": True}, "warn", ["starting"]),
+        ({}, "warn", ["starting"]),
+    ],
+)
+def test_headline_is_green_only_when_positions_are_sent_and_accepted(
+    status: dict[str, Any], level: str, words: list[str]
+) -> None:
+    from companion.service.headline import headline
+
+    if status.get("mavlink", {}) and status["mavlink"].get("recent") is None:
+        status["mavlink"].pop("recent", None)
+    h = headline(status)
+    assert h.level.value == level, h
+    text = " | ".join((h.reason, *h.reasons))
+    for w in words:
+        assert w in text, (w, h)
+    assert h.as_dict()["level"] == level
+
+
+def test_headline_reason_is_the_cause_when_nothing_can_be_sent() -> None:
+    from companion.service.headline import headline
+
+    s = _engine("waiting_for_fix")
+    s["mavlink"].update(sent={"HEARTBEAT": 3}, skipped={}, recent=None)
+    del s["mavlink"]["recent"]
+    h = headline(s)
+    assert h.level.value == "bad"
+    assert h.reason == "no position sent so far: engine waiting for a first absolute fix", h
+
+
+# ---------------------------------------------------------------------------------------------
+# Hysteresis on stale / fresh (issue 19: ~12 stale/fresh announcements in 4 s)
+
+
+def test_stale_hysteresis_goes_stale_at_once_and_fresh_only_after_a_steady_spell() -> None:
+    from companion.service.hysteresis import StaleHysteresis
+
+    h = StaleHysteresis(fresh_after_s=1.5)
+    assert h.update(False, 0.0) is False  # fresh from the start: nothing to hold
+    states = []
+    for i in range(40):  # 4 s flipping every 0.1 s: raw stale / fresh 40 times
+        states.append(h.update(i % 2 == 0, 0.1 * i))
+    assert all(states)  # one stale, no fresh in between
+    assert h.suppressed == 19
+    t = 4.0
+    while not_stale := h.update(False, t):
+        t += 0.1
+        assert t < 5.6, "never fresh again"
+    assert not not_stale and t == pytest.approx(5.5)
+    with pytest.raises(ValueError):
+        StaleHysteresis(-1.0)
+
+
+class _Clock:
+    def __init__(self) -> None:
+        self.t = 100.0
+
+    def __call__(self) -> float:
+        return self.t
+
+
+def _ins_bridge(clock: _Clock, adapter: Any = None) -> Any:
+    from companion.config import EngineConfig
+    from companion.service.bridge import Bridge, load_engine, nav_settings
+    from companion.service.nav import NavCore
+    from drivers.frontend import Frontend
+    from drivers.source import SourceSpec
+
+    frontend = Frontend({"ins": SourceSpec("bytes", "vectornav")})
+    cfg = EngineConfig()
+    eng = load_engine(cfg)
+    nav = NavCore(eng.model, eng.params, eng.options, nav_settings(cfg))
+    return Bridge(frontend, nav, clock=clock, codecs={"ins": "vectornav"}, adapter=adapter)
+
+
+def test_a_source_hovering_at_its_stale_limit_is_announced_once_not_flapping() -> None:
+    from test_limits import vnymr
+
+    from drivers.frontend import Received
+
+    clock = _Clock()
+    bridge = _ins_bridge(clock)
+    changes: list[str] = []
+
+    def run(seconds: float, gaps: list[float]) -> None:
+        t_end = clock.t + seconds
+        next_frame, i = clock.t, 0
+        while clock.t < t_end:
+            if clock.t >= next_frame:
+                bridge.push(Received("ins", clock.t, vnymr()))
+                next_frame = clock.t + gaps[i % len(gaps)]
+                i += 1
+            changes.extend(c for c in bridge.tick() if c.startswith("companion: ins"))
+            clock.t = round(clock.t + 0.05, 3)
+
+    run(2.0, [0.05])  # steady 20 Hz: ok
+    assert bridge.source_health()["ins"].state.value == "ok"
+    run(4.0, [0.6, 0.1, 0.1])  # gaps just past the 0.5 s limit: stale, fresh, stale, ...
+    assert changes == ["companion: ins ok -> stale"], changes
+    run(1.0, [0.05])  # steady again, but not long enough
+    assert bridge.source_health()["ins"].state.value == "stale"
+    run(1.0, [0.05])  # 1.5 s (3 x the limit) of steady data: ok again, once
+    assert changes == ["companion: ins ok -> stale", "companion: ins stale -> ok"], changes
+
+
+class _EventAdapter:
+    """Enough of a MavlinkAdapter for the bridge's tick: queued events, announcements kept."""
+
+    def __init__(self) -> None:
+        self.queue: list[Any] = []
+        self.announced: list[str] = []
+
+    def poll(self, timeout_s: float) -> list[Any]:
+        out, self.queue = self.queue, []
+        return out
+
+    def announce(self, severity: int, text: str) -> None:
+        self.announced.append(text)
+
+    def set_local_origin(self, origin: Any) -> None:
+        pass
+
+    def submit(self, sol: Any) -> None:
+        pass
+
+
+def test_mavlink_stale_fresh_flapping_is_one_stale_then_one_fresh() -> None:
+    from companion.mavlink.adapter import EventKind, MavlinkEvent
+
+    clock = _Clock()
+    adapter = _EventAdapter()
+    bridge = _ins_bridge(clock, adapter)
+    changes: list[str] = []
+    for i in range(12):  # the issue: ~12 stale/fresh events in 4 s
+        kind = EventKind.STALE if i % 2 == 0 else EventKind.FRESH
+        adapter.queue.append(MavlinkEvent(kind, clock.t, f"solution age {i}"))
+        for _ in range(6):
+            changes.extend(bridge.tick())
+            clock.t += 0.055
+    assert [c for c in changes if "stale" in c or "fresh" in c] == [
+        "mavlink: stale: solution age 0"
+    ], changes
+    for _ in range(50):  # 2.5 s after the last "fresh": announced once, with the flaps
+        changes.extend(bridge.tick())
+        clock.t += 0.05
+    fresh = [c for c in changes if c.startswith("mavlink: fresh")]
+    assert len(fresh) == 1 and "solution age 11" in fresh[0], changes
+    assert "5 short fresh spells not announced" in fresh[0]
+    adapter.queue.append(MavlinkEvent(EventKind.LINK_DOWN, clock.t, "no heartbeat"))
+    assert bridge.tick() == ["mavlink: link_down: no heartbeat"]  # the rest unchanged
+
+
+# ---------------------------------------------------------------------------------------------
+# The page's snapshot: headline, vehicle panel, recent MAVLink counts
+
+
+def test_snapshot_has_headline_depth_lat_lon_dvl_and_last_fix() -> None:
+    from drivers.frames import DepthFrame, DvlFrame
+    from drivers.geodesy import GeoPoint, LocalFrame
+
+    clock = _Clock()
+    mav = {
+        "link_up": True,
+        "origin": "failed",
+        "position_accepted": "unknown",
+        "sent": {"HEARTBEAT": 1},
+        "skipped": {"vision_position_estimate:no_vehicle_origin": 10},
+    }
+    origin = GeoPoint(43.0, 5.0)
+    builder = types.SimpleNamespace(
+        depth=DepthFrame("depth", 99.0, 12.345),
+        dvl=DvlFrame("dvl", 99.5, (0.3, 0.4, 0.0), True, True, 7.25, None),
+    )
+    decision = types.SimpleNamespace(accepted=True, kind=types.SimpleNamespace(value="usbl"))
+    nav = types.SimpleNamespace(builder=builder, dvl_stale=False, last_decisions=[])
+    gp = types.SimpleNamespace(lat_deg=43.0001, lon_deg=5.0002)
+    autopilot = types.SimpleNamespace(depth_m=12.2, global_position=gp, statustexts=())
+    bridge = types.SimpleNamespace(
+        nav=nav,
+        adapter=types.SimpleNamespace(status=lambda: types.SimpleNamespace(autopilot=autopilot)),
+        frontend=types.SimpleNamespace(pipelines={}, origin=origin, local=LocalFrame(origin)),
+        clock=clock,
+        last_solution=types.SimpleNamespace(
+            t_valid_s=99.9, north_m=111.0, east_m=0.0, heading_rad=None, fix_valid=True
+        ),
+    )
+    page = StatusPage(StatusPageConfig(port=0, interval_s=0.5), clock=clock)
+    try:
+        page.start(bridge, lambda: {"engine": {"state": "ok"}, "mavlink": dict(mav)})
+        snap = json.loads(page.encoded()[1])
+        assert snap["vehicle"]["last_fix_age_s"] is None
+        assert snap["headline"]["level"] == "bad" and "origin failed" in snap["headline"]["reason"]
+        assert "recent" not in snap["mavlink"]  # one snapshot: no window yet
+        nav.last_decisions = [decision]
+        page.on_solution(bridge.last_solution)
+        clock.t += 1.0
+        mav["skipped"] = {"vision_position_estimate:no_vehicle_origin": 14}
+        page.tick()
+        snap = json.loads(page.encoded()[1])
+    finally:
+        page.close()
+    v = snap["vehicle"]
+    assert v["depth_m"] == 12.35 or v["depth_m"] == pytest.approx(12.35, abs=0.01)
+    assert v["latitude_deg"] == pytest.approx(43.001, abs=1e-4) and v["longitude_deg"] == 5.0
+    assert v["dvl"]["speed_mps"] == 0.5 and v["dvl"]["bottom_lock"] is True
+    assert v["dvl"]["altitude_m"] == 7.25 and v["dvl"]["age_s"] == 1.5 and v["dvl"]["used"]
+    assert v["last_fix_age_s"] == 1.0 and v["last_fix_kind"] == "usbl"
+    assert v["autopilot"] == {"depth_m": 12.2, "latitude_deg": 43.0001, "longitude_deg": 5.0002}
+    recent = snap["mavlink"]["recent"]
+    assert recent == {
+        "s": 1.0,
+        "sent": {},
+        "skipped": {"vision_position_estimate:no_vehicle_origin": 4},
+    }
+    assert snap["headline"]["level"] == "bad"
+    assert any("no position sent in the last 1 s" in r for r in snap["headline"]["reasons"])
 
 
 # ---------------------------------------------------------------------------------------------
@@ -598,6 +1216,101 @@ def _toml(value: Any) -> str:
     return "{ " + ", ".join(f"{k} = {_toml(v)}" for k, v in value.items()) + " }"
 
 
+def _wide_status() -> dict[str, Any]:
+    """The issue's page (origin failed, VPE skipped), with long names and texts to lay out."""
+    sources = {
+        name: {
+            "state": state,
+            "age_s": 0.05,
+            "decoded": 123456,
+            "rejected": 789,
+            "recent_reject_share": 0.012,
+            "rejected_by_reason": {"checksum": 700, "implausible_velocity_over_limit": 89},
+        }
+        for name, state in (
+            ("ins", "ok"),
+            ("dvl_a50_port_side", "stale"),
+            ("usbl_water_linked", "ok"),
+            ("sonar_ping360", "ok"),
+            ("rtk_reference_gga", "ok"),
+        )
+    }
+    return {
+        "sources": sources,
+        "engine": {
+            "state": "ok",
+            "sigma_m": 1.234,
+            "north_m": 10.0,
+            "east_m": -3.0,
+            "model": "dnn",
+            "engine": "fusion-dnn-20hz",
+            "default": True,
+            "overrides": ["engine.alpha = 0.7 (from /etc/companion/companion.toml)"],
+        },
+        "mavlink": dict(ISSUE_19["mavlink"], connection="udpout:192.168.2.1:14550"),
+        "transports": {"ins": {"open": True, "reopens": 2, "errors": {"read": 3}}},
+        "logging": {"state": "ok", "dir": "/var/lib/companion/logs/2026-12-24T01-00-00Z"},
+    }
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(CHROMIUM is None, reason="no Chromium here (Debian: apt-get install chromium)")
+def test_headline_and_layout_on_a_phone_and_a_tablet(tmp_path: Path) -> None:
+    """At 412 px (a phone) and 800 x 1280 (a tablet): the headline red with its reasons, and
+    nothing wider than the screen (the wide tables scroll in their panels), no text squeezed
+    to a character per line."""
+    assert CHROMIUM is not None
+    status = _wide_status()
+    page = StatusPage(StatusPageConfig(port=0, interval_s=0.2))
+    browser: DevTools | None = None
+    try:
+        page.start(_FakeBridge(), lambda: json.loads(json.dumps(status)))
+        assert page.url is not None
+        page.messages.append(
+            {
+                "utc": 1.8e9,
+                "kind": "event",
+                "severity": None,
+                "text": "mavlink: origin_failed: " + "no GPS_GLOBAL_ORIGIN " * 6,
+            }
+        )
+        page.tick()
+        browser = DevTools(CHROMIUM, tmp_path / "chromium", 412, 915)
+        for width, height in ((412, 915), (800, 1280)):
+            browser.call(
+                "Emulation.setDeviceMetricsOverride",
+                {"width": width, "height": height, "deviceScaleFactor": 1, "mobile": True},
+            )
+            browser.call("Page.navigate", {"url": page.url})
+            browser.wait_for(
+                "document.getElementById('headline').dataset.level === 'bad'"
+                " && document.querySelectorAll('tr.source').length === 5",
+                10,
+            )
+            text = browser.evaluate("document.getElementById('headline').textContent")
+            assert "origin failed" in text and "no_vehicle_origin" in text, text
+            assert "NOT OK" in text
+            sizes = browser.evaluate(
+                "[document.documentElement.scrollWidth, document.body.scrollWidth, innerWidth]"
+            )
+            assert sizes[2] == width and max(sizes[:2]) <= width, (width, sizes)
+            # No cell or value squeezed to a column of single characters.
+            narrow = browser.evaluate(
+                "[...document.querySelectorAll('td, dd, th, .headline span, h1')]"
+                ".filter(e => e.textContent.trim().length > 8"
+                " && e.getBoundingClientRect().width < 48)"
+                ".map(e => [e.tagName, e.textContent.slice(0, 30),"
+                " e.getBoundingClientRect().width])"
+            )
+            assert not narrow, (width, narrow)
+            png = browser.call("Page.captureScreenshot", {"format": "png"})["data"]
+            (tmp_path / f"page-{width}.png").write_bytes(base64.b64decode(png))
+    finally:
+        if browser is not None:
+            browser.close()
+        page.close()
+
+
 #: The PNG's track colour (``--track`` in statuspage.css).
 TRACK_RGB = (0xFF, 0xD4, 0x3B)
 
@@ -688,9 +1401,20 @@ interval_s = 0.25
     run: subprocess.Popen[str] | None = None
     pumping = threading.Event()
 
+    from pymavlink.dialects.v20 import ardupilotmega as mav2
+
+    # The vehicle's EKF says it has a horizontal position: the headline can turn green.
+    ekf_ok = mav2.EKF_ATTITUDE | mav2.EKF_VELOCITY_HORIZ | mav2.EKF_POS_HORIZ_ABS
+    ekf_ok |= mav2.EKF_POS_HORIZ_REL | mav2.EKF_POS_VERT_ABS
+
     def autopilot() -> None:
+        next_ekf = 0.0
         while not pumping.is_set():
-            ap.pump(time.monotonic())
+            now = time.monotonic()
+            ap.pump(now)
+            if now >= next_ekf and ap.addr is not None:
+                ap.send(mav2.MAVLink_ekf_status_report_message(ekf_ok, 0.1, 0.1, 0.1, 0.1, 0.0))
+                next_ekf = now + 0.5
             time.sleep(0.01)
 
     pump = threading.Thread(target=autopilot, daemon=True)
@@ -756,6 +1480,18 @@ interval_s = 0.25
         )
         mav = browser.evaluate("document.getElementById('mavlink').textContent")
         sigma = browser.evaluate("document.getElementById('engine').textContent")
+        # Positions sent, the vehicle's EKF using them: the headline is green.
+        headline = browser.wait_for(
+            "document.getElementById('headline').dataset.level === 'ok'"
+            " && document.getElementById('headline').textContent",
+            15,
+        )
+        vehicle = browser.wait_for(
+            "document.getElementById('position').textContent.includes('bottom lock')"
+            " && document.getElementById('position').textContent.includes('s ago (usbl)')"
+            " && document.getElementById('position').textContent",
+            15,
+        )
     finally:
         if browser is not None:
             browser.close()
@@ -784,6 +1520,10 @@ interval_s = 0.25
     assert 'data-kind="sonar"' in dom and 'data-kind="reference"' in dom
     assert re.search(r"companion: \w+ \w+ -&gt; \w+", dom)  # STATUSTEXTs the bridge sent
     assert "up" in mav and "σ" in sigma and " m" in sigma
+    assert "sent and used" in headline, headline
+    assert "0x" in mav  # the EKF_STATUS_REPORT flags
+    for word in ("depth", "m/s", "° N", "bottom lockyes", "last fix used"):
+        assert word in vehicle, (word, vehicle)
 
     # The screenshot: a real rendering, with the track's colour drawn on it.
     img = matplotlib.image.imread(str(tmp_path / "status-page.png"))
@@ -800,3 +1540,22 @@ interval_s = 0.25
     assert run is not None and run.stderr is not None
     err = run.stderr.read()
     assert "Traceback" not in err, err
+
+
+def test_the_page_uses_only_relative_urls() -> None:
+    """Behind a proxy that serves the page under a prefix (BlueOS: /extensionv2/NAME/), an
+    absolute "/status" would leave the prefix; every URL of the page is relative."""
+    static = Path(__file__).resolve().parent.parent / "companion" / "service" / "static"
+    text = (static / "index.html").read_text() + (static / "statuspage.js").read_text()
+    absolute = re.findall(r"""(?:href|src)\s*=\s*["']/|(?:fetch|EventSource)\(\s*["'`]/""", text)
+    assert absolute == []
+    assert 'fetch("status")' in text and 'EventSource("events")' in text
+
+
+def test_blueos_finds_the_page(loop: Any) -> None:
+    """BlueOS's scanner asks every web server for /register_service (docs/blueos.md)."""
+    code, headers, body = _get(loop.page.url + "register_service")
+    assert code == 200 and headers["Content-Type"] == "application/json"
+    meta = json.loads(body)
+    assert meta["works_in_relative_paths"] is True
+    assert {"name", "description", "icon", "company", "version", "webpage", "api"} <= set(meta)

@@ -19,9 +19,10 @@ from calib.blend import FusionOptions, FusionParams
 from companion.config import DEAD_RECKONING, EngineConfig, EngineSetup, resolve_engine
 from companion.fusion.protocol import Health
 from companion.fusion.select import EstimatorSpec
+from companion.service.hysteresis import StaleHysteresis
 from companion.service.nav import NavCore, NavSettings
 from companion.service.statusfile import encode_status, replace_file
-from drivers.errors import ConfigError
+from drivers.errors import ConfigError, require_extra
 from drivers.frames import Frame, Rejection
 from drivers.frontend import Frontend, Received
 from models.base import PropagationModel
@@ -52,6 +53,14 @@ HEALTH_MIN_INPUTS = 20
 DEFAULT_DEGRADED_SHARE = 0.05
 #: ``rejecting`` looks at the last this many inputs (most of them rejected).
 REJECTING_WINDOW = 50
+#: A stale source is ``ok`` again only once it has kept within its stale limit for this many
+#: times that limit (at least ``FRESH_AFTER_MIN_S``): no stale/ok flapping around the limit.
+FRESH_AFTER_FACTOR = 3.0
+FRESH_AFTER_MIN_S = 1.0
+#: The MAVLink adapter's ``fresh`` is announced only after this many seconds without ``stale``.
+MAVLINK_FRESH_AFTER_S = 2.0
+#: ``latency_ms.recent`` covers the INS ticks of this many last seconds.
+LATENCY_RECENT_S = 10.0
 #: The first line of ``estimates.csv``.
 ESTIMATES_HEADER = (
     "t_valid_s,north_m,east_m,var_north_m2,var_east_m2,source,health,fix_valid,reset,"
@@ -140,6 +149,7 @@ def load_engine(cfg: EngineConfig) -> Engine:
 
         ekf = load_ekf_params(setup.ekf_params)
     elif setup.estimator == "fixed_lag":
+        require_extra("gtsam", 'engine.estimator: "fixed_lag"')
         from companion.fusion.gtsam_smoother import load_params
 
         smoother = load_params(setup.smoother_params)
@@ -181,8 +191,13 @@ class Bridge:
         engine_setup: EngineSetup | None = None,
         degraded_share: float = DEFAULT_DEGRADED_SHARE,
         write_header: bool = True,
+        overload: Callable[[str], str | None] | None = None,
     ) -> None:
+        """``overload(source)``: why a source is flooding its budget, or None
+        (:meth:`companion.session.acquire.Acquisition.flood_detail`); a flooding source is
+        ``degraded``, and the change is announced with that reason."""
         self.frontend = frontend
+        self._overload = overload
         self.engine_notes = engine_notes
         self.engine_setup = engine_setup
         self._on_solution = on_solution
@@ -199,6 +214,15 @@ class Bridge:
         self._recent: dict[str, _Window] = {n: _Window() for n in frontend.pipelines}
         self._degraded_share = degraded_share
         self._degraded: set[str] = set()
+        self._fresh_hold = {
+            n: StaleHysteresis(max(FRESH_AFTER_MIN_S, FRESH_AFTER_FACTOR * s))
+            for n, s in self._stale.items()
+        }
+        #: Sources held stale by their hysteresis -> their last frame's time (gaps are watched).
+        self._held: dict[str, float] = {}
+        self._mav_stale = StaleHysteresis(MAVLINK_FRESH_AFTER_S)
+        self._mav_raw: tuple[bool, str] = (False, "")  # the adapter's last stale/fresh event
+        self._flooding: set[str] = set()
         #: Extra health entries shown and announced like the sources' (``logging``, ...):
         #: name -> callable giving (state, detail or None).
         self.extra_health: dict[str, Callable[[], tuple[str, str | None]]] = {}
@@ -207,6 +231,8 @@ class Bridge:
         self.last_solution: Any = None
         self._announced: dict[str, str] = {}
         self.latency_s: deque[float] = deque(maxlen=4096)
+        #: When each of :attr:`latency_s` was taken (``clock``), for the recent window.
+        self._latency_at: deque[float] = deque(maxlen=4096)
         self._next_health: float | None = None
         if estimates is not None and write_header:
             estimates.write(ESTIMATES_HEADER)
@@ -223,7 +249,9 @@ class Bridge:
         for item in self.frontend.push(rec):
             self._take(item)
         if self.solutions != before:
-            self.latency_s.append(self.clock() - rec.t_host_s)
+            now = self.clock()
+            self.latency_s.append(now - rec.t_host_s)
+            self._latency_at.append(now)
 
     def finish(self, t_host_s: float) -> None:
         for item in self.frontend.finish(t_host_s):
@@ -235,6 +263,8 @@ class Bridge:
             self._on_frame(item)
         if isinstance(item, Rejection):
             return
+        if item.source in self._held:
+            self._note_gap(item.source, item.t_host_s)
         if self.adapter is not None and not self._origin_sent and self.frontend.origin is not None:
             self.adapter.set_local_origin(self.frontend.local or self.frontend.origin)
             self._origin_sent = True
@@ -277,18 +307,37 @@ class Bridge:
                 age = None
             else:
                 age = now - last
+                stale = self._stale_held(name, age > self._stale[name], last, now)
                 if len(short) >= 10 and w.n_short > len(short) / 2 and short[-1]:
                     state = SourceState.REJECTING
-                elif age > self._stale[name]:
+                elif stale:
                     state = SourceState.STALE
                 elif self._is_degraded(name, w):
                     state = SourceState.DEGRADED
                 else:
                     state = SourceState.OK
+            if self._overload is not None and self._overload(name) is not None:
+                state = SourceState.DEGRADED  # flooding: whatever it decodes, it is degraded
             out[name] = SourceHealth(
                 state, age, sum(st.decoded.values()), sum(st.rejected.values()), share
             )
         return out
+
+    def _stale_held(self, name: str, stale_now: bool, last_t: float, now: float) -> bool:
+        """Stale with hysteresis: at once past the limit; ok again only after
+        ``FRESH_AFTER_FACTOR`` times the limit with no gap past it (gaps between two health
+        evaluations are seen too: :meth:`_note_gap`)."""
+        if self._fresh_hold[name].update(stale_now, now):
+            self._held.setdefault(name, last_t)
+            return True
+        self._held.pop(name, None)
+        return False
+
+    def _note_gap(self, name: str, t_s: float) -> None:
+        """A frame of a source held stale: a gap past its limit restarts its fresh spell."""
+        if t_s - self._held[name] > self._stale[name]:
+            self._fresh_hold[name].update(True, t_s)
+        self._held[name] = t_s
 
     def _is_degraded(self, name: str, w: _Window) -> bool:
         """Rejection share past the threshold (and, once degraded, until below half of it)."""
@@ -313,21 +362,43 @@ class Bridge:
         """Poll the MAVLink link; return health changes (also sent as STATUSTEXT).
 
         The link is polled on every call; health is evaluated at most every
-        ``HEALTH_INTERVAL_S`` (it walks every source), not after every record.
+        ``HEALTH_INTERVAL_S`` (it walks every source), not after every record. Stale / fresh,
+        of a source and of the MAVLink solution, have hysteresis (:class:`StaleHysteresis`):
+        stale at once, fresh only after a steady ``FRESH_AFTER_*`` / ``MAVLINK_FRESH_AFTER_S``.
         """
         changes: list[str] = []
         if self.adapter is not None:
             for ev in self.adapter.poll(poll_timeout_s):
+                if ev.kind.value in ("stale", "fresh"):  # announced with hysteresis, below
+                    self._mav_raw = (ev.kind.value == "stale", ev.text)
+                    if self._mav_raw[0]:
+                        if not self._mav_stale.stale:
+                            changes.append(f"mavlink: stale: {ev.text}")
+                        self._mav_stale.update(True, self.clock())
+                    continue
                 changes.append(f"mavlink: {ev.kind.value}: {ev.text}")
+            hold = self._mav_stale
+            if hold.stale and not hold.update(self._mav_raw[0], self.clock()):
+                quiet = hold.suppressed
+                flaps = f"; {quiet} short fresh spells not announced" if quiet else ""
+                changes.append(
+                    f"mavlink: fresh: {self._mav_raw[1]} (fresh for {hold.fresh_after_s:g} s{flaps})"
+                )
+                hold.suppressed = 0
         now = self.clock()
         if self._next_health is not None and now < self._next_health:
             return changes
         self._next_health = now + HEALTH_INTERVAL_S
         health = self.source_health()
+        flooding: set[str] = set()
         states: dict[str, tuple[str, str | None]] = {}
         for n, h in health.items():
             detail = None
-            if h.state in (SourceState.DEGRADED, SourceState.REJECTING):
+            flood = None if self._overload is None else self._overload(n)
+            if flood is not None:
+                detail = flood
+                flooding.add(n)
+            elif h.state in (SourceState.DEGRADED, SourceState.REJECTING):
                 detail = f"{h.recent_reject_share:.0%} of recent inputs rejected" + (
                     f": {self._top_reasons(n)}" if self._top_reasons(n) else ""
                 )
@@ -337,7 +408,9 @@ class Bridge:
             states[key] = fn()
         for key, (value, detail) in states.items():
             before = self._announced.get(key)
-            if before is not None and before != value:
+            # A flood starting or ending is announced even when the state stays "degraded".
+            flood_changed = (key in flooding) != (key in self._flooding)
+            if before is not None and (before != value or flood_changed):
                 text = f"companion: {key} {before} -> {value}" + (f" ({detail})" if detail else "")
                 changes.append(text)
                 if self.adapter is not None:
@@ -350,6 +423,7 @@ class Bridge:
                     )
                     self.adapter.announce(4 if bad else 6, text)  # WARNING / INFO
             self._announced[key] = value
+        self._flooding = flooding
         return changes
 
     def _top_reasons(self, name: str) -> str:
@@ -403,6 +477,18 @@ class Bridge:
                 "p99": round(1e3 * lat[min(len(lat) - 1, int(0.99 * len(lat)))], 3),
                 "max": round(1e3 * lat[-1], 3),
             }
+            cut = self.clock() - LATENCY_RECENT_S
+            recent = sorted(
+                v for v, t in zip(self.latency_s, self._latency_at, strict=True) if t >= cut
+            )
+            if recent:  # the same over the last LATENCY_RECENT_S (what a flood does now)
+                out["latency_ms"]["recent"] = {
+                    "s": LATENCY_RECENT_S,
+                    "n": len(recent),
+                    "p50": round(1e3 * recent[len(recent) // 2], 3),
+                    "p99": round(1e3 * recent[min(len(recent) - 1, int(0.99 * len(recent)))], 3),
+                    "max": round(1e3 * recent[-1], 3),
+                }
         if self.adapter is not None:
             s = self.adapter.status()
             out["mavlink"] = {
@@ -411,6 +497,7 @@ class Bridge:
                 "origin": s.origin.phase.value,
                 "origin_source": s.origin.source,
                 "position_accepted": s.position_accepted.value,
+                "ekf_flags": s.ekf_flags,
                 "sent": dict(s.sent),
                 "received": dict(s.received),
                 "skipped": dict(s.skipped),

@@ -14,11 +14,17 @@ Threads and what they may do:
   waits on a client. It also (re)opens the listening socket: a port in use is a logged,
   counted error, retried every ``RETRY_S``; navigation goes on;
 * the **server thread** (:class:`http.server.ThreadingHTTPServer`) accepts connections, one
-  daemon thread each, at most ``max_clients`` event streams and ``4 * max_clients``
-  connections at once (more are refused and counted). Each connection's socket has a
-  ``CLIENT_TIMEOUT_S`` timeout: a client that stops reading (a full send buffer) or never
-  sends its request frees its thread; a client that goes away is counted. JSON encoding
-  happens here, once per snapshot.
+  daemon thread each, at most ``max_clients`` event streams, ``4 * max_clients`` connections
+  and ``max_per_address`` from one IP address at once (:class:`ConnectionGuard`: when full, the
+  connection that has been sending its request the longest gives its place to the new one,
+  else the new one is refused; both counted). Each connection's socket has a
+  ``CLIENT_TIMEOUT_S`` timeout and its request line and headers must be in within
+  ``header_timeout_s`` of the connection (a client that trickles them, one byte every few
+  seconds, is dropped and counted): a client that stops reading (a full send buffer) or never
+  sends its request frees its thread; a client that goes away is counted. A request whose
+  ``Host`` is not this machine's (:func:`host_allowed`) gets 421, counted, so that a foreign
+  site's page cannot read this one by DNS rebinding. JSON encoding happens here, once per
+  snapshot.
 
 Endpoints (GET and HEAD): ``/`` the page, ``/static/NAME`` its bundled script and style (no
 internet needed), ``/status`` the latest snapshot as JSON, ``/events`` server-sent events
@@ -27,13 +33,16 @@ internet needed), ``/status`` the latest snapshot as JSON, ``/events`` server-se
 
 from __future__ import annotations
 
+import contextlib
 import datetime as _dt
+import io
 import ipaddress
 import json
 import logging
 import math
 import socket
 import socketserver
+import sys
 import threading
 import time
 from collections import Counter, deque
@@ -43,7 +52,9 @@ from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from importlib import resources
 from typing import Any
 
+from companion import __version__
 from companion.config import StatusPageConfig
+from companion.service.headline import headline
 from drivers.frames import Frame, ReferenceFix, Rejection, SonarFix, UsblFix
 
 log = logging.getLogger(__name__)
@@ -52,6 +63,18 @@ log = logging.getLogger(__name__)
 RETRY_S = 10.0
 #: Socket timeout of every client connection (request read, every write), in seconds.
 CLIENT_TIMEOUT_S = 5.0
+#: When the page is full, the oldest connection that has not sent its whole request at least
+#: this long after it opened gives its place to a new one (seconds). 0: any such connection,
+#: oldest first: a real client sends its request at once, so it is done long before it would be
+#: the oldest, while an attacker that reconnects in bursts never gets a window in which every
+#: place is held by connections too young to close.
+EVICT_AFTER_S = 0.0
+#: Errors of one kind are logged at most once per this many seconds (all counted).
+LOG_EVERY_S = 10.0
+#: Error kinds that hostile or careless clients cause: logged at info, not warning.
+_CLIENT_KINDS = frozenset(
+    {"client_gone", "request_timeout", "evicted_slow", "refused_address", "foreign_host"}
+)
 #: An event stream with nothing new sends a comment this often (seconds), so proxies and
 #: browsers keep it open and a vanished client is noticed.
 KEEPALIVE_S = 10.0
@@ -87,6 +110,22 @@ def load_assets() -> dict[str, tuple[bytes, str]]:
 
 def _r(x: float | None, nd: int) -> float | None:
     return None if x is None or not math.isfinite(x) else round(x, nd)
+
+
+#: What BlueOS's service scanner reads (``GET /register_service``) to list the page in its
+#: menu and proxy it under /extensionv2/NAME/; every URL of the page is relative for that.
+REGISTER_SERVICE = json.dumps(
+    {
+        "name": "Companion navigation bridge",
+        "description": "Sensor fusion (INS, DVL, USBL, sonar) into ArduSub: health, track, output",
+        "icon": "mdi-map-marker-path",
+        "company": "companion-nav",
+        "version": __version__,
+        "webpage": "",
+        "api": "",
+        "works_in_relative_paths": True,
+    }
+).encode("utf-8")
 
 
 class TrackHistory:
@@ -143,19 +182,230 @@ class _Rates:
         return (decoded - d0) / dt, (rejected - r0) / dt
 
 
+class _RecentCounts:
+    """How much each cumulative counter (``name -> count``) grew over the last
+    ``RATE_WINDOW_S``: the MAVLink ``sent`` / ``skipped`` of now, not of the whole run."""
+
+    def __init__(self) -> None:
+        self._hist: deque[tuple[float, dict[str, int]]] = deque()
+
+    def update(self, now: float, counts: Mapping[str, int]) -> tuple[float, dict[str, int]]:
+        """``(span_s, growth)`` since the oldest snapshot in the window (span 0 at first)."""
+        h = self._hist
+        h.append((now, dict(counts)))
+        while len(h) > 2 and now - h[1][0] >= RATE_WINDOW_S:
+            h.popleft()
+        t0, c0 = h[0]
+        return now - t0, {k: v - c0.get(k, 0) for k, v in counts.items() if v != c0.get(k, 0)}
+
+
+class ConnectionGuard:
+    """Which connections the page takes: a pure policy (addresses and times in, decisions out).
+
+    At most ``max_total`` connections at once and ``max_per_address`` from one IP address.
+    When a limit is full, the oldest connection of that limit still reading its request (its
+    line and headers) for at least ``evict_after_s`` is closed to make room (a slow-loris
+    client gives its place; a real one sends its request at once and is never chosen); with
+    none such the new connection is refused. Not thread-safe: the server holds a lock.
+    """
+
+    def __init__(self, max_total: int, max_per_address: int, evict_after_s: float) -> None:
+        self.max_total = max_total
+        self.max_per_address = max_per_address
+        self.evict_after_s = evict_after_s
+        self._next = 0
+        #: token -> (address, opened at, still reading its request)
+        self._open: dict[int, tuple[str, float, bool]] = {}
+        self._per_address: Counter[str] = Counter()
+
+    def __len__(self) -> int:
+        return len(self._open)
+
+    def __contains__(self, token: object) -> bool:
+        return token in self._open
+
+    def per_address(self, address: str) -> int:
+        """How many connections ``address`` has open."""
+        return self._per_address[address]
+
+    def admit(self, address: str, now_s: float) -> tuple[int | None, list[int], str | None]:
+        """A new connection from ``address``: ``(token, evicted, refusal)``. ``token`` is None
+        when it is refused (``refusal``: ``"refused_address"`` or ``"refused_busy"``);
+        ``evicted``: the tokens of the slow connections to close now (already released)."""
+        evicted: list[int] = []
+        for kind in ("refused_address", "refused_busy"):
+            mine = kind == "refused_address"
+            if mine and self._per_address[address] < self.max_per_address:
+                continue
+            if not mine and len(self._open) < self.max_total:
+                continue
+            victim = self._slowest(now_s, address if mine else None)
+            if victim is None:
+                return None, evicted, kind
+            self.release(victim)
+            evicted.append(victim)
+        self._next += 1
+        self._open[self._next] = (address, now_s, True)
+        self._per_address[address] += 1
+        return self._next, evicted, None
+
+    def request_read(self, token: int) -> bool:
+        """The connection's request is in: it can no longer be evicted. False when it was
+        evicted (or released) meanwhile: it must end."""
+        conn = self._open.get(token)
+        if conn is None:
+            return False
+        self._open[token] = (conn[0], conn[1], False)
+        return True
+
+    def release(self, token: int) -> None:
+        """The connection is closed (idempotent)."""
+        conn = self._open.pop(token, None)
+        if conn is not None:
+            self._per_address[conn[0]] -= 1
+            if not self._per_address[conn[0]]:
+                del self._per_address[conn[0]]
+
+    def _slowest(self, now_s: float, address: str | None) -> int | None:
+        """The oldest connection (of ``address``, or any) still reading its request after
+        ``evict_after_s``."""
+        best: int | None = None
+        best_t = now_s - self.evict_after_s
+        for token, (addr, t_open, reading) in self._open.items():
+            if not reading or (address is not None and addr != address):
+                continue
+            if t_open < best_t or (best is None and t_open == best_t):
+                best, best_t = token, t_open
+        return best
+
+
+def allowed_names(cfg: StatusPageConfig, hostname: str | None = None) -> frozenset[str]:
+    """The host names the page answers to (lower case, no trailing dot): ``localhost``, this
+    machine's name (and its first label, each also with ``.local`` for mDNS) and
+    ``cfg.allowed_hosts``. IP addresses are always allowed (:func:`host_allowed`)."""
+    host = (socket.gethostname() if hostname is None else hostname).lower().rstrip(".")
+    names = {"localhost", *(n.lower().rstrip(".") for n in cfg.allowed_hosts)}
+    if host:
+        short = host.split(".", 1)[0]
+        names.update({host, short, f"{short}.local", f"{host}.local"})
+    return frozenset(names)
+
+
+def host_allowed(values: Sequence[str] | None, names: frozenset[str]) -> bool:
+    """Whether a request's ``Host`` header(s) name this page: no header (HTTP/1.0, not a
+    browser), an IP address (a browser sends the page's own origin, which DNS rebinding cannot
+    forge), ``localhost`` or a name under ``.localhost``, or one of ``names`` (``"*"``: any).
+    Two ``Host`` headers, a bad port or anything else: False."""
+    if not values:
+        return True
+    if len(values) != 1:
+        return False
+    host = values[0].strip().lower()
+    if host.startswith("["):  # [v6]:port
+        end = host.find("]")
+        if end < 0:
+            return False
+        name, rest = host[1:end], host[end + 1 :]
+        if rest and not (rest.startswith(":") and rest[1:].isdigit()):
+            return False
+        try:
+            return ipaddress.ip_address(name).version == 6
+        except ValueError:
+            return False
+    name, colon, port = host.partition(":")
+    if colon and not (port.isdigit() and len(port) <= 5):
+        return False
+    name = name.rstrip(".")
+    if not name:
+        return False
+    try:
+        ipaddress.ip_address(name)
+        return True
+    except ValueError:
+        pass
+    return "*" in names or name in names or name == "localhost" or name.endswith(".localhost")
+
+
+class _RequestReader(io.RawIOBase):
+    """A connection's bytes, with a deadline on the request: until :meth:`done`, every read
+    waits at most until ``deadline`` (then TimeoutError, counted as ``request_timeout``), so
+    that a client sending one byte every few seconds cannot hold its thread for long."""
+
+    def __init__(
+        self,
+        sock: socket.socket,
+        deadline_s: float,
+        timeout_s: float | None,
+        on_timeout: Callable[[], None],
+    ) -> None:
+        super().__init__()
+        self._sock = sock
+        #: Monotonic time by which the request must be in; None once it is.
+        self.deadline_s: float | None = deadline_s
+        self._timeout = timeout_s
+        self._on_timeout = on_timeout
+        self.evicted = False
+
+    def readable(self) -> bool:
+        return True
+
+    def readinto(self, b: Any) -> int:
+        if self.evicted:
+            raise _Evicted("closed to make room for another connection")
+        if self.deadline_s is not None:
+            left = self.deadline_s - time.monotonic()
+            if left <= 0:
+                self._on_timeout()
+                raise _RequestTimeout("request not received in time")
+            self._sock.settimeout(left if self._timeout is None else min(left, self._timeout))
+        try:
+            n = self._sock.recv_into(b)
+        except OSError as e:
+            if self.evicted:  # its socket was shut down under it
+                raise _Evicted("closed to make room for another connection") from None
+            if self.deadline_s is not None and isinstance(e, TimeoutError):
+                self._on_timeout()
+                raise _RequestTimeout("request not received in time") from None
+            raise
+        if self.evicted:
+            raise _Evicted("closed to make room for another connection")
+        return n
+
+    def done(self) -> None:
+        """The request is in: from now on only the socket timeout applies."""
+        if self.deadline_s is not None:
+            self.deadline_s = None
+            self._sock.settimeout(self._timeout)
+
+
+class _RequestTimeout(TimeoutError):
+    """A request's line and headers did not arrive within ``header_timeout_s``."""
+
+
+class _Evicted(TimeoutError):
+    """A slow connection closed by :class:`ConnectionGuard` to make room."""
+
+
 class _Server(ThreadingHTTPServer):
     """A threading HTTP server that never looks names up and bounds its connections."""
 
     daemon_threads = True
-    request_queue_size = 16
+    #: Connections the kernel holds before they are accepted: a burst larger than this drops
+    #: SYNs, which the client retries only after 1 s.
+    request_queue_size = 128
 
     def __init__(self, page: StatusPage, address: tuple[str, int]) -> None:
         self.page = page
         self.address_family = (
             socket.AF_INET6 if ipaddress.ip_address(address[0]).version == 6 else socket.AF_INET
         )
-        self._active = 0
-        self._active_lock = threading.Lock()
+        cfg = page.cfg
+        self.guard = ConnectionGuard(4 * cfg.max_clients, cfg.max_per_address, EVICT_AFTER_S)
+        #: Held for the guard's decisions and for every shutdown or close of a connection's
+        #: socket (so that an eviction never touches a closed, reused descriptor).
+        self._guard_lock = threading.Lock()
+        #: request socket -> [token, opened at, its reader once its thread has one, socket]
+        self._conns: dict[Any, list[Any]] = {}
         super().__init__(address, _Handler)
 
     def server_bind(self) -> None:
@@ -167,32 +417,76 @@ class _Server(ThreadingHTTPServer):
         self.server_port = int(port)
 
     def process_request(self, request: Any, client_address: Any) -> None:
-        with self._active_lock:
-            full = self._active >= 4 * self.page.cfg.max_clients
-            if not full:
-                self._active += 1
-        if full:
-            self.page.count("refused_busy", "too many connections")
+        address = str(client_address[0])
+        now = time.monotonic()
+        with self._guard_lock:
+            token, evicted, refusal = self.guard.admit(address, now)
+            dropped = [c for c in self._conns.values() if c[0] in evicted]
+            for conn in dropped:
+                self._drop(conn)
+            if token is not None:
+                self._conns[request] = [token, now, None, request]
+        for _ in dropped:
+            self.page.count("evicted_slow", f"{address}: a connection slow to send its "
+                            "request was closed to make room")  # fmt: skip
+        if token is None:
+            why = (
+                f"{address}: more than {self.guard.max_per_address} connections from it"
+                if refusal == "refused_address"
+                else f"{address}: more than {self.guard.max_total} connections"
+            )
+            self.page.count(refusal or "refused_busy", why)
             self.shutdown_request(request)
             return
-        try:
-            super().process_request(request, client_address)
-        except Exception:  # no thread could be started
-            with self._active_lock:
-                self._active -= 1
-            raise
+        # A thread that cannot be started: socketserver calls handle_error, shutdown_request.
+        super().process_request(request, client_address)
 
-    def process_request_thread(self, request: Any, client_address: Any) -> None:
-        try:
-            super().process_request_thread(request, client_address)
-        finally:
-            with self._active_lock:
-                self._active -= 1
+    def connections(self) -> int:
+        """How many connections are open now."""
+        with self._guard_lock:
+            return len(self.guard)
+
+    def attach(self, request: Any, reader: _RequestReader) -> float:
+        """A connection's thread has its reader: when the connection opened (monotonic s).
+        An already evicted connection's reader is told so at once."""
+        with self._guard_lock:
+            conn = self._conns.get(request)
+            if conn is None or conn[0] not in self.guard:
+                reader.evicted = True
+                return time.monotonic()
+            conn[2] = reader
+            return float(conn[1])
+
+    def request_read(self, request: Any) -> bool:
+        """The connection's request is in; False when it was evicted meanwhile."""
+        with self._guard_lock:
+            conn = self._conns.get(request)
+            return conn is not None and self.guard.request_read(conn[0])
+
+    def shutdown_request(self, request: Any) -> None:
+        with self._guard_lock:
+            conn = self._conns.pop(request, None)
+            if conn is not None:
+                self.guard.release(conn[0])
+            super().shutdown_request(request)
+
+    def server_close(self) -> None:
+        # Every connection ends now (a slow one would hold close() up to its deadline).
+        with self._guard_lock:
+            for conn in self._conns.values():
+                self._drop(conn)
+        super().server_close()
+
+    @staticmethod
+    def _drop(conn: list[Any]) -> None:
+        """Wake and end one connection's thread (guard lock held)."""
+        if conn[2] is not None:
+            conn[2].evicted = True
+        with contextlib.suppress(OSError):
+            conn[3].shutdown(socket.SHUT_RDWR)
 
     def handle_error(self, request: Any, client_address: Any) -> None:
         # Instead of socketserver's traceback on stderr: one counted, logged line.
-        import sys
-
         err = sys.exc_info()[1]
         self.page.count(_error_kind(err), f"{client_address}: {err!r}")
 
@@ -216,6 +510,30 @@ class _Handler(BaseHTTPRequestHandler):
     def log_message(self, format: str, *args: Any) -> None:
         log.debug("status page %s: " + format, self.client_address[0], *args)
 
+    def setup(self) -> None:
+        super().setup()
+        self.rfile.close()  # read through the deadline instead
+        page = self.server.page
+        reader = _RequestReader(self.connection, math.inf, self.timeout, self._timed_out)
+        opened = self.server.attach(self.request, reader)
+        reader.deadline_s = opened + page.cfg.header_timeout_s
+        self._reader = reader
+        self.rfile = io.BufferedReader(reader)
+
+    def _timed_out(self) -> None:
+        self.server.page.count(
+            "request_timeout",
+            f"{self.client_address[0]}: request not received within "
+            f"{self.server.page.cfg.header_timeout_s:g} s",
+        )
+
+    def parse_request(self) -> bool:
+        ok = super().parse_request()  # reads the headers
+        if not self.server.request_read(self.request):
+            raise _Evicted("closed to make room for another connection")
+        self._reader.done()
+        return ok
+
     def do_HEAD(self) -> None:
         self._route(head=True)
 
@@ -224,6 +542,16 @@ class _Handler(BaseHTTPRequestHandler):
 
     def _route(self, *, head: bool) -> None:
         page = self.server.page
+        hosts = self.headers.get_all("Host")
+        if not host_allowed(hosts, page.allowed_names):
+            page.count("foreign_host", f"{self.client_address[0]}: Host {hosts!r} refused")
+            self._send(
+                HTTPStatus.MISDIRECTED_REQUEST,
+                "text/plain; charset=utf-8",
+                b"this page answers only to this machine's names and addresses\n",
+                head,
+            )
+            return
         path = self.path.split("?", 1)[0]
         if path == "/events" and not head:
             self._events(page)
@@ -231,6 +559,9 @@ class _Handler(BaseHTTPRequestHandler):
         if path == "/status":
             body = page.encoded()[1]
             self._send(HTTPStatus.OK, "application/json", body, head)
+            return
+        if path == "/register_service":
+            self._send(HTTPStatus.OK, "application/json", REGISTER_SERVICE, head)
             return
         asset = page.assets.get(path)
         if asset is None:
@@ -299,6 +630,8 @@ class StatusPage:
         self._clock = clock
         self._wall = wall_clock
         self.assets = load_assets()
+        #: The ``Host`` names the page answers to (:func:`host_allowed`).
+        self.allowed_names = allowed_names(cfg)
         self.track = TrackHistory(cfg.track_points)
         #: Per source, its absolute fixes (``sigma_m``: the fix's accuracy, NaN when unknown),
         #: bounded and thinned like the track, so a 20 Hz reference never pushes out the
@@ -308,6 +641,10 @@ class StatusPage:
         self.messages: deque[dict[str, Any]] = deque(maxlen=MESSAGES_KEPT)
         self._last_received_t = -math.inf
         self._rates = _Rates()
+        self._sent_recent = _RecentCounts()
+        self._skipped_recent = _RecentCounts()
+        #: When (page clock) the engine last used an absolute fix, and which kind.
+        self._last_fix: tuple[float, str] | None = None
         self._bridge: Any = None
         self._status: Callable[[], dict[str, Any]] | None = None
         self._server: _Server | None = None
@@ -325,6 +662,7 @@ class StatusPage:
         self._counts_lock = threading.Lock()
         self._errors: Counter[str] = Counter()
         self._last_error: str | None = None
+        self._logged_at: dict[str, float] = {}
         self._streams = 0
         self._requests_served = 0
 
@@ -362,7 +700,15 @@ class StatusPage:
             hist.add(fix.t_valid_s, fix.north_m, fix.east_m, math.nan if acc is None else acc)
 
     def on_solution(self, sol: Any) -> None:
-        """The bridge's solution hook: offer the solution to the track history."""
+        """The bridge's solution hook: offer the solution to the track history, note an
+        absolute fix the engine used (for "last fix" on the page)."""
+        nav = getattr(self._bridge, "nav", None)
+        if nav is not None:
+            used = [d for d in nav.last_decisions if d.accepted]
+            if used:
+                self._last_fix = (self._clock(), used[-1].kind.value)
+            elif self._last_fix is None:  # the engine's first solution starts from a fix
+                self._last_fix = (self._clock(), "start")
         t = sol.t_valid_s
         if not self.track.wants(t):
             return  # the common case, cheap
@@ -390,12 +736,15 @@ class StatusPage:
 
     def status(self) -> dict[str, Any]:
         """The server's own state, for the status file and the page: URL, clients, errors."""
+        srv = self._server
+        connections = 0 if srv is None else srv.connections()
         with self._counts_lock:
             return {
                 "enabled": True,
                 "url": self.url,
-                "listening": self._server is not None,
+                "listening": srv is not None,
                 "interval_s": self.cfg.interval_s,
+                "connections": connections,
                 "streams": self._streams,
                 "snapshots_sent": self._requests_served,
                 "errors": dict(self._errors),
@@ -508,7 +857,19 @@ class StatusPage:
                     "fix_valid": sol.fix_valid,
                 }
             )
+            try:
+                snap["vehicle"] = self._vehicle(now, bridge, sol)
+            except Exception as e:  # the rest of the page still goes out
+                snap["vehicle"] = None
+                self.count("snapshot", f"the vehicle panel's data failed: {e!r}")
+            mav = snap.get("mavlink")
+            if isinstance(mav, dict):
+                span, sent = self._sent_recent.update(now, mav.get("sent", {}))
+                _, skipped = self._skipped_recent.update(now, mav.get("skipped", {}))
+                if span > 0:
+                    mav["recent"] = {"s": round(span, 2), "sent": sent, "skipped": skipped}
             self._take_received(now, bridge)
+        snap["headline"] = headline(snap).as_dict()
         snap["track"] = [
             [round(t, 3), round(n, 3), round(e, 3), round(s, 3)] for t, n, e, s in self.track.points
         ]
@@ -523,6 +884,49 @@ class StatusPage:
         snap["t_monotonic_s"] = now
         snap["updated_utc"] = _dt.datetime.fromtimestamp(self._wall(), _dt.UTC).isoformat()
         return snap
+
+    def _vehicle(self, now: float, bridge: Any, sol: Any) -> dict[str, Any]:
+        """Depth, latitude/longitude, the DVL's velocity and bottom lock, the last fix the
+        engine used (``last_fix_age_s``, page clock) and, with MAVLink, what the autopilot
+        says of its own depth and position (GLOBAL_POSITION_INT). None where unknown."""
+        out: dict[str, Any] = {"depth_m": None, "latitude_deg": None, "longitude_deg": None}
+        nav = getattr(bridge, "nav", None)
+        builder = getattr(nav, "builder", None)
+        depth = getattr(builder, "depth", None)
+        if depth is not None:
+            out["depth_m"] = _r(depth.depth_m, 2)
+        local = getattr(bridge.frontend, "local", None)
+        if sol is not None and local is not None:
+            with contextlib.suppress(ValueError):
+                lat, lon = local.to_geodetic(sol.north_m, sol.east_m)
+                out["latitude_deg"], out["longitude_deg"] = _r(lat, 7), _r(lon, 7)
+        dvl = getattr(builder, "dvl", None)
+        out["dvl"] = (
+            None
+            if dvl is None
+            else {
+                "velocity_body_mps": [_r(v, 3) for v in dvl.velocity_body_mps],
+                "speed_mps": _r(math.hypot(*dvl.velocity_body_mps[:2]), 3),
+                "valid": dvl.velocity_valid,
+                "bottom_lock": dvl.bottom_lock,
+                "altitude_m": _r(dvl.altitude_m, 2),
+                "age_s": _r(bridge.clock() - dvl.t_host_s, 2),
+                "used": not getattr(nav, "dvl_stale", False),
+            }
+        )
+        fix = self._last_fix
+        out["last_fix_age_s"] = None if fix is None else round(now - fix[0], 1)
+        out["last_fix_kind"] = None if fix is None else fix[1]
+        adapter = bridge.adapter
+        if adapter is not None:
+            ap = adapter.status().autopilot
+            gp = getattr(ap, "global_position", None)
+            out["autopilot"] = {
+                "depth_m": _r(getattr(ap, "depth_m", None), 2),
+                "latitude_deg": None if gp is None else _r(gp.lat_deg, 7),
+                "longitude_deg": None if gp is None else _r(gp.lon_deg, 7),
+            }
+        return out
 
     def _take_received(self, now: float, bridge: Any) -> None:
         """STATUSTEXTs the vehicle sent since the last snapshot, into the message list."""
@@ -545,12 +949,21 @@ class StatusPage:
 
     # -- the server threads' side ------------------------------------------------------------
     def count(self, kind: str, text: str, *, quiet: bool = False) -> None:
-        """Count one server error by kind and log it (a client that went away: info; a
-        repeated listen failure: debug; the rest: warning)."""
+        """Count one server error by kind and log it (what a client did: a client that went
+        away, timed out sending its request, was evicted or refused, a foreign Host: info; a
+        repeated listen failure: debug; the rest: warning). Each kind is logged at most once
+        per ``LOG_EVERY_S`` (the rest at debug), so a flood of clients never floods the log;
+        every one is counted."""
+        now = time.monotonic()
         with self._counts_lock:
             self._errors[kind] += 1
             self._last_error = f"{kind}: {text}"
-        level = logging.INFO if kind == "client_gone" else logging.WARNING
+            last = self._logged_at.get(kind, -math.inf)
+            if now - last < LOG_EVERY_S:
+                quiet = True
+            elif not quiet:
+                self._logged_at[kind] = now
+        level = logging.INFO if kind in _CLIENT_KINDS else logging.WARNING
         log.log(logging.DEBUG if quiet else level, "status page: %s: %s", kind, text)
 
     def encoded(self) -> tuple[int, bytes]:

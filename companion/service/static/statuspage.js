@@ -209,13 +209,72 @@
       ["link", `${up} (${m.connection})`, up],
       ["autopilot", m.autopilot_address || "–"],
       ["origin", `${m.origin}${m.origin_source ? ` (${m.origin_source})` : ""}`, m.origin],
-      ["position accepted", m.position_accepted, m.position_accepted],
+      ["position accepted", `${m.position_accepted} (` + (m.ekf_flags === null || m.ekf_flags === undefined
+        ? "no EKF_STATUS_REPORT" : `EKF flags 0x${m.ekf_flags.toString(16).padStart(4, "0")}`) + ")",
+        m.position_accepted],
       ["sent", counts(m.sent)],
       ["received", counts(m.received)],
-      ["skipped", counts(m.skipped)],
+      ["skipped", (Object.keys(m.skipped || {}).length ? counts(m.skipped) : "none") +
+        (m.recent ? ` (last ${fmt(m.recent.s, 0)} s: ` +
+          `${Object.keys(m.recent.skipped || {}).length ? counts(m.recent.skipped) : "none"})` : "")],
     ]);
     badge.textContent = `MAVLink: ${up}`;
     badge.setAttribute("data-state", up);
+  }
+
+  // The headline: green only when positions are sent and the vehicle's EKF uses them (the
+  // rule is companion/service/headline.py's; the page only shows its verdict).
+  const LEVEL_TEXT = { ok: "OK", warn: "CHECK", bad: "NOT OK", unknown: "…" };
+
+  function showHeadline(level, reason, all) {
+    const h = $("headline");
+    h.setAttribute("data-level", level);
+    h.title = all && all.length ? all.join("\n") : reason;
+    $("headline-level").textContent = LEVEL_TEXT[level] || level;
+    $("headline-reason").textContent = reason;
+  }
+
+  function drawHeadline(s) {
+    const h = s.headline || { level: "unknown", reason: "no verdict in the status", reasons: [] };
+    // The reason first, then the next two problems: "origin failed · no position sent: ...".
+    const shown = h.reasons && h.reasons.length ? h.reasons.slice(0, 3) : [h.reason];
+    const more = h.reasons && h.reasons.length > 3 ? ` (+${h.reasons.length - 3} more)` : "";
+    showHeadline(h.level, shown.join(" · ") + more, h.reasons);
+  }
+
+  function latlon(lat, lon) {
+    if (lat === null || lat === undefined || lon === null || lon === undefined) return "–";
+    return `${fmt(Math.abs(lat), 6)}° ${lat < 0 ? "S" : "N"}, ${fmt(Math.abs(lon), 6)}° ${lon < 0 ? "W" : "E"}`;
+  }
+
+  function drawVehicle(s) {
+    const v = s.vehicle || {};
+    const d = v.dvl;
+    const ap = v.autopilot;
+    const rows = [
+      ["depth", v.depth_m === null || v.depth_m === undefined ? "–" : `${fmt(v.depth_m)} m`],
+      ["lat / lon", latlon(v.latitude_deg, v.longitude_deg)],
+    ];
+    if (d) {
+      const vel = d.velocity_body_mps || [];
+      rows.push(["DVL velocity", `${fmt(d.speed_mps)} m/s (fwd ${fmt(vel[0])}, right ${fmt(vel[1])}, ` +
+        `down ${fmt(vel[2])})${d.valid ? "" : " invalid"}`, d.valid && d.used ? null : "degraded"]);
+      rows.push(["bottom lock", `${d.bottom_lock ? "yes" : "no"}` +
+        (d.altitude_m === null || d.altitude_m === undefined ? "" : `, altitude ${fmt(d.altitude_m)} m`) +
+        ` (${fmt(d.age_s, 1)} s ago${d.used ? "" : ", not used: stale"})`, d.bottom_lock ? "ok" : "degraded"]);
+    } else {
+      rows.push(["DVL velocity", "no DVL data yet"]);
+      rows.push(["bottom lock", "–"]);
+    }
+    const age = v.last_fix_age_s;
+    rows.push(["last fix used", age === null || age === undefined ? "none yet"
+      : `${fmt(age, 1)} s ago (${v.last_fix_kind})`]);
+    if (ap) {
+      const known = ap.depth_m !== null || ap.latitude_deg !== null;
+      rows.push(["vehicle says", known ? `depth ${ap.depth_m === null ? "–" : `${fmt(ap.depth_m)} m`}, ` +
+        latlon(ap.latitude_deg, ap.longitude_deg) : "no depth or GLOBAL_POSITION_INT yet"]);
+    }
+    dl("position", rows);
   }
 
   function drawService(s) {
@@ -306,7 +365,9 @@
     if (!s || s.starting) return;
     last = s;
     lastAt = Date.now();
+    drawHeadline(s);
     drawPlot(s);
+    drawVehicle(s);
     drawEngine(s);
     drawMavlink(s);
     drawService(s);
@@ -328,6 +389,9 @@
     u.textContent = `updated ${(last.updated_utc || "").slice(11, 19)} UTC` +
       (age > 3 * intervalS + 1 ? ` (${age.toFixed(0)} s ago)` : "");
     u.setAttribute("data-stale", age > 3 * intervalS + 1 ? "true" : "false");
+    if (age > 3 * intervalS + 1) {
+      showHeadline("bad", `no update from the service for ${age.toFixed(0)} s`, []);
+    }
   }
 
   function setConn(state, text) {
@@ -339,10 +403,10 @@
   function connect() {
     if (!window.EventSource) {
       setConn("polling", "polling");
-      setInterval(() => fetch("/status").then((r) => r.json()).then(render).catch(() => {}), 2000);
+      setInterval(() => fetch("status").then((r) => r.json()).then(render).catch(() => {}), 2000);
       return;
     }
-    const es = new EventSource("/events");
+    const es = new EventSource("events");
     es.onopen = () => setConn("live", "live");
     es.onerror = () => setConn("reconnecting", "reconnecting…");
     es.addEventListener("status", (ev) => {
@@ -351,7 +415,7 @@
     });
   }
 
-  fetch("/status")
+  fetch("status")
     .then((r) => r.json())
     .then(render)
     .catch(() => setConn("reconnecting", "service not answering"));
