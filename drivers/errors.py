@@ -82,3 +82,32 @@ class SessionError(CompanionError):
 
 class EstimatorError(CompanionError):
     """An estimator was given inputs it cannot use (wrong shape, wrong order, untrained)."""
+
+
+class MissingExtraError(ConfigError):
+    """A feature needs an optional package that is not installed: the service installs without
+    the ``research`` (torch) and ``smoother`` (gtsam) extras of ``companion-nav``.
+
+    The message is one line that names what needs the package and how to install it:
+    ``engine.estimator: "fixed_lag" needs gtsam: pip install 'companion-nav[smoother]'``.
+    """
+
+    def __init__(self, needed_by: str, package: str) -> None:
+        extra = EXTRAS[package]
+        super().__init__(f"{needed_by} needs {package}: pip install 'companion-nav[{extra}]'")
+        self.needed_by = needed_by
+        self.package = package
+        self.extra = extra
+
+
+#: The optional packages and the extra of ``companion-nav`` that installs each (pyproject.toml).
+EXTRAS: dict[str, str] = {"torch": "research", "gtsam": "smoother"}
+
+
+def require_extra(package: str, needed_by: str) -> None:
+    """Raise :class:`MissingExtraError` when ``package`` (a key of :data:`EXTRAS`) is not
+    installed. Finds the package without importing it, so a check costs no start-up time."""
+    from importlib.util import find_spec
+
+    if find_spec(package) is None:
+        raise MissingExtraError(needed_by, package)

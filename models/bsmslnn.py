@@ -3,7 +3,7 @@
 RECONSTRUCTION. The cited model (Shao et al., Expert Syst. Appl. 2024) has no public text we
 could reach. What follows is our own implementable formulation after the same group's
 semi-supervised Bayesian mixture papers and the "alternative mixture of experts" of Xu, Jordan &
-Hinton (1994), as set out in ``shared/method.md``. Everything below the model definition (the
+Hinton (1994), as set out in ``docs/method.md``. Everything below the model definition (the
 priors' values, the k-means++ start, the least-squares start of the output layers, mini-batch
 Adam, the pruning rule, the Student-t gate) is our choice; ``docs/bsmslnn.md`` derives each
 equation and says why.

@@ -26,17 +26,21 @@ from dataclasses import dataclass
 from typing import Any, TypeVar
 
 import numpy as np
-import torch
-from torch import nn
 from tqdm import tqdm
 
-from drivers.errors import EstimatorError
+from drivers.errors import EstimatorError, MissingExtraError
 from models.base import FloatArray, Standardizer
 from models.dnn import PAPER_HIDDEN_UNITS, DnnModel, TrainingHistory
 from models.lstm import PAPER_HIDDEN_UNITS as LSTM_HIDDEN_UNITS
 from models.lstm import PAPER_WINDOW, STATEFUL, LstmModel, window_indices
 from models.rates import LEGACY_RATE_HZ
 from models.residual import ResidualInputs
+
+try:
+    import torch
+    from torch import nn
+except ImportError as e:  # the service installs without the [research] extra
+    raise MissingExtraError("training a DNN or LSTM model", "torch") from e
 
 NetT = TypeVar("NetT", bound=nn.Module)
 

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Create .venv and install the project with its test tools. Safe to run again.
+# Create .venv and install the project with its test tools and both extras. Safe to run again.
 # PyTorch is pinned and installed first: these machines keep its CPU build locally, while an
 # unpinned torch would pull a multi-GB CUDA build.
 set -euo pipefail
@@ -10,5 +10,7 @@ if [ ! -x .venv/bin/python ]; then
 fi
 .venv/bin/python -m pip install -q --disable-pip-version-check --upgrade pip
 .venv/bin/python -m pip install -q --disable-pip-version-check -r requirements-torch.txt
-.venv/bin/python -m pip install -q --disable-pip-version-check -e ".[test]"
+# The extras: research (torch, for training) and smoother (gtsam, for the GTSAM smoothers). The
+# service alone installs without them: pip install . (docs/blueos.md).
+.venv/bin/python -m pip install -q --disable-pip-version-check -e ".[test,research,smoother]"
 echo "setup done: .venv ready ($(.venv/bin/python --version))"

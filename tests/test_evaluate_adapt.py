@@ -120,3 +120,42 @@ def test_cells_are_named_by_the_manifests_depths() -> None:
     assert comparison_cells(result) == cells
     assert comparison_depths(result) == "11.6-25.0 m / 12.0 m"
     assert comparison_cells({"scenarios": ["s1"]}) == {"s1": "s1@0.3"}  # older reports
+
+
+class _Stop(Exception):
+    """Raised by the stand-in job runner: the jobs are known, nothing needs training."""
+
+
+def test_no_depth_study_trains_no_multi_depth_model(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A data set without depth-study trajectories: the multi-depth jobs (Table 7) are not
+    run, since nothing would score them (they used to be trained anyway)."""
+    import json
+    import subprocess
+    import sys
+
+    data = tmp_path / "d"
+    subprocess.run(
+        [sys.executable, "-m", "companion", "simulate", "--preset", "paper", "--small",
+         "--out", str(data)],
+        check=True, capture_output=True,
+    )  # fmt: skip
+    manifest = json.loads((data / "dataset.json").read_text())
+    manifest["trajectories"] = [
+        t for t in manifest["trajectories"] if t["purpose"] == "model_comparison"
+    ]
+    (data / "dataset.json").write_text(json.dumps(manifest))
+    seen: list[str] = []
+
+    def jobs(js: list, workers: int, done: object) -> dict:
+        seen.extend(j.label for j in js)
+        raise _Stop
+
+    monkeypatch.setattr(evaluate, "_run_jobs", jobs)
+    cfg = EvalConfig(progress=False, workers=1, adapt_folds=True, adapt_protocol=True)
+    with pytest.raises(_Stop):
+        evaluate.run_evaluation(data, tmp_path / "r", cfg, on_note=lambda _: None)
+    assert seen and "dnn" in seen and "ekf" in seen
+    multi = {k for k, v in evaluate.MODEL_LABELS.items() if v[2] == "multi_depth"}
+    assert not multi & set(seen), seen

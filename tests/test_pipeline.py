@@ -403,10 +403,14 @@ def test_report_has_every_table_and_row(evaluated: dict[str, Any]) -> None:
             assert row[c]["corrected"]["rmse_m"] > 0 and row[c]["alpha1"]["rmse_m"] > 0
     assert {"bsmslnn_residual", "dead_reckoning"} <= set(t["table6"])
     assert "bsmslnn_residual_depth" in t["table7"]
+    # The small set's dives are shorter than 60 s: the one horizon is the shortest dive's
+    # length (the table used to come out empty), and the note says why.
+    (h,) = t["drift"]["horizons_s"]
+    assert 1.0 <= h < 60.0 and "shortest" in t["drift"]["horizons_note"]
     for model in ("dead_reckoning", *faithful, *residual):
         for sc in ("s1", "s2"):
-            cell = t["drift"][model][sc]["60"]  # the small set's dives are shorter than 60 s
-            assert cell["trajectories"] == 0 and cell["rms_error_m"] is None
+            cell = t["drift"][model][sc][f"{h:g}"]
+            assert cell["trajectories"] >= 1 and cell["rms_error_m"] > 0
     assert data["orderings"] and all(o["ours"] in (True, False) for o in data["orderings"])
     assert {"usbl", "sonar"} <= set(data["fix_quality"]["s1@0.6"])
     assert data["wall_time_s"] > 0 and data["machine"]["cpu_count"]
@@ -416,6 +420,13 @@ def test_report_has_every_table_and_row(evaluated: dict[str, Any]) -> None:
         "Consistency", "acceptance, measured",
     ):  # fmt: skip
         assert title in md
+    # The summary comes first; the report stands alone (no issue, no file outside it).
+    assert md.index("## Summary") < md.index("## Protocol") and "**Engine to run**" in md
+    assert "issue" not in md and "shared/" not in md
+    best = est["best_online"]
+    nees = est["rows"][best][est["best_cell"]]["consistency"]["mean_nees"]
+    lo, hi = est["sane_nees"]
+    assert (lo <= nees <= hi) == (est["best_rule"] == "rmse_with_sane_nees")
     for f in data["figures"]:
         assert (report / f).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert len(data["figures"]) == 9  # 7 of the paper's kind and two 3-sigma bands

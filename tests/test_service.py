@@ -380,7 +380,9 @@ dir = "{tmp_path / "logs"}"
         text=True,
         timeout=60,
     )
-    assert r.returncode == 0 and "usbl" in r.stdout and "(stopped)" in r.stdout
+    # A stopped service is not shown as live: exit 3, said first, sources in brackets.
+    assert r.returncode == 3, r.stderr
+    assert r.stdout.startswith("stopped") and "usbl" in r.stdout and "(ok)" in r.stdout
 
 
 def test_disk_guard_disables_the_field_log_but_navigation_goes_on(tmp_path: Path) -> None:

@@ -74,7 +74,17 @@ def test_writes_every_file_consistently(session: Path, smoothed: tuple[Path, str
     assert line["geometry"]["type"] == "LineString"
     assert len(line["geometry"]["coordinates"]) == len(epochs)
     kinds = [f["properties"]["kind"] for f in geo["features"][1:]]
-    assert kinds.count("epoch") == len(epochs) and kinds.count("fix") <= len(fixes)
+    assert kinds.count("estimate") == len(epochs) and kinds.count("fix") <= len(fixes)
+    # The one GeoJSON schema (replay --geojson's): kind, source, t_s, sigma_m on every point,
+    # t_s on the clock the collection names (the simulated session has its UTC anchor).
+    assert geo["clock"] == "utc"
+    for f in geo["features"][1:]:
+        assert {"kind", "source", "t_s", "sigma_m"} <= set(f["properties"])
+    first = geo["features"][1]["properties"]
+    assert first["source"] == "smoothed" and first["t_s"] > 1e9
+    assert first["t_s"] - float(epochs[0]["t_valid_s"]) == pytest.approx(
+        geo["features"][2]["properties"]["t_s"] - float(epochs[1]["t_valid_s"]), abs=1e-5
+    )
     lon0, lat0 = geo["features"][1]["geometry"]["coordinates"]
     assert (lat0, lon0) == pytest.approx(
         (float(epochs[0]["latitude_deg"]), float(epochs[0]["longitude_deg"])), abs=1e-8
@@ -155,6 +165,22 @@ def test_beats_every_online_estimator_far_from_the_transceiver(
     online = _online_rmse(session, fixed_lag=False) | _online_rmse(session, fixed_lag=True)
     losses = {k: v for k, v in online.items() if not summary["rmse_m"] < v}  # type: ignore[operator]
     assert not losses, (summary["rmse_m"], losses)
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="known gap (docs/fusion.md, 'companion smooth on the demo dive'): on it the "
+    "bundled output_cov_scale (6.36, fitted on training dives) leaves the mean NEES at ~9.0 "
+    "and ~52 % of epochs beyond 3 sigma: the 2-sigma band is too narrow there. The USBL "
+    "bearing bias is common to neighbouring fixes, so the track follows it and the fix "
+    "residuals do not show it (their a-posteriori variance factor is 1.9, not 4.5)",
+)
+def test_the_band_is_honest_on_the_demo_dive(
+    demo_dive: tuple[Path, dict[str, object]],
+) -> None:
+    _, summary = demo_dive
+    nees = summary["consistency"]["mean_nees"]  # type: ignore[index]
+    assert 1.0 <= nees <= 4.0, nees
 
 
 def test_model_file_gives_the_same_track_as_dead_reckoning(

@@ -89,6 +89,7 @@ def test_cli_live_shows_the_transport_error_and_waiting(
     assert out.startswith("running")
     assert "last error: could not open port /dev/ttyUSB7" in out  # was just "ins waiting"
     assert "sigma waiting" in out and "None" not in out
+    assert "verdict  NOT OK" in out or "verdict  CHECK" in out  # nothing reaches a vehicle
 
 
 def test_cli_killed_bridge_exits_3(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
@@ -107,3 +108,12 @@ def test_cli_stale_file_exits_3_also_as_json(
     path = _write(tmp_path, _file_status(os.getpid(), 60.0))
     assert main(["status", "--file", str(path), "--json"]) == 3
     assert json.loads(capsys.readouterr().out)["liveness"] == "stale"
+
+
+def test_a_start_in_progress_and_a_failed_start() -> None:
+    """The file `run` writes before its sources are open: starting while its pid lives, gone
+    once a start failed (exit 2 leaves it behind)."""
+    st = _status(1.0, starting=True)
+    assert assess(st, NOW, alive=True).state == "starting"
+    assert assess(st, NOW, alive=False).state == "gone"
+    assert assess(_status(120.0, starting=True), NOW, alive=True).state == "stale"

@@ -62,7 +62,8 @@ def run_demo(out: Path, *, quiet: bool = False, estimator: str | None = None) ->
     t0 = time.perf_counter()
     write_demo_session(session)
     t_sim = time.perf_counter() - t0
-    print(
+    say = (lambda *_: None) if quiet else print
+    say(
         f"1/4 simulated a {DEMO_DURATION_S:.0f} s dive (scenario {DEMO_SCENARIO}, "
         f"{DEMO_DEPTH_M} m) as a recorded session in {t_sim:.1f} s -> {session}"
     )
@@ -70,37 +71,44 @@ def run_demo(out: Path, *, quiet: bool = False, estimator: str | None = None) ->
     t0 = time.perf_counter()
     rep = inspect_session(session)
     t_rep = time.perf_counter() - t0
-    print(
+    say(
         f"2/4 replayed it through the drivers and clock in {t_rep:.1f} s "
         f"({rep['duration_s'] / t_rep:.0f}x real time); what every sensor delivered:"
     )
-    print(format_report(rep))
+    say(format_report(rep))
     (out / "inspect.json").write_text(json.dumps(rep, indent=2, sort_keys=True) + "\n")
 
-    png = plot_session(session, out / "trajectory.png")
-    print(f"3/4 trajectory with USBL/sonar fixes and the RTK reference: {png}")
-
     summary = bridge_to_autopilot(session, out, estimator=estimator)
-    print(
-        "4/4 the whole bridge (drivers -> engine -> MAVLink) into a local bench autopilot "
+    track = summary.pop("track_ne")
+    png = plot_session(
+        session,
+        out / "trajectory.png",
+        estimate_ne=track,
+        estimate_label="bridge estimate (what the autopilot received)",
+    )
+    say(
+        "3/4 the whole bridge (drivers, engine, MAVLink) into a local bench autopilot "
         f"on udp 127.0.0.1:{summary['port']}:"
     )
-    print(f"    engine: {summary['engine']}")
-    print(f"    autopilot received: {summary['received']}")
-    print(f"    origin: {summary['origin']}")
+    say(f"    engine: {summary['engine']}")
+    say(f"    autopilot received: {summary['received']}")
+    say(f"    origin: {summary['origin']}")
     for name, e in summary["errors"].items():
         print(
-            f"    {name}: {e['n']} messages, horizontal error vs RTK reference "
-            f"RMSE {e['rmse_m']:.2f} m, p95 {e['p95_m']:.2f} m, max {e['max_m']:.2f} m"
+            f"{'    ' if not quiet else 'demo: '}{name}: {e['n']} messages, horizontal error "
+            f"vs RTK reference RMSE {e['rmse_m']:.2f} m, p95 {e['p95_m']:.2f} m, "
+            f"max {e['max_m']:.2f} m"
         )
     (out / "bridge.json").write_text(
         json.dumps(summary, indent=2, sort_keys=True, default=str) + "\n"
     )
-    if not quiet:
-        print(
-            f"\nnext: companion inspect {session} --json; "
-            f"companion replay {session} --dump frames.jsonl --csv track.csv"
-        )
+    say(f"4/4 trajectory: truth, RTK reference, USBL/sonar fixes and the bridge's estimate: {png}")
+    if quiet:
+        print(f"demo: session {session}, plot {png}, summary {out / 'bridge.json'}")
+        return 0
+    print("\nnext, to look closer (one command per line):")
+    print(f"    companion inspect {session} --json")
+    print(f"    companion replay {session} --dump frames.jsonl --csv track.csv")
     return 0
 
 
@@ -134,6 +142,7 @@ def bridge_to_autopilot(
     session: Path, out: Path, *, estimator: str | None = None
 ) -> dict[str, Any]:
     """Replay ``session`` through the bridge into a :class:`BenchAutopilot`; measure errors.
+    ``track_ne`` in the result: what the autopilot received, north and east (m).
 
     The engine is the bundled default (``estimator`` replaces its estimator), with the
     environment's ``COMPANION_ENGINE_*`` over it as for ``run``."""
@@ -179,8 +188,10 @@ def bridge_to_autopilot(
     if ap.origin is not None:
         vehicle = GeoPoint(ap.origin[0] / 1e7, ap.origin[1] / 1e7, ap.origin[2] / 1e3)
     errors: dict[str, dict[str, float]] = {}
+    tracks: dict[str, list[tuple[float, float]]] = {}
     for kind in ("GPS_INPUT", "VISION_POSITION_ESTIMATE"):
         rows = []
+        track = tracks.setdefault(kind, [])
         for _, m in ap.timed(kind):
             usec = m.time_usec if kind == "GPS_INPUT" else m.usec
             t_mono = anchor[1] + usec / 1e6 - anchor[0]
@@ -192,6 +203,7 @@ def bridge_to_autopilot(
                 # ArduPilot's own NE -> lat/lon (its spherical offset), as the vehicle reads it.
                 lat, lon = ardupilot_offset(vehicle, m.x, m.y)
                 n, e = frame.to_local(lat, lon)
+            track.append((n, e))
             rn = float(np.interp(t_mono, r[:, 0], r[:, 1], left=np.nan, right=np.nan))
             re_ = float(np.interp(t_mono, r[:, 0], r[:, 2], left=np.nan, right=np.nan))
             if np.isfinite(rn):
@@ -220,4 +232,7 @@ def bridge_to_autopilot(
         else "the vehicle's",
         "errors": errors,
         "status": bridge.status(),
+        # (N, 2) north, east of what the autopilot received (GPS_INPUT, else the VPE), in the
+        # session's local frame: the demo's plot draws it (not written to bridge.json).
+        "track_ne": np.array(tracks["GPS_INPUT"] or tracks["VISION_POSITION_ESTIMATE"]),
     }

@@ -31,12 +31,22 @@ Handler = Callable[[argparse.Namespace], int]
 
 def _add_demo(sub: Any) -> None:
     sp = sub.add_parser(
-        "demo", help="simulate a session and run it through the drivers (the README's main job)"
+        "demo",
+        help="simulate a session and run it through the drivers (the README's main job)",
+        description="Simulate a 120 s dive as a recorded session, decode it through the "
+        "drivers and the clock, run it through the whole bridge (engine and MAVLink) into a "
+        "bench autopilot on 127.0.0.1, and plot the truth, the fixes and what the autopilot "
+        "received. Writes OUT/session, OUT/inspect.json, OUT/bridge.json and "
+        "OUT/trajectory.png.",
     )
     sp.add_argument(
         "--out", default="out/demo", help="where the demo session goes (default out/demo)"
     )
-    sp.add_argument("--quiet", action="store_true")
+    sp.add_argument(
+        "--quiet",
+        action="store_true",
+        help="only the errors against the reference and where the files went",
+    )
     sp.add_argument(
         "--estimator",
         default=None,

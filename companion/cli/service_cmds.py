@@ -13,7 +13,15 @@ from companion.service.signals import stop_on_signals
 
 
 def add_run(sub: Any) -> None:
-    sp = sub.add_parser("run", help="run the bridge service (sensors -> fusion -> MAVLink)")
+    sp = sub.add_parser(
+        "run",
+        help="run the bridge service (sensors -> fusion -> MAVLink)",
+        description="Run the bridge as a service: read every configured sensor on one clock, "
+        "fuse them with the configured online estimator and send the solution to the "
+        "autopilot over MAVLink, with a status file and, if configured, a live page. Runs "
+        "until SIGINT/SIGTERM. Exit status: 0 stopped on a signal; 2 a config or start-up "
+        "error (one line on stderr). systemd/README.md shows it under systemd.",
+    )
     sp.add_argument("--config", required=True, help="TOML config file")
     sp.add_argument(
         "--estimator",
@@ -39,7 +47,14 @@ def run_run(args: argparse.Namespace) -> int:
 
 
 def add_status(sub: Any) -> None:
-    sp = sub.add_parser("status", help="health of a running bridge (from its status file)")
+    sp = sub.add_parser(
+        "status",
+        help="health of a running bridge (from its status file)",
+        description="Read a running bridge's status file and say first whether the bridge is "
+        "live, then each source's, the engine's and MAVLink's health. Exit status: 0 live; 3 "
+        "stopped, its process gone or the file stale (older than --max-age); 2 no readable "
+        "status file.",
+    )
     sp.add_argument("--config", default=None, help="the service's config (to find its status file)")
     sp.add_argument("--file", default=None, help="the status file itself")
     sp.add_argument("--json", action="store_true")
@@ -58,6 +73,7 @@ def run_status(args: argparse.Namespace) -> int:
     is gone or the file is stale, 2 when there is no readable file."""
     import datetime as _dt
 
+    from companion.service.headline import headline
     from companion.service.liveness import assess, pid_exists
     from companion.service.run import read_status
 
@@ -85,6 +101,10 @@ def run_status(args: argparse.Namespace) -> int:
         print(json.dumps({**st, "liveness": live.state}, indent=2, sort_keys=True))
         return rc
     print(f"{live.line}  (updated {st.get('updated_utc', '?')})")
+    if live.running:  # the page's verdict: green only when the vehicle takes the positions
+        verdict = headline(st)
+        label = {"ok": "OK", "warn": "CHECK", "bad": "NOT OK"}[verdict.level.value]
+        print(f"  verdict  {label}: " + "; ".join(verdict.reasons or (verdict.reason,)))
     if not live.running:
         print(f"companion status: {path}: {live.line}", file=sys.stderr)
     transports = st.get("transports") or {}
@@ -97,6 +117,12 @@ def run_status(args: argparse.Namespace) -> int:
         tr = transports.get(name) or {}
         if tr.get("last_error") and (not tr.get("open", True) or src["state"] != "ok"):
             line += f"  last error: {tr['last_error']}"
+        q = tr.get("queue") or {}
+        if q.get("dropped_bytes"):  # a flood: what its queue dropped (oldest first)
+            line += (
+                f"  {'flooding, ' if q.get('state') == 'flooding' else ''}queue dropped "
+                f"{q['dropped_bytes'] / 1024:.0f} KiB ({q.get('floods', 0)} floods)"
+            )
         print(line)
     e = st.get("engine", {})
     which = ""

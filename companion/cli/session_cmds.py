@@ -16,6 +16,17 @@ from companion.service.signals import stop_on_signals
 
 #: ``companion record``'s exit status when the recording finished but something was lost.
 RECORD_LOST = 3
+#: ``companion replay --mavlink``'s exit status when the replay ran but no vehicle ever answered.
+REPLAY_NO_VEHICLE = 3
+REPLAY_DESCRIPTION = (
+    "Run a recorded session through the drivers and the clock (as fast as possible, or paced "
+    "with --realtime / --speed), optionally through the whole bridge into a MAVLink endpoint. "
+    "Exit status: 0 done; 2 an error (bad option, config or session: one line on stderr); 3 "
+    "with --mavlink, the replay ran but nothing was ever received from the other end (no "
+    "heartbeat, no TCP client): nothing listened, so nothing was delivered (the send errors, "
+    "e.g. 'connection refused' from a closed UDP port on this machine, are counted and "
+    "printed)."
+)
 
 
 def add_record(sub: Any) -> None:
@@ -24,7 +35,7 @@ def add_record(sub: Any) -> None:
         help="record every configured sensor into a session directory",
         description="Record every configured sensor into a session directory. Exit status: 0 "
         "nothing lost; 3 recorded, but something was lost (transport errors, inputs a backend "
-        "could not read, a source that never opened; listed on stdout); 2 an error ended or "
+        "could not read, a source that never opened or never delivered a record; listed on stdout); 2 an error ended or "
         "prevented the recording (bad config, a disk that refused the writes: one line on "
         "stderr, the session holds what was written before).",
     )
@@ -81,7 +92,11 @@ def run_record(args: argparse.Namespace) -> int:
 
 def add_inspect(sub: Any) -> None:
     sp = sub.add_parser(
-        "inspect", help="per source: frames, rejections by reason, rates, gaps, clock"
+        "inspect",
+        help="per source: frames, rejections by reason, rates, gaps, clock",
+        description="Decode a recorded session through the drivers and report, per source: "
+        "frames, rejections by reason, rates, gaps and the clock (host time against the "
+        "device's). Reads only; --json gives the same report as stable JSON.",
     )
     sp.add_argument("session")
     sp.add_argument("--json", action="store_true", help="stable machine-readable output")
@@ -100,11 +115,18 @@ def run_inspect(args: argparse.Namespace) -> int:
 
 
 def add_replay(sub: Any) -> None:
-    sp = sub.add_parser("replay", help="run a recorded session through the drivers and clock")
+    sp = sub.add_parser(
+        "replay",
+        help="run a recorded session through the drivers and clock",
+        description=REPLAY_DESCRIPTION,
+    )
     sp.add_argument("session")
     sp.add_argument("--realtime", action="store_true", help="pace at the recording's own speed")
     sp.add_argument(
-        "--speed", type=float, default=1.0, help="with --realtime: this many times faster"
+        "--speed",
+        type=float,
+        default=None,
+        help="pace at this many times the recording's speed (implies --realtime; 0.5: half)",
     )
     sp.add_argument("--dump", default=None, help="write every frame and rejection as JSON lines")
     sp.add_argument("--quiet", action="store_true", help="no per-source report")
@@ -174,7 +196,10 @@ def _track_outputs(args: argparse.Namespace, tlog_dir: str | None = None) -> Non
     estimates, fixes = replay_track(args.session, engine_cfg=engine)
     points = [*estimates, *fixes]
     if args.geojson:
-        write_geojson(args.geojson, points, name=Path(args.session).name)
+        from companion.session.format import SessionReader
+
+        clock = "utc" if SessionReader(args.session).utc_anchor is not None else "host"
+        write_geojson(args.geojson, points, name=Path(args.session).name, clock=clock)
     if args.csv:
         write_csv(args.csv, points)
     if args.mcap:
@@ -192,6 +217,7 @@ def run_replay(args: argparse.Namespace) -> int:
     # every output path: a mistake there is one line before any work, not after the whole
     # session was decoded.
     _replay_settings(args)
+    _pace(args)
     for option in ("dump", "mcap", "geojson", "csv"):
         prepare_file(getattr(args, option), f"--{option}")
     if args.mavlink:
@@ -228,10 +254,49 @@ def run_replay(args: argparse.Namespace) -> int:
     return 0
 
 
+def _pace(args: argparse.Namespace) -> None:
+    """``--speed X`` paces the replay, so it implies ``--realtime`` (it used to be ignored
+    without it); without ``--speed`` the pace is the recording's own. ConfigError for X <= 0."""
+    from drivers.errors import ConfigError
+
+    if args.speed is None:
+        args.speed = 1.0
+        return
+    if not args.speed > 0:
+        raise ConfigError(f"--speed {args.speed:g}: must be above 0 (0.5: half speed)")
+    args.realtime = True
+
+
+def _vehicle_lines(bridge: Any, url: str) -> tuple[list[str], int]:
+    """What the other end of ``--mavlink`` did: the link's send/receive errors, and whether it
+    ever sent anything (a heartbeat, a TCP client). Returns the lines to print and the exit
+    status (:data:`REPLAY_NO_VEHICLE` when nothing was ever received)."""
+    adapter = getattr(bridge, "adapter", None)
+    if adapter is None:
+        return [], 0
+    st = adapter.status()
+    lines = []
+    if st.link_errors:
+        lines.append(
+            f"link errors: {st.link_errors} (sends or reads the OS refused; on this machine a "
+            "UDP port nobody listens on answers 'connection refused')"
+        )
+    if not st.received:
+        lines.append(
+            f"companion replay: nothing was received from {url} (no heartbeat, no client): "
+            "no vehicle listened, so nothing was delivered"
+        )
+        return lines, REPLAY_NO_VEHICLE
+    return lines, 0
+
+
 def add_export(sub: Any) -> None:
     sp = sub.add_parser(
         "export",
         help="a session (a field log with its tlog and estimates) as an MCAP file for Foxglove",
+        description="Write a session (a recording, or a field log with its tlog and the "
+        "bridge's estimates) as one MCAP file for Foxglove: every source's frames, the fixes, "
+        "the estimates and the MAVLink traffic, each on its own channel.",
     )
     sp.add_argument("session")
     sp.add_argument("--mcap", required=True, metavar="FILE", help="the MCAP file to write")
@@ -338,7 +403,10 @@ def _replay_mavlink(args: argparse.Namespace) -> int:
     rec = m.get("recommended_params") or {}
     if rec:
         print("set " + ", ".join(f"{k} = {v}" for k, v in sorted(rec.items())))
-    return 0
+    lines, rc = _vehicle_lines(bridge, args.mavlink)
+    for line in lines:
+        print(line, file=sys.stderr if rc else sys.stdout)
+    return rc
 
 
 def _replay_model(args: argparse.Namespace) -> int:

@@ -38,6 +38,9 @@ def add_smooth(sub: Any) -> None:
 
 def run_smooth(args: argparse.Namespace) -> int:
     """``companion smooth``: smooth, write the files, print the summary."""
+    from drivers.errors import require_extra
+
+    require_extra("gtsam", "companion smooth")
     from companion.cli.outputs import prepare_dir
     from companion.research.smooth import format_summary, smooth_session
 

@@ -27,9 +27,15 @@ import time
 from collections import Counter
 from dataclasses import dataclass
 
-import gtsam
 import numpy as np
-from gtsam.symbol_shorthand import C, X
+
+from drivers.errors import MissingExtraError
+
+try:
+    import gtsam
+    from gtsam.symbol_shorthand import C, X
+except ImportError as e:  # the service installs without the [smoother] extra
+    raise MissingExtraError("the GTSAM post-mission smoother", "gtsam") from e
 
 from calib.blend import FixKind, FixReason, chi2_quantile_2dof
 from companion.fusion.delayed import nearest_step

@@ -50,9 +50,15 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import gtsam
 import numpy as np
-from gtsam.symbol_shorthand import C, X
+
+from drivers.errors import MissingExtraError
+
+try:
+    import gtsam
+    from gtsam.symbol_shorthand import C, X
+except ImportError as e:  # the service installs without the [smoother] extra
+    raise MissingExtraError("the GTSAM fixed-lag smoother", "gtsam") from e
 
 from calib.blend import FixGateSettings, FixKind, FixReason
 from calib.folds import Fold, kfold_trajectories

@@ -16,7 +16,7 @@ from typing import Any
 
 from calib.blend import FusionOptions, FusionParams
 from companion.fusion.protocol import ESTIMATORS, EstimatorFactory, OnlineEstimator
-from drivers.errors import ConfigError
+from drivers.errors import ConfigError, require_extra
 from models.base import PropagationModel
 
 
@@ -88,6 +88,7 @@ def make_factory(spec: EstimatorSpec) -> EstimatorFactory:
             )
 
         return ekf
+    require_extra("gtsam", 'estimator "fixed_lag"')
     from companion.fusion.fixed_lag import FixedLagEstimator
 
     sm = spec.smoother

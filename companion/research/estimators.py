@@ -197,6 +197,18 @@ def classical_estimators(
     ]
 
 
+#: The mean NEES (2-D, honest: 2) an estimator must show to be called the best: within a factor
+#: of 3 of honest either way. A lower RMSE with a covariance off by more than that is not an
+#: estimate a vehicle's EKF can weigh.
+SANE_NEES: tuple[float, float] = (2.0 / 3.0, 6.0)
+
+
+def sane_consistency(consistency: Mapping[str, Any]) -> bool:
+    """Whether a cell's consistency dict has a finite mean NEES inside :data:`SANE_NEES`."""
+    v = consistency.get("mean_nees")
+    return isinstance(v, int | float) and SANE_NEES[0] <= float(v) <= SANE_NEES[1]
+
+
 def compare(
     estimators: Sequence[Estimator],
     cells: Mapping[str, Sequence[Trajectory]],
@@ -209,7 +221,10 @@ def compare(
     consistency}}}, "online": [...], "output_scales": {...}, "best_online": name,
     "best_cell": cell}`` and every run by ``(estimator, trajectory)``. ``bound_ratio`` is the
     row's RMSE over :data:`BOUND`'s in that cell (absent without a bound row). The best online
-    estimator is the one with the lowest RMSE in the cell ``"all"`` (else the first cell).
+    estimator is the one with the lowest RMSE in the cell ``"all"`` (else the first cell) among
+    those whose mean NEES there is sane (:func:`sane_consistency`; ``best_rule``
+    ``"rmse_with_sane_nees"``); when none is, the lowest RMSE alone (``"rmse_only"``).
+    ``best_by_rmse`` is the lowest RMSE whatever its consistency.
     """
     runs: dict[tuple[str, str], tuple[FloatArray, FloatArray]] = {}
     rows: dict[str, dict[str, Any]] = {}
@@ -240,12 +255,17 @@ def compare(
     key = "all" if "all" in cells else next(iter(cells))
     # The service row is another code path of one of the others, not a contender of its own.
     contenders = [n for n in online if n != SERVICE]
-    best = min(contenders, key=lambda n: rows[n][key]["rmse_m"]) if contenders else None
+    by_rmse = min(contenders, key=lambda n: rows[n][key]["rmse_m"]) if contenders else None
+    sane = [n for n in contenders if sane_consistency(rows[n][key]["consistency"])]
+    best = min(sane, key=lambda n: rows[n][key]["rmse_m"]) if sane else by_rmse
     table = {
         "rows": rows,
         "online": online,
         "output_scales": {e.name: e.output_scale for e in estimators},
         "best_online": best,
+        "best_rule": "rmse_with_sane_nees" if sane else "rmse_only",
+        "best_by_rmse": by_rmse,
         "best_cell": key,
+        "sane_nees": list(SANE_NEES),
     }
     return table, runs

@@ -60,7 +60,7 @@ from companion.research.pipeline import (
     warm_tables,
 )
 from companion.research.settings import EvalConfig, TrainSettings
-from drivers.errors import ConfigError
+from drivers.errors import ConfigError, require_extra
 from models.base import FloatArray, Prediction, PropagationModel, feature_names
 from models.dead_reckoning import DeadReckoning
 from models.trajectory import Trajectory
@@ -68,7 +68,7 @@ from models.trajectory import Trajectory
 REPORT_FORMAT = "companion-evaluation"
 REPORT_VERSION = 1
 
-#: The paper's numbers (shared/method.md), RMSE m / R^2 per scenario, times in ms.
+#: The paper's numbers (docs/method.md), RMSE m / R^2 per scenario, times in ms.
 PAPER: dict[str, Any] = {
     "table3": {
         "dnn": {"s1": (8.24, 0.859), "s2": (7.20, 0.983)},
@@ -753,8 +753,9 @@ def _test_stage(run: _Run, ts: _TestSets) -> tuple[dict[str, Any], Positions]:
         ("dead_reckoning", False),
         ("bsmslnn", False),
         ("bsmslnn_residual", False),
-        ("bsmslnn_depth", True),
     ]
+    if "bsmslnn_depth" in run.models:
+        rows.append(("bsmslnn_depth", True))
     if "bsmslnn_multi" in run.models:
         rows.append(("bsmslnn_multi", False))
     if "bsmslnn_residual_depth" in run.models:
@@ -796,13 +797,28 @@ def _drift_table(
 
     Per model and scenario: the RMS over the test trajectories long enough, of the horizontal
     error at the first step at or after each horizon (and how many trajectories reached it).
+    Horizons no test trajectory reaches are left out; when none is reached (a short data set
+    such as ``--small``), the one horizon is the shortest test trajectory's length in whole
+    seconds, and ``horizons_note`` says so.
     """
-    out: dict[str, Any] = {"horizons_s": list(DRIFT_HORIZONS_S)}
+    trajs = [t for sc in ts.scenarios for t in ts.by_scenario[sc]]
+    longest = max((float(t.t_s[-1]) for t in trajs if t.n_steps), default=0.0)
+    horizons = [h for h in DRIFT_HORIZONS_S if h <= longest + 1e-9]
+    note = None
+    if not horizons and trajs:
+        shortest = min(float(t.t_s[-1]) for t in trajs if t.n_steps)
+        if shortest >= 1.0:
+            horizons = [float(math.floor(shortest))]
+            note = (
+                f"no test trajectory reaches {DRIFT_HORIZONS_S[0]:g} s (the longest lasts "
+                f"{longest:.0f} s): the horizon is the shortest one's length"
+            )
+    out: dict[str, Any] = {"horizons_s": horizons, "horizons_note": note}
     for label in COMPARED:
         per: dict[str, Any] = {}
         for sc in ts.scenarios:
             cells: dict[str, Any] = {}
-            for h in DRIFT_HORIZONS_S:
+            for h in horizons:
                 errs = []
                 for t in ts.by_scenario[sc]:
                     idx = int(np.searchsorted(t.t_s, h - 1e-9))
@@ -967,9 +983,11 @@ def run_evaluation(
     ``work_dir`` (default ``REPORT/models``) receives the trained model files. ``on_note``
     receives the one line that says K or the protocol was adapted to the data set (default:
     logged as a warning; :func:`adapt_to_data`). Raises
-    ConfigError on a bad data set or settings, EstimatorError if a step fails or the split
-    leaked.
+    ConfigError on a bad data set or settings (MissingExtraError without torch or gtsam: the
+    ``research`` and ``smoother`` extras), EstimatorError if a step fails or the split leaked.
     """
+    require_extra("torch", "companion evaluate (its DNN and LSTM)")
+    require_extra("gtsam", "companion evaluate (its GTSAM rows)")
     cfg = config if config is not None else EvalConfig()
     started = time.perf_counter()
     started_utc = dt.datetime.now(dt.UTC).strftime("%Y-%m-%dT%H:%M:%SZ")
@@ -992,7 +1010,12 @@ def run_evaluation(
             f"{len(entries)} trajectories, {len(test_names)} of them test, none with purpose "
             "model_comparison): simulate one with companion simulate --preset paper"
         )
-    sets = {"comparison": tuple(comp_train), "multi_depth": tuple(multi_train)}
+    # The multi-depth models exist for the depth study (Table 7): without its test
+    # trajectories nothing would score them, so they are not trained (the report says so).
+    depth_study = bool(depth_test)
+    sets = {"comparison": tuple(comp_train)}
+    if depth_study:
+        sets["multi_depth"] = tuple(multi_train)
     cfg, note = adapt_to_data(cfg, sets)
     if note is not None:
         (on_note or _log_note)(note)
@@ -1001,7 +1024,12 @@ def run_evaluation(
         work=work,
         prog=_Progress(cfg.progress),
         audit=Audit(),
-        labels=[lbl for lbl in MODEL_LABELS if cfg.depth_control or lbl != "bsmslnn_multi"],
+        labels=[
+            lbl
+            for lbl in MODEL_LABELS
+            if (cfg.depth_control or lbl != "bsmslnn_multi")
+            and (depth_study or MODEL_LABELS[lbl][2] != "multi_depth")
+        ],
         sets=sets,
     )
 
@@ -1022,8 +1050,8 @@ def run_evaluation(
     t0 = time.perf_counter()
     run.tables = {
         "comparison": load_tables(comp_train, depth_aware=False),
-        "multi_depth": load_tables(multi_train, depth_aware=False),
-        "multi_depth_aware": load_tables(multi_train, depth_aware=True),
+        "multi_depth": load_tables(multi_train, depth_aware=False) if depth_study else [],
+        "multi_depth_aware": load_tables(multi_train, depth_aware=True) if depth_study else [],
     }
     gap = _calibration_stage(run)
     stage("calibration", t0)
@@ -1062,9 +1090,12 @@ def run_evaluation(
             "small": manifest.get("small"),
             "base_seed": manifest.get("base_seed"),
             "simulator_version": manifest.get("simulator_version"),
+            "simulated": manifest.get("simulator_version") is not None,
+            "train_comparison_depths_m": sorted({round(e.depth_m, 1) for e in comp_train}),
+            "depth_study": depth_study,
             "trajectories": len(entries),
             "train_comparison": [e.session for e in comp_train],
-            "train_multi_depth": [e.session for e in multi_train],
+            "train_multi_depth": [e.session for e in multi_train] if depth_study else [],
             "test_comparison": [e.session for e in comp_test],
             "test_depth_study": [e.session for e in depth_test],
             "rows_train_comparison": sum(t.n_steps for t in run.tables["comparison"]),

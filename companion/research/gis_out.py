@@ -51,7 +51,9 @@ def write_test_tracks(
                     lat, lon = local.to_geodetic(float(ne[j, 0]), float(ne[j, 1]))
                     sd = float(np.sqrt(var[j])) if np.isfinite(var[j]) else None
                     points.append(GeoPointRecord("fix", kind, float(t[j]), lat, lon, sd))
-            write_geojson(out_dir / f"{traj.name}.geojson", points, name=traj.name)
+            write_geojson(
+                out_dir / f"{traj.name}.geojson", points, name=traj.name, clock="trajectory"
+            )
             write_csv(out_dir / f"{traj.name}.csv", points)
             written += [f"gis/{traj.name}.geojson", f"gis/{traj.name}.csv"]
     return written

@@ -90,6 +90,123 @@ def comparison_depths(result: dict[str, Any]) -> str:
     return " / ".join(depths) or "?"
 
 
+def training_depths(result: dict[str, Any]) -> str:
+    """The depth(s) the model-comparison models were trained at, as text (``"0.3 m"``; reports
+    written before the data set recorded them: the comparison cells' depths)."""
+    depths = result.get("dataset", {}).get("train_comparison_depths_m")
+    if not depths:
+        return comparison_depths(result)
+    lo, hi = min(depths), max(depths)
+    return f"{lo:.1f} m" if lo == hi else f"{lo:.1f}-{hi:.1f} m"
+
+
+def stop_reason(info: dict[str, Any], train: dict[str, Any]) -> str:
+    """Why a BSsMSLNN fit stopped, from its training info: ``converged`` (relative ELBO change
+    under tol), ``selected on held-out rows at iteration N`` (the residual form keeps its best
+    held-out iteration), ``iteration cap`` (it ran ``bsmslnn_max_iter``), else ``stopped``."""
+    if info.get("converged"):
+        return "converged"
+    sel = info.get("selected_iteration")
+    if sel is not None:
+        return f"best held-out score at iteration {sel}"
+    cap = train.get("bsmslnn_max_iter")
+    if cap is not None and info.get("iterations") is not None and info["iterations"] >= cap:
+        return "iteration cap"
+    return "stopped before the cap, not converged"
+
+
+def data_origin_text(d: dict[str, Any]) -> str:
+    """The report's first line on where its data came from (simulated or recorded)."""
+    if d.get("simulated", d.get("simulator_version") is not None):
+        return (
+            "Simulated data (`companion simulate`), so the numbers below are ours, not the "
+            "paper's; compare orderings and ratios, not values."
+        )
+    return (
+        "Recorded data (a data set without a simulator version in its manifest): the "
+        "reference is the data set's own, and the paper's numbers stand beside ours for "
+        "orderings and ratios, not values."
+    )
+
+
+def summary_lines(result: dict[str, Any]) -> list[str]:
+    """The report's opening summary: which engine to run and the headline numbers."""
+    from companion.research.evaluate import SERVICE_TWINS
+    from companion.research.report_estimators import estimator_name
+
+    # The study rows that ``companion run`` can run -> its ``engine.estimator`` value.
+    runnable_rows = {row: name for name, row in SERVICE_TWINS.items()}
+    t = result["tables"]
+    est = t.get("estimators")
+    out: list[str] = ["## Summary", ""]
+    w = out.append
+    if est and est.get("best_online"):
+        rows, cell = est["rows"], est.get("best_cell", "all")
+
+        def line(name: str) -> str:
+            r = rows[name][cell]
+            k = r.get("consistency", {})
+            nees = k.get("mean_nees")
+            return (
+                f"RMSE {r['rmse_m']:.2f} m"
+                + (f" (x{r['bound_ratio']:.2f} the bound)" if "bound_ratio" in r else "")
+                + (f", mean NEES {nees:.2f} (honest: 2)" if nees is not None else "")
+            )
+
+        runnable = [n for n in runnable_rows if n in rows and n in est["online"]]
+        lo, hi = est.get("sane_nees", (2.0 / 3.0, 6.0))
+        sane = [
+            n
+            for n in runnable
+            if lo <= (rows[n][cell].get("consistency", {}).get("mean_nees") or -1.0) <= hi
+        ]
+        pick = min(sane or runnable, key=lambda n: rows[n][cell]["rmse_m"]) if runnable else None
+        if pick is not None:
+            w(
+                f'- **Engine to run**: `estimator = "{runnable_rows[pick]}"` in `[engine]` '
+                f"({estimator_name(pick, NAMES)}): {line(pick)} in `{cell}`"
+                + ("" if sane else "; no runnable estimator has a sane NEES here")
+                + "."
+            )
+        best = est["best_online"]
+        if best != pick:
+            w(
+                f"- Best online row of the study: {estimator_name(best, NAMES)}, {line(best)} "
+                "(not an estimator `companion run` carries as such)."
+            )
+        if "raw_usbl" in rows:
+            w(f"- Raw USBL forwarding (what existing bridges do): {line('raw_usbl')}.")
+        if "smoother" in rows:
+            w(
+                f"- The bound (post-mission batch smoother, offline): RMSE "
+                f"{rows['smoother'][cell]['rmse_m']:.2f} m."
+            )
+    t3 = t.get("table3", {})
+    learned = [(m, _rm(t3[m].get("all"))) for m in (*LEARNED, *RESIDUAL) if m in t3]
+    if learned and "dead_reckoning" in t3:
+        m, v = min(learned, key=lambda p: p[1] if math.isfinite(p[1]) else math.inf)
+        w(
+            f"- Propagation alone (alpha = 1, pooled): best learned model {NAMES[m]} "
+            f"{v:.2f} m against dead reckoning {_rm(t3['dead_reckoning'].get('all')):.2f} m."
+        )
+    o = result.get("orderings", [])
+    if o:
+        w(
+            f"- The paper's orderings: {sum(1 for x in o if x['ours'])} of {len(o)} reproduced "
+            "on this data set."
+        )
+    d = result.get("dataset", {})
+    w(
+        f"- Data: {d.get('trajectories')} trajectories"
+        + (", simulated" if d.get("simulated", True) else ", recorded")
+        + (" (the small preset: numbers are a smoke test, not a result)" if d.get("small") else "")
+        + ("" if d.get("depth_study", True) else "; no depth study (Tables 6 and 7 cut short)")
+        + "."
+    )
+    w("")
+    return out
+
+
 def orderings(result: dict[str, Any]) -> list[dict[str, Any]]:
     """The paper's qualitative claims (its orderings), each checked on our numbers.
 
@@ -148,6 +265,7 @@ def orderings(result: dict[str, Any]) -> list[dict[str, Any]]:
     t6 = t["table6"]["bsmslnn"]
     t7 = t["table7"].get("bsmslnn_depth", {})
     comp = comparison_cells(result)
+    trained = training_depths(result)
     cells = [k for k in result["depth_cells"] if k not in comp.values()]
     for mode, what in (("alpha1", "alpha = 1"), ("corrected", "with correction")):
         for k in cells:
@@ -158,7 +276,8 @@ def orderings(result: dict[str, Any]) -> list[dict[str, Any]]:
             out.append(
                 _claim(
                     f"t6_degrades_{mode}_{k}",
-                    f"Table 6 {k} ({what}): the {at} model is worse here than at {at}",
+                    f"Table 6 {k} ({what}): the model trained at {trained} is worse here "
+                    f"than at {at}",
                     v6 > ref,
                     f"{v6:.2f} m vs {ref:.2f} m at {at}",
                 )
@@ -339,9 +458,7 @@ def _depth_plot(path: Path, result: dict[str, Any]) -> str:
     for i, (label, row) in enumerate(rows):
         vals = [_rm(row.get(c, {}).get("corrected")) for c in cells]
         name = (
-            f"BSsMSLNN trained at {comparison_depths(result)}"
-            if label == "bsmslnn"
-            else NAMES[label]
+            f"BSsMSLNN trained at {training_depths(result)}" if label == "bsmslnn" else NAMES[label]
         )
         ax.bar(x + i * width, vals, width, label=name)
     ax.set_xticks(x + width * (len(rows) - 1) / 2)
@@ -443,10 +560,10 @@ def write_markdown(report: Path, result: dict[str, Any]) -> Path:
         f"# Evaluation report: {d.get('preset') or 'custom'} data set{' (small)' if d.get('small') else ''}"
     )
     w("")
-    w(
-        "Simulated data (`companion simulate`), so the numbers below are ours, not the paper's; "
-        "compare orderings and ratios, not values."
-    )
+    w(data_origin_text(d))
+    w("")
+    lines += summary_lines(result)
+    w("## Run")
     w("")
     w(f"- Date (UTC): {result['created_utc']}")
     w(
@@ -561,8 +678,10 @@ def write_markdown(report: Path, result: dict[str, Any]) -> Path:
         w("| " + " | ".join(row) + " |")
     w("")
     w(
-        "x bound: the row's RMSE over the post-mission smoother's in the same cell (1 is the "
-        "best any estimator of these inputs reached). The paper's SVIn2 numbers stand beside "
+        "x bound: the row's RMSE over the post-mission smoother's in the same cell (x1.00 is "
+        "the bound itself; below 1, an online estimator did better than the bound in that cell, "
+        "which says the bound's noise model limits it, not that the data allow less). The "
+        "paper's SVIn2 numbers stand beside "
         "our optimisation row: SVIn2 needs a stereo camera and sonar imagery, which this "
         "vehicle class (and our simulator) does not have, so it cannot run; the GTSAM fixed-lag "
         "smoother is the optimisation-based estimator over the sensors we have. beta only "
@@ -600,9 +719,16 @@ def write_markdown(report: Path, result: dict[str, Any]) -> Path:
     )
     cells = result["depth_cells"]
     w("")
-    at = comparison_depths(result)
+    at = training_depths(result)
     w(f"## Table 6: BSsMSLNN trained at {at}, tested at other depths, RMSE m / R^2")
     w("")
+    if not d.get("depth_study", True):
+        w(
+            "This data set has no depth-study test trajectories, so Tables 6 and 7 hold only the "
+            "model-comparison cells, and the multi-depth models of Table 7 were not trained "
+            "(nothing would have scored them)."
+        )
+        w("")
     w("| model | fusion | " + " | ".join(cells) + " |")
     w("|---|---|" + "---|" * len(cells))
     for key in ("bsmslnn", "bsmslnn_residual", "dead_reckoning"):
@@ -636,8 +762,12 @@ def write_markdown(report: Path, result: dict[str, Any]) -> Path:
     w("")
     w("## Table 7: depth as input and multi-depth training, RMSE m / R^2")
     w("")
-    w("| model | fusion | " + " | ".join(cells) + " |")
-    w("|---|---|" + "---|" * len(cells))
+    if not t["table7"]:
+        w("No rows: the multi-depth models were not trained (no depth-study trajectories).")
+        w("")
+    else:
+        w("| model | fusion | " + " | ".join(cells) + " |")
+        w("|---|---|" + "---|" * len(cells))
     for k in ("bsmslnn_depth", "bsmslnn_multi", "bsmslnn_residual_depth"):
         if k not in t["table7"]:
             continue
@@ -660,6 +790,12 @@ def write_markdown(report: Path, result: dict[str, Any]) -> Path:
         hz = drift["horizons_s"]
         w("## Drift: error after pure propagation (alpha = 1), RMS over test trajectories, m")
         w("")
+        if drift.get("horizons_note"):
+            w(f"Horizons: {drift['horizons_note']}.")
+            w("")
+        if not hz:
+            w("No test trajectory lasts a second: there is no drift to read.")
+            w("")
         w("| model | " + " | ".join(f"{sc} {h:g} s" for sc in scen for h in hz) + " |")
         w("|---|" + "---|" * (len(scen) * len(hz)))
         for mdl in ("dead_reckoning", "dnn", "lstm", "bsmslnn", *RESIDUAL):
@@ -762,10 +898,8 @@ def write_markdown(report: Path, result: dict[str, Any]) -> Path:
                 ", early stop" if info["stopped_early"] else ", epoch cap"
             )
         else:
-            stop = (
-                f"{info.get('iterations')} iterations, "
-                + ("converged" if info.get("converged") else "iteration cap")
-                + f", {info.get('experts')} experts"
+            stop = f"{info.get('iterations')} iterations, {stop_reason(info, tr)}, " + (
+                f"{info.get('experts')} experts"
             )
         g = result["generalisation"].get(mdl, {})
         w(

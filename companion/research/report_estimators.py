@@ -1,5 +1,6 @@
-"""The report's estimator sections: every estimator beside the bound, consistency, the checks of
-the estimators issue, and the error-over-time figure with the 3-sigma band.
+"""The report's estimator sections: every estimator beside the bound, consistency, the
+acceptance checks of the online estimators, and the error-over-time figure with the 3-sigma
+band.
 
 Reads the ``estimators`` table of :func:`companion.research.estimators.compare` in a report's
 ``tables``; reports written before it existed give no section (empty lists).
@@ -28,10 +29,53 @@ ESTIMATOR_NAMES: dict[str, str] = {
 }
 #: Shares beyond 1, 2, 3 sigma of an honest 2-D Gaussian.
 HONEST_BEYOND = (math.exp(-0.5), math.exp(-2.0), math.exp(-4.5))
-#: The estimators issue's acceptance levels.
+#: Acceptance levels of an online estimator (bound ratio, gain over raw USBL, 3-sigma tail).
 BOUND_RATIO_MAX = 1.25
 RAW_USBL_FACTOR_MIN = 5.0
 BEYOND_3_SIGMA_MAX = 0.015
+
+
+def _comparison_text(result: Mapping[str, Any]) -> str:
+    """``"model-comparison test cells, 0.3 m"``: the cells' depths as the data set has them."""
+    from companion.research.report import comparison_depths
+
+    return f"model-comparison test cells, {comparison_depths(dict(result))}"
+
+
+def _pooled_text(result: Mapping[str, Any]) -> str:
+    """What the cell ``all`` pools, in words that follow the data set."""
+    from companion.research.report import comparison_depths
+
+    n = len(result.get("scenarios", []))
+    which = "both" if n == 2 else ("the one" if n == 1 else f"all {n}")
+    plural = "" if n == 1 else "s"
+    return (
+        f"{which} model-comparison scenario cell{plural} ({comparison_depths(dict(result))}) pooled"
+    )
+
+
+def _best_mark(est: Mapping[str, Any]) -> str:
+    """The mark beside the best online estimator: by RMSE among the sane ones, or RMSE only."""
+    if est.get("best_rule") == "rmse_only":
+        return " **(best by RMSE only: no estimator's NEES is sane)**"
+    return " **(best)**"
+
+
+def _best_text(est: Mapping[str, Any]) -> str:
+    """How **(best)** was chosen, and which lower-RMSE row it passed over (if any)."""
+    lo, hi = est.get("sane_nees", (2.0 / 3.0, 6.0))
+    cell = est.get("best_cell", "all")
+    text = (
+        f"**(best)**: the lowest RMSE in `{cell}` among the estimators whose mean NEES there "
+        f"lies in [{lo:.2g}, {hi:.2g}] (within 3x of honest)"
+    )
+    if est.get("best_rule") == "rmse_only":
+        return text + "; none does, so the mark goes to the lowest RMSE alone."
+    by_rmse = est.get("best_by_rmse")
+    if by_rmse and by_rmse != est.get("best_online"):
+        nees = est["rows"][by_rmse][cell]["consistency"].get("mean_nees", math.nan)
+        text += f"; `{by_rmse}` has a lower RMSE but a mean NEES of {nees:.2f}"
+    return text + "."
 
 
 def estimator_name(row: str, names: Mapping[str, str]) -> str:
@@ -68,8 +112,8 @@ def _cells(result: Mapping[str, Any]) -> list[str]:
 
 
 def checks(result: Mapping[str, Any]) -> list[dict[str, Any]]:
-    """The estimators issue's acceptance, measured: one entry per check with ``ok`` and the
-    numbers (empty without an estimator table)."""
+    """The online estimators' acceptance checks, measured: one entry per check with ``ok`` and
+    the numbers (empty without an estimator table)."""
     est = result.get("tables", {}).get("estimators")
     if not est:
         return []
@@ -118,7 +162,7 @@ def checks(result: Mapping[str, Any]) -> list[dict[str, Any]]:
         out.append(
             {
                 "check": f"best online estimator: <= {BEYOND_3_SIGMA_MAX:.1%} of outputs beyond "
-                "3 sigma (0.3 m test cells)",
+                f"3 sigma ({_comparison_text(result)})",
                 "ok": ok3,
                 "detail": ", ".join(
                     f"{c} {k.get('beyond_3_sigma', math.nan):.2%}" for c, k in cons
@@ -166,7 +210,7 @@ def markdown(result: Mapping[str, Any], names: Mapping[str, str]) -> list[str]:
             "objective is tighter)"
         )
         + ". Where an online estimator beats the bound (x < 1), the bound's noise model is "
-        "what limits it, not the data. `all`: both 0.3 m scenario cells pooled."
+        f"what limits it, not the data. `all`: {_pooled_text(result)}."
     )
     w("")
     w("| estimator | online | " + " | ".join(cells) + " |")
@@ -209,7 +253,7 @@ def markdown(result: Mapping[str, Any], names: Mapping[str, str]) -> list[str]:
     )
     w("")
     best = est.get("best_online")
-    w("## Consistency of what each online estimator reports (0.3 m test cells)")
+    w(f"## Consistency of what each online estimator reports ({_comparison_text(result)})")
     w("")
     w(
         "Mean NEES of the 2-D position error against the reported covariance (2 for an honest "
@@ -219,7 +263,8 @@ def markdown(result: Mapping[str, Any], names: Mapping[str, str]) -> list[str]:
         + "). Covariance scale: the factor fitted on training trajectories (held-out folds for "
         "the fusion engine) so that the mean NEES there is 2; none for raw USBL forwarding "
         "(the fixes' own sigma, as such a bridge reports it). Errors are correlated in time, "
-        "so the band is narrower than the spread over dives: outside it is a hint, not proof."
+        "so the band is narrower than the spread over dives: outside it is a hint, not proof. "
+        + _best_text(est)
     )
     w("")
     scen = [*result["scenarios"], "all"]
@@ -232,7 +277,7 @@ def markdown(result: Mapping[str, Any], names: Mapping[str, str]) -> list[str]:
     for name in est["online"]:
         sc = est["output_scales"].get(name)
         parts = [
-            estimator_name(name, names) + (" **(best)**" if name == best else ""),
+            estimator_name(name, names) + (_best_mark(est) if name == best else ""),
             "" if sc is None else f"{sc:.3g}",
         ]
         for c in scen:
@@ -249,7 +294,7 @@ def markdown(result: Mapping[str, Any], names: Mapping[str, str]) -> list[str]:
     w("")
     ch = checks(result)
     if ch:
-        w("## The estimators issue's acceptance, measured")
+        w("## The online estimators' acceptance, measured")
         w("")
         w("| check | holds | numbers |")
         w("|---|---|---|")

@@ -14,9 +14,11 @@ written to ``OUT``:
   ``dvl_scale``, ``heading_offset_deg``;
 * ``fixes.csv``: every USBL/sonar fix with its verdict (used / rejected / too_old ...) and
   its whitened squared residual ``d2``;
-* ``smoothed.geojson``: the track as a LineString, every epoch as a Point with the CSV's
-  properties, every fix as a Point with its verdict (omitted when the session has no geodetic
-  origin);
+* ``smoothed.geojson``: the schema of ``replay --geojson`` (:mod:`companion.session.gis`):
+  the track as a LineString, every epoch as an ``estimate`` Point of source ``smoothed`` with
+  the CSV's columns as extra properties, every fix as a ``fix`` Point of its sensor with its
+  verdict; ``t_s`` in UTC Unix seconds when the session has its UTC anchor (omitted when the
+  session has no geodetic origin);
 * ``smoothed.png``: track, reference, fixes (used and rejected) with 2-sigma ellipses, and
   the error against the reference over time with its 2-sigma band (or the 2-sigma figure alone);
 * ``summary.json``: counts, rounds, timing, and when the session has an RTK reference the
@@ -159,12 +161,18 @@ def _fix_rows(t_state: FloatArray, t_row: FloatArray, run: BatchRun) -> list[dic
 def _write_geojson(
     path: Path,
     name: str,
-    lat: FloatArray,
-    lon: FloatArray,
     epochs: list[dict[str, Any]],
     fixes: list[dict[str, Any]],
     fix_ll: list[tuple[float, float]],
+    utc_anchor: tuple[float, float] | None,
 ) -> None:
+    """``smoothed.geojson`` in the one GeoJSON schema (:mod:`companion.session.gis`, the same
+    as ``replay --geojson``): epochs are ``estimate`` points of source ``smoothed``, fixes are
+    ``fix`` points named by their sensor; ``t_s`` the time of validity in UTC Unix seconds
+    when the session has its UTC anchor, else on its host clock; the CSVs' columns follow as
+    extra properties."""
+    from companion.session.gis import GeoPointRecord, write_geojson
+
     def num(v: str) -> float | str | None:
         if v == "":
             return None
@@ -173,43 +181,41 @@ def _write_geojson(
         except ValueError:
             return v
 
-    features: list[dict[str, Any]] = [
-        {
-            "type": "Feature",
-            "geometry": {
-                "type": "LineString",
-                "coordinates": [
-                    [round(float(a), 9), round(float(b), 9)] for a, b in zip(lon, lat, strict=True)
-                ],
-            },
-            "properties": {"kind": "track", "source": "smoothed", "name": name, "points": len(lat)},
-        }
-    ]
-    for i, row in enumerate(epochs):
-        features.append(
-            {
-                "type": "Feature",
-                "geometry": {
-                    "type": "Point",
-                    "coordinates": [round(float(lon[i]), 9), round(float(lat[i]), 9)],
-                },
-                "properties": {"kind": "epoch", **{k: num(str(v)) for k, v in row.items()}},
-            }
-        )
+    def clock(t: float) -> float:
+        return t if utc_anchor is None else utc_anchor[0] + (t - utc_anchor[1])
+
+    points: list[GeoPointRecord] = []
+    for row in epochs:
+        lat, lon = num(row["latitude_deg"]), num(row["longitude_deg"])
+        if not isinstance(lat, float) or not isinstance(lon, float):
+            continue
+        nn, ee = float(row["cov_nn_m2"]), float(row["cov_ee_m2"])
+        extra = tuple((k, num(str(v))) for k, v in row.items() if k not in _GEO_CORE)
+        t = float(row["t_valid_s"])
+        sigma = math.sqrt(max(nn, ee, 0.0))
+        points.append(GeoPointRecord("estimate", "smoothed", clock(t), lat, lon, sigma, extra))
     for row, (la, lo) in zip(fixes, fix_ll, strict=True):
         if not (math.isfinite(la) and math.isfinite(lo)):
             continue
-        props: dict[str, Any] = {"kind": "fix", "sensor": row["kind"], "status": row["status"]}
-        props |= {k: num(str(v)) for k, v in row.items() if k not in ("kind", "status")}
-        features.append(
-            {
-                "type": "Feature",
-                "geometry": {"type": "Point", "coordinates": [round(lo, 9), round(la, 9)]},
-                "properties": props,
-            }
+        t_text = row["t_valid_s"] or row["t_arrival_s"]
+        var = float(row["var_m2"])
+        extra = tuple((k, num(str(v))) for k, v in row.items() if k not in ("kind", "t_valid_s"))
+        points.append(
+            GeoPointRecord(
+                "fix",
+                str(row["kind"]),
+                clock(float(t_text)),
+                la,
+                lo,
+                math.sqrt(var) if math.isfinite(var) and var >= 0 else None,
+                extra,
+            )
         )
-    doc = {"type": "FeatureCollection", "name": name, "features": features}
-    path.write_text(json.dumps(doc, separators=(",", ":")) + "\n", encoding="utf-8")
+    write_geojson(path, points, name=name, clock="host" if utc_anchor is None else "utc")
+
+
+#: The epoch columns the GeoJSON schema carries itself (position, time, sigma).
+_GEO_CORE = ("t_valid_s", "latitude_deg", "longitude_deg")
 
 
 def _ellipse(cov: FloatArray, k: float, n: int = 40) -> FloatArray:
@@ -363,7 +369,10 @@ def smooth_session(
     _write_csv(out / "fixes.csv", fixes, FIX_COLUMNS)
     files["fixes_csv"] = str(out / "fixes.csv")
     if origin is not None:
-        _write_geojson(out / "smoothed.geojson", sdir.name, lat, lon, epochs, fixes, fix_ll)
+        from companion.session.format import SessionReader
+
+        anchor = SessionReader(sdir).utc_anchor
+        _write_geojson(out / "smoothed.geojson", sdir.name, epochs, fixes, fix_ll, anchor)
         files["geojson"] = str(out / "smoothed.geojson")
     if plot:
         _plot(

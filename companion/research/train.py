@@ -26,7 +26,7 @@ from companion.research.pipeline import (
     train_final,
 )
 from companion.research.settings import TrainSettings
-from drivers.errors import ConfigError
+from drivers.errors import ConfigError, require_extra
 
 TRAINING_FORMAT = "companion-training"
 TRAINING_VERSION = 1
@@ -114,7 +114,10 @@ def train_to_file(
     form: str = "paper",
 ) -> TrainOutcome:
     """``companion train``: fit on the data set's training trajectories, write the model file
-    and its training record. Raises ConfigError for a data set that cannot make the folds."""
+    and its training record. Raises ConfigError for a data set that cannot make the folds,
+    MissingExtraError for a DNN or LSTM without torch (the ``research`` extra)."""
+    if kind in ("dnn", "lstm"):
+        require_extra("torch", f"companion train --model {kind}")
     _, entries = read_dataset(data)
     chosen = default_training_entries(entries, depth_aware, depths)
     if len(chosen) < settings.folds:

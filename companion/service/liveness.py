@@ -16,7 +16,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any, Literal
 
-State = Literal["running", "stopped", "stale", "gone"]
+State = Literal["running", "starting", "stopped", "stale", "gone"]
 
 #: Ages below this are never stale (a status writer under load may lag a few intervals).
 MIN_STALE_S = 5.0
@@ -24,8 +24,9 @@ MIN_STALE_S = 5.0
 
 @dataclass(frozen=True, slots=True)
 class Liveness:
-    """``state``: running / stopped (a clean stop wrote it) / stale (not rewritten for
-    ``age_s``) / gone (its process no longer exists); ``line``: one sentence for people."""
+    """``state``: running / starting (no snapshot yet) / stopped (a clean stop wrote it) /
+    stale (not rewritten for ``age_s``) / gone (its process no longer exists, e.g. a start
+    that failed); ``line``: one sentence for people."""
 
     state: State
     age_s: float | None
@@ -82,6 +83,8 @@ def assess(
             "gone", age, f"its process (pid {status.get('pid')}) is gone; last status {when}"
         )
     limit = stale_after_s(status, max_age_s)
+    if status.get("starting") and alive is not False and (age is None or age <= 60.0):
+        return Liveness("starting", age, "starting: no snapshot yet (sources opening)")
     if age is None:
         return Liveness("stale", None, "the status file has no time: cannot tell if it is live")
     if age > limit:

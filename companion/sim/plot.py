@@ -59,8 +59,17 @@ def _errors(fixes: list[Any], truth: dict[str, FloatArray]) -> tuple[FloatArray,
     return f[:, 0] - truth["t_host_s"][0], np.hypot(f[:, 1] - n, f[:, 2] - e)
 
 
-def plot_session(session: str | Path, out_png: str | Path | None = None) -> Path:
-    """Write the PNG (default ``SESSION/trajectory.png``) and return its path."""
+def plot_session(
+    session: str | Path,
+    out_png: str | Path | None = None,
+    *,
+    estimate_ne: Any = None,
+    estimate_label: str = "bridge estimate",
+) -> Path:
+    """Write the PNG (default ``SESSION/trajectory.png``) and return its path.
+
+    ``estimate_ne``: an estimated track to draw over the truth, an (N, 2) array of north, east
+    (m) in the session's local frame (the demo passes what the autopilot received)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -87,6 +96,9 @@ def plot_session(session: str | Path, out_png: str | Path | None = None) -> Path
     if fixes["sonar"]:
         s = np.array(fixes["sonar"])
         ax.plot(s[:, 2], s[:, 1], "+", color="tab:red", ms=6, label=f"sonar fixes ({len(s)})")
+    if estimate_ne is not None and len(estimate_ne):
+        est = np.asarray(estimate_ne, dtype=float)
+        ax.plot(est[:, 1], est[:, 0], "-", color="tab:orange", lw=1.0, label=estimate_label)
     drawn = details.get("drawn", {})
     lm = drawn.get("landmark")
     if lm:
