@@ -736,6 +736,13 @@ def load_config(
     except RecursionError:
         ln = _deepest_line(text)
         raise ConfigError(f"{p}:{ln}: not valid TOML: nested too deeply") from None
+    except ValueError as e:  # an integer past Python's 4300-digit conversion limit
+        m = re.search(r"\d{4300,}", text)
+        ln = text[: m.start()].count("\n") + 1 if m else 1
+        del e  # its text quotes Python's limit; the line and the rule are what helps
+        raise ConfigError(
+            f"{p}:{ln}: not a usable number: an integer of over 4300 digits"
+        ) from None
     loc = _Located(str(p), text)
     try:
         return _load(p, data, os.environ if env is None else env, overrides or {})

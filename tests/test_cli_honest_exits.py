@@ -41,7 +41,7 @@ def test_speed_implies_realtime_and_must_be_positive(
     _pace(args)
     assert not args.realtime and args.speed == 1.0
     assert main(["replay", str(dive), "--speed", "0", "--quiet"]) == 2
-    assert "--speed 0: must be above 0" in capsys.readouterr().err
+    assert "--speed 0: must be in 0.001 .. 1e6" in capsys.readouterr().err
 
 
 def test_replay_into_nothing_exits_3_and_counts_the_refusals(
@@ -127,3 +127,52 @@ def _fake_bridge(session: Path, out: Path, *, estimator: str | None = None) -> d
         "status": {},
         "track_ne": np.zeros((0, 2)),
     }
+
+
+@pytest.mark.parametrize("speed", ["1e-300", "1e9", "nan"])
+def test_a_speed_that_would_never_end_is_refused(
+    dive: Path, speed: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert main(["replay", str(dive), "--speed", speed]) == 2
+    assert "must be in 0.001 .. 1e6" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["replay", "{dive}", "--quiet", "--geojson", "/dev/full"],
+        ["replay", "{dive}", "--quiet", "--dump", "/dev/full"],
+        ["export", "{dive}", "--mcap", "/dev/full"],
+    ],
+)
+def test_a_disk_that_refuses_the_write_is_one_line(
+    dive: Path, argv: list[str], capsys: pytest.CaptureFixture[str]
+) -> None:
+    """/dev/full answers every write with ENOSPC, as a full SD card does: exit 2, one line."""
+    rc = main([a.format(dive=dive) for a in argv])
+    err = capsys.readouterr().err
+    assert rc == 2 and "No space left on device" in err
+    assert len(err.strip().splitlines()) == 1
+
+
+def test_a_config_integer_past_pythons_limit_is_one_line(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    cfg = tmp_path / "bridge.toml"
+    cfg.write_text(
+        'version = 1\n[sources.usbl]\ncodec = "usbl"\n'
+        f'transport = {{ type = "udp", host = "127.0.0.1", port = 1{"0" * 5000} }}\n'
+    )
+    assert main(["run", "--config", str(cfg)]) == 2
+    err = capsys.readouterr().err
+    assert f"{cfg}:4: not a usable number" in err and len(err) < 300
+
+
+@pytest.mark.parametrize("value", ["NaN", "1e400", "true", '"50"', "abc"])
+def test_simulate_set_values_of_the_wrong_kind_are_one_line(
+    tmp_path: Path, value: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    rc = main(["simulate", "--duration", "2", "--set", f"ins.rate_hz={value}",
+               "--out", str(tmp_path / "s"), "--quiet"])  # fmt: skip
+    assert rc == 2
+    assert "setting 'ins.rate_hz' must be" in capsys.readouterr().err

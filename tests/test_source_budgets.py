@@ -449,3 +449,25 @@ def test_the_log_flushes_by_reception_time_not_by_the_last_flush(tmp_path: Path)
     w.write(Received("u", 100.01, b"$B\r\n"))
     assert w.flush_due_in() == pytest.approx(0.15)
     w.close()
+
+
+def test_inspect_shows_what_a_flood_dropped_before_the_log(tmp_path: Path) -> None:
+    """The field log holds a sample of a flood; `inspect` says how much was dropped unseen."""
+    from companion.session.budget import read_drops, write_drops
+    from companion.session.inspect import format_report, inspect_session
+    from companion.sim.session_out import write_session
+    from companion.sim.simulator import SimConfig, simulate
+
+    session = tmp_path / "s"
+    write_session(simulate(SimConfig(scenario="s1", duration_s=3.0, seed=2)), session)
+    assert write_drops(
+        session, {"usbl": {"dropped_records": 7, "dropped_bytes": 4096, "floods": 1}}
+    )
+    assert read_drops(session) == {
+        "usbl": {"dropped_records": 7, "dropped_bytes": 4096, "floods": 1}
+    }
+    rep = inspect_session(session)
+    assert rep["sources"]["usbl"]["queue_drops"]["dropped_records"] == 7
+    assert "dropped live, before the log (a flood): 7 records" in format_report(rep)
+    (session / "queue-drops.json").write_text("{not json")
+    assert read_drops(session) == {}  # a broken report is no report, never a crash

@@ -977,11 +977,34 @@ def test_a_source_hovering_at_its_stale_limit_is_announced_once_not_flapping() -
     run(2.0, [0.05])  # steady 20 Hz: ok
     assert bridge.source_health()["ins"].state.value == "ok"
     run(4.0, [0.6, 0.1, 0.1])  # gaps just past the 0.5 s limit: stale, fresh, stale, ...
-    assert changes == ["companion: ins ok -> stale"], changes
+    # ok at the first look is announced once ("start -> ok"), then one stale, not a flap
+    assert changes == ["companion: ins start -> ok", "companion: ins ok -> stale"], changes
     run(1.0, [0.05])  # steady again, but not long enough
     assert bridge.source_health()["ins"].state.value == "stale"
     run(1.0, [0.05])  # 1.5 s (3 x the limit) of steady data: ok again, once
-    assert changes == ["companion: ins ok -> stale", "companion: ins stale -> ok"], changes
+    assert changes[1:] == ["companion: ins ok -> stale", "companion: ins stale -> ok"], changes
+
+
+def test_changes_for_the_worse_are_marked_for_the_log() -> None:
+    """`run` logs a change in `bridge.worse` as a warning: `-q` and `journalctl -p warning`
+    must show "ins ok -> stale", not only the transports' warnings."""
+    from test_limits import vnymr
+
+    from drivers.frontend import Received
+
+    clock = _Clock()
+    bridge = _ins_bridge(clock)
+    seen: dict[str, bool] = {}
+    t0 = clock.t
+    t_end, next_frame = t0 + 6.0, t0
+    while clock.t < t_end:
+        if clock.t < t0 + 2.0 and clock.t >= next_frame:  # 2 s of data, then silence
+            bridge.push(Received("ins", clock.t, vnymr()))
+            next_frame = clock.t + 0.05
+        for c in bridge.tick():
+            seen[c] = c in bridge.worse
+        clock.t = round(clock.t + 0.05, 3)
+    assert seen == {"companion: ins start -> ok": False, "companion: ins ok -> stale": True}
 
 
 class _EventAdapter:

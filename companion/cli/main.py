@@ -2,7 +2,8 @@
 
 Every expected failure (bad config, unreadable session, dead port) is a
 :class:`~drivers.errors.CompanionError`: it is printed as one line on stderr and the command
-exits 2, with no traceback. Anything else is a bug and keeps its traceback.
+exits 2, with no traceback; so is an OSError the machine answers with (a full disk, a path
+that cannot be written). Anything else is a bug and keeps its traceback.
 
 Building the parser imports nothing heavy (no numpy, scipy, torch or matplotlib): each handler
 imports what its command needs when it runs, so ``companion --help`` answers at once.
@@ -153,3 +154,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 130
     except BrokenPipeError:
         return 0
+    except OSError as e:
+        # What the machine refused (a full disk, /proc, no permission) is the environment's
+        # answer, not a bug: one line naming the file, like every other expected failure.
+        where = f"{e.filename}: " if e.filename else ""
+        print(f"companion {args.command}: error: {where}{e.strerror or e}", file=sys.stderr)
+        return 2

@@ -84,7 +84,11 @@ def run_status(args: argparse.Namespace) -> int:
         path = load_config(args.config).service.status_file
     if path is None:
         print(
-            "companion status: give --file or --config (with service.status_file)", file=sys.stderr
+            f"companion status: {args.config} sets no service.status_file; add one there "
+            "(the running service writes it) or give --file"
+            if args.config is not None
+            else "companion status: give --file or --config (with service.status_file)",
+            file=sys.stderr,
         )
         return 2
     st = read_status(path)

@@ -256,14 +256,18 @@ def run_replay(args: argparse.Namespace) -> int:
 
 def _pace(args: argparse.Namespace) -> None:
     """``--speed X`` paces the replay, so it implies ``--realtime`` (it used to be ignored
-    without it); without ``--speed`` the pace is the recording's own. ConfigError for X <= 0."""
+    without it); without ``--speed`` the pace is the recording's own. ConfigError for X outside
+    0.001 .. 1e6 (NaN too)."""
     from drivers.errors import ConfigError
 
     if args.speed is None:
         args.speed = 1.0
         return
-    if not args.speed > 0:
-        raise ConfigError(f"--speed {args.speed:g}: must be above 0 (0.5: half speed)")
+    if not 0.001 <= args.speed <= 1e6:  # 1e-300 was accepted and never ended
+        raise ConfigError(
+            f"--speed {args.speed:g}: must be in 0.001 .. 1e6 (0.5: half speed; for as fast "
+            "as possible, leave out --speed and --realtime)"
+        )
     args.realtime = True
 
 

@@ -172,6 +172,14 @@ class SourceHealth:
     recent_reject_share: float = 0.0
 
 
+#: States a source or the engine starts in: not announced as a change.
+_INITIAL_STATES = frozenset({"waiting", "waiting_for_fix", "starting"})
+#: States for the worse: a WARNING STATUSTEXT and a warning in the log.
+_WORSE_STATES = frozenset(
+    {"stale", "rejecting", "degraded", "dvl_stale", Health.PROPAGATION_LOST.value}
+)
+
+
 class Bridge:
     """Everything between received records and MAVLink messages, for one vehicle."""
 
@@ -230,6 +238,8 @@ class Bridge:
         self.solutions = 0
         self.last_solution: Any = None
         self._announced: dict[str, str] = {}
+        #: The changes of the last :meth:`tick` that are for the worse (logged as warnings).
+        self.worse: set[str] = set()
         self.latency_s: deque[float] = deque(maxlen=4096)
         #: When each of :attr:`latency_s` was taken (``clock``), for the recent window.
         self._latency_at: deque[float] = deque(maxlen=4096)
@@ -367,6 +377,7 @@ class Bridge:
         stale at once, fresh only after a steady ``FRESH_AFTER_*`` / ``MAVLINK_FRESH_AFTER_S``.
         """
         changes: list[str] = []
+        self.worse = set()
         if self.adapter is not None:
             for ev in self.adapter.poll(poll_timeout_s):
                 if ev.kind.value in ("stale", "fresh"):  # announced with hysteresis, below
@@ -374,9 +385,12 @@ class Bridge:
                     if self._mav_raw[0]:
                         if not self._mav_stale.stale:
                             changes.append(f"mavlink: stale: {ev.text}")
+                            self.worse.add(changes[-1])
                         self._mav_stale.update(True, self.clock())
                     continue
                 changes.append(f"mavlink: {ev.kind.value}: {ev.text}")
+                if ev.severity is not None and ev.severity <= 4:  # WARNING or worse
+                    self.worse.add(changes[-1])
             hold = self._mav_stale
             if hold.stale and not hold.update(self._mav_raw[0], self.clock()):
                 quiet = hold.suppressed
@@ -410,17 +424,26 @@ class Bridge:
             before = self._announced.get(key)
             # A flood starting or ending is announced even when the state stays "degraded".
             flood_changed = (key in flooding) != (key in self._flooding)
-            if before is not None and (before != value or flood_changed):
-                text = f"companion: {key} {before} -> {value}" + (f" ({detail})" if detail else "")
-                changes.append(text)
-                if self.adapter is not None:
-                    bad = value in (
-                        "stale",
-                        "rejecting",
-                        "degraded",
-                        "dvl_stale",
-                        Health.PROPAGATION_LOST.value,
+            # The first state is announced too unless it is the initial wait: a source already
+            # ok (or rejecting) at the first look was never logged.
+            first = (
+                before is None
+                and value not in _INITIAL_STATES
+                and (key in health or value in _WORSE_STATES)  # "logging ok" is no news
+            )
+            if first or (before is not None and (before != value or flood_changed)):
+                if before == value:
+                    what = "flood" if key in flooding else "flood over"
+                    text = f"companion: {key} {value} ({what}" + (f": {detail})" if detail else ")")
+                else:
+                    text = f"companion: {key} {before or 'start'} -> {value}" + (
+                        f" ({detail})" if detail else ""
                     )
+                changes.append(text)
+                bad = value in _WORSE_STATES or key in flooding
+                if bad:
+                    self.worse.add(text)
+                if self.adapter is not None:
                     self.adapter.announce(4 if bad else 6, text)  # WARNING / INFO
             self._announced[key] = value
         self._flooding = flooding

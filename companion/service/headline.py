@@ -153,4 +153,5 @@ def headline(status: Mapping[str, Any]) -> Headline:
     if not problems:
         return Headline(Level.OK, "positions sent and used by the vehicle's EKF")
     problems.sort(key=lambda p: -_RANK[p[0]])  # stable: the order above within a level
-    return Headline(problems[0][0], problems[0][1], tuple(text for _, text in problems))
+    reasons = tuple(dict.fromkeys(text for _, text in problems))  # each reason once
+    return Headline(problems[0][0], problems[0][1], reasons)

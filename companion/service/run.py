@@ -229,8 +229,8 @@ def run_service(
             else:
                 log.info("%s: %s", source, detail)
         changes = bridge.tick(0.0)
-        for change in changes:
-            log.info("%s", change)
+        for change in changes:  # for the worse: a warning (`-q` and `journalctl -p warning`)
+            log.log(logging.WARNING if change in bridge.worse else logging.INFO, "%s", change)
         if page is not None:
             page.tick(changes)
         now = clock()

@@ -1,4 +1,4 @@
-"""SIGTERM / SIGINT as a stop request: the loop ends and logs are closed cleanly."""
+"""SIGTERM / SIGINT / SIGHUP as a stop request: the loop ends and logs are closed cleanly."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ from types import FrameType
 
 @contextlib.contextmanager
 def stop_on_signals(stop: threading.Event) -> Iterator[None]:
-    """While inside, SIGINT and SIGTERM set ``stop`` instead of killing the process mid-write.
+    """While inside, SIGINT, SIGTERM and SIGHUP set ``stop`` instead of killing the process mid-write.
 
     Only the main thread can install handlers; elsewhere (a test running a command in a
     thread) this does nothing. The previous handlers come back on exit.
@@ -23,7 +23,8 @@ def stop_on_signals(stop: threading.Event) -> Iterator[None]:
     def handler(signum: int, frame: FrameType | None) -> None:
         stop.set()
 
-    old = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
+    # SIGHUP too: a closed terminal (an ssh session dropped on the boat) is a clean stop.
+    old = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)}
     try:
         yield
     finally:

@@ -434,3 +434,22 @@ def write_drops(directory: Path, queues: Mapping[str, Mapping[str, Any]]) -> boo
     except OSError:
         return False
     return True
+
+
+def read_drops(directory: Path) -> dict[str, dict[str, int]]:
+    """The counts of ``DROPS_FILE`` in a session (empty when there is none); a file that is
+    not what :func:`write_drops` writes counts as none (it is a report, not data)."""
+    try:
+        body = json.loads((Path(directory) / DROPS_FILE).read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return {}
+    out: dict[str, dict[str, int]] = {}
+    if isinstance(body, dict):
+        for name, counts in body.items():
+            if isinstance(counts, dict):
+                out[str(name)] = {
+                    k: v
+                    for k, v in counts.items()
+                    if isinstance(v, int) and not isinstance(v, bool) and 0 <= v < 2**63
+                }
+    return out

@@ -12,6 +12,7 @@ from collections import defaultdict
 from pathlib import Path
 from typing import Any
 
+from companion.session.budget import read_drops
 from companion.session.replay import SessionDecoder
 from drivers.frames import Frame, Rejection, frame_kind
 
@@ -102,6 +103,10 @@ def build_report(dec: SessionDecoder, frame_times: FrameTimes) -> dict[str, Any]
             "kinds": kinds,
             "clock": clock,
         }
+    # What a flood made the live service drop before it reached the log (queue-drops.json).
+    for name, counts in read_drops(Path(path)).items():
+        if name in out_sources:
+            out_sources[name]["queue_drops"] = counts
     m = dec.reader.manifest
     ends = [p.stats.last_t_host_s for p in pipes.values() if p.stats.last_t_host_s is not None]
     return {
@@ -133,6 +138,12 @@ def format_report(rep: dict[str, Any]) -> str:
             )
         if s["rejected"]:
             lines.append("    rejected: " + ", ".join(f"{r} {n}" for r, n in s["rejected"].items()))
+        q = s.get("queue_drops")
+        if q and q.get("dropped_records"):
+            lines.append(
+                f"    dropped live, before the log (a flood): {q['dropped_records']} records, "
+                f"{q.get('dropped_bytes', 0)} bytes, {q.get('floods', 0)} flood(s)"
+            )
         c = s["clock"]
         if c:
             skew = f"{c['skew_ppm']:.1f} ppm" if c["skew_ppm"] is not None else "-"

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import typing
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -118,6 +119,34 @@ def with_overrides(cfg: SimConfig, overrides: dict[str, Any]) -> SimConfig:
     return result
 
 
+def _check_leaf(key: str, current: Any, value: Any, integer: bool) -> None:
+    """A ``--set`` value of the setting's own type, finite: NaN, 1e400, true for a rate or a
+    string for a number reached the simulator and ended in a traceback or a riddle."""
+
+    def number(v: Any) -> bool:
+        return isinstance(v, int | float) and not isinstance(v, bool)
+
+    def check(v: Any, like: Any) -> None:
+        if isinstance(like, bool):
+            if not isinstance(v, bool):
+                raise ConfigError(f"simulate: setting {key!r} must be true or false, got {v!r}")
+        elif number(like) or (like is None and number(v)):
+            if not number(v):
+                raise ConfigError(f"simulate: setting {key!r} must be a number, got {v!r}")
+            if integer and not isinstance(v, int):
+                raise ConfigError(f"simulate: setting {key!r} must be an integer, got {v!r}")
+            if not math.isfinite(float(v)):
+                raise ConfigError(f"simulate: setting {key!r} must be finite, got {v!r}")
+        elif isinstance(like, str) and not isinstance(v, str):
+            raise ConfigError(f"simulate: setting {key!r} must be a string, got {v!r}")
+
+    if isinstance(current, tuple):
+        for i, v in enumerate(value):
+            check(v, current[i] if i < len(current) else (current[0] if current else None))
+    else:
+        check(value, current)
+
+
 @dataclass(frozen=True)
 class _Leaf:
     key: str
@@ -139,6 +168,7 @@ def _apply(obj: Any, tree: dict[str, Any]) -> Any:
             if dataclasses.is_dataclass(current):
                 raise ConfigError(f"simulate: setting {key!r} is a group; name one of its fields")
             value = tuple(sub.value) if isinstance(current, tuple) else sub.value
+            _check_leaf(sub.key, current, value, typing.get_type_hints(type(obj)).get(name) is int)
             changes[name] = value
             keys.append(sub.key)
         else:
