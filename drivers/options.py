@@ -23,6 +23,7 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any, TypeVar
 
+from drivers.codecs.numbers import show
 from drivers.errors import ConfigError
 
 T = TypeVar("T")
@@ -78,19 +79,11 @@ def _opt_of(f: dataclasses.Field[Any]) -> Opt:
     return o if isinstance(o, Opt) else Opt()
 
 
-def _shown(v: float) -> str:
-    """A value for an error message: a 400-digit integer as its length, not its digits."""
-    if isinstance(v, int) and v.bit_length() > 128:
-        return f"an integer of ~{int(v.bit_length() * 0.30103) + 1} digits"
-    text = repr(v)
-    return text if len(text) <= 40 else text[:37] + "..."
-
-
 def _range(key: str, v: float, o: Opt) -> None:
     if o.lo is not None and (v < o.lo or (o.lo_open and v == o.lo)):
-        raise ConfigError(f"{key}: must be {'>' if o.lo_open else '>='} {o.lo:g}, got {_shown(v)}")
+        raise ConfigError(f"{key}: must be {'>' if o.lo_open else '>='} {o.lo:g}, got {show(v)}")
     if o.hi is not None and (v > o.hi or (o.hi_open and v == o.hi)):
-        raise ConfigError(f"{key}: must be {'<' if o.hi_open else '<='} {o.hi:g}, got {_shown(v)}")
+        raise ConfigError(f"{key}: must be {'<' if o.hi_open else '<='} {o.hi:g}, got {show(v)}")
 
 
 def convert(key: str, value: Any, tp: Any, o: Opt | None = None) -> Any:

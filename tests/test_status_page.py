@@ -46,6 +46,7 @@ from process_check import heavy_libraries
 from companion.config import StatusPageConfig, load_config
 from companion.service import statuspage
 from companion.service.statuspage import RETRY_S, StatusPage, TrackHistory, encode_snapshot
+from companion.session.benchconfig import toml_value
 from drivers.errors import ConfigError
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -1227,18 +1228,6 @@ class DevTools:
         os.close(self._r)
 
 
-def _toml(value: Any) -> str:
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    if isinstance(value, int | float):
-        return repr(value)
-    if isinstance(value, str):
-        return json.dumps(value)
-    if isinstance(value, list | tuple):
-        return "[" + ", ".join(_toml(v) for v in value) + "]"
-    return "{ " + ", ".join(f"{k} = {_toml(v)}" for k, v in value.items()) + " }"
-
-
 def _wide_status() -> dict[str, Any]:
     """The issue's page (origin failed, VPE skipped), with long names and texts to lay out."""
     sources = {
@@ -1377,7 +1366,7 @@ transport = {{ type = "udp", host = "127.0.0.1", port = {udp["usbl"]} }}
 [sources.sonar]
 codec = "ping360"
 transport = {{ type = "udp", host = "127.0.0.1", port = {udp["sonar"]} }}
-extra = {_toml(sonar_extra)}
+extra = {toml_value(sonar_extra)}
 [sources.rtk]
 codec = "gga"
 transport = {{ type = "serial", port = "{links["rtk"]}", baudrate = 115200 }}

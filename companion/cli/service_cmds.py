@@ -107,8 +107,9 @@ def run_status(args: argparse.Namespace) -> int:
     print(f"{live.line}  (updated {st.get('updated_utc', '?')})")
     if live.running:  # the page's verdict: green only when the vehicle takes the positions
         verdict = headline(st)
-        label = {"ok": "OK", "warn": "CHECK", "bad": "NOT OK"}[verdict.level.value]
-        print(f"  verdict  {label}: " + "; ".join(verdict.reasons or (verdict.reason,)))
+        print(
+            f"  verdict  {verdict.level.label}: " + "; ".join(verdict.reasons or (verdict.reason,))
+        )
     if not live.running:
         print(f"companion status: {path}: {live.line}", file=sys.stderr)
     transports = st.get("transports") or {}

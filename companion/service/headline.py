@@ -38,6 +38,11 @@ class Level(enum.Enum):
     WARN = "warn"
     BAD = "bad"
 
+    @property
+    def label(self) -> str:
+        """What people read (the page's statuspage.js shows the same words)."""
+        return {"ok": "OK", "warn": "CHECK", "bad": "NOT OK"}[self.value]
+
 
 _RANK = {Level.OK: 0, Level.WARN: 1, Level.BAD: 2}
 

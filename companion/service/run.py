@@ -238,12 +238,13 @@ def run_service(
             next_status = now + cfg.service.status_interval_s
             for change in field_log.check():
                 log.warning("%s", change)
-            field_log.note_drops(acq.queue_status())
+            queues = acq.queue_status()  # once per status: the drop file and the status
+            field_log.note_drops(queues)
             if acq.writer is None and field_log.writer is not None:
                 acq.writer = field_log.writer  # created late (the disk refused it at start)
             status = bridge.status()
             status["logging"] = field_log.status()
-            status["transports"] = transport_status(acq)
+            status["transports"] = transport_status(acq, queues)
             status["status_page"] = page_status(page)
             status["t_monotonic_s"] = now
             status["updated_utc"] = _dt.datetime.now(_dt.UTC).isoformat()
@@ -313,11 +314,12 @@ def startup_line(cfg: Config, setup: Any, run_dir: Path | None) -> str:
     )
 
 
-def transport_status(acq: Acquisition) -> dict[str, Any]:
+def transport_status(acq: Acquisition, queues: dict[str, Any] | None = None) -> dict[str, Any]:
     """Per source: what its reader went through (errors by type, unreadable inputs, reopens,
     seconds it could not read), for the status file."""
     now = time.monotonic()
-    queues = acq.queue_status()
+    if queues is None:
+        queues = acq.queue_status()
     out: dict[str, Any] = {}
     for t in acq.transports:
         st = t.stats
