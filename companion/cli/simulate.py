@@ -3,8 +3,9 @@
 companion simulate --scenario s1 --depth 0.3 --duration 180 --seed 1 --out DIR
     writes one session (plus truth.csv, usbl_pings.csv, sim.json); --plot adds
     DIR/trajectory.png.
-companion simulate --preset paper --out DIR [--small]
-    writes the paper's data set and DIR/dataset.json (--small: a seconds-long variant).
+companion simulate --preset paper|paper-outages --out DIR [--small]
+    writes the paper's data set and DIR/dataset.json (--small: a seconds-long variant;
+    paper-outages: the same sessions with long DVL outages, the report's outage study).
 --set KEY=VALUE changes any model parameter (dotted names of companion.sim.simulator.SimConfig,
 values in JSON), e.g. --set dvl.noise_rel=0.01 --set usbl.outlier_prob=0.1.
 See docs/simulator.md.
@@ -54,9 +55,10 @@ def add_simulate(sub: Any) -> None:
     )
     parser.add_argument(
         "--preset",
-        choices=("paper",),
+        choices=("paper", "paper-outages"),
         default=None,
-        help="write a whole data set instead of one session",
+        help="write a whole data set instead of one session (paper-outages: the same "
+        "sessions with 20-60 s DVL outages, about 20 an hour)",
     )
     parser.add_argument(
         "--small", action="store_true", help="with --preset: the seconds-long test variant"
@@ -146,9 +148,10 @@ def _run_single(args: argparse.Namespace, overrides: dict[str, Any]) -> int:
 
 
 def _run_preset(args: argparse.Namespace, overrides: dict[str, Any]) -> int:
-    from companion.sim.dataset import build_dataset, load_dataset, paper_specs
+    from companion.sim.dataset import PRESETS, build_dataset, load_dataset, paper_specs
 
     specs = paper_specs(small=args.small)
+    overrides = {**PRESETS[args.preset], **overrides}
     bar: Any = None
     if not args.quiet:
         from tqdm import tqdm

@@ -35,7 +35,6 @@ from drivers.errors import ConfigError
 DATASET_FORMAT = "companion-dataset"
 DATASET_VERSION = 1
 MANIFEST = "dataset.json"
-PRESETS = ("paper",)
 DEFAULT_BASE_SEED = 2026
 
 
@@ -51,6 +50,15 @@ class TrajectorySpec:
     speed_mps: float
     split: str
     purpose: str
+
+
+#: The data-set presets and the simulator settings each adds to the paper's sessions (the
+#: command line's ``--set`` wins over them): ``paper-outages`` is the paper preset whose DVL
+#: loses the bottom for 20-60 s about 20 times an hour (the outage study of the report).
+PRESETS: dict[str, dict[str, float]] = {
+    "paper": {},
+    "paper-outages": {"dvl.outage_per_h": 20.0, "dvl.outage_mean_s": 40.0},
+}
 
 
 def paper_specs(small: bool = False, base_seed: int = DEFAULT_BASE_SEED) -> list[TrajectorySpec]:

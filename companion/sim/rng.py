@@ -25,6 +25,7 @@ STREAMS: tuple[str, ...] = (
     "rtk",
     "host",
     "wire",
+    "dvl_outage",
 )
 
 

@@ -68,6 +68,8 @@ class InsConfig:
     heading_drift_deg: float = 1.0
     heading_drift_tau_s: float = 120.0
     heading_deviation_deg: float = 0.8
+    heading_deviation_phase_deg: float = 40.0
+    heading_deviation_jitter_deg: float = 10.0
     heading_noise_deg: float = 0.05
     tilt_turn_on_deg: float = 0.1
     tilt_drift_deg: float = 0.2
@@ -177,7 +179,12 @@ def simulate_ins(
     g_on = slow.normal(0.0, cfg.gyro_turn_on_bias_dps * _DEG, 3)
     a_on = slow.normal(0.0, cfg.accel_turn_on_bias_mg * _MG, 3)
     h_on = slow.normal(0.0, cfg.heading_turn_on_deg * _DEG)
-    h_dev_phase = slow.uniform(0.0, 2.0 * math.pi)
+    # The residual hard iron is the vehicle's (amplitude and phase set per preset); each
+    # session perturbs its phase uniformly by up to +-heading_deviation_jitter_deg.
+    h_dev_u = slow.uniform(0.0, 1.0)
+    h_dev_phase = _DEG * (
+        cfg.heading_deviation_phase_deg + (2.0 * h_dev_u - 1.0) * cfg.heading_deviation_jitter_deg
+    )
     tilt_on = slow.normal(0.0, cfg.tilt_turn_on_deg * _DEG, 2)
     g_gm = slow_process(
         slow, t, t_end, cfg.gyro_bias_instability_dph * _DEG / 3600.0, cfg.gyro_bias_tau_s, 3
@@ -261,6 +268,8 @@ class DvlConfig:
     max_altitude_m: float = 50.0
     gap_rate_per_s: float = 1.0 / 90.0
     gap_mean_s: float = 0.6
+    outage_per_h: float = 0.0
+    outage_mean_s: float = 40.0
     surface_gap_gain: float = 1.0
     spike_prob: float = 0.002
     spike_sigma_mps: float = 0.3
@@ -279,6 +288,10 @@ class DvlConfig:
             raise ValueError("dvl: probabilities must be in [0, 1]")
         if self.gap_rate_per_s < 0 or self.gap_mean_s < 0 or self.surface_decay_m <= 0:
             raise ValueError("dvl: gap rate/length must be >= 0 and surface_decay_m > 0")
+        if not (math.isfinite(self.outage_per_h) and self.outage_per_h >= 0):
+            raise ValueError("dvl: outage_per_h must be finite and >= 0")
+        if not (math.isfinite(self.outage_mean_s) and self.outage_mean_s > 0):
+            raise ValueError("dvl: outage_mean_s must be finite and > 0")
         if not 0 <= self.min_altitude_m < self.max_altitude_m:
             raise ValueError("dvl: need 0 <= min_altitude_m < max_altitude_m")
 
@@ -324,14 +337,48 @@ def dvl_true_velocity(cfg: DvlConfig, vel_body: FloatArray, rate_body: FloatArra
     return np.asarray((1.0 + cfg.scale_factor_error) * (v @ c_mis.T))
 
 
+def outage_intervals(
+    rng: np.random.Generator, t_end_s: float, per_h: float, mean_s: float
+) -> list[tuple[float, float]]:
+    """Long bottom-lock losses over ``[0, t_end_s]``: starts a Poisson process of ``per_h``
+    per hour, lengths uniform in ``[0.5, 1.5] * mean_s`` (a 40 s mean: 20-60 s, the outages
+    of a DVL losing the bottom over soft mud or a steep slope), never overlapping (the next
+    start is drawn after the previous end). The draws depend on the span only, so one seed
+    has the same outages at every DVL rate."""
+    out: list[tuple[float, float]] = []
+    if per_h <= 0:
+        return out
+    rate_per_s = per_h / 3600.0
+    t = float(rng.exponential(1.0 / rate_per_s))
+    while t < t_end_s:
+        d = float(rng.uniform(0.5, 1.5)) * mean_s
+        out.append((t, t + d))
+        t += d + float(rng.exponential(1.0 / rate_per_s))
+    return out
+
+
+def outage_mask(
+    rng: np.random.Generator, t_s: FloatArray, per_h: float, mean_s: float
+) -> BoolArray:
+    """True where ``t_s`` falls inside one of :func:`outage_intervals` (from time 0)."""
+    mask = np.zeros(t_s.size, dtype=bool)
+    if t_s.size == 0:
+        return mask
+    for a, b in outage_intervals(rng, float(t_s[-1]), per_h, mean_s):
+        mask |= (t_s >= a) & (t_s < b)
+    return mask
+
+
 def simulate_dvl(
     traj: Trajectory,
     cfg: DvlConfig,
     rng: np.random.Generator,
     seabed: Seabed,
     host_start_s: float,
+    outage_rng: np.random.Generator | None = None,
 ) -> DvlSamples:
-    """DVL samples on its own ms clock (offset + skew), with bottom lock, gaps and spikes."""
+    """DVL samples on its own ms clock (offset + skew), with bottom lock, gaps and spikes;
+    long outages (:func:`outage_mask`) from ``outage_rng`` when ``cfg.outage_per_h`` > 0."""
     t_end = float(traj.t_s[-1])
     skew = float(rng.normal(0.0, cfg.clock_skew_ppm))
     offset_ms = int(rng.integers(1_000_000, 1_000_000_000))
@@ -360,6 +407,8 @@ def simulate_dvl(
     # lock at the same times at every DVL rate; the per-sample noise follows.
     near = 1.0 + cfg.surface_gap_gain * math.exp(-traj.commanded_depth_m / cfg.surface_decay_m)
     gap = poisson_gaps(rng, t, cfg.gap_rate_per_s * near, cfg.gap_mean_s)
+    if cfg.outage_per_h > 0 and outage_rng is not None:
+        gap = gap | outage_mask(outage_rng, t, cfg.outage_per_h, cfg.outage_mean_s)
     white = rng.standard_normal((n, 3)) * sigma[:, None]
     spike_u = rng.random(n)
     spike_axis = rng.integers(0, 3, n)

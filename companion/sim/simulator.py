@@ -42,7 +42,9 @@ from companion.sim.vehicle import Trajectory, VehicleConfig, simulate_trajectory
 from companion.sim.waves import WaveConfig, WaveField
 from drivers.errors import ConfigError
 
-SIMULATOR_VERSION = 1
+#: 2: the INS's residual hard iron is the vehicle's (fixed phase, small per-session jitter);
+#: long DVL outages (``dvl.outage_per_h``).
+SIMULATOR_VERSION = 2
 
 
 @dataclass(frozen=True)
@@ -241,7 +243,7 @@ def simulate(cfg: SimConfig) -> SimResult:
         current_direction_rad=cur_dir,
         landmark=landmark,
         ins=simulate_ins(traj, cfg.ins, st["ins"], host_start),
-        dvl=simulate_dvl(traj, cfg.dvl, st["dvl"], seabed, host_start),
+        dvl=simulate_dvl(traj, cfg.dvl, st["dvl"], seabed, host_start, st["dvl_outage"]),
         pressure=simulate_depth(traj, cfg.pressure, st["depth"], host_start),
         usbl=simulate_usbl(traj, cfg.usbl, st["usbl"], tb, start_ne),
         sonar=simulate_sonar(
