@@ -311,11 +311,14 @@ class EngineSetup:
     @property
     def name(self) -> str:
         """What runs, in words: ``estimator: model + its parameter file``
-        (``fusion: dead_reckoning + default_fusion.json``; the EKF propagates the DVL itself:
-        ``ekf: default_ekf.json``)."""
+        (``fusion: dead_reckoning + default_fusion.json``; the EKF with dead reckoning
+        propagates the DVL itself: ``ekf: default_ekf.json``, a hybrid EKF
+        ``ekf: model.npz + default_ekf.json``)."""
         model = self.model if self.model == DEAD_RECKONING else Path(self.model).name
         if self.estimator == "ekf":
-            return f"ekf: {Path(self.ekf_params).name}"
+            if self.model == DEAD_RECKONING:
+                return f"ekf: {Path(self.ekf_params).name}"
+            return f"ekf: {model} + {Path(self.ekf_params).name}"
         if self.estimator == "fixed_lag":
             return f"fixed_lag: {model} + {Path(self.smoother_params).name}"
         cal = Path(self.fusion).name if self.fusion else "no calibration"

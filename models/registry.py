@@ -16,6 +16,7 @@ LOADERS: dict[str, str] = {
     "bsmslnn": "models.bsmslnn:load_parts",
     "dead_reckoning": "models.dead_reckoning:load_parts",
     "residual": "models.residual:load_parts",
+    "outage_bridge": "models.outage:load_parts",
 }
 
 

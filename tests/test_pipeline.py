@@ -300,6 +300,19 @@ def test_dnn_train_command_early_stops_on_the_held_out_fold(
     assert "trained dnn" in capsys.readouterr().out
 
 
+def test_train_command_wraps_a_model_with_the_outage_velocity_model(
+    data_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from models.registry import load_model
+
+    out = tmp_path / "bridge.npz"
+    argv = ["--data", str(data_dir), "--model", "dead_reckoning", "--outage", "--out", str(out)]
+    assert research_cmds.run_train(_args("train", argv + ["--folds", "2", "--quiet"])) == 0
+    model = load_model(out)
+    assert model.kind == "outage_bridge" and model.inner.kind == "dead_reckoning"  # type: ignore[attr-defined]
+    assert "with the outage velocity model" in capsys.readouterr().out
+
+
 def test_calibrate_refuses_a_record_naming_unknown_trajectories(
     data_dir: Path, trained_files: dict[str, Path], tmp_path: Path
 ) -> None:
@@ -390,6 +403,17 @@ def test_report_has_every_table_and_row(evaluated: dict[str, Any]) -> None:
     assert {"dead_reckoning:adaptive+gating+latency", "ekf", "gtsam_fixed_lag"} <= set(
         est["online"]
     )
+    # Every residual model inside the EKF and the fixed-lag smoother (the hybrid rows), the
+    # learned Q for the one with a predictive variance, each with its parameter file.
+    for label in residual:
+        assert {f"ekf+{label}", f"gtsam_fixed_lag+{label}"} <= set(est["online"])
+    assert "ekf+bsmslnn_residual+learned_q" in est["online"]
+    assert set(est["engine_files"]) >= {"ekf+bsmslnn_residual", "gtsam_fixed_lag+dnn_residual"}
+    for f in est["engine_files"].values():
+        assert Path(f["model"]).exists()
+        assert Path(f.get("ekf_params") or f["smoother_params"]).exists()
+    # No test dive of the small set loses the DVL for 10 s: the outage study says so.
+    assert t["outages"].get("outages") == 0 or "error" in t["outages"]
     for model in ("dead_reckoning", "dnn", "lstm", "bsmslnn", "bsmslnn_depth"):
         assert (
             0 < t["table5"][model]["stepper"]["mean_ms"] <= t["table5"][model]["stepper"]["p99_ms"]
@@ -417,7 +441,7 @@ def test_report_has_every_table_and_row(evaluated: dict[str, Any]) -> None:
     md = (report / "report.md").read_text()
     for title in (
         "Table 3", "Table 4", "Table 5", "Table 6", "Table 7", "improvements", "beside the bound",
-        "Consistency", "acceptance, measured",
+        "Consistency", "acceptance, measured", "Through DVL outages",
     ):  # fmt: skip
         assert title in md
     # The summary comes first; the report stands alone (no issue, no file outside it).

@@ -21,13 +21,15 @@ from drivers.errors import ConfigError
 TRAIN_DESCRIPTION = """\
 Train one propagation model on a data set's training trajectories.
 
-companion train --data DIR --model {dnn,lstm,bsmslnn} [--depth-aware] --out FILE reads the data
+companion train --data DIR --model {dead_reckoning,dnn,lstm,bsmslnn} [--depth-aware] [--outage]
+--out FILE reads the data
 set's manifest (companion simulate --preset paper), takes its training trajectories (the
 model-comparison ones; with --depth-aware every depth, as in the paper's Table 7; --depths
 chooses), holds fold 0 of a K-fold split of their names out of fitting (DNN/LSTM early-stop on
 it; companion calibrate fits the fusion weights on it), trains, and writes the model file FILE
 plus FILE.train.json saying which trajectories were fitted, used for early stopping and held
-out. Test trajectories are never read.
+out. Test trajectories are never read. --outage wraps the model with the learned DVL-outage
+velocity model (fitted on the training trajectories' DVL alone; docs/outages.md).
 """
 
 CALIBRATE_DESCRIPTION = """\
@@ -79,6 +81,13 @@ def add_train(sub: Any) -> None:
         "body-frame correction trained on drift (docs/bsmslnn.md)",
     )
     sp.add_argument("--depth-aware", action="store_true", help="depth as a model input")
+    sp.add_argument(
+        "--outage",
+        action="store_true",
+        help="wrap the model with the learned DVL-outage velocity model fitted on the same "
+        "training trajectories' DVL (docs/outages.md; --model dead_reckoning --outage: dead "
+        "reckoning that keeps moving through a DVL outage)",
+    )
     sp.add_argument("--out", required=True, metavar="FILE", help="model file (.npz)")
     sp.add_argument(
         "--depths", default=None, metavar="M,M", help="train on these depths' training sets"
@@ -114,8 +123,10 @@ def run_train(args: argparse.Namespace) -> int:
         depths=_parse_depths(args.depths),
         progress=not args.quiet,
         form=args.form,
+        outage=args.outage,
     )
     form = " (residual form)" if args.form == "residual" else ""
+    form += " with the outage velocity model" if args.outage else ""
     print(
         f"trained {args.model}{form}{' (depth-aware)' if args.depth_aware else ''} on "
         f"{len(done.trained.fit_names)} trajectories ({done.trained.info['fit_rows']} rows), "
@@ -238,6 +249,21 @@ def add_evaluate(sub: Any) -> None:
         "is scored beside its study row (default: the bundled engine's)",
     )
     sp.add_argument(
+        "--model",
+        default=None,
+        choices=(
+            "dead_reckoning",
+            "dnn_residual",
+            "lstm_residual",
+            "bsmslnn_residual",
+            "outage_bridge",
+        ),
+        help="the propagation model of that service path: dead reckoning (default), a "
+        "residual model trained by this run (the hybrid EKF / fixed-lag smoother; with "
+        "fusion, bsmslnn_residual's engine row) or outage_bridge (dead reckoning with the "
+        "learned outage velocity; a data set with DVL outages)",
+    )
+    sp.add_argument(
         "--no-depth-control",
         action="store_true",
         help="skip the plain multi-depth BSsMSLNN (the control of Table 7)",
@@ -273,6 +299,7 @@ def eval_config_from_args(args: argparse.Namespace) -> EvalConfig:
         adapt_protocol=args.protocol is None,
         smoother_params=args.smoother_params,
         estimator=args.estimator,
+        model=args.model,
     )
 
 

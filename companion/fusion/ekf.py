@@ -7,11 +7,11 @@ Nominal state ``x = [north_m, east_m, dvl_scale, heading_bias_rad, dvl_yaw_misal
 the filter's covariance is that of the error ``dx`` of the nominal state. Per INS step, with
 the INS heading ``psi``, the DVL body velocity ``v = [vx, vy]`` (forward, starboard) and ``dt``::
 
-    nominal:  p' = p + dt * s * R(psi + b + m) v        R(a) = [[cos a, -sin a], [sin a, cos a]]
+    nominal:  p' = p + s * R(b + m) d,   d = R(psi) v dt     R(a) = [[cos a, -sin a], [sin a, cos a]]
               s' = s,  b' = b,  m' = m
-    error:    F  = I + [rows 0-1: [0, 0, dt R v,  dt s R' v,  dt s R' v]]   R'(a) = dR/da
-              P' = F P F^T + Q,   Q = diag(qp, qp, q_s dt, q_b dt, q_m dt),
-              qp = q_p dt + (dt s sigma_v)^2 + h
+    error:    F  = I + [rows 0-1: [0, 0, R d,  s R' d,  s R' d]]          R'(a) = dR/da
+              P' = F P F^T + Q,   Q = diag(qp_n, qp_e, q_s dt, q_b dt, q_m dt),
+              qp_k = q_p dt + (dt s sigma_v)^2 + h + q_model * var_k
     fix:      z = p + noise,  R = var_m2 * scale_kind * I_2,  y = z - p,  S = P_pp + R,
               d2 = y^T S^-1 y (chi-square gate, 2 dof),  K = P H^T S^-1,
               dx = K y,  x <- x + dx (injection; every error is additive, so the reset
@@ -31,6 +31,16 @@ present, re-applying the fixes it already took in between with the decisions mad
 same rule as the fusion engine's latency compensation). A fix older than the history is
 rejected ``TOO_OLD``; one valid after its arrival ``FUTURE``. Without it, fixes are applied on
 arrival (the textbook EKF that the report keeps beside it).
+
+**Hybrid propagation.** ``d`` is the step's north/east increment before the filter's own
+calibration states. Without a model it is the DVL's, ``R(psi) v dt`` (the classical EKF: the
+same equations as rotating by ``psi + b + m`` at once). With a propagation model
+(:func:`model_increments`, ``OnlineEkf(model=...)``) ``d`` is the model's increment: a
+residual model's learned body-frame correction is inside ``d``, and the scale, heading-bias
+and misalignment states still adapt to each dive on top of it. ``var_k`` is the model's
+predictive variance of that increment (per axis; 0 without a model): with ``q_model_scale``
+> 0 it enters ``Q`` as an input-dependent process noise beside the tuned constant one (the
+"learned Q"); with 0 (the default) the model moves the filter and the noise stays constant.
 
 ``h`` is the extra position variance of a held DVL sample (the hold rule of
 :mod:`models.dead_reckoning`); past the hold a step does not move and the position variance
@@ -68,7 +78,7 @@ from calib.folds import Fold, kfold_trajectories
 from companion.fusion.delayed import nearest_step
 from companion.fusion.paramfile import load_params_file, save_params_file
 from drivers.errors import ConfigError, EstimatorError
-from models.base import FloatArray
+from models.base import FloatArray, Prediction, PropagationModel, as_prediction
 from models.dead_reckoning import DeadReckoning, DeadReckoningSettings
 from models.trajectory import Trajectory, has_fix
 
@@ -119,6 +129,7 @@ _PER_MEMBER = (
     "init_bias_sigma_rad",
     "init_misalignment_sigma_rad",
     "output_cov_scale",
+    "model_q_scale",
 )
 
 
@@ -131,7 +142,9 @@ class EkfParams(FixGateSettings):
     the heading bias and the mounting misalignment; ``usbl_var_scale`` / ``sonar_var_scale``:
     multipliers on the fixes' own variances. The ``init_*`` values set the initial covariance.
     ``latency_compensation`` / ``history_s``: delayed fixes (module docstring).
-    ``output_cov_scale``: multiplier of the reported position covariance. Raises
+    ``output_cov_scale``: multiplier of the reported position covariance.
+    ``model_q_scale``: weight of a propagation model's predictive variance in the position
+    process noise (0: constant Q; module docstring, "Hybrid propagation"). Raises
     ConfigError on a bad value.
     """
 
@@ -154,6 +167,7 @@ class EkfParams(FixGateSettings):
     latency_compensation: bool = True
     history_s: float = 5.0
     output_cov_scale: float = 1.0
+    model_q_scale: float = 0.0
 
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
@@ -225,7 +239,10 @@ def initial_state(p0_ne: FloatArray, params: EkfParams, t0_s: float = 0.0) -> Ek
 class DvlStep:
     """One step's propagation input: INS heading, DVL body [vx, vy], dt, hold variance.
 
-    ``usable`` False = no valid (or held) DVL: the step does not move.
+    ``usable`` False = no valid (or held) DVL: the step does not move. ``increment_ne_m``: a
+    propagation model's north/east increment of the step, used instead of the DVL's
+    ``R(psi) v dt`` (heading and velocity are then ignored); ``model_var_ne_m2`` its
+    predictive variance per axis (module docstring, "Hybrid propagation").
     """
 
     heading_rad: float
@@ -233,6 +250,17 @@ class DvlStep:
     dt_s: float
     hold_var_m2: float = 0.0
     usable: bool = True
+    increment_ne_m: tuple[float, float] | None = None
+    model_var_ne_m2: tuple[float, float] = (0.0, 0.0)
+
+    @property
+    def displacement_ne_m(self) -> tuple[float, float]:
+        """``d``: the step's increment before the calibration states."""
+        if self.increment_ne_m is not None:
+            return self.increment_ne_m
+        c, s = math.cos(self.heading_rad), math.sin(self.heading_rad)
+        vx, vy = self.velocity_xy_mps
+        return (self.dt_s * (c * vx - s * vy), self.dt_s * (s * vx + c * vy))
 
 
 @dataclass(frozen=True)
@@ -263,11 +291,11 @@ def transition(mean: FloatArray, u: DvlStep) -> FloatArray:
     x = np.array(mean, dtype=np.float64)
     if not u.usable:
         return x
-    a = u.heading_rad + x[3] + x[4]
+    a = x[3] + x[4]
     c, s = math.cos(a), math.sin(a)
-    vx, vy = u.velocity_xy_mps
-    x[0] += u.dt_s * x[2] * (c * vx - s * vy)
-    x[1] += u.dt_s * x[2] * (s * vx + c * vy)
+    dn, de = u.displacement_ne_m
+    x[0] += x[2] * (c * dn - s * de)
+    x[1] += x[2] * (s * dn + c * de)
     return x
 
 
@@ -276,13 +304,13 @@ def transition_jacobian(mean: FloatArray, u: DvlStep) -> FloatArray:
     f = np.eye(N_STATES)
     if not u.usable:
         return f
-    a = u.heading_rad + float(mean[3]) + float(mean[4])
+    a = float(mean[3]) + float(mean[4])
     c, s = math.cos(a), math.sin(a)
-    vx, vy = u.velocity_xy_mps
-    rn, re = c * vx - s * vy, s * vx + c * vy  # R v
-    f[0, 2], f[1, 2] = u.dt_s * rn, u.dt_s * re
-    for j in _ANGLES:  # s R' v = s J R v
-        f[0, j], f[1, j] = -u.dt_s * mean[2] * re, u.dt_s * mean[2] * rn
+    dn, de = u.displacement_ne_m
+    rn, re = c * dn - s * de, s * dn + c * de  # R d
+    f[0, 2], f[1, 2] = rn, re
+    for j in _ANGLES:  # s R' d = s J R d
+        f[0, j], f[1, j] = -mean[2] * re, mean[2] * rn
     return f
 
 
@@ -294,12 +322,14 @@ def process_noise(mean: FloatArray, u: DvlStep, params: EkfParams) -> FloatArray
             + (u.dt_s * float(mean[2]) * params.dvl_sigma_mps) ** 2
             + u.hold_var_m2
         )
+        qn = qp + params.model_q_scale * u.model_var_ne_m2[0]
+        qe = qp + params.model_q_scale * u.model_var_ne_m2[1]
     else:
-        qp = params.lost_process_var_m2ps * u.dt_s
+        qn = qe = params.lost_process_var_m2ps * u.dt_s
     return np.diag(
         [
-            qp,
-            qp,
+            qn,
+            qe,
             params.q_scale_1ps * u.dt_s,
             params.q_bias_rad2ps * u.dt_s,
             params.q_misalignment_rad2ps * u.dt_s,
@@ -412,6 +442,11 @@ class EkfInputs:
     The fixes of step ``i`` are those that *arrived* there; with latency information and
     ``latency_compensation``, each one's ``valid_step`` is the step whose end time is nearest
     to its arrival time minus its latency, within ``history_s``.
+
+    ``prediction``: a propagation model's increments and variances over the trajectory (see
+    :func:`model_prediction`); the filter then propagates with them instead of the DVL's
+    (module docstring, "Hybrid propagation"), and a step the model has no increment for
+    (NaN) is a lost step.
     """
 
     def __init__(
@@ -421,6 +456,7 @@ class EkfInputs:
         *,
         latency_compensation: bool = True,
         history_s: float = 5.0,
+        prediction: Prediction | None = None,
     ) -> None:
         settings = dr_settings if dr_settings is not None else DeadReckoningSettings()
         settings = dataclasses.replace(settings, full_rotation=False)
@@ -430,12 +466,33 @@ class EkfInputs:
         dt = traj.dt_s  # the trajectory's own step durations
         with np.errstate(invalid="ignore"):
             hold = dt**2 * (settings.hold_accel_sigma_mps2 * held.age_s) ** 2
-        self.heading = held.heading_rad
-        self.vx = held.velocity_body_mps[:, 0]
-        self.vy = held.velocity_body_mps[:, 1]
         self.dt = dt
         self.hold_var = np.where(held.usable, hold, 0.0)
-        self.usable = held.usable
+        if prediction is None:
+            psi = held.heading_rad
+            vx, vy = held.velocity_body_mps[:, 0], held.velocity_body_mps[:, 1]
+            c, s = np.cos(psi), np.sin(psi)
+            #: ``d`` per step (N, 2): the increment before the calibration states.
+            self.increment_ne = np.stack([dt * (c * vx - s * vy), dt * (s * vx + c * vy)], axis=1)
+            self.usable = held.usable
+            #: The model's predictive variance per step and axis (N, 2); 0 without a model.
+            self.model_var = np.zeros((traj.n_steps, 2))
+        else:
+            pred = as_prediction(prediction, traj.n_steps)
+            inc = np.asarray(pred.increment_m, dtype=np.float64)
+            self.usable = np.all(np.isfinite(inc), axis=1)
+            self.increment_ne = np.where(self.usable[:, None], inc, 0.0)
+            var = (
+                np.zeros_like(inc)
+                if pred.variance_m2 is None
+                else np.asarray(pred.variance_m2, dtype=np.float64)
+            )
+            ok = self.usable[:, None] & np.isfinite(var)
+            self.model_var = np.where(ok, np.maximum(var, 0.0), 0.0)
+            # The model's own variance (weighted by model_q_scale) carries its hold rule,
+            # as in the online filter.
+            self.hold_var = np.zeros(traj.n_steps)
+        self.hybrid = prediction is not None
         self.latency_compensation = latency_compensation
         t = traj.t_s
         #: Per step: the oldest step still in the history (end time within ``history_s``).
@@ -477,13 +534,15 @@ class EkfInputs:
         return Arrival(fix, lo + k)
 
     def dvl_step(self, i: int) -> DvlStep:
-        """Propagation input of step ``i``."""
+        """Propagation input of step ``i`` (as an increment)."""
         return DvlStep(
-            float(self.heading[i]),
-            (float(self.vx[i]), float(self.vy[i])),
+            0.0,
+            (0.0, 0.0),
             float(self.dt[i]),
             float(self.hold_var[i]),
             bool(self.usable[i]),
+            (float(self.increment_ne[i, 0]), float(self.increment_ne[i, 1])),
+            (float(self.model_var[i, 0]), float(self.model_var[i, 1])),
         )
 
     def arrivals(self, i: int) -> list[Arrival]:
@@ -508,11 +567,17 @@ def _inputs(traj: Trajectory | EkfInputs, params: EkfParams) -> EkfInputs:
     )
 
 
-def run_ekf_reference(traj: Trajectory | EkfInputs, params: EkfParams | None = None) -> EkfRun:
+def run_ekf_reference(
+    traj: Trajectory | EkfInputs,
+    params: EkfParams | None = None,
+    model: PropagationModel | None = None,
+) -> EkfRun:
     """Run the EKF through the online estimator
     (:class:`companion.fusion.ekf_online.OnlineEkf`, :func:`predict` / :func:`update` with an
     explicit history): slow, clear, and the reference for :func:`run_ekf_batch`. Fixes are
-    offered at their arrival step with their time of validity, USBL first."""
+    offered at their arrival step with their time of validity, USBL first. ``model``: the
+    hybrid filter's propagation model, stepped row by row (the batch run's ``EkfInputs``
+    then take its ``predict`` of the same trajectory)."""
     from companion.fusion.drive import fix_arrays, fixes_at
     from companion.fusion.ekf_online import OnlineEkf
 
@@ -523,7 +588,8 @@ def run_ekf_reference(traj: Trajectory | EkfInputs, params: EkfParams | None = N
     states = np.empty((n, N_STATES))
     cov_out = np.empty((n, 2, 2))
     t = tr.t_s
-    ekf = OnlineEkf(prm, tr.p0_ne, float(t[0] - tr.dt_s[0]) if n else 0.0, tr.feature_names)
+    t0 = float(t[0] - tr.dt_s[0]) if n else 0.0
+    ekf = OnlineEkf(prm, tr.p0_ne, t0, tr.feature_names, model=model)
     sources = fix_arrays(tr)
     for i in range(n):
         ekf.step(tr.x[i], float(tr.dt_s[i]))
@@ -574,6 +640,7 @@ class _Members:
     init_bias_sigma_rad: FloatArray
     init_misalignment_sigma_rad: FloatArray
     output_cov_scale: FloatArray
+    model_q_scale: FloatArray
 
     def __init__(self, params: Sequence[EkfParams]) -> None:
         if not params:
@@ -624,21 +691,23 @@ def run_ekf_batch(traj: Trajectory | EkfInputs, params: Sequence[EkfParams]) -> 
     sig2 = pm.dvl_sigma_mps**2
     rows = list(
         zip(
-            inp.heading.tolist(), inp.vx.tolist(), inp.vy.tolist(), inp.dt.tolist(),
-            inp.hold_var.tolist(), inp.usable.tolist(), strict=True,
+            inp.increment_ne[:, 0].tolist(), inp.increment_ne[:, 1].tolist(), inp.dt.tolist(),
+            inp.hold_var.tolist(), inp.usable.tolist(), inp.model_var[:, 0].tolist(),
+            inp.model_var[:, 1].tolist(), strict=True,
         )
     )  # fmt: skip
+    qm = pm.model_q_scale
 
     def step(j: int) -> None:
         """Predict one step: nominal state and error covariance ``F P F' + Q``."""
-        psi, vx, vy, dt, hv, ok = rows[j]
+        dn, de, dt, hv, ok, mvn, mve = rows[j]
         if ok:
-            ang = psi + mean[3] + mean[4]
+            ang = mean[3] + mean[4]
             c, s = np.cos(ang), np.sin(ang)
-            rn, re = c * vx - s * vy, s * vx + c * vy
+            rn, re = c * dn - s * de, s * dn + c * de
             sc = mean[2]
-            a0, a1 = dt * rn, dt * re  # d p / d scale
-            b0, b1 = -dt * sc * re, dt * sc * rn  # d p / d angle (heading bias and mount)
+            a0, a1 = rn, re  # d p / d scale
+            b0, b1 = -sc * re, sc * rn  # d p / d angle (heading bias and mount)
             p2, p34 = cov[2], cov[3] + cov[4]  # (ns, m)
             w0 = a0 * p2 + b0 * p34  # rows of G P
             w1 = a1 * p2 + b1 * p34
@@ -650,10 +719,10 @@ def run_ekf_batch(traj: Trajectory | EkfInputs, params: Sequence[EkfParams]) -> 
             cov[:, 0] += w0
             cov[:, 1] += w1
             qp = pm.q_position_m2ps * dt + (dt * sc) ** 2 * sig2 + hv
-            cov[0, 0] += wg00 + qp
+            cov[0, 0] += wg00 + qp + qm * mvn
             cov[0, 1] += wg01
             cov[1, 0] += wg01
-            cov[1, 1] += wg11 + qp
+            cov[1, 1] += wg11 + qp + qm * mve
             mean[0] += sc * a0
             mean[1] += sc * a1
         else:

@@ -7,6 +7,10 @@ The equations are :mod:`companion.fusion.ekf`'s (:func:`~companion.fusion.ekf.pr
 * the propagation input of a row is read by column name (``heading_rad``, ``dvl_vx_mps``,
   ``dvl_vy_mps``); a row where one is NaN (the DVL past its hold, :mod:`models.rows`) is a lost
   step: the position does not move and its variance grows by ``lost_process_var_m2ps * dt``;
+* with a propagation ``model`` other than dead reckoning (the hybrid filter), the row goes
+  through the model's stepper instead and its increment and variance are the step's input
+  (:class:`~companion.fusion.ekf.DvlStep`'s ``increment_ne_m``); a NaN increment is a lost
+  step. Dead reckoning is what the filter does itself, so it keeps the classical path;
 * with ``latency_compensation`` the posterior of every step of the last ``history_s`` seconds
   is kept (:class:`~companion.fusion.delayed.DelayedFixBuffer`); a fix goes back to the step of
   its time of validity, is applied there and the steps since are re-propagated, re-applying
@@ -47,7 +51,7 @@ from companion.fusion.protocol import (
     health_of,
 )
 from drivers.errors import EstimatorError
-from models.base import BASE_FEATURES, FloatArray
+from models.base import BASE_FEATURES, FloatArray, PropagationModel
 from models.rates import check_step_dt
 
 #: The columns the EKF propagates with.
@@ -78,8 +82,10 @@ class OnlineEkf:
         feature_names: Sequence[str] = BASE_FEATURES,
         *,
         fix_timeout_s: float = 30.0,
+        model: PropagationModel | None = None,
     ) -> None:
-        """Start at ``p0_ne`` (m) at ``t0_s`` (s) with ``params``' initial covariance. Raises
+        """Start at ``p0_ne`` (m) at ``t0_s`` (s) with ``params``' initial covariance;
+        ``model``: the hybrid filter's propagation model (module docstring). Raises
         EstimatorError if p0 is not finite or a needed column is missing."""
         self.params = params if params is not None else EkfParams()
         start = finite_pair(p0_ne)
@@ -90,6 +96,10 @@ class OnlineEkf:
         if missing:
             raise EstimatorError(f"OnlineEkf needs input columns {missing}")
         self._cols = [names.index(c) for c in EKF_COLUMNS]
+        hybrid = model is not None and getattr(model, "kind", None) != "dead_reckoning"
+        self._stepper = model.stepper() if hybrid and model is not None else None
+        #: Whether a propagation model (not the DVL alone) drives the filter.
+        self.hybrid = self._stepper is not None
         self._fix_timeout_s = float(fix_timeout_s)
         prm = self.params
         self._hist: DelayedFixBuffer[_Step] = DelayedFixBuffer(
@@ -112,12 +122,13 @@ class OnlineEkf:
         feature_names: Sequence[str] = BASE_FEATURES,
         *,
         fix_timeout_s: float = 30.0,
+        model: PropagationModel | None = None,
     ) -> OnlineEkf:
         """Start at a fix of per-axis variance ``var0_m2``: the initial position variance is
         the larger of it and the parameters' (the service starts at its first fix)."""
         if math.isfinite(var0_m2) and var0_m2 > params.init_position_var_m2:
             params = dataclasses.replace(params, init_position_var_m2=float(var0_m2))
-        return cls(params, p0_ne, t0_s, feature_names, fix_timeout_s=fix_timeout_s)
+        return cls(params, p0_ne, t0_s, feature_names, fix_timeout_s=fix_timeout_s, model=model)
 
     # -- protocol ----------------------------------------------------------------------------
     @property
@@ -156,12 +167,22 @@ class OnlineEkf:
         )
 
     def step(self, x_row: FloatArray, dt_s: float) -> Estimate:
-        """Propagate one step of ``dt_s`` seconds with the row's heading and DVL velocity."""
+        """Propagate one step of ``dt_s`` seconds with the row's heading and DVL velocity (or
+        the hybrid model's increment)."""
         dt = check_step_dt(dt_s)
         row = np.asarray(x_row, dtype=np.float64).reshape(-1)
-        psi, vx, vy = (float(row[i]) for i in self._cols)
-        usable = math.isfinite(psi) and math.isfinite(vx) and math.isfinite(vy)
-        u = DvlStep(psi if usable else 0.0, (vx, vy) if usable else (0.0, 0.0), dt, 0.0, usable)
+        if self._stepper is not None:
+            inc, var = self._stepper.step(row, dt)
+            dn, de = float(inc[0]), float(inc[1])
+            usable = math.isfinite(dn) and math.isfinite(de)
+            vn, ve = (0.0, 0.0) if var is None else (float(var[0]), float(var[1]))
+            mv = (vn if math.isfinite(vn) else 0.0, ve if math.isfinite(ve) else 0.0)
+            d = (dn, de) if usable else (0.0, 0.0)
+            u = DvlStep(0.0, (0.0, 0.0), dt, 0.0, usable, d, mv if usable else (0.0, 0.0))
+        else:
+            psi, vx, vy = (float(row[i]) for i in self._cols)
+            usable = math.isfinite(psi) and math.isfinite(vx) and math.isfinite(vy)
+            u = DvlStep(psi if usable else 0.0, (vx, vy) if usable else (0.0, 0.0), dt, 0.0, usable)
         st = predict(self._hist.newest.state, u, self.params)
         self._hist.push(st.t_s, dt, _Step(st, u))
         if self.params.latency_compensation:

@@ -25,8 +25,10 @@ class EstimatorSpec:
     """What one online estimator runs.
 
     ``name``: one of :data:`~companion.fusion.protocol.ESTIMATORS`. ``model``: the propagation
-    model (the fusion engine's and the fixed-lag smoother's increments; the EKF propagates the
-    DVL itself and uses only the row's heading and DVL columns). ``params`` / ``options``: the
+    model of every estimator: the fusion engine's and the fixed-lag smoother's increments,
+    and the EKF's (a hybrid filter: the model's increment under the filter's own scale and
+    heading states; with dead reckoning the EKF propagates the DVL itself, the classical
+    filter). ``params`` / ``options``: the
     fusion engine's weights and options (``options.fix_timeout_s`` is every estimator's
     no-recent-fix limit). ``ekf``: :class:`~companion.fusion.ekf.EkfParams` (for ``ekf``);
     ``smoother``: :class:`~companion.fusion.gtsam_smoother.SmootherParams` (for ``fixed_lag``).
@@ -80,11 +82,22 @@ def make_factory(spec: EstimatorSpec) -> EstimatorFactory:
         def ekf(p0: tuple[float, float], var0: float | None, t0: float) -> OnlineEstimator:
             if var0 is None:
                 return OnlineEkf(
-                    ekf_params, p0, t0, spec.model.feature_names, fix_timeout_s=timeout
+                    ekf_params,
+                    p0,
+                    t0,
+                    spec.model.feature_names,
+                    fix_timeout_s=timeout,
+                    model=spec.model,
                 )
             var = var0 if math.isfinite(var0) else ekf_params.default_fix_var_m2
             return OnlineEkf.with_start_variance(
-                ekf_params, p0, var, t0, spec.model.feature_names, fix_timeout_s=timeout
+                ekf_params,
+                p0,
+                var,
+                t0,
+                spec.model.feature_names,
+                fix_timeout_s=timeout,
+                model=spec.model,
             )
 
         return ekf

@@ -32,7 +32,7 @@ from calib.blend import FusionOptions, FusionParams
 from calib.calibration import CalibrationResult
 from calib.metrics import consistency_pooled
 from companion.fusion.drive import run_online
-from companion.fusion.ekf import EkfParams, run_ekf
+from companion.fusion.ekf import EkfInputs, EkfParams, run_ekf, run_ekf_batch
 from companion.fusion.engine import replay_trajectory
 from companion.fusion.fixed_lag import smoother_params_from_ekf
 from companion.fusion.gtsam_batch import smooth_batch
@@ -195,6 +195,136 @@ def classical_estimators(
         dataclasses.replace(fl, spec=fl_spec),
         Estimator(BOUND, False, batch),
     ]
+
+
+#: Candidate weights of a model's predictive variance in the hybrid EKF's process noise
+#: (``EkfParams.model_q_scale``), chosen on held-out training trajectories.
+MODEL_Q_GRID: tuple[float, ...] = (0.1, 0.3, 1.0, 3.0, 10.0, 30.0, 100.0)
+
+#: One run of an estimator over a trajectory with the increments it propagates with.
+PredRunner = Callable[[Trajectory, Prediction], tuple[FloatArray, FloatArray]]
+
+
+def _pooled_rmse(runs: Sequence[tuple[Trajectory, FloatArray]]) -> float:
+    sse, n = 0.0, 0
+    for t, pos in runs:
+        ok = np.all(np.isfinite(t.truth_ne), axis=1) & np.all(np.isfinite(pos), axis=1)
+        sse += float(np.sum((pos[ok] - t.truth_ne[ok]) ** 2))
+        n += int(ok.sum())
+    return math.sqrt(sse / n) if n else math.inf
+
+
+def fit_model_q(
+    ekf: EkfParams,
+    held_out: Sequence[tuple[Trajectory, Prediction]],
+    grid: Sequence[float] = MODEL_Q_GRID,
+) -> tuple[float, dict[float, float]]:
+    """The weight of the model's predictive variance in the hybrid EKF's Q (the learned
+    process noise) with the lowest pooled RMSE on ``held_out`` (trajectories the model did
+    not train on, each with its fold model's prediction); 0 (constant Q) is a candidate too,
+    so the learned Q is used only where the held-out folds show it helps. Returns the weight
+    and the RMSE of every candidate. All candidates run as one vectorised batch."""
+    cands = (0.0, *grid)
+    sets = [dataclasses.replace(ekf, model_q_scale=q, output_cov_scale=1.0) for q in cands]
+    sse = np.zeros(len(cands))
+    n = 0
+    for t, pred in held_out:
+        inp = EkfInputs(
+            t,
+            latency_compensation=ekf.latency_compensation,
+            history_s=ekf.history_s,
+            prediction=pred,
+        )
+        pos = run_ekf_batch(inp, sets).positions_ne_m
+        ok = np.all(np.isfinite(t.truth_ne), axis=1)
+        err = pos[:, ok] - t.truth_ne[None, ok]
+        with np.errstate(invalid="ignore", over="ignore"):
+            part = np.sum(err**2, axis=(1, 2))
+        sse += np.where(np.isfinite(part), part, np.inf)
+        n += int(ok.sum())
+    rmse = np.sqrt(sse / max(n, 1))
+    scores = {float(q): float(r) for q, r in zip(cands, rmse, strict=True)}
+    best = float(cands[int(np.argmin(rmse))])
+    return best, scores
+
+
+def hybrid_estimators(
+    label: str,
+    model: PropagationModel,
+    ekf: EkfParams,
+    predict: Callable[[Trajectory], Prediction],
+    held_out: Sequence[tuple[Trajectory, Prediction]],
+    smoother_base: SmootherParams | None = None,
+    *,
+    learned_q: bool = True,
+) -> list[Estimator]:
+    """The EKF and the GTSAM fixed-lag smoother propagating with ``model``'s increments (the
+    hybrid estimators: the learned correction under the filters' own scale, heading-bias and
+    misalignment states), with the dead-reckoning EKF's tuned noise (no second tuning).
+
+    Rows: ``ekf+LABEL`` (constant Q), ``ekf+LABEL+learned_q`` (when ``learned_q`` and the
+    model gives a predictive variance: its weight in Q by :func:`fit_model_q`), and
+    ``gtsam_fixed_lag+LABEL`` (the smoother takes the model's variance as its motion noise).
+    Each covariance is scaled to mean NEES 2 on ``held_out`` (trajectories the model did not
+    train on, each with its fold model's prediction); the weight too is chosen there."""
+    base = dataclasses.replace(ekf, model_q_scale=0.0, output_cov_scale=1.0)
+
+    def ekf_with(params: EkfParams) -> PredRunner:
+        def run(traj: Trajectory, pred: Prediction) -> tuple[FloatArray, FloatArray]:
+            inp = EkfInputs(
+                traj,
+                latency_compensation=params.latency_compensation,
+                history_s=params.history_s,
+                prediction=pred,
+            )
+            r = run_ekf(inp, params)
+            return r.positions_ne_m, r.covariance_ne_m2
+
+        return run
+
+    sp = smoother_params_from_ekf(ekf, smoother_base)
+
+    def fixed_lag(traj: Trajectory, pred: Prediction) -> tuple[FloatArray, FloatArray]:
+        r = run_fixed_lag(traj, sp, pred)
+        return r.positions_ne_m, r.covariance_ne_m2
+
+    def row(name: str, runner: PredRunner, spec_of: Callable[[float], EstimatorSpec]) -> Estimator:
+        factor = honest_scale([(t, *runner(t, p)) for t, p in held_out])
+
+        def run(traj: Trajectory) -> tuple[FloatArray, FloatArray]:
+            pos, cov = runner(traj, predict(traj))
+            return pos, cov * factor
+
+        return Estimator(name, True, run, factor, spec_of(factor))
+
+    def ekf_spec(params: EkfParams) -> Callable[[float], EstimatorSpec]:
+        return lambda f: EstimatorSpec(
+            "ekf", model, FusionParams(), FusionOptions(),
+            ekf=dataclasses.replace(params, output_cov_scale=f),
+        )  # fmt: skip
+
+    out = [row(f"ekf+{label}", ekf_with(base), ekf_spec(base))]
+    has_var = any(
+        p.variance_m2 is not None and bool(np.any(np.isfinite(p.variance_m2))) for _, p in held_out
+    )
+    if learned_q and has_var:
+        q, _ = fit_model_q(base, held_out)
+        lq = dataclasses.replace(base, model_q_scale=q)
+        out.append(row(f"ekf+{label}+learned_q", ekf_with(lq), ekf_spec(lq)))
+    out.append(
+        row(
+            f"gtsam_fixed_lag+{label}",
+            fixed_lag,
+            lambda f: EstimatorSpec(
+                "fixed_lag",
+                model,
+                FusionParams(),
+                FusionOptions(),
+                smoother=dataclasses.replace(sp, output_cov_scale=f),
+            ),
+        )
+    )
+    return out
 
 
 #: The mean NEES (2-D, honest: 2) an estimator must show to be called the best: within a factor

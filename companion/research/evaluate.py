@@ -60,9 +60,9 @@ from companion.research.pipeline import (
     warm_tables,
 )
 from companion.research.settings import EvalConfig, TrainSettings
-from drivers.errors import ConfigError, require_extra
+from drivers.errors import ConfigError, EstimatorError, require_extra
 from models.base import FloatArray, Prediction, PropagationModel, feature_names
-from models.dead_reckoning import DeadReckoning
+from models.dead_reckoning import DeadReckoning, DeadReckoningSettings
 from models.trajectory import Trajectory
 
 REPORT_FORMAT = "companion-evaluation"
@@ -389,6 +389,9 @@ class _Run:
     ekf: dict[str, Any] = field(default_factory=dict)
     calibrations: dict[str, dict[str, CalibrationResult]] = field(default_factory=dict)
     tables: dict[str, list[Trajectory]] = field(default_factory=dict)
+    #: Dead reckoning with the learned outage velocity model (:mod:`models.outage`), fitted
+    #: on the comparison training set's DVL (:func:`_outage_stage`).
+    outage_bridge: PropagationModel | None = None
 
     def training_set(self, label: str) -> list[Trajectory]:
         _, depth_aware, which, _ = MODEL_LABELS[label]
@@ -622,6 +625,22 @@ class _TestSets:
     @property
     def scenarios(self) -> list[str]:
         return list(self.by_scenario)
+
+    @property
+    def all_test(self) -> list[Trajectory]:
+        """Every test trajectory once (comparison and depth study)."""
+        seen: dict[str, Trajectory] = {}
+        for group in (*self.by_scenario.values(), *self.depth_plain.values()):
+            for t in group:
+                seen.setdefault(t.name, t)
+        return list(seen.values())
+
+    @property
+    def has_outages(self) -> bool:
+        """Whether any test trajectory has a DVL outage the outage study counts."""
+        from companion.research.outages import find_outages
+
+        return any(find_outages(t) for t in self.all_test)
 
 
 def _load_test_sets(
@@ -860,6 +879,18 @@ SERVICE_TWINS: dict[str, str] = {
     "fixed_lag": "gtsam_fixed_lag",
 }
 
+
+def service_twin(estimator: str, model: str | None) -> str:
+    """The study row whose service path is scored: the estimator's row, with a propagation
+    model other than dead reckoning its hybrid row (``ekf+LABEL``,
+    ``gtsam_fixed_lag+LABEL``) or the fusion engine's row over that model."""
+    if model is None or model == "dead_reckoning":
+        return SERVICE_TWINS[estimator]
+    if estimator == "fusion":
+        return f"{model}:adaptive+gating+latency"
+    return f"{SERVICE_TWINS[estimator]}+{model}"
+
+
 #: Rows of the estimator comparison built on our fusion engine: (label, variant).
 ENGINE_ROWS: tuple[tuple[str, str], ...] = (
     *(("dead_reckoning", name) for name, _, _ in VARIANTS),
@@ -876,19 +907,24 @@ def _estimator_stage(
         classical_estimators,
         compare,
         fusion_estimator,
+        hybrid_estimators,
         service_estimator,
     )
+    from companion.research.pipeline import held_out_runs
 
     cache: dict[tuple[str, str], Prediction] = {}
 
-    def predictor(label: str) -> Callable[[Trajectory], Prediction]:
+    def predictor_of(model: PropagationModel, label: str) -> Callable[[Trajectory], Prediction]:
         def predict(traj: Trajectory) -> Prediction:
             key = (label, traj.name)
             if key not in cache:
-                cache[key] = run.models[label].predict(traj.x, traj.dt_s)
+                cache[key] = model.predict(traj.x, traj.dt_s)
             return cache[key]
 
         return predict
+
+    def predictor(label: str) -> Callable[[Trajectory], Prediction]:
+        return predictor_of(run.models[label], label)
 
     methods = {name: (method, latency) for name, method, latency in VARIANTS}
     engines = []
@@ -913,21 +949,71 @@ def _estimator_stage(
         bound = load_params(run.cfg.smoother_params)
         fitted = _fitted_on(run.cfg.smoother_params)
         run.audit.record("tune:smoother_params", fitted)
+    ekf_params = _ekf_params(run.ekf["params"])
     classical = classical_estimators(
-        _ekf_params(run.ekf["params"]),
+        ekf_params,
         predictor("dead_reckoning"),
         run.training_set("dead_reckoning"),
         bound_params=bound,
         model=run.models["dead_reckoning"],
     )
+    hybrids = []
+    cal_method = methods["adaptive+gating+latency"][0]
+    bridge = run.outage_bridge
+    if bridge is not None and ts.has_outages:
+        # The learned outage velocity under every estimator. The fusion engine's weights are
+        # fitted for it as for dead reckoning (same trajectories, folds and seed): its
+        # variance grows through an outage, which dead reckoning's noise scales never saw.
+        bp = predictor_of(bridge, "outage_bridge")
+        training = run.training_set("dead_reckoning")
+        dr_cal = run.calibrations["dead_reckoning"][cal_method]
+        bridge_cal = calibrate(
+            bridge,
+            training,
+            folds=len(dr_cal.folds),
+            seed=run.cfg.train.seed,
+            method=cal_method,
+            audit=run.audit,
+            label="outage_bridge",
+            predictions=[bp(t) for t in training],
+        )
+        run.calibrations["outage_bridge"] = {cal_method: bridge_cal}
+        engines.append(
+            fusion_estimator(
+                "outage_bridge:adaptive+gating+latency",
+                bridge_cal,
+                bp,
+                training,
+                latency_compensation=True,
+                model=bridge,
+            )
+        )
+        hybrids += hybrid_estimators(
+            "outage_bridge", bridge, ekf_params, bp, [(t, bp(t)) for t in training]
+        )
+    for label in RESIDUAL:
+        if label not in run.models or label not in run.calibrations:
+            continue
+        training = run.training_set(label)
+        predict = predictor(label)
+        held = held_out_runs(
+            run.calibrations[label][cal_method],
+            training,
+            [predict(t) for t in training],
+            run.fold_models.get(label),
+        )
+        inner = getattr(run.models[label], "inner_kind", None)
+        hybrids += hybrid_estimators(
+            label, run.models[label], ekf_params, predict, held, learned_q=inner == "bsmslnn"
+        )
     cells: dict[str, list[Trajectory]] = dict(ts.by_scenario)
     cells["all"] = [t for sc in ts.scenarios for t in ts.by_scenario[sc]]
     for sc in ts.scenarios:
         cells[ts.comparison_cells[sc]] = ts.by_scenario[sc]
     cells.update(ts.depth_plain)
     n_traj = len({t.name for g in cells.values() for t in g})
-    ests = [classical[0], *engines, *classical[1:]]
-    twin_name = SERVICE_TWINS[run.cfg.service_estimator]
+    ests = [classical[0], *engines, *classical[1:-1], *hybrids, classical[-1]]
+    twin_name = service_twin(run.cfg.service_estimator, run.cfg.model)
     twin = next((e for e in ests if e.name == twin_name), None)
     if twin is not None:
         ests.append(service_estimator(twin))
@@ -936,7 +1022,116 @@ def _estimator_stage(
     bar.close()
     if twin is not None:
         table["service"] = {"estimator": run.cfg.service_estimator, "twin": twin_name}
+    table["engine_files"] = _engine_files(run, hybrids)
     return table, runs
+
+
+def _engine_files(run: _Run, hybrids: Sequence[Any]) -> dict[str, dict[str, str]]:
+    """Write the parameter file of every hybrid row into the work folder, so that the row
+    ``companion run`` can run is a config away: ``{row: {estimator, model, ekf_params |
+    smoother_params}}`` (the model file is the one training wrote there)."""
+    from companion.fusion.ekf import save_ekf_params
+    from companion.fusion.gtsam_smoother import save_params
+
+    out: dict[str, dict[str, str]] = {}
+    fitted = [t.name for t in run.training_set("dead_reckoning")]
+    for est in hybrids:
+        spec = est.spec
+        if spec is None:
+            continue
+        label = est.name.split("+")[1]
+        model = run.work / f"{label}.npz"
+        if not model.exists():
+            continue
+        stem = est.name.replace("+", "_")
+        info = {"row": est.name, "fitted_on": fitted, "model": model.name}
+        if spec.name == "ekf":
+            path = save_ekf_params(run.work / f"{stem}.ekf.json", spec.ekf, info)
+            key = "ekf_params"
+        else:
+            path = save_params(run.work / f"{stem}.smoother.json", spec.smoother, info)
+            key = "smoother_params"
+        out[est.name] = {"estimator": spec.name, "model": str(model), key: str(path)}
+    return out
+
+
+def _outage_stage(run: _Run, ts: _TestSets) -> dict[str, Any]:
+    """The outage study (:mod:`companion.research.outages`) on every test trajectory; fits
+    the outage velocity model on the comparison training set first (its DVL only) and
+    writes it, under dead reckoning, to ``WORK/outage_bridge.npz`` for ``[engine] model``."""
+    from companion.research.outages import outage_table
+    from models.outage import OutageBridge, fit_outage_velocity
+
+    training = run.tables["comparison"]
+    dr = run.models["dead_reckoning"]
+    try:
+        velocity = fit_outage_velocity(training)
+    except EstimatorError as e:
+        run.audit.record("fit:outage_velocity", [])
+        return {"error": str(e)}
+    run.audit.record("fit:outage_velocity", [t.name for t in training])
+    bridge = OutageBridge(dr, velocity)
+    bridge.save(run.work / "outage_bridge.npz")
+    run.outage_bridge = bridge
+    if not ts.has_outages:
+        return {"outages": 0, "fit": dict(velocity.info)}
+    hold_s = velocity.settings.max_age_s
+    rows: dict[str, PropagationModel] = {
+        "dead_reckoning": dr,
+        "constant_velocity_hold": DeadReckoning(
+            dr.feature_names, dataclasses.replace(DeadReckoningSettings(), hold_s=hold_s)
+        ),
+        "outage_bridge": bridge,
+    }
+    for label in RESIDUAL:
+        if label in run.models:
+            rows[f"outage_bridge:{label}"] = OutageBridge(run.models[label], velocity)
+    table = outage_table(rows, ts.all_test)
+    table["fit"] = dict(velocity.info)
+    return table
+
+
+#: Models whose predictive variance the variance table calibrates (those with one beyond
+#: dead reckoning's hold rule, and dead reckoning itself for reference).
+VARIANCE_MODELS: tuple[str, ...] = ("dead_reckoning", "bsmslnn", "bsmslnn_residual")
+
+
+def _variance_stage(run: _Run, ts: _TestSets) -> dict[str, Any]:
+    """Each model's predictive variance against the windowed drift
+    (:mod:`companion.research.variance`): the factor that makes it honest on held-out
+    training trajectories (those the model was not fitted on, each with the prediction its
+    calibration scored), and the coverage at 1/2/3 sigma there and on the test trajectories."""
+    from companion.research.pipeline import held_out_runs
+    from companion.research.variance import coverage, fit_variance_scale
+
+    test = [t for sc in ts.scenarios for t in ts.by_scenario[sc]]
+    cal_method = "adaptive_gated"
+    out: dict[str, Any] = {}
+    models: dict[str, PropagationModel] = {
+        k: run.models[k] for k in VARIANCE_MODELS if k in run.models
+    }
+    if run.outage_bridge is not None:
+        models["outage_bridge"] = run.outage_bridge
+    for label, model in models.items():
+        training = run.training_set("dead_reckoning" if label == "outage_bridge" else label)
+        preds = [model.predict(t.x, t.dt_s) for t in training]
+        cals = run.calibrations.get(label, {})
+        if label in ("dead_reckoning", "outage_bridge") or cal_method not in cals:
+            # nothing learnt from the reference rows: every training trajectory is held out
+            held = list(zip(training, preds, strict=True))
+        else:
+            held = held_out_runs(cals[cal_method], training, preds, run.fold_models.get(label))
+        k = fit_variance_scale(held)
+        tests = [(t, model.predict(t.x, t.dt_s)) for t in test]
+        out[label] = {
+            "scale": k,
+            "held_out_trajectories": len(held),
+            "held_out_raw": coverage(held),
+            "held_out": coverage(held, k) if k is not None else None,
+            "test_raw": coverage(tests),
+            "test": coverage(tests, k) if k is not None else None,
+        }
+    return out
 
 
 def _timing_stage(run: _Run, ts: _TestSets) -> dict[str, Any]:
@@ -1060,6 +1255,14 @@ def run_evaluation(
     ts = _load_test_sets(run, comp_test, depth_test)
     tables, positions = _test_stage(run, ts)
     stage("test_scoring", t0)
+
+    t0 = time.perf_counter()
+    tables["outages"] = _outage_stage(run, ts)
+    stage("outages", t0)
+
+    t0 = time.perf_counter()
+    tables["variance"] = _variance_stage(run, ts)
+    stage("variance", t0)
 
     t0 = time.perf_counter()
     tables["estimators"], est_runs = _estimator_stage(run, ts)

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import itertools
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -35,6 +35,7 @@ NAMES = {
     "raw_usbl": "raw USBL forwarding",
     "gtsam_fixed_lag": "optimisation (GTSAM fixed-lag), SVIn2's row",
     "smoother": "post-mission smoother (bound, offline)",
+    "outage_bridge": "Dead reckoning + learned outage velocity",
 }
 COLOURS = {
     "dead_reckoning": "tab:gray",
@@ -153,7 +154,8 @@ def summary_lines(result: dict[str, Any]) -> list[str]:
                 + (f", mean NEES {nees:.2f} (honest: 2)" if nees is not None else "")
             )
 
-        runnable = [n for n in runnable_rows if n in rows and n in est["online"]]
+        files = est.get("engine_files", {})
+        runnable = [n for n in (*runnable_rows, *files) if n in rows and n in est["online"]]
         lo, hi = est.get("sane_nees", (2.0 / 3.0, 6.0))
         sane = [
             n
@@ -162,8 +164,16 @@ def summary_lines(result: dict[str, Any]) -> list[str]:
         ]
         pick = min(sane or runnable, key=lambda n: rows[n][cell]["rmse_m"]) if runnable else None
         if pick is not None:
+            if pick in files:
+                f = files[pick]
+                keys = ", ".join(
+                    f'{k} = "{f[k]}"' for k in ("model", "ekf_params", "smoother_params") if k in f
+                )
+                engine = f'`estimator = "{f["estimator"]}"`, `{keys}`'
+            else:
+                engine = f'`estimator = "{runnable_rows[pick]}"`'
             w(
-                f'- **Engine to run**: `estimator = "{runnable_rows[pick]}"` in `[engine]` '
+                f"- **Engine to run**: {engine} in `[engine]` "
                 f"({estimator_name(pick, NAMES)}): {line(pick)} in `{cell}`"
                 + ("" if sane else "; no runnable estimator has a sane NEES here")
                 + "."
@@ -545,6 +555,113 @@ def _paper(p: Any) -> str:
     return f"{p[0]:.2f} / {p[1]:.3f}"
 
 
+#: Row names of the outage study, in words.
+OUTAGE_ROWS: dict[str, str] = {
+    "dead_reckoning": "dead reckoning (as today: a lost step does not move)",
+    "constant_velocity_hold": "constant body velocity (the last DVL sample held)",
+    "outage_bridge": "learned outage velocity (models/outage.py) + dead reckoning",
+}
+
+
+def _outage_section(w: Callable[[str], None], table: Mapping[str, Any] | None) -> None:
+    """The outage study's section (:mod:`companion.research.outages`); nothing without one."""
+    if not table:
+        return
+    w("## Through DVL outages: error at the outage's end, pure propagation, m")
+    w("")
+    if "error" in table:
+        w(f"The outage velocity model could not be fitted: {table['error']}.")
+        w("")
+        return
+    rows = table.get("rows")
+    if not rows:
+        w(
+            f"No test trajectory loses the DVL for {MIN_OUTAGE_TEXT}: nothing to show "
+            "(`companion simulate --preset paper-outages` writes the same data set with "
+            "20-60 s outages). The outage velocity model was fitted all the same and is "
+            "written beside the trained models (`outage_bridge.npz`)."
+        )
+        w("")
+        return
+    bins = [k for k in next(iter(rows.values())) if k != "all"] + ["all"]
+    w("| propagation | " + " | ".join(f"{b} s" if b != "all" else "all" for b in bins) + " |")
+    w("|---|" + "---|" * len(bins))
+    for name, cells in rows.items():
+        label = OUTAGE_ROWS.get(name)
+        if label is None and name.startswith("outage_bridge:"):
+            inner = name.split(":", 1)[1]
+            label = f"learned outage velocity + {NAMES.get(inner, inner)}"
+        vals = []
+        for b in bins:
+            c = cells[b]
+            if not c["outages"]:
+                vals.append("")
+                continue
+            ratio = c.get("vs_dead_reckoning")
+            r = f" (x{ratio:.2f})" if ratio is not None and name != "dead_reckoning" else ""
+            vals.append(f"{c['mean_error_m']:.2f}{r} [{c['outages']}]")
+        w(f"| {label or name} | " + " | ".join(vals) + " |")
+    w("")
+    fit = table.get("fit", {})
+    w(
+        "Mean error at the last row of each DVL outage of at least "
+        f"{table.get('min_outage_s', 10):g} s in the test trajectories, starting from the "
+        "reference at the last row before it and propagating with the increments alone; in "
+        "brackets the number of outages, in parentheses the ratio to dead reckoning. The "
+        "outage velocity model was fitted on the training trajectories' DVL alone "
+        f"({fit.get('outage_ends', '?')} synthetic outage ends); the estimator table's "
+        "`outage_bridge` rows run it inside the fusion engine, the EKF and the fixed-lag "
+        "smoother."
+    )
+    w("")
+
+
+MIN_OUTAGE_TEXT = "10 s or more"
+
+
+def _variance_section(w: Callable[[str], None], table: Mapping[str, Any] | None) -> None:
+    """The predictive-variance calibration (:mod:`companion.research.variance`)."""
+    if not table:
+        return
+    from companion.research.variance import HONEST_WITHIN
+
+    w("## Predictive variance against the windowed drift (coverage at 1 / 2 / 3 sigma)")
+    w("")
+    wins = [k for k in next(iter(table.values()))["test_raw"]]
+    w(
+        "| model | scale | "
+        + " | ".join(f"{x} s as given | {x} s scaled" for x in wins)
+        + " |"
+    )
+    w("|---|---|" + "---|---|" * len(wins))
+
+    def cov(c: Mapping[str, Any] | None, key: str) -> str:
+        if not c or not c.get(key, {}).get("windows"):
+            return ""
+        v = c[key]["within"]
+        return " / ".join(f"{100 * x:.0f}" for x in v) + f" ({c[key]['windows']})"
+
+    for name, row in table.items():
+        k = row.get("scale")
+        cells = []
+        for x in wins:
+            cells.append(cov({"c": row["test_raw"].get(x)}, "c"))
+            cells.append(cov({"c": (row.get("test") or {}).get(x)}, "c"))
+        label = NAMES.get(name, name)
+        w(f"| {label} | {'' if k is None else f'x{k:.3g}'} | " + " | ".join(cells) + " |")
+    w("")
+    h = " / ".join(f"{100 * x:.1f}" for x in HONEST_WITHIN)
+    w(
+        "Per window of pure propagation on the model-comparison test trajectories: the share "
+        "of per-axis errors within 1 / 2 / 3 of the model's claimed sigma (honest: "
+        f"{h} %; in brackets the windows), with the variance as the model gives it and "
+        "times the scale that makes the mean z^2 equal 1 on held-out training trajectories "
+        "(those the model was not fitted on). The hybrid EKF's learned Q weighs the variance "
+        "by its own factor, chosen on the same held-out trajectories for the lowest RMSE."
+    )
+    w("")
+
+
 def write_markdown(report: Path, result: dict[str, Any]) -> Path:
     """Write ``report/report.md`` from the run's result dict; returns its path."""
     t = result["tables"]
@@ -815,6 +932,8 @@ def write_markdown(report: Path, result: dict[str, Any]) -> Path:
             "geometry plus a learned body-frame correction trained on drift (docs/bsmslnn.md)."
         )
         w("")
+    _outage_section(w, t.get("outages"))
+    _variance_section(w, t.get("variance"))
     w("## Our improvements beside the faithful version (same models, same split), RMSE m")
     w("")
     w(

@@ -82,6 +82,11 @@ def estimator_name(row: str, names: Mapping[str, str]) -> str:
     """``label:variant`` rows read "Dead reckoning + adaptive+gating"; the others by table."""
     if row in ESTIMATOR_NAMES:
         return ESTIMATOR_NAMES[row]
+    base, _, rest = row.partition("+")
+    if base in ESTIMATOR_NAMES and rest:  # a hybrid row: ESTIMATOR+MODEL[+learned_q]
+        model, _, extra = rest.partition("+")
+        q = ", learned Q" if extra == "learned_q" else ""
+        return f"{ESTIMATOR_NAMES[base]} over {names.get(model, model)}{q}"
     label, _, variant = row.partition(":")
     return f"{names.get(label, label)} + {variant}" if variant else names.get(label, label)
 

@@ -101,6 +101,9 @@ class EvalConfig:
     #: The online estimator whose service path (``companion run``'s object, driven row by
     #: row) is scored beside its study row; None: the bundled engine's.
     estimator: str | None = None
+    #: The propagation model of that service path, by label (one of the compared models;
+    #: None: dead reckoning, or the bundled engine's): ``--model``.
+    model: str | None = None
 
     @property
     def service_estimator(self) -> str:
@@ -121,4 +124,19 @@ class EvalConfig:
         if self.estimator is not None and self.estimator not in ESTIMATORS:
             raise ConfigError(
                 f"estimator must be one of {', '.join(ESTIMATORS)}, got {self.estimator!r}"
+            )
+        hybrid_models = (
+            "dead_reckoning", "dnn_residual", "lstm_residual", "bsmslnn_residual", "outage_bridge",
+        )  # fmt: skip
+        if self.model is not None and self.model not in hybrid_models:
+            raise ConfigError(
+                f"model must be one of {', '.join(hybrid_models)}, got {self.model!r}"
+            )
+        if self.model not in (None, "dead_reckoning", "bsmslnn_residual", "outage_bridge") and (
+            self.service_estimator == "fusion"
+        ):
+            raise ConfigError(
+                f"model {self.model!r}: the fusion engine's study rows run dead_reckoning, "
+                "bsmslnn_residual and outage_bridge; give --estimator ekf or fixed_lag for a "
+                "hybrid"
             )

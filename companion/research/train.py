@@ -112,10 +112,13 @@ def train_to_file(
     depths: list[float] | None = None,
     progress: bool = False,
     form: str = "paper",
+    outage: bool = False,
 ) -> TrainOutcome:
     """``companion train``: fit on the data set's training trajectories, write the model file
     and its training record. Raises ConfigError for a data set that cannot make the folds,
-    MissingExtraError for a DNN or LSTM without torch (the ``research`` extra)."""
+    MissingExtraError for a DNN or LSTM without torch (the ``research`` extra). ``outage``:
+    wrap the model with the outage velocity model (:mod:`models.outage`) fitted on the same
+    trajectories' DVL; EstimatorError when they hold too few stretches of valid DVL."""
     if kind in ("dnn", "lstm"):
         require_extra("torch", f"companion train --model {kind}")
     _, entries = read_dataset(data)
@@ -138,6 +141,11 @@ def train_to_file(
     )
     path = Path(out)
     path.parent.mkdir(parents=True, exist_ok=True)
+    if outage:
+        from models.outage import OutageBridge, fit_outage_velocity
+
+        bridge = OutageBridge(trained.model, fit_outage_velocity(trajs))
+        trained = dataclasses.replace(trained, model=bridge)
     trained.model.save(path)
     record = training_record(data, trained, [e.session for e in chosen], settings, depth_aware)
     sidecar_path(path).write_text(json.dumps(record, indent=2, sort_keys=True) + "\n")
