@@ -16,6 +16,8 @@ settings. They load with numpy alone, so the bridge never pays torch's import.
 from __future__ import annotations
 
 import json
+import zipfile
+import zlib
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -175,10 +177,22 @@ def read_model_file(path: str | Path) -> tuple[dict[str, Any], dict[str, FloatAr
     """Read a model archive; raise EstimatorError if it is not one or its version is newer."""
     try:
         with np.load(path, allow_pickle=False) as z:
+            if not isinstance(z, np.lib.npyio.NpzFile):
+                raise EstimatorError(f"{path}: not a model file (not an .npz archive)")
             meta = json.loads(str(z["meta"]))
             arrays = {k: np.asarray(z[k]) for k in z.files if k != "meta"}
-    except (OSError, ValueError, KeyError) as e:
+    except EstimatorError:
+        raise
+    except (zipfile.BadZipFile, EOFError, zlib.error) as e:
+        raise EstimatorError(f"{path}: not a model file (a damaged archive: {e})") from e
+    except KeyError as e:
+        raise EstimatorError(f"{path}: not a model file (no {e} entry)") from e
+    except (OSError, ValueError) as e:
+        if "pickled" in str(e):  # numpy's advice to unpickle is wrong here
+            raise EstimatorError(f"{path}: not a model file (not an .npz archive)") from e
         raise EstimatorError(f"{path}: not a model file ({e})") from e
+    if not isinstance(meta, dict):
+        raise EstimatorError(f"{path}: not a model file (its meta is not an object)")
     if meta.get("format") != MODEL_FORMAT:
         raise EstimatorError(f"{path}: not a {MODEL_FORMAT} file")
     if int(meta.get("version", 0)) > MODEL_VERSION:

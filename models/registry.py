@@ -38,5 +38,10 @@ def load_model(path: str | Path) -> PropagationModel:
         raise EstimatorError(
             f"{path}: unknown model kind {kind!r}; known: {', '.join(sorted(LOADERS))}"
         )
-    model: PropagationModel = load_parts_of(kind, meta, arrays)
+    try:
+        model: PropagationModel = load_parts_of(kind, meta, arrays)
+    except EstimatorError as e:
+        raise EstimatorError(f"{path}: {e}") from e
+    except (KeyError, TypeError, ValueError, IndexError) as e:  # a damaged meta or array
+        raise EstimatorError(f"{path}: not a valid {kind} model file ({e!r})") from e
     return model

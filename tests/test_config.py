@@ -68,8 +68,9 @@ def test_nothing_said_runs_the_bundled_engine_and_says_it_is_the_default(
     assert setup.default and setup.notes == () and not caplog.records
     assert setup.model == BUNDLED.model and setup.fusion == str(BUNDLED.fusion)
     assert setup.method == "adaptive" and setup.weight == "adaptive"
-    # The reported-variance scale is the calibration's, fitted on its held-out folds.
-    assert setup.options.output_var_scale > 1.0
+    # The reported-variance scale is the calibration's, fitted on its held-out folds (not
+    # the option's default of 1).
+    assert setup.options.output_var_scale != 1.0
     assert setup.options == load_calibration(BUNDLED.fusion).options
     # Never pure dead reckoning by default: fixes are weighted, gated.
     assert setup.options.adaptive_alpha and setup.options.gating

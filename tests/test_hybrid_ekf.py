@@ -204,3 +204,19 @@ def test_hybrid_rows_read_in_words() -> None:
     assert estimator_name("gtsam_fixed_lag+outage_bridge", NAMES).endswith(
         "over Dead reckoning + learned outage velocity"
     )
+
+
+def test_the_rts_smoother_beats_its_own_filter_offline() -> None:
+    from companion.fusion.rts import run_rts
+
+    prm = EkfParams(q_bias_rad2ps=1e-6)
+    filt, smooth = [], []
+    for seed in (50, 51):
+        traj = _vehicle(seed, 2400)
+        filt.append(_rmse(traj, run_ekf(traj, prm).positions_ne_m))
+        r = run_rts(traj, prm)
+        smooth.append(_rmse(traj, r.positions_ne_m))
+        # the last step has seen everything already: smoothing leaves it as the filter had it
+        np.testing.assert_allclose(r.positions_ne_m[-1], run_ekf(traj, prm).positions_ne_m[-1])
+        assert np.all(np.linalg.eigvalsh(r.covariance_ne_m2[::100]) > 0)
+    assert np.mean(smooth) < 0.8 * np.mean(filt), (smooth, filt)

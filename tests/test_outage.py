@@ -152,3 +152,23 @@ def test_bad_settings_and_too_little_data_are_clear_errors() -> None:
         OutageSettings(max_age_s=0.0)
     with pytest.raises(EstimatorError, match="synthetic outage"):
         fit_outage_velocity([_vehicle(1, 100)])
+
+
+def test_a_damaged_model_file_is_one_clear_error(tmp_path: Path) -> None:
+    good = tmp_path / "b.npz"
+    OutageBridge(DeadReckoning(BASE_FEATURES), _velocity()).save(good)
+    data = good.read_bytes()
+    (tmp_path / "trunc.npz").write_bytes(data[:2000])
+    flipped = bytearray(data)
+    for i in range(500, len(flipped), 997):
+        flipped[i] ^= 0xFF
+    (tmp_path / "flip.npz").write_bytes(bytes(flipped))
+    (tmp_path / "text.npz").write_text("hello\n")
+    for name, words in (
+        ("trunc.npz", "damaged archive"),
+        ("flip.npz", "not a"),
+        ("text.npz", "not an .npz archive"),
+    ):
+        with pytest.raises(EstimatorError, match=words) as err:
+            load_model(tmp_path / name)
+        assert name in str(err.value) and "pickle" not in str(err.value)

@@ -94,6 +94,8 @@ def test_long_dvl_outages_are_the_same_at_every_dvl_rate() -> None:
         assert a20 == pytest.approx(a5, abs=0.3) and b20 == pytest.approx(b5, abs=0.3)
         assert 15.0 - 0.3 <= b20 - a20 <= 45.0 + 2.0  # merged with a short gap at most
     assert _invalid_runs_s(_run(4, None, 600.0)) == []  # the default: no long outages
+    drawn = _run(4, extra, 600.0).dvl.outages_s  # what sim.json writes as drawn
+    assert len(drawn) >= len(at20) and all(15.0 <= b - a <= 45.0 for a, b in drawn[:-1])
 
 
 def test_outage_settings_are_checked() -> None:

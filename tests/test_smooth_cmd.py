@@ -167,20 +167,15 @@ def test_beats_every_online_estimator_far_from_the_transceiver(
     assert not losses, (summary["rmse_m"], losses)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="known gap (docs/fusion.md, 'companion smooth on the demo dive'): on it the "
-    "bundled output_cov_scale (6.36, fitted on training dives) leaves the mean NEES at ~9.0 "
-    "and ~52 % of epochs beyond 3 sigma: the 2-sigma band is too narrow there. The USBL "
-    "bearing bias is common to neighbouring fixes, so the track follows it and the fix "
-    "residuals do not show it (their a-posteriori variance factor is 1.9, not 4.5)",
-)
 def test_the_band_is_honest_on_the_demo_dive(
     demo_dive: tuple[Path, dict[str, object]],
 ) -> None:
+    # Simulator version 2's demo dive: mean NEES 3.35, none beyond 3 sigma (docs/fusion.md;
+    # on version 1's it was 9.0 with 52 % beyond 3 sigma, the unmodelled USBL bearing bias).
     _, summary = demo_dive
     nees = summary["consistency"]["mean_nees"]  # type: ignore[index]
     assert 1.0 <= nees <= 4.0, nees
+    assert summary["consistency"]["beyond_3_sigma"] <= 0.05  # type: ignore[index]
 
 
 def test_model_file_gives_the_same_track_as_dead_reckoning(

@@ -180,6 +180,12 @@ def _run_preset(args: argparse.Namespace, overrides: dict[str, Any]) -> int:
     rows = data["rows_20hz_by_depth"]
     parts = [f"{d} m: {r['train']} train + {r['test']} test rows" for d, r in sorted(rows.items())]
     print(f"data set -> {manifest} ({len(data['trajectories'])} trajectories; {'; '.join(parts)})")
+    if args.small and "dvl.outage_per_h" in PRESETS[args.preset]:
+        print(
+            "note: the --small sessions last seconds, shorter than the preset's 20-60 s DVL "
+            "outages: they hold none (the outage study needs the full preset, or --set "
+            "dvl.outage_mean_s=... shorter than the sessions)"
+        )
     if args.plot:
         from companion.sim.plot import plot_session
 

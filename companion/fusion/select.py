@@ -10,6 +10,7 @@ a service running the fusion engine loads neither SciPy nor GTSAM.
 from __future__ import annotations
 
 import dataclasses
+import logging
 import math
 from dataclasses import dataclass
 from typing import Any
@@ -18,6 +19,8 @@ from calib.blend import FusionOptions, FusionParams
 from companion.fusion.protocol import ESTIMATORS, EstimatorFactory, OnlineEstimator
 from drivers.errors import ConfigError, require_extra
 from models.base import PropagationModel
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -62,6 +65,13 @@ def make_factory(spec: EstimatorSpec) -> EstimatorFactory:
     default fix variance; a number widens the initial variance to it (the service starts at
     its first fix)."""
     timeout = spec.options.fix_timeout_s
+    if spec.name == "fusion" and getattr(spec.model, "kind", None) == "outage_bridge":
+        log.warning(
+            "the fusion engine weighs the outage model's variance with its calibrated "
+            "process-noise scale, which was fitted for steps with a DVL: through an outage it "
+            "follows the fixes and can jump by metres (docs/outages.md); estimator ekf or "
+            "fixed_lag takes that variance as it is"
+        )
     if spec.name == "fusion":
         from companion.fusion.engine import FusionEngine
 

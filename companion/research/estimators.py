@@ -46,6 +46,9 @@ from models.trajectory import Trajectory
 
 #: Name of the bound row.
 BOUND = "smoother"
+#: The RTS smoother over the tuned EKF (offline, :mod:`companion.fusion.rts`): how tight the
+#: bound is against a smoother whose noise was tuned on the same training dives.
+RTS = "rts_smoother"
 
 #: One estimator over one trajectory: positions (N, 2) and covariances (N, 2, 2).
 Runner = Callable[[Trajectory], tuple[FloatArray, FloatArray]]
@@ -152,7 +155,8 @@ def classical_estimators(
     model: PropagationModel | None = None,
 ) -> list[Estimator]:
     """Raw USBL forwarding, the EKF on arrival and at validity time, the GTSAM fixed-lag
-    smoother and the batch smoother (the bound). ``predict``: the smoothers' propagation
+    smoother, the RTS smoother over the tuned EKF (offline) and the batch smoother (the
+    bound). ``predict``: the smoothers' propagation
     model (dead reckoning, as the EKF's). The smoothers take the EKF's noise
     (:func:`smoother_params_from_ekf`), the bound ``bound_params`` instead when given
     (parameters fitted for the batch objective on training trajectories)."""
@@ -178,6 +182,12 @@ def classical_estimators(
         r = smooth_batch(traj, bp, predict(traj))
         return r.positions_ne_m, r.covariance_ne_m2
 
+    def rts(traj: Trajectory) -> tuple[FloatArray, FloatArray]:
+        from companion.fusion.rts import run_rts
+
+        r = run_rts(traj, ekf)
+        return r.positions_ne_m, r.covariance_ne_m2
+
     on_arrival = dataclasses.replace(ekf, latency_compensation=False, output_cov_scale=1.0)
     fl = trained_scale("gtsam_fixed_lag", fixed_lag, training)
     ekf_spec = fl_spec = None
@@ -193,6 +203,7 @@ def classical_estimators(
         trained_scale("ekf_on_arrival", ekf_run(on_arrival), training),
         Estimator("ekf", True, ekf_run(ekf), ekf.output_cov_scale, ekf_spec),
         dataclasses.replace(fl, spec=fl_spec),
+        Estimator(RTS, False, rts),
         Estimator(BOUND, False, batch),
     ]
 

@@ -1012,11 +1012,18 @@ def _estimator_stage(
         cells[ts.comparison_cells[sc]] = ts.by_scenario[sc]
     cells.update(ts.depth_plain)
     n_traj = len({t.name for g in cells.values() for t in g})
-    ests = [classical[0], *engines, *classical[1:-1], *hybrids, classical[-1]]
+    ests = [classical[0], *engines, *classical[1:-2], *hybrids, *classical[-2:]]
     twin_name = service_twin(run.cfg.service_estimator, run.cfg.model)
     twin = next((e for e in ests if e.name == twin_name), None)
     if twin is not None:
         ests.append(service_estimator(twin))
+    else:
+        why = (
+            "the outage rows run only when a test trajectory loses the DVL for 10 s or more"
+            if "outage_bridge" in twin_name
+            else "this run has no such row"
+        )
+        _log_note(f"evaluate: no service-path row: its study row {twin_name} is absent ({why})")
     bar = run.prog.bar(len(ests) * n_traj, "estimators and bound")
     table, runs = compare(ests, cells, on_run=lambda: bar.update(1))
     bar.close()

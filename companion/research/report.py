@@ -167,9 +167,11 @@ def summary_lines(result: dict[str, Any]) -> list[str]:
             if pick in files:
                 f = files[pick]
                 keys = ", ".join(
-                    f'{k} = "{f[k]}"' for k in ("model", "ekf_params", "smoother_params") if k in f
+                    f'`{k} = "{f[k]}"`'
+                    for k in ("model", "ekf_params", "smoother_params")
+                    if k in f
                 )
-                engine = f'`estimator = "{f["estimator"]}"`, `{keys}`'
+                engine = f'`estimator = "{f["estimator"]}"`, {keys}'
             else:
                 engine = f'`estimator = "{runnable_rows[pick]}"`'
             w(
@@ -187,9 +189,22 @@ def summary_lines(result: dict[str, Any]) -> list[str]:
         if "raw_usbl" in rows:
             w(f"- Raw USBL forwarding (what existing bridges do): {line('raw_usbl')}.")
         if "smoother" in rows:
+            rts = rows.get("rts_smoother", {}).get(cell)
+            tight = ""
+            if rts:
+                worse = [
+                    c
+                    for c, r in rows["rts_smoother"].items()
+                    if r["rmse_m"] < rows["smoother"][c]["rmse_m"]
+                ]
+                tight = (
+                    f"; an RTS smoother over the tuned EKF {rts['rmse_m']:.2f} m, tighter than "
+                    f"the bound in {len(worse)} of {len(rows['smoother'])} cells"
+                    + (f" ({', '.join(worse)})" if worse else "")
+                )
             w(
                 f"- The bound (post-mission batch smoother, offline): RMSE "
-                f"{rows['smoother'][cell]['rmse_m']:.2f} m."
+                f"{rows['smoother'][cell]['rmse_m']:.2f} m{tight}."
             )
     t3 = t.get("table3", {})
     learned = [(m, _rm(t3[m].get("all"))) for m in (*LEARNED, *RESIDUAL) if m in t3]
@@ -628,11 +643,7 @@ def _variance_section(w: Callable[[str], None], table: Mapping[str, Any] | None)
     w("## Predictive variance against the windowed drift (coverage at 1 / 2 / 3 sigma)")
     w("")
     wins = [k for k in next(iter(table.values()))["test_raw"]]
-    w(
-        "| model | scale | "
-        + " | ".join(f"{x} s as given | {x} s scaled" for x in wins)
-        + " |"
-    )
+    w("| model | scale | " + " | ".join(f"{x} s as given | {x} s scaled" for x in wins) + " |")
     w("|---|---|" + "---|---|" * len(wins))
 
     def cov(c: Mapping[str, Any] | None, key: str) -> str:

@@ -25,6 +25,7 @@ ESTIMATOR_NAMES: dict[str, str] = {
     "ekf": "EKF, fixes at their time of validity",
     "gtsam_fixed_lag": "optimisation (GTSAM fixed-lag)",
     "smoother": "post-mission smoother (GTSAM batch): the bound",
+    "rts_smoother": "post-mission RTS smoother over the tuned EKF (offline)",
     "service": "service path: `companion run`'s estimator object, row by row",
 }
 #: Shares beyond 1, 2, 3 sigma of an honest 2-D Gaussian.

@@ -12,6 +12,7 @@ train on them); :func:`coverage` measures the shares, before or after ``k``, on 
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Sequence
 from typing import Any
@@ -42,10 +43,12 @@ def window_z(
         ok_step = np.all(np.isfinite(inc), axis=1) & np.all(np.isfinite(var), axis=1)
         t = traj.t_s
         edges = np.searchsorted(t, np.arange(t[0], t[-1], window_s), side="left")
-        for a, b in zip(edges[:-1], edges[1:], strict=True):
+        for a, b in itertools.pairwise(edges):
             if b - a < 2 or not ok_step[a + 1 : b + 1].all():
                 continue
-            if not (np.all(np.isfinite(traj.truth_ne[a])) and np.all(np.isfinite(traj.truth_ne[b]))):
+            if not (
+                np.all(np.isfinite(traj.truth_ne[a])) and np.all(np.isfinite(traj.truth_ne[b]))
+            ):
                 continue
             errs.append(inc[a + 1 : b + 1].sum(axis=0) - (traj.truth_ne[b] - traj.truth_ne[a]))
             vars_.append(var[a + 1 : b + 1].sum(axis=0))

@@ -322,6 +322,8 @@ class DvlSamples:
     above_max_altitude: BoolArray
     clock_offset_ms: int
     clock_skew_ppm: float
+    #: The long outages drawn (start, end) in s of the session (``dvl.outage_per_h``).
+    outages_s: tuple[tuple[float, float], ...] = ()
 
 
 def dvl_true_velocity(cfg: DvlConfig, vel_body: FloatArray, rate_body: FloatArray) -> FloatArray:
@@ -357,18 +359,6 @@ def outage_intervals(
     return out
 
 
-def outage_mask(
-    rng: np.random.Generator, t_s: FloatArray, per_h: float, mean_s: float
-) -> BoolArray:
-    """True where ``t_s`` falls inside one of :func:`outage_intervals` (from time 0)."""
-    mask = np.zeros(t_s.size, dtype=bool)
-    if t_s.size == 0:
-        return mask
-    for a, b in outage_intervals(rng, float(t_s[-1]), per_h, mean_s):
-        mask |= (t_s >= a) & (t_s < b)
-    return mask
-
-
 def simulate_dvl(
     traj: Trajectory,
     cfg: DvlConfig,
@@ -378,7 +368,8 @@ def simulate_dvl(
     outage_rng: np.random.Generator | None = None,
 ) -> DvlSamples:
     """DVL samples on its own ms clock (offset + skew), with bottom lock, gaps and spikes;
-    long outages (:func:`outage_mask`) from ``outage_rng`` when ``cfg.outage_per_h`` > 0."""
+    long outages (:func:`outage_intervals`, kept in ``outages_s``) from ``outage_rng`` when
+    ``cfg.outage_per_h`` > 0."""
     t_end = float(traj.t_s[-1])
     skew = float(rng.normal(0.0, cfg.clock_skew_ppm))
     offset_ms = int(rng.integers(1_000_000, 1_000_000_000))
@@ -407,8 +398,11 @@ def simulate_dvl(
     # lock at the same times at every DVL rate; the per-sample noise follows.
     near = 1.0 + cfg.surface_gap_gain * math.exp(-traj.commanded_depth_m / cfg.surface_decay_m)
     gap = poisson_gaps(rng, t, cfg.gap_rate_per_s * near, cfg.gap_mean_s)
-    if cfg.outage_per_h > 0 and outage_rng is not None:
-        gap = gap | outage_mask(outage_rng, t, cfg.outage_per_h, cfg.outage_mean_s)
+    outages: list[tuple[float, float]] = []
+    if cfg.outage_per_h > 0 and outage_rng is not None and t.size:
+        outages = outage_intervals(outage_rng, float(t[-1]), cfg.outage_per_h, cfg.outage_mean_s)
+        for a, b in outages:
+            gap |= (t >= a) & (t < b)
     white = rng.standard_normal((n, 3)) * sigma[:, None]
     spike_u = rng.random(n)
     spike_axis = rng.integers(0, 3, n)
@@ -445,6 +439,7 @@ def simulate_dvl(
         above_max_altitude=above,
         clock_offset_ms=offset_ms,
         clock_skew_ppm=skew,
+        outages_s=tuple((float(a), float(min(b, t_end))) for a, b in outages),
     )
 
 

@@ -492,6 +492,7 @@ def _details(
             "ins_clock_ppm": _r(res.ins.clock_ppm, 6),
             "dvl_clock_offset_ms": d.clock_offset_ms,
             "dvl_clock_skew_ppm": _r(d.clock_skew_ppm, 6),
+            "dvl_outages_s": [[_r(a, 3), _r(b, 3)] for a, b in d.outages_s],
             "depth_offset_m": _r(res.pressure.offset_m, 6),
             "usbl_clock_offset_s": _r(u.clock_offset_s, 6),
             "usbl_transceiver_ned_m": [_r(x, 4) for x in u.transceiver_ned_m],
