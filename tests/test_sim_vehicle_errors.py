@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import itertools
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -102,3 +103,16 @@ def test_outage_settings_are_checked() -> None:
     for bad in ({"dvl.outage_per_h": -1.0}, {"dvl.outage_mean_s": 0.0}):
         with pytest.raises(Exception, match="outage"):
             with_overrides(SimConfig(), bad)
+
+
+def test_a_bad_outage_setting_is_one_line_naming_it_once(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from companion.cli.main import main
+
+    out = str(tmp_path / "s")
+    assert main(["simulate", "--scenario", "s1", "--out", out, "--set", "dvl.outage_per_h=-1"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "outage_per_h" in err[0]
+    assert err[0].startswith("companion simulate: error: ") and "simulate: simulate:" not in err[0]
+    assert "error: simulate:" not in err[0]

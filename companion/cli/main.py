@@ -148,7 +148,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         return func(args)
     except CompanionError as e:
-        print(f"companion {args.command}: error: {e}", file=sys.stderr)
+        text = str(e)
+        own = f"{args.command}: "
+        if text.startswith(own):  # the message names the command already
+            text = text[len(own) :]
+        print(f"companion {args.command}: error: {text}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         return 130
