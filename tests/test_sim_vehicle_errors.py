@@ -116,3 +116,28 @@ def test_a_bad_outage_setting_is_one_line_naming_it_once(
     assert len(err) == 1 and "outage_per_h" in err[0]
     assert err[0].startswith("companion simulate: error: ") and "simulate: simulate:" not in err[0]
     assert "error: simulate:" not in err[0]
+
+
+def test_inspect_and_sim_json_show_the_outages(tmp_path: Path) -> None:
+    import json
+
+    from companion.session.inspect import format_report, inspect_session
+    from companion.sim.session_out import write_session
+
+    cfg = with_overrides(
+        SimConfig(scenario="s1", depth_m=0.6, duration_s=150.0, seed=4),
+        {"dvl.outage_per_h": 60.0, "dvl.outage_mean_s": 20.0, "dvl.gap_rate_per_s": 0.0},
+    )
+    res = simulate(cfg)
+    assert res.dvl.outages_s, "150 s at 60 outages an hour: at least one"
+    write_session(res, tmp_path / "s")
+    drawn = json.loads((tmp_path / "s" / "sim.json").read_text())["drawn"]["dvl_outages_s"]
+    assert drawn == [
+        [pytest.approx(a, abs=1e-3), pytest.approx(b, abs=1e-3)] for a, b in res.dvl.outages_s
+    ]
+    rep = inspect_session(tmp_path / "s")
+    lost = rep["sources"]["dvl"]["kinds"]["dvl"]["lock_lost"]
+    longest = max(b - a for a, b in res.dvl.outages_s)
+    assert lost["count"] >= len(res.dvl.outages_s)
+    assert lost["longest_s"] == pytest.approx(longest, abs=0.2)
+    assert "no bottom-locked velocity" in format_report(rep)

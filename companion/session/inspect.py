@@ -14,7 +14,7 @@ from typing import Any
 
 from companion.session.budget import read_drops
 from companion.session.replay import SessionDecoder
-from drivers.frames import Frame, Rejection, frame_kind
+from drivers.frames import DvlFrame, Frame, Rejection, frame_kind
 
 INSPECT_SCHEMA = 1
 
@@ -37,11 +37,45 @@ def _gaps(times: list[float], t0: float) -> dict[str, Any]:
     }
 
 
+def _lock_lost(marks: list[tuple[float, bool]], t0: float) -> dict[str, Any]:
+    """Stretches of DVL frames without a valid bottom-locked velocity (a frame that is not
+    valid is still delivered): how many, their frames, total and longest duration (from the
+    last good frame before to the first good one after, or the last frame), the 5 longest."""
+    runs: list[tuple[float, float]] = []
+    start: float | None = None
+    last_good: float | None = None
+    bad = 0
+    for t, ok in marks:
+        if ok:
+            if start is not None:
+                runs.append((start, t))
+                start = None
+            last_good = t
+        else:
+            bad += 1
+            if start is None:
+                start = last_good if last_good is not None else t
+    if start is not None and marks:
+        runs.append((start, marks[-1][0]))
+    largest = sorted(runs, key=lambda r: (-(r[1] - r[0]), r[0]))[:5]
+    return {
+        "frames": bad,
+        "count": len(runs),
+        "total_s": round(sum(b - a for a, b in runs), 6),
+        "longest_s": round(max((b - a for a, b in runs), default=0.0), 6),
+        "largest": [
+            {"start_s": round(a - t0, 6), "duration_s": round(b - a, 6)} for a, b in largest
+        ],
+    }
+
+
 class FrameTimes:
-    """Collects the host times of decoded frames per (source, kind) while a session decodes."""
+    """Collects the host times of decoded frames per (source, kind) while a session decodes,
+    and each DVL frame's validity."""
 
     def __init__(self) -> None:
         self.times: dict[tuple[str, str], list[float]] = defaultdict(list)
+        self.dvl_ok: dict[tuple[str, str], list[tuple[float, bool]]] = defaultdict(list)
         self.frames = 0
         self.rejections = 0
 
@@ -50,7 +84,11 @@ class FrameTimes:
             self.rejections += 1
         else:
             self.frames += 1
-            self.times[(item.source, frame_kind(item))].append(item.t_host_s)
+            key = (item.source, frame_kind(item))
+            self.times[key].append(item.t_host_s)
+            if isinstance(item, DvlFrame):
+                ok = item.velocity_valid and item.bottom_lock
+                self.dvl_ok[key].append((item.t_host_s, ok))
 
 
 def inspect_session(path: str | Path) -> dict[str, Any]:
@@ -85,6 +123,9 @@ def build_report(dec: SessionDecoder, frame_times: FrameTimes) -> dict[str, Any]
                 "span_s": round(span, 6),
                 "gaps": _gaps(ts, t0),
             }
+            marks = frame_times.dvl_ok.get((src, kind))
+            if marks:
+                kinds[kind]["lock_lost"] = _lock_lost(marks, t0)
         cs = pipe.clock_stats()
         clock = (
             {
@@ -136,6 +177,15 @@ def format_report(rep: dict[str, Any]) -> str:
                 f"    {kind:<11} {k['frames']:>7} frames  {rate:>10}  "
                 f"{k['first_s']:.2f}..{k['last_s']:.2f} s{gap}"
             )
+            lost = k.get("lock_lost")
+            if lost and lost["count"]:
+                top = ", ".join(
+                    f"{r['duration_s']:.1f} s at {r['start_s']:.1f} s" for r in lost["largest"][:3]
+                )
+                lines.append(
+                    f"      no bottom-locked velocity: {lost['count']} stretch(es), "
+                    f"{lost['frames']} frames, longest {lost['longest_s']:.2f} s ({top})"
+                )
         if s["rejected"]:
             lines.append("    rejected: " + ", ".join(f"{r} {n}" for r, n in s["rejected"].items()))
         q = s.get("queue_drops")
