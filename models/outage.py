@@ -56,11 +56,11 @@ import numpy.typing as npt
 
 from drivers.errors import EstimatorError
 from models.base import FloatArray, Prediction, PropagationModel, write_model_file
+from models.rows import GRAVITY_MPS2
 from models.trajectory import Trajectory
 
 KIND = "outage_bridge"
 LAYOUT_VERSION = 1
-GRAVITY_MPS2 = 9.80665
 #: Names of the regression's features (module docstring), in order.
 FEATURES: tuple[str, ...] = (
     "age_bias_x",
@@ -114,10 +114,6 @@ def _columns(names: Sequence[str]) -> tuple[list[int], list[int]]:
     return [idx[c] for c in _DVL], [idx[c] for c in _INS]
 
 
-def _wrap(a: float | FloatArray) -> Any:
-    return (np.asarray(a) + math.pi) % (2.0 * math.pi) - math.pi
-
-
 def _to_body(psi: Any, n: Any, e: Any) -> tuple[Any, Any]:
     """``R(-psi) [n, e]``: a north/east vector in the body frame (forward, starboard)."""
     c, s = np.cos(psi), np.sin(psi)
@@ -135,18 +131,14 @@ def features(
     psi: Any,
     psi0: float,
     v0: FloatArray,
-    dacc_ne: Any,
     bias_ne: FloatArray,
     r: Any,
     mean_dv: FloatArray,
 ) -> FloatArray:
     """The regression's features (N, 12) of outage rows (module docstring): ages (N,),
-    headings (N,), the start's heading and velocity, ``A - A_0`` (N, 2; unused since the
-    strapdown velocity change, with a MEMS unit's tilt errors leaking gravity into it, made
-    the fit worse on held-out dives than without it), the bias (2,), yaw rates (N,) and the
+    headings (N,), the start's heading and velocity, the bias (2,), yaw rates (N,) and the
     window's mean body velocity minus ``v0`` (2,). Vectorised; the online filler calls it
     with one row."""
-    del dacc_ne
     age = np.atleast_1d(np.asarray(age_s, dtype=np.float64))
     psi = np.atleast_1d(np.asarray(psi, dtype=np.float64))
     r = np.atleast_1d(np.asarray(r, dtype=np.float64))
@@ -175,10 +167,12 @@ class OutageFiller:
         self._t = 0.0
         self._acc_int = np.zeros(2)
         self._psi = math.nan
+        #: Valid samples of the last ``bias_window_s``: (t, ground velocity N/E, A, body v).
         self._ring: deque[tuple[float, FloatArray, FloatArray, FloatArray]] = deque()
-        self._last: tuple[float, FloatArray, float, FloatArray, FloatArray, FloatArray] | None = (
-            None
-        )
+        #: The last valid sample: (t, v, psi).
+        self._last: tuple[float, FloatArray, float] | None = None
+        #: The window's bias and mean velocity change, read once when an outage begins.
+        self._window: tuple[FloatArray, FloatArray] | None = None
 
     def fill(self, row: FloatArray, dt_s: float) -> tuple[FloatArray, float]:
         """The row to propagate with, and its outage age (s; NaN when the row is not filled:
@@ -201,27 +195,36 @@ class OutageFiller:
             ring.append((self._t, g, self._acc_int.copy(), v[:2].copy()))
             while ring and ring[0][0] < self._t - settings.bias_window_s - 1e-9:
                 ring.popleft()
-            t_w, g_w, a_w, _ = ring[0]
-            span = self._t - t_w
-            bias = ((g - g_w) - (self._acc_int - a_w)) / span if span >= 2.0 else np.zeros(2)
-            mean_dv = np.mean([e[3] for e in ring], axis=0) - v[:2]
-            self._last = (self._t, v, self._psi, self._acc_int.copy(), bias, mean_dv)
+            self._last = (self._t, v, self._psi)
+            self._window = None
             return row, math.nan
         last = self._last
         if last is None:
             return row, math.nan
-        t0, v0, psi0, acc0, bias, mean_dv = last
+        t0, v0, psi0 = last
         age = self._t - t0
         if age > settings.max_age_s:
             return row, math.nan
+        if self._window is None:
+            self._window = self._window_stats()
+        bias, mean_dv = self._window
         rr = r if math.isfinite(r) else 0.0
-        f = features(age, self._psi, psi0, v0, (self._acc_int - acc0)[None, :], bias, rr, mean_dv)[
-            0
-        ]
+        f = features(age, self._psi, psi0, v0, bias, rr, mean_dv)[0]
         pred = v0[:2] + f @ self._v.weights
         out = np.array(row, dtype=np.float64)
         out[self._dvl[0]], out[self._dvl[1]], out[self._dvl[2]] = pred[0], pred[1], v0[2]
         return out, age
+
+    def _window_stats(self) -> tuple[FloatArray, FloatArray]:
+        """The INS offset (N/E) over the ring and its mean body velocity minus the last
+        sample's: computed when an outage begins, not on every row with a DVL."""
+        ring = self._ring
+        t_s, g_s, a_s, v_s = ring[-1]
+        t_w, g_w, a_w, _ = ring[0]
+        span = t_s - t_w
+        bias = ((g_s - g_w) - (a_s - a_w)) / span if span >= 2.0 else np.zeros(2)
+        mean_dv = np.mean([e[3] for e in ring], axis=0) - v_s
+        return bias, mean_dv
 
 
 @dataclass(frozen=True)
@@ -302,9 +305,8 @@ class _Prepared:
         age = self.t[rows] - self.t[s]
         bias, mean_dv = self.window(s, window_s)
         return features(
-            age, self.psi[rows], float(self.psi[s]), self.vel[s], self.acc[rows] - self.acc[s],
-            bias, self.r[rows], mean_dv,
-        )  # fmt: skip
+            age, self.psi[rows], float(self.psi[s]), self.vel[s], bias, self.r[rows], mean_dv
+        )
 
 
 def synthetic_outages(

@@ -492,7 +492,6 @@ class EkfInputs:
             # The model's own variance (weighted by model_q_scale) carries its hold rule,
             # as in the online filter.
             self.hold_var = np.zeros(traj.n_steps)
-        self.hybrid = prediction is not None
         self.latency_compensation = latency_compensation
         t = traj.t_s
         #: Per step: the oldest step still in the history (end time within ``history_s``).

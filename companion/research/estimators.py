@@ -216,15 +216,6 @@ MODEL_Q_GRID: tuple[float, ...] = (0.1, 0.3, 1.0, 3.0, 10.0, 30.0, 100.0)
 PredRunner = Callable[[Trajectory, Prediction], tuple[FloatArray, FloatArray]]
 
 
-def _pooled_rmse(runs: Sequence[tuple[Trajectory, FloatArray]]) -> float:
-    sse, n = 0.0, 0
-    for t, pos in runs:
-        ok = np.all(np.isfinite(t.truth_ne), axis=1) & np.all(np.isfinite(pos), axis=1)
-        sse += float(np.sum((pos[ok] - t.truth_ne[ok]) ** 2))
-        n += int(ok.sum())
-    return math.sqrt(sse / n) if n else math.inf
-
-
 def fit_model_q(
     ekf: EkfParams,
     held_out: Sequence[tuple[Trajectory, Prediction]],

@@ -392,6 +392,18 @@ class _Run:
     #: Dead reckoning with the learned outage velocity model (:mod:`models.outage`), fitted
     #: on the comparison training set's DVL (:func:`_outage_stage`).
     outage_bridge: PropagationModel | None = None
+    #: Every model's prediction of a trajectory, made once for all the stages that read it.
+    predictions: dict[tuple[str, str, int], Prediction] = field(default_factory=dict)
+
+    def predict(
+        self, label: str, traj: Trajectory, model: PropagationModel | None = None
+    ) -> Prediction:
+        """``label``'s model (or ``model``, stored under ``label``) over ``traj``, cached."""
+        key = (label, traj.name, len(traj.feature_names))
+        if key not in self.predictions:
+            m = model if model is not None else self.models[label]
+            self.predictions[key] = m.predict(traj.x, traj.dt_s)
+        return self.predictions[key]
 
     def training_set(self, label: str) -> list[Trajectory]:
         _, depth_aware, which, _ = MODEL_LABELS[label]
@@ -710,13 +722,7 @@ def _test_stage(run: _Run, ts: _TestSets) -> tuple[dict[str, Any], Positions]:
     scen = ts.scenarios
     n_eval = len(COMPARED) * len(scen) * (1 + len(VARIANTS)) + len(scen)  # bar steps
     bar = run.prog.bar(n_eval, "test evaluation")
-    cache: dict[tuple[str, str], Prediction] = {}
-
-    def predict(label: str, traj: Trajectory) -> Prediction:
-        key = (label, traj.name)
-        if key not in cache:
-            cache[key] = run.models[label].predict(traj.x, traj.dt_s)
-        return cache[key]
+    predict = run.predict
 
     def cell(
         label: str, group: Sequence[Trajectory], params: FusionParams, options: FusionOptions
@@ -912,14 +918,9 @@ def _estimator_stage(
     )
     from companion.research.pipeline import held_out_runs
 
-    cache: dict[tuple[str, str], Prediction] = {}
-
     def predictor_of(model: PropagationModel, label: str) -> Callable[[Trajectory], Prediction]:
         def predict(traj: Trajectory) -> Prediction:
-            key = (label, traj.name)
-            if key not in cache:
-                cache[key] = model.predict(traj.x, traj.dt_s)
-            return cache[key]
+            return run.predict(label, traj, model)
 
         return predict
 
@@ -1066,7 +1067,7 @@ def _outage_stage(run: _Run, ts: _TestSets) -> dict[str, Any]:
     """The outage study (:mod:`companion.research.outages`) on every test trajectory; fits
     the outage velocity model on the comparison training set first (its DVL only) and
     writes it, under dead reckoning, to ``WORK/outage_bridge.npz`` for ``[engine] model``."""
-    from companion.research.outages import outage_table
+    from companion.research.outages import MIN_OUTAGE_S, outage_table
     from models.outage import OutageBridge, fit_outage_velocity
 
     training = run.tables["comparison"]
@@ -1081,7 +1082,7 @@ def _outage_stage(run: _Run, ts: _TestSets) -> dict[str, Any]:
     bridge.save(run.work / "outage_bridge.npz")
     run.outage_bridge = bridge
     if not ts.has_outages:
-        return {"outages": 0, "fit": dict(velocity.info)}
+        return {"outages": 0, "min_outage_s": MIN_OUTAGE_S, "fit": dict(velocity.info)}
     hold_s = velocity.settings.max_age_s
     rows: dict[str, PropagationModel] = {
         "dead_reckoning": dr,
@@ -1121,7 +1122,7 @@ def _variance_stage(run: _Run, ts: _TestSets) -> dict[str, Any]:
         models["outage_bridge"] = run.outage_bridge
     for label, model in models.items():
         training = run.training_set("dead_reckoning" if label == "outage_bridge" else label)
-        preds = [model.predict(t.x, t.dt_s) for t in training]
+        preds = [run.predict(label, t, model) for t in training]
         cals = run.calibrations.get(label, {})
         if label in ("dead_reckoning", "outage_bridge") or cal_method not in cals:
             # nothing learnt from the reference rows: every training trajectory is held out
@@ -1129,7 +1130,7 @@ def _variance_stage(run: _Run, ts: _TestSets) -> dict[str, Any]:
         else:
             held = held_out_runs(cals[cal_method], training, preds, run.fold_models.get(label))
         k = fit_variance_scale(held)
-        tests = [(t, model.predict(t.x, t.dt_s)) for t in test]
+        tests = [(t, run.predict(label, t, model)) for t in test]
         out[label] = {
             "scale": k,
             "held_out_trajectories": len(held),

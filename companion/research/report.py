@@ -591,7 +591,8 @@ def _outage_section(w: Callable[[str], None], table: Mapping[str, Any] | None) -
     rows = table.get("rows")
     if not rows:
         w(
-            f"No test trajectory loses the DVL for {MIN_OUTAGE_TEXT}: nothing to show "
+            f"No test trajectory loses the DVL for {table.get('min_outage_s', 10):g} s or "
+            "more: nothing to show "
             "(`companion simulate --preset paper-outages` writes the same data set with "
             "20-60 s outages). The outage velocity model was fitted all the same and is "
             "written beside the trained models (`outage_bridge.npz`)."
@@ -631,9 +632,6 @@ def _outage_section(w: Callable[[str], None], table: Mapping[str, Any] | None) -
     w("")
 
 
-MIN_OUTAGE_TEXT = "10 s or more"
-
-
 def _variance_section(w: Callable[[str], None], table: Mapping[str, Any] | None) -> None:
     """The predictive-variance calibration (:mod:`companion.research.variance`)."""
     if not table:
@@ -646,18 +644,17 @@ def _variance_section(w: Callable[[str], None], table: Mapping[str, Any] | None)
     w("| model | scale | " + " | ".join(f"{x} s as given | {x} s scaled" for x in wins) + " |")
     w("|---|---|" + "---|---|" * len(wins))
 
-    def cov(c: Mapping[str, Any] | None, key: str) -> str:
-        if not c or not c.get(key, {}).get("windows"):
+    def cov(c: Mapping[str, Any] | None) -> str:
+        if not c or not c.get("windows"):
             return ""
-        v = c[key]["within"]
-        return " / ".join(f"{100 * x:.0f}" for x in v) + f" ({c[key]['windows']})"
+        return " / ".join(f"{100 * x:.0f}" for x in c["within"]) + f" ({c['windows']})"
 
     for name, row in table.items():
         k = row.get("scale")
         cells = []
         for x in wins:
-            cells.append(cov({"c": row["test_raw"].get(x)}, "c"))
-            cells.append(cov({"c": (row.get("test") or {}).get(x)}, "c"))
+            cells.append(cov(row["test_raw"].get(x)))
+            cells.append(cov((row.get("test") or {}).get(x)))
         label = NAMES.get(name, name)
         w(f"| {label} | {'' if k is None else f'x{k:.3g}'} | " + " | ".join(cells) + " |")
     w("")
