@@ -52,6 +52,7 @@ BENCHES: tuple[Bench, ...] = (
         "bench_reliability.py",
         ("--minutes", "0.1", "--flood-seconds", "2"),
     ),
+    Bench("bench_scale.py", ("--data", "{data}", "--workers", "1", "--skip-evaluate"), (), True),
     Bench(
         "compare_smoothers.py",
         ("--data", "{data}", "--folds", "2", "--generations", "1"),

@@ -101,7 +101,7 @@ class MissingExtraError(ConfigError):
 
 
 #: The optional packages and the extra of ``companion-nav`` that installs each (pyproject.toml).
-EXTRAS: dict[str, str] = {"torch": "research", "gtsam": "smoother"}
+EXTRAS: dict[str, str] = {"torch": "research", "gtsam": "smoother", "ray": "ray"}
 
 
 def require_extra(package: str, needed_by: str) -> None:

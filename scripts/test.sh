@@ -6,7 +6,7 @@
 # fast lane only, bash scripts/test.sh tests/test_config.py one file.
 set -uo pipefail
 cd "$(dirname "$0")/.."
-bash scripts/setup.sh || exit 1
+bash scripts/setup.sh --ray || exit 1  # with the ray extra: its tests run here too
 # Let pytest cache its rewritten test modules even where the environment turns bytecode off.
 unset PYTHONDONTWRITEBYTECODE
 

@@ -148,7 +148,7 @@ def test_no_depth_study_trains_no_multi_depth_model(
     (data / "dataset.json").write_text(json.dumps(manifest))
     seen: list[str] = []
 
-    def jobs(js: list, workers: int, done: object) -> dict:
+    def jobs(js: list, executor: object, done: object) -> dict:
         seen.extend(j.label for j in js)
         raise _Stop
 

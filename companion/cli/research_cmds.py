@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import argparse
+import functools
 import sys
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 from companion.fusion.names import ESTIMATORS
 from companion.research.settings import (
@@ -17,6 +19,8 @@ from companion.research.settings import (
     TrainSettings,
 )
 from drivers.errors import ConfigError
+
+T = TypeVar("T")
 
 TRAIN_DESCRIPTION = """\
 Train one propagation model on a data set's training trajectories.
@@ -98,6 +102,7 @@ def add_train(sub: Any) -> None:
     sp.add_argument("--patience", type=int, default=d.patience)
     sp.add_argument("--bsmslnn-max-iter", type=int, default=d.bsmslnn_max_iter)
     sp.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_ray_option(sp, "the training (one task)")
     sp.set_defaults(func=run_train)
 
 
@@ -114,17 +119,19 @@ def run_train(args: argparse.Namespace) -> int:
         patience=args.patience,
         bsmslnn_max_iter=args.bsmslnn_max_iter,
     )
-    done = train_to_file(
-        args.data,
+    call = functools.partial(
+        train_to_file,
+        _where(args.data, args.ray),
         args.model,
-        args.out,
+        _where(args.out, args.ray),
         settings,
         depth_aware=args.depth_aware,
         depths=_parse_depths(args.depths),
-        progress=not args.quiet,
+        progress=not args.quiet and args.ray is None,
         form=args.form,
         outage=args.outage,
     )
+    done = _run_where(args.ray, call, f"train {args.model}")
     form = " (residual form)" if args.form == "residual" else ""
     form += " with the outage velocity model" if args.outage else ""
     print(
@@ -133,6 +140,37 @@ def run_train(args: argparse.Namespace) -> int:
         f"{len(done.record['held_out'])} held out, in {done.seconds:.1f} s -> {args.out}"
     )
     return 0
+
+
+def _where(path: str, ray: str | None) -> str:
+    """A path as a job sees it: absolute on a cluster (whose workers share the storage, not
+    necessarily the working directory), as given otherwise."""
+    return path if ray is None else str(Path(path).resolve())
+
+
+def _run_where(ray: str | None, call: Callable[[], T], name: str) -> T:
+    """``call()`` here, or as one Ray task (``--ray``)."""
+    if ray is None:
+        return call()
+    from companion.research.executor import make_executor, run_one
+
+    executor = make_executor(ray)
+    try:
+        return run_one(executor, call, name)
+    finally:
+        executor.close()
+
+
+def add_ray_option(sp: Any, what: str) -> None:
+    """``--ray``: run ``what`` on a Ray cluster instead of local processes (docs/scale.md)."""
+    sp.add_argument(
+        "--ray",
+        default=None,
+        metavar="ADDR",
+        help=f"run {what} as Ray tasks: local[:N] (a Ray instance started here with N CPUs), "
+        "auto (the cluster Ray finds: RAY_ADDRESS or ray start) or a head address; "
+        "needs pip install 'companion-nav[ray]' (docs/scale.md)",
+    )
 
 
 def add_calibrate(sub: Any) -> None:
@@ -148,6 +186,7 @@ def add_calibrate(sub: Any) -> None:
     sp.add_argument("--out", required=True, metavar="FILE", help="fusion file (.json)")
     sp.add_argument("--method", choices=CALIBRATION_METHODS, default="algorithm1")
     sp.add_argument("--seed", type=int, default=0)
+    add_ray_option(sp, "the calibration (one task)")
     sp.add_argument(
         "--depths",
         default=None,
@@ -163,15 +202,17 @@ def run_calibrate(args: argparse.Namespace) -> int:
     from companion.research.calibrate import calibrate_to_file
 
     prepare_file(args.out, "--out")
-    done = calibrate_to_file(
-        args.data,
-        args.model,
-        args.out,
+    call = functools.partial(
+        calibrate_to_file,
+        _where(args.data, args.ray),
+        _where(args.model, args.ray),
+        _where(args.out, args.ray),
         folds=args.folds,
         seed=args.seed,
         method=args.method,
         depths=_parse_depths(args.depths),
     )
+    done = _run_where(args.ray, call, f"calibrate {args.model}")
     result = done.result
     scores = ", ".join(f"{v:.3f}" for v in result.fold_scores)
     weights = (
@@ -230,6 +271,7 @@ def add_evaluate(sub: Any) -> None:
     sp.add_argument(
         "--workers", type=int, default=d.workers, help=f"processes (default {d.workers})"
     )
+    add_ray_option(sp, "the stages' jobs (tables, training, calibration, estimators)")
     sp.add_argument("--ekf-maxiter", type=int, default=d.ekf_maxiter)
     sp.add_argument("--ekf-popsize", type=int, default=d.ekf_popsize)
     sp.add_argument("--timing-steps", type=int, default=d.timing_steps)
@@ -300,6 +342,7 @@ def eval_config_from_args(args: argparse.Namespace) -> EvalConfig:
         smoother_params=args.smoother_params,
         estimator=args.estimator,
         model=args.model,
+        ray=args.ray,
     )
 
 

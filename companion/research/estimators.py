@@ -39,6 +39,7 @@ from companion.fusion.gtsam_batch import smooth_batch
 from companion.fusion.gtsam_smoother import SmootherParams, run_fixed_lag
 from companion.fusion.raw_fixes import forward_usbl
 from companion.fusion.select import EstimatorSpec, make_factory
+from companion.research.executor import Executor, LocalExecutor
 from companion.research.pipeline import fit_output_scale, fusion_setup, held_out_runs, score
 from drivers.errors import EstimatorError
 from models.base import FloatArray, Prediction, PropagationModel
@@ -341,13 +342,22 @@ def sane_consistency(consistency: Mapping[str, Any]) -> bool:
     return isinstance(v, int | float) and SANE_NEES[0] <= float(v) <= SANE_NEES[1]
 
 
+def _run_one(
+    shared: tuple[tuple[Runner, ...], tuple[Trajectory, ...]], job: tuple[int, int]
+) -> tuple[FloatArray, FloatArray]:
+    runners, trajs = shared
+    return runners[job[0]](trajs[job[1]])
+
+
 def compare(
     estimators: Sequence[Estimator],
     cells: Mapping[str, Sequence[Trajectory]],
     *,
     on_run: Callable[[], None] | None = None,
+    executor: Executor | None = None,
 ) -> tuple[dict[str, Any], dict[tuple[str, str], tuple[FloatArray, FloatArray]]]:
-    """Score every estimator in every cell (each trajectory run once per estimator).
+    """Score every estimator in every cell (each trajectory run once per estimator, as one
+    job of ``executor``: default inline).
 
     Returns the table ``{"rows": {name: {cell: {rmse_m, r2, rows, bound_ratio,
     consistency}}}, "online": [...], "output_scales": {...}, "best_online": name,
@@ -358,16 +368,25 @@ def compare(
     ``"rmse_with_sane_nees"``); when none is, the lowest RMSE alone (``"rmse_only"``).
     ``best_by_rmse`` is the lowest RMSE whatever its consistency.
     """
-    runs: dict[tuple[str, str], tuple[FloatArray, FloatArray]] = {}
+    trajs: dict[str, Trajectory] = {t.name: t for group in cells.values() for t in group}
+    names = list(trajs)
+    todo = [(i, j) for i in range(len(estimators)) for j in range(len(names))]
+    ex = executor if executor is not None else LocalExecutor()
+    done = ex.map(
+        _run_one,
+        todo,
+        names=[f"{estimators[i].name} on {names[j]}" for i, j in todo],
+        on_done=None if on_run is None else (lambda _k: on_run()),
+        portable=False,
+        shared=(tuple(e.run for e in estimators), tuple(trajs.values())),
+    )
+    runs: dict[tuple[str, str], tuple[FloatArray, FloatArray]] = {
+        (estimators[i].name, names[j]): r for (i, j), r in zip(todo, done, strict=True)
+    }
     rows: dict[str, dict[str, Any]] = {}
     for est in estimators:
         rows[est.name] = {}
         for cell, group in cells.items():
-            for t in group:
-                if (est.name, t.name) not in runs:
-                    runs[(est.name, t.name)] = est.run(t)
-                    if on_run is not None:
-                        on_run()
             pos = [runs[(est.name, t.name)] for t in group]
             s = score([(t, p) for t, (p, _) in zip(group, pos, strict=True)])
             s.pop("per_trajectory")

@@ -31,7 +31,6 @@ import platform
 import sys
 import time
 from collections.abc import Callable, Sequence
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -42,6 +41,7 @@ from threadpoolctl import threadpool_limits
 from calib.blend import FixKind, FusionOptions, FusionParams
 from calib.calibration import CalibrationResult, calibration_to_dict
 from companion.fusion.engine import FusionEngine
+from companion.research.executor import Executor, LocalExecutor, make_executor
 from companion.research.pipeline import (
     Audit,
     DatasetEntry,
@@ -218,21 +218,11 @@ def _key(job: _Job) -> str:
 
 
 def _run_jobs(
-    jobs: Sequence[_Job], workers: int, on_done: Callable[[str], None]
+    jobs: Sequence[_Job], executor: Executor, on_done: Callable[[str], None]
 ) -> dict[str, dict[str, Any]]:
-    results: dict[str, dict[str, Any]] = {}
-    if workers <= 1 or len(jobs) <= 1:
-        for job in jobs:
-            results[_key(job)] = _run_job(job)
-            on_done(_key(job))
-        return results
-    with ProcessPoolExecutor(max_workers=workers) as pool:
-        futures = {pool.submit(_run_job, job): job for job in jobs}
-        for fut in as_completed(futures):
-            job = futures[fut]
-            results[_key(job)] = fut.result()
-            on_done(_key(job))
-    return results
+    keys = [_key(job) for job in jobs]
+    out = executor.map(_run_job, jobs, names=keys, on_done=lambda i: on_done(keys[i]))
+    return dict(zip(keys, out, strict=True))
 
 
 # --------------------------------------------------------------------------------------------
@@ -394,6 +384,8 @@ class _Run:
     outage_bridge: PropagationModel | None = None
     #: Every model's prediction of a trajectory, made once for all the stages that read it.
     predictions: dict[tuple[str, str, int], Prediction] = field(default_factory=dict)
+    #: Where the stages' independent jobs run (:mod:`companion.research.executor`).
+    executor: Executor = field(default_factory=LocalExecutor)
 
     def predict(
         self, label: str, traj: Trajectory, model: PropagationModel | None = None
@@ -410,6 +402,23 @@ class _Run:
         if which == "comparison":
             return self.tables["comparison"]
         return self.tables["multi_depth_aware" if depth_aware else "multi_depth"]
+
+
+@dataclass(frozen=True)
+class _Predictor:
+    """``model``'s prediction of a trajectory, in the run's cache (:meth:`_Run.predict`'s)
+    under ``label``. A plain object rather than a closure over the run, so that an estimator
+    job carries the model and the cache, not the whole run, to another process."""
+
+    label: str
+    model: PropagationModel
+    cache: dict[tuple[str, str, int], Prediction]
+
+    def __call__(self, traj: Trajectory) -> Prediction:
+        key = (self.label, traj.name, len(traj.feature_names))
+        if key not in self.cache:
+            self.cache[key] = self.model.predict(traj.x, traj.dt_s)
+        return self.cache[key]
 
 
 def _holdout_ok(n: int, k: int) -> bool:
@@ -497,7 +506,7 @@ def _training_stage(run: _Run) -> None:
     from models.registry import load_model
 
     cfg, s = run.cfg, run.cfg.train
-    inner_progress = cfg.progress and cfg.workers <= 1
+    inner_progress = cfg.progress and run.executor.workers <= 1 and cfg.ray is None
     jobs: list[_Job] = []
     for label in run.labels:
         kind, depth_aware, which, form = MODEL_LABELS[label]
@@ -546,7 +555,7 @@ def _training_stage(run: _Run) -> None:
         bar.update(1)
         bar.set_postfix_str(f"done {key}")
 
-    results = _run_jobs(jobs, cfg.workers, done)
+    results = _run_jobs(jobs, run.executor, done)
     bar.close()
     for r in results.values():
         for stage, names in r["audit"].items():
@@ -571,14 +580,50 @@ def _training_stage(run: _Run) -> None:
     run.ekf = results["ekf:ekf"]
 
 
+@dataclass(frozen=True)
+class _CalInputs:
+    """What the calibrations of one model read (shared by its methods' jobs)."""
+
+    model: PropagationModel
+    chosen: tuple[Trajectory, ...]
+    folds: int
+    seed: int
+    fold_models: dict[int, PropagationModel] | None
+    predictions: tuple[Prediction, ...]
+
+
+def _calibration_job(
+    inputs: dict[str, _CalInputs], job: tuple[str, str]
+) -> tuple[CalibrationResult, dict[str, list[str]]]:
+    """One model's fusion weights by one method; returns them and what the job's audit
+    recorded (a job may run in another process)."""
+    label, method = job
+    c = inputs[label]
+    audit = Audit()
+    cal = calibrate(
+        c.model,
+        list(c.chosen),
+        folds=c.folds,
+        seed=c.seed,
+        method=method,
+        fold_models=c.fold_models,
+        audit=audit,
+        label=label,
+        predictions=list(c.predictions),
+    )
+    return cal, audit.stages
+
+
 def _calibration_stage(run: _Run) -> dict[str, Any]:
     """Fusion weights of every model on training folds; returns the generalisation gaps."""
     s = run.cfg.train
     cal_jobs = [(lbl, m) for lbl in COMPARED for m in ("algorithm1", "adaptive", "adaptive_gated")]
     cal_jobs += [(lbl, "algorithm1") for lbl in run.labels if lbl not in COMPARED]
     bar = run.prog.bar(len(cal_jobs), "calibration")
-    preds: dict[str, list[Prediction]] = {}
-    for label, method in cal_jobs:
+    inputs: dict[str, _CalInputs] = {}
+    for label, _ in cal_jobs:
+        if label in inputs:
+            continue
         chosen, k_cal = calibration_trajectories(
             MODEL_LABELS[label][0],
             run.training_set(label),
@@ -586,20 +631,27 @@ def _calibration_stage(run: _Run) -> dict[str, Any]:
             s,
             run.cfg.protocol,
         )
-        if label not in preds:
-            preds[label] = [run.models[label].predict(t.x, t.dt_s) for t in chosen]
-        run.calibrations.setdefault(label, {})[method] = calibrate(
-            run.models[label],
-            chosen,
-            folds=k_cal,
-            seed=s.seed,
-            method=method,
-            fold_models=run.fold_models.get(label),
-            audit=run.audit,
-            label=label,
-            predictions=preds[label],
+        model = run.models[label]
+        inputs[label] = _CalInputs(
+            model,
+            tuple(chosen),
+            k_cal,
+            s.seed,
+            run.fold_models.get(label),
+            tuple(model.predict(t.x, t.dt_s) for t in chosen),
         )
-        bar.update(1)
+    results = run.executor.map(
+        _calibration_job,
+        cal_jobs,
+        names=[f"calibration {lbl} {m}" for lbl, m in cal_jobs],
+        on_done=lambda _i: bar.update(1),
+        portable=False,
+        shared=inputs,
+    )
+    for (label, method), (cal, stages) in zip(cal_jobs, results, strict=True):
+        for stage, names in stages.items():
+            run.audit.record(stage, names)
+        run.calibrations.setdefault(label, {})[method] = cal
     bar.close()
     gap: dict[str, Any] = {
         "dead_reckoning": {
@@ -919,10 +971,7 @@ def _estimator_stage(
     from companion.research.pipeline import held_out_runs
 
     def predictor_of(model: PropagationModel, label: str) -> Callable[[Trajectory], Prediction]:
-        def predict(traj: Trajectory) -> Prediction:
-            return run.predict(label, traj, model)
-
-        return predict
+        return _Predictor(label, model, run.predictions)
 
     def predictor(label: str) -> Callable[[Trajectory], Prediction]:
         return predictor_of(run.models[label], label)
@@ -1026,7 +1075,7 @@ def _estimator_stage(
         )
         _log_note(f"evaluate: no service-path row: its study row {twin_name} is absent ({why})")
     bar = run.prog.bar(len(ests) * n_traj, "estimators and bound")
-    table, runs = compare(ests, cells, on_run=lambda: bar.update(1))
+    table, runs = compare(ests, cells, on_run=lambda: bar.update(1), executor=run.executor)
     bar.close()
     if twin is not None:
         table["service"] = {"estimator": run.cfg.service_estimator, "twin": twin_name}
@@ -1195,13 +1244,16 @@ def run_evaluation(
     started = time.perf_counter()
     started_utc = dt.datetime.now(dt.UTC).strftime("%Y-%m-%dT%H:%M:%SZ")
     load_start = _loadavg()
-    stages: dict[str, float] = {}
     report = Path(report_dir)
     report.mkdir(parents=True, exist_ok=True)
     work = Path(work_dir) if work_dir is not None else report / "models"
     work.mkdir(parents=True, exist_ok=True)
+    if cfg.ray is not None:
+        work = work.resolve()
 
-    manifest, entries = read_dataset(data_dir)
+    # On a cluster the jobs read the sessions by absolute path (shared storage, not a shared
+    # working directory).
+    manifest, entries = read_dataset(data_dir if cfg.ray is None else Path(data_dir).resolve())
     comp_train = default_training_entries(entries, False)
     multi_train = default_training_entries(entries, True)
     comp_test = select(entries, split="test", purposes=("model_comparison",))
@@ -1222,7 +1274,40 @@ def run_evaluation(
     cfg, note = adapt_to_data(cfg, sets)
     if note is not None:
         (on_note or _log_note)(note)
+    executor = make_executor(cfg.ray, cfg.workers)
+    try:
+        return _evaluate(
+            cfg, executor, data_dir, manifest, entries, sets, note, work, report, started,
+            started_utc, load_start,
+        )  # fmt: skip
+    finally:
+        executor.close()
+
+
+def _evaluate(
+    cfg: EvalConfig,
+    executor: Executor,
+    data_dir: str | Path,
+    manifest: dict[str, Any],
+    entries: Sequence[DatasetEntry],
+    sets: dict[str, tuple[DatasetEntry, ...]],
+    note: str | None,
+    work: Path,
+    report: Path,
+    started: float,
+    started_utc: str,
+    load_start: Any,
+) -> dict[str, Any]:
+    """:func:`run_evaluation`'s stages, on ``executor``."""
+    stages: dict[str, float] = {}
+    comp_train = default_training_entries(entries, False)
+    multi_train = default_training_entries(entries, True)
+    comp_test = select(entries, split="test", purposes=("model_comparison",))
+    depth_test = select(entries, split="test", purposes=("depth_study",))
+    test_names = [e.session for e in select(entries, split="test")]
+    depth_study = bool(depth_test)
     run = _Run(
+        executor=executor,
         cfg=cfg,
         work=work,
         prog=_Progress(cfg.progress),
@@ -1242,7 +1327,7 @@ def run_evaluation(
 
     t0 = time.perf_counter()
     bar = run.prog.bar(len(entries), "tables")
-    warm_tables(entries, cfg.workers, on_done=lambda: bar.update(1))
+    warm_tables(entries, executor=run.executor, on_done=lambda: bar.update(1))
     bar.close()
     stage("tables", t0)
 
@@ -1319,6 +1404,7 @@ def run_evaluation(
             "adapted_to_data": note,
             "train": dataclasses.asdict(cfg.train),
             "workers": cfg.workers,
+            "executor": executor.name,
             "ekf_maxiter": cfg.ekf_maxiter,
             "ekf_popsize": cfg.ekf_popsize,
             "timing_steps": cfg.timing_steps,

@@ -30,7 +30,6 @@ import dataclasses
 import math
 import time
 from collections.abc import Callable, Iterable, Sequence
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -45,6 +44,7 @@ from calib.calibration import CalibrationResult, load_calibration
 from calib.folds import Fold, kfold_trajectories
 from calib.metrics import r2, rmse
 from companion.fusion.engine import replay_trajectory
+from companion.research.executor import Executor, LocalExecutor
 from companion.research.settings import (
     CALIBRATION_METHODS,
     FITTED_KINDS,
@@ -202,18 +202,18 @@ def warm_tables(
     entries: Sequence[DatasetEntry],
     workers: int = 1,
     on_done: Callable[[], None] | None = None,
+    *,
+    executor: Executor | None = None,
 ) -> None:
-    """Build (or find) the cached tables of ``entries``, in ``workers`` processes."""
-    if workers <= 1 or len(entries) <= 1:
-        for e in entries:
-            _load_job(e)
-            if on_done is not None:
-                on_done()
-        return
-    with ProcessPoolExecutor(max_workers=workers) as pool:
-        for _ in pool.map(_load_job, entries):
-            if on_done is not None:
-                on_done()
+    """Build (or find) the cached tables of ``entries`` (in the session directories: a
+    shared path for a cluster), on ``executor`` (default: ``workers`` local processes)."""
+    ex = executor if executor is not None else LocalExecutor(workers)
+    ex.map(
+        _load_job,
+        list(entries),
+        names=[f"table {e.session}" for e in entries],
+        on_done=None if on_done is None else (lambda _i: on_done()),
+    )
 
 
 def load_tables(entries: Sequence[DatasetEntry], *, depth_aware: bool) -> list[Trajectory]:

@@ -104,6 +104,9 @@ class EvalConfig:
     #: The propagation model of that service path, by label (one of the compared models;
     #: None: dead reckoning, or the bundled engine's): ``--model``.
     model: str | None = None
+    #: Where the stages' jobs run: None, ``workers`` local processes; else a Ray cluster
+    #: (``local[:N]``, ``auto`` or an address: :func:`companion.research.executor.make_executor`).
+    ray: str | None = None
 
     @property
     def service_estimator(self) -> str:
