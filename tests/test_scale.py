@@ -76,6 +76,17 @@ def test_bad_executor_settings_are_one_line_errors(monkeypatch: pytest.MonkeyPat
         make_executor(None, 0)
     with pytest.raises(ConfigError, match="--ray needs"):
         make_executor("  ")
+    if HAVE_RAY:
+        # a head that is not there: one line at once, not Ray's minutes of retries
+        import socket
+
+        with socket.socket() as sock:  # a loopback port nothing listens on
+            sock.bind(("127.0.0.1", 0))
+            port = sock.getsockname()[1]
+        with pytest.raises(ConfigError, match=rf"cannot reach a Ray cluster at 127.0.0.1:{port}"):
+            make_executor(f"127.0.0.1:{port}")
+        with pytest.raises(ConfigError, match="cannot reach a Ray cluster"):
+            make_executor(f"ray://127.0.0.1:{port}")
     # Where Ray is not installed, --ray says how to install it (the only mock here: the
     # package's absence, which cannot be arranged on a machine that has it).
     real = importlib.util.find_spec
@@ -283,7 +294,7 @@ def test_fleet_smooth_on_ray_equals_one_by_one(
 
 
 def test_find_sessions_names_what_is_wrong(tmp_path: Path) -> None:
-    with pytest.raises(ConfigError, match="no such session"):
+    with pytest.raises(ConfigError, match="not a session"):
         find_sessions([tmp_path / "nope"])
     (tmp_path / "empty").mkdir()
     with pytest.raises(ConfigError, match="neither a session"):

@@ -149,6 +149,36 @@ class LocalExecutor:
 _LOCAL = re.compile(r"^local(?::(\d+))?$")
 
 
+#: Seconds to wait for a Ray head's port before saying it cannot be reached (Ray itself would
+#: retry for minutes).
+PROBE_S = 5.0
+
+
+def _probe(address: str) -> None:
+    """Raise ConfigError when the head of ``address`` (``auto`` with ``RAY_ADDRESS``,
+    ``HOST:PORT`` or ``ray://HOST:PORT``) does not accept a TCP connection within
+    :data:`PROBE_S`; ``auto`` without ``RAY_ADDRESS`` is left to Ray, which answers at once."""
+    import socket
+
+    target = os.environ.get("RAY_ADDRESS", "") if address == "auto" else address
+    if not target or target == "auto":
+        return
+    client = target.startswith("ray://")
+    hostport = target.split("://", 1)[-1].rstrip("/")
+    host, _, port = hostport.rpartition(":")
+    if not host:
+        host, port = hostport, ("10001" if client else "6379")
+    try:
+        with socket.create_connection((host.strip("[]"), int(port)), timeout=PROBE_S):
+            pass
+    except (OSError, ValueError) as e:
+        why = e.strerror if isinstance(e, OSError) and e.strerror else type(e).__name__
+        raise ConfigError(
+            f"--ray {address}: cannot reach a Ray cluster at {host}:{port} ({why}); start one "
+            "with ray start --head, or use --ray local[:N]"
+        ) from None
+
+
 class RayExecutor:
     """One Ray task per job (module docstring). ``address``: ``local[:N]``, ``auto`` or an
     address for ``ray.init``; an already initialised Ray (a test's ``ray.init``) is used as
@@ -178,6 +208,7 @@ class RayExecutor:
                     # Loopback only: a local instance has no business on the network.
                     ray.init(num_cpus=cpus, _node_ip_address="127.0.0.1", **kwargs)
                 else:
+                    _probe(address)
                     ray.init(address=address, **kwargs)
             except ConfigError:
                 raise

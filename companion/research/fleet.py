@@ -64,7 +64,7 @@ def find_sessions(paths: Sequence[str | Path]) -> list[Path]:
     found: list[Path] = []
     for p in map(Path, paths):
         if not p.exists():
-            raise ConfigError(f"{p}: no such session or directory")
+            raise ConfigError(f"{p}: not a session (no such file or directory)")
         if (p / "manifest.json").is_file():
             found.append(p)
             continue
