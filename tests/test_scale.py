@@ -22,12 +22,21 @@ import pytest
 
 from companion.cli.main import main
 from companion.research import evaluate, pipeline
-from companion.research.executor import LocalExecutor, RayExecutor, make_executor, run_one
+from companion.research.executor import (
+    LOOPBACK_SWITCH,
+    LocalExecutor,
+    RayExecutor,
+    make_executor,
+    probe_head,
+    run_one,
+)
 from companion.research.fleet import INDEX_COLUMNS, find_sessions
 from companion.sim.dataset import build_dataset, paper_specs
 from drivers.errors import ConfigError, MissingExtraError
 
 HAVE_RAY = importlib.util.find_spec("ray") is not None
+# The Ray instance of these tests listens on 127.0.0.1 only (Ray reads this when imported).
+os.environ.setdefault(LOOPBACK_SWITCH, "0")
 needs_ray = pytest.mark.skipif(not HAVE_RAY, reason="ray not installed (companion-nav[ray])")
 
 
@@ -84,9 +93,9 @@ def test_bad_executor_settings_are_one_line_errors(monkeypatch: pytest.MonkeyPat
             sock.bind(("127.0.0.1", 0))
             port = sock.getsockname()[1]
         with pytest.raises(ConfigError, match=rf"cannot reach a Ray cluster at 127.0.0.1:{port}"):
-            make_executor(f"127.0.0.1:{port}")
+            probe_head(f"127.0.0.1:{port}")
         with pytest.raises(ConfigError, match="cannot reach a Ray cluster"):
-            make_executor(f"ray://127.0.0.1:{port}")
+            probe_head(f"ray://127.0.0.1:{port}")
     # Where Ray is not installed, --ray says how to install it (the only mock here: the
     # package's absence, which cannot be arranged on a machine that has it).
     real = importlib.util.find_spec
@@ -305,3 +314,81 @@ def test_find_sessions_names_what_is_wrong(tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match="two sessions named dive"):
         find_sessions([tmp_path / "a", tmp_path / "b"])
     assert find_sessions([tmp_path / "a", tmp_path / "a" / "dive"]) == [tmp_path / "a" / "dive"]
+
+
+def _fake_session(path: Path) -> Path:
+    path.mkdir(parents=True)
+    (path / "manifest.json").write_text("{}")
+    return path
+
+
+def test_fleet_refuses_to_write_into_recordings(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    a = _fake_session(tmp_path / "fleet" / "a")
+    b = _fake_session(tmp_path / "fleet" / "b")
+    other = _fake_session(tmp_path / "other_session")
+    for out, message in (
+        (other, "is a recorded session"),
+        (tmp_path / "fleet", "holds the session a itself"),
+    ):
+        before = sorted(p.name for p in out.rglob("*"))
+        assert main(["smooth", str(a), str(b), "--out", str(out)]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and message in err[0], err
+        assert sorted(p.name for p in out.rglob("*")) == before  # nothing written
+    # the single-session form too
+    assert main(["smooth", str(a), "--out", str(other)]) == 2
+    assert "is a recorded session" in capsys.readouterr().err
+
+
+def test_fleet_checks_its_shared_files_once(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    a = _fake_session(tmp_path / "fleet" / "a")
+    b = _fake_session(tmp_path / "fleet" / "b")
+    bad = tmp_path / "bad.npz"
+    bad.write_bytes(b"not a model")
+    out = tmp_path / "out"
+    assert main(["smooth", str(a), str(b), "--out", str(out), "--model", str(bad)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "bad.npz" in err[0], err
+    assert not out.exists()  # refused before anything was made
+
+
+@pytest.mark.skipif(not HAVE_RAY, reason="ray not installed (companion-nav[ray])")
+def test_an_address_that_is_not_ray_is_refused_at_once(tmp_path: Path) -> None:
+    import http.server
+    import threading
+
+    server = http.server.HTTPServer(("127.0.0.1", 0), http.server.SimpleHTTPRequestHandler)
+    thread = threading.Thread(target=server.serve_forever, daemon=True)
+    thread.start()
+    try:
+        port = server.server_address[1]
+        with pytest.raises(ConfigError, match="not Ray's gRPC"):
+            probe_head(f"127.0.0.1:{port}")
+    finally:
+        server.shutdown()
+        server.server_close()
+    for bad in ("local:abc", "local:", "local:-2"):
+        with pytest.raises(ConfigError, match="whole number of CPUs"):
+            make_executor(bad)
+
+
+@pytest.mark.slow
+def test_a_dive_smoothed_again_starts_clean(small: Path, tmp_path: Path) -> None:
+    import shutil
+
+    fleet = tmp_path / "fleet"
+    for name in ("s1_d03_00", "s2_d03_00"):
+        shutil.copytree(small / name, fleet / name)
+    out = tmp_path / "out"
+    args = ["smooth", str(fleet), "--out", str(out), "--workers", "1", "--no-plot", "--quiet"]
+    assert main(args) == 0
+    assert (out / "s1_d03_00" / "smoothed.csv").is_file()
+    (fleet / "s1_d03_00" / "manifest.json").write_text("")  # the recording is damaged since
+    assert main(args) == 1
+    rows = {r["session"]: r for r in _csv(out / "index.csv")}
+    assert rows["s1_d03_00"]["status"] == "failed" and rows["s2_d03_00"]["status"] == "ok"
+    assert not any((out / "s1_d03_00").iterdir())  # no stale track beside the failed row

@@ -102,7 +102,7 @@ def add_train(sub: Any) -> None:
     sp.add_argument("--patience", type=int, default=d.patience)
     sp.add_argument("--bsmslnn-max-iter", type=int, default=d.bsmslnn_max_iter)
     sp.add_argument("--quiet", action="store_true", help="no progress bar")
-    add_ray_option(sp, "the training (one task)")
+    add_ray_option(sp, "the training as one Ray task")
     sp.set_defaults(func=run_train)
 
 
@@ -167,7 +167,7 @@ def add_ray_option(sp: Any, what: str) -> None:
         "--ray",
         default=None,
         metavar="ADDR",
-        help=f"run {what} as Ray tasks: local[:N] (a Ray instance started here with N CPUs), "
+        help=f"run {what}: local[:N] (a Ray instance started here with N CPUs), "
         "auto (the cluster Ray finds: RAY_ADDRESS or ray start) or a head address; "
         "needs pip install 'companion-nav[ray]' (docs/scale.md)",
     )
@@ -186,7 +186,7 @@ def add_calibrate(sub: Any) -> None:
     sp.add_argument("--out", required=True, metavar="FILE", help="fusion file (.json)")
     sp.add_argument("--method", choices=CALIBRATION_METHODS, default="algorithm1")
     sp.add_argument("--seed", type=int, default=0)
-    add_ray_option(sp, "the calibration (one task)")
+    add_ray_option(sp, "the calibration as one Ray task")
     sp.add_argument(
         "--depths",
         default=None,
@@ -271,7 +271,7 @@ def add_evaluate(sub: Any) -> None:
     sp.add_argument(
         "--workers", type=int, default=d.workers, help=f"processes (default {d.workers})"
     )
-    add_ray_option(sp, "the stages' jobs (tables, training, calibration, estimators)")
+    add_ray_option(sp, "the stages' jobs (tables, training, calibration, estimators) as Ray tasks")
     sp.add_argument("--ekf-maxiter", type=int, default=d.ekf_maxiter)
     sp.add_argument("--ekf-popsize", type=int, default=d.ekf_popsize)
     sp.add_argument("--timing-steps", type=int, default=d.timing_steps)

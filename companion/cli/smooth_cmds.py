@@ -41,13 +41,18 @@ def add_smooth(sub: Any) -> None:
     sp.add_argument(
         "session",
         nargs="+",
+        metavar="DIR_OR_SESSION",
         help="recorded session directory; several, or a folder of sessions: a fleet run",
     )
     sp.add_argument("--out", required=True, metavar="DIR", help="where the outputs go")
     sp.add_argument(
-        "--workers", type=int, default=2, help="local processes of a fleet run (default 2)"
+        "--workers",
+        type=int,
+        default=2,
+        metavar="N",
+        help="local processes of a fleet run (default 2)",
     )
-    add_ray_option(sp, "a fleet run's sessions")
+    add_ray_option(sp, "a fleet run's sessions as Ray tasks")
     sp.add_argument("--model", default=None, metavar="FILE", help="propagation model file")
     sp.add_argument("--params", default=None, metavar="FILE", help="smoother parameter file")
     sp.add_argument("--no-plot", action="store_true", help="skip the PNG")
@@ -63,30 +68,44 @@ def run_smooth(args: argparse.Namespace) -> int:
     from companion.cli.outputs import prepare_dir
     from companion.research.smooth import format_summary, smooth_session
 
-    prepare_dir(args.out, "--out")
     single = len(args.session) == 1 and (Path(args.session[0]) / "manifest.json").is_file()
-    if single and args.ray is None:
-        summary = smooth_session(
-            args.session[0],
-            args.out,
-            model_path=args.model,
-            params_path=args.params,
-            plot=not args.no_plot,
-        )
-        print(format_summary(summary))
-        return 0
-    return _run_fleet(args)
+    if not single or args.ray is not None:
+        return _run_fleet(args)
+    prepare_dir(args.out, "--out")
+    summary = smooth_session(
+        args.session[0],
+        args.out,
+        model_path=args.model,
+        params_path=args.params,
+        plot=not args.no_plot,
+    )
+    print(format_summary(summary))
+    return 0
 
 
 def _run_fleet(args: argparse.Namespace) -> int:
     """Several sessions (or a folder of them): one job each, then the index."""
     from tqdm import tqdm
 
+    from companion.cli.outputs import prepare_dir
+    from companion.fusion.gtsam_smoother import load_params
     from companion.research.executor import make_executor
-    from companion.research.fleet import find_sessions, smooth_fleet
+    from companion.research.fleet import check_out, find_sessions, smooth_fleet
 
     sessions = find_sessions(args.session)
+    check_out(sessions, args.out)
+    # The files every dive shares are checked once, here: a bad one is one line, not a failed
+    # row per dive.
+    if args.params is not None:
+        load_params(args.params)
+    if args.model is not None:
+        from models.registry import load_model
+
+        load_model(args.model)
+    if args.ray is not None and args.workers != 2:
+        print("smooth: --workers is ignored with --ray (the cluster's CPUs run the dives)")
     executor = make_executor(args.ray, args.workers)
+    prepare_dir(args.out, "--out")
     try:
         bar = tqdm(total=len(sessions), desc="smooth", unit="session", disable=args.quiet)
 
@@ -110,7 +129,7 @@ def _run_fleet(args: argparse.Namespace) -> int:
     for r in rows:
         if r["status"] == "ok":
             ref = f", RMSE {float(r['rmse_m']):.3f} m" if r["rmse_m"] else ""
-            print(f"{r['session']}: {r['steps']} epochs, {r['fixes_used']} fixes used{ref}")
+            print(f"{r['session']}: {r['epochs']} epochs, {r['fixes_used']} fixes used{ref}")
         else:
             print(f"{r['session']}: FAILED: {r['error']}")
     out = Path(args.out)

@@ -26,6 +26,7 @@ from __future__ import annotations
 import logging
 import os
 import re
+import sys
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from typing import Any, Protocol, TypeVar
@@ -149,12 +150,15 @@ class LocalExecutor:
 _LOCAL = re.compile(r"^local(?::(\d+))?$")
 
 
+#: Ray's switch (read at import) that keeps a single-machine instance on 127.0.0.1.
+LOOPBACK_SWITCH = "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"
+
 #: Seconds to wait for a Ray head's port before saying it cannot be reached (Ray itself would
 #: retry for minutes).
 PROBE_S = 5.0
 
 
-def _probe(address: str) -> None:
+def probe_head(address: str) -> None:
     """Raise ConfigError when the head of ``address`` (``auto`` with ``RAY_ADDRESS``,
     ``HOST:PORT`` or ``ray://HOST:PORT``) does not accept a TCP connection within
     :data:`PROBE_S`; ``auto`` without ``RAY_ADDRESS`` is left to Ray, which answers at once."""
@@ -168,15 +172,26 @@ def _probe(address: str) -> None:
     host, _, port = hostport.rpartition(":")
     if not host:
         host, port = hostport, ("10001" if client else "6379")
+    where = f"--ray {address}: cannot reach a Ray cluster at {host}:{port}"
+    hint = "start one with ray start --head, or use --ray local[:N]"
     try:
-        with socket.create_connection((host.strip("[]"), int(port)), timeout=PROBE_S):
-            pass
+        with socket.create_connection((host.strip("[]"), int(port)), timeout=PROBE_S) as conn:
+            # Ray's head (and its client server) speak gRPC: an HTTP/2 server answers the
+            # connection preface with a SETTINGS frame. Anything else at that port (a web
+            # server, another service) would keep ray.init retrying for minutes.
+            conn.settimeout(PROBE_S)
+            conn.sendall(b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n" + bytes(9)[:3] + b"\x04" + bytes(5))
+            head = b""
+            while len(head) < 9:
+                chunk = conn.recv(9 - len(head))
+                if not chunk:
+                    break
+                head += chunk
     except (OSError, ValueError) as e:
         why = e.strerror if isinstance(e, OSError) and e.strerror else type(e).__name__
-        raise ConfigError(
-            f"--ray {address}: cannot reach a Ray cluster at {host}:{port} ({why}); start one "
-            "with ray start --head, or use --ray local[:N]"
-        ) from None
+        raise ConfigError(f"{where} ({why}); {hint}") from None
+    if len(head) < 9 or head[3] != 0x04:
+        raise ConfigError(f"{where} (something answers there, but not Ray's gRPC); {hint}")
 
 
 class RayExecutor:
@@ -185,7 +200,13 @@ class RayExecutor:
     it is and left running by :meth:`close`."""
 
     def __init__(self, address: str, *, retries: int = 2) -> None:
+        if _LOCAL.match(address) is None and address.startswith("local"):
+            raise ConfigError(f"--ray {address}: local or local:N, N a whole number of CPUs >= 1")
         require_extra("ray", f"--ray {address}")
+        if _LOCAL.match(address) and "ray" not in sys.modules:
+            # A local instance listens on loopback only: Ray otherwise binds its head to the
+            # machine's network address (it reads this switch when it is imported).
+            os.environ.setdefault(LOOPBACK_SWITCH, "0")
         import ray
 
         self._ray = ray
@@ -208,11 +229,16 @@ class RayExecutor:
                     # Loopback only: a local instance has no business on the network.
                     ray.init(num_cpus=cpus, _node_ip_address="127.0.0.1", **kwargs)
                 else:
-                    _probe(address)
+                    probe_head(address)
                     ray.init(address=address, **kwargs)
             except ConfigError:
                 raise
             except (ConnectionError, RuntimeError, ValueError) as e:
+                if address == "auto" and "Could not find any running Ray instance" in str(e):
+                    raise ConfigError(
+                        "--ray auto: no running Ray cluster found here (start one with ray "
+                        "start --head, set RAY_ADDRESS to its head, or use --ray local[:N])"
+                    ) from None
                 first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
                 raise ConfigError(f"--ray {address}: cannot reach a Ray cluster: {first}") from e
             self._owned = True

@@ -10,7 +10,8 @@ same files either way), and writes:
   session (``smoothed.csv``, ``fixes.csv``, ``smoothed.geojson``, ``smoothed.png``,
   ``summary.json``);
 * ``DIR/index.csv``: one row per session (:data:`INDEX_COLUMNS`): its status, size, fixes,
-  start and end position, and its RMSE against the reference where it has one;
+  start and end position, and its RMSE against the reference where it has one (the index is
+  the run's record: folders of dives not in this run are left as they are);
 * ``DIR/index.geojson``: every dive's smoothed track as one LineString feature (decimated to
   at most :data:`TRACK_POINTS` vertices) with the index row as its properties.
 
@@ -38,7 +39,7 @@ INDEX_COLUMNS: tuple[str, ...] = (
     "status",
     "error",
     "folder",
-    "steps",
+    "epochs",
     "duration_s",
     "fixes_used",
     "fixes_rejected",
@@ -102,8 +103,12 @@ class SmoothJob:
 def smooth_job(job: SmoothJob) -> dict[str, Any]:
     """Smooth one session (an executor job): its summary, or ``{"session", "error"}`` when
     the session cannot be smoothed (the error a single ``companion smooth`` would print)."""
-    from companion.research.smooth import smooth_session
+    from companion.research.smooth import OUTPUT_FILES, smooth_session
 
+    # A dive smoothed again starts clean: a failure must not leave the last run's track
+    # beside its failed row.
+    for name in OUTPUT_FILES:
+        Path(job.out_dir, name).unlink(missing_ok=True)
     try:
         summary = smooth_session(
             job.session,
@@ -115,6 +120,19 @@ def smooth_job(job: SmoothJob) -> dict[str, Any]:
     except CompanionError as e:
         return {"session": job.session, "error": str(e).splitlines()[0]}
     return summary
+
+
+def check_out(sessions: Sequence[Path], out_dir: str | Path) -> None:
+    """Refuse an ``out_dir`` that is a recorded session or holds one of ``sessions`` (the
+    index and the dives' folders would be written into the recordings): ConfigError."""
+    out = Path(out_dir).resolve()
+    if (out / "manifest.json").is_file():
+        raise ConfigError(f"--out {out_dir} is a recorded session; a session is never written to")
+    for s in sessions:
+        if s.resolve().is_relative_to(out):
+            raise ConfigError(
+                f"--out {out_dir} holds the session {s.name} itself; write the outputs elsewhere"
+            )
 
 
 def smooth_fleet(
@@ -131,6 +149,7 @@ def smooth_fleet(
     (module docstring). Returns the summaries (or ``{"session", "error"}``) and the index
     rows, in the order of ``sessions``; ``on_done`` receives each session's name as it
     finishes."""
+    check_out(sessions, out_dir)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     # Absolute paths: a cluster's workers share the storage, not the working directory.
@@ -155,6 +174,10 @@ def _num(v: Any) -> str:
     if v is None or (isinstance(v, float) and not math.isfinite(v)):
         return ""
     return f"{v:.10g}" if isinstance(v, float) else str(v)
+
+
+def _deg(v: float) -> str:
+    return f"{v:.8f}"  # 1 mm of latitude
 
 
 def _ends(folder: Path) -> tuple[list[float], list[float]]:
@@ -195,14 +218,14 @@ def index_row(summary: dict[str, Any], folder: Path, root: Path) -> dict[str, st
         "status": "ok",
         "error": "",
         "folder": str(folder.relative_to(root)),
-        "steps": _num(summary["steps"]),
+        "epochs": _num(summary["steps"]),
         "duration_s": _num(summary["duration_s"]),
         "fixes_used": _num(sum(v for k, v in counts.items() if k.endswith("_used"))),
         "fixes_rejected": _num(sum(v for k, v in counts.items() if k.endswith("_rejected"))),
-        "start_latitude_deg": _num(first[0]) if first else "",
-        "start_longitude_deg": _num(first[1]) if first else "",
-        "end_latitude_deg": _num(last[0]) if last else "",
-        "end_longitude_deg": _num(last[1]) if last else "",
+        "start_latitude_deg": _deg(first[0]) if first else "",
+        "start_longitude_deg": _deg(first[1]) if first else "",
+        "end_latitude_deg": _deg(last[0]) if last else "",
+        "end_longitude_deg": _deg(last[1]) if last else "",
         "rmse_m": _num(summary.get("rmse_m")),
         "propagation_rmse_m": _num(summary.get("propagation_rmse_m")),
         "mean_nees": _num(con.get("mean_nees")),
@@ -240,8 +263,11 @@ def write_index(out: Path, rows: Sequence[dict[str, str]], folders: Sequence[Pat
     for row, folder in zip(rows, folders, strict=True):
         track = _track(folder) if row["status"] == "ok" else []
         text = ("session", "status", "error", "folder")
+        counts = ("epochs", "fixes_used", "fixes_rejected")
         props: dict[str, Any] = {
-            k: (v if k in text else float(v)) for k, v in row.items() if v != ""
+            k: (v if k in text else int(v) if k in counts else float(v))
+            for k, v in row.items()
+            if v != ""
         }
         features.append(
             {

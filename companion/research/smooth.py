@@ -50,6 +50,15 @@ from models.trajectory import Trajectory
 #: The bundled parameters (tuned on the paper preset's training trajectories, see data/README.md).
 BUNDLED_SMOOTHER = Path(__file__).resolve().parent.parent / "data" / "default_smoother.json"
 
+#: What :func:`smooth_session` may write into its output folder.
+OUTPUT_FILES: tuple[str, ...] = (
+    "smoothed.csv",
+    "fixes.csv",
+    "smoothed.geojson",
+    "smoothed.png",
+    "summary.json",
+)
+
 CSV_COLUMNS: tuple[str, ...] = (
     "t_valid_s",
     "north_m",
@@ -324,6 +333,8 @@ def smooth_session(
         raise ConfigError(
             f"--out {out} is the session itself; a recorded session is never written to"
         )
+    if (out / "manifest.json").is_file():
+        raise ConfigError(f"--out {out} is a recorded session; a session is never written to")
     params_file = Path(params_path) if params_path is not None else BUNDLED_SMOOTHER
     params: SmootherParams = load_params(params_file)
     model_kind = "dead_reckoning"
