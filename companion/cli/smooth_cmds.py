@@ -104,8 +104,8 @@ def _run_fleet(args: argparse.Namespace) -> int:
         load_model(args.model)
     if args.ray is not None and args.workers != 2:
         print("smooth: --workers is ignored with --ray (the cluster's CPUs run the dives)")
-    executor = make_executor(args.ray, args.workers)
     prepare_dir(args.out, "--out")
+    executor = make_executor(args.ray, args.workers)
     try:
         bar = tqdm(total=len(sessions), desc="smooth", unit="session", disable=args.quiet)
 
@@ -113,7 +113,7 @@ def _run_fleet(args: argparse.Namespace) -> int:
             bar.update(1)
             bar.set_postfix_str(name)
 
-        _, rows = smooth_fleet(
+        rows = smooth_fleet(
             sessions,
             args.out,
             executor,

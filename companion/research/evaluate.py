@@ -1274,187 +1274,163 @@ def run_evaluation(
     cfg, note = adapt_to_data(cfg, sets)
     if note is not None:
         (on_note or _log_note)(note)
+    # The stages' jobs run on this executor (local processes or Ray); it is closed however
+    # the run ends.
     executor = make_executor(cfg.ray, cfg.workers)
     try:
-        return _evaluate(
-            cfg, executor, data_dir, manifest, entries, sets, note, work, report, started,
-            started_utc, load_start,
-        )  # fmt: skip
+        stages: dict[str, float] = {}
+        run = _Run(
+            executor=executor,
+            cfg=cfg,
+            work=work,
+            prog=_Progress(cfg.progress),
+            audit=Audit(),
+            labels=[
+                lbl
+                for lbl in MODEL_LABELS
+                if (cfg.depth_control or lbl != "bsmslnn_multi")
+                and (depth_study or MODEL_LABELS[lbl][2] != "multi_depth")
+            ],
+            sets=sets,
+        )
+
+        def stage(name: str, t0: float) -> None:
+            stages[f"{name}_s"] = time.perf_counter() - t0
+            run.audit.check_disjoint(test_names)
+
+        t0 = time.perf_counter()
+        bar = run.prog.bar(len(entries), "tables")
+        warm_tables(entries, executor=run.executor, on_done=lambda: bar.update(1))
+        bar.close()
+        stage("tables", t0)
+
+        t0 = time.perf_counter()
+        _training_stage(run)
+        stage("training", t0)
+
+        t0 = time.perf_counter()
+        run.tables = {
+            "comparison": load_tables(comp_train, depth_aware=False),
+            "multi_depth": load_tables(multi_train, depth_aware=False) if depth_study else [],
+            "multi_depth_aware": load_tables(multi_train, depth_aware=True) if depth_study else [],
+        }
+        gap = _calibration_stage(run)
+        stage("calibration", t0)
+
+        t0 = time.perf_counter()
+        ts = _load_test_sets(run, comp_test, depth_test)
+        tables, positions = _test_stage(run, ts)
+        stage("test_scoring", t0)
+
+        t0 = time.perf_counter()
+        tables["outages"] = _outage_stage(run, ts)
+        stage("outages", t0)
+
+        t0 = time.perf_counter()
+        tables["variance"] = _variance_stage(run, ts)
+        stage("variance", t0)
+
+        t0 = time.perf_counter()
+        tables["estimators"], est_runs = _estimator_stage(run, ts)
+        for name in ("raw_usbl", "ekf_on_arrival", "gtsam_fixed_lag", "smoother"):
+            tables["table4"][name] = {
+                sc: tables["estimators"]["rows"][name][sc] for sc in (*ts.scenarios, "all")
+            }
+        stage("estimators", t0)
+
+        t0 = time.perf_counter()
+        tables["table5"] = _timing_stage(run, ts)
+        stage("timing", t0)
+
+        ekf = run.ekf
+        result: dict[str, Any] = {
+            "format": REPORT_FORMAT,
+            "version": REPORT_VERSION,
+            "created_utc": started_utc,
+            "machine": _machine() | {"loadavg_start": load_start},
+            "command": (
+                " ".join(["companion", "evaluate", *sys.argv[2:]])
+                if sys.argv[1:2] == ["evaluate"]
+                else None
+            ),
+            "dataset": {
+                "path": str(data_dir),
+                "preset": manifest.get("preset"),
+                "small": manifest.get("small"),
+                "base_seed": manifest.get("base_seed"),
+                "simulator_version": manifest.get("simulator_version"),
+                "simulated": manifest.get("simulator_version") is not None,
+                "train_comparison_depths_m": sorted({round(e.depth_m, 1) for e in comp_train}),
+                "depth_study": depth_study,
+                "trajectories": len(entries),
+                "train_comparison": [e.session for e in comp_train],
+                "train_multi_depth": [e.session for e in multi_train] if depth_study else [],
+                "test_comparison": [e.session for e in comp_test],
+                "test_depth_study": [e.session for e in depth_test],
+                "rows_train_comparison": sum(t.n_steps for t in run.tables["comparison"]),
+                "rows_train_multi_depth": sum(t.n_steps for t in run.tables["multi_depth"]),
+                "rows_test_comparison": sum(t.n_steps for v in ts.by_scenario.values() for t in v),
+                "rows_test_depth_study": sum(t.n_steps for v in ts.depth_plain.values() for t in v),
+            },
+            "config": {
+                "protocol": cfg.protocol,
+                "adapted_to_data": note,
+                "train": dataclasses.asdict(cfg.train),
+                "workers": cfg.workers,
+                "executor": executor.name,
+                "ekf_maxiter": cfg.ekf_maxiter,
+                "ekf_popsize": cfg.ekf_popsize,
+                "timing_steps": cfg.timing_steps,
+                "smoother_params": cfg.smoother_params,
+                "estimator": cfg.service_estimator,
+                "depth_control": cfg.depth_control,
+            },
+            "audit": run.audit.as_dict(),
+            "training": run.training_info,
+            "generalisation": gap,
+            "ekf": {"params": ekf["params"], **ekf["info"], "job_seconds": ekf["seconds"]},
+            "calibration": {
+                lbl: {m: _cal_summary(c) for m, c in d.items()}
+                for lbl, d in run.calibrations.items()
+            },
+            "scenarios": ts.scenarios,
+            "comparison_cells": ts.comparison_cells,
+            "depth_cells": [ts.comparison_cells[sc] for sc in ts.scenarios] + list(ts.depth_plain),
+            "tables": tables,
+            "fix_quality": {
+                **{ts.comparison_cells[sc]: fix_quality(ts.by_scenario[sc]) for sc in ts.scenarios},
+                **{c: fix_quality(group) for c, group in ts.depth_plain.items()},
+            },
+            "paper": PAPER,
+        }
+        from companion.research.report import orderings, write_figures, write_markdown
+
+        result["orderings"] = orderings(result)
+        t0 = time.perf_counter()
+        result["figures"] = (
+            write_figures(report, result, ts.by_scenario, positions) if cfg.figures else []
+        )
+        if cfg.figures:
+            from companion.research.report_estimators import band_figures
+
+            result["figures"] += band_figures(report, result, ts.by_scenario, est_runs)
+        stages["figures_s"] = time.perf_counter() - t0
+        from companion.research.gis_out import write_test_tracks
+
+        result["gis"] = write_test_tracks(
+            report, ts.by_scenario, positions["corrected"], {e.session: e.path for e in comp_test}
+        )
+        stages["total_s"] = time.perf_counter() - started
+        result["stages"] = stages
+        result["wall_time_s"] = stages["total_s"]
+        result["machine"]["loadavg_end"] = _loadavg()
+        (report / "report.json").write_text(
+            json.dumps(_jsonable(result), indent=1, sort_keys=True) + "\n", encoding="utf-8"
+        )
+        write_markdown(report, result)
+        return result
     finally:
         executor.close()
-
-
-def _evaluate(
-    cfg: EvalConfig,
-    executor: Executor,
-    data_dir: str | Path,
-    manifest: dict[str, Any],
-    entries: Sequence[DatasetEntry],
-    sets: dict[str, tuple[DatasetEntry, ...]],
-    note: str | None,
-    work: Path,
-    report: Path,
-    started: float,
-    started_utc: str,
-    load_start: Any,
-) -> dict[str, Any]:
-    """:func:`run_evaluation`'s stages, on ``executor``."""
-    stages: dict[str, float] = {}
-    comp_train = default_training_entries(entries, False)
-    multi_train = default_training_entries(entries, True)
-    comp_test = select(entries, split="test", purposes=("model_comparison",))
-    depth_test = select(entries, split="test", purposes=("depth_study",))
-    test_names = [e.session for e in select(entries, split="test")]
-    depth_study = bool(depth_test)
-    run = _Run(
-        executor=executor,
-        cfg=cfg,
-        work=work,
-        prog=_Progress(cfg.progress),
-        audit=Audit(),
-        labels=[
-            lbl
-            for lbl in MODEL_LABELS
-            if (cfg.depth_control or lbl != "bsmslnn_multi")
-            and (depth_study or MODEL_LABELS[lbl][2] != "multi_depth")
-        ],
-        sets=sets,
-    )
-
-    def stage(name: str, t0: float) -> None:
-        stages[f"{name}_s"] = time.perf_counter() - t0
-        run.audit.check_disjoint(test_names)
-
-    t0 = time.perf_counter()
-    bar = run.prog.bar(len(entries), "tables")
-    warm_tables(entries, executor=run.executor, on_done=lambda: bar.update(1))
-    bar.close()
-    stage("tables", t0)
-
-    t0 = time.perf_counter()
-    _training_stage(run)
-    stage("training", t0)
-
-    t0 = time.perf_counter()
-    run.tables = {
-        "comparison": load_tables(comp_train, depth_aware=False),
-        "multi_depth": load_tables(multi_train, depth_aware=False) if depth_study else [],
-        "multi_depth_aware": load_tables(multi_train, depth_aware=True) if depth_study else [],
-    }
-    gap = _calibration_stage(run)
-    stage("calibration", t0)
-
-    t0 = time.perf_counter()
-    ts = _load_test_sets(run, comp_test, depth_test)
-    tables, positions = _test_stage(run, ts)
-    stage("test_scoring", t0)
-
-    t0 = time.perf_counter()
-    tables["outages"] = _outage_stage(run, ts)
-    stage("outages", t0)
-
-    t0 = time.perf_counter()
-    tables["variance"] = _variance_stage(run, ts)
-    stage("variance", t0)
-
-    t0 = time.perf_counter()
-    tables["estimators"], est_runs = _estimator_stage(run, ts)
-    for name in ("raw_usbl", "ekf_on_arrival", "gtsam_fixed_lag", "smoother"):
-        tables["table4"][name] = {
-            sc: tables["estimators"]["rows"][name][sc] for sc in (*ts.scenarios, "all")
-        }
-    stage("estimators", t0)
-
-    t0 = time.perf_counter()
-    tables["table5"] = _timing_stage(run, ts)
-    stage("timing", t0)
-
-    ekf = run.ekf
-    result: dict[str, Any] = {
-        "format": REPORT_FORMAT,
-        "version": REPORT_VERSION,
-        "created_utc": started_utc,
-        "machine": _machine() | {"loadavg_start": load_start},
-        "command": (
-            " ".join(["companion", "evaluate", *sys.argv[2:]])
-            if sys.argv[1:2] == ["evaluate"]
-            else None
-        ),
-        "dataset": {
-            "path": str(data_dir),
-            "preset": manifest.get("preset"),
-            "small": manifest.get("small"),
-            "base_seed": manifest.get("base_seed"),
-            "simulator_version": manifest.get("simulator_version"),
-            "simulated": manifest.get("simulator_version") is not None,
-            "train_comparison_depths_m": sorted({round(e.depth_m, 1) for e in comp_train}),
-            "depth_study": depth_study,
-            "trajectories": len(entries),
-            "train_comparison": [e.session for e in comp_train],
-            "train_multi_depth": [e.session for e in multi_train] if depth_study else [],
-            "test_comparison": [e.session for e in comp_test],
-            "test_depth_study": [e.session for e in depth_test],
-            "rows_train_comparison": sum(t.n_steps for t in run.tables["comparison"]),
-            "rows_train_multi_depth": sum(t.n_steps for t in run.tables["multi_depth"]),
-            "rows_test_comparison": sum(t.n_steps for v in ts.by_scenario.values() for t in v),
-            "rows_test_depth_study": sum(t.n_steps for v in ts.depth_plain.values() for t in v),
-        },
-        "config": {
-            "protocol": cfg.protocol,
-            "adapted_to_data": note,
-            "train": dataclasses.asdict(cfg.train),
-            "workers": cfg.workers,
-            "executor": executor.name,
-            "ekf_maxiter": cfg.ekf_maxiter,
-            "ekf_popsize": cfg.ekf_popsize,
-            "timing_steps": cfg.timing_steps,
-            "smoother_params": cfg.smoother_params,
-            "estimator": cfg.service_estimator,
-            "depth_control": cfg.depth_control,
-        },
-        "audit": run.audit.as_dict(),
-        "training": run.training_info,
-        "generalisation": gap,
-        "ekf": {"params": ekf["params"], **ekf["info"], "job_seconds": ekf["seconds"]},
-        "calibration": {
-            lbl: {m: _cal_summary(c) for m, c in d.items()} for lbl, d in run.calibrations.items()
-        },
-        "scenarios": ts.scenarios,
-        "comparison_cells": ts.comparison_cells,
-        "depth_cells": [ts.comparison_cells[sc] for sc in ts.scenarios] + list(ts.depth_plain),
-        "tables": tables,
-        "fix_quality": {
-            **{ts.comparison_cells[sc]: fix_quality(ts.by_scenario[sc]) for sc in ts.scenarios},
-            **{c: fix_quality(group) for c, group in ts.depth_plain.items()},
-        },
-        "paper": PAPER,
-    }
-    from companion.research.report import orderings, write_figures, write_markdown
-
-    result["orderings"] = orderings(result)
-    t0 = time.perf_counter()
-    result["figures"] = (
-        write_figures(report, result, ts.by_scenario, positions) if cfg.figures else []
-    )
-    if cfg.figures:
-        from companion.research.report_estimators import band_figures
-
-        result["figures"] += band_figures(report, result, ts.by_scenario, est_runs)
-    stages["figures_s"] = time.perf_counter() - t0
-    from companion.research.gis_out import write_test_tracks
-
-    result["gis"] = write_test_tracks(
-        report, ts.by_scenario, positions["corrected"], {e.session: e.path for e in comp_test}
-    )
-    stages["total_s"] = time.perf_counter() - started
-    result["stages"] = stages
-    result["wall_time_s"] = stages["total_s"]
-    result["machine"]["loadavg_end"] = _loadavg()
-    (report / "report.json").write_text(
-        json.dumps(_jsonable(result), indent=1, sort_keys=True) + "\n", encoding="utf-8"
-    )
-    write_markdown(report, result)
-    return result
 
 
 def _log_note(note: str) -> None:

@@ -33,7 +33,6 @@ from typing import Any, Protocol, TypeVar
 
 from drivers.errors import ConfigError, require_extra
 
-T = TypeVar("T")
 R = TypeVar("R")
 
 log = logging.getLogger("companion.executor")
@@ -158,10 +157,15 @@ LOOPBACK_SWITCH = "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"
 PROBE_S = 5.0
 
 
+#: The HTTP/2 connection preface and an empty SETTINGS frame: what a gRPC client sends first.
+_H2_HELLO = b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n" + b"\x00\x00\x00\x04\x00\x00\x00\x00\x00"
+
+
 def probe_head(address: str) -> None:
-    """Raise ConfigError when the head of ``address`` (``auto`` with ``RAY_ADDRESS``,
-    ``HOST:PORT`` or ``ray://HOST:PORT``) does not accept a TCP connection within
-    :data:`PROBE_S`; ``auto`` without ``RAY_ADDRESS`` is left to Ray, which answers at once."""
+    """Raise ConfigError unless the head of ``address`` (``auto`` with ``RAY_ADDRESS``,
+    ``HOST:PORT`` or ``ray://HOST:PORT``) accepts a connection and answers as a gRPC server
+    (an HTTP/2 SETTINGS frame) within :data:`PROBE_S` each; ``auto`` without ``RAY_ADDRESS``
+    is left to Ray, which answers at once."""
     import socket
 
     target = os.environ.get("RAY_ADDRESS", "") if address == "auto" else address
@@ -180,7 +184,7 @@ def probe_head(address: str) -> None:
             # connection preface with a SETTINGS frame. Anything else at that port (a web
             # server, another service) would keep ray.init retrying for minutes.
             conn.settimeout(PROBE_S)
-            conn.sendall(b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n" + bytes(9)[:3] + b"\x04" + bytes(5))
+            conn.sendall(_H2_HELLO)
             head = b""
             while len(head) < 9:
                 chunk = conn.recv(9 - len(head))
@@ -200,10 +204,12 @@ class RayExecutor:
     it is and left running by :meth:`close`."""
 
     def __init__(self, address: str, *, retries: int = 2) -> None:
-        if _LOCAL.match(address) is None and address.startswith("local"):
+        local = _LOCAL.match(address)
+        bad_cpus = local is not None and local[1] is not None and int(local[1]) < 1
+        if (local is None and address.startswith("local")) or bad_cpus:
             raise ConfigError(f"--ray {address}: local or local:N, N a whole number of CPUs >= 1")
         require_extra("ray", f"--ray {address}")
-        if _LOCAL.match(address) and "ray" not in sys.modules:
+        if local and "ray" not in sys.modules:
             # A local instance listens on loopback only: Ray otherwise binds its head to the
             # machine's network address (it reads this switch when it is imported).
             os.environ.setdefault(LOOPBACK_SWITCH, "0")
@@ -214,7 +220,6 @@ class RayExecutor:
         self._owned = False
         self._address = address
         if not ray.is_initialized():
-            m = _LOCAL.match(address)
             kwargs: dict[str, Any] = {
                 "include_dashboard": False,
                 "log_to_driver": False,
@@ -222,11 +227,8 @@ class RayExecutor:
                 "configure_logging": False,
             }
             try:
-                if m is not None:
-                    cpus = int(m.group(1)) if m.group(1) else (os.cpu_count() or 1)
-                    if cpus < 1:
-                        raise ConfigError(f"--ray {address}: at least 1 CPU")
-                    # Loopback only: a local instance has no business on the network.
+                if local is not None:
+                    cpus = int(local[1]) if local[1] else (os.cpu_count() or 1)
                     ray.init(num_cpus=cpus, _node_ip_address="127.0.0.1", **kwargs)
                 else:
                     probe_head(address)

@@ -75,17 +75,17 @@ def find_sessions(paths: Sequence[str | Path]) -> list[Path]:
         if not inner:
             raise ConfigError(f"{p}: neither a session (manifest.json) nor a folder of sessions")
         found += inner
-    names: dict[str, Path] = {}
+    unique: dict[Path, Path] = {}  # the same session named twice is smoothed once
     for s in found:
-        if s.name in names and names[s.name].resolve() != s.resolve():
+        unique.setdefault(s.resolve(), s)
+    names: dict[str, Path] = {}
+    for s in unique.values():
+        if s.name in names:
             raise ConfigError(
                 f"two sessions named {s.name} ({names[s.name]} and {s}): their output folders "
                 "would collide; smooth them in separate runs"
             )
         names[s.name] = s
-    unique: dict[Path, Path] = {}
-    for s in found:
-        unique.setdefault(s.resolve(), s)
     return list(unique.values())
 
 
@@ -144,11 +144,10 @@ def smooth_fleet(
     params_path: str | None = None,
     plot: bool = True,
     on_done: Callable[[str], None] | None = None,
-) -> tuple[list[dict[str, Any]], list[dict[str, str]]]:
+) -> list[dict[str, str]]:
     """Smooth every session into ``out_dir/<session>/`` on ``executor`` and write the index
-    (module docstring). Returns the summaries (or ``{"session", "error"}``) and the index
-    rows, in the order of ``sessions``; ``on_done`` receives each session's name as it
-    finishes."""
+    (module docstring). Returns the index rows, in the order of ``sessions``; ``on_done``
+    receives each session's name as it finishes."""
     check_out(sessions, out_dir)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -165,9 +164,13 @@ def smooth_fleet(
         names=[f"smooth {s.name}" for s in sessions],
         on_done=None if on_done is None else (lambda i: on_done(sessions[i].name)),
     )
-    rows = [index_row(s, Path(j.out_dir), out) for s, j in zip(summaries, jobs, strict=True)]
-    write_index(out, rows, [Path(j.out_dir) for j in jobs])
-    return summaries, rows
+    tracks = [_track(Path(j.out_dir)) for j in jobs]  # each smoothed.csv read once
+    rows = [
+        index_row(s, Path(j.out_dir), out, t)
+        for s, j, t in zip(summaries, jobs, tracks, strict=True)
+    ]
+    write_index(out, rows, tracks)
+    return rows
 
 
 def _num(v: Any) -> str:
@@ -180,28 +183,11 @@ def _deg(v: float) -> str:
     return f"{v:.8f}"  # 1 mm of latitude
 
 
-def _ends(folder: Path) -> tuple[list[float], list[float]]:
-    """First and last finite (lat, lon) of a session's ``smoothed.csv`` (empty without)."""
-    first: list[float] = []
-    last: list[float] = []
-    path = folder / "smoothed.csv"
-    if not path.is_file():
-        return first, last
-    with path.open(newline="") as fh:
-        for row in csv.DictReader(fh):
-            try:
-                ll = [float(row["latitude_deg"]), float(row["longitude_deg"])]
-            except (KeyError, ValueError):
-                continue
-            if all(math.isfinite(v) for v in ll):
-                first = first or ll
-                last = ll
-    return first, last
-
-
-def index_row(summary: dict[str, Any], folder: Path, root: Path) -> dict[str, str]:
+def index_row(
+    summary: dict[str, Any], folder: Path, root: Path, track: Sequence[tuple[float, float]]
+) -> dict[str, str]:
     """The ``index.csv`` row of one session's summary (or error); ``folder`` its output
-    folder inside ``root``."""
+    folder inside ``root``, ``track`` its smoothed (lat, lon) (:func:`_track`)."""
     root = root.resolve()
     name = Path(summary["session"]).name
     if "error" in summary:
@@ -211,7 +197,7 @@ def index_row(summary: dict[str, Any], folder: Path, root: Path) -> dict[str, st
             "error": summary["error"],
         }
     counts = summary.get("fix_counts", {})
-    first, last = _ends(folder)
+    first, last = (track[0], track[-1]) if track else ((), ())
     con = summary.get("consistency") or {}
     return {
         "session": name,
@@ -233,9 +219,9 @@ def index_row(summary: dict[str, Any], folder: Path, root: Path) -> dict[str, st
     }
 
 
-def _track(folder: Path) -> list[list[float]]:
-    """A session's smoothed track as GeoJSON ``[lon, lat]`` pairs, decimated."""
-    pts: list[list[float]] = []
+def _track(folder: Path) -> list[tuple[float, float]]:
+    """Every finite (lat, lon) of a session's ``smoothed.csv`` (empty without one)."""
+    pts: list[tuple[float, float]] = []
     path = folder / "smoothed.csv"
     if not path.is_file():
         return pts
@@ -246,22 +232,30 @@ def _track(folder: Path) -> list[list[float]]:
             except (KeyError, ValueError):
                 continue
             if math.isfinite(lat) and math.isfinite(lon):
-                pts.append([round(lon, 8), round(lat, 8)])
+                pts.append((lat, lon))
+    return pts
+
+
+def _line(track: Sequence[tuple[float, float]]) -> list[list[float]]:
+    """A track as GeoJSON ``[lon, lat]`` vertices, decimated to :data:`TRACK_POINTS`."""
+    pts = [[round(lon, 8), round(lat, 8)] for lat, lon in track]
     if len(pts) > TRACK_POINTS:
         step = math.ceil(len(pts) / TRACK_POINTS)
         pts = pts[::step] + ([pts[-1]] if (len(pts) - 1) % step else [])
     return pts
 
 
-def write_index(out: Path, rows: Sequence[dict[str, str]], folders: Sequence[Path]) -> None:
+def write_index(
+    out: Path, rows: Sequence[dict[str, str]], tracks: Sequence[Sequence[tuple[float, float]]]
+) -> None:
     """``index.csv`` and ``index.geojson`` of a fleet run (module docstring)."""
     with (out / "index.csv").open("w", newline="") as fh:
         w = csv.DictWriter(fh, fieldnames=INDEX_COLUMNS, lineterminator="\n")
         w.writeheader()
         w.writerows(rows)
     features = []
-    for row, folder in zip(rows, folders, strict=True):
-        track = _track(folder) if row["status"] == "ok" else []
+    for row, points in zip(rows, tracks, strict=True):
+        track = _line(points) if row["status"] == "ok" else []
         text = ("session", "status", "error", "folder")
         counts = ("epochs", "fixes_used", "fixes_rejected")
         props: dict[str, Any] = {
