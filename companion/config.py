@@ -40,7 +40,7 @@ from calib.blend import FusionOptions, FusionParams
 from companion.fusion.names import ESTIMATORS
 from companion.mavlink.config import MavlinkConfig
 from drivers.clock import ClockConfig
-from drivers.codecs.registry import codec_info, make_codec
+from drivers.codecs.registry import codec_info, parse_codec_options, prepare_codec_options
 from drivers.errors import ConfigError, SessionError
 from drivers.frontend import LEVER_ARM_KEYS, lever_arm_of
 from drivers.geodesy import GeoPoint
@@ -646,8 +646,11 @@ def _source(name: str, table: Any, base: Path) -> SourceSpec | None:
     codec_options = dict(table.get("codec_options", {}))
     if isinstance(codec_options.get("dbc"), str):
         codec_options["dbc"] = _path_relative_to(base, codec_options["dbc"])
-    try:  # the codec checks its own options (a DBC file and its mapped signals, ...)
-        make_codec(codec, name, codec_options)
+    # Parsed once, here, into the codec's Options (errors name the option's key and line);
+    # what they name outside the file (a DBC and its mapped signals) is read now too.
+    options = parse_codec_options(codec, codec_options, f"{prefix}.codec_options")
+    try:
+        prepare_codec_options(options)
     except ConfigError as e:
         raise ConfigError(f"{prefix}.codec_options: {e}") from None
     clock = dict(table.get("clock", {}))
@@ -678,6 +681,7 @@ def _source(name: str, table: Any, base: Path) -> SourceSpec | None:
             clock=clock,
             latency_s=float(latency),
             extra=extra,
+            parsed_options=options,
         )
     except SessionError as e:
         raise ConfigError(f"{prefix}: {e}") from None

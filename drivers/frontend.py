@@ -26,7 +26,7 @@ from typing import Any
 
 from drivers.clock import ClockConfig, ClockEvent, ClockStats, ClockSync, UtcDayMapper
 from drivers.codecs.base import ByteCodec, CanCodec
-from drivers.codecs.registry import codec_info, make_codec
+from drivers.codecs.registry import build_codec, codec_info
 from drivers.errors import ConfigError
 from drivers.frames import (
     FRAME_KINDS,
@@ -155,21 +155,23 @@ class SourceStats:
 
 
 class SourcePipeline:
-    """Codec + clock for one source."""
+    """Codec + clock for one source: the one place a source's codec is built."""
 
     def __init__(
         self,
         name: str,
         codec_name: str,
-        codec_options: Mapping[str, Any],
+        codec_options: Any,
         clock: Mapping[str, Any] | None = None,
         latency_s: float = 0.0,
         utc_anchor: tuple[float, float] | None = None,
     ) -> None:
+        """``codec_options``: the codec's parsed options (:attr:`SourceSpec.options`), or a
+        table to parse."""
         info = codec_info(codec_name)
         self.name = name
         self.kind = info.kind
-        self.codec: ByteCodec | CanCodec = make_codec(codec_name, name, codec_options)
+        self.codec: ByteCodec | CanCodec = build_codec(codec_name, name, codec_options)
         # Decided once here: a runtime Protocol isinstance check costs ~70 us per record.
         self._is_can = info.kind == "can"
         clock_opts = dict(clock or {})
@@ -273,7 +275,7 @@ class Frontend:
         self._levers: dict[str, tuple[float, float]] = {}
         for name, spec in sources.items():
             self.pipelines[name] = SourcePipeline(
-                name, spec.codec, spec.codec_options, spec.clock, spec.latency_s, utc_anchor
+                name, spec.codec, spec.options, spec.clock, spec.latency_s, utc_anchor
             )
             extra = spec.extra or {}
             arm = lever_arm_of(name, extra)

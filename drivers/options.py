@@ -9,7 +9,11 @@ never a silent default. Cross-field rules stay in each dataclass's ``__post_init
 
 Types understood: ``bool``, ``int``, ``float`` (an int is accepted), ``str``, enums (by value),
 ``X | None``, ``tuple[X, ...]`` (from a list), ``Mapping[K, V]`` (from a table; keys str or an
-enum). :func:`parse_text` reads the same types from a string (environment variables).
+enum). A field whose value has a shape of its own (a 3x3 rotation, a codec's plausibility
+limits) names its reader with ``opt(parse=...)``: ``parse(key, value)`` returns the typed value
+or raises ConfigError naming ``key``, and must accept a value it returned before (so
+:func:`check_instance` can check a built object). :func:`parse_text` reads the scalar types from
+a string (environment variables).
 """
 
 from __future__ import annotations
@@ -34,7 +38,8 @@ _MISSING: Any = dataclasses.MISSING
 @dataclass(frozen=True)
 class Opt:
     """Range and shape of one option: ``lo``/``hi`` bounds (inclusive unless ``*_open``),
-    ``choices`` for scalars, ``allow_inf`` for floats that may be infinite (never NaN)."""
+    ``choices`` for scalars, ``allow_inf`` for floats that may be infinite (never NaN),
+    ``parse`` for a value with a reader of its own (see the module docstring)."""
 
     lo: float | None = None
     hi: float | None = None
@@ -43,6 +48,7 @@ class Opt:
     choices: tuple[Any, ...] | None = None
     allow_inf: bool = False
     nonempty: bool = True
+    parse: Callable[[str, Any], Any] | None = None
 
 
 def opt(
@@ -55,9 +61,10 @@ def opt(
     choices: tuple[Any, ...] | None = None,
     allow_inf: bool = False,
     default_factory: Callable[[], Any] | None = None,
+    parse: Callable[[str, Any], Any] | None = None,
 ) -> Any:
     """A dataclass field with its :class:`Opt` (no ``default``: the key is required)."""
-    meta = {"opt": Opt(lo, hi, lo_open, hi_open, choices, allow_inf)}
+    meta = {"opt": Opt(lo, hi, lo_open, hi_open, choices, allow_inf, parse=parse)}
     if default_factory is not None:
         return dataclasses.field(default_factory=default_factory, metadata=meta)
     return dataclasses.field(default=default, metadata=meta)
@@ -89,6 +96,8 @@ def _range(key: str, v: float, o: Opt) -> None:
 def convert(key: str, value: Any, tp: Any, o: Opt | None = None) -> Any:
     """``value`` as type ``tp`` (see the module docstring); ConfigError naming ``key``."""
     o = o or Opt()
+    if o.parse is not None:
+        return o.parse(key, value)
     origin = typing.get_origin(tp)
     args = typing.get_args(tp)
     if origin in (typing.Union, types.UnionType):

@@ -99,7 +99,7 @@ def open_transports(config: Config, clock: Callable[[], float] | None = None) ->
         t = open_transport(
             name, spec.kind, spec.transport, clock=clock, prefix=f"sources.{name}.transport"
         )
-        t.greeting = codec_greeting(spec.codec, name, spec.codec_options)
+        t.greeting = codec_greeting(spec.codec, name, spec.options)
         out.append(t)
     return out
 

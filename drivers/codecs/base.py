@@ -4,15 +4,24 @@ A codec is pure: it is *pushed* data (bytes with the host time of their arrival,
 messages carrying their own host timestamp) and yields typed frames or :class:`Rejection`
 records. It owns no port and reads no clock, so the same code runs on a live serial port, on a
 pseudo-terminal in a test and on a recorded session.
+
+A codec *class* (:class:`CodecClass`) says what it reads (``kind``), declares its settings as a
+frozen dataclass (``Options``, read by :func:`drivers.options.parse_table` like every other
+settings table) and is built from a parsed one (``from_config``): the registry and plugins
+rely on nothing else.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Iterator, Mapping
-from typing import Any, Protocol, runtime_checkable
+from typing import Any, ClassVar, Literal, Protocol, TypeVar, runtime_checkable
 
 from drivers.errors import ConfigError, ParseError
 from drivers.frames import Frame, Rejection, RejectReason
+from drivers.options import parse_table
+
+T = TypeVar("T")
 
 
 @runtime_checkable
@@ -65,6 +74,21 @@ class CanCodec(Protocol):
         ...
 
 
+class CodecClass(Protocol):
+    """What the registry needs of a codec class (a built-in or a plugin's)."""
+
+    #: ``"bytes"`` (a :class:`ByteCodec`) or ``"can"`` (a :class:`CanCodec`).
+    kind: ClassVar[Literal["bytes", "can"]]
+    #: The frozen dataclass of its ``codec_options``.
+    Options: ClassVar[type[Any]]
+
+    @classmethod
+    def from_config(cls, source: str, options: Any) -> ByteCodec | CanCodec:
+        """A codec for ``source`` from parsed ``Options`` (ConfigError for what parsing alone
+        cannot check, such as a DBC file)."""
+        ...
+
+
 def rejection_from(err: ParseError, source: str, t_host_s: float) -> Rejection:
     """Turn a raised :class:`ParseError` into a counted :class:`Rejection` record."""
     try:
@@ -82,3 +106,20 @@ def check_options(codec: str, options: Mapping[str, Any], allowed: set[str]) -> 
             f"codec {codec!r}: unknown option(s) {', '.join(unknown)}; "
             f"known: {', '.join(sorted(allowed)) or '(none)'}"
         )
+
+
+def parse_options(codec: str, cls: type[T], table: Mapping[str, Any], key: str | None = None) -> T:
+    """A codec's ``Options`` dataclass ``cls`` from its ``codec_options`` table.
+
+    ``key`` is where the table sits in its file (``sources.ins.codec_options``), so that an error
+    names the option's own key and line; without it errors name the codec. Raises ConfigError:
+    unknown options (as :func:`check_options` words it), then any wrong type or range.
+    """
+    where = key or f"codec {codec!r}: codec_options"
+    if not isinstance(table, Mapping):
+        raise ConfigError(f"{where}: must be a table, got {table!r}")
+    try:
+        check_options(codec, table, {f.name for f in dataclasses.fields(cls)})  # type: ignore[arg-type]
+    except ConfigError as e:
+        raise ConfigError(f"{key}: {e}" if key else str(e)) from None
+    return parse_table(cls, table, where)

@@ -22,10 +22,12 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterator, Mapping
+from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar, Literal
 
-from drivers.codecs.base import CanMessageLike, check_options, rejection_from
+from drivers.codecs.base import CanMessageLike, parse_options, rejection_from
 from drivers.codecs.dbc_layout import (
     DEFAULT_DBC_NAME,
     DEFAULT_MAPPING,
@@ -53,6 +55,7 @@ from drivers.frames import (
     RejectReason,
     frame_bytes,
 )
+from drivers.options import opt
 
 __all__ = [
     "DEFAULT_DBC_NAME",
@@ -92,6 +95,59 @@ def _positive(name: str, value: Any) -> float:
     return float(value)
 
 
+def _dbc_field(key: str, value: Any) -> str | None:
+    """The reader of ``dbc``: a path (relative ones are resolved by whoever read the table:
+    the config loader against the config's folder, replay inside the session)."""
+    if value is None:
+        return None
+    if not isinstance(value, str | Path) or not str(value):
+        raise ConfigError(f"{key}: must be a path, got {value!r}")
+    return str(value)
+
+
+def _mapping_field(key: str, value: Any) -> dict[str, str] | None:
+    """The reader of ``mapping``: field = ``"Message.Signal"`` (a list of them for the
+    counter, one per message)."""
+    if value is None:
+        return None
+    if not isinstance(value, Mapping):
+        raise ConfigError(f"{key}: must be a table of field = 'Msg.Sig'")
+    mapping: dict[str, str] = {}
+    for name, target in value.items():
+        if isinstance(target, list | tuple) and all(isinstance(v, str) for v in target):
+            target = ", ".join(target)
+        if not isinstance(target, str):
+            raise ConfigError(f"{key}.{name}: must be 'Message.Signal', got {target!r}")
+        mapping[str(name)] = target
+    return mapping
+
+
+@dataclass(frozen=True)
+class DvlCanOptions:
+    """``codec_options`` of a ``dvl_can`` source (docs/dvl_can.md): the ``dbc`` file (default:
+    the packaged one) and the ``mapping`` of our fields to its signals, the water density
+    (``depth_density_kgpm3``) and ``atmospheric_pa`` for depth from pressure, ``max_pending``
+    samples open at once, ``limits`` (``name = [lo, hi]`` over :data:`LIMITS`)."""
+
+    dbc: str | None = opt(None, parse=_dbc_field)
+    mapping: Mapping[str, str] | None = opt(None, parse=_mapping_field)
+    depth_density_kgpm3: float = opt(1025.0, lo=0.0, lo_open=True)
+    atmospheric_pa: float = opt(101325.0, lo=0.0)
+    max_pending: int = opt(8, lo=1)
+    limits: Limits = opt(LIMITS, parse=LIMITS.parse)  # noqa: RUF009 (a field)
+
+    @cached_property
+    def layout(self) -> DvlCanLayout:
+        """The DBC read and the mapping bound to it: once per options object, shared by the
+        codec built from them (a layout is read-only). ConfigError naming the DBC file."""
+        return DvlCanLayout(self.dbc, self.mapping)
+
+    def prepare(self) -> None:
+        """Read what the options name (the DBC), so that a config's errors are found where it
+        is loaded, with its file and line."""
+        self.layout  # noqa: B018 (read for its checks; kept for the codec)
+
+
 class DvlCanCodec:
     """Decode DVL samples and depth readings from CAN frames described by a DBC.
 
@@ -111,9 +167,10 @@ class DvlCanCodec:
     depth signal.
     """
 
-    OPTIONS = frozenset(
-        {"dbc", "mapping", "depth_density_kgpm3", "atmospheric_pa", "max_pending", "limits"}
-    )
+    kind: ClassVar[Literal["can"]] = "can"
+    Options: ClassVar[type[DvlCanOptions]] = DvlCanOptions
+    #: The option names (kept for callers that list them).
+    OPTIONS = frozenset(DvlCanOptions.__dataclass_fields__)
 
     def __init__(
         self,
@@ -125,7 +182,10 @@ class DvlCanCodec:
         atmospheric_pa: float = 101325.0,
         max_pending: int = 8,
         limits: Limits = LIMITS,
+        layout: DvlCanLayout | None = None,
     ) -> None:
+        """``layout``: the DBC and mapping already bound (:attr:`DvlCanOptions.layout`), in
+        place of ``dbc`` and ``mapping``."""
         self.source = source
         self.limits = limits
         self.depth_density_kgpm3 = _positive("depth_density_kgpm3", depth_density_kgpm3)
@@ -142,7 +202,7 @@ class DvlCanCodec:
             raise ConfigError(
                 f"codec 'dvl_can': max_pending must be an integer >= 1, got {max_pending!r}"
             )
-        self.layout = DvlCanLayout(dbc, mapping)
+        self.layout = DvlCanLayout(dbc, mapping) if layout is None else layout
         modulus = self.layout.counter_modulus or 2
         self.window = max(1, min(max_pending, modulus // 2))
         depth_ml = self.layout.depth_message
@@ -162,31 +222,23 @@ class DvlCanCodec:
         self._newest: int | None = None
 
     @classmethod
+    def from_config(cls, source: str, options: DvlCanOptions) -> DvlCanCodec:
+        """Build from parsed options (reading the DBC unless :meth:`DvlCanOptions.prepare`
+        did); ConfigError naming the DBC file for a file or mapping that does not fit."""
+        return cls(
+            source,
+            depth_density_kgpm3=options.depth_density_kgpm3,
+            atmospheric_pa=options.atmospheric_pa,
+            max_pending=options.max_pending,
+            limits=options.limits,
+            layout=options.layout,
+        )
+
+    @classmethod
     def from_options(cls, source: str, options: Mapping[str, Any]) -> DvlCanCodec:
-        """Build from a config table; ConfigError names an unknown or ill-typed option."""
-        check_options("dvl_can", options, set(cls.OPTIONS))
-        kwargs: dict[str, Any] = {}
-        if "dbc" in options:
-            if not isinstance(options["dbc"], str | Path):
-                raise ConfigError(f"codec 'dvl_can': dbc must be a path, got {options['dbc']!r}")
-            kwargs["dbc"] = options["dbc"]
-        if "mapping" in options:
-            raw_map = options["mapping"]
-            if not isinstance(raw_map, Mapping):
-                raise ConfigError("codec 'dvl_can': mapping must be a table of field = 'Msg.Sig'")
-            mapping: dict[str, str] = {}
-            for key, value in raw_map.items():
-                if isinstance(value, list | tuple) and all(isinstance(v, str) for v in value):
-                    value = ", ".join(value)
-                if not isinstance(value, str):
-                    raise ConfigError(f"codec 'dvl_can': mapping {key!r} must be 'Message.Signal'")
-                mapping[str(key)] = value
-            kwargs["mapping"] = mapping
-        for key in ("depth_density_kgpm3", "atmospheric_pa", "max_pending"):
-            if key in options:
-                kwargs[key] = options[key]
-        kwargs["limits"] = LIMITS.configured(options.get("limits"))
-        return cls(source, **kwargs)
+        """Build from a config table (:class:`DvlCanOptions`); ConfigError names an unknown or
+        ill-typed option."""
+        return cls.from_config(source, parse_options("dvl_can", DvlCanOptions, options))
 
     @property
     def can_filters(self) -> list[dict[str, int | bool]]:

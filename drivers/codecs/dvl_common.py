@@ -12,7 +12,7 @@ so the start-marker framer of the NMEA codecs does not fit them.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from typing import Any
 
 from drivers.codecs.base import rejection_from
@@ -56,6 +56,12 @@ def check_dvl(
 def rotation_option(codec: str, value: Any) -> Matrix3:
     """``body_from_instrument`` from a config value: a proper rotation (orthonormal, det +1)
     given as 3 rows of 3 numbers; ConfigError naming the codec otherwise."""
+    return rotation_field(f"{codec}: body_from_instrument", value)
+
+
+def rotation_field(key: str, value: Any) -> Matrix3:
+    """The reader of an ``Options`` field ``body_from_instrument`` (``None``: identity):
+    :func:`rotation_option` with errors naming ``key``, the option's place in its file."""
     if value is None:
         return IDENTITY
     if (
@@ -66,13 +72,13 @@ def rotation_option(codec: str, value: Any) -> Matrix3:
             isinstance(r, Sequence) and not isinstance(r, str) and len(r) == 3 for r in value
         )
     ):
-        raise ConfigError(f"{codec}: body_from_instrument must be 3 rows of 3 numbers")
+        raise ConfigError(f"{key}: must be 3 rows of 3 numbers")
     rows: list[Vec3] = []
     for r in value:
         vals = []
         for v in r:
             if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
-                raise ConfigError(f"{codec}: body_from_instrument: {v!r} is not a finite number")
+                raise ConfigError(f"{key}: {v!r} is not a finite number")
             vals.append(float(v))
         rows.append((vals[0], vals[1], vals[2]))
     m: Matrix3 = (rows[0], rows[1], rows[2])
@@ -80,16 +86,14 @@ def rotation_option(codec: str, value: Any) -> Matrix3:
         for j in range(3):
             dot = sum(m[i][k] * m[j][k] for k in range(3))
             if abs(dot - (1.0 if i == j else 0.0)) > 1e-6:
-                raise ConfigError(
-                    f"{codec}: body_from_instrument is not a rotation (rows not orthonormal)"
-                )
+                raise ConfigError(f"{key}: is not a rotation (rows not orthonormal)")
     det = (
         m[0][0] * (m[1][1] * m[2][2] - m[1][2] * m[2][1])
         - m[0][1] * (m[1][0] * m[2][2] - m[1][2] * m[2][0])
         + m[0][2] * (m[1][0] * m[2][1] - m[1][1] * m[2][0])
     )
     if det < 0:
-        raise ConfigError(f"{codec}: body_from_instrument is a reflection (determinant -1)")
+        raise ConfigError(f"{key}: is a reflection (determinant -1), not a rotation")
     return m
 
 
@@ -111,13 +115,6 @@ def rotate_covariance(m: Matrix3, cov: tuple[float, ...]) -> tuple[float, ...]:
     c = [cov[0:3], cov[3:6], cov[6:9]]
     mc = [[sum(m[i][k] * c[k][j] for k in range(3)) for j in range(3)] for i in range(3)]
     return tuple(sum(mc[i][k] * m[j][k] for k in range(3)) for i in range(3) for j in range(3))
-
-
-def option_bool(codec: str, options: Mapping[str, Any], key: str, default: bool) -> bool:
-    value = options.get(key, default)
-    if not isinstance(value, bool):
-        raise ConfigError(f"{codec}: {key} must be true or false, got {value!r}")
-    return value
 
 
 class NewlineFramer:

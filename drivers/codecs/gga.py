@@ -22,9 +22,10 @@ import enum
 import math
 import re
 from collections.abc import Iterator, Mapping
-from typing import Any
+from dataclasses import dataclass
+from typing import Any, ClassVar, Literal
 
-from drivers.codecs.base import check_options
+from drivers.codecs.base import parse_options
 from drivers.codecs.framing import LineFramer
 from drivers.codecs.limits import Limit, Limits
 from drivers.codecs.nmea import (
@@ -43,11 +44,11 @@ from drivers.errors import (
     UnsupportedError,
 )
 from drivers.frames import Frame, ReferenceFix, Rejection
+from drivers.options import opt
 
 N_FIELDS = 14
 MINUTE_DECIMALS = 7
 MIN_LINE_BYTES = 82  # NMEA-0183's longest sentence, line ending included
-_OPTIONS = {"max_line_bytes", "limits"}
 #: What a GNSS reference can report (``drivers/codecs/limits.py``); beyond is IMPLAUSIBLE.
 LIMITS = Limits(
     "gga",
@@ -203,6 +204,15 @@ def encode_gga(fix: ReferenceFix, talker: str = "GP") -> bytes:
     return build_sentence(",".join(fields))
 
 
+@dataclass(frozen=True)
+class GgaOptions:
+    """``codec_options`` of a ``gga`` source: ``max_line_bytes`` (every byte before LF, at
+    least NMEA's longest sentence), ``limits`` (``name = [lo, hi]`` over :data:`LIMITS`)."""
+
+    max_line_bytes: int = opt(256, lo=MIN_LINE_BYTES)
+    limits: Limits = opt(LIMITS, parse=LIMITS.parse)  # noqa: RUF009 (a field)
+
+
 class GgaCodec:
     """Byte-stream codec for an NMEA GPS sending ``$--GGA`` (implements ByteCodec).
 
@@ -225,16 +235,19 @@ class GgaCodec:
         self.limits = limits
         self._framer = LineFramer(starts=(b"$",), max_line_bytes=max_line_bytes)
 
+    kind: ClassVar[Literal["bytes"]] = "bytes"
+    Options: ClassVar[type[GgaOptions]] = GgaOptions
+
+    @classmethod
+    def from_config(cls, source: str, options: GgaOptions) -> GgaCodec:
+        """Build from parsed options."""
+        return cls(source, max_line_bytes=options.max_line_bytes, limits=options.limits)
+
     @classmethod
     def from_options(cls, source: str, options: Mapping[str, Any]) -> GgaCodec:
-        """Build from a config table; keys ``max_line_bytes``, ``limits``. ConfigError on an
-        unknown key."""
-        check_options("gga", options, _OPTIONS)
-        return cls(
-            source,
-            max_line_bytes=options.get("max_line_bytes", 256),
-            limits=LIMITS.configured(options.get("limits")),
-        )
+        """Build from a config table (:class:`GgaOptions`). ConfigError on an unknown key or a
+        bad value."""
+        return cls.from_config(source, parse_options("gga", GgaOptions, options))
 
     def _parse(self, line: bytes, source: str, t_host_s: float) -> ReferenceFix:
         return parse_gga(line, source, t_host_s, self.limits)

@@ -75,27 +75,36 @@ class Limits:
         ``value`` is a table ``name = [lo, hi]``; ConfigError naming ``limits.<name>`` for an
         unknown name, a value that is not two finite numbers, or ``lo >= hi``.
         """
+        return self.parse(f"codec {self.codec!r}: limits", value)
+
+    def parse(self, key: str, value: Any) -> Limits:
+        """:meth:`configured`, with errors naming ``key`` (the option's place in its file): the
+        reader of an ``Options`` dataclass's ``limits`` field (:func:`drivers.options.opt`).
+        Limits already built (from this table or another) are returned as they are."""
         if value is None:
             return self
+        if isinstance(value, Limits):
+            return value
         if not isinstance(value, Mapping):
             raise ConfigError(
-                f"codec {self.codec!r}: limits must be a table of name = [lo, hi]; "
-                f"names: {', '.join(self._table)}"
+                f"{key}: must be a table of name = [lo, hi]; names: {', '.join(self._table)}"
             )
         table = dict(self._table)
         for name, pair in value.items():
-            key = f"codec {self.codec!r}: limits.{name}"
+            where = f"{key}.{name}"
             if name not in table:
-                raise ConfigError(f"{key}: unknown; known: {', '.join(self._table)}")
+                raise ConfigError(f"{where}: unknown; known: {', '.join(self._table)}")
             if (
                 not isinstance(pair, list | tuple)
                 or len(pair) != 2
                 or not all(_finite(v) for v in pair)
             ):
-                raise ConfigError(f"{key}: must be [lo, hi], two finite numbers, got {show(pair)}")
+                raise ConfigError(
+                    f"{where}: must be [lo, hi], two finite numbers, got {show(pair)}"
+                )
             lo, hi = float(pair[0]), float(pair[1])
             if not lo < hi:
-                raise ConfigError(f"{key}: lo must be below hi, got [{lo:g}, {hi:g}]")
+                raise ConfigError(f"{where}: lo must be below hi, got [{lo:g}, {hi:g}]")
             table[name] = Limit(lo, hi, "configured")
         return Limits(self.codec, table)
 

@@ -18,9 +18,10 @@ when the velocity was valid). ``docs/nortek_pd6.md`` has the details.
 from __future__ import annotations
 
 from collections.abc import Iterator, Mapping, Sequence
-from typing import Any
+from dataclasses import dataclass
+from typing import Any, ClassVar, Literal
 
-from drivers.codecs.base import check_options
+from drivers.codecs.base import parse_options
 from drivers.codecs.dvl_common import (
     DVL_LIMITS,
     IDENTITY,
@@ -28,13 +29,14 @@ from drivers.codecs.dvl_common import (
     check_dvl,
     decode_many,
     rotate,
-    rotation_option,
+    rotation_field,
 )
 from drivers.codecs.framing import LineFramer
 from drivers.codecs.limits import Limits
 from drivers.codecs.nmea import build_sentence, parse_decimal, split_sentence
 from drivers.errors import ParseError, TruncatedError, UnsupportedError
 from drivers.frames import DvlFrame, Frame, Rejection
+from drivers.options import opt
 
 INVALID_VELOCITY_MPS = -32.768
 INVALID_FOM_MPS = 10.0
@@ -65,7 +67,6 @@ _FORMATS = {
     "pressure_dbar": ".1f",
     "temperature_c": ".1f",
 }
-_OPTIONS = {"body_from_instrument", "limits"}
 #: What the DVL can report (``drivers/codecs/limits.py``): the common DVL ranges. Checked
 #: after the invalid markers: a -32.768 velocity or a 10.0 FOM is a marker, not a value.
 LIMITS = Limits("nortek_dvl", DVL_LIMITS)
@@ -166,6 +167,15 @@ def encode_frame(frame: DvlFrame, sentence: str = "PNORBT7", dt1_s: float = 0.0)
     return encode_pnorbt(values, sentence)
 
 
+@dataclass(frozen=True)
+class NortekDvlOptions:
+    """``codec_options`` of a ``nortek_dvl`` source: ``body_from_instrument`` (3x3 rotation
+    from the DVL's XYZ to body axes), ``limits`` (``name = [lo, hi]`` over :data:`LIMITS`)."""
+
+    body_from_instrument: Matrix3 = opt(IDENTITY, parse=rotation_field)  # noqa: RUF009 (a field)
+    limits: Limits = opt(LIMITS, parse=LIMITS.parse)  # noqa: RUF009 (a field)
+
+
 class NortekDvlCodec:
     """Byte-stream codec of a Nortek DVL's ``$PNORBT7`` / ``$PNORBT9`` (implements ByteCodec);
     other Nortek sentences are counted ``unsupported`` rejections."""
@@ -178,16 +188,18 @@ class NortekDvlCodec:
         self.limits = limits
         self._framer = LineFramer(starts=(b"$",), max_line_bytes=MAX_LINE_BYTES)
 
+    kind: ClassVar[Literal["bytes"]] = "bytes"
+    Options: ClassVar[type[NortekDvlOptions]] = NortekDvlOptions
+
+    @classmethod
+    def from_config(cls, source: str, options: NortekDvlOptions) -> NortekDvlCodec:
+        """Build from parsed options."""
+        return cls(source, mounting=options.body_from_instrument, limits=options.limits)
+
     @classmethod
     def from_options(cls, source: str, options: Mapping[str, Any]) -> NortekDvlCodec:
-        """``body_from_instrument``: 3x3 rotation from the DVL's XYZ to body axes; ``limits``
-        (``name = [lo, hi]`` over :data:`LIMITS`)."""
-        check_options("nortek_dvl", options, _OPTIONS)
-        return cls(
-            source,
-            mounting=rotation_option("nortek_dvl", options.get("body_from_instrument")),
-            limits=LIMITS.configured(options.get("limits")),
-        )
+        """Build from a config table (:class:`NortekDvlOptions`); ConfigError on a bad one."""
+        return cls.from_config(source, parse_options("nortek_dvl", NortekDvlOptions, options))
 
     def _parse(self, line: bytes, t_host_s: float) -> Sequence[Frame]:
         return [decode_pnorbt(line, self.source, t_host_s, self.mounting, self.limits)]

@@ -25,22 +25,23 @@ from __future__ import annotations
 import re
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, ClassVar, Literal
 
-from drivers.codecs.base import check_options
+from drivers.codecs.base import parse_options
 from drivers.codecs.dvl_common import (
     DVL_LIMITS,
     IDENTITY,
     Matrix3,
     decode_many,
     rotate,
-    rotation_option,
+    rotation_field,
 )
 from drivers.codecs.framing import LineFramer
 from drivers.codecs.limits import Limits
 from drivers.codecs.numbers import finite_text
 from drivers.errors import ConfigError, ParseError, TruncatedError, UnsupportedError
 from drivers.frames import DvlFrame, Frame, Rejection
+from drivers.options import opt
 
 INVALID_MMPS = -32768
 MAX_LINE_BYTES = 128
@@ -49,11 +50,21 @@ _INT = re.compile(r"[+-]?\d{1,6}")
 _DEC = re.compile(r"[+-]?\d+(?:\.\d*)?")
 _TS = re.compile(r"(\d{2})(\d{2})(\d{2})(\d{2})(\d{2})(\d{2})(\d{2})")
 _FIELDS = {"TS": 6, "BI": 5, "BS": 4, "BE": 4, "BD": 5}
-_OPTIONS = {"body_from_instrument", "velocity_from", "limits"}
 #: What the DVL can report (``drivers/codecs/limits.py``): the common DVL ranges. Velocities
 #: are checked when their record says ``A`` and are not -32768 (PD6's only invalid marker, so
 #: +99999 mm/s with ``A`` is a value, and an implausible one); the range when not 0 (none).
 LIMITS = Limits("pd6", DVL_LIMITS)
+
+
+@dataclass(frozen=True)
+class Pd6Options:
+    """``codec_options`` of a ``pd6`` source: ``velocity_from`` (``"ship"``: :BS, default;
+    ``"instrument"``: :BI through ``body_from_instrument``), ``body_from_instrument`` (3x3
+    rotation), ``limits`` (``name = [lo, hi]`` over :data:`LIMITS`)."""
+
+    body_from_instrument: Matrix3 = opt(IDENTITY, parse=rotation_field)  # noqa: RUF009 (a field)
+    velocity_from: str = opt("ship", choices=("ship", "instrument"))
+    limits: Limits = opt(LIMITS, parse=LIMITS.parse)  # noqa: RUF009 (a field)
 
 
 @dataclass
@@ -192,21 +203,23 @@ class Pd6Codec:
         self._ens = _Ensemble()
         self._last_t = 0.0
 
+    kind: ClassVar[Literal["bytes"]] = "bytes"
+    Options: ClassVar[type[Pd6Options]] = Pd6Options
+
     @classmethod
-    def from_options(cls, source: str, options: Mapping[str, Any]) -> Pd6Codec:
-        """``velocity_from`` (``"ship"``: :BS, default; ``"instrument"``: :BI through
-        ``body_from_instrument``), ``body_from_instrument``, ``limits`` (``name = [lo, hi]``
-        over :data:`LIMITS`)."""
-        check_options("pd6", options, _OPTIONS)
-        vf = options.get("velocity_from", "ship")
-        if not isinstance(vf, str):
-            raise ConfigError(f"pd6: velocity_from must be a string, got {vf!r}")
+    def from_config(cls, source: str, options: Pd6Options) -> Pd6Codec:
+        """Build from parsed options."""
         return cls(
             source,
-            mounting=rotation_option("pd6", options.get("body_from_instrument")),
-            velocity_from=vf,
-            limits=LIMITS.configured(options.get("limits")),
+            mounting=options.body_from_instrument,
+            velocity_from=options.velocity_from,
+            limits=options.limits,
         )
+
+    @classmethod
+    def from_options(cls, source: str, options: Mapping[str, Any]) -> Pd6Codec:
+        """Build from a config table (:class:`Pd6Options`); ConfigError on a bad one."""
+        return cls.from_config(source, parse_options("pd6", Pd6Options, options))
 
     def _emit(self, t_host_s: float) -> list[Frame]:
         e, self._ens = self._ens, _Ensemble()

@@ -39,9 +39,9 @@ import math
 import struct
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, ClassVar, Literal
 
-from drivers.codecs.base import check_options, rejection_from
+from drivers.codecs.base import parse_options, rejection_from
 from drivers.codecs.framing import GarbageRun, Run
 from drivers.errors import (
     ChecksumError,
@@ -52,6 +52,7 @@ from drivers.errors import (
     UnsupportedError,
 )
 from drivers.frames import Rejection, RejectReason, SonarPing
+from drivers.options import opt
 
 SYNC = b"BR"
 HEADER = struct.Struct("<2sHHBB")
@@ -290,6 +291,14 @@ def encode_device_data(ping: SonarPing, src_device_id: int = 2, dst_device_id: i
     return body + CHECKSUM.pack(checksum(body))
 
 
+@dataclass(frozen=True)
+class Ping360Options:
+    """``codec_options`` of a ``ping360`` source: ``max_payload_bytes``, the largest message
+    payload accepted (a larger header is OVERSIZE; the protocol's length field is 16 bits)."""
+
+    max_payload_bytes: int = opt(MAX_PAYLOAD_BYTES, lo=1, hi=0xFFFF)
+
+
 class Ping360Codec:
     """Byte-stream parser for Ping360 messages (implements :class:`drivers.codecs.base.ByteCodec`).
 
@@ -327,14 +336,19 @@ class Ping360Codec:
         self._run = GarbageRun()
         self._counts: dict[str, int] = {}
 
+    kind: ClassVar[Literal["bytes"]] = "bytes"
+    Options: ClassVar[type[Ping360Options]] = Ping360Options
+
+    @classmethod
+    def from_config(cls, source: str, options: Ping360Options) -> Ping360Codec:
+        """Build from parsed options."""
+        return cls(source, max_payload_bytes=options.max_payload_bytes)
+
     @classmethod
     def from_options(cls, source: str, options: Mapping[str, Any]) -> Ping360Codec:
-        """Build from a config table; ConfigError on an unknown key or a bad value."""
-        check_options("ping360", options, {"max_payload_bytes"})
-        cap = options.get("max_payload_bytes", MAX_PAYLOAD_BYTES)
-        if not isinstance(cap, int) or isinstance(cap, bool):
-            raise ConfigError(f"ping360: max_payload_bytes must be an integer, got {cap!r}")
-        return cls(source, max_payload_bytes=cap)
+        """Build from a config table (:class:`Ping360Options`); ConfigError on an unknown key
+        or a bad value."""
+        return cls.from_config(source, parse_options("ping360", Ping360Options, options))
 
     @property
     def counts(self) -> dict[str, int]:

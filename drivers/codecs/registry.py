@@ -1,19 +1,37 @@
 """Codecs found by name: the one place that maps a config's ``codec = "..."`` to a class.
 
-Modules are imported lazily, so a source list that has no CAN source never imports cantools.
+Built-in codecs are listed in :data:`CODECS`; modules are imported lazily, so a source list
+that has no CAN source never imports cantools. Other packages add codecs as python-can adds
+interfaces: an entry point in the group :data:`ENTRY_POINT_GROUP` naming a codec class
+(:class:`~drivers.codecs.base.CodecClass`: ``kind``, ``Options``, ``from_config``; optional
+``clock_wrap_s`` and ``summary``). Plugins are looked up only for a name that is not built in
+(or to list them all); one that cannot be loaded, or is not a codec class, is logged as an
+error and left out, and naming it in a config is a ConfigError that says why. A plugin cannot
+replace a built-in codec.
+
+The registry keeps no state: plugins are read from the installed packages' metadata each time
+they are looked up (at start-up, a few times), so a test may put one on ``sys.path``.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import importlib
+import logging
 from collections.abc import Mapping
 from dataclasses import dataclass
+from importlib.metadata import entry_points
 from typing import Any, Literal
 
-from drivers.codecs.base import ByteCodec, CanCodec
+from drivers.codecs.base import ByteCodec, CanCodec, CodecClass, parse_options
 from drivers.errors import ConfigError
 
+log = logging.getLogger(__name__)
+
 SECONDS_PER_DAY = 86400.0
+#: The entry-point group of codec plugins.
+ENTRY_POINT_GROUP = "companion.codecs"
+_KINDS = ("bytes", "can")
 
 
 @dataclass(frozen=True)
@@ -24,6 +42,20 @@ class CodecInfo:
     kind: Literal["bytes", "can"]
     clock_wrap_s: float | None
     summary: str
+
+    def load(self) -> type[CodecClass]:
+        """The codec class (``module:attribute``, imported now)."""
+        cls: type[CodecClass] = load_target(self.target)
+        return cls
+
+
+def load_target(target: str) -> Any:
+    """The object an entry-point style ``package.module:attr.path`` names."""
+    module_name, _, attr = target.partition(":")
+    obj: Any = importlib.import_module(module_name.strip())
+    for part in attr.strip().split(".") if attr.strip() else ():
+        obj = getattr(obj, part)
+    return obj
 
 
 CODECS: dict[str, CodecInfo] = {
@@ -90,30 +122,116 @@ CODECS: dict[str, CodecInfo] = {
 }
 
 
+def _plugin_info(target: str, obj: Any) -> CodecInfo:
+    """The registry entry of a loaded plugin class; ValueError saying what it lacks."""
+    kind = getattr(obj, "kind", None)
+    options = getattr(obj, "Options", None)
+    if not isinstance(obj, type) or kind not in _KINDS:
+        raise ValueError("not a codec class: it needs kind = 'bytes' or 'can'")
+    if not (isinstance(options, type) and dataclasses.is_dataclass(options)):
+        raise ValueError("not a codec class: its Options must be a dataclass")
+    if not callable(getattr(obj, "from_config", None)):
+        raise ValueError("not a codec class: it has no from_config(source, options)")
+    wrap = getattr(obj, "clock_wrap_s", None)
+    if wrap is not None and not (isinstance(wrap, int | float) and wrap > 0):
+        raise ValueError(f"clock_wrap_s must be None or a positive number, got {wrap!r}")
+    doc = (obj.__doc__ or "").strip().splitlines()
+    summary = str(getattr(obj, "summary", None) or (doc[0] if doc else target))
+    return CodecInfo(target, kind, None if wrap is None else float(wrap), summary)
+
+
+def _plugins(only: str | None = None) -> tuple[dict[str, CodecInfo], dict[str, str]]:
+    """Plugin codecs (all, or the one named ``only``) and, by name, why others are unusable."""
+    found: dict[str, CodecInfo] = {}
+    broken: dict[str, str] = {}
+    for ep in entry_points(group=ENTRY_POINT_GROUP):
+        if (only is not None and ep.name != only) or ep.name in found or ep.name in broken:
+            continue
+        if ep.name in CODECS:
+            if ep.value.replace(" ", "") != CODECS[ep.name].target:
+                log.error("codec plugin %r (%s) ignored: a built-in codec has that name",
+                          ep.name, ep.value)  # fmt: skip
+            continue
+        try:
+            found[ep.name] = _plugin_info(ep.value, ep.load())
+        except Exception as e:  # a broken plugin must never stop the built-ins
+            broken[ep.name] = f"its plugin {ep.value} cannot be used: {type(e).__name__}: {e}"
+            log.error("codec plugin %r (%s) cannot be used: %s: %s",
+                      ep.name, ep.value, type(e).__name__, e)  # fmt: skip
+    return found, broken
+
+
+def available_codecs() -> dict[str, CodecInfo]:
+    """Every usable codec: the built-ins, then the plugins (broken ones logged, left out)."""
+    found, _ = _plugins()
+    return {**CODECS, **{n: i for n, i in sorted(found.items()) if n not in CODECS}}
+
+
 def codec_info(name: str) -> CodecInfo:
     """The registry entry for ``name``; ConfigError listing the known codecs otherwise."""
     info = CODECS.get(name)
-    if info is None:
-        raise ConfigError(f"unknown codec {name!r}; known: {', '.join(sorted(CODECS))}")
-    return info
+    if info is not None:
+        return info
+    found, broken = _plugins(name)
+    if name in found:
+        return found[name]
+    if name in broken:
+        raise ConfigError(f"codec {name!r}: {broken[name]}")
+    raise ConfigError(f"unknown codec {name!r}; known: {', '.join(sorted(available_codecs()))}")
 
 
-def codec_greeting(name: str, source: str, options: Mapping[str, Any]) -> bytes:
+def codec_class(name: str) -> type[CodecClass]:
+    """The class of codec ``name`` (imported now); ConfigError as :func:`codec_info`."""
+    return codec_info(name).load()
+
+
+def parse_codec_options(name: str, table: Mapping[str, Any], key: str | None = None) -> Any:
+    """The ``Options`` of codec ``name`` from its ``codec_options`` table (errors name ``key``,
+    the table's place in its file, when given): see :func:`~drivers.codecs.base.parse_options`."""
+    cls = codec_class(name)
+    return parse_options(name, cls.Options, table, key)
+
+
+def _typed(name: str, options: Any) -> Any:
+    """``options`` as codec ``name``'s Options: parsed when it is a table."""
+    if isinstance(options, Mapping):
+        return parse_codec_options(name, options)
+    want = codec_class(name).Options
+    if not isinstance(options, want):
+        raise TypeError(f"codec {name!r}: options must be a table or {want.__name__}")
+    return options
+
+
+def prepare_codec_options(options: Any) -> None:
+    """Read and check what parsed options name outside themselves (a DVL's DBC file), where
+    the config is loaded; the codec built later reuses it. ConfigError naming the file."""
+    prepare = getattr(options, "prepare", None)
+    if callable(prepare):
+        prepare()
+
+
+def codec_greeting(name: str, source: str, options: Any) -> bytes:
     """The bytes a codec's transport writes after every (re)connect (its ``startup_commands``:
-    a DVL's configuration and reset), or b"" for codecs that command nothing."""
-    info = codec_info(name)
-    module_name, cls_name = info.target.split(":")
-    cls = getattr(importlib.import_module(module_name), cls_name)
-    if not hasattr(cls, "startup_commands"):
+    a DVL's configuration and reset), or b"" for codecs that command nothing. ``options``:
+    parsed options (or a table, parsed here). What to write follows from the options alone,
+    so no codec is built for it."""
+    del source  # the same greeting for every source of a codec
+    startup = getattr(_typed(name, options), "startup_commands", None)
+    if not callable(startup):
         return b""
-    data: bytes = cls.from_options(source, dict(options)).startup_commands()
+    data: bytes = startup()
     return data
 
 
-def make_codec(name: str, source: str, options: Mapping[str, Any]) -> ByteCodec | CanCodec:
-    """Build codec ``name`` for ``source`` from its options (ConfigError on a bad option)."""
-    info = codec_info(name)
-    module_name, cls_name = info.target.split(":")
-    cls = getattr(importlib.import_module(module_name), cls_name)
-    codec: ByteCodec | CanCodec = cls.from_options(source, dict(options))
+def build_codec(name: str, source: str, options: Any) -> ByteCodec | CanCodec:
+    """Build codec ``name`` for ``source`` from its options: parsed ones (a SourceSpec's
+    :attr:`~drivers.source.SourceSpec.options`) or a table, parsed here. ConfigError on a bad
+    option or a resource it names that does not fit (a DBC)."""
+    typed = _typed(name, options)
+    codec: ByteCodec | CanCodec = codec_class(name).from_config(source, typed)
     return codec
+
+
+def make_codec(name: str, source: str, options: Any) -> ByteCodec | CanCodec:
+    """:func:`build_codec` (the name older callers use)."""
+    return build_codec(name, source, options)

@@ -28,9 +28,10 @@ from __future__ import annotations
 import math
 import re
 from collections.abc import Iterator, Mapping, Sequence
-from typing import Any
+from dataclasses import dataclass
+from typing import Any, ClassVar, Literal
 
-from drivers.codecs.base import check_options
+from drivers.codecs.base import parse_options
 from drivers.codecs.framing import LineFramer
 from drivers.codecs.limits import Limit, Limits
 from drivers.codecs.nmea import (
@@ -51,6 +52,7 @@ from drivers.errors import (
 )
 from drivers.frames import Frame, Rejection, UsblFix
 from drivers.geodesy import GeoPoint, LocalFrame, UtmZone
+from drivers.options import opt
 
 SENTENCES = ("PSONLLD", "PSIMSSB")
 
@@ -129,14 +131,6 @@ _SSB_ERROR_CODES = {
     "Pre": "not measured, predicted by the filter",
 }
 
-_OPTIONS = {
-    "transceiver_latitude_deg",
-    "transceiver_longitude_deg",
-    "transceiver_altitude_m",
-    "utm_zone",
-    "sentences",
-    "limits",
-}
 _COMPLETE_TAIL = re.compile(rb"\*[0-9A-Fa-f]{2}\r?\Z")
 
 
@@ -557,10 +551,50 @@ def _terminate_complete_sentence(data: bytes) -> bytes:
     return data + b"\n" if _COMPLETE_TAIL.search(data, max(0, len(data) - 4)) else data
 
 
-def _option_float(name: str, value: Any) -> float:
-    if isinstance(value, bool) or not isinstance(value, int | float):
-        raise ConfigError(f"usbl: {name} must be a number, got {value!r}")
-    return float(value)
+@dataclass(frozen=True)
+class UsblOptions:
+    """``codec_options`` of a ``usbl`` source (docs/usbl.md): the transceiver's position
+    (``transceiver_latitude_deg`` and ``_longitude_deg`` together, ``transceiver_altitude_m``
+    with them) and ``utm_zone`` (``"32N"``) for ``$PSIMSSB`` fixes given in local or UTM
+    coordinates, the ``sentences`` to accept, ``limits`` (``name = [lo, hi]`` over
+    :data:`LIMITS`)."""
+
+    transceiver_latitude_deg: float | None = None
+    transceiver_longitude_deg: float | None = None
+    transceiver_altitude_m: float | None = None
+    utm_zone: str | None = None
+    sentences: tuple[str, ...] = opt(SENTENCES)
+    limits: Limits = opt(LIMITS, parse=LIMITS.parse)  # noqa: RUF009 (a field)
+
+    def __post_init__(self) -> None:
+        lat, lon = self.transceiver_latitude_deg, self.transceiver_longitude_deg
+        if (lat is None) != (lon is None):
+            raise ConfigError("give both transceiver_latitude_deg and _longitude_deg")
+        if lat is None and self.transceiver_altitude_m is not None:
+            raise ConfigError("transceiver_altitude_m given without a transceiver position")
+        self.transceiver()  # its range
+        unknown = sorted(set(self.sentences) - set(SENTENCES))
+        if unknown or not self.sentences:
+            raise ConfigError(
+                f"sentences: must be a non-empty subset of {', '.join(SENTENCES)}, "
+                f"got {list(self.sentences)!r}"
+            )
+        if self.utm_zone is not None:
+            try:
+                UtmZone(self.utm_zone)
+            except ValueError as e:
+                raise ConfigError(f"utm_zone: {e}") from None
+
+    def transceiver(self) -> GeoPoint | None:
+        """The transceiver's position, if given (ConfigError when it is out of range)."""
+        lat, lon = self.transceiver_latitude_deg, self.transceiver_longitude_deg
+        if lat is None or lon is None:
+            return None
+        alt = self.transceiver_altitude_m
+        try:
+            return GeoPoint(lat, lon, 0.0 if alt is None else alt)
+        except ValueError as e:
+            raise ConfigError(f"transceiver position: {e}") from None
 
 
 class UsblCodec:
@@ -603,41 +637,25 @@ class UsblCodec:
         self._sentences = frozenset(sentences)
         self._framer = LineFramer(starts=(b"$",), max_line_bytes=MAX_LINE_BYTES)
 
+    kind: ClassVar[Literal["bytes"]] = "bytes"
+    Options: ClassVar[type[UsblOptions]] = UsblOptions
+
     @classmethod
-    def from_options(cls, source: str, options: Mapping[str, Any]) -> UsblCodec:
-        """Build from a config table (keys in docs/usbl.md). ConfigError on an unknown key, a
-        transceiver latitude without longitude (or the reverse) or a bad value."""
-        check_options("usbl", options, _OPTIONS)
-        lat = options.get("transceiver_latitude_deg")
-        lon = options.get("transceiver_longitude_deg")
-        alt = options.get("transceiver_altitude_m")
-        transceiver = None
-        if (lat is None) != (lon is None):
-            raise ConfigError("usbl: give both transceiver_latitude_deg and _longitude_deg")
-        if lat is not None:
-            try:
-                transceiver = GeoPoint(
-                    _option_float("transceiver_latitude_deg", lat),
-                    _option_float("transceiver_longitude_deg", lon),
-                    0.0 if alt is None else _option_float("transceiver_altitude_m", alt),
-                )
-            except ValueError as e:
-                raise ConfigError(f"usbl: transceiver position: {e}") from None
-        elif alt is not None:
-            raise ConfigError("usbl: transceiver_altitude_m given without a transceiver position")
-        zone = options.get("utm_zone")
-        if zone is not None and not isinstance(zone, str):
-            raise ConfigError(f"usbl: utm_zone must be a string like '32N', got {zone!r}")
-        sentences = options.get("sentences", SENTENCES)
-        if not isinstance(sentences, list | tuple):
-            raise ConfigError(f"usbl: sentences must be a list of names, got {sentences!r}")
+    def from_config(cls, source: str, options: UsblOptions) -> UsblCodec:
+        """Build from parsed options."""
         return cls(
             source,
-            transceiver=transceiver,
-            utm_zone=zone,
-            sentences=tuple(sentences),
-            limits=LIMITS.configured(options.get("limits")),
+            transceiver=options.transceiver(),
+            utm_zone=options.utm_zone,
+            sentences=options.sentences,
+            limits=options.limits,
         )
+
+    @classmethod
+    def from_options(cls, source: str, options: Mapping[str, Any]) -> UsblCodec:
+        """Build from a config table (:class:`UsblOptions`). ConfigError on an unknown key, a
+        transceiver latitude without longitude (or the reverse) or a bad value."""
+        return cls.from_config(source, parse_options("usbl", UsblOptions, options))
 
     def _parse(self, line: bytes, source: str, t_host_s: float) -> UsblFix:
         address, fields = split_sentence(line, require_checksum=True)

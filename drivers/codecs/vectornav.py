@@ -21,9 +21,10 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterator, Mapping
-from typing import Any, Literal
+from dataclasses import dataclass
+from typing import Any, ClassVar, Literal
 
-from drivers.codecs.base import check_options
+from drivers.codecs.base import parse_options
 from drivers.codecs.framing import Line, LineFramer, crc16_xmodem, nmea_xor
 from drivers.codecs.limits import Limit, Limits
 from drivers.codecs.nmea import decode_lines, is_hex, parse_decimal, split_body, split_checksum
@@ -35,6 +36,7 @@ from drivers.errors import (
     UnsupportedError,
 )
 from drivers.frames import Frame, InsFrame, Rejection
+from drivers.options import opt
 
 ADDRESS = "VNYMR"
 TAU = 2.0 * math.pi
@@ -60,7 +62,6 @@ FIELDS: tuple[tuple[str, int, int], ...] = (
 )
 
 MIN_LINE_BYTES = 128  # a $VNYMR line is about 120 bytes; a shorter limit rejects every line
-_OPTIONS = {"checksum_required", "max_line_bytes", "limits"}
 
 _VN100 = "VN-100/VN-200 datasheet"
 #: What a VectorNav unit can report (the ranges of its output and of its sensors); a line
@@ -253,6 +254,17 @@ def encode_vnymr(frame: InsFrame, checksum: ChecksumKind = "xor") -> bytes:
     return b"$" + body + b"*" + cs.encode("ascii") + b"\r\n"
 
 
+@dataclass(frozen=True)
+class VectorNavOptions:
+    """``codec_options`` of a ``vectornav`` source: ``checksum_required`` (refuse lines whose
+    checksum is ``XX``), ``max_line_bytes`` (every byte before LF), ``limits`` (``name = [lo,
+    hi]`` over :data:`LIMITS`)."""
+
+    checksum_required: bool = False
+    max_line_bytes: int = opt(256, lo=MIN_LINE_BYTES)
+    limits: Limits = opt(LIMITS, parse=LIMITS.parse)  # noqa: RUF009 (a field)
+
+
 class VectorNavCodec:
     """Byte-stream codec for a VectorNav unit sending ``$VNYMR`` (implements ByteCodec).
 
@@ -292,20 +304,24 @@ class VectorNavCodec:
         self.limits = limits
         self._framer = LineFramer(starts=(b"$",), max_line_bytes=max_line_bytes)
 
-    @classmethod
-    def from_options(cls, source: str, options: Mapping[str, Any]) -> VectorNavCodec:
-        """Build from a config table; keys ``checksum_required``, ``max_line_bytes``,
-        ``limits`` (``name = [lo, hi]`` over :data:`LIMITS`).
+    kind: ClassVar[Literal["bytes"]] = "bytes"
+    Options: ClassVar[type[VectorNavOptions]] = VectorNavOptions
 
-        Raises ConfigError on an unknown key or a value of the wrong type/range.
-        """
-        check_options("vectornav", options, _OPTIONS)
+    @classmethod
+    def from_config(cls, source: str, options: VectorNavOptions) -> VectorNavCodec:
+        """Build from parsed options."""
         return cls(
             source,
-            checksum_required=options.get("checksum_required", False),
-            max_line_bytes=options.get("max_line_bytes", 256),
-            limits=LIMITS.configured(options.get("limits")),
+            checksum_required=options.checksum_required,
+            max_line_bytes=options.max_line_bytes,
+            limits=options.limits,
         )
+
+    @classmethod
+    def from_options(cls, source: str, options: Mapping[str, Any]) -> VectorNavCodec:
+        """Build from a config table (:class:`VectorNavOptions`). Raises ConfigError on an
+        unknown key or a value of the wrong type/range."""
+        return cls.from_config(source, parse_options("vectornav", VectorNavOptions, options))
 
     def _parse(self, line: bytes, source: str, t_host_s: float) -> InsFrame:
         return parse_vnymr(

@@ -28,9 +28,10 @@ from __future__ import annotations
 import json
 import math
 from collections.abc import Iterator, Mapping, Sequence
-from typing import Any
+from dataclasses import dataclass
+from typing import Any, ClassVar, Literal
 
-from drivers.codecs.base import check_options
+from drivers.codecs.base import parse_options
 from drivers.codecs.dvl_common import (
     DVL_LIMITS,
     IDENTITY,
@@ -38,10 +39,9 @@ from drivers.codecs.dvl_common import (
     NewlineFramer,
     check_dvl,
     decode_many,
-    option_bool,
     rotate,
     rotate_covariance,
-    rotation_option,
+    rotation_field,
 )
 from drivers.codecs.limits import Limit, Limits
 from drivers.codecs.numbers import finite_int, finite_number, show
@@ -61,6 +61,7 @@ from drivers.frames import (
     Frame,
     Rejection,
 )
+from drivers.options import opt
 
 DEFAULT_PORT = 16171
 MAX_LINE_BYTES = 16384
@@ -86,7 +87,6 @@ VELOCITY_KEYS = (
     "time_of_validity",
 )
 POSITION_KEYS = ("x", "y", "z", "std", "roll", "pitch", "yaw", "status")
-_OPTIONS = {"body_from_instrument", "set_config", "reset_dead_reckoning_on_connect", "limits"}
 #: What the DVL can report (``drivers/codecs/limits.py``): the common DVL ranges, plus the
 #: dead-reckoning attitude (logged, never fused, but a 1e300 degree yaw is still corruption).
 LIMITS = Limits(
@@ -368,6 +368,43 @@ def encode_command(command: str, parameters: Mapping[str, Any] | None = None) ->
     return _dumps(obj)
 
 
+def _set_config_field(key: str, value: Any) -> dict[str, Any]:
+    """The reader of ``set_config``: a table of json_v3.1 parameters, each of its type."""
+    if not isinstance(value, Mapping):
+        raise ConfigError(f"{key}: must be a table")
+    if value:
+        try:
+            encode_command("set_config", value)
+        except ValueError as e:
+            raise ConfigError(f"{key}: {e}") from None
+    return dict(value)
+
+
+def _startup_commands(set_config: Mapping[str, Any], reset: bool) -> bytes:
+    out = b""
+    if set_config:
+        out += encode_command("set_config", set_config)
+    if reset:
+        out += encode_command("reset_dead_reckoning")
+    return out
+
+
+@dataclass(frozen=True)
+class WlDvlJsonOptions:
+    """``codec_options`` of a ``wl_dvl_json`` source: ``body_from_instrument`` (3x3
+    rotation), ``set_config`` (a table of json_v3.1 parameters, written at every connect),
+    ``reset_dead_reckoning_on_connect``, ``limits`` (``name = [lo, hi]`` over :data:`LIMITS`)."""
+
+    body_from_instrument: Matrix3 = opt(IDENTITY, parse=rotation_field)  # noqa: RUF009 (a field)
+    set_config: Mapping[str, Any] = opt(default_factory=dict, parse=_set_config_field)
+    reset_dead_reckoning_on_connect: bool = False
+    limits: Limits = opt(LIMITS, parse=LIMITS.parse)  # noqa: RUF009 (a field)
+
+    def startup_commands(self) -> bytes:
+        """What the transport writes after every (re)connect: configuration, then reset."""
+        return _startup_commands(self.set_config, self.reset_dead_reckoning_on_connect)
+
+
 class WlDvlJsonCodec:
     """Byte-stream codec of a Water Linked DVL's TCP JSON reports (implements ByteCodec).
 
@@ -395,33 +432,28 @@ class WlDvlJsonCodec:
                 raise ConfigError(f"wl_dvl_json: set_config: {e}") from None
         self._framer = NewlineFramer(MAX_LINE_BYTES)
 
+    kind: ClassVar[Literal["bytes"]] = "bytes"
+    Options: ClassVar[type[WlDvlJsonOptions]] = WlDvlJsonOptions
+
     @classmethod
-    def from_options(cls, source: str, options: Mapping[str, Any]) -> WlDvlJsonCodec:
-        """``body_from_instrument`` (3x3 rotation), ``set_config`` (a table of json_v3.1
-        parameters, written at every connect), ``reset_dead_reckoning_on_connect``, ``limits``
-        (``name = [lo, hi]`` over :data:`LIMITS`)."""
-        check_options("wl_dvl_json", options, _OPTIONS)
-        cfg = options.get("set_config", {})
-        if not isinstance(cfg, Mapping):
-            raise ConfigError("wl_dvl_json: set_config must be a table")
+    def from_config(cls, source: str, options: WlDvlJsonOptions) -> WlDvlJsonCodec:
+        """Build from parsed options."""
         return cls(
             source,
-            mounting=rotation_option("wl_dvl_json", options.get("body_from_instrument")),
-            set_config=cfg,
-            reset_dead_reckoning_on_connect=option_bool(
-                "wl_dvl_json", options, "reset_dead_reckoning_on_connect", False
-            ),
-            limits=LIMITS.configured(options.get("limits")),
+            mounting=options.body_from_instrument,
+            set_config=options.set_config,
+            reset_dead_reckoning_on_connect=options.reset_dead_reckoning_on_connect,
+            limits=options.limits,
         )
+
+    @classmethod
+    def from_options(cls, source: str, options: Mapping[str, Any]) -> WlDvlJsonCodec:
+        """Build from a config table (:class:`WlDvlJsonOptions`); ConfigError on a bad one."""
+        return cls.from_config(source, parse_options("wl_dvl_json", WlDvlJsonOptions, options))
 
     def startup_commands(self) -> bytes:
         """What the transport writes after every (re)connect: configuration, then reset."""
-        out = b""
-        if self.set_config:
-            out += encode_command("set_config", self.set_config)
-        if self.reset_on_connect:
-            out += encode_command("reset_dead_reckoning")
-        return out
+        return _startup_commands(self.set_config, self.reset_on_connect)
 
     def _parse(self, line: bytes, t_host_s: float) -> list[Frame]:
         return decode_report(line, self.source, t_host_s, self.mounting, self.limits)

@@ -26,19 +26,19 @@ from __future__ import annotations
 import math
 import re
 from collections.abc import Iterator, Mapping, Sequence
-from typing import Any
+from dataclasses import dataclass
+from typing import Any, ClassVar, Literal
 
-from drivers.codecs.base import check_options
+from drivers.codecs.base import parse_options
 from drivers.codecs.dvl_common import (
     DVL_LIMITS,
     IDENTITY,
     Matrix3,
     check_dvl,
     decode_many,
-    option_bool,
     rotate,
     rotate_covariance,
-    rotation_option,
+    rotation_field,
 )
 from drivers.codecs.framing import LineFramer
 from drivers.codecs.limits import Limit, Limits
@@ -60,13 +60,13 @@ from drivers.frames import (
     Frame,
     Rejection,
 )
+from drivers.options import opt
 
 MAX_LINE_BYTES = 512
 _NON_PRINTABLE = re.compile(rb"[^\x20-\x7e]")
 _INT = re.compile(r"[+-]?\d+")
 _FLOAT = re.compile(r"[+-]?(?:\d+(?:\.\d*)?|\.\d+)(?:[eE][+-]?\d+)?")
 _NON_FINITE = re.compile(r"[+-]?(?:nan|inf|infinity)", re.IGNORECASE)
-_OPTIONS = {"body_from_instrument", "reset_dead_reckoning_on_connect", "limits"}
 #: What the DVL can report (``drivers/codecs/limits.py``): the common DVL ranges, plus the
 #: dead-reckoning attitude of ``wrp`` (logged, never fused).
 LIMITS = Limits(
@@ -320,6 +320,21 @@ def encode_command(command: str) -> bytes:
     return build(command).replace(b"\r\n", b"\n")
 
 
+@dataclass(frozen=True)
+class WlDvlSerialOptions:
+    """``codec_options`` of a ``wl_dvl_serial`` source: ``body_from_instrument`` (3x3
+    rotation), ``reset_dead_reckoning_on_connect``, ``limits`` (``name = [lo, hi]`` over
+    :data:`LIMITS`)."""
+
+    body_from_instrument: Matrix3 = opt(IDENTITY, parse=rotation_field)  # noqa: RUF009 (a field)
+    reset_dead_reckoning_on_connect: bool = False
+    limits: Limits = opt(LIMITS, parse=LIMITS.parse)  # noqa: RUF009 (a field)
+
+    def startup_commands(self) -> bytes:
+        """What the transport writes after every (re)open: a reset, if asked for."""
+        return encode_command("wcr") if self.reset_dead_reckoning_on_connect else b""
+
+
 class WlDvlSerialCodec:
     """Byte-stream codec of the Water Linked serial sentences (implements ByteCodec)."""
 
@@ -337,22 +352,26 @@ class WlDvlSerialCodec:
         self.reset_on_connect = reset_dead_reckoning_on_connect
         self._framer = LineFramer(starts=(b"wr",), max_line_bytes=MAX_LINE_BYTES)
 
+    kind: ClassVar[Literal["bytes"]] = "bytes"
+    Options: ClassVar[type[WlDvlSerialOptions]] = WlDvlSerialOptions
+
     @classmethod
-    def from_options(cls, source: str, options: Mapping[str, Any]) -> WlDvlSerialCodec:
-        """``body_from_instrument`` (3x3 rotation), ``reset_dead_reckoning_on_connect``,
-        ``limits`` (``name = [lo, hi]`` over :data:`LIMITS`)."""
-        check_options("wl_dvl_serial", options, _OPTIONS)
+    def from_config(cls, source: str, options: WlDvlSerialOptions) -> WlDvlSerialCodec:
+        """Build from parsed options."""
         return cls(
             source,
-            mounting=rotation_option("wl_dvl_serial", options.get("body_from_instrument")),
-            reset_dead_reckoning_on_connect=option_bool(
-                "wl_dvl_serial", options, "reset_dead_reckoning_on_connect", False
-            ),
-            limits=LIMITS.configured(options.get("limits")),
+            mounting=options.body_from_instrument,
+            reset_dead_reckoning_on_connect=options.reset_dead_reckoning_on_connect,
+            limits=options.limits,
         )
 
+    @classmethod
+    def from_options(cls, source: str, options: Mapping[str, Any]) -> WlDvlSerialCodec:
+        """Build from a config table (:class:`WlDvlSerialOptions`); ConfigError on a bad one."""
+        return cls.from_config(source, parse_options("wl_dvl_serial", WlDvlSerialOptions, options))
+
     def startup_commands(self) -> bytes:
-        """Written by the transport after every (re)open."""
+        """Written by the transport after every (re)open (as :class:`WlDvlSerialOptions`)."""
         return encode_command("wcr") if self.reset_on_connect else b""
 
     def _parse(self, line: bytes, t_host_s: float) -> Sequence[Frame]:

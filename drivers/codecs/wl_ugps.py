@@ -27,23 +27,24 @@ from __future__ import annotations
 import json
 import math
 from collections.abc import Iterator, Mapping, Sequence
-from typing import Any
+from dataclasses import dataclass
+from typing import Any, ClassVar, Literal
 
-from drivers.codecs.base import check_options
+from drivers.codecs.base import parse_options
 from drivers.codecs.dvl_common import NewlineFramer, decode_many
 from drivers.codecs.limits import Limit, Limits
 from drivers.codecs.numbers import finite_number, show
 from drivers.codecs.wl_dvl_json import loads_strict
-from drivers.errors import ConfigError, InvalidMeasurementError, ParseError, TruncatedError
+from drivers.errors import InvalidMeasurementError, ParseError, TruncatedError
 from drivers.frames import Frame, Rejection, UsblFix
 from drivers.geodesy import GeoPoint, LocalFrame
+from drivers.options import opt
 
 ACOUSTIC_PATH = "/api/v1/position/acoustic/filtered"
 MASTER_PATH = "/api/v1/position/master"
 MAX_LINE_BYTES = 65536
 #: Farthest a locator may be from the master (the UGPS G2 reaches a few hundred metres).
 MAX_RANGE_M = 5000.0
-_OPTIONS = {"acoustic_path", "master_path", "beacon", "limits"}
 #: What the UGPS can report (``drivers/codecs/limits.py``); beyond is IMPLAUSIBLE.
 LIMITS = Limits(
     "wl_ugps",
@@ -121,6 +122,18 @@ def acoustic_for(fix: UsblFix, master: GeoPoint, heading_deg: float) -> dict[str
     }
 
 
+@dataclass(frozen=True)
+class WlUgpsOptions:
+    """``codec_options`` of a ``wl_ugps`` source: the API paths ``acoustic_path`` and
+    ``master_path`` (the defaults above), the ``beacon`` name, ``limits`` (``name = [lo, hi]``
+    over :data:`LIMITS`)."""
+
+    acoustic_path: str = ACOUSTIC_PATH
+    master_path: str = MASTER_PATH
+    beacon: str = "locator"
+    limits: Limits = opt(LIMITS, parse=LIMITS.parse)  # noqa: RUF009 (a field)
+
+
 class WlUgpsCodec:
     """Codec of ``http_poll`` envelopes from a Water Linked Underwater GPS (implements
     ByteCodec). ``feed`` / ``flush`` never raise."""
@@ -145,19 +158,24 @@ class WlUgpsCodec:
         self._last_request_s: float | None = None
         self._frame: LocalFrame | None = None
 
+    kind: ClassVar[Literal["bytes"]] = "bytes"
+    Options: ClassVar[type[WlUgpsOptions]] = WlUgpsOptions
+
+    @classmethod
+    def from_config(cls, source: str, options: WlUgpsOptions) -> WlUgpsCodec:
+        """Build from parsed options."""
+        return cls(
+            source,
+            acoustic_path=options.acoustic_path,
+            master_path=options.master_path,
+            beacon=options.beacon,
+            limits=options.limits,
+        )
+
     @classmethod
     def from_options(cls, source: str, options: Mapping[str, Any]) -> WlUgpsCodec:
-        """``acoustic_path`` / ``master_path`` (the API paths, defaults above), ``beacon``,
-        ``limits`` (``name = [lo, hi]`` over :data:`LIMITS`)."""
-        check_options("wl_ugps", options, _OPTIONS)
-        kw: dict[str, str] = {}
-        for key in sorted(_OPTIONS - {"limits"}):
-            if key in options:
-                v = options[key]
-                if not isinstance(v, str) or not v:
-                    raise ConfigError(f"wl_ugps: {key} must be a non-empty string, got {v!r}")
-                kw[key] = v
-        return cls(source, **kw, limits=LIMITS.configured(options.get("limits")))
+        """Build from a config table (:class:`WlUgpsOptions`); ConfigError on a bad one."""
+        return cls.from_config(source, parse_options("wl_ugps", WlUgpsOptions, options))
 
     def _local(self, master: GeoPoint) -> LocalFrame:
         f = self._frame

@@ -3,19 +3,34 @@
 Each backend declares its options as a dataclass (:mod:`drivers.options`), so a transport table
 is checked at config load (types, ranges, port numbers, interface names) without opening
 anything, and opened later with the very same values.
+
+Built-in backends are listed in :data:`TRANSPORTS`; other packages add backends with an entry
+point in the group :data:`ENTRY_POINT_GROUP` naming a :class:`~drivers.transports.base.Transport`
+subclass (its ``kind``, its ``Options`` dataclass, ``(source, options, *, clock)``). As for
+codecs (:mod:`drivers.codecs.registry`), plugins are looked up only for a type that is not
+built in or to list them all, a broken one is logged and left out (a config naming it gets a
+ConfigError saying why), and none can replace a built-in.
 """
 
 from __future__ import annotations
 
-import importlib
+import dataclasses
+import logging
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
+from importlib.metadata import entry_points
 from typing import Any
 
+from drivers.codecs.registry import load_target
 from drivers.errors import ConfigError
 from drivers.options import parse_table
 from drivers.source import SourceKind
 from drivers.transports.base import Transport
+
+log = logging.getLogger(__name__)
+
+#: The entry-point group of transport plugins.
+ENTRY_POINT_GROUP = "companion.transports"
 
 
 @dataclass(frozen=True)
@@ -47,15 +62,66 @@ TRANSPORTS: dict[str, TransportInfo] = {
 }
 
 
+def _plugin_info(target: str, obj: Any) -> TransportInfo:
+    """The registry entry of a loaded plugin backend; ValueError saying what it lacks."""
+    if not (isinstance(obj, type) and issubclass(obj, Transport)):
+        raise ValueError("not a Transport subclass")
+    if obj.kind not in ("bytes", "can"):
+        raise ValueError(f"kind must be 'bytes' or 'can', got {obj.kind!r}")
+    options = getattr(obj, "Options", None)
+    if not (isinstance(options, type) and dataclasses.is_dataclass(options)):
+        raise ValueError("its Options must be a dataclass")
+    doc = (obj.__doc__ or "").strip().splitlines()
+    return TransportInfo(target, obj.kind, doc[0] if doc else target)
+
+
+def _plugins(only: str | None = None) -> tuple[dict[str, TransportInfo], dict[str, str]]:
+    """Plugin backends (all, or the one named ``only``) and, by name, why others are unusable."""
+    found: dict[str, TransportInfo] = {}
+    broken: dict[str, str] = {}
+    for ep in entry_points(group=ENTRY_POINT_GROUP):
+        if (only is not None and ep.name != only) or ep.name in found or ep.name in broken:
+            continue
+        if ep.name in TRANSPORTS:
+            if ep.value.replace(" ", "") != TRANSPORTS[ep.name].target:
+                log.error("transport plugin %r (%s) ignored: a built-in transport has that name",
+                          ep.name, ep.value)  # fmt: skip
+            continue
+        try:
+            found[ep.name] = _plugin_info(ep.value, ep.load())
+        except Exception as e:  # a broken plugin must never stop the built-ins
+            broken[ep.name] = f"its plugin {ep.value} cannot be used: {type(e).__name__}: {e}"
+            log.error("transport plugin %r (%s) cannot be used: %s: %s",
+                      ep.name, ep.value, type(e).__name__, e)  # fmt: skip
+    return found, broken
+
+
+def available_transports() -> dict[str, TransportInfo]:
+    """Every usable backend: the built-ins, then the plugins (broken ones logged, left out)."""
+    found, _ = _plugins()
+    return {**TRANSPORTS, **{n: i for n, i in sorted(found.items()) if n not in TRANSPORTS}}
+
+
+def transport_info(name: str) -> TransportInfo | None:
+    """The registry entry of ``type = name``, None when there is none; ConfigError for a
+    plugin of that name that cannot be used."""
+    info = TRANSPORTS.get(name)
+    if info is not None:
+        return info
+    found, broken = _plugins(name)
+    if name in broken:
+        raise ConfigError(f"transport type {name!r}: {broken[name]}")
+    return found.get(name)
+
+
 def transport_class(name: str) -> type[Transport]:
     """The backend class of ``type = name``; ConfigError listing the known ones."""
-    info = TRANSPORTS.get(name)
+    info = transport_info(name)
     if info is None:
         raise ConfigError(
-            f"unknown transport type {name!r}; known: {', '.join(sorted(TRANSPORTS))}"
+            f"unknown transport type {name!r}; known: {', '.join(sorted(available_transports()))}"
         )
-    module_name, cls_name = info.target.split(":")
-    cls: type[Transport] = getattr(importlib.import_module(module_name), cls_name)
+    cls: type[Transport] = load_target(info.target)
     return cls
 
 
@@ -70,13 +136,15 @@ def parse_transport(source_kind: SourceKind, table: Mapping[str, Any], prefix: s
     kind = table.get("type")
     if kind is None:
         raise ConfigError(f"{prefix}.type: is required ({', '.join(sorted(TRANSPORTS))})")
-    if not isinstance(kind, str) or kind not in TRANSPORTS:
-        raise ConfigError(
-            f"{prefix}.type: unknown transport {kind!r}; known: {', '.join(sorted(TRANSPORTS))}"
-        )
-    info = TRANSPORTS[kind]
+    try:
+        info = transport_info(kind) if isinstance(kind, str) else None
+    except ConfigError as e:
+        raise ConfigError(f"{prefix}.type: {e}") from None
+    if info is None:
+        known = ", ".join(sorted(available_transports()))
+        raise ConfigError(f"{prefix}.type: unknown transport {kind!r}; known: {known}")
     if info.kind != source_kind:
-        want = [n for n, i in TRANSPORTS.items() if i.kind == source_kind]
+        want = [n for n, i in available_transports().items() if i.kind == source_kind]
         raise ConfigError(
             f"{prefix}.type: a {source_kind} source needs type {' or '.join(map(repr, want))}, "
             f"got {kind!r}"
