@@ -61,9 +61,9 @@ def offline(session: Path) -> None:
 
 def main() -> None:
     from companion.config import EngineConfig
-    from companion.mavlink.bench_autopilot import BenchAutopilot, assess_track
     from companion.service.run import replay_to_mavlink
     from companion.session.format import SessionReader
+    from companion.sim.autopilot import BenchAutopilot, assess_track
     from drivers.geodesy import LocalFrame
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)

@@ -262,7 +262,7 @@ class Run:
         usbl_port: int | None = None,
         **player_kw: Any,
     ) -> None:
-        from companion.mavlink.bench_autopilot import BenchAutopilot
+        from companion.sim.autopilot import BenchAutopilot
 
         tmp.mkdir(parents=True, exist_ok=True)
         self.tmp = tmp

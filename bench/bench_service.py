@@ -70,8 +70,8 @@ def run_one(
 ) -> dict[str, float]:
     import socket
 
-    from companion.mavlink.bench_autopilot import BenchAutopilot
     from companion.session.play import play_session
+    from companion.sim.autopilot import BenchAutopilot
 
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind(("127.0.0.1", 0))

@@ -18,9 +18,9 @@ import pytest
 
 from companion.cli.main import main as companion_main
 from companion.config import EngineConfig
-from companion.mavlink.bench_autopilot import BenchAutopilot, ReceivedPosition, assess_track
 from companion.service.run import replay_to_mavlink, replay_track
 from companion.session.format import SessionReader
+from companion.sim.autopilot import BenchAutopilot, ReceivedPosition, assess_track
 from companion.sim.session_out import write_session
 from companion.sim.simulator import SimConfig, simulate
 from drivers.geodesy import LocalFrame

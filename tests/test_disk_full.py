@@ -246,9 +246,9 @@ def test_the_service_keeps_sending_positions_while_its_disk_is_full(small_fs: Pa
     import uuid
 
     from companion.config import load_config
-    from companion.mavlink.bench_autopilot import BenchAutopilot
     from companion.service.run import run_service
     from companion.session.play import play_session
+    from companion.sim.autopilot import BenchAutopilot
     from companion.sim.session_out import write_session
     from companion.sim.simulator import SimConfig, simulate
 

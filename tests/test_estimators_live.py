@@ -19,8 +19,8 @@ import numpy as np
 import pytest
 
 from companion.config import load_config
-from companion.mavlink.bench_autopilot import BenchAutopilot
 from companion.service.run import run_service
+from companion.sim.autopilot import BenchAutopilot
 from companion.sim.session_out import write_session
 from companion.sim.simulator import SimConfig, simulate, with_overrides
 from drivers.geodesy import GeoPoint, LocalFrame

@@ -13,10 +13,10 @@ from mcap.reader import make_reader
 
 from companion.cli.main import main
 from companion.config import EngineConfig
-from companion.mavlink.bench_autopilot import BenchAutopilot
 from companion.service.run import replay_to_mavlink, replay_track
 from companion.session.export import export_mcap
 from companion.session.replay import decode_session
+from companion.sim.autopilot import BenchAutopilot
 from companion.sim.session_out import write_session
 from companion.sim.simulator import SimConfig, simulate
 from drivers.frames import Rejection, frame_kind

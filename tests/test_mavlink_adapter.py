@@ -35,12 +35,12 @@ from companion.mavlink import (
     signing_timestamp,
 )
 from companion.mavlink.adapter import HEARTBEAT_LOG_PER_S
-from companion.mavlink.bench_autopilot import BenchAutopilot
 from companion.mavlink.geo import ardupilot_ne, ardupilot_offset
 from companion.mavlink.gpstime import gps_week_time
 from companion.mavlink.link import parse_connection
 from companion.mavlink.messages import vision_covariance
 from companion.mavlink.tlog import iter_tlog_records
+from companion.sim.autopilot import BenchAutopilot
 from drivers.errors import ConfigError
 from drivers.geodesy import GeoPoint, LocalFrame
 

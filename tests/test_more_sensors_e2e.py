@@ -17,11 +17,11 @@ from typing import Any, ClassVar
 import pytest
 
 from companion.config import EngineConfig, load_config
-from companion.mavlink.bench_autopilot import BenchAutopilot
 from companion.service.run import replay_to_mavlink
 from companion.session.format import SessionReader, SessionWriter
 from companion.session.record import record
 from companion.session.replay import decode_session
+from companion.sim.autopilot import BenchAutopilot
 from companion.sim.session_out import write_session
 from companion.sim.simulator import SimConfig, simulate
 from drivers.codecs import nortek_dvl, pd6, wl_dvl_json, wl_dvl_serial, wl_ugps

@@ -29,9 +29,9 @@ import pytest
 
 from companion.cli.main import main as companion_main
 from companion.config import EngineConfig
-from companion.mavlink.bench_autopilot import BenchAutopilot
 from companion.service.bridge import load_engine
 from companion.session.format import SessionReader
+from companion.sim.autopilot import BenchAutopilot
 from companion.sim.session_out import write_session
 from companion.sim.simulator import SimConfig, simulate
 from drivers.errors import MissingExtraError

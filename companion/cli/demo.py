@@ -149,10 +149,10 @@ def bridge_to_autopilot(
     import numpy as np
 
     from companion.config import engine_and_mavlink_without_file
-    from companion.mavlink.bench_autopilot import BenchAutopilot
     from companion.mavlink.geo import ardupilot_offset
     from companion.service.run import replay_to_mavlink
     from companion.session.format import SessionReader
+    from companion.sim.autopilot import BenchAutopilot
     from drivers.frames import ReferenceFix
     from drivers.geodesy import GeoPoint, LocalFrame
 

@@ -4,6 +4,13 @@
 ``announce(severity, text)``, ``status()`` and ``close()``; see ``docs/mavlink.md``.
 Built on pymavlink's generated dialect module (``pymavlink.dialects.v20.ardupilotmega``)
 with one ``MAVLink`` object per link; mavutil and its module-level state are not used.
+
+The adapter is a thin I/O shell (link, parser, tlog) over pure policy objects, one module
+each: ``schedule`` (outputs due, early-send window, stale policy, latency), ``peer`` (ids,
+pinning, impostors, signatures), ``liveness`` (heartbeats, link loss), ``commands`` (retries),
+``origin`` (the EKF-origin handshake); ``wire`` is the one place touching pymavlink's private
+parser state. The simulated ArduSub for demo, tests and benches is
+:mod:`companion.sim.autopilot`.
 """
 
 from companion.mavlink.adapter import (

@@ -1,8 +1,8 @@
 """The MAVLink adapter: navigation solutions in, MAVLink 2 to ArduSub out, autopilot state back.
 
 One :class:`MavlinkAdapter` owns one link, one pymavlink ``MAVLink`` object (its own sequence
-numbers and signing state; no mavutil, no module-level state), one origin handshake and one
-tlog. It is driven from the service loop and never blocks longer than asked:
+numbers and signing state; no mavutil, no module-level state) and one tlog. It is driven from
+the service loop and never blocks longer than asked:
 
 * :meth:`poll` reads what arrived (waiting at most ``timeout_s``), handles the autopilot's
   messages, runs timers (heartbeat, handshake, command retries, link-loss detection) and sends
@@ -10,43 +10,41 @@ tlog. It is driven from the service loop and never blocks longer than asked:
 * :meth:`submit` hands over the newest :class:`NavSolution` and sends what is due;
 * :meth:`announce` sends a STATUSTEXT; :meth:`status` returns a frozen snapshot.
 
-Sending rules (``docs/mavlink.md``): each output at most at its configured rate and never the
-same solution twice as if it were new; nothing while the autopilot's heartbeat is missing or
-the fix is invalid; VISION_POSITION_ESTIMATE only once the vehicle's origin is established; a
-stale solution is either not sent (``stop``) or sent as a statement about *now* with a grown
-uncertainty (``inflate``). The adapter never fabricates a fix.
+The adapter is a thin shell: it does the I/O (link, parser, tlog) and wires pure policy
+objects, each testable without a socket (``tests/test_mavlink_policy.py``):
 
-Only the configured autopilot (system *and* component id) can change our state; other
-senders are counted and ignored (their packets are still logged in the tlog). On UDP the
-autopilot is also *pinned* to an address: the first one whose HEARTBEAT carries its ids. Any
-other address claiming those ids is an impostor: its packets are ignored and counted
-(``status().impostors``), an ``AUTOPILOT_IMPOSTOR`` event is raised and the vehicle told by
-STATUSTEXT (once per address and minute). The pin is released only when the pinned autopilot
-has been silent for ``heartbeat_timeout_s`` (it may come back from another port). Messages
-with the autopilot's ids arriving before any heartbeat are ignored. A different
+* :class:`~companion.mavlink.schedule.OutputScheduler`: which output is due and what it says
+  (rates, the early-send window, the stale policy, latency);
+* :class:`~companion.mavlink.peer.PeerGuard`: whose messages count (ids, pinning, impostors,
+  signatures, the heartbeat cheap path);
+* :class:`~companion.mavlink.liveness.LinkWatch`: heartbeats both ways and link loss;
+* :class:`~companion.mavlink.commands.CommandQueue`: commands with retries;
+* :class:`~companion.mavlink.origin.OriginHandshake` and
+  :class:`~companion.mavlink.autopilot.BootWatch`: the vehicle's origin and its reboots;
+* :class:`~companion.mavlink.statustext.StatusTextLimiter`: every STATUSTEXT we send.
+
+Sending rules are :mod:`companion.mavlink.schedule`'s (``docs/mavlink.md``); the adapter never
+fabricates a fix. Only the configured autopilot (system *and* component id, and on UDP its
+pinned address) can change our state (:mod:`companion.mavlink.peer`): an impostor raises an
+``AUTOPILOT_IMPOSTOR`` event and the vehicle is told by STATUSTEXT. A different
 GPS_GLOBAL_ORIGIN is believed only after a heartbeat gap, and not when it would move positions
 by more than ``origin_max_jump_m`` (:mod:`companion.mavlink.origin`); a reboot needs a gap and
 a new boot clock (:class:`~companion.mavlink.autopilot.BootWatch`). MAVLink 2 signing
-(``signing_key_file``) is what makes a shared network safe: pinning only keeps a second sender
-out while the real autopilot talks.
+(``signing_key_file``) is what makes a shared network safe.
 
-What a peer can make the adapter do is bounded: every STATUSTEXT goes through one
-:class:`~companion.mavlink.statustext.StatusTextLimiter` (rate limit, repeats summarised);
-one poll reads for at most :data:`RECEIVE_BUDGET_S` (what is left waits in the socket or is
-dropped by the kernel, never the output schedule); on datagram links a HEARTBEAT identical to
-the autopilot's last one is recognised from its bytes without a full parse, and repeats
-beyond :data:`HEARTBEAT_LOG_PER_S` a second are counted, not logged, so a heartbeat flood
-costs little more than the reads.
+What a peer can make the adapter do is bounded: every STATUSTEXT goes through the one limiter
+(rate limit, repeats summarised); one poll reads for at most :data:`RECEIVE_BUDGET_S` (what is
+left waits in the socket or is dropped by the kernel, never the output schedule); a repeated
+autopilot heartbeat is recognised from its bytes without a full parse, and repeats beyond
+:data:`HEARTBEAT_LOG_PER_S` a second are counted, not logged, so a heartbeat flood costs
+little more than the reads.
 """
 
 from __future__ import annotations
 
-import dataclasses
-import enum
 import time
-from collections import Counter, deque
-from collections.abc import Callable, Mapping
-from dataclasses import dataclass
+from collections import Counter
+from collections.abc import Callable
 from pathlib import Path
 from types import MappingProxyType
 from typing import Any
@@ -55,48 +53,54 @@ from pymavlink.dialects.v20 import ardupilotmega as mav2
 
 from companion.mavlink.autopilot import (
     Acceptance,
-    AutopilotState,
     AutopilotTracker,
     BootVerdict,
     BootWatch,
-    StatusText,
 )
-from companion.mavlink.config import (
-    MavlinkConfig,
-    Output,
-    StalePolicy,
-    load_signing_key,
-    message_id,
-)
+from companion.mavlink.commands import CommandQueue
+from companion.mavlink.config import MavlinkConfig, Output, load_signing_key
+from companion.mavlink.events import EventKind, EventThrottle, MavlinkEvent
 from companion.mavlink.geo import VehicleFrame
-from companion.mavlink.gpstime import gps_week_time
-from companion.mavlink.latency import LatencyStats, LatencyTracker
 from companion.mavlink.link import Link, LinkKind, open_link
+from companion.mavlink.liveness import LinkWatch
 from companion.mavlink.messages import (
-    GpsQualityMap,
     NavSolution,
-    build_gps_input,
     build_heartbeat,
     build_request_message,
     build_set_gps_global_origin,
-    build_set_message_interval,
     build_statustext,
-    build_vision_position_estimate,
-    build_vision_speed_estimate,
-    inflate,
     origin_from_message,
 )
 from companion.mavlink.origin import (
     OriginAction,
     OriginHandshake,
     OriginPhase,
-    OriginStatus,
     OriginUpdate,
     same_origin,
 )
-from companion.mavlink.statustext import StatusTextLimiter, StatusTextStats
+from companion.mavlink.peer import PeerGuard, Verdict, address
+from companion.mavlink.schedule import OutputContext, OutputScheduler
+from companion.mavlink.status import MavlinkStatus
+from companion.mavlink.statustext import StatusTextLimiter
 from companion.mavlink.tlog import TlogWriter
+from companion.mavlink.wire import (
+    UNSIGNED_ACCEPTED,
+    drop_partial_packet,
+    new_mavlink,
+    signing_timestamp,
+)
 from drivers.geodesy import GeoPoint, LocalFrame
+
+__all__ = [
+    "HEARTBEAT_LOG_PER_S",
+    "RECEIVE_BUDGET_S",
+    "UNSIGNED_ACCEPTED",
+    "EventKind",
+    "MavlinkAdapter",
+    "MavlinkEvent",
+    "MavlinkStatus",
+    "signing_timestamp",
+]
 
 #: Datagrams / chunks read without waiting after the first one in a poll ...
 _MAX_DRAIN = 4096
@@ -104,136 +108,6 @@ _MAX_DRAIN = 4096
 RECEIVE_BUDGET_S = 0.01
 #: Repeated autopilot heartbeats (the cheap path) written to the tlog, at most, per second.
 HEARTBEAT_LOG_PER_S = 5.0
-#: Distinct impostor addresses counted one by one; more are counted under "other".
-_MAX_IMPOSTOR_ADDRESSES = 64
-#: Impostor events (and STATUSTEXT offers) at most this often in all, new addresses included.
-_IMPOSTOR_REPORT_ANY_S = 5.0
-#: A MAVLink 2 HEARTBEAT datagram, unsigned: 10 header + 9 payload + 2 CRC bytes.
-_HB_LEN = 21
-_HB_CRC_EXTRA = bytes([mav2.MAVLink_heartbeat_message.crc_extra])
-#: A solution handed over by :meth:`MavlinkAdapter.submit` is sent up to this fraction of a
-#: period early ...
-_EARLY_FRACTION = 0.2
-#: ... or up to one solution interval early, at most this fraction of a period: a fresh
-#: solution goes out when it arrives if the output falls due before the next one is expected.
-#: From :meth:`MavlinkAdapter.poll` an output goes out only once it is due (an estimator slower
-#: than the output rate, a stale re-send): the newest solution then, never an older one early.
-#: So the latency is the solution's own age, not that plus a wait for the next poll.
-_EARLY_MAX_FRACTION = 0.5
-#: An ATTITUDE older than this (s) is not used as the fallback yaw.
-_ATTITUDE_MAX_AGE_S = 1.0
-#: Unix time of the MAVLink signing epoch (2015-01-01), and its tick (10 us).
-_SIGNING_EPOCH_UNIX_S = 1420070400
-_POSITION_OUTPUTS = (Output.GPS_INPUT, Output.VISION_POSITION_ESTIMATE)
-#: "We are sending positions" means: one went out within this many seconds.
-_SENDING_WINDOW_S = 2.0
-#: An impostor address is reported (event, STATUSTEXT) at most this often.
-_IMPOSTOR_REPORT_S = 60.0
-#: What ``signing_accept_unsigned`` lets through unsigned: exactly ArduPilot's own list
-#: (GCS_Signing.cpp, accept_unsigned_callback): RADIO_STATUS and RADIO, which SiK telemetry
-#: radios inject and cannot sign. The adapter uses neither; every other message must be signed.
-UNSIGNED_ACCEPTED = frozenset({mav2.MAVLINK_MSG_ID_RADIO_STATUS, mav2.MAVLINK_MSG_ID_RADIO})
-
-
-class EventKind(enum.Enum):
-    """What :meth:`MavlinkAdapter.poll` reports."""
-
-    LINK_UP = "link_up"
-    LINK_DOWN = "link_down"
-    AUTOPILOT_REBOOTED = "autopilot_rebooted"
-    ORIGIN_SET_SENT = "origin_set_sent"
-    ORIGIN_ESTABLISHED = "origin_established"
-    ORIGIN_MISMATCH = "origin_mismatch"
-    ORIGIN_CHANGED = "origin_changed"
-    ORIGIN_FAILED = "origin_failed"
-    STATUSTEXT = "statustext"
-    POSITION_ACCEPTED = "position_accepted"
-    POSITION_NOT_ACCEPTED = "position_not_accepted"
-    STALE = "stale"
-    FRESH = "fresh"
-    COMMAND_RESULT = "command_result"
-    AUTOPILOT_IMPOSTOR = "autopilot_impostor"
-    ORIGIN_REJECTED = "origin_rejected"
-    ORIGIN_REFUSED = "origin_refused"
-    REBOOT_CLAIM_IGNORED = "reboot_claim_ignored"
-
-
-@dataclass(frozen=True, slots=True)
-class MavlinkEvent:
-    """One thing that happened, at ``t_s`` (adapter clock); ``severity`` for STATUSTEXT."""
-
-    kind: EventKind
-    t_s: float
-    text: str = ""
-    severity: int | None = None
-
-
-@dataclass(frozen=True)
-class MavlinkStatus:
-    """A frozen snapshot of the adapter (see ``docs/mavlink.md``).
-
-    ``link_up``: the autopilot's heartbeat arrived within ``heartbeat_timeout_s``.
-    ``sent``/``received``: packets per message name. ``skipped``: ``"<output>:<reason>"`` ->
-    number of solutions not sent for that reason (``stale``, ``fix_invalid``, ``link_down``,
-    ``no_vehicle_origin``, ``no_depth``, ...; each solution counted once per reason).
-    ``latency_s`` (last, min, max): age of a fresh solution when it was sent, any output;
-    ``latency``: per output, min / median / p95 / max over the recent sends
-    (:class:`~companion.mavlink.latency.LatencyStats`); ``recommended_params``: the ArduPilot
-    delay parameters that follow (``VISO_DELAY_MS``, ``GPS1_DELAY_MS``: the minimum latency,
-    see :mod:`companion.mavlink.latency`).
-    ``origin_refused``: new origins beyond ``origin_max_jump_m``; ``reboot_claims_ignored``:
-    boot clocks that went back (or ahead) with no heartbeat gap; ``heartbeats_coalesced``:
-    repeated heartbeats handled on the cheap path and not written to the tlog;
-    ``receive_budget_hits``: polls that stopped reading at :data:`RECEIVE_BUDGET_S`;
-    ``statustext``: the STATUSTEXT limit's counters.
-    """
-
-    connection: str
-    local_address: str
-    link_open: bool
-    link_up: bool
-    link_errors: int
-    link_opens: int
-    system_id: int
-    component_id: int
-    autopilot_system_id: int
-    autopilot_component_id: int
-    heartbeat_age_s: float | None
-    origin: OriginStatus
-    position_accepted: Acceptance
-    ekf_flags: int | None
-    outputs: tuple[Output, ...]
-    sent: Mapping[str, int]
-    received: Mapping[str, int]
-    skipped: Mapping[str, int]
-    message_intervals: Mapping[str, str]
-    ignored_foreign: int
-    autopilot_address: str | None
-    impostors: Mapping[str, int]
-    origin_rejected: int
-    origin_refused: int
-    reboot_claims_ignored: int
-    heartbeats_coalesced: int
-    receive_budget_hits: int
-    statustext: StatusTextStats
-    own_echoes: int
-    bad_data: int
-    signature_rejected: int
-    send_failures: int
-    stale: bool
-    solution_age_s: float | None
-    reset_counter: int
-    latency_s: float | None
-    min_latency_s: float | None
-    max_latency_s: float | None
-    latency: Mapping[str, LatencyStats]
-    recommended_params: Mapping[str, int]
-    last_statustext: StatusText | None
-    autopilot: AutopilotState
-    signing: bool
-    tlog_path: str | None
-    tlog_dropped: int
-    tlog_error: str | None
 
 
 class _Sink:
@@ -249,20 +123,6 @@ class _Sink:
         self.last_ok = self.link.write(self.last_buf)
 
 
-@dataclass
-class _Command:
-    name: str
-    command: int
-    build: Callable[[int], Any]  # confirmation -> message
-    tries: int = 0
-    deadline: float = 0.0
-
-
-def signing_timestamp(unix_s: float) -> int:
-    """MAVLink 2 signing timestamp: 10-microsecond ticks since 2015-01-01 00:00:00 UTC."""
-    return max(0, int((unix_s - _SIGNING_EPOCH_UNIX_S) * 100_000))
-
-
 class MavlinkAdapter:
     """See the module doc.
 
@@ -272,8 +132,9 @@ class MavlinkAdapter:
     ``tlog_dir``: where to write the .tlog (None: no log). ``link``: an already opened link
     (default: opened from ``config.connection``).
 
-    Raises ConfigError for a bad connection string or signing key file, TransportError when the
-    tlog directory cannot be created.
+    Raises ConfigError for a bad connection string or signing key file (or a pymavlink whose
+    parser is not the one :mod:`companion.mavlink.wire` resets), TransportError when the tlog
+    directory cannot be created.
     """
 
     def __init__(
@@ -298,19 +159,16 @@ class MavlinkAdapter:
         self._link = link if link is not None else open_link(config.connection)
         self._sink = _Sink(self._link)
         self._datagrams = self._link.endpoint.kind in (LinkKind.UDP_IN, LinkKind.UDP_OUT)
-        self._mav = mav2.MAVLink(
-            self._sink, srcSystem=config.system_id, srcComponent=config.component_id
-        )
-        self._mav.robust_parsing = True
         self._signing = signing_key is not None
-        if signing_key is not None:
-            s = self._mav.signing
-            s.secret_key = signing_key
-            s.sign_outgoing = True
-            s.link_id = config.signing_link_id
-            s.timestamp = signing_timestamp(wall_clock())
-            if config.signing_accept_unsigned:
-                s.allow_unsigned_callback = _accept_unsigned
+        self._mav = new_mavlink(
+            self._sink,
+            config.system_id,
+            config.component_id,
+            signing_key=signing_key,
+            signing_link_id=config.signing_link_id,
+            accept_unsigned=config.signing_accept_unsigned,
+            wall_clock=wall_clock,
+        )
         frame: LocalFrame | None
         if isinstance(origin, LocalFrame):
             frame = origin
@@ -339,50 +197,34 @@ class MavlinkAdapter:
             water_density_kg_m3=config.water_density_kg_m3,
             surface_pressure_hpa=config.surface_pressure_hpa,
         )
-        self._quality = GpsQualityMap(
-            accuracy_ok_m=config.gps_accuracy_ok_m,
-            hdop_uere_m=config.gps_hdop_uere_m,
-            satellites_ok=config.gps_satellites_ok,
-            satellites_poor=config.gps_satellites_poor,
+        endpoint = self._link.endpoint
+        self._schedule = OutputScheduler(
+            config,
+            wall_clock=wall_clock,
+            baud=endpoint.baudrate if endpoint.kind is LinkKind.SERIAL else None,
         )
+        self._watch = LinkWatch(
+            config.heartbeat_timeout_s, config.heartbeat_rate_hz, HEARTBEAT_LOG_PER_S
+        )
+        self._guard = PeerGuard(
+            (config.system_id, config.component_id),
+            (config.autopilot_system_id, config.autopilot_component_id),
+            datagrams=self._datagrams,
+            signing=self._signing,
+        )
+        self._commands = CommandQueue(
+            retries=config.command_retries,
+            timeout_s=config.command_timeout_s,
+            system_id=config.system_id,
+        )
+        self._throttle = EventThrottle(config.statustext_repeat_s)
         self._events: list[MavlinkEvent] = []
-        self._latest: NavSolution | None = None
-        self._intervals_s: deque[float] = deque(maxlen=16)
-        self._next_due: dict[Output, float | None] = dict.fromkeys(config.outputs)
-        self._last_sent_t: dict[Output, float | None] = dict.fromkeys(config.outputs)
-        self._last_skip: dict[Output, tuple[float, str]] = {}
-        self._next_heartbeat: float | None = None
-        self._last_hb: float | None = None
-        self._link_up = False
-        self._stale = False
         self._reset_counter = 0
-        self._last_position_sent: float | None = None
         self._acceptance = Acceptance.UNKNOWN
-        self._latency: float | None = None
-        self._min_latency: float | None = None
-        self._max_latency: float | None = None
-        baud = self._link.endpoint.baudrate if self._link.endpoint.kind is LinkKind.SERIAL else None
-        self._latencies = {out: LatencyTracker(baud) for out in config.outputs}
         self._statustext_id = 0
-        self._commands: deque[_Command] = deque()
-        self._inflight: _Command | None = None
-        self._intervals: dict[str, str] = {}
         self._sent: Counter[str] = Counter()
         self._received: Counter[str] = Counter()
-        self._skipped: Counter[str] = Counter()
-        self._ignored_foreign = 0
-        self._pin: Any = None  # the autopilot's address (UDP), once it heartbeats
-        self._impostors: Counter[str] = Counter()
-        self._impostor_told: dict[str, float] = {}
-        self._impostor_any_at: float | None = None
-        self._throttled: dict[EventKind, tuple[float | None, int]] = {}
-        self._hb_bytes: bytes | None = None  # payload of the last fully parsed heartbeat
-        self._hb_logged_at: float | None = None
-        self._hb_coalesced = 0
         self._budget_hits = 0
-        self._own_echoes = 0
-        self._bad_data = 0
-        self._sig_rejected = 0
         self._send_failures = 0
         self._closed = False
 
@@ -434,12 +276,8 @@ class MavlinkAdapter:
             raise TypeError(f"submit() takes a NavSolution, got {type(solution).__name__}")
         if self._closed:
             return
-        if self._latest is not None and solution.t_valid_s <= self._latest.t_valid_s:
-            self._skipped["submit:not_newer"] += 1
+        if not self._schedule.submit(solution):
             return
-        if self._latest is not None:
-            self._intervals_s.append(solution.t_valid_s - self._latest.t_valid_s)
-        self._latest = solution
         if solution.reset:
             self._reset_counter += 1
         self._send_due(self._clock(), submitted=True)
@@ -478,49 +316,52 @@ class MavlinkAdapter:
     def status(self) -> MavlinkStatus:
         """A frozen snapshot of everything the adapter knows."""
         now = self._clock()
-        latest = self._latest
+        sched = self._schedule
+        guard = self._guard
+        latest = sched.latest
         last_text = self._tracker.state().statustexts
+        latency, min_latency, max_latency = sched.latency_s
         return MavlinkStatus(
             connection=str(self._link.endpoint),
             local_address=str(self._link.local_address),
             link_open=self._link.is_open,
-            link_up=self._link_up,
+            link_up=self._watch.up,
             link_errors=self._link.errors,
             link_opens=self._link.opens,
             system_id=self._cfg.system_id,
             component_id=self._cfg.component_id,
             autopilot_system_id=self._cfg.autopilot_system_id,
             autopilot_component_id=self._cfg.autopilot_component_id,
-            heartbeat_age_s=None if self._last_hb is None else now - self._last_hb,
+            heartbeat_age_s=self._watch.age_s(now),
             origin=self._handshake.status(),
             position_accepted=self._acceptance,
             ekf_flags=self._tracker.state().ekf_flags,
             outputs=self._cfg.outputs,
             sent=MappingProxyType(dict(self._sent)),
             received=MappingProxyType(dict(self._received)),
-            skipped=MappingProxyType(dict(self._skipped)),
-            message_intervals=MappingProxyType(dict(self._intervals)),
-            ignored_foreign=self._ignored_foreign,
-            autopilot_address=None if self._pin is None else _address(self._pin),
-            impostors=MappingProxyType(dict(self._impostors)),
+            skipped=MappingProxyType(dict(sched.skipped)),
+            message_intervals=MappingProxyType(dict(self._commands.results)),
+            ignored_foreign=guard.ignored_foreign,
+            autopilot_address=None if guard.pinned is None else address(guard.pinned),
+            impostors=MappingProxyType(dict(guard.impostors)),
             origin_rejected=self._handshake.rejected,
             origin_refused=self._handshake.refused,
             reboot_claims_ignored=self._boot.ignored,
-            heartbeats_coalesced=self._hb_coalesced,
+            heartbeats_coalesced=self._watch.coalesced,
             receive_budget_hits=self._budget_hits,
             statustext=self._texts.stats(),
-            own_echoes=self._own_echoes,
-            bad_data=self._bad_data,
-            signature_rejected=self._sig_rejected,
+            own_echoes=guard.own_echoes,
+            bad_data=guard.bad_data,
+            signature_rejected=guard.signature_rejected,
             send_failures=self._send_failures,
-            stale=self._stale,
+            stale=sched.stale,
             solution_age_s=None if latest is None else now - latest.t_valid_s,
             reset_counter=self._reset_counter,
-            latency_s=self._latency,
-            min_latency_s=self._min_latency,
-            max_latency_s=self._max_latency,
-            latency=MappingProxyType(self._latency_stats()),
-            recommended_params=MappingProxyType(self._recommended_params()),
+            latency_s=latency,
+            min_latency_s=min_latency,
+            max_latency_s=max_latency,
+            latency=MappingProxyType(sched.latency_stats()),
+            recommended_params=MappingProxyType(sched.recommended_params()),
             last_statustext=last_text[-1] if last_text else None,
             autopilot=self._tracker.state(),
             signing=self._signing,
@@ -528,29 +369,6 @@ class MavlinkAdapter:
             tlog_dropped=0 if self._tlog is None else self._tlog.dropped,
             tlog_error=None if self._tlog is None else self._tlog.error,
         )
-
-    def _latency_stats(self) -> dict[str, LatencyStats]:
-        out: dict[str, LatencyStats] = {}
-        for o, tracker in self._latencies.items():
-            st = tracker.stats()
-            if st is not None:
-                out[o.value] = st
-        return out
-
-    def _recommended_params(self) -> dict[str, int]:
-        """ArduPilot's delay parameters from the minimum latency of the outputs they apply to
-        (VISO_DELAY_MS: VISION_POSITION_ESTIMATE, else VISION_SPEED_ESTIMATE)."""
-        stats = self._latency_stats()
-        out: dict[str, int] = {}
-        for param, outputs in (
-            ("VISO_DELAY_MS", (Output.VISION_POSITION_ESTIMATE, Output.VISION_SPEED_ESTIMATE)),
-            ("GPS1_DELAY_MS", (Output.GPS_INPUT,)),
-        ):
-            for o in outputs:
-                if o.value in stats:
-                    out[param] = stats[o.value].recommended_delay_ms
-                    break
-        return out
 
     def close(self) -> None:
         """Close the link and the tlog. Further calls do nothing."""
@@ -591,176 +409,53 @@ class MavlinkAdapter:
     def _emit_throttled(
         self, kind: EventKind, now: float, text: str, severity: int | None = None
     ) -> None:
-        """An event a peer can repeat at will (a refused origin per packet): at most one per
-        ``statustext_repeat_s`` per kind, the next one saying how many were not reported."""
-        last, quiet = self._throttled.get(kind, (None, 0))
-        if last is not None and now - last < self._cfg.statustext_repeat_s:
-            self._throttled[kind] = (last, quiet + 1)
-            return
-        self._throttled[kind] = (now, 0)
-        more = f" ({quiet} more since the last report)" if quiet else ""
-        self._emit(kind, now, text + more, severity)
+        event = self._throttle.offer(kind, now, text, severity)
+        if event is not None:
+            self._events.append(event)
 
     def _send_due(self, now: float, submitted: bool = False) -> None:
-        sol = self._latest
-        if sol is None:
+        sched = self._schedule
+        if sched.latest is None:
             return
-        age = now - sol.t_valid_s
-        stale = age > self._cfg.stale_after_s
-        if stale != self._stale:
-            self._stale = stale
-            self._emit(
-                EventKind.STALE if stale else EventKind.FRESH,
-                now,
-                f"solution age {age:.2f} s (stale after {self._cfg.stale_after_s:g} s, "
-                f"policy {self._cfg.stale_policy.value})",
-            )
-        interval = (
-            sorted(self._intervals_s)[len(self._intervals_s) // 2] if self._intervals_s else 0.0
+        change = sched.update(now)
+        if change is not None:
+            self._events.append(change)
+        due = sched.due(now, submitted=submitted)
+        if not due:
+            return
+        ap = self._tracker.state()
+        ctx = OutputContext(
+            link_up=self._watch.up,
+            frame=self._frame,
+            vehicle_frame=self._vframe,
+            autopilot_depth_m=ap.depth_m,
+            attitude=ap.attitude,
+            reset_counter=self._reset_counter,
         )
-        for out in self._cfg.outputs:
-            period = self._cfg.period_s(out)
-            due = self._next_due[out]
-            early = (
-                min(_EARLY_MAX_FRACTION * period, max(_EARLY_FRACTION * period, interval))
-                if submitted
-                else 0.0
-            )
-            if due is not None and now < due - early:
-                continue
-            reason = self._try_send(out, sol, now, age, stale)
-            if reason is None:
-                base = now if due is None else due
-                self._next_due[out] = max(base + period, now + 0.5 * period)
-                if out in _POSITION_OUTPUTS:
-                    self._last_position_sent = now
-            elif reason != "not_new" and self._last_skip.get(out) != (sol.t_valid_s, reason):
-                # counted once per solution and reason, not once per loop tick
-                self._last_skip[out] = (sol.t_valid_s, reason)
-                self._skipped[f"{out.value}:{reason}"] += 1
-
-    def _try_send(
-        self, out: Output, sol: NavSolution, now: float, age: float, stale: bool
-    ) -> str | None:
-        """Send ``out`` for ``sol`` if allowed; None when sent, else the reason it was not."""
-        if not sol.fix_valid:
-            return "fix_invalid"
-        if not self._link_up:
-            return "link_down"
-        if stale:
-            if self._cfg.stale_policy is StalePolicy.STOP or out is Output.VISION_SPEED_ESTIMATE:
-                return "stale"
-            s = inflate(sol, age, self._cfg.stale_growth_mps)
-            if s.horizontal_sigma_m > self._cfg.stale_max_sigma_m:
-                return "stale_too_uncertain"
-            unix_valid = self._wall()  # an inflated solution is a statement about now
-        else:
-            if self._last_sent_t[out] == sol.t_valid_s:
-                return "not_new"
-            s = sol
-            unix_valid = self._wall() - max(0.0, age)
-        if self._frame is None and out is not Output.VISION_SPEED_ESTIMATE:
-            return "no_local_origin"
-        try:
-            if out is Output.GPS_INPUT:
-                assert self._frame is not None
-                week, week_ms = gps_week_time(unix_valid)
-                msg: Any = build_gps_input(
-                    s,
-                    self._frame,
-                    unix_valid_s=unix_valid,
-                    gps_week=week,
-                    gps_week_ms=week_ms,
-                    quality=self._quality,
-                    gps_id=self._cfg.gps_id,
-                    send_yaw=self._cfg.gps_send_yaw,
-                )
-            elif out is Output.VISION_POSITION_ESTIMATE:
-                if self._vframe is None:
-                    return "no_vehicle_origin"
-                if s.down_m is None:
-                    filled = self._with_autopilot_depth(s)
-                    if filled is None:
-                        return "no_depth"
-                    s = filled
-                msg = build_vision_position_estimate(
-                    s,
-                    self._vframe,
-                    unix_valid_s=unix_valid,
-                    reset_counter=self._reset_counter,
-                    attitude_rad=self._fallback_attitude(now),
-                    attitude_yaw_variance_rad2=self._cfg.attitude_yaw_variance_rad2,
-                    rule=self._cfg.vision_pos_err_rule,
-                )
-            else:  # velocity is the same in every NED frame: no origin needed
-                if s.velocity_ned_mps is None:
-                    return "no_velocity"
-                msg = build_vision_speed_estimate(
-                    s, unix_valid_s=unix_valid, reset_counter=self._reset_counter
-                )
-        except ValueError:
-            return "unconvertible"
-        if not self._send(msg):
-            return "send_failed"
-        if not stale:
-            self._last_sent_t[out] = sol.t_valid_s
-            self._latency = max(0.0, age)
-            self._max_latency = max(self._max_latency or 0.0, self._latency)
-            self._min_latency = min(
-                self._latency if self._min_latency is None else self._min_latency, self._latency
-            )
-            self._latencies[out].add(self._latency, len(self._sink.last_buf))
-        return None
-
-    def _with_autopilot_depth(self, s: NavSolution) -> NavSolution | None:
-        """``s`` with the autopilot's own depth as down_m (our origin's altitude taken as the
-        water surface), or None when the autopilot has not told us its depth."""
-        depth = self._tracker.state().depth_m
-        if depth is None or self._frame is None:
-            return None
-        c = s.covariance_ned_m2
-        var = self._cfg.autopilot_depth_variance_m2
-        cov = ((c[0][0], c[0][1], 0.0), (c[1][0], c[1][1], 0.0), (0.0, 0.0, var))
-        return dataclasses.replace(
-            s, down_m=depth + self._frame.origin.altitude_m, covariance_ned_m2=cov
-        )
-
-    def _fallback_attitude(self, now: float) -> tuple[float, float, float] | None:
-        att = self._tracker.state().attitude
-        if att is None or now - att.t_s > _ATTITUDE_MAX_AGE_S:
-            return None
-        return att.roll_rad, att.pitch_rad, att.yaw_rad
-
-    def _sending_positions(self, now: float) -> bool:
-        last = self._last_position_sent
-        return last is not None and now - last < _SENDING_WINDOW_S
-
-    def _heartbeat_status(self, now: float) -> int:
-        if self._latest is not None and (self._stale or not self._latest.fix_valid):
-            return int(mav2.MAV_STATE_CRITICAL)
-        if self._sending_positions(now):
-            return int(mav2.MAV_STATE_ACTIVE)
-        return int(mav2.MAV_STATE_STANDBY)
+        for out in due:
+            composed = sched.compose(out, now, ctx)
+            if isinstance(composed, str):
+                sched.not_sent(out, composed)
+            elif self._send(composed.message):
+                sched.sent(composed, now, len(self._sink.last_buf))
+            else:
+                sched.not_sent(out, "send_failed")
 
     # ------------------------------------------------------------------ timers
 
     def _tick(self, now: float) -> None:
-        cfg = self._cfg
-        if self._link_up and self._last_hb is not None:
-            silent = now - self._last_hb
-            if silent > cfg.heartbeat_timeout_s:
-                self._lose_link(now, silent)
-        period = 1.0 / cfg.heartbeat_rate_hz
-        if self._next_heartbeat is None or now >= self._next_heartbeat:
-            self._send(build_heartbeat(self._heartbeat_status(now)))
-            base = now if self._next_heartbeat is None else self._next_heartbeat
-            self._next_heartbeat = max(base + period, now + 0.5 * period)
+        watch = self._watch
+        silent = watch.check(now)
+        if silent is not None:
+            self._lose_link(now, silent)
+        if watch.heartbeat_due(now):
+            self._send(build_heartbeat(self._schedule.heartbeat_state(now)))
         self._do_origin(now, self._handshake.tick(now))
         self._check_origin_phase(now)
         self._run_commands(now)
         for a in self._texts.due(now):
             self._send_statustext(a.severity, a.text)
-        acceptance = self._tracker.acceptance(now, self._sending_positions(now))
+        acceptance = self._tracker.acceptance(now, self._schedule.sending_positions(now))
         if acceptance is not self._acceptance:
             self._acceptance = acceptance
             if acceptance is Acceptance.YES:
@@ -774,19 +469,15 @@ class MavlinkAdapter:
                 )
 
     def _lose_link(self, now: float, silent_s: float) -> None:
-        self._link_up = False
-        self._pin = None  # it may come back from another address (a router restarted)
-        self._hb_bytes = None
+        self._guard.link_lost()
         self._handshake.link_lost()
         self._boot.link_lost(now)
         self._vframe = None
         self._commands.clear()
-        self._inflight = None
         self._emit(EventKind.LINK_DOWN, now, f"no autopilot heartbeat for {silent_s:.1f} s")
         self._link.reconnect()  # TCP / serial: reopen; UDP: nothing to do
 
     def _link_came_up(self, now: float) -> None:
-        self._link_up = True
         self._emit(
             EventKind.LINK_UP,
             now,
@@ -794,43 +485,17 @@ class MavlinkAdapter:
             f"on {self._link.endpoint}",
         )
         self._do_origin(now, self._handshake.start(now))
-        self._queue_intervals()
-
-    def _queue_intervals(self) -> None:
-        cfg = self._cfg
-        self._commands.clear()
-        self._inflight = None
-        for name, rate in cfg.request_rates_hz.items():
-            msg_id = message_id(name)
-
-            def build(conf: int, msg_id: int = msg_id, rate: float = rate) -> Any:
-                return build_set_message_interval(
-                    cfg.autopilot_system_id, cfg.autopilot_component_id, msg_id, rate, conf
-                )
-
-            self._commands.append(_Command(name, mav2.MAV_CMD_SET_MESSAGE_INTERVAL, build))
-            self._intervals[name] = "pending"
+        self._commands.request_intervals(
+            (self._cfg.autopilot_system_id, self._cfg.autopilot_component_id),
+            self._cfg.request_rates_hz,
+        )
 
     def _run_commands(self, now: float) -> None:
-        """One command of a kind in flight at a time (the MAVLink command protocol), retried
-        with an incremented ``confirmation`` until COMMAND_ACK or ``command_retries``."""
-        if not self._link_up:
+        """Commands go out only while the autopilot's heartbeat is there."""
+        if not self._watch.up:
             return
-        cmd = self._inflight
-        if cmd is not None and now >= cmd.deadline:
-            if cmd.tries >= self._cfg.command_retries:
-                self._intervals[cmd.name] = "no_ack"
-                cmd = self._inflight = None
-            else:
-                self._send_command(cmd, now)
-        if cmd is None and self._commands:
-            self._inflight = self._commands.popleft()
-            self._send_command(self._inflight, now)
-
-    def _send_command(self, cmd: _Command, now: float) -> None:
-        self._send(cmd.build(cmd.tries))
-        cmd.tries += 1
-        cmd.deadline = now + self._cfg.command_timeout_s
+        for msg in self._commands.due(now):
+            self._send(msg)
 
     def _do_origin(self, now: float, actions: list[OriginAction]) -> None:
         cfg = self._cfg
@@ -878,124 +543,66 @@ class MavlinkAdapter:
     # ------------------------------------------------------------------ receiving
 
     def _repeated_heartbeat(self, data: bytes, source: Any) -> bool:
-        """The cheap path: ``data`` is one unsigned HEARTBEAT datagram from the pinned
-        autopilot, byte for byte the last one handled (sequence number and CRC aside), with a
-        valid CRC. Handled here without pymavlink's parser (a 10k/s flood of them costs the
-        reads and little more); the first one, and any that differs, takes the full path."""
-        sig = self._hb_bytes
-        if (
-            sig is None
-            or len(data) != _HB_LEN
-            or data[1:3] + data[5:19] != sig
-            or data[0] != mav2.PROTOCOL_MARKER_V2
-            or source != self._pin
-        ):
-            return False
-        crc = mav2.x25crc(data[1:19])
-        crc.accumulate(_HB_CRC_EXTRA)
-        if crc.crc != data[19] | data[20] << 8:
+        """The cheap path (:meth:`PeerGuard.repeated_heartbeat`): the autopilot's last
+        heartbeat again, handled here without pymavlink's parser; the first one, and any that
+        differs, takes the full path."""
+        if not self._guard.repeated_heartbeat(data, source):
             return False
         now = self._clock()
         self._received["HEARTBEAT"] += 1
-        self._last_hb = now
+        self._watch.heard(now)
         self._tracker.heartbeat_again(now)
-        logged = self._hb_logged_at
-        if self._tlog is not None and (logged is None or now - logged >= 1 / HEARTBEAT_LOG_PER_S):
-            self._hb_logged_at = now
+        if self._watch.log_repeat(now, logging=self._tlog is not None):
+            assert self._tlog is not None
             self._tlog.write(data, self._wall())
-        else:
-            self._hb_coalesced += 1
         return True
 
     def _receive(self, data: bytes) -> None:
         source = self._link.last_source
-        if self._hb_bytes is not None and self._repeated_heartbeat(data, source):
+        if self._repeated_heartbeat(data, source):
             return
         msgs = self._mav.parse_buffer(data) or []
+        guard = self._guard
         if self._datagrams and self._mav.buf_len() > 0:
             # A datagram ended inside a packet: drop the rest, so that the torn packet cannot
             # swallow the start of the next datagram (streams keep it: the rest may follow).
-            self._bad_data += 1
-            self._mav.buf = bytearray()
-            self._mav.buf_index = 0
-            self._mav.expected_length = mav2.HEADER_LEN_V1 + 2
+            guard.count_bad_data()
+            drop_partial_packet(self._mav)
         now = self._clock()
         wall = self._wall()
-        cfg = self._cfg
         for m in msgs:
             kind = m.get_type()
             if kind == "BAD_DATA":
-                if "signature" in str(getattr(m, "reason", "")).lower():
-                    self._sig_rejected += 1
-                else:
-                    self._bad_data += 1
+                guard.unreadable(str(getattr(m, "reason", "")))
                 continue
             header = m.get_header()
-            if (
-                self._signing
-                and header.incompat_flags & mav2.MAVLINK_IFLAG_SIGNED
-                and not m.get_signed()
+            if not guard.signature_ok(
+                bool(header.incompat_flags & mav2.MAVLINK_IFLAG_SIGNED), bool(m.get_signed())
             ):
-                # A bad signature let through only by signing_accept_unsigned: still reject.
-                self._sig_rejected += 1
-                continue
+                continue  # a bad signature let through only by signing_accept_unsigned
             if self._tlog is not None:
                 self._tlog.write(m.get_msgbuf(), wall)
             self._received[kind] += 1
-            src = (m.get_srcSystem(), m.get_srcComponent())
-            if src == (cfg.system_id, cfg.component_id):
-                self._own_echoes += 1
+            admission = guard.admit(
+                kind,
+                (m.get_srcSystem(), m.get_srcComponent()),
+                source,
+                now,
+                autopilot_type=m.autopilot if kind == "HEARTBEAT" else None,
+            )
+            verdict = admission.verdict
+            if verdict is Verdict.PIN:
+                self._link.pin_peer(source)
+            elif verdict is Verdict.IMPOSTOR:
+                if admission.report is not None:
+                    self._emit(EventKind.AUTOPILOT_IMPOSTOR, now, admission.report, 2)
+                    self.announce(2, f"companion: {admission.report}", key="impostor")
                 continue
-            if src != (cfg.autopilot_system_id, cfg.autopilot_component_id):
-                self._ignored_foreign += 1
+            elif verdict is not Verdict.ACCEPT:
                 continue
-            if kind == "HEARTBEAT" and m.autopilot == mav2.MAV_AUTOPILOT_INVALID:
-                self._ignored_foreign += 1  # not an autopilot, whatever its ids say
-                continue
-            if self._datagrams and source is not None:
-                if self._pin is None:
-                    if kind != "HEARTBEAT":
-                        self._ignored_foreign += 1  # the autopilot is known by its heartbeat
-                        continue
-                    self._pin = source
-                    self._link.pin_peer(source)
-                elif source != self._pin:
-                    self._impostor(source, kind, now)
-                    continue
             self._from_autopilot(m, kind, now)
-            if (
-                kind == "HEARTBEAT"
-                and self._datagrams
-                and not self._signing
-                and len(msgs) == 1
-                and len(data) == _HB_LEN
-                and self._link_up
-            ):
-                self._hb_bytes = bytes(data[1:3] + data[5:19])  # the cheap path's reference
-
-    def _impostor(self, source: Any, kind: str, now: float) -> None:
-        """A second address claiming the autopilot's ids: ignored, counted, reported."""
-        addr = _address(source)
-        if addr not in self._impostors and len(self._impostors) >= _MAX_IMPOSTOR_ADDRESSES:
-            addr = "other"  # a spoofer cycling source ports cannot grow this without bound
-        self._impostors[addr] += 1
-        told = self._impostor_told.get(addr)
-        if told is not None and now - told < _IMPOSTOR_REPORT_S:
-            return
-        any_at = self._impostor_any_at
-        if any_at is not None and now - any_at < _IMPOSTOR_REPORT_ANY_S:
-            return  # reported later: its next packet after the pause
-        self._impostor_told[addr] = self._impostor_any_at = now
-        cfg = self._cfg
-        others = len(self._impostors) - 1
-        text = (
-            f"MAVLink impostor: {addr} claims autopilot {cfg.autopilot_system_id}/"
-            f"{cfg.autopilot_component_id} ({self._impostors[addr]} packets, last {kind}"
-            + (f"; {others} other addresses" if others else "")
-            + f"); ignored, the autopilot is {_address(self._pin)}"
-        )
-        self._emit(EventKind.AUTOPILOT_IMPOSTOR, now, text, 2)
-        self.announce(2, f"companion: {text}", key="impostor")  # MAV_SEVERITY_CRITICAL
+            if kind == "HEARTBEAT":
+                guard.remember_heartbeat(data, len(msgs), self._watch.up)
 
     def _from_autopilot(self, m: Any, kind: str, now: float) -> None:
         text = self._tracker.handle(m, now)
@@ -1009,13 +616,15 @@ class MavlinkAdapter:
             elif verdict is BootVerdict.IGNORED:
                 self._reboot_claim_ignored(now, kind, boot_ms)
         if kind == "HEARTBEAT":
-            self._last_hb = now
-            if not self._link_up:
+            if self._watch.heard(now):
                 self._link_came_up(now)
         elif kind == "GPS_GLOBAL_ORIGIN":
             self._on_origin(m, now)
         elif kind == "COMMAND_ACK":
-            self._on_ack(m, now)
+            event = self._commands.on_ack(getattr(m, "target_system", 0), m.command, m.result, now)
+            if event is not None:
+                self._events.append(event)
+                self._run_commands(now)
         elif kind == "STATUSTEXT" and text is not None:
             self._emit(EventKind.STATUSTEXT, now, text.text, text.severity)
 
@@ -1024,7 +633,7 @@ class MavlinkAdapter:
         self._handshake.vehicle_rebooted()
         self._rebuild_vehicle_frame()
         self._emit(EventKind.AUTOPILOT_REBOOTED, now, why)
-        if self._link_up and self._handshake.phase in (OriginPhase.IDLE, OriginPhase.FAILED):
+        if self._watch.up and self._handshake.phase in (OriginPhase.IDLE, OriginPhase.FAILED):
             self._do_origin(now, self._handshake.start(now))  # ask at once, back-off reset
 
     def _reboot_claim_ignored(self, now: float, kind: str, boot_ms: int) -> None:
@@ -1044,7 +653,7 @@ class MavlinkAdapter:
         try:
             origin = origin_from_message(m)
         except ValueError:
-            self._bad_data += 1
+            self._guard.count_bad_data()
             return
         was = self._handshake.phase
         update = self._handshake.on_origin(now, origin)
@@ -1094,29 +703,3 @@ class MavlinkAdapter:
                     f"horizontally, {st.vertical_offset_m:.2f} m vertically; "
                     "positions are sent relative to the vehicle's",
                 )
-
-    def _on_ack(self, m: Any, now: float) -> None:
-        target = getattr(m, "target_system", 0)
-        if target not in (0, self._cfg.system_id):
-            return
-        cmd = self._inflight
-        if cmd is not None and m.command == cmd.command:
-            result = mav2.enums["MAV_RESULT"].get(m.result)
-            name = result.name if result is not None else str(m.result)
-            self._intervals[cmd.name] = name.removeprefix("MAV_RESULT_").lower()
-            self._emit(EventKind.COMMAND_RESULT, now, f"SET_MESSAGE_INTERVAL {cmd.name}: {name}")
-            self._inflight = None
-            self._run_commands(now)
-
-
-def _accept_unsigned(mav: Any, msg_id: int) -> bool:
-    """pymavlink's allow_unsigned_callback: only the messages ArduPilot itself accepts."""
-    return msg_id in UNSIGNED_ACCEPTED
-
-
-def _address(source: Any) -> str:
-    """A datagram sender as ``host:port``."""
-    if isinstance(source, tuple) and len(source) >= 2:
-        host, port = source[0], source[1]
-        return f"[{host}]:{port}" if ":" in str(host) else f"{host}:{port}"
-    return str(source)

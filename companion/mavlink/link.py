@@ -23,6 +23,8 @@ Why these links are not :class:`drivers.transports.base.Transport` backends: the
 writes that never raise (a send that cannot go out returns False and is counted as skipped),
 every datagram's sender (to pin the autopilot and refuse anyone else) and a reopen on the
 heartbeat watchdog's request; they share the transports' :class:`~drivers.transports.base.Backoff`.
+The base's ``_open`` is also one blocking attempt, where a TCP client here connects without
+blocking across polls (an unreachable host must not stall the output schedule).
 """
 
 from __future__ import annotations

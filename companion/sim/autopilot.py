@@ -8,7 +8,8 @@ signs and verifies when given a key, and keeps every message it receives. It lis
 It does not run an EKF: it tells what the bridge sent, not what ArduSub would make of it
 (``docs/mavlink.md`` says that).
 
-Used by ``companion demo``, the end-to-end tests and the adapter's tests; bound to 127.0.0.1.
+Used by ``companion demo``, the end-to-end tests, the adapter's tests and the benches; bound to
+127.0.0.1. It is bench equipment, not part of the bridge, so it lives with the simulator.
 """
 
 from __future__ import annotations
