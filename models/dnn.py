@@ -38,24 +38,28 @@ LAYOUT_VERSION = 1
 PAPER_HIDDEN_UNITS: tuple[int, ...] = (128, 64, 32)
 
 
+#: The ``loss`` a drift-trained (residual form) history's settings record.
+DRIFT_LOSS = "drift_windows"
+
+
 @dataclass(frozen=True)
 class TrainingHistory:
-    """What one training run did, epoch by epoch (index 0 is the first epoch).
+    """What one training run of the paper's form did, epoch by epoch (index 0: the first epoch).
 
     ``train_loss``: mean MSE over the epoch's batches, on standardised targets (unitless).
-    ``val_rmse_m``: validation RMSE after the epoch, in metres per step, defined as
+    ``val_rmse_m_per_step``: validation RMSE after the epoch, in metres per step, defined as
     ``sqrt(mean_n(e_north_n**2 + e_east_n**2))`` (RMS of the 2-D increment error).
-    ``best_epoch``: the epoch whose weights the model keeps (lowest ``val_rmse_m``).
-    ``baseline_val_rmse_m``: the same RMSE for the trivial predictor that always answers the
-    mean training increment, the bar any useful model must clear.
+    ``best_epoch``: the epoch whose weights the model keeps (lowest validation RMSE).
+    ``baseline_val_rmse_m_per_step``: the same RMSE for the trivial predictor that always
+    answers the mean training increment, the bar any useful model must clear.
     ``settings``: the training hyper-parameters and data sizes, for provenance.
     """
 
     train_loss: tuple[float, ...]
-    val_rmse_m: tuple[float, ...]
+    val_rmse_m_per_step: tuple[float, ...]
     best_epoch: int
     stopped_early: bool
-    baseline_val_rmse_m: float
+    baseline_val_rmse_m_per_step: float
     settings: Mapping[str, Any] = field(default_factory=dict, hash=False)
 
     @property
@@ -64,35 +68,120 @@ class TrainingHistory:
         return len(self.train_loss)
 
     @property
-    def best_val_rmse_m(self) -> float:
+    def best_val_rmse_m_per_step(self) -> float:
         """Validation RMSE (m per step) of the kept weights."""
-        return self.val_rmse_m[self.best_epoch]
+        return self.val_rmse_m_per_step[self.best_epoch]
 
     def to_meta(self) -> dict[str, Any]:
-        """JSON-serialisable form for the model file's meta."""
-        return {
-            "train_loss": list(self.train_loss),
-            "val_rmse_m": list(self.val_rmse_m),
-            "best_epoch": self.best_epoch,
-            "stopped_early": self.stopped_early,
-            "baseline_val_rmse_m": self.baseline_val_rmse_m,
-            "settings": dict(self.settings),
-        }
+        """JSON-serialisable form for the model file's meta (the file's keys, layout 1)."""
+        return _history_meta(
+            self.train_loss,
+            self.val_rmse_m_per_step,
+            self.best_epoch,
+            self.stopped_early,
+            self.baseline_val_rmse_m_per_step,
+            self.settings,
+        )
 
     @classmethod
     def from_meta(cls, meta: Mapping[str, Any]) -> TrainingHistory:
         """Inverse of :meth:`to_meta`; raise EstimatorError if a field is missing or malformed."""
-        try:
-            return cls(
-                train_loss=tuple(float(v) for v in meta["train_loss"]),
-                val_rmse_m=tuple(float(v) for v in meta["val_rmse_m"]),
-                best_epoch=int(meta["best_epoch"]),
-                stopped_early=bool(meta["stopped_early"]),
-                baseline_val_rmse_m=float(meta["baseline_val_rmse_m"]),
-                settings=dict(meta.get("settings", {})),
-            )
-        except (KeyError, TypeError, ValueError) as e:
-            raise EstimatorError(f"malformed training history in model file ({e})") from e
+        return cls(*_history_fields(meta))
+
+
+@dataclass(frozen=True)
+class DriftTrainingHistory:
+    """What one drift-trained run (the residual form, :func:`models.train_torch.train_residual`)
+    did, epoch by epoch; index 0 is the untrained start, which is dead reckoning.
+
+    ``train_loss_m2ps2``: mean drift loss over the epoch's batches (m^2/s^2: squared
+    integrated-displacement error per squared window duration). ``val_drift_rms_mps``: the
+    root of the same loss on the validation trajectories after each epoch (m/s).
+    ``best_epoch``: the epoch whose weights the model keeps (lowest ``val_drift_rms_mps``).
+    ``dead_reckoning_val_drift_rms_mps``: the figure for epoch 0, dead reckoning itself.
+    ``settings``: the training hyper-parameters and data sizes (``loss`` is :data:`DRIFT_LOSS`).
+    """
+
+    train_loss_m2ps2: tuple[float, ...]
+    val_drift_rms_mps: tuple[float, ...]
+    best_epoch: int
+    stopped_early: bool
+    dead_reckoning_val_drift_rms_mps: float
+    settings: Mapping[str, Any] = field(default_factory=dict, hash=False)
+
+    @property
+    def epochs_run(self) -> int:
+        """Number of epochs trained before stopping (epoch 0, the start, not counted)."""
+        return len(self.train_loss_m2ps2)
+
+    @property
+    def best_val_drift_rms_mps(self) -> float:
+        """Validation drift RMS (m/s) of the kept weights."""
+        return self.val_drift_rms_mps[self.best_epoch]
+
+    def to_meta(self) -> dict[str, Any]:
+        """JSON-serialisable form for the model file's meta (the same keys as
+        :meth:`TrainingHistory.to_meta`: the file layout predates the two kinds)."""
+        return _history_meta(
+            self.train_loss_m2ps2,
+            self.val_drift_rms_mps,
+            self.best_epoch,
+            self.stopped_early,
+            self.dead_reckoning_val_drift_rms_mps,
+            self.settings,
+        )
+
+    @classmethod
+    def from_meta(cls, meta: Mapping[str, Any]) -> DriftTrainingHistory:
+        """Inverse of :meth:`to_meta`; raise EstimatorError if a field is missing or malformed."""
+        return cls(*_history_fields(meta))
+
+
+#: Either kind of training history a DNN or LSTM model carries.
+AnyTrainingHistory = TrainingHistory | DriftTrainingHistory
+
+
+def history_from_meta(meta: Mapping[str, Any]) -> AnyTrainingHistory:
+    """The history a model file's ``training`` meta holds, of the kind its ``settings`` say."""
+    settings = meta.get("settings") if isinstance(meta, Mapping) else None
+    drift = isinstance(settings, Mapping) and settings.get("loss") == DRIFT_LOSS
+    return DriftTrainingHistory.from_meta(meta) if drift else TrainingHistory.from_meta(meta)
+
+
+def _history_meta(
+    train_loss: Sequence[float],
+    val: Sequence[float],
+    best_epoch: int,
+    stopped_early: bool,
+    baseline: float,
+    settings: Mapping[str, Any],
+) -> dict[str, Any]:
+    """The file's ``training`` meta (its keys are the model file layout's, version 1)."""
+    return {
+        "train_loss": list(train_loss),
+        "val_rmse_m": list(val),
+        "best_epoch": best_epoch,
+        "stopped_early": stopped_early,
+        "baseline_val_rmse_m": baseline,
+        "settings": dict(settings),
+    }
+
+
+def _history_fields(
+    meta: Mapping[str, Any],
+) -> tuple[tuple[float, ...], tuple[float, ...], int, bool, float, dict[str, Any]]:
+    """Inverse of :func:`_history_meta`; EstimatorError if a field is missing or malformed."""
+    try:
+        return (
+            tuple(float(v) for v in meta["train_loss"]),
+            tuple(float(v) for v in meta["val_rmse_m"]),
+            int(meta["best_epoch"]),
+            bool(meta["stopped_early"]),
+            float(meta["baseline_val_rmse_m"]),
+            dict(meta.get("settings", {})),
+        )
+    except (KeyError, TypeError, ValueError) as e:
+        raise EstimatorError(f"malformed training history in model file ({e})") from e
 
 
 def check_rows(x: FloatArray, width: int) -> FloatArray:
@@ -184,7 +273,8 @@ class DnnModel(TrainedRateModel):
 
     Raises EstimatorError at construction if the layer shapes do not chain from
     ``len(feature_names)`` inputs to 2 outputs, and at prediction on a wrong input width.
-    ``history`` is the :class:`TrainingHistory` of the run that made it, or None.
+    ``history`` is the training history of the run that made it (:class:`TrainingHistory`, or
+    :class:`DriftTrainingHistory` for the residual form's correction network), or None.
     """
 
     __slots__ = (
@@ -207,7 +297,7 @@ class DnnModel(TrainedRateModel):
         y_scaler: Standardizer,
         weights: Sequence[FloatArray],
         biases: Sequence[FloatArray],
-        history: TrainingHistory | None = None,
+        history: AnyTrainingHistory | None = None,
         rate_hz: float = LEGACY_RATE_HZ,
     ) -> None:
         self.kind = KIND
@@ -327,5 +417,5 @@ def load_parts(meta: dict[str, Any], arrays: dict[str, FloatArray]) -> DnnModel:
             raise EstimatorError(f"dnn model file lacks layer {k}")
         weights.append(np.asarray(arrays[f"w{k}"], dtype=np.float64))
         biases.append(np.asarray(arrays[f"b{k}"], dtype=np.float64))
-    history = TrainingHistory.from_meta(meta["training"]) if "training" in meta else None
+    history = history_from_meta(meta["training"]) if "training" in meta else None
     return DnnModel(names, x_scaler, y_scaler, weights, biases, history, parse_rate(meta))

@@ -38,11 +38,12 @@ import numpy as np
 from drivers.errors import EstimatorError
 from models.base import FloatArray, Prediction, Standardizer, write_model_file
 from models.dnn import (
-    TrainingHistory,
+    AnyTrainingHistory,
     check_layout,
     check_row,
     check_rows,
     check_scalers,
+    history_from_meta,
     need,
     parse_feature_names,
     scalers_from_arrays,
@@ -127,7 +128,7 @@ class LstmModel(TrainedRateModel):
         w_fc: FloatArray,
         b_fc: FloatArray,
         window: int = PAPER_WINDOW,
-        history: TrainingHistory | None = None,
+        history: AnyTrainingHistory | None = None,
         rate_hz: float = LEGACY_RATE_HZ,
     ) -> None:
         self.kind = KIND
@@ -368,7 +369,7 @@ def load_parts(meta: dict[str, Any], arrays: dict[str, FloatArray]) -> LstmModel
     missing = [k for k in ("w_ih", "w_hh", "b_ih", "b_hh", "w_fc", "b_fc") if k not in arrays]
     if missing:
         raise EstimatorError(f"lstm model file lacks arrays {missing}")
-    history = TrainingHistory.from_meta(meta["training"]) if "training" in meta else None
+    history = history_from_meta(meta["training"]) if "training" in meta else None
     return LstmModel(
         names,
         x_scaler,

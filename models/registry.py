@@ -13,7 +13,7 @@ from models.base import FloatArray, PropagationModel, read_model_file
 LOADERS: dict[str, str] = {
     "dnn": "models.dnn:load_parts",
     "lstm": "models.lstm:load_parts",
-    "bsmslnn": "models.bsmslnn:load_parts",
+    "bsmslnn": "models.bsmslnn.model:load_parts",
     "dead_reckoning": "models.dead_reckoning:load_parts",
     "residual": "models.residual:load_parts",
     "outage_bridge": "models.outage:load_parts",

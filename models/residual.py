@@ -37,7 +37,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -45,6 +45,8 @@ import numpy as np
 
 from drivers.errors import EstimatorError
 from models.base import DEPTH_FEATURE, INS_FEATURES, FloatArray, Prediction, write_model_file
+from models.bsmslnn.model import BsmslnnModel
+from models.bsmslnn.settings import TrainingSettings
 from models.dead_reckoning import DeadReckoning, DeadReckoningSettings, HeldInputs
 from models.rates import check_step_dt
 from models.trajectory import Trajectory
@@ -628,24 +630,28 @@ def train_residual_bsmslnn(
     feature_names: tuple[str, ...],
     *,
     window_s: float = TARGET_WINDOW_S,
-    select_patience: int = 10,
     random_effects: bool = True,
-    **kwargs: Any,
-) -> Any:
+    settings: TrainingSettings | None = None,
+    progress: bool = False,
+    **overrides: Any,
+) -> BsmslnnModel:
     """The BSsMSLNN correction network of a residual model (``docs/bsmslnn.md``, "residual form").
 
     Targets: the window-averaged body-frame residual velocities of ``train``; unlabelled rows:
     the rows without one. The experts' output layers start at zero and the targets are not
-    centred, so the model starts as dead reckoning; after every VB iteration the model is scored
-    by :func:`drift_loss` on ``val`` and the best iteration is kept (dead reckoning itself when
-    none beats it). With ``random_effects`` every training dive gets its own heading bias and
-    DVL scale error (:func:`effect_directions`): they differ from dive to dive, so no model can
-    predict them from the inputs, and without them the experts learn each training dive's
-    bias as if it were a function of its headings and manoeuvres. Other arguments are
-    :func:`models.bsmslnn.train_bsmslnn`'s.
+    centred (``settings``' ``zero_start`` and ``center_targets`` are set so), so the model starts
+    as dead reckoning; after every VB iteration the model is scored by :func:`drift_loss` on
+    ``val`` and the best iteration is kept (dead reckoning itself when none beats it; patience
+    ``select_patience``). With ``random_effects`` every training dive gets its own heading bias
+    and DVL scale error (:func:`effect_directions`): they differ from dive to dive, so no model
+    can predict them from the inputs, and without them the experts learn each training dive's
+    bias as if it were a function of its headings and manoeuvres. ``settings`` and keyword
+    overrides of its fields are :func:`models.bsmslnn.fit.train_bsmslnn`'s.
     """
     from models.bsmslnn import train_bsmslnn
 
+    base = (settings if settings is not None else TrainingSettings()).with_overrides(overrides)
+    fit_settings = replace(base, zero_start=True, center_targets=False)
     xs, ys, unl, us = _labelled(train, window_s)
     if not xs:
         raise EstimatorError("residual BSsMSLNN: no labelled row (the reference is missing)")
@@ -654,7 +660,7 @@ def train_residual_bsmslnn(
 
     # The shared effect comes from every training dive (empirical Bayes); the experts are
     # judged on what they add within a dive, each validation dive's own biases removed.
-    def score(model: Any, mean: FloatArray) -> float:
+    def score(model: BsmslnnModel, mean: FloatArray) -> float:
         del mean
         return drift_loss(
             lambda phi: model.kernel_predict(phi).increment_m, val, per_dive_effect=True
@@ -665,10 +671,8 @@ def train_residual_bsmslnn(
         ys,
         feature_names,
         unlabelled_x=unl or None,
-        zero_start=True,
-        center_targets=False,
         effects=us if random_effects else None,
         select=score,
-        select_patience=select_patience,
-        **kwargs,
+        progress=progress,
+        settings=fit_settings,
     )

@@ -5,7 +5,9 @@ Both follow the paper's Table 1: MSE on standardised targets, Adam (lr 1e-3), ba
 and targets are standardised with statistics of the training rows only; the returned numpy
 models (:class:`models.dnn.DnnModel`, :class:`models.lstm.LstmModel`) carry both scalers and
 undo the target standardisation, so they predict metres. Their ``history`` attribute is the
-run's :class:`models.dnn.TrainingHistory` (per-epoch train loss and validation RMSE, best epoch).
+run's :class:`models.dnn.TrainingHistory` (per-epoch train loss and validation RMSE in m per
+step, best epoch); the residual form's drift training records a
+:class:`models.dnn.DriftTrainingHistory` (validation drift RMS in m/s) instead.
 
 Data come as lists of trajectories: ``train_x[i]`` (N_i, d) rows at 20 Hz and ``train_y[i]``
 (N_i, 2) reference increments ``[d_north_m, d_east_m]``. LSTM windows are built per trajectory
@@ -30,7 +32,13 @@ from tqdm import tqdm
 
 from drivers.errors import EstimatorError, MissingExtraError
 from models.base import FloatArray, Standardizer
-from models.dnn import PAPER_HIDDEN_UNITS, DnnModel, TrainingHistory
+from models.dnn import (
+    PAPER_HIDDEN_UNITS,
+    AnyTrainingHistory,
+    DnnModel,
+    DriftTrainingHistory,
+    TrainingHistory,
+)
 from models.lstm import PAPER_HIDDEN_UNITS as LSTM_HIDDEN_UNITS
 from models.lstm import PAPER_WINDOW, STATEFUL, LstmModel, window_indices
 from models.rates import LEGACY_RATE_HZ
@@ -93,7 +101,7 @@ def dnn_from_torch(
     feature_names: Sequence[str],
     x_scaler: Standardizer,
     y_scaler: Standardizer,
-    history: TrainingHistory | None = None,
+    history: AnyTrainingHistory | None = None,
     rate_hz: float = LEGACY_RATE_HZ,
 ) -> DnnModel:
     """Export a trained :class:`DnnNet` to the numpy :class:`DnnModel` (float64), trained on
@@ -116,7 +124,7 @@ def lstm_from_torch(
     x_scaler: Standardizer,
     y_scaler: Standardizer,
     window: int,
-    history: TrainingHistory | None = None,
+    history: AnyTrainingHistory | None = None,
     rate_hz: float = LEGACY_RATE_HZ,
 ) -> LstmModel:
     """Export a trained :class:`LstmNet` to the numpy :class:`LstmModel` (float64), trained on
@@ -731,9 +739,8 @@ def train_residual(
         return train_loss, val_hist, best_epoch, stopped
 
     net, (loss, vhist, best, stopped) = _run(build, fit, seed, threads)
-    # The drift loss is a mean squared velocity error (m^2/s^2): its root is what the
-    # history's validation figure means here (the per-step RMSE for the paper's form).
-    val_rmse = tuple(math.sqrt(v) for v in vhist)
+    # The drift loss is a mean squared velocity error (m^2/s^2); the history keeps its root.
+    val_drift_rms_mps = tuple(math.sqrt(v) for v in vhist)
     settings = {
         "form": "residual",
         "loss": "drift_windows",
@@ -750,7 +757,9 @@ def train_residual(
         "val_trajectories": len(va),
         "wall_time_s": time.perf_counter() - t0,
     }
-    history = TrainingHistory(tuple(loss), val_rmse, best, stopped, val_rmse[0], settings)
+    history = DriftTrainingHistory(
+        tuple(loss), val_drift_rms_mps, best, stopped, val_drift_rms_mps[0], settings
+    )
     if kind == "dnn":
         assert isinstance(net, DnnNet)
         return dnn_from_torch(net, feature_names, x_scaler, y_scaler, history, rate_hz)

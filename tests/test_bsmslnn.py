@@ -1,9 +1,12 @@
 """BSsMSLNN: VB algebra (against scipy and Monte Carlo), ELBO monotonicity, behaviour on synthetic
-piecewise data, semi-supervised gates, pruning, predictive variance, protocol and model files."""
+piecewise data, semi-supervised gates, pruning, predictive variance, protocol and model files,
+the training settings, and the split between the fit and the inference model."""
 
 from __future__ import annotations
 
 import math
+import subprocess
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -14,6 +17,8 @@ from scipy import special, stats
 from drivers.errors import EstimatorError
 from models import bsmslnn as bs
 from models.base import PropagationModel, Stepper
+from models.bsmslnn import fit, state
+from models.bsmslnn.model import ARRAY_NAMES
 from models.registry import load_model
 
 D = 12
@@ -50,6 +55,13 @@ def mixture(data: tuple[list[np.ndarray], list[np.ndarray]]) -> bs.BsmslnnModel:
     return bs.train_bsmslnn(data[0], data[1], NAMES, max_iter=100, seed=0)
 
 
+@pytest.fixture(scope="module")
+def traced(data: tuple[list[np.ndarray], list[np.ndarray]]) -> bs.BsmslnnModel:
+    """The same fit as ``mixture``, with the ELBO recorded after every sub-step."""
+    settings = bs.TrainingSettings(max_iter=100, seed=0, trace_elbo_steps=True)
+    return bs.train_bsmslnn(data[0], data[1], NAMES, settings=settings)
+
+
 # --------------------------------------------------------------------------- algebra
 
 
@@ -62,17 +74,17 @@ def test_digamma_matches_scipy() -> None:
 
 def _small_state(
     seed: int = 0, k: int = 2, d: int = 3, n: int = 200, n_lab: int = 160
-) -> bs._VbState:
+) -> state.VbState:
     """A VB state after one full sweep, with priors far from the defaults (so they matter) and
     the last ``n - n_lab`` rows unlabelled (weight 0.5)."""
     rng = np.random.default_rng(seed)
     x = rng.normal(size=(n, d))
     x[: n // 2, 0] += 3.0
     y = rng.normal(size=(n_lab, 2))
-    r = bs._kmeans_labels(x, k, rng)
-    experts = bs._init_experts(x[:n_lab], y, r[:n_lab], 5, rng)
+    r = fit.kmeans_labels(x, k, rng)
+    experts = fit.init_experts(x[:n_lab], y, r[:n_lab], 5, rng)
     weight = np.where(np.arange(n) < n_lab, 1.0, 0.5)
-    st = bs._VbState(x, y, weight, r, experts, bs.Priors(a0=0.5, beta0=0.3, c0=2.0, d0=1.5))
+    st = state.VbState(x, y, weight, r, experts, bs.Priors(a0=0.5, beta0=0.3, c0=2.0, d0=1.5))
     st.refresh_residuals()
     st.update_dirichlet()
     st.update_gauss_wishart()
@@ -80,7 +92,7 @@ def _small_state(
     return st
 
 
-def _one_expert(st: bs._VbState, k: int) -> bs._VbState:
+def _one_expert(st: state.VbState, k: int) -> state.VbState:
     """A view of expert k's q alone (for per-expert KL checks)."""
     one = _small_state()
     for name in ("alpha", "beta", "m", "w_inv", "nu", "c", "d"):
@@ -183,10 +195,10 @@ def test_expert_gradients_match_finite_differences() -> None:
     coef = rng.normal(size=(n, k * 2))  # loss = sum(coef * f)
 
     def loss(q: dict[str, np.ndarray]) -> float:
-        _, f = bs._ExpertPass(q, dtype=np.float64).forward(x)
+        _, f = state.ExpertPass(q, dtype=np.float64).forward(x)
         return float((coef * f.reshape(n, -1)).sum())
 
-    net = bs._ExpertPass(p, dtype=np.float64)
+    net = state.ExpertPass(p, dtype=np.float64)
     hid, _ = net.forward(x)
     grads = net.backward(x, hid, coef)
     eps = 1e-6
@@ -204,7 +216,8 @@ def test_expert_gradients_match_finite_differences() -> None:
 # --------------------------------------------------------------------------- ELBO
 
 
-def test_elbo_never_decreases_in_vb_steps(mixture: bs.BsmslnnModel) -> None:
+def test_elbo_never_decreases_in_vb_steps(traced: bs.BsmslnnModel) -> None:
+    mixture = traced
     steps = mixture.elbo_steps
     assert steps.shape == (mixture.n_iter, len(bs.ELBO_STEP_NAMES))
     gain = np.diff(steps[:, :5], axis=1)  # responsibilities, Dirichlet, Gauss-Wishart, Gamma
@@ -222,7 +235,9 @@ def test_elbo_is_monotone_with_experts_held_fixed(
 ) -> None:
     """With no Adam steps every sub-step is exact VB, so the whole sequence is non-decreasing
     except across a pruning (which changes the model)."""
-    model = bs.train_bsmslnn(data[0], data[1], NAMES, adam_steps=0, max_iter=40, tol=0.0, seed=1)
+    model = bs.train_bsmslnn(
+        data[0], data[1], NAMES, adam_steps=0, max_iter=40, tol=0.0, seed=1, trace_elbo_steps=True
+    )
     seq = model.elbo_steps
     hist = model.experts_history
     started_with = np.concatenate([[3], hist[:-1]])
@@ -342,8 +357,9 @@ def test_protocol_and_stepper_matches_predict(
 
 
 def test_save_and_load_round_trip(
-    tmp_path: Path, data: tuple[list[np.ndarray], list[np.ndarray]], mixture: bs.BsmslnnModel
+    tmp_path: Path, data: tuple[list[np.ndarray], list[np.ndarray]], traced: bs.BsmslnnModel
 ) -> None:
+    mixture = traced
     path = tmp_path / "m.npz"
     mixture.save(path)
     loaded = load_model(path)
@@ -403,7 +419,7 @@ def test_wrong_inputs_raise(
 def test_deterministic_for_a_seed(data: tuple[list[np.ndarray], list[np.ndarray]]) -> None:
     x = np.vstack(data[0])
     runs = [bs.train_bsmslnn(data[0], data[1], NAMES, max_iter=12, seed=s) for s in (4, 4, 5)]
-    np.testing.assert_array_equal(runs[0].elbo_steps, runs[1].elbo_steps)
+    np.testing.assert_array_equal(runs[0].elbo_history, runs[1].elbo_history)
     np.testing.assert_array_equal(
         runs[0].kernel_predict(x).increment_m, runs[1].kernel_predict(x).increment_m
     )
@@ -415,3 +431,99 @@ def test_progress_bar_shows_the_elbo(
 ) -> None:
     bs.train_bsmslnn(data[0], data[1], NAMES, max_iter=2, progress=True)
     assert "elbo=" in capsys.readouterr().err
+
+
+# --------------------------------------------------------------------------- settings and shape
+
+
+def test_tracing_the_elbo_changes_nothing_but_the_trace(
+    mixture: bs.BsmslnnModel, traced: bs.BsmslnnModel
+) -> None:
+    """The ELBO only observes the state: the traced fit is the untraced one bit for bit."""
+    plain_arrays, traced_arrays = mixture.parts()[1], traced.parts()[1]
+    for name in ARRAY_NAMES:
+        if name != "elbo_steps":
+            assert plain_arrays[name].tobytes() == traced_arrays[name].tobytes(), name
+    assert mixture.settings == traced.settings and mixture.converged == traced.converged
+    assert mixture.elbo_steps.shape == (0, len(bs.ELBO_STEP_NAMES))
+    np.testing.assert_array_equal(traced.elbo_steps[:, -1], mixture.elbo_history)
+
+
+@pytest.mark.parametrize(("trace", "per_iteration"), [(False, 1), (True, 6)])
+def test_the_elbo_is_evaluated_once_per_iteration(
+    data: tuple[list[np.ndarray], list[np.ndarray]],
+    monkeypatch: pytest.MonkeyPatch,
+    trace: bool,
+    per_iteration: int,
+) -> None:
+    calls = []
+    elbo = state.VbState.elbo
+
+    def counted(self: state.VbState) -> float:
+        calls.append(1)
+        return elbo(self)
+
+    monkeypatch.setattr(state.VbState, "elbo", counted)
+    model = bs.train_bsmslnn(
+        data[0], data[1], NAMES, max_iter=4, tol=0.0, seed=0, trace_elbo_steps=trace
+    )
+    assert model.n_iter == 4
+    assert len(calls) == 4 * per_iteration + 1  # and one after the closing VB sweep
+
+
+def test_settings_object_and_keyword_overrides_are_one_path(
+    data: tuple[list[np.ndarray], list[np.ndarray]],
+) -> None:
+    by_settings = bs.train_bsmslnn(
+        data[0], data[1], NAMES, settings=bs.TrainingSettings(max_iter=6, seed=2, hidden=7)
+    )
+    by_keywords = bs.train_bsmslnn(data[0], data[1], NAMES, max_iter=6, seed=2, hidden=7)
+    mixed = bs.train_bsmslnn(
+        data[0], data[1], NAMES, settings=bs.TrainingSettings(max_iter=6, hidden=7), seed=2
+    )
+    for other in (by_keywords, mixed):
+        for name in ARRAY_NAMES:
+            np.testing.assert_array_equal(by_settings.parts()[1][name], other.parts()[1][name])
+        assert other.settings == by_settings.settings
+    assert by_settings.settings["hidden"] == 7 and by_settings.n_iter == 6
+
+
+def test_bad_settings_are_refused_by_name() -> None:
+    with pytest.raises(EstimatorError, match="lambda_u"):
+        bs.TrainingSettings(lambda_u=1.5)
+    with pytest.raises(EstimatorError, match=">= 1"):
+        bs.TrainingSettings(n_experts=0)
+    with pytest.raises(EstimatorError, match="lr > 0"):
+        bs.TrainingSettings(lr=0.0)
+    with pytest.raises(EstimatorError, match=r"unknown BSsMSLNN training setting.*max_iters"):
+        bs.TrainingSettings().with_overrides({"max_iters": 3})
+    with pytest.raises(EstimatorError, match="max_iters"):
+        bs.train_bsmslnn([np.zeros((4, D))], [np.zeros((4, 2))], NAMES, max_iters=3)
+    assert bs.TrainingSettings().with_overrides({"priors": None}).priors == bs.Priors()
+
+
+def test_the_inference_model_loads_without_the_training_code(
+    mixture: bs.BsmslnnModel, tmp_path: Path
+) -> None:
+    """What the service does (read a model file, predict) imports neither the fit nor the
+    variational state; the package still serves ``train_bsmslnn`` when asked for it."""
+    path = tmp_path / "m.npz"
+    mixture.save(path)
+    code = (
+        "import sys\n"
+        "import numpy as np\n"
+        "from models.registry import load_model\n"
+        f"m = load_model({str(path)!r})\n"
+        f"m.kernel_predict(np.zeros((3, {D})))\n"
+        "loaded = sorted(n for n in sys.modules if n.startswith('models.bsmslnn'))\n"
+        "import models.bsmslnn\n"
+        "models.bsmslnn.train_bsmslnn\n"
+        "print(loaded, 'models.bsmslnn.fit' in sys.modules)\n"
+    )
+    r = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=False
+    )
+    assert r.returncode == 0, r.stderr
+    loaded, fit_after = r.stdout.strip().rsplit(" ", 1)
+    assert "fit" not in loaded and "state" not in loaded and "models.bsmslnn.model" in loaded
+    assert fit_after == "True"

@@ -14,7 +14,7 @@ import torch
 from drivers.errors import EstimatorError
 from models import dnn, lstm
 from models.base import PropagationModel, Standardizer, Stepper, feature_names, read_model_file
-from models.dnn import DnnModel
+from models.dnn import DnnModel, TrainingHistory
 from models.lstm import LstmModel
 from models.registry import load_model
 from models.train_torch import (
@@ -339,13 +339,13 @@ def test_training_beats_the_trivial_predictor(
     assert torch.get_num_threads() == threads_before
     assert torch.equal(torch.get_rng_state(), rng_before)
     h = m.history
-    assert h is not None
+    assert isinstance(h, TrainingHistory)  # the paper's form: metres per step
     assert h.epochs_run == epochs and not h.stopped_early
     rmse = _rmse_m(m, vx, vy)
-    assert rmse < 0.5 * h.baseline_val_rmse_m
+    assert rmse < 0.5 * h.baseline_val_rmse_m_per_step
     # The numpy model is the kept (best) epoch: its RMSE is the one the history reports.
-    assert rmse == pytest.approx(h.best_val_rmse_m, rel=1e-4)
-    assert h.best_epoch == int(np.argmin(h.val_rmse_m))
+    assert rmse == pytest.approx(h.best_val_rmse_m_per_step, rel=1e-4)
+    assert h.best_epoch == int(np.argmin(h.val_rmse_m_per_step))
     m.save(tmp_path / "m.npz")
     loaded = load_model(tmp_path / "m.npz")
     assert isinstance(loaded, type(m))
@@ -359,11 +359,11 @@ def test_early_stopping_keeps_the_best_epoch(synthetic: tuple[list[np.ndarray], 
     noise_y = [rng.normal(0.0, 0.05, (x.shape[0], 2)) for x in vx]  # unlearnable validation
     m = train_dnn(tx, ty, vx, noise_y, FEATURES, max_epochs=150, patience=3)
     h = m.history
-    assert h is not None and h.stopped_early
+    assert isinstance(h, TrainingHistory) and h.stopped_early
     assert h.epochs_run == h.best_epoch + 3 + 1 < 150
-    assert h.best_epoch == int(np.argmin(h.val_rmse_m))
-    assert h.val_rmse_m[-1] > h.best_val_rmse_m
-    assert _rmse_m(m, vx, noise_y) == pytest.approx(h.best_val_rmse_m, rel=1e-4)
+    assert h.best_epoch == int(np.argmin(h.val_rmse_m_per_step))
+    assert h.val_rmse_m_per_step[-1] > h.best_val_rmse_m_per_step
+    assert _rmse_m(m, vx, noise_y) == pytest.approx(h.best_val_rmse_m_per_step, rel=1e-4)
 
 
 def test_training_is_deterministic_for_a_seed(synthetic: tuple[list[np.ndarray], ...]) -> None:

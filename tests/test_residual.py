@@ -10,6 +10,7 @@ import pytest
 
 from models.base import feature_names
 from models.dead_reckoning import DeadReckoning
+from models.dnn import DriftTrainingHistory
 from models.registry import load_model
 from models.residual import (
     ResidualModel,
@@ -138,8 +139,9 @@ def test_torch_residuals_start_at_dead_reckoning_and_round_trip(kind: str, tmp_p
         out_std_mps=correction_scale_mps(train), max_epochs=6, patience=6,
     )  # fmt: skip
     h = inner.history
-    assert h is not None and h.val_rmse_m[0] == h.baseline_val_rmse_m  # epoch 0: DR itself
-    assert h.best_val_rmse_m < h.baseline_val_rmse_m  # the misalignment is learnt
+    assert isinstance(h, DriftTrainingHistory)  # drift RMS in m/s, not a per-step RMSE
+    assert h.val_drift_rms_mps[0] == h.dead_reckoning_val_drift_rms_mps  # epoch 0: DR itself
+    assert h.best_val_drift_rms_mps < h.dead_reckoning_val_drift_rms_mps  # misalignment learnt
     model = ResidualModel(inner, NAMES)
     assert model.rate_hz == pytest.approx(20.0)
     x = _trajectory(4, 200).x
@@ -147,6 +149,7 @@ def test_torch_residuals_start_at_dead_reckoning_and_round_trip(kind: str, tmp_p
     model.save(tmp_path / "m.npz")
     back = load_model(tmp_path / "m.npz")
     assert back.rate_hz == model.rate_hz
+    assert isinstance(back, ResidualModel) and back.history == h  # the kind survives the file
     np.testing.assert_allclose(back.predict(x, dt).increment_m, model.predict(x, dt).increment_m)
     st = back.stepper()
     np.testing.assert_allclose(

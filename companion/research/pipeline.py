@@ -58,6 +58,8 @@ from companion.sim.dataset import load_dataset
 from drivers.errors import ConfigError, EstimatorError
 from models.base import DEPTH_FEATURE, FloatArray, Prediction, PropagationModel, feature_names
 from models.dead_reckoning import DeadReckoning
+from models.dnn import DnnModel, DriftTrainingHistory, TrainingHistory
+from models.lstm import LstmModel
 from models.rates import rate_of
 from models.trajectory import Trajectory, reference_increments
 
@@ -436,17 +438,17 @@ def train_model(
                 rate_hz=rate,
             )
             h = m.history
-            if h is not None:
+            if isinstance(h, TrainingHistory):
                 info |= {
                     "epochs_run": h.epochs_run,
                     "best_epoch": h.best_epoch,
                     "stopped_early": h.stopped_early,
-                    "best_val_rmse_m_per_step": h.best_val_rmse_m,
-                    "baseline_val_rmse_m_per_step": h.baseline_val_rmse_m,
+                    "best_val_rmse_m_per_step": h.best_val_rmse_m_per_step,
+                    "baseline_val_rmse_m_per_step": h.baseline_val_rmse_m_per_step,
                 }
             model = m
         else:
-            from models.bsmslnn import train_bsmslnn
+            from models.bsmslnn import TrainingSettings, train_bsmslnn
 
             xs, ys, unl = _stack_runs(trajectories, period)
             b = train_bsmslnn(
@@ -454,12 +456,14 @@ def train_model(
                 ys,
                 names,
                 unlabelled_x=unl or None,
-                max_iter=settings.bsmslnn_max_iter,
-                tol=settings.bsmslnn_tol,
-                lambda_u=settings.lambda_u,
-                seed=settings.seed,
                 progress=progress,
-                rate_hz=rate,
+                settings=TrainingSettings(
+                    max_iter=settings.bsmslnn_max_iter,
+                    tol=settings.bsmslnn_tol,
+                    lambda_u=settings.lambda_u,
+                    seed=settings.seed,
+                    rate_hz=rate,
+                ),
             )
             info |= {
                 "iterations": b.n_iter,
@@ -486,6 +490,7 @@ def _train_residual(
     progress: bool,
 ) -> tuple[PropagationModel, dict[str, Any]]:
     """One residual model (docs/bsmslnn.md "residual form", models/residual.py)."""
+    from models.bsmslnn import BsmslnnModel, TrainingSettings
     from models.residual import (
         ResidualModel,
         correction_scale_mps,
@@ -500,32 +505,36 @@ def _train_residual(
     rf = residual_feature_names(depth_aware)
     rate = training_rate(fit, one_rate=kind == "lstm")
     info: dict[str, Any] = {"rate_hz": rate}
+    inner: BsmslnnModel | DnnModel | LstmModel
     if kind == "bsmslnn":
-        inner = train_residual_bsmslnn(
+        mixture = train_residual_bsmslnn(
             fit_in,
             held_in,
             rf,
-            max_iter=settings.residual_bsmslnn_max_iter,
-            lr=settings.residual_bsmslnn_lr,
-            hidden=settings.residual_bsmslnn_hidden,
-            lambda_u=settings.lambda_u,
-            seed=settings.seed,
             progress=progress,
-            rate_hz=rate,
+            settings=TrainingSettings(
+                max_iter=settings.residual_bsmslnn_max_iter,
+                lr=settings.residual_bsmslnn_lr,
+                hidden=settings.residual_bsmslnn_hidden,
+                lambda_u=settings.lambda_u,
+                seed=settings.seed,
+                rate_hz=rate,
+            ),
         )
-        effect = effect_of(inner)
+        effect = effect_of(mixture)
         info |= {
-            "iterations": inner.n_iter,
-            "experts": inner.n_experts,
-            "selected_iteration": inner.settings.get("selected_iteration"),
+            "iterations": mixture.n_iter,
+            "experts": mixture.n_experts,
+            "selected_iteration": mixture.settings.get("selected_iteration"),
             "dive_effect_mean": list(effect),
-            "dive_effect_std": inner.settings.get("effect_std"),
+            "dive_effect_std": mixture.settings.get("effect_std"),
         }
+        inner = mixture
     else:
         from models.train_torch import train_residual
 
         effect = (0.0, 0.0)
-        inner = train_residual(
+        net = train_residual(
             kind,
             fit_in,
             held_in,
@@ -537,15 +546,16 @@ def _train_residual(
             seed=settings.seed,
             progress=progress,
         )
-        h = inner.history
-        if h is not None:
+        h = net.history
+        if isinstance(h, DriftTrainingHistory):
             info |= {
                 "epochs_run": h.epochs_run,
                 "best_epoch": h.best_epoch,
                 "stopped_early": h.stopped_early,
-                "best_val_drift_rms_mps": h.best_val_rmse_m,
-                "dead_reckoning_val_drift_rms_mps": h.baseline_val_rmse_m,
+                "best_val_drift_rms_mps": h.best_val_drift_rms_mps,
+                "dead_reckoning_val_drift_rms_mps": h.dead_reckoning_val_drift_rms_mps,
             }
+        inner = net
     model = ResidualModel(inner, names, depth_aware=depth_aware, effect=effect)
     return model, info
 
