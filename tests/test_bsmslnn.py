@@ -136,7 +136,7 @@ def test_kl_terms_match_monte_carlo() -> None:
     ln_q = ln_wishart(w_k, st.nu[k]) + ln_normal(st.beta[k], st.m[k])
     ln_p = ln_wishart(np.eye(d) / st.nu0, st.nu0) + ln_normal(st.priors.beta0, np.zeros(d))
     diff = ln_q - ln_p
-    assert abs(_one_expert(st, k)._kl_gauss_wishart() - diff.mean()) < 5 * diff.std() / math.sqrt(
+    assert abs(_one_expert(st, k).kl_gauss_wishart() - diff.mean()) < 5 * diff.std() / math.sqrt(
         n_mc
     )
 
@@ -153,10 +153,10 @@ def test_kl_terms_match_monte_carlo() -> None:
     )
     one = _one_expert(st, 0)
     one.c, one.d = st.c[:1, :1], st.d[:1, :1]
-    assert abs(one._kl_gamma() - diff.mean()) < 5 * diff.std() / math.sqrt(n_mc)
+    assert abs(one.kl_gamma() - diff.mean()) < 5 * diff.std() / math.sqrt(n_mc)
     pis = stats.dirichlet(st.alpha).rvs(n_mc, random_state=rng).T
     diff = stats.dirichlet(st.alpha).logpdf(pis) - stats.dirichlet([0.5, 0.5]).logpdf(pis)
-    assert abs(st._kl_dirichlet() - diff.mean()) < 5 * diff.std() / math.sqrt(n_mc)
+    assert abs(st.kl_dirichlet() - diff.mean()) < 5 * diff.std() / math.sqrt(n_mc)
 
 
 def test_vb_updates_are_maximisers() -> None:

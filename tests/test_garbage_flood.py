@@ -10,6 +10,7 @@ import itertools
 import os
 import time
 
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -17,6 +18,7 @@ from drivers.codecs.framing import RUN_MAX_BYTES, Discard, Line, LineFramer
 from drivers.codecs.ping360 import Ping360Codec
 from drivers.codecs.vectornav import VectorNavCodec
 from drivers.frames import InsFrame, Rejection, RejectReason, SonarPing
+from support import DATA
 
 GOOD = (
     b"$VNYMR,+100.949,-007.330,+000.715,-00.0049,-00.2449,+00.5397,-01.258,-00.100,-09.701,"
@@ -25,9 +27,7 @@ GOOD = (
 
 
 def _ping() -> bytes:
-    from pathlib import Path
-
-    return (Path(__file__).parent / "data" / "ping360" / "device_data_example.bin").read_bytes()
+    return (DATA / "ping360" / "device_data_example.bin").read_bytes()
 
 
 def _feed(codec: object, data: bytes, chunk: int = 4096) -> list[object]:
@@ -40,17 +40,24 @@ def _feed(codec: object, data: bytes, chunk: int = 4096) -> list[object]:
 def test_a_mebibyte_of_dollars_is_a_handful_of_rejections() -> None:
     codec = VectorNavCodec("ins")
     flood = b"$" * (1 << 20)
-    t0 = time.perf_counter()
     out = _feed(codec, flood + GOOD)
-    dt = time.perf_counter() - t0
     rejections = [o for o in out if isinstance(o, Rejection)]
     frames = [o for o in out if isinstance(o, InsFrame)]
     assert len(frames) == 1  # the line after the flood is decoded
     assert len(rejections) == (1 << 20) // RUN_MAX_BYTES  # one per 64 KiB of the run
     assert sum(len(r.raw) for r in rejections) == (1 << 20)  # every byte accounted for
     assert all(r.reason is RejectReason.TRUNCATED for r in rejections)
-    assert dt < 2.0, f"{dt:.2f} s for 1 MiB"  # was 45 s
-    assert len(codec._framer._buf) < 300 and len(codec._framer._run.data) == 0
+    assert codec.held_bytes < 300
+
+
+@pytest.mark.slow
+def test_a_mebibyte_of_dollars_takes_well_under_two_seconds() -> None:
+    """Wall clock, so the slow lane (one test at a time): the issue measured 45 s."""
+    codec = VectorNavCodec("ins")
+    t0 = time.perf_counter()
+    _feed(codec, b"$" * (1 << 20) + GOOD)
+    dt = time.perf_counter() - t0
+    assert dt < 2.0, f"{dt:.2f} s for 1 MiB"
 
 
 def test_framer_memory_stays_bounded_under_endless_floods() -> None:
@@ -59,8 +66,7 @@ def test_framer_memory_stays_bounded_under_endless_floods() -> None:
         peak = 0
         for i in range(400):  # 1.6 MiB, no line ever completes
             f.feed(flood, float(i))
-            held = len(f._buf) + len(f._junk) + len(f._run.data)
-            peak = max(peak, held)
+            peak = max(peak, f.held_bytes)
         assert peak <= RUN_MAX_BYTES + 4096 + 256, (flood[:8], peak)
 
 
@@ -108,13 +114,23 @@ def test_ping360_floods_of_noise_and_of_sync_bytes() -> None:
     good = _ping()
     for flood in (b"BR" * (1 << 19), os.urandom(1 << 20), bytes(1 << 20)):
         codec = Ping360Codec("sonar")
-        t0 = time.perf_counter()
         out = _feed(codec, flood + good) + list(codec.flush(9.0))
-        dt = time.perf_counter() - t0
         pings = [o for o in out if isinstance(o, SonarPing)]
         rejections = [o for o in out if isinstance(o, Rejection)]
         assert len(pings) >= 1 and pings[-1].raw == good
         assert len(rejections) <= (1 << 20) // RUN_MAX_BYTES + 2
         assert b"".join(o.raw for o in out) == flood + good  # every byte accounted, in order
+        assert codec.held_bytes == 0
+
+
+@pytest.mark.slow
+def test_ping360_floods_take_well_under_two_seconds() -> None:
+    """Wall clock, so the slow lane (one test at a time)."""
+    good = _ping()
+    for flood in (b"BR" * (1 << 19), os.urandom(1 << 20), bytes(1 << 20)):
+        codec = Ping360Codec("sonar")
+        t0 = time.perf_counter()
+        _feed(codec, flood + good)
+        list(codec.flush(9.0))
+        dt = time.perf_counter() - t0
         assert dt < 2.0, f"{dt:.2f} s for 1 MiB of {flood[:4]!r}"
-        assert len(codec._buf) == 0 and len(codec._run.data) == 0

@@ -318,7 +318,7 @@ def _eager(traj: Trajectory, prm: SmootherParams) -> tuple[np.ndarray, np.ndarra
             sm.fix(kind, ne, var, float(t) - lat)
         est = sm.estimate(update=True)
         pos[i] = (est.north_m, est.east_m)
-        cov[i] = sm._smoother.marginalCovariance(X(est.step))
+        cov[i] = sm.marginal_covariance_m2(est.step)
     return pos, cov, sm.counts
 
 

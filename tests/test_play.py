@@ -527,6 +527,7 @@ def test_player_refuses_bad_mappings(
 # Pty details, statistics
 
 
+@pytest.mark.slow  # wall clock: asserted one test at a time
 def test_pty_without_reader_drops_instead_of_stalling() -> None:
     line = PtyTransport("ins", PtyOptions(grace_s=0.05))
     line.open()
@@ -539,6 +540,7 @@ def test_pty_without_reader_drops_instead_of_stalling() -> None:
         line.close()
 
 
+@pytest.mark.slow  # wall clock: asserted one test at a time
 def test_pty_waits_its_grace_once_then_drops_at_once_until_the_reader_is_back() -> None:
     """`companion play` with a reader gone: every write used to wait its grace (0.2 s) once
     the buffer was full, so a 200 Hz source fell minutes behind its timeline."""
@@ -590,7 +592,7 @@ def test_lateness_quantiles_and_bounded_sample() -> None:
     big = LatenessStats(size=100)
     for i in range(10_000):
         big.add(i % 100 * 1e-4)
-    assert big.count == 10_000 and len(big._sample) == 100
+    assert big.count == 10_000 and big.sample_size == 100
     assert 0.002 < big.p50_s < 0.008
     assert LatenessStats().p99_s == 0.0
 

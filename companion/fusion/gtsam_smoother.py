@@ -486,6 +486,12 @@ class FixedLagSmoother:
         )
 
     # -- internals ---------------------------------------------------------------------------
+    def marginal_covariance_m2(self, step: int) -> FloatArray:
+        """The smoother's own 2x2 marginal covariance of the position at ``step`` (after the last
+        update; the step must still be inside the lag window): what the online covariance of
+        :meth:`estimate` is checked against."""
+        return np.asarray(self._smoother.marginalCovariance(X(step)), dtype=np.float64)
+
     def _reject(self, kind: FixKind, reason: FixReason, r: float, assumed: bool) -> SmootherFix:
         self._counts[f"{kind.value}_{reason.value}"] += 1
         return SmootherFix(kind, reason, -1, r, assumed)

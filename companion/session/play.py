@@ -295,6 +295,11 @@ class LatenessStats:
         self._sample: list[float] = []
         self._rng = random.Random(seed)
 
+    @property
+    def sample_size(self) -> int:
+        """How many errors the reservoir holds (at most its size, however long the playback)."""
+        return len(self._sample)
+
     def add(self, error_s: float) -> None:
         e = abs(error_s)
         self.count += 1

@@ -148,6 +148,12 @@ class LineFramer:
         # One single-byte start marker: a run of them ($$$$...) is cut in one step.
         self._single = starts[0] if len(starts) == 1 and len(starts[0]) == 1 else None
 
+    @property
+    def held_bytes(self) -> int:
+        """Bytes the framer holds between feeds (a partial line, junk, a garbage run): what a
+        flood could grow, so bounded memory can be checked from outside."""
+        return len(self._buf) + len(self._junk) + len(self._run.data)
+
     def _find_start(self, begin: int, end: int) -> int:
         best = -1
         for s in self._starts:

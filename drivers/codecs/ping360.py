@@ -339,6 +339,11 @@ class Ping360Codec:
     kind: ClassVar[Literal["bytes"]] = "bytes"
     Options: ClassVar[type[Ping360Options]] = Ping360Options
 
+    @property
+    def held_bytes(self) -> int:
+        """Bytes held between feeds (a partial packet, a garbage run): bounded under floods."""
+        return len(self._buf) + len(self._run.data)
+
     @classmethod
     def from_config(cls, source: str, options: Ping360Options) -> Ping360Codec:
         """Build from parsed options."""

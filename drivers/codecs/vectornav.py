@@ -307,6 +307,11 @@ class VectorNavCodec:
     kind: ClassVar[Literal["bytes"]] = "bytes"
     Options: ClassVar[type[VectorNavOptions]] = VectorNavOptions
 
+    @property
+    def held_bytes(self) -> int:
+        """Bytes held between feeds (see :attr:`LineFramer.held_bytes`)."""
+        return self._framer.held_bytes
+
     @classmethod
     def from_config(cls, source: str, options: VectorNavOptions) -> VectorNavCodec:
         """Build from parsed options."""

@@ -149,10 +149,10 @@ class VbState:
         data = float((self.weight @ (self.r * (self._log_joint() - self.lnr))).sum())
         kl_effects = 0.0 if self.effects is None else self.effects.kl()
         return (
-            data - self._kl_dirichlet() - self._kl_gauss_wishart() - self._kl_gamma() - kl_effects
+            data - self.kl_dirichlet() - self.kl_gauss_wishart() - self.kl_gamma() - kl_effects
         )
 
-    def _kl_dirichlet(self) -> float:
+    def kl_dirichlet(self) -> float:
         a0 = self.priors.a0
         a = self.alpha
         return float(
@@ -176,7 +176,7 @@ class VbState:
         )
         return c_inv, ln_det_w, eln_lam
 
-    def _kl_gauss_wishart(self) -> float:
+    def kl_gauss_wishart(self) -> float:
         d, nu0, beta0 = self.dim, self.nu0, self.priors.beta0
         c_inv, ln_det_w, eln_lam = self._wishart_terms()
         w = np.transpose(c_inv, (0, 2, 1)) @ c_inv
@@ -203,7 +203,7 @@ class VbState:
         )
         return float((kl_wishart + kl_mean).sum())
 
-    def _kl_gamma(self) -> float:
+    def kl_gamma(self) -> float:
         c0, d0 = self.priors.c0, self.priors.d0
         c, d = self.c, self.d
         kl = (

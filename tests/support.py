@@ -1,0 +1,52 @@
+"""What tests of every layer share: the repository's paths, a poll-with-deadline in place of
+fixed sleeps, and simulated dives made once per test session.
+
+Fixed sleeps make a test slow on a fast machine and flaky on a loaded one; ``wait_until`` returns
+as soon as the condition holds and fails with what it last saw when it never does.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import TypeVar
+
+#: The repository's root, its test data and its docs (test files live one or two levels down).
+ROOT = Path(__file__).resolve().parent.parent
+DATA = ROOT / "tests" / "data"
+DOCS = ROOT / "docs"
+
+T = TypeVar("T")
+
+
+def poll(
+    probe: Callable[[], T], ok: Callable[[T], bool], timeout_s: float, interval_s: float = 0.05
+) -> T:
+    """Call ``probe`` until ``ok`` holds for its value; return that value.
+
+    Raises AssertionError naming the last value seen when ``timeout_s`` passes first.
+    """
+    t_end = time.monotonic() + timeout_s
+    while True:
+        value = probe()
+        if ok(value):
+            return value
+        if time.monotonic() >= t_end:
+            raise AssertionError(f"not reached within {timeout_s:g} s; last seen: {value!r}")
+        time.sleep(interval_s)
+
+
+def wait_until(ok: Callable[[], object], timeout_s: float, interval_s: float = 0.05) -> None:
+    """Wait until ``ok()`` is truthy (AssertionError after ``timeout_s``)."""
+    poll(ok, bool, timeout_s, interval_s)
+
+
+def eventually(ok: Callable[[], object], timeout_s: float, interval_s: float = 0.05) -> bool:
+    """Like :func:`wait_until`, for tests that assert the outcome themselves: True when ``ok()``
+    held within ``timeout_s``."""
+    try:
+        wait_until(ok, timeout_s, interval_s)
+    except AssertionError:
+        return False
+    return True
