@@ -20,6 +20,8 @@ from companion.session.record import open_transports, session_writer, stats_of
 from companion.session.replay import SessionDecoder
 from drivers.frames import DvlFrame, InsFrame, Rejection
 
+from support import wait_until
+
 VNYMR = b"$VNYMR,+100.949,-007.330,+000.715,-00.0049,-00.2449,+00.5397,-01.258,-00.100,-09.701,-00.000018,+00.001122,-00.000551*69\r\n"
 
 
@@ -63,10 +65,15 @@ def test_record_pty_and_virtual_can_then_replay_exactly(
     acq.start()
     assert acq.wait_ready(5.0)
     done = threading.Event()
+    seen = {"ins_bytes": 0, "can_frames": 0}
 
     def consume() -> None:
         while not done.is_set():
-            acq.poll(0.05)
+            for rec in acq.poll(0.05):
+                if rec.can is not None:
+                    seen["can_frames"] += 1
+                else:
+                    seen["ins_bytes"] += len(rec.data)
         acq.stop()
 
     writer = threading.Thread(target=consume)
@@ -98,7 +105,9 @@ def test_record_pty_and_virtual_can_then_replay_exactly(
                 bus.send(m)
                 sent_can.append(m)
             time.sleep(0.01)
-        time.sleep(0.5)
+        wait_until(
+            lambda: seen["ins_bytes"] >= len(written) and seen["can_frames"] >= len(sent_can), 5.0
+        )
     done.set()
     writer.join(5.0)
 
