@@ -9,9 +9,9 @@ from pathlib import Path
 import pytest
 
 from companion.cli import research_cmds
-from companion.research import evaluate
+from companion.research import evaluate, stages
 from companion.research.pipeline import DatasetEntry, default_training_entries, select
-from companion.research.report import comparison_cells, comparison_depths
+from companion.research.report import comparison_depths
 from companion.research.settings import EvalConfig, TrainSettings
 from companion.sim.dataset import paper_specs
 from drivers.errors import ConfigError
@@ -114,12 +114,9 @@ def test_cells_are_named_by_the_manifests_depths() -> None:
         DatasetEntry("b", Path("b"), "akit", 25.0, "test", "model_comparison"),
         DatasetEntry("c", Path("c"), "shallow", 12.0, "test", "model_comparison"),
     ]
-    cells = evaluate._comparison_cells(deep)
+    cells = stages.comparison_cells(deep)
     assert cells == {"akit": "akit@11.6-25.0", "shallow": "shallow@12.0"}
-    result = {"comparison_cells": cells, "scenarios": ["akit", "shallow"]}
-    assert comparison_cells(result) == cells
-    assert comparison_depths(result) == "11.6-25.0 m / 12.0 m"
-    assert comparison_cells({"scenarios": ["s1"]}) == {"s1": "s1@0.3"}  # older reports
+    assert comparison_depths(cells) == "11.6-25.0 m / 12.0 m"
 
 
 class _Stop(Exception):
@@ -152,7 +149,7 @@ def test_no_depth_study_trains_no_multi_depth_model(
         seen.extend(j.label for j in js)
         raise _Stop
 
-    monkeypatch.setattr(evaluate, "_run_jobs", jobs)
+    monkeypatch.setattr(stages, "run_jobs", jobs)
     cfg = EvalConfig(progress=False, workers=1, adapt_folds=True, adapt_protocol=True)
     with pytest.raises(_Stop):
         evaluate.run_evaluation(data, tmp_path / "r", cfg, on_note=lambda _: None)

@@ -25,7 +25,9 @@ from calib.calibration import load_calibration
 from companion.cli import research_cmds
 from companion.cli.main import build_parser
 from companion.research import evaluate
+from companion.research import stages as eval_stages
 from companion.research import train as train_cmd
+from companion.research.report import render_markdown
 from companion.research.table import cached_table
 from companion.sim.dataset import build_dataset, paper_specs
 from drivers.errors import ConfigError, EstimatorError
@@ -132,7 +134,8 @@ def evaluated(data_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> dict[
         mp.setattr(models.bsmslnn, "train_bsmslnn", wrap_bsm(models.bsmslnn.train_bsmslnn))
         mp.setattr(pipeline, "fit_alpha_beta", wrap_fit("fit_alpha_beta", pipeline.fit_alpha_beta))
         mp.setattr(pipeline, "fit_adaptive", wrap_fit("fit_adaptive", pipeline.fit_adaptive))
-        mp.setattr(companion.fusion.ekf, "tune_ekf", wrap_ekf(companion.fusion.ekf.tune_ekf))
+        # the training stage's job calls the EKF tuner it imported
+        mp.setattr(eval_stages, "tune_ekf", wrap_ekf(companion.fusion.ekf.tune_ekf))
         mp.setattr(
             models.residual, "prepare_trajectory", wrap_prep(models.residual.prepare_trajectory)
         )
@@ -359,12 +362,21 @@ def test_no_test_trajectory_reaches_training_calibration_or_tuning(
         assert stages.get(stage), f"{stage} was not called"
     for stage, got in stages.items():
         assert not got & test_names, f"{stage} received test trajectories {got & test_names}"
-    audit = evaluated["result"]["audit"]
+    audit = evaluated["result"].audit
     tested = {n for k, v in audit.items() if k.startswith("test:") for n in v}
     assert tested == test_names
     for k, v in audit.items():
         if not k.startswith("test:"):
             assert not set(v) & test_names, k
+
+
+def test_the_report_files_are_the_typed_result(evaluated: dict[str, Any]) -> None:
+    """report.json is the typed result serialised once, and report.md its sections rendered."""
+    result, folder = evaluated["result"], evaluated["report"]
+    assert isinstance(result, evaluate.EvaluationResult)
+    data = json.loads((folder / "report.json").read_text())
+    assert data == json.loads(json.dumps(result.to_json()))
+    assert (folder / "report.md").read_text() == render_markdown(result)
 
 
 def test_report_has_every_table_and_row(evaluated: dict[str, Any]) -> None:
@@ -462,13 +474,13 @@ def test_correction_improves_the_learned_models_on_the_test_set(
 ) -> None:
     # Three epochs / ten iterations leave the learned models drifting by metres over 15 s, while
     # USBL fixes are good to ~0.2 m: a fitted alpha must cut the test error clearly.
-    t = evaluated["result"]["tables"]
+    t = evaluated["result"].tables
     for model in ("dnn", "lstm", "bsmslnn"):
         for sc in ("s1", "s2"):
-            assert t["table4"][model][sc]["rmse_m"] < 0.8 * t["table3"][model][sc]["rmse_m"]
-        cal = evaluated["result"]["calibration"][model]["algorithm1"]
-        assert cal["alpha"] < 0.9
-        assert cal["mean_val_rmse_m"] < cal["propagation_only_val_rmse_m"]
+            assert t.corrected[model][sc]["rmse_m"] < 0.8 * t.propagation[model][sc]["rmse_m"]
+        cal = evaluated["result"].calibration[model]["algorithm1"]
+        assert cal.alpha < 0.9
+        assert cal.mean_val_rmse < cal.propagation_only_val_rmse
 
 
 def test_evaluate_command_prints_the_headline(
@@ -486,10 +498,10 @@ def test_smoother_parameter_file_must_name_its_training_trajectories(tmp_path: P
 
     ok = tmp_path / "ok.json"
     save_params(ok, SmootherParams(), info={"fitted_on": ["a", "b"]})
-    assert evaluate._fitted_on(str(ok)) == ["a", "b"]
+    assert evaluate.fitted_on(str(ok)) == ["a", "b"]
     bare = tmp_path / "bare.json"
     save_params(bare, SmootherParams(), info={"note": "class defaults"})
     with pytest.raises(ConfigError, match="fitted_on"):
-        evaluate._fitted_on(str(bare))
+        evaluate.fitted_on(str(bare))
     with pytest.raises(ConfigError, match="cannot read"):
-        evaluate._fitted_on(str(tmp_path / "missing.json"))
+        evaluate.fitted_on(str(tmp_path / "missing.json"))

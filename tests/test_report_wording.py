@@ -10,38 +10,33 @@ from typing import Any
 
 import numpy as np
 
-from companion.research import report, report_estimators
+from companion.research import report, report_estimators, report_text
 from companion.research.estimators import SANE_NEES, Estimator, compare, sane_consistency
 
 
 def test_a_recorded_data_set_is_not_called_simulated() -> None:
-    assert "Simulated data" in report.data_origin_text({"simulator_version": 1})
-    text = report.data_origin_text({"simulator_version": None})
+    assert "Simulated data" in report.data_origin_text(simulated=True)
+    text = report.data_origin_text(simulated=False)
     assert "Simulated" not in text and "Recorded data" in text
-    assert "Recorded" in report.data_origin_text({"simulated": False, "simulator_version": 1})
 
 
 def test_depth_words_follow_the_data_set() -> None:
-    result: dict[str, Any] = {
-        "scenarios": ["s1"],
-        "comparison_cells": {"s1": "s1@11.6-25.0"},
-        "dataset": {"train_comparison_depths_m": [5.0, 8.0]},
-    }
+    cells = {"s1": "s1@11.6-25.0"}
     # Table 6's "trained at" is the training trajectories' depth, not the test cells'.
-    assert report.training_depths(result) == "5.0-8.0 m"
-    assert report.comparison_depths(result) == "11.6-25.0 m"
-    assert report_estimators._pooled_text(result) == (
+    assert report.training_depths([5.0, 8.0], cells) == "5.0-8.0 m"
+    assert report.comparison_depths(cells) == "11.6-25.0 m"
+    assert report_text.pooled_text(cells) == (
         "the one model-comparison scenario cell (11.6-25.0 m) pooled"
     )
-    assert "0.3" not in report_estimators._comparison_text(result)
-    # Reports written before the training depths were recorded: the comparison cells'.
-    old = {"scenarios": ["s1", "s2"], "comparison_cells": {"s1": "s1@0.3", "s2": "s2@0.3"}}
-    assert report.training_depths(old) == "0.3 m"
-    assert report_estimators._pooled_text(old).startswith("both model-comparison")
+    assert "0.3" not in report_text.comparison_text(cells)
+    # No training depths recorded: the comparison cells'.
+    two = {"s1": "s1@0.3", "s2": "s2@0.3"}
+    assert report.training_depths([], two) == "0.3 m"
+    assert report_text.pooled_text(two).startswith("both model-comparison")
 
 
 def test_a_fit_that_stopped_early_is_not_called_the_iteration_cap() -> None:
-    train = {"bsmslnn_max_iter": 300}
+    train = 300  # bsmslnn_max_iter
     assert report.stop_reason({"iterations": 101, "converged": True}, train) == "converged"
     assert report.stop_reason({"iterations": 300, "converged": False}, train) == "iteration cap"
     held = report.stop_reason({"iterations": 1, "selected_iteration": 1}, train)

@@ -230,10 +230,10 @@ def test_evaluate_on_ray_gives_the_local_report(
         train=fast, protocol="kfold", workers=2, ekf_maxiter=2, ekf_popsize=2,
         timing_steps=100, progress=False, figures=False,
     )  # fmt: skip
-    local = evaluate.run_evaluation(small, tmp_path / "local", base)
+    local = evaluate.run_evaluation(small, tmp_path / "local", base).to_json()
     on_ray = evaluate.run_evaluation(
         small, tmp_path / "ray", evaluate.EvalConfig(**{**base.__dict__, "ray": "auto"})
-    )
+    ).to_json()
     assert local["config"]["executor"].startswith("local")
     assert on_ray["config"]["executor"].startswith("Ray")
     # Results only: every number of the report, to 1e-9 (timings and paths left out).

@@ -361,14 +361,14 @@ def run_evaluate(args: argparse.Namespace) -> int:
         work_dir=args.work,
         on_note=lambda note: print(note, file=sys.stderr, flush=True),
     )
-    t4 = result["tables"]["table4"]
-    t3 = result["tables"]["table3"]
-    for sc in result["scenarios"]:
+    t4 = result.tables.corrected
+    t3 = result.tables.propagation
+    for sc in result.scenarios:
         parts = [f"{m} {t3[m][sc]['rmse_m']:.2f}->{t4[m][sc]['rmse_m']:.2f}" for m in COMPARED]
         print(
             f"{sc}: RMSE m (alpha=1 -> corrected): "
             + ", ".join(parts)
             + f"; ekf {t4['ekf'][sc]['rmse_m']:.2f}"
         )
-    print(f"report -> {Path(args.report) / 'report.md'} ({result['wall_time_s']:.0f} s)")
+    print(f"report -> {Path(args.report) / 'report.md'} ({result.wall_time_s:.0f} s)")
     return 0

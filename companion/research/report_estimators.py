@@ -1,58 +1,33 @@
-"""The report's estimator sections: every estimator beside the bound, consistency, the
-acceptance checks of the online estimators, and the error-over-time figure with the 3-sigma
-band.
+"""The report's estimator sections: every estimator beside the bound, consistency, and the
+acceptance checks of the online estimators (their figure is in :mod:`companion.research.figures`).
 
-Reads the ``estimators`` table of :func:`companion.research.estimators.compare` in a report's
-``tables``; reports written before it existed give no section (empty lists).
+Reads the ``estimators`` table of :func:`companion.research.estimators.compare` in the
+result's tables; a result without one gives no section (empty lists).
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
-from pathlib import Path
+from collections.abc import Mapping
 from typing import Any
 
-import numpy as np
+from companion.research.report_text import (
+    ESTIMATOR_NAMES,
+    NAMES,
+    comparison_text,
+    estimator_name,
+    pooled_text,
+)
+from companion.research.result import EvaluationResult
 
-from models.base import FloatArray
-from models.trajectory import Trajectory
+__all__ = ["ESTIMATOR_NAMES", "estimator_name"]
 
-#: Display names of the estimator rows.
-ESTIMATOR_NAMES: dict[str, str] = {
-    "raw_usbl": "raw USBL forwarding (what existing bridges do)",
-    "ekf_on_arrival": "EKF, fixes applied on arrival",
-    "ekf": "EKF, fixes at their time of validity",
-    "gtsam_fixed_lag": "optimisation (GTSAM fixed-lag)",
-    "smoother": "post-mission smoother (GTSAM batch): the bound",
-    "rts_smoother": "post-mission RTS smoother over the tuned EKF (offline)",
-    "service": "service path: `companion run`'s estimator object, row by row",
-}
 #: Shares beyond 1, 2, 3 sigma of an honest 2-D Gaussian.
 HONEST_BEYOND = (math.exp(-0.5), math.exp(-2.0), math.exp(-4.5))
 #: Acceptance levels of an online estimator (bound ratio, gain over raw USBL, 3-sigma tail).
 BOUND_RATIO_MAX = 1.25
 RAW_USBL_FACTOR_MIN = 5.0
 BEYOND_3_SIGMA_MAX = 0.015
-
-
-def _comparison_text(result: Mapping[str, Any]) -> str:
-    """``"model-comparison test cells, 0.3 m"``: the cells' depths as the data set has them."""
-    from companion.research.report import comparison_depths
-
-    return f"model-comparison test cells, {comparison_depths(dict(result))}"
-
-
-def _pooled_text(result: Mapping[str, Any]) -> str:
-    """What the cell ``all`` pools, in words that follow the data set."""
-    from companion.research.report import comparison_depths
-
-    n = len(result.get("scenarios", []))
-    which = "both" if n == 2 else ("the one" if n == 1 else f"all {n}")
-    plural = "" if n == 1 else "s"
-    return (
-        f"{which} model-comparison scenario cell{plural} ({comparison_depths(dict(result))}) pooled"
-    )
 
 
 def _best_mark(est: Mapping[str, Any]) -> str:
@@ -79,48 +54,15 @@ def _best_text(est: Mapping[str, Any]) -> str:
     return text + "."
 
 
-def estimator_name(row: str, names: Mapping[str, str]) -> str:
-    """``label:variant`` rows read "Dead reckoning + adaptive+gating"; the others by table."""
-    if row in ESTIMATOR_NAMES:
-        return ESTIMATOR_NAMES[row]
-    base, _, rest = row.partition("+")
-    if base in ESTIMATOR_NAMES and rest:  # a hybrid row: ESTIMATOR+MODEL[+learned_q]
-        model, _, extra = rest.partition("+")
-        q = ", learned Q" if extra == "learned_q" else ""
-        return f"{ESTIMATOR_NAMES[base]} over {names.get(model, model)}{q}"
-    label, _, variant = row.partition(":")
-    return f"{names.get(label, label)} + {variant}" if variant else names.get(label, label)
+def _cells(r: EvaluationResult) -> list[str]:
+    """The estimator table's columns: the scenarios, ``all``, then the depth-study cells."""
+    return [*r.scenarios, "all", *r.depth_cells[len(r.scenarios) :]]
 
 
-def bound_ratio(result: Mapping[str, Any], cell: str, rmse_m: float | None) -> float | None:
-    """``rmse_m`` over the bound's RMSE in ``cell`` (None without a bound)."""
-    est = result.get("tables", {}).get("estimators")
-    if not est or rmse_m is None:
-        return None
-    b = est["rows"].get("smoother", {}).get(cell)
-    if not b or not b["rmse_m"] > 0:
-        return None
-    return float(rmse_m) / float(b["rmse_m"])
-
-
-def ratio_text(result: Mapping[str, Any], cell: str, rmse_m: float | None) -> str:
-    """`` (x1.23)``: how far from the bound (empty without one)."""
-    r = bound_ratio(result, cell, rmse_m)
-    return "" if r is None else f" (x{r:.2f})"
-
-
-def _cells(result: Mapping[str, Any]) -> list[str]:
-    return [
-        *result["scenarios"],
-        "all",
-        *[c for c in result["depth_cells"][len(result["scenarios"]) :]],
-    ]
-
-
-def checks(result: Mapping[str, Any]) -> list[dict[str, Any]]:
+def checks(result: EvaluationResult) -> list[dict[str, Any]]:
     """The online estimators' acceptance checks, measured: one entry per check with ``ok`` and
     the numbers (empty without an estimator table)."""
-    est = result.get("tables", {}).get("estimators")
+    est = result.tables.estimators
     if not est:
         return []
     rows = est["rows"]
@@ -162,13 +104,13 @@ def checks(result: Mapping[str, Any]) -> list[dict[str, Any]]:
             }
         )
     if best:
-        scen = [*result["scenarios"], "all"]
+        scen = [*result.scenarios, "all"]
         cons = [(c, rows[best][c]["consistency"]) for c in scen]
         ok3 = all(k.get("beyond_3_sigma", 1.0) <= BEYOND_3_SIGMA_MAX for _, k in cons)
         out.append(
             {
                 "check": f"best online estimator: <= {BEYOND_3_SIGMA_MAX:.1%} of outputs beyond "
-                f"3 sigma ({_comparison_text(result)})",
+                f"3 sigma ({comparison_text(result.comparison_cells)})",
                 "ok": ok3,
                 "detail": ", ".join(
                     f"{c} {k.get('beyond_3_sigma', math.nan):.2%}" for c, k in cons
@@ -191,11 +133,12 @@ def checks(result: Mapping[str, Any]) -> list[dict[str, Any]]:
     return out
 
 
-def markdown(result: Mapping[str, Any], names: Mapping[str, str]) -> list[str]:
-    """The report's sections on the estimators, the bound and consistency (markdown lines)."""
-    est = result.get("tables", {}).get("estimators")
+def estimators_section(result: EvaluationResult) -> list[str]:
+    """Every estimator beside the bound, and the service path beside its twin."""
+    est = result.tables.estimators
     if not est:
         return []
+    names = NAMES
     rows = est["rows"]
     cells = _cells(result)
     lines: list[str] = []
@@ -211,12 +154,12 @@ def markdown(result: Mapping[str, Any], names: Mapping[str, str]) -> list[str]:
         + (
             f"takes `{sp}` (fitted for the batch objective on training trajectories only; its "
             "`fitted_on` names are in the audit)"
-            if (sp := result.get("config", {}).get("smoother_params"))
+            if (sp := result.config.smoother_params)
             else "takes the same noise (no `--smoother-params`: a bound tuned for the batch "
             "objective is tighter)"
         )
         + ". Where an online estimator beats the bound (x < 1), the bound's noise model is "
-        f"what limits it, not the data. `all`: {_pooled_text(result)}."
+        f"what limits it, not the data. `all`: {pooled_text(result.comparison_cells)}."
     )
     w("")
     w("| estimator | online | " + " | ".join(cells) + " |")
@@ -258,8 +201,23 @@ def markdown(result: Mapping[str, Any], names: Mapping[str, str]) -> list[str]:
         "acoustic factors at their time of validity, DVL scale and heading-offset states)."
     )
     w("")
+    return lines
+
+
+def consistency_section(result: EvaluationResult) -> list[str]:
+    """Mean NEES and the sigma tails of every online estimator, the best one marked."""
+    est = result.tables.estimators
+    if not est:
+        return []
+    names = NAMES
+    rows = est["rows"]
+    lines: list[str] = []
+    w = lines.append
     best = est.get("best_online")
-    w(f"## Consistency of what each online estimator reports ({_comparison_text(result)})")
+    w(
+        "## Consistency of what each online estimator reports "
+        f"({comparison_text(result.comparison_cells)})"
+    )
     w("")
     w(
         "Mean NEES of the 2-D position error against the reported covariance (2 for an honest "
@@ -273,7 +231,7 @@ def markdown(result: Mapping[str, Any], names: Mapping[str, str]) -> list[str]:
         + _best_text(est)
     )
     w("")
-    scen = [*result["scenarios"], "all"]
+    scen = [*result.scenarios, "all"]
     w(
         "| estimator | scale | "
         + " | ".join(f"{c} NEES [band] | {c} >1/2/3 sigma" for c in scen)
@@ -298,68 +256,21 @@ def markdown(result: Mapping[str, Any], names: Mapping[str, str]) -> list[str]:
             )
         w("| " + " | ".join(parts) + " |")
     w("")
-    ch = checks(result)
-    if ch:
-        w("## The online estimators' acceptance, measured")
-        w("")
-        w("| check | holds | numbers |")
-        w("|---|---|---|")
-        for c in ch:
-            w(f"| {c['check']} | {'yes' if c['ok'] else '**no**'} | {c['detail']} |")
-        w("")
     return lines
 
 
-def band_figures(
-    report: Path,
-    result: Mapping[str, Any],
-    test_tables: Mapping[str, Sequence[Trajectory]],
-    runs: Mapping[tuple[str, str], tuple[FloatArray, FloatArray]],
-) -> list[str]:
-    """Per scenario: the best online estimator's north and east error over time on the first
-    test trajectory, with its +-3 sigma band, beside the bound's error. Returns file names."""
-    from companion.research.report import _figure, _save
-
-    est = result.get("tables", {}).get("estimators")
-    if not est or not est.get("best_online"):
+def acceptance_section(result: EvaluationResult) -> list[str]:
+    """The online estimators' acceptance checks (:func:`checks`), measured."""
+    ch = checks(result)
+    if not ch:
         return []
-    best = est["best_online"]
-    files = []
-    for sc in result["scenarios"]:
-        traj = test_tables[sc][0]
-        if (best, traj.name) not in runs:
-            continue
-        pos, cov = runs[(best, traj.name)]
-        err = pos - traj.truth_ne
-        fig = _figure(7.0, 5.0)
-        for axis, label in enumerate(("north", "east")):
-            ax = fig.add_subplot(2, 1, axis + 1)
-            sd = 3.0 * np.sqrt(np.maximum(cov[:, axis, axis], 0.0))
-            ax.fill_between(
-                traj.t_s, -sd, sd, color="tab:blue", alpha=0.2, label="+-3 sigma (reported)"
-            )
-            ax.plot(
-                traj.t_s, err[:, axis], color="tab:blue", lw=0.9, label=estimator_name(best, {})
-            )
-            if ("smoother", traj.name) in runs:
-                sp, _ = runs[("smoother", traj.name)]
-                ax.plot(
-                    traj.t_s,
-                    (sp - traj.truth_ne)[:, axis],
-                    color="black",
-                    lw=0.7,
-                    alpha=0.7,
-                    label="bound (batch smoother)",
-                )
-            ax.axhline(0.0, color="gray", lw=0.5)
-            ax.set_ylabel(f"{label} error (m)")
-            ax.grid(alpha=0.3)
-            if axis == 0:
-                ax.set_title(
-                    f"{sc}, test trajectory {traj.name}: error with the reported 3-sigma band",
-                    fontsize=9,
-                )
-                ax.legend(fontsize=7, loc="upper right")
-        fig.axes[-1].set_xlabel("time (s)")
-        files.append(_save(fig, report / f"fig_{sc}_sigma_band.png"))
-    return files
+    lines: list[str] = []
+    w = lines.append
+    w("## The online estimators' acceptance, measured")
+    w("")
+    w("| check | holds | numbers |")
+    w("|---|---|---|")
+    for c in ch:
+        w(f"| {c['check']} | {'yes' if c['ok'] else '**no**'} | {c['detail']} |")
+    w("")
+    return lines
