@@ -18,6 +18,7 @@ from drivers.codecs.framing import RUN_MAX_BYTES, Discard, Line, LineFramer
 from drivers.codecs.ping360 import Ping360Codec
 from drivers.codecs.vectornav import VectorNavCodec
 from drivers.frames import InsFrame, Rejection, RejectReason, SonarPing
+
 from support import DATA
 
 GOOD = (
