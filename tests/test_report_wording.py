@@ -81,12 +81,12 @@ def test_the_best_needs_a_sane_nees(monkeypatch: Any) -> None:
     assert nees["tight"] > SANE_NEES[1] and SANE_NEES[0] < nees["honest"] < SANE_NEES[1]
     assert table["best_by_rmse"] == "tight"
     assert table["best_online"] == "honest" and table["best_rule"] == "rmse_with_sane_nees"
-    text = report_estimators._best_text(table)
+    text = report_estimators.best_text(table)
     assert "`tight` has a lower RMSE but a mean NEES of" in text
     # None sane: the lowest RMSE, said to be that alone.
     table, _ = compare([overconfident], cells)  # type: ignore[arg-type]
     assert table["best_online"] == "tight" and table["best_rule"] == "rmse_only"
-    assert "RMSE only" in report_estimators._best_mark(table)
+    assert "RMSE only" in report_estimators.best_mark(table)
     assert not sane_consistency({"mean_nees": 19.5}) and sane_consistency({"mean_nees": 2.1})
     assert not sane_consistency({"error": "no reference"})
 

@@ -30,14 +30,14 @@ RAW_USBL_FACTOR_MIN = 5.0
 BEYOND_3_SIGMA_MAX = 0.015
 
 
-def _best_mark(est: Mapping[str, Any]) -> str:
+def best_mark(est: Mapping[str, Any]) -> str:
     """The mark beside the best online estimator: by RMSE among the sane ones, or RMSE only."""
     if est.get("best_rule") == "rmse_only":
         return " **(best by RMSE only: no estimator's NEES is sane)**"
     return " **(best)**"
 
 
-def _best_text(est: Mapping[str, Any]) -> str:
+def best_text(est: Mapping[str, Any]) -> str:
     """How **(best)** was chosen, and which lower-RMSE row it passed over (if any)."""
     lo, hi = est.get("sane_nees", (2.0 / 3.0, 6.0))
     cell = est.get("best_cell", "all")
@@ -228,7 +228,7 @@ def consistency_section(result: EvaluationResult) -> list[str]:
         "the fusion engine) so that the mean NEES there is 2; none for raw USBL forwarding "
         "(the fixes' own sigma, as such a bridge reports it). Errors are correlated in time, "
         "so the band is narrower than the spread over dives: outside it is a hint, not proof. "
-        + _best_text(est)
+        + best_text(est)
     )
     w("")
     scen = [*result.scenarios, "all"]
@@ -241,7 +241,7 @@ def consistency_section(result: EvaluationResult) -> list[str]:
     for name in est["online"]:
         sc = est["output_scales"].get(name)
         parts = [
-            estimator_name(name, names) + (_best_mark(est) if name == best else ""),
+            estimator_name(name, names) + (best_mark(est) if name == best else ""),
             "" if sc is None else f"{sc:.3g}",
         ]
         for c in scen:
