@@ -25,18 +25,19 @@ from typing import Any
 
 import numpy as np
 import pytest
-from process_check import heavy_libraries
 
 from companion.config import EngineConfig, load_config
-from companion.mavlink.bench_autopilot import BenchAutopilot
 from companion.mavlink.config import PosErrRule
 from companion.mavlink.geo import ardupilot_ne
 from companion.mavlink.messages import ardupilot_errors
 from companion.service.run import replay_to_mavlink, run_service
 from companion.session.format import SessionReader
+from companion.sim.autopilot import BenchAutopilot
 from companion.sim.session_out import write_session
 from companion.sim.simulator import SimConfig, simulate
 from drivers.geodesy import GeoPoint, LocalFrame
+
+from process_check import heavy_libraries
 
 #: End to end: the service as a process over ptys, SLCAN and UDP (slow lane).
 pytestmark = pytest.mark.slow

@@ -41,16 +41,100 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from process_check import heavy_libraries
 
 from companion.config import StatusPageConfig, load_config
 from companion.service import statuspage
+from companion.service.status_model import (
+    EngineStatus,
+    LinkStatus,
+    LoggingStatus,
+    PageMessage,
+    RecentCounts,
+    ServiceStatus,
+    SourceStatus,
+    TransportStatus,
+)
 from companion.service.statuspage import RETRY_S, StatusPage, TrackHistory, encode_snapshot
 from companion.session.benchconfig import toml_value
 from drivers.errors import ConfigError
 
+from process_check import heavy_libraries
+
 ROOT = Path(__file__).resolve().parent.parent
 STATIC = ROOT / "companion" / "service" / "static"
+
+
+# ---------------------------------------------------------------------------------------------
+# Typed statuses for the page (what the service's collector gives it)
+
+
+def _source_status(state: str = "ok", **kw: Any) -> SourceStatus:
+    base: dict[str, Any] = {
+        "state": state,
+        "age_s": None,
+        "decoded": 0,
+        "rejected": 0,
+        "recent_reject_share": 0.0,
+        "rejected_by_reason": {},
+    }
+    return SourceStatus(**{**base, **kw})
+
+
+def _engine_status(state: str = "ok", **kw: Any) -> EngineStatus:
+    base: dict[str, Any] = {
+        "state": state,
+        "estimator": "fusion",
+        "model": "dnn",
+        "ins_rate_hz": None,
+        "rate_error": None,
+        "dvl_hold_s": 0.0,
+        "choice": None,
+        "alpha": 0.5,
+        "beta": 0.5,
+        "steps": 0,
+        "lost_steps": 0,
+        "fixes": {},
+        "north_m": None,
+        "east_m": None,
+        "sigma_m": None,
+        "overrides": (),
+        "output": None,
+    }
+    return EngineStatus(**{**base, **kw})
+
+
+def _link_status(**kw: Any) -> LinkStatus:
+    base: dict[str, Any] = {
+        "connection": "udpout:127.0.0.1:14550",
+        "link_up": True,
+        "origin": "established",
+        "origin_source": "vehicle",
+        "position_accepted": "yes",
+        "ekf_flags": None,
+        "sent": {},
+        "received": {},
+        "skipped": {},
+        "latency_s": None,
+        "latency_ms": {},
+        "recommended_params": {},
+        "reset_counter": 0,
+        "last_statustext": None,
+        "autopilot_address": None,
+        "impostors": {},
+        "origin_rejected": 0,
+        "signature_rejected": 0,
+    }
+    return LinkStatus(**{**base, **kw})
+
+
+def _service_status(
+    sources: dict[str, SourceStatus] | None = None,
+    engine: EngineStatus | None = None,
+    **kw: Any,
+) -> ServiceStatus:
+    return ServiceStatus(
+        sources=sources or {}, engine=engine or _engine_status(), solutions=0, **kw
+    )
 
 
 # ---------------------------------------------------------------------------------------------
@@ -151,16 +235,9 @@ def test_fixes_are_kept_per_source_and_statustexts_both_ways() -> None:
     from drivers.frames import ReferenceFix, UsblFix
 
     texts: list[StatusText] = []
-    adapter = types.SimpleNamespace(
-        status=lambda: types.SimpleNamespace(
-            autopilot=types.SimpleNamespace(statustexts=tuple(texts))
-        )
-    )
-    bridge = _FakeBridge()
-    bridge.adapter = adapter
     now = [50.0]
     page = StatusPage(StatusPageConfig(port=0, fix_points=10), clock=lambda: now[0])
-    page.start(bridge, lambda: {"sources": {}})
+    page.start(lambda: _service_status(mavlink=_link_status(), received_texts=tuple(texts)))
     try:
         for i in range(2000):  # a 20 Hz reference for 100 s, a 1 Hz USBL
             t = i * 0.05
@@ -194,31 +271,21 @@ def test_snapshot_json_has_no_nan() -> None:
 # The server, over 127.0.0.1
 
 
-class _FakeBridge:
-    """Enough of a Bridge for the page's own reads (no frontend pipelines, no adapter)."""
-
-    last_solution = None
-
-    def __init__(self) -> None:
-        self.adapter: Any = None
-        self.frontend = types.SimpleNamespace(pipelines={}, origin=None)
-
-
 class _Loop:
     """A page driven like the service loop drives it, with a status that changes each time."""
 
     def __init__(self, cfg: StatusPageConfig, clock: Any = time.monotonic) -> None:
         self.n = 0
         self.page = StatusPage(cfg, clock=clock)
-        self.page.start(_FakeBridge(), self.status)
+        self.page.start(self.status)
 
-    def status(self) -> dict[str, Any]:
+    def status(self) -> ServiceStatus:
         self.n += 1
-        return {
-            "sources": {"usbl": {"state": "ok", "decoded": self.n, "rejected": 0}},
-            "engine": {"state": "ok", "sigma_m": 1.5, "north_m": 1.0, "east_m": 2.0},
-            "pad": "x" * 2000,
-        }
+        return _service_status(
+            {"usbl": _source_status(decoded=self.n)},
+            # a long override: snapshots of a few kB, as a real one
+            _engine_status(sigma_m=1.5, north_m=1.0, east_m=2.0, overrides=("x" * 2000,)),
+        )
 
     def publish(self) -> None:
         self.page._next_publish = -math.inf
@@ -1059,10 +1126,7 @@ def test_mavlink_stale_fresh_flapping_is_one_stale_then_one_fresh() -> None:
 # The page's snapshot: headline, vehicle panel, recent MAVLink counts
 
 
-def test_snapshot_has_headline_depth_lat_lon_dvl_and_last_fix() -> None:
-    from drivers.frames import DepthFrame, DvlFrame
-    from drivers.geodesy import GeoPoint, LocalFrame
-
+def test_snapshot_has_headline_and_recent_mavlink_counts() -> None:
     clock = _Clock()
     mav = {
         "link_up": True,
@@ -1071,46 +1135,18 @@ def test_snapshot_has_headline_depth_lat_lon_dvl_and_last_fix() -> None:
         "sent": {"HEARTBEAT": 1},
         "skipped": {"vision_position_estimate:no_vehicle_origin": 10},
     }
-    origin = GeoPoint(43.0, 5.0)
-    builder = types.SimpleNamespace(
-        depth=DepthFrame("depth", 99.0, 12.345),
-        dvl=DvlFrame("dvl", 99.5, (0.3, 0.4, 0.0), True, True, 7.25, None),
-    )
-    decision = types.SimpleNamespace(accepted=True, kind=types.SimpleNamespace(value="usbl"))
-    nav = types.SimpleNamespace(builder=builder, dvl_stale=False, last_decisions=[])
-    gp = types.SimpleNamespace(lat_deg=43.0001, lon_deg=5.0002)
-    autopilot = types.SimpleNamespace(depth_m=12.2, global_position=gp, statustexts=())
-    bridge = types.SimpleNamespace(
-        nav=nav,
-        adapter=types.SimpleNamespace(status=lambda: types.SimpleNamespace(autopilot=autopilot)),
-        frontend=types.SimpleNamespace(pipelines={}, origin=origin, local=LocalFrame(origin)),
-        clock=clock,
-        last_solution=types.SimpleNamespace(
-            t_valid_s=99.9, north_m=111.0, east_m=0.0, heading_rad=None, fix_valid=True
-        ),
-    )
     page = StatusPage(StatusPageConfig(port=0, interval_s=0.5), clock=clock)
     try:
-        page.start(bridge, lambda: {"engine": {"state": "ok"}, "mavlink": dict(mav)})
+        page.start(lambda: _service_status(mavlink=_link_status(**mav)))
         snap = json.loads(page.encoded()[1])
-        assert snap["vehicle"]["last_fix_age_s"] is None
         assert snap["headline"]["level"] == "bad" and "origin failed" in snap["headline"]["reason"]
         assert "recent" not in snap["mavlink"]  # one snapshot: no window yet
-        nav.last_decisions = [decision]
-        page.on_solution(bridge.last_solution)
         clock.t += 1.0
         mav["skipped"] = {"vision_position_estimate:no_vehicle_origin": 14}
         page.tick()
         snap = json.loads(page.encoded()[1])
     finally:
         page.close()
-    v = snap["vehicle"]
-    assert v["depth_m"] == 12.35 or v["depth_m"] == pytest.approx(12.35, abs=0.01)
-    assert v["latitude_deg"] == pytest.approx(43.001, abs=1e-4) and v["longitude_deg"] == 5.0
-    assert v["dvl"]["speed_mps"] == 0.5 and v["dvl"]["bottom_lock"] is True
-    assert v["dvl"]["altitude_m"] == 7.25 and v["dvl"]["age_s"] == 1.5 and v["dvl"]["used"]
-    assert v["last_fix_age_s"] == 1.0 and v["last_fix_kind"] == "usbl"
-    assert v["autopilot"] == {"depth_m": 12.2, "latitude_deg": 43.0001, "longitude_deg": 5.0002}
     recent = snap["mavlink"]["recent"]
     assert recent == {
         "s": 1.0,
@@ -1119,6 +1155,57 @@ def test_snapshot_has_headline_depth_lat_lon_dvl_and_last_fix() -> None:
     }
     assert snap["headline"]["level"] == "bad"
     assert any("no position sent in the last 1 s" in r for r in snap["headline"]["reasons"])
+
+
+def test_collector_gives_the_page_depth_lat_lon_dvl_and_last_fix() -> None:
+    """The vehicle panel, from the bridge (the page itself reads nothing of the bridge)."""
+    from companion.service.status_collect import bridge_status
+    from companion.service.status_model import AutopilotView, View, to_json
+    from drivers.frames import DepthFrame, DvlFrame
+    from drivers.geodesy import GeoPoint, LocalFrame
+
+    clock = _Clock()
+    bridge = _ins_bridge(clock)
+    v = to_json(bridge_status(bridge, page_view=True), View.PAGE)["vehicle"]
+    assert v == {
+        "depth_m": None,
+        "latitude_deg": None,
+        "longitude_deg": None,
+        "dvl": None,
+        "last_fix_age_s": None,
+        "last_fix_kind": None,
+    }
+    bridge.nav.push(DepthFrame("depth", 99.0, 12.345))
+    bridge.nav.push(DvlFrame("dvl", 99.5, (0.3, 0.4, 0.0), True, True, 7.25, None))
+    origin = GeoPoint(43.0, 5.0)
+    bridge.frontend.origin, bridge.frontend.local = origin, LocalFrame(origin)
+    bridge.last_solution = types.SimpleNamespace(
+        t_valid_s=99.9, north_m=111.0, east_m=0.0, heading_rad=math.pi / 2, fix_valid=True
+    )
+    bridge.last_fix = (100.0, "usbl")
+    clock.t += 1.0
+    snap = to_json(bridge_status(bridge, page_view=True), View.PAGE)
+    v = snap["vehicle"]
+    assert v["depth_m"] == pytest.approx(12.35, abs=0.01)
+    assert v["latitude_deg"] == pytest.approx(43.001, abs=1e-4) and v["longitude_deg"] == 5.0
+    assert v["dvl"]["speed_mps"] == 0.5 and v["dvl"]["bottom_lock"] is True
+    assert v["dvl"]["altitude_m"] == 7.25 and v["dvl"]["age_s"] == 1.5 and v["dvl"]["used"]
+    assert v["last_fix_age_s"] == 1.0 and v["last_fix_kind"] == "usbl"
+    assert "autopilot" not in v  # no MAVLink
+    assert snap["now"] == {
+        "t_valid_s": 99.9,
+        "north_m": 111.0,
+        "east_m": 0.0,
+        "heading_deg": 90.0,
+        "fix_valid": True,
+    }
+    assert snap["origin"] == {"latitude_deg": 43.0, "longitude_deg": 5.0, "altitude_m": 0.0}
+    assert snap["sources"]["ins"]["clock"]["samples"] == 0
+    file = to_json(bridge_status(bridge), View.FILE)  # the status file has none of it
+    assert not {"vehicle", "now", "origin"} & set(file) and "clock" not in file["sources"]["ins"]
+    gp = types.SimpleNamespace(lat_deg=43.0001, lon_deg=5.0002)
+    autopilot = types.SimpleNamespace(depth_m=12.2, global_position=gp)
+    assert AutopilotView.of(autopilot) == AutopilotView(12.2, 43.0001, 5.0002)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -1228,17 +1315,17 @@ class DevTools:
         os.close(self._r)
 
 
-def _wide_status() -> dict[str, Any]:
+def _wide_status() -> ServiceStatus:
     """The issue's page (origin failed, VPE skipped), with long names and texts to lay out."""
     sources = {
-        name: {
-            "state": state,
-            "age_s": 0.05,
-            "decoded": 123456,
-            "rejected": 789,
-            "recent_reject_share": 0.012,
-            "rejected_by_reason": {"checksum": 700, "implausible_velocity_over_limit": 89},
-        }
+        name: _source_status(
+            state,
+            age_s=0.05,
+            decoded=123456,
+            rejected=789,
+            recent_reject_share=0.012,
+            rejected_by_reason={"checksum": 700, "implausible_velocity_over_limit": 89},
+        )
         for name, state in (
             ("ins", "ok"),
             ("dvl_a50_port_side", "stale"),
@@ -1247,22 +1334,43 @@ def _wide_status() -> dict[str, Any]:
             ("rtk_reference_gga", "ok"),
         )
     }
-    return {
-        "sources": sources,
-        "engine": {
-            "state": "ok",
-            "sigma_m": 1.234,
-            "north_m": 10.0,
-            "east_m": -3.0,
-            "model": "dnn",
-            "engine": "fusion-dnn-20hz",
-            "default": True,
-            "overrides": ["engine.alpha = 0.7 (from /etc/companion/companion.toml)"],
+    from companion.service.status_model import EngineChoice
+
+    recent = ISSUE_19["mavlink"]["recent"]
+    return _service_status(
+        sources,
+        _engine_status(
+            sigma_m=1.234,
+            north_m=10.0,
+            east_m=-3.0,
+            choice=EngineChoice("fusion-dnn-20hz", True, None, "adaptive", "adaptive"),
+            overrides=("engine.alpha = 0.7 (from /etc/companion/companion.toml)",),
+        ),
+        mavlink=_link_status(
+            **{
+                **ISSUE_19["mavlink"],
+                "recent": RecentCounts(recent["s"], recent["sent"], recent["skipped"]),
+            },
+            connection="udpout:192.168.2.1:14550",
+        ),
+        transports={
+            "ins": TransportStatus(
+                open=True,
+                errors={"read": 3},
+                bad_input={},
+                reopens=2,
+                down_s=0.0,
+                last_error=None,
+                queue=None,
+            )
         },
-        "mavlink": dict(ISSUE_19["mavlink"], connection="udpout:192.168.2.1:14550"),
-        "transports": {"ins": {"open": True, "reopens": 2, "errors": {"read": 3}}},
-        "logging": {"state": "ok", "dir": "/var/lib/companion/logs/2026-12-24T01-00-00Z"},
-    }
+        logging=LoggingStatus(
+            dir="/var/lib/companion/logs/2026-12-24T01-00-00Z",
+            state="ok",
+            reason=None,
+            paused=False,
+        ),
+    )
 
 
 @pytest.mark.slow
@@ -1276,15 +1384,12 @@ def test_headline_and_layout_on_a_phone_and_a_tablet(tmp_path: Path) -> None:
     page = StatusPage(StatusPageConfig(port=0, interval_s=0.2))
     browser: DevTools | None = None
     try:
-        page.start(_FakeBridge(), lambda: json.loads(json.dumps(status)))
+        page.start(lambda: status)
         assert page.url is not None
         page.messages.append(
-            {
-                "utc": 1.8e9,
-                "kind": "event",
-                "severity": None,
-                "text": "mavlink: origin_failed: " + "no GPS_GLOBAL_ORIGIN " * 6,
-            }
+            PageMessage(
+                1.8e9, "event", None, "mavlink: origin_failed: " + "no GPS_GLOBAL_ORIGIN " * 6
+            )
         )
         page.tick()
         browser = DevTools(CHROMIUM, tmp_path / "chromium", 412, 915)
@@ -1332,8 +1437,8 @@ TRACK_RGB = (0xFF, 0xD4, 0x3B)
 def test_status_page_in_chromium_during_play_and_run(tmp_path: Path) -> None:
     import matplotlib.image
 
-    from companion.mavlink.bench_autopilot import BenchAutopilot
     from companion.session.format import SessionReader
+    from companion.sim.autopilot import BenchAutopilot
     from companion.sim.session_out import write_session
     from companion.sim.simulator import SimConfig, simulate
 

@@ -8,7 +8,6 @@ pushes a recorded session's records, so a bench run goes through exactly the cod
 from __future__ import annotations
 
 import enum
-import math
 from collections import deque
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
@@ -21,6 +20,8 @@ from companion.fusion.protocol import Health
 from companion.fusion.select import EstimatorSpec
 from companion.service.hysteresis import StaleHysteresis
 from companion.service.nav import NavCore, NavSettings
+from companion.service.status_collect import bridge_status
+from companion.service.status_model import View, as_dict, status_line
 from companion.service.statusfile import encode_status, replace_file
 from drivers.errors import ConfigError, require_extra
 from drivers.frames import Frame, Rejection
@@ -59,8 +60,6 @@ FRESH_AFTER_FACTOR = 3.0
 FRESH_AFTER_MIN_S = 1.0
 #: The MAVLink adapter's ``fresh`` is announced only after this many seconds without ``stale``.
 MAVLINK_FRESH_AFTER_S = 2.0
-#: ``latency_ms.recent`` covers the INS ticks of this many last seconds.
-LATENCY_RECENT_S = 10.0
 #: The first line of ``estimates.csv``.
 ESTIMATES_HEADER = (
     "t_valid_s,north_m,east_m,var_north_m2,var_east_m2,source,health,fix_valid,reset,"
@@ -242,7 +241,10 @@ class Bridge:
         self.worse: set[str] = set()
         self.latency_s: deque[float] = deque(maxlen=4096)
         #: When each of :attr:`latency_s` was taken (``clock``), for the recent window.
-        self._latency_at: deque[float] = deque(maxlen=4096)
+        self.latency_at_s: deque[float] = deque(maxlen=4096)
+        #: When (``clock``) the engine last used an absolute fix, and its kind (``"start"``:
+        #: the first solution, which starts from a fix); the page's "last fix used".
+        self.last_fix: tuple[float, str] | None = None
         self._next_health: float | None = None
         if estimates is not None and write_header:
             estimates.write(ESTIMATES_HEADER)
@@ -261,7 +263,7 @@ class Bridge:
         if self.solutions != before:
             now = self.clock()
             self.latency_s.append(now - rec.t_host_s)
-            self._latency_at.append(now)
+            self.latency_at_s.append(now)
 
     def finish(self, t_host_s: float) -> None:
         for item in self.frontend.finish(t_host_s):
@@ -283,6 +285,7 @@ class Bridge:
             return
         self.solutions += 1
         self.last_solution = sol
+        self._note_fix_used()
         if self._on_solution is not None:
             self._on_solution(sol)
         if self.adapter is not None and self._origin_sent:
@@ -297,6 +300,16 @@ class Bridge:
                 f"{est.north_m:.4f},{est.east_m:.4f},"
                 f"{est.variance_ne_m2[0]:.6g},{est.variance_ne_m2[1]:.6g}\n"
             )
+
+    def _note_fix_used(self) -> None:
+        """After a solution: the last absolute fix the engine accepted, if any (for the
+        status's ``vehicle.last_fix_age_s``)."""
+        for d in reversed(self.nav.last_decisions):
+            if d.accepted:
+                self.last_fix = (self.clock(), d.kind.value)
+                return
+        if self.last_fix is None:  # the engine's first solution starts from a fix
+            self.last_fix = (self.clock(), "start")
 
     # -- health ------------------------------------------------------------------------------
     def source_health(self) -> dict[str, SourceHealth]:
@@ -455,140 +468,14 @@ class Bridge:
         return ", ".join(f"{r} {c}" for r, c in rej.most_common(2))
 
     def status(self) -> dict[str, Any]:
-        """The machine-readable health summary (``companion status`` prints it)."""
-        est = self.nav.estimate
-        out: dict[str, Any] = {
-            "sources": {
-                n: {
-                    "state": h.state.value,
-                    "age_s": None if h.age_s is None else round(h.age_s, 3),
-                    "decoded": h.decoded,
-                    "rejected": h.rejected,
-                    "recent_reject_share": round(h.recent_reject_share, 4),
-                    "rejected_by_reason": dict(self.frontend.pipelines[n].stats.rejected),
-                }
-                for n, h in self.source_health().items()
-            },
-            "engine": {
-                "state": self.engine_state(),
-                "estimator": self.nav.estimator,
-                "model": self.nav.model.kind,
-                "ins_rate_hz": (
-                    None if self.nav.ins_rate_hz is None else round(self.nav.ins_rate_hz, 3)
-                ),
-                "rate_error": self.nav.rate_error,
-                "dvl_hold_s": round(self.nav.dvl_hold_s, 3),
-                **self._engine_choice(),
-                "alpha": self.nav.params.alpha,
-                "beta": self.nav.params.beta,
-                "steps": self.nav.counters.steps,
-                "lost_steps": self.nav.counters.lost_steps,
-                "fixes": dict(self.nav.counters.fixes),
-                "north_m": None if est is None else round(est.north_m, 3),
-                "east_m": None if est is None else round(est.east_m, 3),
-                "sigma_m": None if est is None else round(math.sqrt(max(est.variance_ne_m2)), 3),
-                "overrides": list(self.engine_notes),
-                "output": self._output_status(),
-            },
-            "solutions": self.solutions,
-        }
-        if self.latency_s:
-            lat = sorted(self.latency_s)
-            out["latency_ms"] = {
-                "n": len(lat),
-                "p50": round(1e3 * lat[len(lat) // 2], 3),
-                "p99": round(1e3 * lat[min(len(lat) - 1, int(0.99 * len(lat)))], 3),
-                "max": round(1e3 * lat[-1], 3),
-            }
-            cut = self.clock() - LATENCY_RECENT_S
-            recent = sorted(
-                v for v, t in zip(self.latency_s, self._latency_at, strict=True) if t >= cut
-            )
-            if recent:  # the same over the last LATENCY_RECENT_S (what a flood does now)
-                out["latency_ms"]["recent"] = {
-                    "s": LATENCY_RECENT_S,
-                    "n": len(recent),
-                    "p50": round(1e3 * recent[len(recent) // 2], 3),
-                    "p99": round(1e3 * recent[min(len(recent) - 1, int(0.99 * len(recent)))], 3),
-                    "max": round(1e3 * recent[-1], 3),
-                }
-        if self.adapter is not None:
-            s = self.adapter.status()
-            out["mavlink"] = {
-                "connection": s.connection,
-                "link_up": s.link_up,
-                "origin": s.origin.phase.value,
-                "origin_source": s.origin.source,
-                "position_accepted": s.position_accepted.value,
-                "ekf_flags": s.ekf_flags,
-                "sent": dict(s.sent),
-                "received": dict(s.received),
-                "skipped": dict(s.skipped),
-                "latency_s": s.latency_s,
-                "latency_ms": {
-                    name: {
-                        "n": st.n,
-                        "min": round(1e3 * st.min_s, 3),
-                        "median": round(1e3 * st.median_s, 3),
-                        "p95": round(1e3 * st.p95_s, 3),
-                        "max": round(1e3 * st.max_s, 3),
-                        "wire": round(1e3 * st.wire_s, 3),
-                    }
-                    for name, st in s.latency.items()
-                },
-                "recommended_params": dict(s.recommended_params),
-                "reset_counter": s.reset_counter,
-                "last_statustext": None
-                if s.last_statustext is None
-                else str(s.last_statustext.text),
-                "autopilot_address": s.autopilot_address,
-                "impostors": dict(s.impostors),
-                "origin_rejected": s.origin_rejected,
-                "signature_rejected": s.signature_rejected,
-            }
-        return out
-
-    def _engine_choice(self) -> dict[str, Any]:
-        """Which engine runs and whether it is the bundled default (status ``engine``)."""
-        st = self.engine_setup
-        if st is None:
-            return {}
-        return {
-            "engine": st.name,
-            "default": st.default,
-            "calibration": None if st.fusion is None else Path(st.fusion).name,
-            "method": st.method,
-            "weight": st.weight,
-        }
-
-    def _output_status(self) -> dict[str, Any] | None:
-        """What is sent (status ``engine.output``): the continuous output, its pending part."""
-        out = self.nav.output
-        if out is None:
-            return None
-        spreader = self.nav.spreader
-        return {
-            "north_m": round(out.north_m, 3),
-            "east_m": round(out.east_m, 3),
-            "sigma_m": round(out.sigma_m, 3),
-            "pending_m": round(math.hypot(*out.pending_ne_m), 3),
-            "correction_tau_s": spreader.settings.tau_s,
-            "var_scale": self.nav.options.output_var_scale,
-            "resets": dict(spreader.resets),
-        }
+        """The machine-readable health summary: :func:`companion.service.status_collect.
+        bridge_status` as the status file writes it (``companion status`` prints it)."""
+        return as_dict(bridge_status(self), View.FILE)
 
     def status_line(self) -> str:
-        """One line for systemd's STATUS=."""
-        s = self.status()
-        src = " ".join(f"{n}={v['state']}" for n, v in s["sources"].items())
-        eng = s["engine"]
-        pos = f" sigma={eng['sigma_m']}m" if eng["sigma_m"] is not None else ""
-        mav = ""
-        if "mavlink" in s:
-            m = s["mavlink"]
-            mav = f" mavlink={'up' if m['link_up'] else 'down'} accepted={m['position_accepted']}"
+        """One line for systemd's STATUS= (with :attr:`extra_health`'s states)."""
         extra = "".join(f" {k}={fn()[0]}" for k, fn in self.extra_health.items())
-        return f"{src} engine={eng['state']}{pos}{mav}{extra}"
+        return status_line(bridge_status(self)) + extra
 
 
 def write_status_file(path: str | Path, status: Mapping[str, Any]) -> None:

@@ -31,6 +31,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import IO, Any
 
+from companion.service.status_model import LoggingStatus, WriterCounts, as_dict
 from companion.session.budget import write_drops
 from companion.session.format import SessionWriter
 from drivers.errors import SessionError
@@ -231,26 +232,30 @@ class FieldLog:
         return "ok", None
 
     def status(self) -> dict[str, Any]:
+        """The ``logging`` part of the service status, as the status file writes it."""
+        return as_dict(self.logging_status())
+
+    def logging_status(self) -> LoggingStatus:
         """The ``logging`` part of the service status."""
         state, reason = self.state()
-        out: dict[str, Any] = {
-            "dir": None if self.run_dir is None else str(self.run_dir),
-            "state": state,
-            "reason": reason,
-            "paused": reason is not None and reason.startswith("raw log paused"),
-        }
         w = self.writer
-        if w is not None:
-            out["written"] = dict(w.counts)
-            out["dropped_records"] = dict(w.dropped_records)
-            out["dropped_bytes"] = dict(w.dropped_bytes)
-            out["failures"] = w.failures
-            out["first_error"] = w.first_error
-        if self._tlog is not None:
-            out["tlog_dropped"] = self._tlog()[0]
-        if self.estimates is not None:
-            out["estimates_dropped"] = self.estimates.dropped
-        return out
+        return LoggingStatus(
+            dir=None if self.run_dir is None else str(self.run_dir),
+            state=state,
+            reason=reason,
+            paused=reason is not None and reason.startswith("raw log paused"),
+            writer=None
+            if w is None
+            else WriterCounts(
+                written=dict(w.counts),
+                dropped_records=dict(w.dropped_records),
+                dropped_bytes=dict(w.dropped_bytes),
+                failures=w.failures,
+                first_error=w.first_error,
+            ),
+            tlog_dropped=None if self._tlog is None else self._tlog()[0],
+            estimates_dropped=None if self.estimates is None else self.estimates.dropped,
+        )
 
     def note_drops(self, queues: dict[str, Any]) -> None:
         """Keep the session's ``queue-drops.json`` (per source: records and bytes its queue

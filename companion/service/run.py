@@ -44,8 +44,10 @@ from companion.service.bridge import (
 )
 from companion.service.fieldlog import DISK_ERRNOS, FieldLog
 from companion.service.sdnotify import Notifier, WatchdogPinger
+from companion.service.status_collect import StatusCollector
+from companion.service.status_model import StartingStatus, View, as_dict, status_line
 from companion.service.statusfile import StatusFileWriter
-from companion.service.statuspage import open_status_page, page_status
+from companion.service.statuspage import open_status_page
 from companion.session.acquire import Acquisition
 from companion.session.budget import priorities_of
 from companion.session.format import SessionReader, SessionWriter
@@ -88,15 +90,12 @@ def _check_status_file(cfg: Config) -> None:
         return
     try:
         # With the pid and time, `companion status` tells a start in progress from a failed one.
-        write_status_file(
-            path,
-            {
-                "starting": True,
-                "pid": os.getpid(),
-                "updated_utc": _dt.datetime.now(_dt.UTC).isoformat(),
-                "status_interval_s": cfg.service.status_interval_s,
-            },
+        starting = StartingStatus(
+            pid=os.getpid(),
+            updated_utc=_dt.datetime.now(_dt.UTC).isoformat(),
+            status_interval_s=cfg.service.status_interval_s,
         )
+        write_status_file(path, as_dict(starting))
     except OSError as e:
         if e.errno in DISK_ERRNOS:
             return
@@ -199,6 +198,16 @@ def run_service(
         on_solution=None if page is None else page.on_solution,
     )
     bridge.extra_health["logging"] = field_log.state
+    # The one status of each tick: for the page, the status file and systemd alike.
+    collector = StatusCollector(
+        bridge,
+        field_log=field_log,
+        acquisition=acq,
+        page=page,
+        status_writer=status_writer,
+        status_interval_s=cfg.service.status_interval_s,
+        pid=os.getpid(),
+    )
     acq.start()
     acq.wait_ready(5.0)
     try:
@@ -214,8 +223,7 @@ def run_service(
     )
     log.info("%s", startup_line(cfg, engine.setup, run_dir))
     if page is not None:
-        page.start(bridge, lambda: {**bridge.status(), "logging": field_log.status(),
-                                    "transports": transport_status(acq)})  # fmt: skip
+        page.start(collector.current)
     if on_ready is not None:
         on_ready(bridge)
     next_status = clock()
@@ -231,10 +239,10 @@ def run_service(
         changes = bridge.tick(0.0)
         for change in changes:  # for the worse: a warning (`-q` and `journalctl -p warning`)
             log.log(logging.WARNING if change in bridge.worse else logging.INFO, "%s", change)
-        if page is not None:
-            page.tick(changes)
         now = clock()
-        if now >= next_status:
+        due = now >= next_status
+        queues = None
+        if due:
             next_status = now + cfg.service.status_interval_s
             for change in field_log.check():
                 log.warning("%s", change)
@@ -242,19 +250,14 @@ def run_service(
             field_log.note_drops(queues)
             if acq.writer is None and field_log.writer is not None:
                 acq.writer = field_log.writer  # created late (the disk refused it at start)
-            status = bridge.status()
-            status["logging"] = field_log.status()
-            status["transports"] = transport_status(acq, queues)
-            status["status_page"] = page_status(page)
-            status["t_monotonic_s"] = now
-            status["updated_utc"] = _dt.datetime.now(_dt.UTC).isoformat()
-            # For `companion status`: is the writer alive, and how old may the file be.
-            status["pid"] = os.getpid()
-            status["status_interval_s"] = cfg.service.status_interval_s
-            notifier.status(bridge.status_line())
+        collector.begin_tick(now, queues)  # built below on first use, at most once
+        if page is not None:
+            page.tick(changes)
+        if due:
+            status = collector.current()
+            notifier.status(status_line(status))
             if status_writer is not None:
-                status["status_file"] = status_writer.stats()
-                status_writer.submit(status)  # written by its own thread
+                status_writer.submit(as_dict(status, View.FILE))  # written by its own thread
 
     perf = time.perf_counter
     stopped_cleanly = False
@@ -282,13 +285,7 @@ def run_service(
         if adapter is not None:
             adapter.close()
         if status_writer is not None:
-            st = bridge.status()
-            st["logging"] = field_log.status()
-            st["transports"] = transport_status(acq)
-            st["stopped"] = True
-            st["updated_utc"] = _dt.datetime.now(_dt.UTC).isoformat()
-            st["pid"] = os.getpid()
-            status_writer.close(final=st)
+            status_writer.close(final=as_dict(collector.final(), View.FILE))
     return 0
 
 
@@ -312,28 +309,6 @@ def startup_line(cfg: Config, setup: Any, run_dir: Path | None) -> str:
     return f"running: sources {', '.join(cfg.sources)}; estimator {engine}; {out}; {origin}; " + (
         f"field log {run_dir}" if run_dir is not None else "no field log"
     )
-
-
-def transport_status(acq: Acquisition, queues: dict[str, Any] | None = None) -> dict[str, Any]:
-    """Per source: what its reader went through (errors by type, unreadable inputs, reopens,
-    seconds it could not read), for the status file."""
-    now = time.monotonic()
-    if queues is None:
-        queues = acq.queue_status()
-    out: dict[str, Any] = {}
-    for t in acq.transports:
-        st = t.stats
-        out[t.source] = {
-            "open": t.is_open,
-            "errors": dict(st.errors),
-            "bad_input": dict(st.bad_input),
-            "reopens": st.reconnects,
-            "down_s": round(st.lost_s(now), 3),
-            "last_error": st.last_error,
-            # The source's queue and budget: flooding or not, what it dropped (oldest first).
-            "queue": queues.get(t.source),
-        }
-    return out
 
 
 def replay_to_mavlink(

@@ -1,16 +1,23 @@
 """The live status page of ``companion run``: HTTP on a thread, fed by the service loop.
 
-What the page shows is the service status (:meth:`companion.service.bridge.Bridge.status`, the
-same data as the status file) plus what only a page needs: the estimated track (bounded and
-thinned, :class:`TrackHistory`), the last absolute fixes, per-source rates and clock health, the
-local origin, and the last STATUSTEXTs sent to and received from the vehicle.
+What the page shows is the service status (a
+:class:`~companion.service.status_model.ServiceStatus`, collected once per tick by
+:class:`~companion.service.status_collect.StatusCollector`: the same data as the status file,
+with the page's extras: clock health, the local origin, the last solution, the vehicle panel)
+plus what only the page keeps: the estimated track (bounded and thinned,
+:class:`TrackHistory`), the last absolute fixes, per-source rates, the recent MAVLink counts,
+the last STATUSTEXTs sent to and received from the vehicle and the headline's verdict. The page
+reads nothing but that status and its own hooks; the snapshot is the model written by
+:func:`~companion.service.status_model.to_json` (``View.PAGE``): the keys ``statuspage.js``
+reads, checked against :func:`~companion.service.status_model.schema` by a test.
 
 Threads and what they may do:
 
 * the **service loop** (the tick thread) calls :meth:`StatusPage.on_frame`,
   :meth:`~StatusPage.on_solution` (from the bridge's hooks) and :meth:`~StatusPage.tick`. Every
-  ``interval_s`` the tick builds one snapshot (a new dict, never mutated afterwards) and swaps it
-  in under a lock that the server threads hold only for a reference copy, so the loop never
+  ``interval_s`` the tick takes the status and builds one snapshot (a new dict, never mutated
+  afterwards) and swaps it in under a lock that the server threads hold only for a reference
+  copy, so the loop never
   waits on a client. It also (re)opens the listening socket: a port in use is a logged,
   counted error, retried every ``RETRY_S``; navigation goes on;
 * the **server thread** (:class:`http.server.ThreadingHTTPServer`) accepts connections, one
@@ -34,6 +41,7 @@ internet needed), ``/status`` the latest snapshot as JSON, ``/events`` server-se
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import datetime as _dt
 import io
 import ipaddress
@@ -55,6 +63,17 @@ from typing import Any
 from companion import __version__
 from companion.config import StatusPageConfig
 from companion.service.headline import headline
+from companion.service.status_model import (
+    FixPoint,
+    PageMessage,
+    PageServerStatus,
+    RecentCounts,
+    ServiceStatus,
+    StartingStatus,
+    VehicleText,
+    View,
+    as_dict,
+)
 from drivers.frames import Frame, ReferenceFix, Rejection, SonarFix, UsblFix
 
 log = logging.getLogger(__name__)
@@ -613,10 +632,9 @@ class _Handler(BaseHTTPRequestHandler):
 class StatusPage:
     """Collects what the page shows (on the service loop) and serves it (on its own threads).
 
-    ``status``: the full service status (a new dict per call: the bridge's status plus the
-    field log and transports), called on the service loop every ``cfg.interval_s``.
-    ``bridge``: the :class:`~companion.service.bridge.Bridge` whose frontend (clocks, origin)
-    and adapter (received STATUSTEXTs) are read, on the service loop too.
+    ``collect`` (given to :meth:`start`): the service status with the page's extras
+    (:meth:`companion.service.status_collect.StatusCollector.current`), called on the service
+    loop every ``cfg.interval_s``; the page reads nothing else of the service.
     """
 
     def __init__(
@@ -638,15 +656,14 @@ class StatusPage:
         #: 1 Hz acoustic fixes.
         self.fixes: dict[str, TrackHistory] = {}
         self.fix_kinds: dict[str, str] = {}
-        self.messages: deque[dict[str, Any]] = deque(maxlen=MESSAGES_KEPT)
+        self.messages: deque[PageMessage] = deque(maxlen=MESSAGES_KEPT)
         self._last_received_t = -math.inf
         self._rates = _Rates()
         self._sent_recent = _RecentCounts()
         self._skipped_recent = _RecentCounts()
-        #: When (page clock) the engine last used an absolute fix, and which kind.
-        self._last_fix: tuple[float, str] | None = None
-        self._bridge: Any = None
-        self._status: Callable[[], dict[str, Any]] | None = None
+        self._collect: Callable[[], ServiceStatus] | None = None
+        #: Whether the last status had MAVLink: health changes then go out as STATUSTEXTs.
+        self._link = False
         self._server: _Server | None = None
         self._thread: threading.Thread | None = None
         self._next_publish = -math.inf
@@ -676,11 +693,10 @@ class StatusPage:
         host = str(host)
         return f"http://[{host}]:{port}/" if ":" in host else f"http://{host}:{port}/"
 
-    def start(self, bridge: Any, status: Callable[[], dict[str, Any]]) -> None:
-        """Attach the bridge and the status source, open the socket, publish a first snapshot.
-        Never raises for a socket that cannot be opened (logged, counted, retried)."""
-        self._bridge = bridge
-        self._status = status
+    def start(self, collect: Callable[[], ServiceStatus]) -> None:
+        """Attach the status source, open the socket, publish a first snapshot. Never raises
+        for a socket that cannot be opened (logged, counted, retried)."""
+        self._collect = collect
         now = self._clock()
         self._try_listen(now)
         self._publish(now)
@@ -700,15 +716,7 @@ class StatusPage:
             hist.add(fix.t_valid_s, fix.north_m, fix.east_m, math.nan if acc is None else acc)
 
     def on_solution(self, sol: Any) -> None:
-        """The bridge's solution hook: offer the solution to the track history, note an
-        absolute fix the engine used (for "last fix" on the page)."""
-        nav = getattr(self._bridge, "nav", None)
-        if nav is not None:
-            used = [d for d in nav.last_decisions if d.accepted]
-            if used:
-                self._last_fix = (self._clock(), used[-1].kind.value)
-            elif self._last_fix is None:  # the engine's first solution starts from a fix
-                self._last_fix = (self._clock(), "start")
+        """The bridge's solution hook: offer the solution to the track history."""
         t = sol.t_valid_s
         if not self.track.wants(t):
             return  # the common case, cheap
@@ -724,10 +732,9 @@ class StatusPage:
         after a failed listen, another try every ``RETRY_S``."""
         if changes:
             wall = self._wall()
-            sent = self._bridge is not None and self._bridge.adapter is not None
             for text in changes:
-                kind = "sent" if sent and text.startswith("companion:") else "event"
-                self.messages.append({"utc": wall, "kind": kind, "severity": None, "text": text})
+                kind = "sent" if self._link and text.startswith("companion:") else "event"
+                self.messages.append(PageMessage(wall, kind, None, text))
         now = self._clock()
         if self._server is None and now >= self._next_bind and not self.closing.is_set():
             self._try_listen(now)
@@ -735,21 +742,25 @@ class StatusPage:
             self._publish(now)
 
     def status(self) -> dict[str, Any]:
+        """The server's own state as the status file writes it (:meth:`server_status`)."""
+        return as_dict(self.server_status())
+
+    def server_status(self) -> PageServerStatus:
         """The server's own state, for the status file and the page: URL, clients, errors."""
         srv = self._server
         connections = 0 if srv is None else srv.connections()
         with self._counts_lock:
-            return {
-                "enabled": True,
-                "url": self.url,
-                "listening": srv is not None,
-                "interval_s": self.cfg.interval_s,
-                "connections": connections,
-                "streams": self._streams,
-                "snapshots_sent": self._requests_served,
-                "errors": dict(self._errors),
-                "last_error": self._last_error,
-            }
+            return PageServerStatus(
+                enabled=True,
+                url=self.url,
+                listening=srv is not None,
+                interval_s=self.cfg.interval_s,
+                connections=connections,
+                streams=self._streams,
+                snapshots_sent=self._requests_served,
+                errors=dict(self._errors),
+                last_error=self._last_error,
+            )
 
     def close(self) -> None:
         """Stop serving: streams end, the socket closes (waits at most ~0.5 s)."""
@@ -808,143 +819,60 @@ class StatusPage:
             self._cond.notify_all()
 
     def _snapshot(self, now: float) -> dict[str, Any]:
-        snap: dict[str, Any] = self._status() if self._status is not None else {}
-        bridge = self._bridge
-        if bridge is not None:
-            pipes = bridge.frontend.pipelines
-            for name, src in snap.get("sources", {}).items():
-                rate, rej_rate = self._rates.update(now, name, src["decoded"], src["rejected"])
-                src["rate_hz"] = round(rate, 2)
-                src["rejected_rate_hz"] = round(rej_rate, 2)
-                pipe = pipes.get(name)
-                if pipe is not None:
-                    c = pipe.clock_stats()
-                    src["clock"] = {
-                        "samples": c.samples,
-                        "skew_ppm": _r(c.skew_ppm, 2),
-                        "jitter_ms": None if c.jitter_s is None else _r(1e3 * c.jitter_s, 3),
-                        "offset_s": _r(c.offset_s, 6),
-                        "max_delay_ms": None
-                        if c.max_delay_s is None
-                        else _r(1e3 * c.max_delay_s, 3),
-                        "dropped": c.dropped,
-                        "duplicates": c.duplicates,
-                        "out_of_order": c.out_of_order,
-                        "wraps": c.wraps,
-                        "jumps": c.jumps,
-                    }
-            origin = bridge.frontend.origin
-            snap["origin"] = (
-                None
-                if origin is None
-                else {
-                    "latitude_deg": origin.latitude_deg,
-                    "longitude_deg": origin.longitude_deg,
-                    "altitude_m": origin.altitude_m,
-                }
+        """The collected status with what the page keeps, written once (``View.PAGE``)."""
+        if self._collect is None:
+            return as_dict(StartingStatus(), View.PAGE)
+        status = self._collect()
+        self._link = status.mavlink is not None
+        sources = {}
+        for name, src in status.sources.items():
+            rate, rej_rate = self._rates.update(now, name, src.decoded, src.rejected)
+            sources[name] = dataclasses.replace(
+                src, rate_hz=round(rate, 2), rejected_rate_hz=round(rej_rate, 2)
             )
-            sol = bridge.last_solution
-            snap["now"] = (
-                None
-                if sol is None
-                else {
-                    "t_valid_s": round(sol.t_valid_s, 3),
-                    "north_m": round(sol.north_m, 3),
-                    "east_m": round(sol.east_m, 3),
-                    "heading_deg": None
-                    if sol.heading_rad is None
-                    else round(math.degrees(sol.heading_rad) % 360.0, 1),
-                    "fix_valid": sol.fix_valid,
-                }
-            )
-            try:
-                snap["vehicle"] = self._vehicle(now, bridge, sol)
-            except Exception as e:  # the rest of the page still goes out
-                snap["vehicle"] = None
-                self.count("snapshot", f"the vehicle panel's data failed: {e!r}")
-            mav = snap.get("mavlink")
-            if isinstance(mav, dict):
-                span, sent = self._sent_recent.update(now, mav.get("sent", {}))
-                _, skipped = self._skipped_recent.update(now, mav.get("skipped", {}))
-                if span > 0:
-                    mav["recent"] = {"s": round(span, 2), "sent": sent, "skipped": skipped}
-            self._take_received(now, bridge)
-        snap["headline"] = headline(snap).as_dict()
-        snap["track"] = [
-            [round(t, 3), round(n, 3), round(e, 3), round(s, 3)] for t, n, e, s in self.track.points
-        ]
-        snap["track_spacing_s"] = self.track.spacing_s
-        snap["fixes"] = [
-            [round(t, 3), src, round(n, 3), round(e, 3), _r(acc, 3), self.fix_kinds[src]]
+        mav = status.mavlink
+        if mav is not None:
+            span, sent = self._sent_recent.update(now, mav.sent)
+            _, skipped = self._skipped_recent.update(now, mav.skipped)
+            if span > 0:
+                mav = dataclasses.replace(mav, recent=RecentCounts(round(span, 2), sent, skipped))
+        self._take_received(now, status.received_texts)
+        snap = dataclasses.replace(
+            status,
+            sources=sources,
+            mavlink=mav,
+            status_page=self.server_status(),
+            t_monotonic_s=now,
+            updated_utc=_dt.datetime.fromtimestamp(self._wall(), _dt.UTC).isoformat(),
+        )
+        verdict = headline(as_dict(snap, View.PAGE))  # the rule reads the status as written
+        fixes: list[FixPoint] = [
+            (round(t, 3), src, round(n, 3), round(e, 3), _r(acc, 3), self.fix_kinds[src])
             for src, hist in self.fixes.items()
             for t, n, e, acc in hist.points
         ]
-        snap["messages"] = list(self.messages)
-        snap["status_page"] = self.status()
-        snap["t_monotonic_s"] = now
-        snap["updated_utc"] = _dt.datetime.fromtimestamp(self._wall(), _dt.UTC).isoformat()
-        return snap
-
-    def _vehicle(self, now: float, bridge: Any, sol: Any) -> dict[str, Any]:
-        """Depth, latitude/longitude, the DVL's velocity and bottom lock, the last fix the
-        engine used (``last_fix_age_s``, page clock) and, with MAVLink, what the autopilot
-        says of its own depth and position (GLOBAL_POSITION_INT). None where unknown."""
-        out: dict[str, Any] = {"depth_m": None, "latitude_deg": None, "longitude_deg": None}
-        nav = getattr(bridge, "nav", None)
-        builder = getattr(nav, "builder", None)
-        depth = getattr(builder, "depth", None)
-        if depth is not None:
-            out["depth_m"] = _r(depth.depth_m, 2)
-        local = getattr(bridge.frontend, "local", None)
-        if sol is not None and local is not None:
-            with contextlib.suppress(ValueError):
-                lat, lon = local.to_geodetic(sol.north_m, sol.east_m)
-                out["latitude_deg"], out["longitude_deg"] = _r(lat, 7), _r(lon, 7)
-        dvl = getattr(builder, "dvl", None)
-        out["dvl"] = (
-            None
-            if dvl is None
-            else {
-                "velocity_body_mps": [_r(v, 3) for v in dvl.velocity_body_mps],
-                "speed_mps": _r(math.hypot(*dvl.velocity_body_mps[:2]), 3),
-                "valid": dvl.velocity_valid,
-                "bottom_lock": dvl.bottom_lock,
-                "altitude_m": _r(dvl.altitude_m, 2),
-                "age_s": _r(bridge.clock() - dvl.t_host_s, 2),
-                "used": not getattr(nav, "dvl_stale", False),
-            }
+        snap = dataclasses.replace(
+            snap,
+            headline=verdict,
+            track=tuple(
+                (round(t, 3), round(n, 3), round(e, 3), round(s, 3))
+                for t, n, e, s in self.track.points
+            ),
+            track_spacing_s=self.track.spacing_s,
+            fixes=tuple(fixes),
+            messages=tuple(self.messages),
         )
-        fix = self._last_fix
-        out["last_fix_age_s"] = None if fix is None else round(now - fix[0], 1)
-        out["last_fix_kind"] = None if fix is None else fix[1]
-        adapter = bridge.adapter
-        if adapter is not None:
-            ap = adapter.status().autopilot
-            gp = getattr(ap, "global_position", None)
-            out["autopilot"] = {
-                "depth_m": _r(getattr(ap, "depth_m", None), 2),
-                "latitude_deg": None if gp is None else _r(gp.lat_deg, 7),
-                "longitude_deg": None if gp is None else _r(gp.lon_deg, 7),
-            }
-        return out
+        return as_dict(snap, View.PAGE)
 
-    def _take_received(self, now: float, bridge: Any) -> None:
+    def _take_received(self, now: float, texts: Sequence[VehicleText]) -> None:
         """STATUSTEXTs the vehicle sent since the last snapshot, into the message list."""
-        adapter = bridge.adapter
-        if adapter is None:
-            return
         wall = self._wall()
-        for st in adapter.status().autopilot.statustexts:
+        for st in texts:
             if st.t_s <= self._last_received_t:
                 continue
             self._last_received_t = st.t_s
             self.messages.append(
-                {
-                    "utc": wall - (now - st.t_s),
-                    "kind": "received",
-                    "severity": st.severity,
-                    "text": st.text,
-                }
+                PageMessage(wall - (now - st.t_s), "received", st.severity, st.text)
             )
 
     # -- the server threads' side ------------------------------------------------------------
@@ -1035,8 +963,3 @@ def open_status_page(
     except OSError as e:
         log.error("status page: its bundled files cannot be read (%s); running without it", e)
         return None
-
-
-def page_status(page: StatusPage | None) -> Mapping[str, Any]:
-    """What the status file says about the page."""
-    return {"enabled": False} if page is None else page.status()
