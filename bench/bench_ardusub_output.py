@@ -37,12 +37,12 @@ def offline(session: Path) -> None:
     from calib.blend import FusionParams
     from calib.calibration import load_calibration
     from companion.config import BUNDLED
-    from companion.fusion.engine import replay_trajectory
+    from companion.fusion.fusion_estimator import replay_trajectory
     from companion.research.table import build_table
     from models.dead_reckoning import DeadReckoning
 
     traj, _ = build_table(session, name=session.name)
-    cal = load_calibration(BUNDLED.fusion)
+    cal = load_calibration(BUNDLED.calibration)
     pred = DeadReckoning().predict(traj.x, traj.dt_s)
     ok = np.all(np.isfinite(traj.truth_ne), axis=1)
     for label, params, opts in (

@@ -2,7 +2,7 @@
 
 Run:  .venv/bin/python bench/bench_service.py [--seconds 30] [--estimators fusion ekf fixed_lag]
 
-For each online estimator (``[engine] estimator``: the fusion engine, the EKF, the GTSAM
+For each online estimator (``[engine] estimator``: the fusion estimator, the EKF, the GTSAM
 fixed-lag smoother, each at its bundled parameters over dead reckoning) and for the fusion
 engine over a BSsMSLNN trained here on a separate simulated session: start ``companion run``
 as its own process, exactly as systemd would; play a simulated
@@ -176,7 +176,7 @@ def main() -> None:
         "--estimators",
         nargs="+",
         default=["fusion", "ekf", "fixed_lag"],
-        help="online estimators over dead reckoning (the BSsMSLNN row is the fusion engine's)",
+        help="online estimators over dead reckoning (the BSsMSLNN row is the fusion estimator's)",
     )
     ap.add_argument("--no-bsmslnn", action="store_true", help="skip the BSsMSLNN row")
     args = ap.parse_args()

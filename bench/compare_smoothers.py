@@ -46,7 +46,7 @@ def main() -> int:
     from calib.alpha_beta import fit_adaptive, fit_alpha_beta
     from calib.metrics import consistency_pooled, covariance_from_variances, rmse_pooled
     from companion.fusion.ekf import run_ekf, tune_ekf
-    from companion.fusion.engine import replay_trajectory
+    from companion.fusion.fusion_estimator import replay_trajectory
     from companion.fusion.gtsam_batch import batch_positions, smooth_batch
     from companion.fusion.gtsam_smoother import (
         default_prediction,

@@ -38,7 +38,7 @@ def beyond_3sigma(
     runs: Sequence[tuple[Trajectory, Any]], params: FusionParams, options: FusionOptions
 ) -> float:
     """Share of rows whose horizontal error exceeds 3 sigma of the worst reported axis."""
-    from companion.fusion.engine import replay_trajectory
+    from companion.fusion.fusion_estimator import replay_trajectory
 
     beyond, rows = 0, 0
     for traj, pred in runs:
@@ -55,7 +55,7 @@ def beyond_3sigma(
 
 def main() -> None:
     from calib.calibration import load_calibration
-    from companion.config import BUNDLED_FUSION
+    from companion.config import BUNDLED_CALIBRATION
     from companion.research.pipeline import (
         engine_nees,
         fit_output_scale,
@@ -67,7 +67,7 @@ def main() -> None:
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--data", type=Path, required=True, help="the calibration's data set")
-    ap.add_argument("--calibration", type=Path, default=BUNDLED_FUSION)
+    ap.add_argument("--calibration", type=Path, default=BUNDLED_CALIBRATION)
     ap.add_argument("--write", action="store_true", help="store the scale in the calibration")
     args = ap.parse_args()
     t0 = time.perf_counter()

@@ -60,7 +60,7 @@ def compare(
     from calib.calibration import load_calibration
     from calib.metrics import consistency, covariance_from_variances, rmse
     from calib.search import run_de
-    from companion.config import BUNDLED_FUSION
+    from companion.config import BUNDLED_CALIBRATION
     from companion.fusion.ekf import (
         TUNED,
         EkfInputs,
@@ -70,7 +70,7 @@ def compare(
         run_ekf_batch,
         tune_ekf,
     )
-    from companion.fusion.engine import replay_trajectory
+    from companion.fusion.fusion_estimator import replay_trajectory
     from companion.fusion.gtsam_smoother import default_prediction, load_params, run_fixed_lag
     from companion.research.smooth import BUNDLED_SMOOTHER, smooth_session
     from companion.research.table import build_table
@@ -105,7 +105,7 @@ def compare(
         None,
         f"alpha {a:.3f}, beta {b:.3f}",
     )
-    cal = load_calibration(BUNDLED_FUSION)
+    cal = load_calibration(BUNDLED_CALIBRATION)
     opts = dataclasses.replace(cal.options, latency_compensation=True)
     eng = replay_trajectory(traj, pred, cal.params, opts)
     entry(

@@ -20,7 +20,7 @@ The variance kept with the blended position, for whichever weight is used, assum
 and fix errors independent: ``P = alpha^2 P_pre + (1 - alpha)^2 R_obs``.
 
 Why here, below the estimators: calibration (:class:`calib.algorithm1.FixSchedule`) and the
-online engine (:class:`companion.fusion.engine.FusionEngine`) must apply the same rule to the
+online engine (:class:`companion.fusion.fusion_estimator.FusionEstimator`) must apply the same rule to the
 same parameters, so both call these functions; there is no second copy to drift.
 Variances are per axis (north, east) in m^2.
 """

@@ -19,7 +19,7 @@ Precedence, decided here and nowhere else (lowest first):
 5. command-line options (``overrides`` by section).
 
 An ``[engine]`` key that differs from the calibration file's value wins, and says so: a logged
-warning and a line in :attr:`EngineSetup.notes` (shown in the service status), never silently.
+warning and a line in :attr:`ResolvedEngine.notes` (shown in the service status), never silently.
 """
 
 from __future__ import annotations
@@ -79,13 +79,13 @@ class BundledEngine:
     """The engine shipped with the package, which every command runs unless a config or the
     command line names another: ``estimator`` (one of
     :data:`~companion.fusion.protocol.ESTIMATORS`), ``model`` (:data:`DEAD_RECKONING` or a
-    model file in ``companion/data/``), ``fusion`` (the fusion engine's calibration file, from
+    model file in ``companion/data/``), ``calibration`` (the fusion estimator's calibration file, from
     ``companion calibrate``), ``ekf`` and ``smoother`` (the EKF's and the fixed-lag
     smoother's parameter files, used when that estimator is chosen)."""
 
     estimator: str
     model: str
-    fusion: Path
+    calibration: Path
     ekf: Path
     smoother: Path
 
@@ -97,7 +97,9 @@ class BundledEngine:
     @property
     def parameter_file(self) -> Path:
         """The file that calibrates the bundled estimator."""
-        return {"fusion": self.fusion, "ekf": self.ekf, "fixed_lag": self.smoother}[self.estimator]
+        return {"fusion": self.calibration, "ekf": self.ekf, "fixed_lag": self.smoother}[
+            self.estimator
+        ]
 
 
 #: THE default engine, chosen here and nowhere else (``companion run``, ``replay --mavlink``,
@@ -110,12 +112,12 @@ class BundledEngine:
 BUNDLED = BundledEngine(
     estimator="fusion",
     model=DEAD_RECKONING,
-    fusion=DATA_DIR / "default_fusion.json",
+    calibration=DATA_DIR / "default_fusion.json",
     ekf=DATA_DIR / "default_ekf.json",
     smoother=DATA_DIR / "default_fixed_lag.json",
 )
 #: The bundled calibration file (kept as a name of its own for callers that need the file).
-BUNDLED_FUSION = BUNDLED.fusion
+BUNDLED_CALIBRATION = BUNDLED.calibration
 
 
 # --------------------------------------------------------------------------------------------
@@ -284,7 +286,7 @@ class Config:
 # Engine precedence
 # --------------------------------------------------------------------------------------------
 @dataclass(frozen=True)
-class EngineSetup:
+class ResolvedEngine:
     """What the engine runs, resolved: estimator, model, weights, options, where they came
     from.
 
@@ -300,7 +302,7 @@ class EngineSetup:
     model: str
     params: FusionParams
     options: FusionOptions
-    fusion: str | None
+    calibration: str | None
     method: str
     notes: tuple[str, ...] = ()
     default: bool = False
@@ -321,13 +323,13 @@ class EngineSetup:
             return f"ekf: {model} + {Path(self.ekf_params).name}"
         if self.estimator == "fixed_lag":
             return f"fixed_lag: {model} + {Path(self.smoother_params).name}"
-        cal = Path(self.fusion).name if self.fusion else "no calibration"
+        cal = Path(self.calibration).name if self.calibration else "no calibration"
         return f"fusion: {model} + {cal}"
 
     @property
     def weight(self) -> str:
         """How fixes are weighted: ``adaptive`` (per step, from the variances) or ``alpha X``
-        for the fusion engine; the EKF's gain or the smoother's factors for the others."""
+        for the fusion estimator; the EKF's gain or the smoother's factors for the others."""
         if self.estimator == "ekf":
             return "EKF gain"
         if self.estimator == "fixed_lag":
@@ -346,7 +348,7 @@ def _same_file(a: str | Path, b: str | Path) -> bool:
         return False
 
 
-def resolve_engine(cfg: EngineConfig) -> EngineSetup:
+def resolve_engine(cfg: EngineConfig) -> ResolvedEngine:
     """Apply the precedence of the module docstring to the engine settings.
 
     The base is the bundled engine (:data:`BUNDLED`): its model and its calibration file, unless
@@ -370,7 +372,7 @@ def resolve_engine(cfg: EngineConfig) -> EngineSetup:
         if estimator == needed and not Path(path).is_file():
             raise ConfigError(f"engine.{key}: no parameter file {path}")
     if cfg.fusion == BUNDLED_CHOICE:
-        fusion: str | None = str(BUNDLED.fusion)
+        fusion: str | None = str(BUNDLED.calibration)
     elif cfg.fusion == NO_CALIBRATION:
         fusion = None
     else:
@@ -411,14 +413,14 @@ def resolve_engine(cfg: EngineConfig) -> EngineSetup:
     if estimator != "fusion" and (cfg.options or cfg.alpha is not None or cfg.beta is not None):
         unused = [*(k for k in ("alpha", "beta") if given[k] is not None), *cfg.options]
         notes.append(
-            f"{', '.join('engine.' + k for k in unused)} apply to the fusion engine only: "
+            f"{', '.join('engine.' + k for k in unused)} apply to the fusion estimator only: "
             f"the {estimator} estimator does not use them"
         )
     if (
         estimator == "fusion"
         and model != BUNDLED.model
         and fusion is not None
-        and _same_file(fusion, BUNDLED.fusion)
+        and _same_file(fusion, BUNDLED.calibration)
     ):
         notes.append(
             f"engine.model {Path(model).name if model != DEAD_RECKONING else model} runs with "
@@ -441,14 +443,14 @@ def resolve_engine(cfg: EngineConfig) -> EngineSetup:
         differs.append(f"model {model if model == DEAD_RECKONING else Path(model).name}")
     if fusion is None:
         differs.append("no calibration file (engine.fusion = none)")
-    elif not _same_file(fusion, BUNDLED.fusion):
+    elif not _same_file(fusion, BUNDLED.calibration):
         differs.append(f"calibration {Path(fusion).name}")
     if fusion is None:
         explicit = {**{k: v for k, v in given.items() if v is not None}, **cfg.options}
         differs.extend(f"engine.{k} = {v!r}" for k, v in explicit.items())
     elif overridden:
         differs.append(f"{', '.join('engine.' + k for k in overridden)} overridden")
-    setup = EngineSetup(
+    setup = ResolvedEngine(
         model,
         params,
         options,

@@ -1,6 +1,6 @@
 """The one protocol every propagation model implements, and the model file format.
 
-The fusion engine holds a :class:`PropagationModel` and never knows which kind it is (DNN,
+The fusion estimator holds a :class:`PropagationModel` and never knows which kind it is (DNN,
 LSTM, BSsMSLNN, dead reckoning). A model maps the input rows ``x_h`` of one trajectory, one
 per INS frame, and the duration ``dt_s`` of each row's step (s) to 2-D position increments
 ``[d_north_m, d_east_m]`` per step, in the local metric frame. The step duration is always
@@ -122,7 +122,7 @@ class Stepper(Protocol):
 
 @runtime_checkable
 class PropagationModel(Protocol):
-    """What the fusion engine needs from any propagation model.
+    """What the fusion estimator needs from any propagation model.
 
     ``rate_hz``: the rate the model was trained at, None when it has none (dead reckoning
     integrates any step). :meth:`check_rate` raises EstimatorError for a rate it cannot serve

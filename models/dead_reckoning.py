@@ -32,8 +32,8 @@ velocity error: the variance grows linearly with each step's duration, so what a
 over a second is the same at every INS rate (a ``dt^2`` per step would shrink it tenfold
 between 20 and 200 Hz and silently reweight the fixes). The default 0.05 s equals the former
 ``dt^2`` form at 20 Hz. Past ``hold_s`` (and before the first valid row) the model does not
-know: the increment is NaN and its variance +inf. The fusion engine treats such a step as "no
-propagation" and flags it (see :mod:`companion.fusion.engine`).
+know: the increment is NaN and its variance +inf. The fusion estimator treats such a step as "no
+propagation" and flags it (see :mod:`companion.fusion.fusion_estimator`).
 
 The model has no trained weights; its file stores only the settings and feature names.
 """

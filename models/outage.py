@@ -38,7 +38,7 @@ correlated velocity error), so the estimators weigh the fixes more as the outage
 :class:`OutageBridge` puts the velocity model under any propagation model: rows are filled
 (the DVL columns of an outage row replaced by the predicted velocity) before the inner model
 sees them, online (:class:`OutageBridgeStepper`) and in batch alike (both run
-:class:`OutageFiller`), so the fusion engine, the hybrid EKF and the fixed-lag smoother use it
+:class:`OutageFiller`), so the fusion estimator, the hybrid EKF and the fixed-lag smoother use it
 through ``[engine] model`` like any other model file (kind ``outage_bridge``).
 """
 

@@ -22,7 +22,7 @@ The rules, all causal (nothing looks ahead, as online):
   changes with the vehicle's accelerations within seconds). A DVL at the INS
   rate gives every row its own sample and is unchanged; a 1 Hz DVL in waves gets the motion
   between its samples that a plain hold loses (on a simulated 1 Hz dive the pooled error of
-  the fusion engine fell from 0.50 to 0.44 m). The **DVL hold**: a sample older than
+  the fusion estimator fell from 0.50 to 0.44 m). The **DVL hold**: a sample older than
   ``dvl_hold_s`` at the row's time is stale, and the row's DVL columns are NaN (a lost step: a
   DVL that lost bottom lock is honest, growing uncertainty, never a stale velocity integrated
   on). ``dvl_hold_s`` None follows the DVL's own measured rate: :data:`DVL_HOLD_INTERVALS`

@@ -22,7 +22,7 @@ from calib.calibration import (
 )
 from calib.folds import Fold, kfold_trajectories
 from calib.metrics import rmse_pooled
-from companion.fusion.engine import run_trajectory
+from companion.fusion.fusion_estimator import run_trajectory
 from drivers.errors import ConfigError
 from models.base import Prediction
 from models.trajectory import Trajectory

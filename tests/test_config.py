@@ -66,12 +66,12 @@ def test_nothing_said_runs_the_bundled_engine_and_says_it_is_the_default(
     with caplog.at_level("WARNING"):
         setup = resolve_engine(cfg.engine)
     assert setup.default and setup.notes == () and not caplog.records
-    assert setup.model == BUNDLED.model and setup.fusion == str(BUNDLED.fusion)
+    assert setup.model == BUNDLED.model and setup.calibration == str(BUNDLED.calibration)
     assert setup.method == "adaptive" and setup.weight == "adaptive"
     # The reported-variance scale is the calibration's, fitted on its held-out folds (not
     # the option's default of 1).
     assert setup.options.output_var_scale != 1.0
-    assert setup.options == load_calibration(BUNDLED.fusion).options
+    assert setup.options == load_calibration(BUNDLED.calibration).options
     # Never pure dead reckoning by default: fixes are weighted, gated.
     assert setup.options.adaptive_alpha and setup.options.gating
     engine = load_engine(cfg.engine)
@@ -206,10 +206,10 @@ def test_every_section_takes_its_scalar_keys_from_the_environment(tmp_path: Path
 def test_engine_keys_override_a_calibration_file_and_say_so(
     tmp_path: Path, caplog: pytest.LogCaptureFixture
 ) -> None:
-    from companion.config import BUNDLED_FUSION, resolve_engine
+    from companion.config import BUNDLED_CALIBRATION, resolve_engine
     from companion.service.bridge import load_engine
 
-    base = GOOD + f'\n[engine]\nfusion = "{BUNDLED_FUSION}"\n'
+    base = GOOD + f'\n[engine]\nfusion = "{BUNDLED_CALIBRATION}"\n'
     plain = resolve_engine(load_config(_write(tmp_path, base), env={}).engine)
     assert plain.method == "adaptive" and plain.notes == ()
     assert plain.options.adaptive_alpha and plain.options.gating

@@ -30,7 +30,7 @@ from companion.fusion.ekf import (
     tune_ekf,
     update,
 )
-from companion.fusion.engine import run_trajectory
+from companion.fusion.fusion_estimator import run_trajectory
 from drivers.errors import ConfigError, EstimatorError
 from models.base import BASE_FEATURES
 from models.dead_reckoning import DeadReckoning

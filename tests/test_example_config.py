@@ -16,7 +16,7 @@ def test_example_config_is_valid() -> None:
     assert cfg.engine.model == "bundled" and cfg.engine.fusion == "bundled"
     assert cfg.engine.alpha is None
     setup = resolve_engine(cfg.engine)
-    assert setup.default and setup.notes == () and setup.fusion == str(BUNDLED.fusion)
+    assert setup.default and setup.notes == () and setup.calibration == str(BUNDLED.calibration)
     assert setup.options.adaptive_alpha and setup.options.gating
     assert cfg.engine.correction_tau_s == 1.0
     assert cfg.mavlink is not None and cfg.mavlink.component_id == 197

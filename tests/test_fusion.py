@@ -13,9 +13,9 @@ from hypothesis import strategies as st
 from calib.algorithm1 import FixSchedule, algorithm1, algorithm1_vectorized
 from calib.blend import FixKind, FixReason, FusionOptions, FusionParams
 from calib.metrics import r2, rmse
-from companion.fusion.engine import (
+from companion.fusion.fusion_estimator import (
     EstimateSource,
-    FusionEngine,
+    FusionEstimator,
     Health,
     ReplayStepper,
     replay_trajectory,
@@ -169,7 +169,7 @@ def test_engine_faithful_equals_algorithm1_exactly(seed: int) -> None:
 
 def test_engine_step_and_fix_api() -> None:
     inc = np.array([[1.0, 0.0], [1.0, 0.0], [math.nan, math.nan]])
-    eng = FusionEngine(
+    eng = FusionEstimator(
         ReplayStepper(Prediction(inc, None)), FusionParams(0.5, 0.25), p0_ne=(0.0, 0.0)
     )
     assert eng.fix("usbl", (0.0, 0.0), 1.0).reason is FixReason.NO_STEP
@@ -222,7 +222,7 @@ def test_honest_variance() -> None:
 
 def test_no_recent_fix_health() -> None:
     inc = np.zeros((30, 2))
-    eng = FusionEngine(
+    eng = FusionEstimator(
         ReplayStepper(Prediction(inc, None)), options=FusionOptions(fix_timeout_s=1.0)
     )
     healths = [eng.step(np.zeros(1), 0.05).health for _ in range(30)]
@@ -259,7 +259,7 @@ def test_gate_reacquires_after_too_many_rejections() -> None:
     """A prediction that is off by 100 m must not refuse every fix forever."""
     n = 200
     inc = np.zeros((n, 2))
-    eng = FusionEngine(
+    eng = FusionEstimator(
         ReplayStepper(Prediction(inc, None)),
         options=FusionOptions(gating=True, adaptive_alpha=True, gate_max_rejections=3),
     )
@@ -318,7 +318,7 @@ def test_latency_compensation_corrects_the_past_and_beats_uncompensated() -> Non
 def test_latency_lookup_by_step_and_rejections() -> None:
     inc = np.full((50, 2), 0.1)
     opts = FusionOptions(latency_compensation=True, history_s=0.5)
-    eng = FusionEngine(ReplayStepper(Prediction(inc, None)), FusionParams(0.0, 0.5), opts)
+    eng = FusionEstimator(ReplayStepper(Prediction(inc, None)), FusionParams(0.0, 0.5), opts)
     for _ in range(20):
         eng.step(np.zeros(1), 0.05)
     assert eng.fix("usbl", (0.0, 0.0), 1.0, valid_step=5).reason is FixReason.TOO_OLD

@@ -12,7 +12,7 @@ import pytest
 
 from calib.blend import FusionOptions, FusionParams
 from companion.fusion.ekf import EkfInputs, EkfParams, run_ekf, run_ekf_reference
-from companion.fusion.ekf_online import OnlineEkf
+from companion.fusion.ekf_online import EkfEstimator
 from companion.fusion.select import EstimatorSpec, make_factory
 from companion.research.estimators import MODEL_Q_GRID, fit_model_q, hybrid_estimators
 from models.base import Prediction, feature_names
@@ -164,11 +164,11 @@ def test_the_service_factory_builds_a_hybrid_ekf_for_a_learned_model() -> None:
     opts = FusionOptions()
     hybrid = make_factory(EstimatorSpec("ekf", _model(), FusionParams(), opts, ekf=EkfParams()))
     est = hybrid((0.0, 0.0), None, 0.0)
-    assert isinstance(est, OnlineEkf) and est.hybrid
+    assert isinstance(est, EkfEstimator) and est.hybrid
     dr = DeadReckoning(NAMES)
     classical = make_factory(EstimatorSpec("ekf", dr, FusionParams(), opts, ekf=EkfParams()))
     est = classical((0.0, 0.0), 1.0, 0.0)
-    assert isinstance(est, OnlineEkf) and not est.hybrid
+    assert isinstance(est, EkfEstimator) and not est.hybrid
 
 
 @pytest.mark.parametrize("bad", [math.nan, -1.0, math.inf])

@@ -85,7 +85,7 @@ def test_fixed_lag_without_gtsam_is_one_config_error() -> None:
         load_engine(EngineConfig(estimator="fixed_lag"))
     assert str(e.value) == f'engine.estimator: "fixed_lag" needs gtsam: {SMOOTHER}'
     assert e.value.extra == "smoother"
-    # the fusion engine and the EKF do not need it
+    # the fusion estimator and the EKF do not need it
     for name in ("fusion", "ekf"):
         spec = load_engine(EngineConfig(estimator=name)).spec
         assert spec is not None and spec.name == name

@@ -105,7 +105,7 @@ def test_the_default_sends_without_lag(tmp_path: Path) -> None:
 def test_a_model_that_cannot_serve_the_rate_is_an_error_not_a_position(
     tmp_path: Path,
 ) -> None:
-    from companion.service.bridge import Engine
+    from companion.service.bridge import LoadedEngine
     from companion.service.nav import NavCore, NavSettings
     from companion.session.format import SessionReader
     from companion.session.replay import frontend_for
@@ -131,7 +131,7 @@ def test_a_model_that_cannot_serve_the_rate_is_an_error_not_a_position(
     session = _session(tmp_path, "slow", 20.0, {"ins.rate_hz": 5.0})
     reader = SessionReader(session)
     fe = frontend_for(reader)
-    eng = Engine(lstm, NavCore(lstm).params, NavCore(lstm).options, ())
+    eng = LoadedEngine(lstm, NavCore(lstm).params, NavCore(lstm).options, ())
     nav = eng.nav(NavSettings())
     from companion.service.bridge import Bridge
 

@@ -99,9 +99,9 @@ def _online_rmse(session: Path, *, fixed_lag: bool) -> dict[str, float]:
 
     from calib.calibration import load_calibration
     from calib.metrics import rmse
-    from companion.config import BUNDLED_FUSION
+    from companion.config import BUNDLED_CALIBRATION
     from companion.fusion.ekf import run_ekf
-    from companion.fusion.engine import replay_trajectory
+    from companion.fusion.fusion_estimator import replay_trajectory
     from companion.fusion.gtsam_smoother import default_prediction, load_params, run_fixed_lag
     from companion.research.smooth import BUNDLED_SMOOTHER
     from companion.research.table import build_table
@@ -111,7 +111,7 @@ def _online_rmse(session: Path, *, fixed_lag: bool) -> dict[str, float]:
     if fixed_lag:
         run = run_fixed_lag(traj, load_params(BUNDLED_SMOOTHER), pred, covariance=False)
         return {"fixed-lag": rmse(run.positions_ne_m, traj.truth_ne)}
-    cal = load_calibration(BUNDLED_FUSION)
+    cal = load_calibration(BUNDLED_CALIBRATION)
     opts = dataclasses.replace(cal.options, latency_compensation=True)
     return {
         "engine adaptive+gating+latency": rmse(
@@ -126,7 +126,7 @@ def test_beats_the_ekf_its_own_online_output_and_dead_reckoning(
 ) -> None:
     """On this dive (s2, close to the transceiver) the batch beats every estimator but one.
 
-    The exception, the fusion engine (0.260 m against the batch's 0.266 m, a tie), is part of
+    The exception, the fusion estimator (0.260 m against the batch's 0.266 m, a tie), is part of
     the known gap below.
     """
     summary = json.loads((smoothed[0] / "summary.json").read_text())

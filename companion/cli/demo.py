@@ -223,7 +223,7 @@ def bridge_to_autopilot(
             bridge.nav.model.kind,
             p,
             bridge.nav.options,
-            None if bridge.engine_setup is None else bridge.engine_setup.fusion,
+            None if bridge.engine_setup is None else bridge.engine_setup.calibration,
             bridge.engine_setup,
         ),
         "received": dict(sorted(ap.counts.items())),

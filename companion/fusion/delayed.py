@@ -1,7 +1,7 @@
 """The one time-of-validity lookup of every estimator: which past step a late fix belongs to.
 
 A USBL fix arrives 0.3-1 s after the ping it measured; the estimators that honour its time of
-validity (the fusion engine with latency compensation, the EKF, the GTSAM fixed-lag and batch
+validity (the fusion estimator with latency compensation, the EKF, the GTSAM fixed-lag and batch
 smoothers) attach it to the step whose end time is nearest to that time. One rule, here:
 
 * ``tau`` not finite: :attr:`~calib.blend.FixReason.INVALID`;

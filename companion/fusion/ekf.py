@@ -28,14 +28,14 @@ dynamics: the constant part of the heading error is remembered in ``m`` while ``
 (arrival minus its latency, :class:`EkfInputs`): the filter keeps the posterior of the last
 ``history_s`` seconds, goes back to that step, applies the fix there and re-propagates to the
 present, re-applying the fixes it already took in between with the decisions made then (the
-same rule as the fusion engine's latency compensation). A fix older than the history is
+same rule as the fusion estimator's latency compensation). A fix older than the history is
 rejected ``TOO_OLD``; one valid after its arrival ``FUTURE``. Without it, fixes are applied on
 arrival (the textbook EKF that the report keeps beside it).
 
 **Hybrid propagation.** ``d`` is the step's north/east increment before the filter's own
 calibration states. Without a model it is the DVL's, ``R(psi) v dt`` (the classical EKF: the
 same equations as rotating by ``psi + b + m`` at once). With a propagation model
-(:func:`model_increments`, ``OnlineEkf(model=...)``) ``d`` is the model's increment: a
+(:func:`model_increments`, ``EkfEstimator(model=...)``) ``d`` is the model's increment: a
 residual model's learned body-frame correction is inside ``d``, and the scale, heading-bias
 and misalignment states still adapt to each dive on top of it. ``var_k`` is the model's
 predictive variance of that increment (per axis; 0 without a model): with ``q_model_scale``
@@ -511,7 +511,7 @@ class EkfInputs:
         )
         for i in np.flatnonzero(self.has_usbl | self.has_sonar).tolist():
             row = []
-            for kind, ne, var, lat, present in sources:  # USBL first, as in the fusion engine
+            for kind, ne, var, lat, present in sources:  # USBL first, as in the fusion estimator
                 if not present[i]:
                     continue
                 fix = PositionFix(kind, _pair(ne[i]), float(var[i]))
@@ -549,7 +549,7 @@ class EkfInputs:
         return self._fixes.get(i, [])
 
     def fixes(self, i: int) -> list[PositionFix]:
-        """Fixes arriving at step ``i`` (USBL first, as in the fusion engine)."""
+        """Fixes arriving at step ``i`` (USBL first, as in the fusion estimator)."""
         return [a.fix for a in self.arrivals(i)]
 
 
@@ -572,13 +572,13 @@ def run_ekf_reference(
     model: PropagationModel | None = None,
 ) -> EkfRun:
     """Run the EKF through the online estimator
-    (:class:`companion.fusion.ekf_online.OnlineEkf`, :func:`predict` / :func:`update` with an
+    (:class:`companion.fusion.ekf_online.EkfEstimator`, :func:`predict` / :func:`update` with an
     explicit history): slow, clear, and the reference for :func:`run_ekf_batch`. Fixes are
     offered at their arrival step with their time of validity, USBL first. ``model``: the
     hybrid filter's propagation model, stepped row by row (the batch run's ``EkfInputs``
     then take its ``predict`` of the same trajectory)."""
     from companion.fusion.drive import fix_arrays, fixes_at
-    from companion.fusion.ekf_online import OnlineEkf
+    from companion.fusion.ekf_online import EkfEstimator
 
     prm = params if params is not None else EkfParams()
     inp = _inputs(traj, prm)
@@ -588,7 +588,7 @@ def run_ekf_reference(
     cov_out = np.empty((n, 2, 2))
     t = tr.t_s
     t0 = float(t[0] - tr.dt_s[0]) if n else 0.0
-    ekf = OnlineEkf(prm, tr.p0_ne, t0, tr.feature_names, model=model)
+    ekf = EkfEstimator(prm, tr.p0_ne, t0, tr.feature_names, model=model)
     sources = fix_arrays(tr)
     for i in range(n):
         ekf.step(tr.x[i], float(tr.dt_s[i]))

@@ -69,7 +69,7 @@ class _Step:
         self.taken: list[tuple[PositionFix, bool]] = []
 
 
-class OnlineEkf:
+class EkfEstimator:
     """The EKF per INS row; implements :class:`companion.fusion.protocol.OnlineEstimator`."""
 
     name = "ekf"
@@ -90,11 +90,11 @@ class OnlineEkf:
         self.params = params if params is not None else EkfParams()
         start = finite_pair(p0_ne)
         if start is None:
-            raise EstimatorError("OnlineEkf: p0_ne must be a finite (2,) position")
+            raise EstimatorError("EkfEstimator: p0_ne must be a finite (2,) position")
         names = tuple(feature_names)
         missing = [c for c in EKF_COLUMNS if c not in names]
         if missing:
-            raise EstimatorError(f"OnlineEkf needs input columns {missing}")
+            raise EstimatorError(f"EkfEstimator needs input columns {missing}")
         self._cols = [names.index(c) for c in EKF_COLUMNS]
         hybrid = model is not None and getattr(model, "kind", None) != "dead_reckoning"
         self._stepper = model.stepper() if hybrid and model is not None else None
@@ -123,7 +123,7 @@ class OnlineEkf:
         *,
         fix_timeout_s: float = 30.0,
         model: PropagationModel | None = None,
-    ) -> OnlineEkf:
+    ) -> EkfEstimator:
         """Start at a fix of per-axis variance ``var0_m2``: the initial position variance is
         the larger of it and the parameters' (the service starts at its first fix)."""
         if math.isfinite(var0_m2) and var0_m2 > params.init_position_var_m2:

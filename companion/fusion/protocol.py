@@ -2,9 +2,9 @@
 
 Three estimators implement it (``[engine] estimator``):
 
-* ``fusion`` — :class:`companion.fusion.engine.FusionEngine`: a propagation model's increments
+* ``fusion`` — :class:`companion.fusion.fusion_estimator.FusionEstimator`: a propagation model's increments
   accumulated and blended with the fixes (the paper's Algorithm 1 and our options);
-* ``ekf`` — :class:`companion.fusion.ekf_online.OnlineEkf`: the error-state EKF with DVL scale
+* ``ekf`` — :class:`companion.fusion.ekf_online.EkfEstimator`: the error-state EKF with DVL scale
   and heading states, fixes at their time of validity;
 * ``fixed_lag`` — :class:`companion.fusion.fixed_lag.FixedLagEstimator`: the GTSAM fixed-lag
   smoother (iSAM2) over a propagation model's increments.
@@ -73,9 +73,9 @@ class Estimate:
     """The estimate after one step (and the fixes blended into it).
 
     ``variance_ne_m2``: per-axis variance (north, east) in m^2 and ``cov_ne_m2`` the
-    north/east covariance (0 for the fusion engine, whose axes are independent): what the
+    north/east covariance (0 for the fusion estimator, whose axes are independent): what the
     estimator reports, already times its output scale. ``alpha_ne``: the weight kept on the
-    prediction at this step (1 where nothing was blended; the fusion engine's, 1 for the
+    prediction at this step (1 where nothing was blended; the fusion estimator's, 1 for the
     others).
     """
 

@@ -4,7 +4,7 @@
 weights and options, the EKF's or the smoother's parameters); :func:`make_factory` turns it
 into the :data:`~companion.fusion.protocol.EstimatorFactory` the navigation core calls at the
 first fix. The EKF and GTSAM modules are imported only for the estimator that needs them, so
-a service running the fusion engine loads neither SciPy nor GTSAM.
+a service running the fusion estimator loads neither SciPy nor GTSAM.
 """
 
 from __future__ import annotations
@@ -28,11 +28,11 @@ class EstimatorSpec:
     """What one online estimator runs.
 
     ``name``: one of :data:`~companion.fusion.protocol.ESTIMATORS`. ``model``: the propagation
-    model of every estimator: the fusion engine's and the fixed-lag smoother's increments,
+    model of every estimator: the fusion estimator's and the fixed-lag smoother's increments,
     and the EKF's (a hybrid filter: the model's increment under the filter's own scale and
     heading states; with dead reckoning the EKF propagates the DVL itself, the classical
     filter). ``params`` / ``options``: the
-    fusion engine's weights and options (``options.fix_timeout_s`` is every estimator's
+    fusion estimator's weights and options (``options.fix_timeout_s`` is every estimator's
     no-recent-fix limit). ``ekf``: :class:`~companion.fusion.ekf.EkfParams` (for ``ekf``);
     ``smoother``: :class:`~companion.fusion.gtsam_smoother.SmootherParams` (for ``fixed_lag``).
     """
@@ -67,13 +67,13 @@ def make_factory(spec: EstimatorSpec) -> EstimatorFactory:
     timeout = spec.options.fix_timeout_s
     if spec.name == "fusion" and getattr(spec.model, "kind", None) == "outage_bridge":
         log.warning(
-            "the fusion engine weighs the outage model's variance with its calibrated "
+            "the fusion estimator weighs the outage model's variance with its calibrated "
             "process-noise scale, which was fitted for steps with a DVL: through an outage it "
             "follows the fixes and can jump by metres (docs/outages.md); estimator ekf or "
             "fixed_lag takes that variance as it is"
         )
     if spec.name == "fusion":
-        from companion.fusion.engine import FusionEngine
+        from companion.fusion.fusion_estimator import FusionEstimator
 
         def fusion(p0: tuple[float, float], var0: float | None, t0: float) -> OnlineEstimator:
             opts = spec.options
@@ -81,17 +81,17 @@ def make_factory(spec: EstimatorSpec) -> EstimatorFactory:
                 var = var0 if math.isfinite(var0) else opts.default_fix_var_m2
                 if opts.initial_var_m2 < var:
                     opts = dataclasses.replace(opts, initial_var_m2=var)
-            return FusionEngine(spec.model.stepper(), spec.params, opts, p0_ne=p0, t0_s=t0)
+            return FusionEstimator(spec.model.stepper(), spec.params, opts, p0_ne=p0, t0_s=t0)
 
         return fusion
     if spec.name == "ekf":
-        from companion.fusion.ekf_online import OnlineEkf
+        from companion.fusion.ekf_online import EkfEstimator
 
         ekf_params = spec.ekf
 
         def ekf(p0: tuple[float, float], var0: float | None, t0: float) -> OnlineEstimator:
             if var0 is None:
-                return OnlineEkf(
+                return EkfEstimator(
                     ekf_params,
                     p0,
                     t0,
@@ -100,7 +100,7 @@ def make_factory(spec: EstimatorSpec) -> EstimatorFactory:
                     model=spec.model,
                 )
             var = var0 if math.isfinite(var0) else ekf_params.default_fix_var_m2
-            return OnlineEkf.with_start_variance(
+            return EkfEstimator.with_start_variance(
                 ekf_params,
                 p0,
                 var,

@@ -11,7 +11,7 @@ Nothing here sees a test trajectory before scoring. The smoothers take the EKF's
 the training folds (the same four tuned quantities: position random walk, calibration drift,
 USBL and sonar variance scales): one noise model for the three classical estimators, and no
 second tuning. Each online estimator's reported covariance is scaled so that its mean NEES on
-training trajectories is 2 (an honest 2-D covariance): the fusion engine's on the held-out
+training trajectories is 2 (an honest 2-D covariance): the fusion estimator's on the held-out
 trajectories of its calibration folds (:func:`companion.research.pipeline.fit_output_scale`),
 the tuned EKF's by its tuning (``output_cov_scale``), the others' on the training
 trajectories. Raw USBL forwarding reports the fixes' own variance, unscaled: what such a bridge
@@ -33,8 +33,8 @@ from calib.calibration import CalibrationResult
 from calib.metrics import consistency_pooled
 from companion.fusion.drive import run_online
 from companion.fusion.ekf import EkfInputs, EkfParams, run_ekf, run_ekf_batch
-from companion.fusion.engine import replay_trajectory
 from companion.fusion.fixed_lag import smoother_params_from_ekf
+from companion.fusion.fusion_estimator import replay_trajectory
 from companion.fusion.gtsam_batch import smooth_batch
 from companion.fusion.gtsam_smoother import SmootherParams, run_fixed_lag
 from companion.fusion.raw_fixes import forward_usbl
@@ -109,7 +109,7 @@ def fusion_estimator(
     latency_compensation: bool = False,
     model: PropagationModel | None = None,
 ) -> Estimator:
-    """The online fusion engine with ``calibration``'s weights over ``predict``'s increments,
+    """The online fusion estimator with ``calibration``'s weights over ``predict``'s increments,
     its reported variance scaled on the calibration's held-out folds. ``model``: the model
     ``predict`` runs (for the row's online spec)."""
     params, opts = fusion_setup(calibration, latency_compensation=latency_compensation)

@@ -69,14 +69,14 @@ VARIANTS: tuple[tuple[str, str, bool], ...] = (
 VARIANCE_MODELS: tuple[str, ...] = ("dead_reckoning", "bsmslnn", "bsmslnn_residual")
 
 #: The study row each service estimator runs as (same estimator, same parameters): the
-#: fusion engine's is the bundled engine's variant.
+#: fusion estimator's is the bundled engine's variant.
 SERVICE_TWINS: dict[str, str] = {
     "fusion": "dead_reckoning:adaptive+gating+latency",
     "ekf": "ekf",
     "fixed_lag": "gtsam_fixed_lag",
 }
 
-#: Rows of the estimator comparison built on our fusion engine: (label, variant).
+#: Rows of the estimator comparison built on our fusion estimator: (label, variant).
 ENGINE_ROWS: tuple[tuple[str, str], ...] = (
     *(("dead_reckoning", name) for name, _, _ in VARIANTS),
     ("bsmslnn_residual", "adaptive+gating+latency"),
@@ -86,7 +86,7 @@ ENGINE_ROWS: tuple[tuple[str, str], ...] = (
 def service_twin(estimator: str, model: str | None) -> str:
     """The study row whose service path is scored: the estimator's row, with a propagation
     model other than dead reckoning its hybrid row (``ekf+LABEL``,
-    ``gtsam_fixed_lag+LABEL``) or the fusion engine's row over that model."""
+    ``gtsam_fixed_lag+LABEL``) or the fusion estimator's row over that model."""
     if model is None or model == "dead_reckoning":
         return SERVICE_TWINS[estimator]
     if estimator == "fusion":

@@ -43,7 +43,7 @@ from calib.blend import FusionOptions, FusionParams
 from calib.calibration import CalibrationResult, load_calibration
 from calib.folds import Fold, kfold_trajectories
 from calib.metrics import r2, rmse
-from companion.fusion.engine import replay_trajectory
+from companion.fusion.fusion_estimator import replay_trajectory
 from companion.research.executor import Executor, LocalExecutor
 from companion.research.settings import (
     CALIBRATION_METHODS,
@@ -892,7 +892,7 @@ def increment_rmse(model: PropagationModel, trajectories: Sequence[Trajectory]) 
 def replay_with_model(
     session: str | Path, model_path: str | Path, fusion_path: str | Path
 ) -> dict[str, Any]:
-    """Run a recorded session through a model and the fusion engine; score it if it can be.
+    """Run a recorded session through a model and the fusion estimator; score it if it can be.
 
     The session is decoded through the drivers (:func:`companion.research.table.build_table`, not
     cached: a recorded session is never written to), the model's increments are fused with the

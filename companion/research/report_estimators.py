@@ -225,7 +225,7 @@ def consistency_section(result: EvaluationResult) -> list[str]:
         "outputs beyond 1, 2 and 3 sigma (Mahalanobis radius; honest: "
         + " / ".join(f"{v:.1%}" for v in HONEST_BEYOND)
         + "). Covariance scale: the factor fitted on training trajectories (held-out folds for "
-        "the fusion engine) so that the mean NEES there is 2; none for raw USBL forwarding "
+        "the fusion estimator) so that the mean NEES there is 2; none for raw USBL forwarding "
         "(the fixes' own sigma, as such a bridge reports it). Errors are correlated in time, "
         "so the band is narrower than the spread over dives: outside it is a hint, not proof. "
         + best_text(est)

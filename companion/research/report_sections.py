@@ -332,7 +332,7 @@ def table5_section(r: EvaluationResult) -> Lines:
     w("")
     w(
         f"Model step: `stepper().step(x, dt_s)` on {t5['dnn']['steps']} consecutive rows of "
-        f"test trajectory {t5['dnn']['trajectory']}; engine step: `FusionEngine.step` plus "
+        f"test trajectory {t5['dnn']['trajectory']}; engine step: `FusionEstimator.step` plus "
         "the `fix` calls of that step (Algorithm 1). Budget: 50 ms per step."
     )
     w("")
@@ -516,7 +516,7 @@ def outage_section(r: EvaluationResult) -> Lines:
         "brackets the number of outages, in parentheses the ratio to dead reckoning. The "
         "outage velocity model was fitted on the training trajectories' DVL alone "
         f"({fit.get('outage_ends', '?')} synthetic outage ends); the estimator table's "
-        "`outage_bridge` rows run it inside the fusion engine, the EKF and the fixed-lag "
+        "`outage_bridge` rows run it inside the fusion estimator, the EKF and the fixed-lag "
         "smoother."
     )
     w("")

@@ -139,7 +139,7 @@ class EvalConfig:
             self.service_estimator == "fusion"
         ):
             raise ConfigError(
-                f"model {self.model!r}: the fusion engine's study rows run dead_reckoning, "
+                f"model {self.model!r}: the fusion estimator's study rows run dead_reckoning, "
                 "bsmslnn_residual and outage_bridge; give --estimator ekf or fixed_lag for a "
                 "hybrid"
             )

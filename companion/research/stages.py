@@ -27,7 +27,7 @@ from tqdm import tqdm
 from calib.blend import FixKind, FusionOptions, FusionParams
 from calib.calibration import CalibrationResult
 from companion.fusion.ekf import EkfParams, run_ekf, save_ekf_params, tune_ekf
-from companion.fusion.engine import FusionEngine
+from companion.fusion.fusion_estimator import FusionEstimator
 from companion.fusion.gtsam_smoother import load_params, save_params
 from companion.research.estimators import (
     Estimator,
@@ -973,7 +973,7 @@ def estimator_stage(
     hybrids: list[Estimator] = []
     cal_method = methods["adaptive+gating+latency"][0]
     if bridge is not None and ts.has_outages:
-        # The learned outage velocity under every estimator. The fusion engine's weights are
+        # The learned outage velocity under every estimator. The fusion estimator's weights are
         # fitted for it as for dead reckoning (same trajectories, folds and seed): its
         # variance grows through an outage, which dead reckoning's noise scales never saw.
         bp = predictions.predictor("outage_bridge", bridge)
@@ -1092,7 +1092,7 @@ def time_model(
 ) -> dict[str, Any]:
     """Per-step wall time of the model's online stepper and of the whole engine step.
 
-    Stepper: one ``step(x_row, dt_s)`` per row. Engine: :class:`FusionEngine` ``step`` plus the
+    Stepper: one ``step(x_row, dt_s)`` per row. Engine: :class:`FusionEstimator` ``step`` plus the
     ``fix`` calls of the fixes that arrived at that step (Algorithm 1 with ``params``). The
     first ``min(20, n // 4)`` steps warm up and are not counted.
     """
@@ -1106,7 +1106,7 @@ def time_model(
         t0 = clock()
         st.step(r, float(traj.dt_s[i]))
         ns.append(clock() - t0)
-    engine = FusionEngine(model.stepper(), params, FusionOptions(), traj.p0_ne)
+    engine = FusionEstimator(model.stepper(), params, FusionOptions(), traj.p0_ne)
     hu = np.all(np.isfinite(traj.usbl_ne), axis=1)
     hs = np.all(np.isfinite(traj.sonar_ne), axis=1)
     ens: list[int] = []

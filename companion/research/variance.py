@@ -1,7 +1,7 @@
 """Is a model's predictive variance honest? Calibration against the windowed drift.
 
 A propagation model's per-step variance is what the estimators weigh its increments with (the
-fusion engine's adaptive weight, the hybrid EKF's learned Q, the smoothers' motion noise). Over
+fusion estimator's adaptive weight, the hybrid EKF's learned Q, the smoothers' motion noise). Over
 a window of ``W`` seconds of pure propagation the position error per axis is
 ``e = sum(increments) - (truth_end - truth_start)`` and the model claims ``v = sum(variances)``;
 with an honest variance ``z = e / sqrt(v)`` is standard normal: 68.3 / 95.4 / 99.7 % of the

@@ -15,7 +15,7 @@ from pathlib import Path
 from typing import Any, Protocol
 
 from calib.blend import FusionOptions, FusionParams
-from companion.config import DEAD_RECKONING, EngineConfig, EngineSetup, resolve_engine
+from companion.config import DEAD_RECKONING, EngineConfig, ResolvedEngine, resolve_engine
 from companion.fusion.protocol import Health
 from companion.fusion.select import EstimatorSpec
 from companion.service.hysteresis import StaleHysteresis
@@ -107,7 +107,7 @@ class _Window:
 
 
 @dataclass(frozen=True)
-class Engine:
+class LoadedEngine:
     """The engine the service runs: the model loaded, the resolved settings, and the online
     estimator they make (:class:`companion.fusion.select.EstimatorSpec`)."""
 
@@ -115,7 +115,7 @@ class Engine:
     params: FusionParams
     options: FusionOptions
     notes: tuple[str, ...]
-    setup: EngineSetup | None = None
+    setup: ResolvedEngine | None = None
     spec: EstimatorSpec | None = None
 
     def nav(self, settings: NavSettings | None = None, rows: list[Row] | None = None) -> NavCore:
@@ -124,7 +124,7 @@ class Engine:
         return NavCore(self.model, self.params, self.options, settings, spec=self.spec, rows=rows)
 
 
-def load_engine(cfg: EngineConfig) -> Engine:
+def load_engine(cfg: EngineConfig) -> LoadedEngine:
     """Estimator, model, weights and options the config names (numpy only: no torch at run
     time; the EKF's and GTSAM's modules only for the estimator that needs them).
 
@@ -153,7 +153,7 @@ def load_engine(cfg: EngineConfig) -> Engine:
 
         smoother = load_params(setup.smoother_params)
     spec = EstimatorSpec(setup.estimator, model, setup.params, setup.options, ekf, smoother)
-    return Engine(model, setup.params, setup.options, setup.notes, setup, spec)
+    return LoadedEngine(model, setup.params, setup.options, setup.notes, setup, spec)
 
 
 class TextSink(Protocol):
@@ -195,7 +195,7 @@ class Bridge:
         on_frame: Callable[[Frame | Rejection], None] | None = None,
         on_solution: Callable[[Any], None] | None = None,
         engine_notes: tuple[str, ...] = (),
-        engine_setup: EngineSetup | None = None,
+        engine_setup: ResolvedEngine | None = None,
         degraded_share: float = DEFAULT_DEGRADED_SHARE,
         write_header: bool = True,
         overload: Callable[[str], str | None] | None = None,

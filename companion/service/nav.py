@@ -91,7 +91,7 @@ class NavCounters:
 class NavCore:
     """Frames -> estimator steps and fixes -> navigation solutions.
 
-    ``model`` (and, for the fusion engine, ``params`` / ``options``) or a full ``spec``
+    ``model`` (and, for the fusion estimator, ``params`` / ``options``) or a full ``spec``
     (:class:`companion.fusion.select.EstimatorSpec`: which estimator, with its parameters).
     ``rows``, when given, receives every row built (the rows test compares them with the
     training table's).

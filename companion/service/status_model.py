@@ -36,7 +36,7 @@ from typing import TYPE_CHECKING, Any, Protocol, Union
 from companion.service.headline import Headline
 
 if TYPE_CHECKING:
-    from companion.config import EngineSetup
+    from companion.config import ResolvedEngine
     from companion.mavlink.adapter import MavlinkStatus
     from companion.service.nav import NavCore
     from drivers.clock import ClockStats
@@ -170,11 +170,11 @@ class EngineChoice:
     weight: str
 
     @classmethod
-    def of(cls, st: EngineSetup) -> EngineChoice:
+    def of(cls, st: ResolvedEngine) -> EngineChoice:
         return cls(
             engine=st.name,
             default=st.default,
-            calibration=None if st.fusion is None else Path(st.fusion).name,
+            calibration=None if st.calibration is None else Path(st.calibration).name,
             method=st.method,
             weight=st.weight,
         )
@@ -233,7 +233,7 @@ class EngineStatus:
 
     @classmethod
     def of(
-        cls, nav: NavCore, state: str, notes: Sequence[str], setup: EngineSetup | None
+        cls, nav: NavCore, state: str, notes: Sequence[str], setup: ResolvedEngine | None
     ) -> EngineStatus:
         """``state``: :meth:`companion.service.bridge.Bridge.engine_state`; ``notes``: what
         overrode the bundled engine; ``setup``: the engine resolved (None: not known)."""

@@ -148,9 +148,7 @@ class VbState:
         """The evidence lower bound at the current q and expert weights."""
         data = float((self.weight @ (self.r * (self._log_joint() - self.lnr))).sum())
         kl_effects = 0.0 if self.effects is None else self.effects.kl()
-        return (
-            data - self.kl_dirichlet() - self.kl_gauss_wishart() - self.kl_gamma() - kl_effects
-        )
+        return data - self.kl_dirichlet() - self.kl_gauss_wishart() - self.kl_gamma() - kl_effects
 
     def kl_dirichlet(self) -> float:
         a0 = self.priors.a0

@@ -1,4 +1,4 @@
-"""The online fusion engine: one propagation stepper, Algorithm 1 and our options.
+"""The online fusion estimator: one propagation stepper, Algorithm 1 and our options.
 
 Per INS step (of its own duration ``dt_s``: any rate) the model's increment is added to the
 last output (the paper's Algorithm 1); each fix that arrived during the step is gated and
@@ -58,7 +58,7 @@ __all__ = [
     "Estimate",
     "EstimateSource",
     "FixDecision",
-    "FusionEngine",
+    "FusionEstimator",
     "FusionRun",
     "Health",
     "ReplayStepper",
@@ -119,7 +119,7 @@ class _Record:
         self.alpha_n = self.alpha_e = 1.0
 
 
-class FusionEngine:
+class FusionEstimator:
     """Call :meth:`step` once per INS row, then :meth:`fix` for each fix that arrived during
     that step; the blend of a step follows Algorithm 1 (both fixes of a step are combined
     with ``beta`` before blending; a second fix of the same kind replaces the first). The
@@ -142,7 +142,7 @@ class FusionEngine:
         self.options = options if options is not None else FusionOptions()
         p0 = np.asarray(p0_ne, dtype=np.float64)
         if p0.shape != (2,) or not np.all(np.isfinite(p0)):
-            raise EstimatorError("FusionEngine: p0_ne must be a finite (2,) position")
+            raise EstimatorError("FusionEstimator: p0_ne must be a finite (2,) position")
         o = self.options
         self._start = _Record(-1, float(t0_s), 0.0, 0.0, 0.0, 0.0, 0.0, False)
         self._start.n, self._start.e = float(p0[0]), float(p0[1])
@@ -185,7 +185,7 @@ class FusionEngine:
     def _advance(self, x_row: FloatArray, dt_s: float) -> _Record:
         dt = float(dt_s)
         if not (math.isfinite(dt) and dt > 0):
-            raise EstimatorError(f"FusionEngine.step: dt_s must be finite and > 0, got {dt_s}")
+            raise EstimatorError(f"FusionEstimator.step: dt_s must be finite and > 0, got {dt_s}")
         inc, var = self._stepper.step(np.asarray(x_row, dtype=np.float64), dt)
         o = self.options
         dp = np.asarray(inc, dtype=np.float64).reshape(2)
@@ -381,7 +381,7 @@ def replay_trajectory(
     params: FusionParams | None = None,
     options: FusionOptions | None = None,
 ) -> FusionRun:
-    """Drive a :class:`FusionEngine` over a whole trajectory, fixes at their arrival steps.
+    """Drive a :class:`FusionEstimator` over a whole trajectory, fixes at their arrival steps.
 
     With latency compensation and ``traj.*_latency_s`` given, each fix is offered as valid at
     its arrival time minus its latency. Row i of the outputs is the estimate emitted at step i
@@ -390,7 +390,7 @@ def replay_trajectory(
     """
     n = traj.n_steps
     pred = as_prediction(predictions, n)
-    engine = FusionEngine(ReplayStepper(pred), params, options, traj.p0_ne)
+    engine = FusionEstimator(ReplayStepper(pred), params, options, traj.p0_ne)
     t = traj.t_s
     out = np.empty((n, 6))
     sources = fix_arrays(traj)
