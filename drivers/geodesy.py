@@ -9,7 +9,7 @@ on the ellipsoid):
   ``north = s cos(azimuth)``, ``east = s sin(azimuth)`` with ``s`` the geodesic distance;
 * distances between two other points are stretched across the radial direction by about
   ``1 + s**2 / (6 R**2)`` (``R`` ~ 6371 km, ``s`` their distance from the origin): 0.4 ppm
-  (4 mm over 10 km) at 10 km, 10 ppm at 50 km. Measured in ``tests/test_geodesy.py``;
+  (4 mm over 10 km) at 10 km, 10 ppm at 50 km. Measured in ``tests/drivers/test_geodesy.py``;
 * the round trip geodetic -> local -> geodetic is exact to well under a millimetre.
 
 The frame is horizontal only: altitudes are carried by :class:`GeoPoint` but not projected.

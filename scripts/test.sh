@@ -3,7 +3,7 @@
 # then the end-to-end lane (pytest -m slow, one test at a time: real-time timing is asserted
 # there); then lint (ruff), type-check (mypy) and check the layer contracts (lint-imports).
 # Arguments, when given, replace the two lanes: bash scripts/test.sh -m "not slow" runs the
-# fast lane only, bash scripts/test.sh tests/test_config.py one file.
+# fast lane only, bash scripts/test.sh tests/companion/cli/test_config.py one file.
 set -uo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh --ray || exit 1  # with the ray extra: its tests run here too

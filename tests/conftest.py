@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-SessionFactory = Callable[..., Path]
+from support import SessionFactory
 
 
 @pytest.fixture(scope="session")

@@ -19,6 +19,9 @@ DOCS = ROOT / "docs"
 
 T = TypeVar("T")
 
+#: ``simulated_session(duration_s=, seed=, scenario=, depth_m=, overrides=)`` (tests/conftest.py).
+SessionFactory = Callable[..., Path]
+
 
 def poll(
     probe: Callable[[], T], ok: Callable[[T], bool], timeout_s: float, interval_s: float = 0.05

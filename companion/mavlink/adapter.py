@@ -11,7 +11,7 @@ the service loop and never blocks longer than asked:
 * :meth:`announce` sends a STATUSTEXT; :meth:`status` returns a frozen snapshot.
 
 The adapter is a thin shell: it does the I/O (link, parser, tlog) and wires pure policy
-objects, each testable without a socket (``tests/test_mavlink_policy.py``):
+objects, each testable without a socket (``tests/companion/mavlink/test_mavlink_policy.py``):
 
 * :class:`~companion.mavlink.schedule.OutputScheduler`: which output is due and what it says
   (rates, the early-send window, the stale policy, latency);

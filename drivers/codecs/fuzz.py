@@ -1,7 +1,7 @@
 """Hostile inputs for every registered codec, and the check that nothing but frames and counted
 rejections comes out of them.
 
-One copy of the fuzzer, shared by ``tests/test_codec_fuzz.py`` (a few thousand inputs per codec,
+One copy of the fuzzer, shared by ``tests/drivers/test_codec_fuzz.py`` (a few thousand inputs per codec,
 seeded) and ``bench/bench_fuzz.py`` (>= 1e5 per codec). Pure: seeds are built with the codecs'
 own encoders, every input comes from a seeded :class:`random.Random`, no I/O, no clock.
 

@@ -1,4 +1,4 @@
-"""A plugin package for tests/test_plugins.py: one codec and one transport, registered by the
+"""A plugin package for tests/drivers/test_plugins.py: one codec and one transport, registered by the
 entry points the test writes beside it (``companion.codecs``, ``companion.transports``).
 
 The codec reads ``D,<depth in metres>`` lines into depth frames; the transport reads a text
