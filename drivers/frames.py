@@ -285,6 +285,7 @@ class RejectReason(enum.Enum):
     TORN_LINE = "torn_line"
     REFUSED = "refused"
     IMPLAUSIBLE = "implausible"  # well-formed, but outside the sensor's physical range
+    CODEC_ERROR = "codec_error"  # the codec raised (a plugin's bug): the input is kept as raw
 
 
 @dataclass(frozen=True, slots=True)

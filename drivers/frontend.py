@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import bisect
 import dataclasses
+import logging
 import math
 from collections import Counter, deque
 from collections.abc import Mapping
@@ -39,9 +40,15 @@ from drivers.frames import (
     RejectReason,
     SonarPing,
     UsblFix,
+    frame_bytes,
 )
 from drivers.geodesy import GeoPoint, LocalFrame
 from drivers.source import SourceSpec
+
+log = logging.getLogger(__name__)
+
+#: A codec that raises is logged at most once per this many seconds (host time) per source.
+CODEC_ERROR_LOG_S = 10.0
 
 
 class _Rebuild:
@@ -172,6 +179,9 @@ class SourcePipeline:
         self.name = name
         self.kind = info.kind
         self.codec: ByteCodec | CanCodec = build_codec(codec_name, name, codec_options)
+        #: How many times the codec raised (each one a ``codec_error`` rejection).
+        self.codec_errors = 0
+        self._codec_error_logged_s: float | None = None
         # Decided once here: a runtime Protocol isinstance check costs ~70 us per record.
         self._is_can = info.kind == "can"
         clock_opts = dict(clock or {})
@@ -240,9 +250,15 @@ class SourcePipeline:
                     )
                 ]
             else:
-                items = list(self.codec.feed_message(rec.can))  # type: ignore[union-attr]
+                try:
+                    items = list(self.codec.feed_message(rec.can))  # type: ignore[union-attr]
+                except Exception as e:  # a codec's bug (a plugin's): never the service's end
+                    items = [self._codec_error(e, rec.t_host_s, frame_bytes(rec.can))]
         else:
-            items = list(self.codec.feed(rec.data, rec.t_host_s))  # type: ignore[union-attr]
+            try:
+                items = list(self.codec.feed(rec.data, rec.t_host_s))  # type: ignore[union-attr]
+            except Exception as e:
+                items = [self._codec_error(e, rec.t_host_s, rec.data)]
         if len(items) <= 1:  # the usual cases, without a comprehension
             return [self._on_clock(items[0])] if items else items
         on_clock = self._on_clock
@@ -250,7 +266,26 @@ class SourcePipeline:
 
     def finish(self, t_host_s: float) -> list[Frame | Rejection]:
         """End of stream: what the codec still holds."""
-        return [self._on_clock(i) for i in self.codec.flush(t_host_s)]
+        try:
+            items = list(self.codec.flush(t_host_s))
+        except Exception as e:
+            items = [self._codec_error(e, t_host_s, b"")]
+        return [self._on_clock(i) for i in items]
+
+    def _codec_error(self, e: Exception, t_host_s: float, raw: bytes) -> Rejection:
+        """A codec raised instead of returning frames and rejections: the input becomes one
+        counted ``codec_error`` rejection (its bytes kept), logged once per burst."""
+        self.codec_errors += 1
+        if self._codec_error_logged_s is None or t_host_s - self._codec_error_logged_s >= (
+            CODEC_ERROR_LOG_S
+        ):
+            self._codec_error_logged_s = t_host_s
+            log.error(
+                "%s: codec %s raised %s: %s (%d so far; its input is counted as rejected)",
+                self.name, type(self.codec).__name__, type(e).__name__, e, self.codec_errors,
+            )  # fmt: skip
+        detail = f"codec raised {type(e).__name__}: {e}"
+        return Rejection(self.name, t_host_s, RejectReason.CODEC_ERROR, detail[:200], bytes(raw))
 
     def clock_stats(self) -> ClockStats:
         return self.clock.stats()

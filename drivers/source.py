@@ -117,5 +117,5 @@ class SourceSpec:
                 latency_s=latency,
                 extra=dict(d.get("extra", {})),
             )
-        except ConfigError as e:  # an option the codec refuses
-            raise SessionError(f"manifest: {e}") from None
+        except ConfigError as e:  # an option the codec refuses, or a file it names (a DBC)
+            raise SessionError(f"manifest: source {name!r}: {e}") from None

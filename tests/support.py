@@ -53,3 +53,20 @@ def eventually(ok: Callable[[], object], timeout_s: float, interval_s: float = 0
     except AssertionError:
         return False
     return True
+
+
+#: The fields of a plausible ``$VNYMR`` line (yaw, pitch, roll, mag, accel, gyro).
+VNYMR_FIELDS = ("+100.949", "-007.330", "+000.715", "-00.0049", "-00.2449", "+00.5397",
+                "-01.258", "-00.100", "-09.701", "-00.000018", "+00.001122", "-00.000551")  # fmt: skip
+
+
+def vnymr(**changes: str) -> bytes:
+    """A ``$VNYMR`` line with fields replaced by name (yaw, pitch, ..., gz), checksummed."""
+    from drivers.codecs.framing import nmea_xor
+
+    names = ["yaw", "pitch", "roll", "mx", "my", "mz", "ax", "ay", "az", "gx", "gy", "gz"]
+    fields = list(VNYMR_FIELDS)
+    for k, v in changes.items():
+        fields[names.index(k)] = v
+    body = ("VNYMR," + ",".join(fields)).encode()
+    return b"$" + body + b"*%02X" % nmea_xor(body) + b"\r\n"

@@ -118,8 +118,7 @@ def parse_options(codec: str, cls: type[T], table: Mapping[str, Any], key: str |
     where = key or f"codec {codec!r}: codec_options"
     if not isinstance(table, Mapping):
         raise ConfigError(f"{where}: must be a table, got {table!r}")
-    try:
+    if key is None:  # no file to point into: the codec's own wording
         check_options(codec, table, {f.name for f in dataclasses.fields(cls)})  # type: ignore[arg-type]
-    except ConfigError as e:
-        raise ConfigError(f"{key}: {e}" if key else str(e)) from None
+    # In a file, an unknown option is an unknown key like any other: named, so its line is found.
     return parse_table(cls, table, where)

@@ -50,8 +50,12 @@ class CodecInfo:
 
 
 def load_target(target: str) -> Any:
-    """The object an entry-point style ``package.module:attr.path`` names."""
+    """The object an entry-point style ``package.module:attr.path`` names (ValueError for a
+    value of another shape)."""
     module_name, _, attr = target.partition(":")
+    parts = [module_name.strip(), *attr.strip().split(".")] if attr.strip() else [target]
+    if not all(part.isidentifier() for name in parts for part in name.split(".")):
+        raise ValueError(f"malformed entry point value {target!r}: want package.module:attribute")
     obj: Any = importlib.import_module(module_name.strip())
     for part in attr.strip().split(".") if attr.strip() else ():
         obj = getattr(obj, part)
@@ -153,11 +157,12 @@ def _plugins(only: str | None = None) -> tuple[dict[str, CodecInfo], dict[str, s
                           ep.name, ep.value)  # fmt: skip
             continue
         try:
-            found[ep.name] = _plugin_info(ep.value, ep.load())
+            found[ep.name] = _plugin_info(ep.value, load_target(ep.value))
         except Exception as e:  # a broken plugin must never stop the built-ins
             broken[ep.name] = f"its plugin {ep.value} cannot be used: {type(e).__name__}: {e}"
-            log.error("codec plugin %r (%s) cannot be used: %s: %s",
-                      ep.name, ep.value, type(e).__name__, e)  # fmt: skip
+            if only is None:  # when one is asked for by name, the caller's error says it
+                log.error("codec plugin %r (%s) cannot be used: %s: %s",
+                          ep.name, ep.value, type(e).__name__, e)  # fmt: skip
     return found, broken
 
 
@@ -228,7 +233,19 @@ def build_codec(name: str, source: str, options: Any) -> ByteCodec | CanCodec:
     :attr:`~drivers.source.SourceSpec.options`) or a table, parsed here. ConfigError on a bad
     option or a resource it names that does not fit (a DBC)."""
     typed = _typed(name, options)
-    codec: ByteCodec | CanCodec = codec_class(name).from_config(source, typed)
+    cls = codec_class(name)
+    if name in CODECS:
+        codec: ByteCodec | CanCodec = cls.from_config(source, typed)
+        return codec
+    try:  # a plugin's own bug is a config error naming it, not a traceback
+        codec = cls.from_config(source, typed)
+    except ConfigError:
+        raise
+    except Exception as e:
+        raise ConfigError(
+            f"source {source!r}: codec {name!r} (plugin {codec_info(name).target}) could not "
+            f"be built: {type(e).__name__}: {e}"
+        ) from e
     return codec
 
 

@@ -88,11 +88,12 @@ def _plugins(only: str | None = None) -> tuple[dict[str, TransportInfo], dict[st
                           ep.name, ep.value)  # fmt: skip
             continue
         try:
-            found[ep.name] = _plugin_info(ep.value, ep.load())
+            found[ep.name] = _plugin_info(ep.value, load_target(ep.value))
         except Exception as e:  # a broken plugin must never stop the built-ins
             broken[ep.name] = f"its plugin {ep.value} cannot be used: {type(e).__name__}: {e}"
-            log.error("transport plugin %r (%s) cannot be used: %s: %s",
-                      ep.name, ep.value, type(e).__name__, e)  # fmt: skip
+            if only is None:  # when one is asked for by name, the caller's error says it
+                log.error("transport plugin %r (%s) cannot be used: %s: %s",
+                          ep.name, ep.value, type(e).__name__, e)  # fmt: skip
     return found, broken
 
 

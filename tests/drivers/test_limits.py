@@ -28,7 +28,6 @@ from drivers.codecs import (
     wl_ugps,
 )
 from drivers.codecs.dvl_can import DvlCanCodec, DvlCanEncoder
-from drivers.codecs.framing import nmea_xor
 from drivers.codecs.gga import GgaCodec
 from drivers.codecs.limits import Limit, Limits
 from drivers.codecs.nmea import build_sentence
@@ -48,18 +47,7 @@ from drivers.frames import (
 from drivers.frontend import Frontend
 from drivers.source import SourceSpec
 
-FIELDS = ["+100.949", "-007.330", "+000.715", "-00.0049", "-00.2449", "+00.5397"]
-FIELDS += ["-01.258", "-00.100", "-09.701", "-00.000018", "+00.001122", "-00.000551"]
-
-
-def vnymr(**changes: str) -> bytes:
-    """A $VNYMR line with fields replaced by index name (yaw, pitch, ..., gz), checksummed."""
-    names = ["yaw", "pitch", "roll", "mx", "my", "mz", "ax", "ay", "az", "gx", "gy", "gz"]
-    f = list(FIELDS)
-    for k, v in changes.items():
-        f[names.index(k)] = v
-    body = ("VNYMR," + ",".join(f)).encode()
-    return b"$" + body + b"*%02X" % nmea_xor(body) + b"\r\n"
+from support import vnymr
 
 
 def feed(codec: object, data: bytes) -> list[Frame | Rejection]:

@@ -17,7 +17,7 @@ import pytest
 from companion.config import load_config
 from drivers.codecs.registry import available_codecs, codec_info, make_codec
 from drivers.errors import ConfigError, TransportClosed
-from drivers.frames import DepthFrame, Rejection
+from drivers.frames import DepthFrame, Received, Rejection, RejectReason
 from drivers.frontend import Frontend
 from drivers.transports.registry import available_transports, open_transport
 
@@ -30,6 +30,9 @@ demo_depth = companion_demo_plugin:DemoDepthCodec
 demo_missing = companion_demo_plugin_nowhere:Codec
 demo_not_a_codec = companion_demo_plugin:DemoDepthOptions
 vectornav = companion_demo_plugin:DemoDepthCodec
+demo_buggy = companion_demo_plugin:DemoBuggyCodec
+demo_bad_build = companion_demo_plugin:DemoBadBuildCodec
+demo_malformed = companion demo plugin
 
 [companion.transports]
 demo_file = companion_demo_plugin:DemoFileTransport
@@ -135,3 +138,55 @@ def test_naming_a_broken_plugin_says_why(plugin: Path, source: str, match: str) 
 def test_without_the_package_its_names_are_unknown(tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match="unknown codec 'demo_depth'; known: dvl_can, gga"):
         codec_info("demo_depth")
+
+
+def test_a_codec_that_raises_is_a_counted_rejection_and_the_stream_goes_on(
+    plugin: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    cfg = load_config(
+        _config(
+            plugin,
+            '[sources.depth]\ncodec = "demo_buggy"\n'
+            'transport = { type = "demo_file", path = "x" }\n',
+        ),
+        env={},
+    )
+    frontend = Frontend(cfg.sources)
+    items = []
+    with caplog.at_level(logging.ERROR):
+        for i, chunk in enumerate([b"D,1\n", b"boom\n", b"D,2\n", b"boom\n", b"D,3\n"]):
+            items += frontend.push(Received("depth", float(i), chunk))
+    assert [i.depth_m for i in items if isinstance(i, DepthFrame)] == [1.0, 2.0, 3.0]
+    errors = [i for i in items if isinstance(i, Rejection)]
+    assert [(r.reason, r.raw) for r in errors] == [(RejectReason.CODEC_ERROR, b"boom\n")] * 2
+    assert "ZeroDivisionError" in errors[0].detail
+    assert frontend.pipelines["depth"].codec_errors == 2
+    logged = [r for r in caplog.records if "raised ZeroDivisionError" in r.getMessage()]
+    assert len(logged) == 1  # once per burst, not once per input
+
+
+def test_a_plugin_that_fails_to_build_is_a_config_error_naming_it(plugin: Path) -> None:
+    cfg = load_config(
+        _config(
+            plugin,
+            '[sources.depth]\ncodec = "demo_bad_build"\n'
+            'transport = { type = "demo_file", path = "x" }\n',
+        ),
+        env={},
+    )
+    with pytest.raises(
+        ConfigError,
+        match=r"source 'depth': codec 'demo_bad_build' \(plugin "
+        r"companion_demo_plugin:DemoBadBuildCodec\) could not be built: KeyError",
+    ):
+        Frontend(cfg.sources)
+
+
+def test_a_malformed_entry_point_and_a_broken_plugin_are_one_line_each(
+    plugin: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    with pytest.raises(ConfigError, match=r"malformed entry point value 'companion demo plugin'"):
+        codec_info("demo_malformed")
+    with caplog.at_level(logging.ERROR), pytest.raises(ConfigError, match="demo_missing"):
+        codec_info("demo_missing")
+    assert not caplog.records  # the error says it; no log line repeats it

@@ -81,7 +81,7 @@ SESSION_CASES: list[tuple[str, Callable[[dict[str, Any]], Any], Any, str]] = [
     ("bad_kind", lambda m: m["sources"]["ins"].__setitem__("kind", "can"), LINE, "kind 'can' does not match codec 'vectornav'"),
     ("bad_codec", lambda m: m["sources"]["ins"].__setitem__("codec", "nosuch"), LINE, "unknown codec 'nosuch'"),
     ("latency_inf", lambda m: m["sources"]["ins"].__setitem__("latency_s", float("inf")), LINE, "latency_s must be a finite number"),
-    ("codec_option", lambda m: m["sources"]["ins"].__setitem__("codec_options", {"zzz": 1}), LINE, "manifest.json: codec 'vectornav': unknown option(s) zzz"),
+    ("codec_option", lambda m: m["sources"]["ins"].__setitem__("codec_options", {"zzz": 1}), LINE, "manifest.json: source 'ins': codec 'vectornav': unknown option(s) zzz"),
 ]  # fmt: skip
 
 

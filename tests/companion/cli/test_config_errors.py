@@ -57,6 +57,7 @@ CASES: list[tuple[str, tuple[str, ...], str, str, str]] = [
     ("toml_nested_deeply", ("run",), USBL + "[engine]\nx = " + "[" * 5000 + "]" * 5000 + "\n", "x = [[[", "nested too deeply"),
     ("no_version", ("run", "record"), "", "", "version: must be 1"),
     ("no_sources", ("run", "record"), "[engine]\n", "", "sources: at least one [sources.NAME] table"),
+    ("codec_option_typo_in_its_own_table", ("run", "record"), USBL + '[sources.usbl.codec_options]\n\nchecksum_requird = true\n', "checksum_requird", "sources.usbl.codec_options.checksum_requird: unknown key; known here:"),
     ("transport_without_type", ("run", "record"), '[sources.usbl]\ncodec = "usbl"\ntransport = { host = "127.0.0.1" }\n', "transport = {", "sources.usbl.transport.type: is required"),
     ("transport_type_in_its_table", ("run", "record"), '[sources.usbl]\ncodec = "usbl"\n[sources.usbl.transport]\nhost = "127.0.0.1"\n', "[sources.usbl.transport]", "sources.usbl.transport.type: is required"),
     ("calibration_not_json", ("run",), USBL + '[engine]\nfusion = "{tmp}/bad.json"\n', "fusion =", "engine.fusion: {tmp}/bad.json: cannot read calibration"),

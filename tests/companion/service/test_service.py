@@ -302,7 +302,15 @@ dir = "{tmp_path / "logs"}"
         pausing["paused"] = True  # the autopilot goes silent: link loss
         poll(read_status, lambda st: link_up(st) is False, 15.0)
         pausing["paused"] = False  # and comes back
-        status = poll(read_status, lambda st: link_up(st) is True, 15.0)
+        status = poll(
+            read_status,
+            lambda st: link_up(st) is True
+            and decoded(st, "usbl") > 3
+            and st.get("engine", {}).get("steps", 0) > 100
+            and ap.counts.get("GPS_INPUT", 0) > 20
+            and ap.counts.get("VISION_POSITION_ESTIMATE", 0) > 20,
+            20.0,
+        )
     finally:
         stop_play.set()
         stop_run.set()

@@ -1023,9 +1023,9 @@ def _ins_bridge(clock: _Clock, adapter: Any = None) -> Any:
 
 
 def test_a_source_hovering_at_its_stale_limit_is_announced_once_not_flapping() -> None:
-    from test_limits import vnymr
-
     from drivers.frontend import Received
+
+    from support import vnymr
 
     clock = _Clock()
     bridge = _ins_bridge(clock)
@@ -1056,9 +1056,9 @@ def test_a_source_hovering_at_its_stale_limit_is_announced_once_not_flapping() -
 def test_changes_for_the_worse_are_marked_for_the_log() -> None:
     """`run` logs a change in `bridge.worse` as a warning: `-q` and `journalctl -p warning`
     must show "ins ok -> stale", not only the transports' warnings."""
-    from test_limits import vnymr
-
     from drivers.frontend import Received
+
+    from support import vnymr
 
     clock = _Clock()
     bridge = _ins_bridge(clock)

@@ -37,9 +37,7 @@ from companion.service.status_model import (
 
 from support import ROOT
 
-SCRIPT = (
-    ROOT / "companion" / "service" / "static" / "statuspage.js"
-)
+SCRIPT = ROOT / "companion" / "service" / "static" / "statuspage.js"
 #: The script's names for a whole status snapshot: a function parameter ``s``, the ``last``
 #: snapshot kept between renders.
 ROOTS = frozenset({"s", "last"})
@@ -363,7 +361,40 @@ class Reader:
     def _names(self, a: int, b: int) -> list[str]:
         return [self.t[k].text for k in range(a, b) if self.t[k].kind == "id"]
 
+    def _object_pattern(self, i: int, source: object) -> int:
+        """``{ a, b: c, d = 1 }`` at ``i`` taken from ``source``: each key is read from it and
+        its local name bound to that path; returns the index after the pattern."""
+        end = self.close(i)
+        k = i + 1
+        while k < end - 1:
+            key = self.tok(k)
+            if key.kind not in ("id", "str"):
+                k += 1
+                continue
+            path = (*source, key.text) if isinstance(source, tuple) else None
+            if path is not None:
+                self.reads.append(Read(path, key.line))
+            local, k = key.text, k + 1
+            if self.is_(k, ":") and self.tok(k + 1).kind == "id":
+                local, k = self.tok(k + 1).text, k + 2
+            elif self.is_(k, ":"):  # a nested pattern: its names are not followed
+                k = self.close(k + 1) if self.tok(k + 1).text in "{[" else k + 2
+                local = ""
+            if local:
+                self.bind(local, path)
+            depth = 0
+            while k < end - 1 and not (depth == 0 and self.is_(k, ",")):  # skip a default
+                depth += self.tok(k).text in "([{"
+                depth -= self.tok(k).text in ")]}"
+                k += 1
+            k += 1
+        return end
+
     def _declaration(self, i: int) -> int:
+        if self.is_(i, "{"):  # const { a, b: c } = x: each key is read from x
+            end = self.close(i)
+            source = self.value(end + 1) if self.is_(end, "=") else None
+            return self._object_pattern(i, source)
         if self.is_(i, "["):  # const [a, b] = x: each name is an item of x
             end = self.close(i)
             source = self.value(end + 1) if self.is_(end, "=") else None
@@ -486,6 +517,16 @@ def test_a_key_the_model_does_not_have_fails() -> None:
         return s.now && s.now.heading;
       }
     """
+    destructured = """
+      function drawY(s) {
+        const { link_up, link_upp: gone, recent = {} } = s.mavlink || {};
+        const { nothing } = s;
+        return [link_up, gone, recent.skipped, nothing];
+      }
+    """
+    wrong = missing(script_reads(destructured), known)
+    assert {w.split(": ", 1)[1] for w in wrong} == {"mavlink.link_upp", "nothing"}
+    assert {"line 3: mavlink.link_upp", "line 4: nothing"} <= set(wrong)
     assert missing(script_reads(src), known) == [
         "line 5: mavlink.link_upp",
         "line 8: sources.*.clock.dropped_twice",

@@ -62,6 +62,23 @@ class DemoDepthCodec:
         return iter(())
 
 
+
+class DemoBuggyCodec(DemoDepthCodec):
+    """A codec with a bug: a ``boom`` line raises (what the frontend must survive)."""
+
+    def feed(self, data: bytes, t_host_s: float) -> Iterator[Frame | Rejection]:
+        if b"boom" in data:
+            raise ZeroDivisionError("division by zero")
+        return super().feed(data, t_host_s)
+
+
+class DemoBadBuildCodec(DemoDepthCodec):
+    """A codec whose construction fails with an error of its own."""
+
+    @classmethod
+    def from_config(cls, source: str, options: DemoDepthOptions) -> DemoDepthCodec:
+        raise KeyError("calibration_table")
+
 @dataclass(frozen=True)
 class DemoFileOptions:
     """``transport = { type = "demo_file", path = "..." }``."""
