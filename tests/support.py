@@ -7,10 +7,11 @@ as soon as the condition holds and fails with what it last saw when it never doe
 
 from __future__ import annotations
 
+import json
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import TypeVar
+from typing import Any, TypeVar
 
 #: The repository's root, its test data and its docs (test files live one or two levels down).
 ROOT = Path(__file__).resolve().parent.parent
@@ -38,6 +39,16 @@ def poll(
         if time.monotonic() >= t_end:
             raise AssertionError(f"not reached within {timeout_s:g} s; last seen: {value!r}")
         time.sleep(interval_s)
+
+
+def read_json(path: Path) -> dict[str, Any]:
+    """A JSON object file another process is rewriting (a status file): {} while it is missing
+    or half written, so a :func:`poll` on it simply tries again."""
+    try:
+        value = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return {}
+    return dict(value) if isinstance(value, dict) else {}
 
 
 def wait_until(ok: Callable[[], object], timeout_s: float, interval_s: float = 0.05) -> None:

@@ -16,17 +16,13 @@ they are looked up (at start-up, a few times), so a test may put one on ``sys.pa
 from __future__ import annotations
 
 import dataclasses
-import importlib
-import logging
 from collections.abc import Mapping
 from dataclasses import dataclass
-from importlib.metadata import entry_points
 from typing import Any, Literal
 
 from drivers.codecs.base import ByteCodec, CanCodec, CodecClass, parse_options
 from drivers.errors import ConfigError
-
-log = logging.getLogger(__name__)
+from drivers.plugins import load_target, scan
 
 SECONDS_PER_DAY = 86400.0
 #: The entry-point group of codec plugins.
@@ -47,19 +43,6 @@ class CodecInfo:
         """The codec class (``module:attribute``, imported now)."""
         cls: type[CodecClass] = load_target(self.target)
         return cls
-
-
-def load_target(target: str) -> Any:
-    """The object an entry-point style ``package.module:attr.path`` names (ValueError for a
-    value of another shape)."""
-    module_name, _, attr = target.partition(":")
-    parts = [module_name.strip(), *attr.strip().split(".")] if attr.strip() else [target]
-    if not all(part.isidentifier() for name in parts for part in name.split(".")):
-        raise ValueError(f"malformed entry point value {target!r}: want package.module:attribute")
-    obj: Any = importlib.import_module(module_name.strip())
-    for part in attr.strip().split(".") if attr.strip() else ():
-        obj = getattr(obj, part)
-    return obj
 
 
 CODECS: dict[str, CodecInfo] = {
@@ -146,24 +129,8 @@ def _plugin_info(target: str, obj: Any) -> CodecInfo:
 
 def _plugins(only: str | None = None) -> tuple[dict[str, CodecInfo], dict[str, str]]:
     """Plugin codecs (all, or the one named ``only``) and, by name, why others are unusable."""
-    found: dict[str, CodecInfo] = {}
-    broken: dict[str, str] = {}
-    for ep in entry_points(group=ENTRY_POINT_GROUP):
-        if (only is not None and ep.name != only) or ep.name in found or ep.name in broken:
-            continue
-        if ep.name in CODECS:
-            if ep.value.replace(" ", "") != CODECS[ep.name].target:
-                log.error("codec plugin %r (%s) ignored: a built-in codec has that name",
-                          ep.name, ep.value)  # fmt: skip
-            continue
-        try:
-            found[ep.name] = _plugin_info(ep.value, load_target(ep.value))
-        except Exception as e:  # a broken plugin must never stop the built-ins
-            broken[ep.name] = f"its plugin {ep.value} cannot be used: {type(e).__name__}: {e}"
-            if only is None:  # when one is asked for by name, the caller's error says it
-                log.error("codec plugin %r (%s) cannot be used: %s: %s",
-                          ep.name, ep.value, type(e).__name__, e)  # fmt: skip
-    return found, broken
+    builtins = {name: info.target for name, info in CODECS.items()}
+    return scan(ENTRY_POINT_GROUP, "codec", builtins, _plugin_info, only)
 
 
 def available_codecs() -> dict[str, CodecInfo]:

@@ -15,19 +15,15 @@ ConfigError saying why), and none can replace a built-in.
 from __future__ import annotations
 
 import dataclasses
-import logging
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
-from importlib.metadata import entry_points
 from typing import Any
 
-from drivers.codecs.registry import load_target
 from drivers.errors import ConfigError
 from drivers.options import parse_table
+from drivers.plugins import load_target, scan
 from drivers.source import SourceKind
 from drivers.transports.base import Transport
-
-log = logging.getLogger(__name__)
 
 #: The entry-point group of transport plugins.
 ENTRY_POINT_GROUP = "companion.transports"
@@ -77,24 +73,8 @@ def _plugin_info(target: str, obj: Any) -> TransportInfo:
 
 def _plugins(only: str | None = None) -> tuple[dict[str, TransportInfo], dict[str, str]]:
     """Plugin backends (all, or the one named ``only``) and, by name, why others are unusable."""
-    found: dict[str, TransportInfo] = {}
-    broken: dict[str, str] = {}
-    for ep in entry_points(group=ENTRY_POINT_GROUP):
-        if (only is not None and ep.name != only) or ep.name in found or ep.name in broken:
-            continue
-        if ep.name in TRANSPORTS:
-            if ep.value.replace(" ", "") != TRANSPORTS[ep.name].target:
-                log.error("transport plugin %r (%s) ignored: a built-in transport has that name",
-                          ep.name, ep.value)  # fmt: skip
-            continue
-        try:
-            found[ep.name] = _plugin_info(ep.value, load_target(ep.value))
-        except Exception as e:  # a broken plugin must never stop the built-ins
-            broken[ep.name] = f"its plugin {ep.value} cannot be used: {type(e).__name__}: {e}"
-            if only is None:  # when one is asked for by name, the caller's error says it
-                log.error("transport plugin %r (%s) cannot be used: %s: %s",
-                          ep.name, ep.value, type(e).__name__, e)  # fmt: skip
-    return found, broken
+    builtins = {name: info.target for name, info in TRANSPORTS.items()}
+    return scan(ENTRY_POINT_GROUP, "transport", builtins, _plugin_info, only)
 
 
 def available_transports() -> dict[str, TransportInfo]:

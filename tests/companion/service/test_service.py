@@ -38,7 +38,7 @@ from companion.sim.simulator import SimConfig, simulate
 from drivers.geodesy import GeoPoint, LocalFrame
 
 from process_check import heavy_libraries
-from support import poll
+from support import poll, read_json
 
 #: End to end: the service as a process over ptys, SLCAN and UDP (slow lane).
 pytestmark = pytest.mark.slow
@@ -282,10 +282,7 @@ dir = "{tmp_path / "logs"}"
     status_file = tmp_path / "status.json"
 
     def read_status() -> dict[str, Any]:
-        try:
-            return dict(json.loads(status_file.read_text()))
-        except (OSError, ValueError):
-            return {}
+        return read_json(status_file)
 
     def link_up(st: dict[str, Any]) -> bool | None:
         return st.get("mavlink", {}).get("link_up")
@@ -431,10 +428,7 @@ min_free_mib = 1e12
     status_file = tmp_path / "status.json"
 
     def read_status() -> dict[str, Any]:
-        try:
-            return dict(json.loads(status_file.read_text()))
-        except (OSError, ValueError):
-            return {}
+        return read_json(status_file)
 
     try:
         poll(read_status, lambda st: "usbl" in st.get("sources", {}), 10.0)  # its port is open
