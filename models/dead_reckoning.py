@@ -257,15 +257,23 @@ class DeadReckoning:
 
 
 class DeadReckoningStepper:
-    """One row at a time; keeps the held velocity/attitude and the running time."""
+    """One row at a time; keeps the held velocity/attitude and the running time.
+
+    The service calls it once per INS tick, so it works on Python floats: the same operations
+    in the same order as :meth:`DeadReckoning.predict` (``rotate_body_to_ne`` and
+    ``_increments``), hence the same numbers, without the ~20 numpy calls on 1-row arrays that
+    made it the largest stage of a tick (``bench/profile_tick.py``)."""
 
     def __init__(self, model: DeadReckoning) -> None:
         self._model = model
         self._t_s = 0.0
-        self._vel = np.zeros(3)
-        self._att = np.zeros(3)
+        self._vel = [0.0, 0.0, 0.0]
+        self._att = [0.0, 0.0, 0.0]
         self._t_vel_s: float | None = None
         self._t_att_s: float | None = None
+        self._width = len(model.feature_names)
+        self._vel_idx = tuple(model._vel_idx)
+        self._att_idx = tuple(model._att_idx)
 
     def step(self, x: FloatArray, dt_s: float) -> tuple[FloatArray, FloatArray]:
         """Push one row ``x`` (d,) ending a step of ``dt_s`` seconds; return the increment (2,)
@@ -275,35 +283,48 @@ class DeadReckoningStepper:
         """
         m = self._model
         row = np.asarray(x, dtype=np.float64)
-        if row.shape != (len(m.feature_names),):
-            raise EstimatorError(
-                f"dead reckoning expects a ({len(m.feature_names)},) row, got {row.shape}"
-            )
+        if row.shape != (self._width,):
+            raise EstimatorError(f"dead reckoning expects a ({self._width},) row, got {row.shape}")
         dt = check_step_dt(dt_s)
         self._t_s += dt
-        vel = row[m._vel_idx]
-        if np.all(np.isfinite(vel)):
-            self._vel[: vel.shape[0]] = vel
+        values = row.tolist()
+        vel = [values[i] for i in self._vel_idx]
+        if all(map(math.isfinite, vel)):
+            self._vel[: len(vel)] = vel
             self._t_vel_s = self._t_s
-        att = row[m._att_idx]
-        if np.all(np.isfinite(att)):
-            self._att[: att.shape[0]] = att
+        att = [values[i] for i in self._att_idx]
+        if all(map(math.isfinite, att)):
+            self._att[: len(att)] = att
             self._t_att_s = self._t_s
         if self._t_vel_s is None or self._t_att_s is None:
             age = math.inf
         else:
             age = max(self._t_s - self._t_vel_s, self._t_s - self._t_att_s)
-        held = HeldInputs(
-            self._att[0:1],
-            self._att[1:2],
-            self._att[2:3],
-            self._vel[None, :],
-            np.array([dt]),
-            np.array([age]),
-            np.array([age <= m.settings.hold_s + _HOLD_EPS_S]),
-        )
-        inc, var = m._increments(held)
-        return inc[0], var[0]
+        s = m.settings
+        if not age <= s.hold_s + _HOLD_EPS_S:
+            return np.array([math.nan, math.nan]), np.array([math.inf, math.inf])
+        vx, vy, vz = self._vel
+        psi, theta, phi = self._att
+        cpsi, spsi = math.cos(psi), math.sin(psi)
+        if not s.full_rotation:
+            north = vx * cpsi - vy * spsi
+            east = vx * spsi + vy * cpsi
+        else:
+            cth, sth = math.cos(theta), math.sin(theta)
+            cph, sph = math.cos(phi), math.sin(phi)
+            north = (
+                cpsi * cth * vx
+                + (cpsi * sth * sph - spsi * cph) * vy
+                + (cpsi * sth * cph + spsi * sph) * vz
+            )
+            east = (
+                spsi * cth * vx
+                + (spsi * sth * sph + cpsi * cph) * vy
+                + (spsi * sth * cph - cpsi * sph) * vz
+            )
+        grow = s.hold_accel_sigma_mps2 * age
+        var1 = (dt * s.velocity_error_tau_s) * (s.velocity_sigma_mps**2 + grow * grow)
+        return np.array([north * dt, east * dt]), np.array([var1, var1])
 
 
 def load_parts(meta: Mapping[str, Any], arrays: Mapping[str, FloatArray]) -> DeadReckoning:

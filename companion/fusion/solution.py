@@ -104,6 +104,120 @@ class NavSolution:
             object.__setattr__(self, "velocity_variance_ned_m2s2", var)
 
     @classmethod
+    def trusted(
+        cls,
+        t_valid_s: float,
+        north_m: float,
+        east_m: float,
+        down_m: float | None,
+        covariance_ned_m2: Matrix3,
+        heading_rad: float | None = None,
+        heading_variance_rad2: float | None = None,
+        velocity_ned_mps: Vector3 | None = None,
+        velocity_variance_ned_m2s2: Vector3 | None = None,
+        fix_valid: bool = True,
+        reset: bool = False,
+    ) -> NavSolution:
+        """The constructor for a solution the navigation core has just built, once per tick.
+
+        Its numbers pass the constructor's checks in a few operations when they hold
+        stricter conditions: float values whose sum is finite, an exactly symmetric
+        covariance with each cross term at most the geometric mean of its variances,
+        variances >= 0. Anything else goes through the constructor, which gives the same
+        solution or raises the same ValueError: the result never differs, only the cost
+        (the full checks were ~7 % of a tick in ``bench/profile_tick.py``).
+        """
+        args = (
+            t_valid_s,
+            north_m,
+            east_m,
+            down_m,
+            covariance_ned_m2,
+            heading_rad,
+            heading_variance_rad2,
+            velocity_ned_mps,
+            velocity_variance_ned_m2s2,
+            fix_valid,
+            reset,
+        )
+        try:
+            (a, b, c), (d, e, f), (g, h, i) = covariance_ned_m2
+            cov = (
+                (float(a), float(b), float(c)),
+                (float(d), float(e), float(f)),
+                (float(g), float(h), float(i)),
+            )
+            ok = (
+                isinstance(t_valid_s, float)
+                and isinstance(north_m, float)
+                and isinstance(east_m, float)
+                and isinstance(a, float)
+                and isinstance(b, float)
+                and isinstance(d, float)
+                and isinstance(e, float)
+                and b == d
+                and a >= 0.0
+                and e >= 0.0
+                and b * b <= a * e
+            )
+            total = t_valid_s + north_m + east_m + a + b + e + a * e  # a * e: no overflow
+            if down_m is not None:
+                ok = (
+                    ok
+                    and isinstance(down_m, float)
+                    and isinstance(c, float)
+                    and isinstance(f, float)
+                    and isinstance(i, float)
+                    and c == g
+                    and f == h
+                    and i >= 0.0
+                    and c * c <= a * i
+                    and f * f <= e * i
+                )
+                total += down_m + c + f + i + a * i + e * i
+            if heading_rad is not None or heading_variance_rad2 is not None:
+                ok = (
+                    ok
+                    and isinstance(heading_rad, float)
+                    and isinstance(heading_variance_rad2, float)
+                    and heading_variance_rad2 >= 0.0
+                )
+                total += heading_rad + heading_variance_rad2  # type: ignore[operator]
+            vel = var = None
+            if velocity_ned_mps is not None or velocity_variance_ned_m2s2 is not None:
+                vx, vy, vz = velocity_ned_mps  # type: ignore[misc]
+                wx, wy, wz = velocity_variance_ned_m2s2  # type: ignore[misc]
+                vel = (float(vx), float(vy), float(vz))
+                var = (float(wx), float(wy), float(wz))
+                ok = (
+                    ok
+                    and all(isinstance(v, float) for v in (vx, vy, vz, wx, wy, wz))
+                    and wx >= 0.0
+                    and wy >= 0.0
+                    and wz >= 0.0
+                )
+                total += vx + vy + vz + wx + wy + wz
+            ok = ok and math.isfinite(total)
+        except (TypeError, ValueError):
+            ok = False
+        if not ok:
+            return cls(*args)
+        sol = object.__new__(cls)
+        put = object.__setattr__
+        put(sol, "t_valid_s", t_valid_s)
+        put(sol, "north_m", north_m)
+        put(sol, "east_m", east_m)
+        put(sol, "down_m", down_m)
+        put(sol, "covariance_ned_m2", cov)
+        put(sol, "heading_rad", heading_rad)
+        put(sol, "heading_variance_rad2", heading_variance_rad2)
+        put(sol, "velocity_ned_mps", vel)
+        put(sol, "velocity_variance_ned_m2s2", var)
+        put(sol, "fix_valid", fix_valid)
+        put(sol, "reset", reset)
+        return sol
+
+    @classmethod
     def from_variances(
         cls,
         t_valid_s: float,

@@ -261,7 +261,7 @@ class NavCore:
             vel = (ch * vx - sh * vy, sh * vx + ch * vy, vz)
             var_v = (s.dvl_sigma_mps**2,) * 3
         valid = out.sigma_m <= s.max_sigma_m and est.health is not Health.PROPAGATION_LOST
-        return NavSolution(
+        return NavSolution.trusted(  # built here: the checks in one pass
             t_valid_s=f.t_valid_s,
             north_m=out.north_m,
             east_m=out.east_m,

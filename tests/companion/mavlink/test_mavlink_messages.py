@@ -96,6 +96,69 @@ def test_navsolution_rejects_bad_input(kw: dict[str, object], match: str) -> Non
         sol(**kw)
 
 
+_num = st.one_of(
+    st.floats(allow_nan=True, allow_infinity=True, width=64),
+    st.sampled_from([0.0, -0.0, 1.0, -1.0, 1e308, -1e308, 1e-320]),
+)
+
+
+def _construct(fn: object, args: tuple[object, ...]) -> tuple[str, object]:
+    try:
+        return "ok", fn(*args)  # type: ignore[operator]
+    except (ValueError, TypeError, OverflowError) as e:
+        return type(e).__name__, str(e)
+
+
+@settings(max_examples=400, deadline=None)
+@given(
+    t=_num,
+    ne=st.tuples(_num, _num),
+    down=st.one_of(st.none(), _num),
+    cov=st.tuples(_num, _num, _num, _num, _num, _num, _num, _num, _num),
+    symmetric=st.booleans(),
+    heading=st.one_of(st.none(), st.tuples(_num, _num)),
+    velocity=st.one_of(
+        st.none(), st.tuples(st.tuples(_num, _num, _num), st.tuples(_num, _num, _num))
+    ),
+    flags=st.tuples(st.booleans(), st.booleans()),
+)
+def test_trusted_solution_equals_the_checked_one(
+    t: float,
+    ne: tuple[float, float],
+    down: float | None,
+    cov: tuple[float, ...],
+    symmetric: bool,
+    heading: tuple[float, float] | None,
+    velocity: tuple[tuple[float, ...], tuple[float, ...]] | None,
+    flags: tuple[bool, bool],
+) -> None:
+    """The navigation core's fast constructor gives the constructor's solution, or its error."""
+    a, b, c, d, e, f, g, h, i = cov
+    if symmetric:  # the core's case (and the one the fast path takes)
+        a, e, i = abs(a), abs(e), abs(i)
+        d, g, h = b, c, f
+    matrix = ((a, b, c), (d, e, f), (g, h, i))
+    hd, hv = heading if heading is not None else (None, None)
+    vel, var = velocity if velocity is not None else (None, None)
+    args = (t, ne[0], ne[1], down, matrix, hd, hv, vel, var, flags[0], flags[1])
+    want = _construct(NavSolution, args)
+    got = _construct(NavSolution.trusted, args)
+    assert got[0] == want[0]
+    if want[0] == "ok":
+        assert repr(got[1]) == repr(want[1])
+    else:
+        assert got[1] == want[1]
+
+
+def test_trusted_solution_keeps_the_types() -> None:
+    import numpy as np
+
+    cov = ((np.float64(0.5), 0.1, 0.0), (0.1, 0.4, 0.0), (0.0, 0.0, 0.0025))
+    s = NavSolution.trusted(1.0, np.float64(2.0), 3.0, 4.0, cov, 0.1, 0.01, (1, 2, 3), (1, 1, 1))
+    assert s == NavSolution(1.0, np.float64(2.0), 3.0, 4.0, cov, 0.1, 0.01, (1, 2, 3), (1, 1, 1))
+    assert type(s.covariance_ned_m2[0][0]) is float and type(s.velocity_ned_mps[0]) is float  # type: ignore[index]
+
+
 def test_navsolution_covariance_checks() -> None:
     good = ((1.0, 0.5, 0.0), (0.5, 1.0, 0.0), (0.0, 0.0, 0.01))
     NavSolution(1.0, 0.0, 0.0, 1.0, good)
