@@ -244,6 +244,11 @@ def add_evaluate(sub: Any) -> None:
         "--work", default=None, metavar="DIR", help="model files (default REPORT/models)"
     )
     sp.add_argument(
+        "--no-cache",
+        action="store_true",
+        help="train, tune and calibrate afresh instead of reusing WORK/cache (which is refreshed)",
+    )
+    sp.add_argument(
         "--folds",
         type=int,
         default=None,
@@ -343,6 +348,7 @@ def eval_config_from_args(args: argparse.Namespace) -> EvalConfig:
         estimator=args.estimator,
         model=args.model,
         ray=args.ray,
+        cache=not args.no_cache,
     )
 
 

@@ -32,10 +32,12 @@ import time
 from collections.abc import Callable, Sequence
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
+from typing import Any
 
 from companion.research.executor import make_executor
 from companion.research.figures import band_figures, write_figures
 from companion.research.gis_out import write_test_tracks
+from companion.research.job_cache import JobCache
 from companion.research.labels import (
     COMPARED,
     DRIFT_HORIZONS_S,
@@ -72,9 +74,11 @@ from companion.research.result import (
 from companion.research.settings import EvalConfig, TrainSettings
 from companion.research.stages import (
     AuditStages,
+    Calibrated,
     Positions,
     Predictions,
     Progress,
+    TrainedModels,
     calibration_stage,
     estimator_stage,
     fitted_on,
@@ -247,6 +251,32 @@ class _Clock:
         self._t0 = now
 
 
+def _reuse_summary(
+    cache: JobCache, trained: TrainedModels, cal: Calibrated, n_entries: int
+) -> dict[str, Any]:
+    """What the run took from the cache, for the log and the report's Run section."""
+    jobs = trained.jobs
+    cals = cal.jobs
+    line = (
+        f"evaluate: reused from {cache.root} (same data, settings and code): "
+        f"{len(trained.reused)} of {len(jobs)} training/tuning jobs, "
+        f"{len(cal.reused)} of {len(cals)} calibrations"
+        + ("" if cache.enabled else " (--no-cache: nothing read, the cache refreshed)")
+    )
+    return {
+        "enabled": cache.enabled,
+        "dir": str(cache.root),
+        "key": "sha256 of session file contents, job settings, package version and source",
+        "sessions_hashed": len(cache.sessions),
+        "trajectories": n_entries,
+        "jobs": len(jobs),
+        "jobs_reused": list(trained.reused),
+        "calibrations": len(cals),
+        "calibrations_reused": list(cal.reused),
+        "line": line,
+    }
+
+
 def run_evaluation(
     data_dir: str | Path,
     report_dir: str | Path,
@@ -327,12 +357,16 @@ def run_evaluation(
         audited({})
         clock.lap("tables")
 
-        trained = training_stage(cfg, labels, sets, work, executor, progress)
+        cache = JobCache(work / "cache", enabled=cfg.cache)
+        trained = training_stage(cfg, labels, sets, work, executor, progress, cache)
         audited(trained.audit)
         clock.lap("training")
 
         training = load_training_sets(comp_train, multi_train, depth_study)
-        cal = calibration_stage(cfg, labels, trained, training, executor, progress)
+        cal = calibration_stage(cfg, labels, trained, training, executor, progress, cache)
+        reuse = _reuse_summary(cache, trained, cal, len(entries))
+        if reuse["jobs_reused"] or reuse["calibrations_reused"]:
+            (on_note or log_note)(reuse["line"])
         audited(cal.audit)
         clock.lap("calibration")
 
@@ -469,6 +503,7 @@ def run_evaluation(
             gis=gis,
             stage_seconds=stage_seconds,
             wall_time_s=stage_seconds["total_s"],
+            reuse=reuse,
         )
         (report / "report.json").write_text(
             json.dumps(result.to_json(), indent=1, sort_keys=True) + "\n", encoding="utf-8"

@@ -169,6 +169,15 @@ def run_section(r: EvaluationResult) -> Lines:
     )
     if r.command:
         w(f"- Command: `{r.command}`")
+    if r.reuse:
+        u = r.reuse
+        w(
+            f"- Cache ({u['dir']}): {len(u['jobs_reused'])} of {u['jobs']} training/tuning jobs "
+            f"and {len(u['calibrations_reused'])} of {u['calibrations']} calibrations reused "
+            "from an earlier run with the same data, settings and code"
+            + ("" if u["enabled"] else " (--no-cache: computed afresh)")
+            + (f": {', '.join(u['jobs_reused'])}" if u["jobs_reused"] else "")
+        )
     w(
         f"- Data: {d.trajectories} trajectories; model comparison: "
         f"{len(d.train_comparison)} train ({d.rows_train_comparison} rows) / "

@@ -193,6 +193,8 @@ class EvaluationResult:
     #: ``<stage>_s`` -> wall seconds, and ``total_s``.
     stage_seconds: Mapping[str, float]
     wall_time_s: float
+    #: What the run took from the job cache (:mod:`companion.research.job_cache`).
+    reuse: Mapping[str, Any] = dataclasses.field(default_factory=dict)
 
     def to_json(self) -> dict[str, Any]:
         """The content of ``report.json``: plain JSON values, NaN and infinity as None."""
@@ -223,6 +225,7 @@ class EvaluationResult:
             "gis": self.gis,
             "stages": self.stage_seconds,
             "wall_time_s": self.wall_time_s,
+            "reuse": self.reuse,
         }
         out = jsonable(d)
         assert isinstance(out, dict)

@@ -107,6 +107,10 @@ class EvalConfig:
     #: Where the stages' jobs run: None, ``workers`` local processes; else a Ray cluster
     #: (``local[:N]``, ``auto`` or an address: :func:`companion.research.executor.make_executor`).
     ray: str | None = None
+    #: Reuse training, tuning and calibration results of an earlier run with the same data,
+    #: settings and code (``WORK/cache``, :mod:`companion.research.job_cache`); False
+    #: (``--no-cache``) recomputes everything and refreshes the cache.
+    cache: bool = True
 
     @property
     def service_estimator(self) -> str:

@@ -14,6 +14,7 @@ import dataclasses
 import json
 import logging
 import math
+import shutil
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -25,7 +26,7 @@ from threadpoolctl import threadpool_limits
 from tqdm import tqdm
 
 from calib.blend import FixKind, FusionOptions, FusionParams
-from calib.calibration import CalibrationResult
+from calib.calibration import CalibrationResult, calibration_from_dict, calibration_to_dict
 from companion.fusion.ekf import EkfParams, run_ekf, save_ekf_params, tune_ekf
 from companion.fusion.fusion_estimator import FusionEstimator
 from companion.fusion.gtsam_smoother import load_params, save_params
@@ -38,6 +39,7 @@ from companion.research.estimators import (
     service_estimator,
 )
 from companion.research.executor import Executor
+from companion.research.job_cache import JobCache, key_of, trajectory_digest
 from companion.research.labels import (
     COMPARED,
     DRIFT_HORIZONS_S,
@@ -204,6 +206,83 @@ def run_jobs(
     return dict(zip(keys, out, strict=True))
 
 
+def _job_path(job: Job) -> Path | None:
+    """The model file a job writes (None for the EKF's tuning, which writes none)."""
+    if job.task == "final":
+        return Path(job.out_dir) / f"{job.label}.npz"
+    if job.task == "fold":
+        return Path(job.out_dir) / f"{job.label}.fold{job.fold}.npz"
+    return None
+
+
+def _job_parts(job: Job, cache: JobCache) -> dict[str, Any]:
+    """What a job's result depends on (not where it writes, nor whether it shows a bar)."""
+    return {
+        "what": "job",
+        "label": job.label,
+        "task": job.task,
+        "kind": job.kind,
+        "form": job.form,
+        "fold": job.fold,
+        "protocol": job.protocol,
+        "depth_aware": job.depth_aware,
+        "settings": dataclasses.asdict(job.settings),
+        "ekf": [job.ekf_maxiter, job.ekf_popsize] if job.task == "ekf" else None,
+        "entries": [
+            [e.session, e.scenario, e.depth_m, e.split, e.purpose, d]
+            for e, d in zip(job.entries, cache.digest_of(e.path for e in job.entries), strict=True)
+        ],
+    }
+
+
+def _plain(o: Any) -> Any:
+    """JSON's ``default`` for a job result: numpy scalars as Python numbers."""
+    if isinstance(o, np.generic):
+        return o.item()
+    raise TypeError(f"not JSON-able: {type(o).__name__}")
+
+
+def run_cached_jobs(
+    jobs: Sequence[Job], executor: Executor, cache: JobCache, on_done: Callable[[str], None]
+) -> tuple[dict[str, dict[str, Any]], dict[str, str], list[str]]:
+    """:func:`run_jobs` through ``cache``: a job whose key is there is not run, its model file
+    is copied to where the job would write it. Returns (results, job key -> cache key, the
+    job keys reused)."""
+    cache_keys = {job_key(j): cache.key(_job_parts(j, cache)) for j in jobs}
+    results: dict[str, dict[str, Any]] = {}
+    reused: list[str] = []
+    todo: list[Job] = []
+    for job in jobs:
+        k = job_key(job)
+        hit = cache.get(cache_keys[k])
+        path = _job_path(job)
+        if hit is None or (path is not None) != (hit[1] is not None):
+            todo.append(job)
+            continue
+        result, model = hit
+        if path is not None and model is not None:
+            shutil.copyfile(model, path)
+            result["path"] = str(path)
+        result.pop("has_model", None)
+        results[k] = result
+        reused.append(k)
+        on_done(k)
+    fresh = run_jobs(todo, executor, on_done) if todo else {}
+    for job in todo:
+        k = job_key(job)
+        r = fresh[k]
+        path = _job_path(job)
+        try:
+            stored = json.loads(json.dumps(r, default=_plain, allow_nan=True))
+        except TypeError:
+            continue  # a result that JSON cannot hold is simply not cached
+        cache.put(cache_keys[k], stored, path)
+        results[k] = stored
+    for k, r in fresh.items():
+        results.setdefault(k, r)
+    return results, cache_keys, reused
+
+
 # --------------------------------------------------------------------------------------------
 # What the stages share
 # --------------------------------------------------------------------------------------------
@@ -277,6 +356,11 @@ class TrainedModels:
     info: Mapping[str, Mapping[str, Any]]
     ekf: EkfTuning
     audit: AuditStages
+    #: Label -> a digest of everything its model (and fold models) came from (cache keys).
+    keys: Mapping[str, str] = field(default_factory=dict)
+    #: Every job (``label:task``) and those taken from the cache rather than run.
+    jobs: tuple[str, ...] = ()
+    reused: tuple[str, ...] = ()
 
 
 # --------------------------------------------------------------------------------------------
@@ -295,9 +379,11 @@ def training_stage(
     work: Path,
     executor: Executor,
     progress: Progress,
+    cache: JobCache,
 ) -> TrainedModels:
     """Train every model of ``labels`` (and the kfold protocol's fold models) on its training
-    entries of ``sets`` into ``work``, and tune the EKF on the comparison set."""
+    entries of ``sets`` into ``work``, and tune the EKF on the comparison set; a job found in
+    ``cache`` (same data, settings and code) is reused, not run."""
     s = cfg.train
     inner_progress = cfg.progress and executor.workers <= 1 and cfg.ray is None
     jobs: list[Job] = []
@@ -347,7 +433,7 @@ def training_stage(
         bar.update(1)
         bar.set_postfix_str(f"done {key}")
 
-    results = run_jobs(jobs, executor, done)
+    results, cache_keys, reused = run_cached_jobs(jobs, executor, cache, done)
     bar.close()
     audit = Audit()
     for r in results.values():
@@ -384,7 +470,21 @@ def training_stage(
         popsize=e["info"]["popsize"],
         job_seconds=e["seconds"],
     )
-    return TrainedModels(models, fold_models, info, ekf, audit.stages)
+    # A model's key: its final job's and its fold jobs' (what a calibration of it depends on).
+    model_keys = {
+        label: key_of({k: v for k, v in sorted(cache_keys.items()) if k.split(":")[0] == label})
+        for label in labels
+    }
+    return TrainedModels(
+        models,
+        fold_models,
+        info,
+        ekf,
+        audit.stages,
+        model_keys,
+        tuple(sorted(cache_keys)),
+        tuple(sorted(reused)),
+    )
 
 
 # --------------------------------------------------------------------------------------------
@@ -431,6 +531,9 @@ class Calibrated:
     calibrations: Calibrations
     generalisation: Mapping[str, IncrementGap]
     audit: AuditStages
+    #: Every calibration (``label:method``) and those taken from the cache rather than run.
+    jobs: tuple[str, ...] = ()
+    reused: tuple[str, ...] = ()
 
 
 def calibration_stage(
@@ -440,23 +543,53 @@ def calibration_stage(
     training: TrainingSets,
     executor: Executor,
     progress: Progress,
+    cache: JobCache,
 ) -> Calibrated:
-    """Fusion weights of every model on training folds, and the generalisation gaps."""
+    """Fusion weights of every model on training folds, and the generalisation gaps; a
+    calibration whose model, trajectories and settings ``cache`` holds is reused, not run."""
     s = cfg.train
     cal_jobs = [(lbl, m) for lbl in COMPARED for m in ("algorithm1", "adaptive", "adaptive_gated")]
     cal_jobs += [(lbl, "algorithm1") for lbl in labels if lbl not in COMPARED]
     bar = progress.bar(len(cal_jobs), "calibration")
-    inputs: dict[str, _CalInputs] = {}
+    chosen_of: dict[str, tuple[list[Trajectory], int]] = {}
     for label, _ in cal_jobs:
+        if label not in chosen_of:
+            chosen_of[label] = calibration_trajectories(
+                MODEL_LABELS[label][0],
+                training.of(label),
+                trained.info[label].get("fit", []),
+                s,
+                cfg.protocol,
+            )
+    keys = {
+        (label, method): cache.key(
+            {
+                "what": "calibration",
+                "model": trained.keys.get(label),
+                "method": method,
+                "chosen": [[t.name, trajectory_digest(t)] for t in chosen_of[label][0]],
+                "folds": chosen_of[label][1],
+                "seed": s.seed,
+                "protocol": cfg.protocol,
+            }
+        )
+        for label, method in cal_jobs
+    }
+    done: dict[tuple[str, str], tuple[CalibrationResult, AuditStages]] = {}
+    for job in cal_jobs:
+        hit = cache.get(keys[job])
+        if hit is not None:
+            try:
+                done[job] = (calibration_from_dict(hit[0]["calibration"]), hit[0]["audit"])
+            except (ConfigError, KeyError, TypeError):
+                continue
+            bar.update(1)
+    todo = [job for job in cal_jobs if job not in done]
+    inputs: dict[str, _CalInputs] = {}
+    for label, _ in todo:
         if label in inputs:
             continue
-        chosen, k_cal = calibration_trajectories(
-            MODEL_LABELS[label][0],
-            training.of(label),
-            trained.info[label].get("fit", []),
-            s,
-            cfg.protocol,
-        )
+        chosen, k_cal = chosen_of[label]
         model = trained.models[label]
         inputs[label] = _CalInputs(
             model,
@@ -466,20 +599,30 @@ def calibration_stage(
             trained.fold_models.get(label),
             tuple(model.predict(t.x, t.dt_s) for t in chosen),
         )
-    results = executor.map(
-        _calibration_job,
-        cal_jobs,
-        names=[f"calibration {lbl} {m}" for lbl, m in cal_jobs],
-        on_done=lambda _i: bar.update(1),
-        portable=False,
-        shared=inputs,
+    results = (
+        executor.map(
+            _calibration_job,
+            todo,
+            names=[f"calibration {lbl} {m}" for lbl, m in todo],
+            on_done=lambda _i: bar.update(1),
+            portable=False,
+            shared=inputs,
+        )
+        if todo
+        else []
     )
+    for job, (cal, seen) in zip(todo, results, strict=True):
+        d = calibration_to_dict(cal)
+        cache.put(keys[job], {"calibration": d, "audit": {k: list(v) for k, v in seen.items()}})
+        done[job] = (calibration_from_dict(d), seen)
     audit = Audit()
     calibrations: dict[str, dict[str, CalibrationResult]] = {}
-    for (label, method), (cal, stages) in zip(cal_jobs, results, strict=True):
+    for label, method in cal_jobs:
+        cal, stages = done[(label, method)]
         for stage, names in stages.items():
             audit.record(stage, names)
         calibrations.setdefault(label, {})[method] = cal
+    reused = tuple(f"{lbl}:{m}" for lbl, m in cal_jobs if (lbl, m) not in todo)
     bar.close()
     gap: dict[str, IncrementGap] = {
         "dead_reckoning": IncrementGap(
@@ -498,7 +641,8 @@ def calibration_stage(
             increment_rmse(model, [t for t in everything if t.name in fit]),
             increment_rmse(model, held) if held else None,
         )
-    return Calibrated(calibrations, gap, audit.stages)
+    jobs = tuple(f"{lbl}:{m}" for lbl, m in cal_jobs)
+    return Calibrated(calibrations, gap, audit.stages, jobs, reused)
 
 
 # --------------------------------------------------------------------------------------------

@@ -414,3 +414,31 @@ def test_stateful_lstm_stepper_equals_predict_and_carries_its_state() -> None:
     # The state is carried: the same row later gives another output than at the start.
     again = sf.kernel_predict(np.vstack([x[:1], x[:1]])).increment_m
     assert not np.allclose(again[0], again[1])
+
+
+def _train_in_worker(kind: str, data: tuple[list[np.ndarray], ...]) -> list[np.ndarray]:
+    """Train one small model as evaluate's worker processes do; its float64 weights."""
+    tx, ty, vx, vy = data
+    if kind == "dnn":
+        return list(train_dnn(tx, ty, vx, vy, FEATURES, max_epochs=3, seed=5).weights)
+    m = train_lstm(tx, ty, vx, vy, FEATURES, max_epochs=2, seed=5, window=4)
+    return [m.w_ih, m.w_hh, m.b_ih, m.b_hh, m.w_fc, m.b_fc]
+
+
+@pytest.mark.parametrize("kind", ["dnn", "lstm"])
+def test_training_is_bit_identical_in_worker_processes(
+    kind: str, synthetic: tuple[list[np.ndarray], ...]
+) -> None:
+    """The same seed gives the same bits here and in two fresh (spawned) worker processes:
+    what makes ``companion evaluate`` reproducible whatever its ``--workers``."""
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    here = _train_in_worker(kind, synthetic)
+    ctx = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(2, mp_context=ctx) as pool:
+        there = list(pool.map(_train_in_worker, [kind, kind], [synthetic, synthetic]))
+    for other in there:
+        assert len(other) == len(here)
+        for a, b in zip(here, other, strict=True):
+            assert a.tobytes() == b.tobytes()
