@@ -545,7 +545,7 @@ def offline_cost(tmp: Path, seconds: float) -> list[dict[str, Any]]:
         )
         if where == "aux":
             sources["aux"] = SourceSpec("bytes", "gga")
-        cfg = EngineConfig(alpha=0.8)
+        cfg = EngineConfig()  # the bundled engine (an alpha is not used: the weight is adaptive)
         eng = load_engine(cfg)
         clock = [0.0]
         bridge = Bridge(

@@ -61,6 +61,82 @@ def _train_bsmslnn(tmp: Path) -> Path:
     return path
 
 
+def floor_ms(session: Path, model: str, estimator: str, seconds: float) -> dict[str, float]:
+    """The floor of one tick, measured here in one process: the same steps as the service's
+    tick (decode, clock, row, model, estimator, continuity, solution, then compose and frame
+    VISION_POSITION_ESTIMATE and GPS_INPUT as the adapter does) over the session's first
+    ``seconds``, without threads, queues, field log, sockets or waiting (p50 / p99 per INS
+    tick that produced a solution, with both messages built on every one of them)."""
+    from companion.config import EngineConfig
+    from companion.fusion.solution import NavSolution
+    from companion.mavlink.geo import VehicleFrame
+    from companion.mavlink.gpstime import gps_week_time
+    from companion.mavlink.messages import (
+        GpsQualityMap,
+        pack_gps_input,
+        pack_vision_position_estimate,
+    )
+    from companion.mavlink.packer import frame_v2
+    from companion.service.bridge import Bridge, load_engine, nav_settings
+    from companion.session.format import SessionReader
+    from companion.session.replay import frontend_for
+
+    reader = SessionReader(session)
+    cfg = EngineConfig(model=model, estimator=estimator)
+    eng = load_engine(cfg)
+    frontend = frontend_for(reader)
+    clock = [0.0]
+    bridge = Bridge(
+        frontend,
+        eng.nav(nav_settings(cfg)),
+        clock=lambda: clock[0],
+        codecs={n: s.codec for n, s in reader.sources.items()},
+    )
+    quality = GpsQualityMap()
+    ticks: list[float] = []
+    seq = 0
+    t_end: float | None = None
+    for rec in reader.iter_merged():
+        t_end = rec.t_host_s + seconds if t_end is None else t_end
+        if rec.t_host_s > t_end:
+            break
+        clock[0] = rec.t_host_s
+        before = bridge.solutions
+        t0 = time.perf_counter()
+        bridge.push(rec)
+        if bridge.solutions != before and frontend.local is not None:
+            sol: NavSolution = bridge.last_solution
+            if sol.down_m is None:
+                sol = NavSolution.from_variances(
+                    sol.t_valid_s, sol.north_m, sol.east_m, 0.0, (1.0, 1.0, 1.0)
+                )
+            unix = 1.7e9 + sol.t_valid_s
+            week, week_ms = gps_week_time(unix)
+            vf = VehicleFrame(frontend.local, frontend.local.origin)
+            for msg in (
+                pack_vision_position_estimate(sol, vf, unix_valid_s=unix, reset_counter=0),
+                pack_gps_input(
+                    sol,
+                    frontend.local,
+                    unix_valid_s=unix,
+                    gps_week=week,
+                    gps_week_ms=week_ms,
+                    quality=quality,
+                ),
+            ):
+                frame_v2(msg, seq, 1, 197)
+                seq = (seq + 1) % 256
+            ticks.append(time.perf_counter() - t0)
+    ticks.sort()
+    if not ticks:
+        return {"p50_ms": float("nan"), "p99_ms": float("nan"), "n": 0}
+    return {
+        "p50_ms": 1e3 * ticks[len(ticks) // 2],
+        "p99_ms": 1e3 * ticks[min(len(ticks) - 1, int(0.99 * len(ticks)))],
+        "n": len(ticks),
+    }
+
+
 #: Longest wait for the service to start stepping (s).
 STARTUP_S = 30.0
 
@@ -156,7 +232,15 @@ dir = "{tmp / "logs"}"
     player.join(15)
     ap.close()
     lat = st.get("latency_ms", {})
+    sent = lat.get("wrote_bytes") or {}
+    none = lat.get("no_bytes") or {}
+    nan = float("nan")
     return {
+        "sent_p50_ms": sent.get("p50", nan),
+        "sent_p99_ms": sent.get("p99", nan),
+        "sent_n": sent.get("n", 0),
+        "none_p50_ms": none.get("p50", nan),
+        "none_p99_ms": none.get("p99", nan),
         "p50_ms": lat.get("p50", float("nan")),
         "p99_ms": lat.get("p99", float("nan")),
         "max_ms": lat.get("max", float("nan")),
@@ -198,23 +282,35 @@ def main() -> None:
             runs.append(("fusion (BSsMSLNN)", str(_train_bsmslnn(tmp)), "fusion"))
         print(f"load average {os.getloadavg()[0]:.2f} at the start")
         print(
-            f"{'engine':<20}{'p50 ms':>8}{'p99 ms':>8}{'max ms':>8}{'n':>6}{'RSS MiB':>9}"
-            f"{'peak MiB':>9}{'steps':>7}{'GPS_INPUT':>10}{'VPE':>6}"
+            "tick latency (ms) of the service, over all ticks / the ticks that wrote MAVLink "
+            "bytes / those that wrote none; floor: the same steps in this process "
+            "(floor_ms), measured just before each service run"
+        )
+        print(
+            f"{'engine':<20}{'p50 ms':>8}{'p99 ms':>8}{'max ms':>8}{'n':>6}"
+            f"{'sent p50':>9}{'sent p99':>9}{'n':>6}{'none p50':>9}{'none p99':>9}"
+            f"{'floor p50':>10}{'floor p99':>10}{'RSS MiB':>9}"
+            f"{'peak MiB':>9}{'steps':>7}{'GPS_INPUT':>10}{'VPE':>6}{'load':>6}"
         )
         for name, model, estimator in runs:
             sub = tmp / name.replace(" ", "_").replace("(", "").replace(")", "")
             sub.mkdir()
+            fl = floor_ms(session, model, estimator, min(args.seconds, 20.0))
             r = run_one(sub, session, model, args.seconds, estimator)
             print(
                 f"{name:<20}{r['p50_ms']:>8.2f}{r['p99_ms']:>8.2f}{r['max_ms']:>8.2f}"
-                f"{r['n']:>6}{r['rss_mib']:>9.1f}{r['peak_rss_mib']:>9.1f}{r['steps']:>7}"
-                f"{r['gps_input']:>10}{r['vpe']:>6}",
+                f"{r['n']:>6}{r['sent_p50_ms']:>9.2f}{r['sent_p99_ms']:>9.2f}{r['sent_n']:>6}"
+                f"{r['none_p50_ms']:>9.2f}{r['none_p99_ms']:>9.2f}"
+                f"{fl['p50_ms']:>10.3f}{fl['p99_ms']:>10.3f}{r['rss_mib']:>9.1f}"
+                f"{r['peak_rss_mib']:>9.1f}{r['steps']:>7}"
+                f"{r['gps_input']:>10}{r['vpe']:>6}{os.getloadavg()[0]:>6.2f}",
                 flush=True,
             )
         print(f"load average {os.getloadavg()[0]:.2f} at the end")
         print(
             "targets: p99 <= 2 ms with BSsMSLNN (50 ms sample interval), RSS <= 150 MB; "
-            "fixed_lag p99 <= 5 ms on an idle machine"
+            "fixed_lag p99 <= 5 ms on an idle machine; issue 24: p50 <= 0.3 ms, p99 <= 1 ms "
+            "for ticks that wrote bytes, RSS <= 100 MB"
         )
 
 

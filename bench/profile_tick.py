@@ -59,8 +59,8 @@ STAGES: dict[str, str] = {
     "solution": "NavSolution build and checks (NavCore._solution)",
     "nav": "navigation core, rest (NavCore.push)",
     "schedule": "MAVLink scheduling (submit, due, context: MavlinkAdapter.submit, rest)",
-    "compose": "MAVLink compose (OutputScheduler.compose: message objects)",
-    "pack": "MAVLink pack (pymavlink MAVLink.send, less the write)",
+    "compose": "MAVLink compose (OutputScheduler.compose: field values, or message objects)",
+    "pack": "MAVLink pack (packer.frame_v2, or pymavlink MAVLink.send, less the write)",
     "send": "UDP send (the link's write)",
     "tlog": "tlog write",
     "sent": "counters after a send (MavlinkAdapter._send, rest)",
@@ -167,9 +167,19 @@ def _paced_transports(reader: Any, speed: float, stamps: dict[int, int]) -> list
 
 
 def run_pass(
-    session: Path, model: str, speed: float, staged: bool, tmp: Path, prof: Any = None
+    session: Path,
+    model: str,
+    speed: float,
+    staged: bool,
+    tmp: Path,
+    prof: Any = None,
+    struct_packer: bool = True,
+    name: str = "",
 ) -> dict[str, Any]:
-    """One pass of the session through the service's objects; per-tick and per-loop figures."""
+    """One pass of the session through the service's objects; per-tick and per-loop figures.
+    ``struct_packer`` False: GPS_INPUT / VPE through pymavlink's message objects (the old path,
+    for a before/after in the same run)."""
+    import companion.mavlink.adapter as adapter_mod
     from companion.config import EngineConfig
     from companion.mavlink import MavlinkAdapter
     from companion.mavlink.config import MavlinkConfig
@@ -206,7 +216,7 @@ def run_pass(
     ap_thread = threading.Thread(target=serve, daemon=True)
     ecfg = EngineConfig(model=model)
     engine = load_engine(ecfg)
-    run_dir = tmp / ("staged" if staged else "bare")
+    run_dir = tmp / (name or ("staged" if staged else "bare"))
     run_dir.mkdir()
     mcfg = MavlinkConfig.from_mapping(
         {
@@ -216,7 +226,9 @@ def run_pass(
         }
     )
     frontend = frontend_for(reader)
-    adapter = MavlinkAdapter(mcfg, frontend.origin, clock=clock, tlog_dir=run_dir)
+    adapter = MavlinkAdapter(
+        mcfg, frontend.origin, clock=clock, tlog_dir=run_dir, struct_packer=struct_packer
+    )
 
     def make_writer(d: Path) -> SessionWriter:
         return SessionWriter(
@@ -288,6 +300,8 @@ def run_pass(
         tm.patch(adapter._schedule, "compose", "compose")
         tm.patch(adapter, "_send", "sent")
         tm.patch(adapter._mav, "send", "pack")
+        frame_v2 = adapter_mod.frame_v2
+        adapter_mod.frame_v2 = tm.wrap(frame_v2, "pack")
         tm.patch(adapter._sink, "write", "send")
         if adapter._tlog is not None:
             tm.patch(adapter._tlog, "write", "tlog")
@@ -356,6 +370,8 @@ def run_pass(
         ap_stop.set()
         ap_thread.join(2)
         ap.close()
+        if staged:
+            adapter_mod.frame_v2 = frame_v2
     return {"ticks": ticks, "loops": loops, "vpe": ap.counts["VISION_POSITION_ESTIMATE"]}
 
 
@@ -365,15 +381,22 @@ def _row(name: str, xs_ns: list[float]) -> str:
     return f"  {name:<12}{mean:>9.1f}{_pct(us, 0.5):>9.1f}{_pct(us, 0.99):>9.1f}"
 
 
-def report(bare: dict[str, Any], staged: dict[str, Any]) -> None:
+def report(results: dict[str, dict[str, Any]]) -> None:
     head = f"  {'stage':<12}{'mean us':>9}{'p50 us':>9}{'p99 us':>9}"
-    for label, p in (("bare pass (no stage timers)", bare), ("staged pass", staged)):
+    for name, p in results.items():
+        label = name + (" pass (stage timers)" if "staged" in name else " pass (no stage timers)")
         print(f"\n{label}: VPE received by the bench autopilot {p['vpe']}")
         print(head)
         for wrote, what in ((True, "wrote bytes"), (False, "no bytes")):
             e2e = [e for w, e, _ in p["ticks"] if w is wrote]
             print(_row("tick", e2e) + f"   n={len(e2e)} ticks, {what}")
-    print("\nper stage, ticks that wrote bytes (staged pass; upper bounds: each timer adds)")
+    for name, staged in results.items():
+        if "staged" in name:
+            _stages(name, staged, head)
+
+
+def _stages(name: str, staged: dict[str, Any], head: str) -> None:
+    print(f"\nper stage, ticks that wrote bytes ({name} pass; upper bounds: each timer adds)")
     print(head)
     rows = [st for w, _, st in staged["ticks"] if w]
     total = [0.0] * len(rows)
@@ -396,7 +419,12 @@ def main() -> None:
     ap.add_argument("--model", default="dead_reckoning", help="dead_reckoning or a model file")
     ap.add_argument("--session", type=Path, help="a recorded session (default: simulated)")
     ap.add_argument("--cprofile", type=Path, help="write a cProfile of the staged pass here")
-    ap.add_argument("--passes", default="bare,staged", help="which passes, in order")
+    ap.add_argument(
+        "--passes",
+        default="bare,staged",
+        help="which passes, in order: bare, staged, and either with -pymavlink (GPS_INPUT and "
+        "VPE through pymavlink's message objects: the path before the struct packer)",
+    )
     args = ap.parse_args()
 
     from companion.sim.session_out import write_session
@@ -411,13 +439,25 @@ def main() -> None:
             sim = SimConfig(scenario="s1", duration_s=args.seconds + 5.0, seed=5)
             write_session(simulate(sim), session)
         results: dict[str, dict[str, Any]] = {}
-        for name in args.passes.split(","):
-            prof = cProfile.Profile() if name == "staged" and args.cprofile else None
-            results[name] = run_pass(session, args.model, args.speed, name == "staged", tmp, prof)
+        for i, name in enumerate(args.passes.split(",")):
+            kind, _, path = name.partition("-")
+            if kind not in ("bare", "staged") or path not in ("", "pymavlink"):
+                raise SystemExit(f"unknown pass {name!r}")
+            prof = cProfile.Profile() if kind == "staged" and args.cprofile else None
+            results[name] = run_pass(
+                session,
+                args.model,
+                args.speed,
+                kind == "staged",
+                tmp,
+                prof,
+                struct_packer=path != "pymavlink",
+                name=f"{i}-{name}",
+            )
+            print(f"pass {name} done, load average {os.getloadavg()[0]:.2f}", flush=True)
             if prof is not None:
                 prof.dump_stats(str(args.cprofile))
-        empty: dict[str, Any] = {"ticks": [], "loops": {k: [] for k in LOOP_STAGES}, "vpe": 0}
-        report(results.get("bare", empty), results.get("staged", empty))
+        report(results)
     print(f"model {args.model}; speed {args.speed:g}x; python {sys.version.split()[0]}")
     print(f"load average {' '.join(f'{x:.2f}' for x in os.getloadavg())} at the end")
 

@@ -78,6 +78,7 @@ from companion.mavlink.origin import (
     OriginUpdate,
     same_origin,
 )
+from companion.mavlink.packer import Packed, frame_v2
 from companion.mavlink.peer import PeerGuard, Verdict, address
 from companion.mavlink.schedule import OutputContext, OutputScheduler
 from companion.mavlink.status import MavlinkStatus
@@ -130,7 +131,9 @@ class MavlinkAdapter:
     or None until :meth:`set_local_origin`. ``clock``: host monotonic seconds (the same clock as
     :attr:`NavSolution.t_valid_s`); ``wall_clock``: Unix seconds (message and tlog times).
     ``tlog_dir``: where to write the .tlog (None: no log). ``link``: an already opened link
-    (default: opened from ``config.connection``).
+    (default: opened from ``config.connection``). ``struct_packer``: frame GPS_INPUT and
+    VISION_POSITION_ESTIMATE with :mod:`companion.mavlink.packer` (False: through pymavlink's
+    message objects, the reference it is tested and profiled against; signing always is).
 
     Raises ConfigError for a bad connection string or signing key file (or a pymavlink whose
     parser is not the one :mod:`companion.mavlink.wire` resets), TransportError when the tlog
@@ -146,6 +149,7 @@ class MavlinkAdapter:
         *,
         wall_clock: Callable[[], float] = time.time,
         link: Link | None = None,
+        struct_packer: bool = True,
     ) -> None:
         self._cfg = config
         self._clock = clock
@@ -160,6 +164,9 @@ class MavlinkAdapter:
         self._sink = _Sink(self._link)
         self._datagrams = self._link.endpoint.kind in (LinkKind.UDP_IN, LinkKind.UDP_OUT)
         self._signing = signing_key is not None
+        # GPS_INPUT / VISION_POSITION_ESTIMATE framed by companion.mavlink.packer (byte-equal
+        # to pymavlink, without its message objects); signed packets always go through pymavlink
+        self._struct_pack = struct_packer and not self._signing
         self._mav = new_mavlink(
             self._sink,
             config.system_id,
@@ -388,6 +395,10 @@ class MavlinkAdapter:
     # ------------------------------------------------------------------ sending
 
     def _send(self, msg: Any) -> bool:
+        if isinstance(msg, Packed):
+            if self._struct_pack:
+                return self._send_packed(msg)
+            msg = msg.to_message()
         if self._signing:
             s = self._mav.signing
             s.timestamp = max(s.timestamp, signing_timestamp(self._wall()))
@@ -399,6 +410,25 @@ class MavlinkAdapter:
         self.sent_total += 1
         if self._tlog is not None:
             self._tlog.write(self._sink.last_buf, self._wall())
+        return True
+
+    def _send_packed(self, msg: Packed) -> bool:
+        """:meth:`_send` without pymavlink's message objects: the same packet, the same
+        sequence number and counters on the shared ``MAVLink`` object (unsigned only)."""
+        mav = self._mav
+        buf = frame_v2(msg, mav.seq, mav.srcSystem, mav.srcComponent)
+        sink = self._sink
+        sink.write(buf)
+        mav.seq = (mav.seq + 1) % 256
+        mav.total_packets_sent += 1
+        mav.total_bytes_sent += len(buf)
+        if not sink.last_ok:
+            self._send_failures += 1
+            return False
+        self._sent[msg.layout.name] += 1
+        self.sent_total += 1
+        if self._tlog is not None:
+            self._tlog.write(sink.last_buf, self._wall())
         return True
 
     def _emit(

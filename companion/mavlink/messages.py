@@ -1,11 +1,14 @@
-"""Pure builders: a navigation solution in, pymavlink message objects out. No I/O, no clock.
+"""Pure builders: a navigation solution in, MAVLink messages out. No I/O, no clock.
 
 :class:`~companion.fusion.solution.NavSolution` (what every online estimator hands over) is
 the adapter's input. The builders turn one into GPS_INPUT,
 VISION_POSITION_ESTIMATE or VISION_SPEED_ESTIMATE exactly as ``docs/mavlink.md`` documents,
 field by field; the caller passes the times and frames they need. Message objects are built
 with the generated dialect's classes (``pymavlink.dialects.v20.ardupilotmega``), never through
-mavutil, and packed by the link's own ``MAVLink`` object.
+mavutil, and packed by the link's own ``MAVLink`` object. The two sent every tick also come as
+:class:`~companion.mavlink.packer.Packed` values (:func:`pack_gps_input`,
+:func:`pack_vision_position_estimate`: the same fields, framed by :mod:`companion.mavlink.packer`
+without message objects); ``build_*`` is ``pack_*(...).to_message()``, one copy of each rule.
 """
 
 from __future__ import annotations
@@ -20,6 +23,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mav2
 from companion.fusion.solution import Matrix3, NavSolution
 from companion.mavlink.config import PosErrRule
 from companion.mavlink.geo import VehicleFrame, to_e7
+from companion.mavlink.packer import GPS_INPUT, VISION_POSITION_ESTIMATE, Packed
 from drivers.geodesy import GeoPoint, LocalFrame
 
 #: GPS_INPUT "unknown" value for hdop/vdop (MAVLink: UINT16_MAX).
@@ -95,7 +99,31 @@ def build_gps_input(
     gps_id: int = 0,
     send_yaw: bool = False,
 ) -> mav2.MAVLink_gps_input_message:
-    """GPS_INPUT for ``solution`` (see docs/mavlink.md for every field).
+    """GPS_INPUT for ``solution`` as a pymavlink message: :func:`pack_gps_input`'s fields."""
+    return pack_gps_input(
+        solution,
+        frame,
+        unix_valid_s=unix_valid_s,
+        gps_week=gps_week,
+        gps_week_ms=gps_week_ms,
+        quality=quality,
+        gps_id=gps_id,
+        send_yaw=send_yaw,
+    ).to_message()
+
+
+def pack_gps_input(
+    solution: NavSolution,
+    frame: LocalFrame,
+    *,
+    unix_valid_s: float,
+    gps_week: int,
+    gps_week_ms: int,
+    quality: GpsQualityMap,
+    gps_id: int = 0,
+    send_yaw: bool = False,
+) -> Packed:
+    """GPS_INPUT for ``solution`` (see docs/mavlink.md for every field), in wire order.
 
     ``frame`` is the bridge's local frame; the week/ms pair is the GPS time of ``unix_valid_s``
     (:func:`companion.mavlink.gpstime.gps_week_time`). Raises ValueError if the position cannot
@@ -128,26 +156,29 @@ def build_gps_input(
         yaw_cdeg = round(math.degrees(solution.heading_rad) * 100.0) % 36000
         if yaw_cdeg == 0:
             yaw_cdeg = 36000  # 0 means "no yaw" in GPS_INPUT; north is 36000
-    return mav2.MAVLink_gps_input_message(
-        time_usec=unix_us(unix_valid_s),
-        gps_id=gps_id,
-        ignore_flags=flags,
-        time_week_ms=gps_week_ms,
-        time_week=gps_week,
-        fix_type=mav2.GPS_FIX_TYPE_3D_FIX,
-        lat=to_e7(lat),
-        lon=to_e7(lon),
-        alt=alt_m,
-        hdop=quality.hdop(sigma),
-        vdop=DOP_UNKNOWN,
-        vn=vn,
-        ve=ve,
-        vd=vd,
-        speed_accuracy=speed_acc,
-        horiz_accuracy=sigma,
-        vert_accuracy=vert_acc,
-        satellites_visible=quality.satellites(sigma),
-        yaw=yaw_cdeg,
+    return Packed(
+        GPS_INPUT,
+        (
+            unix_us(unix_valid_s),  # time_usec
+            gps_week_ms,  # time_week_ms
+            to_e7(lat),  # lat
+            to_e7(lon),  # lon
+            alt_m,  # alt
+            quality.hdop(sigma),  # hdop
+            DOP_UNKNOWN,  # vdop
+            vn,
+            ve,
+            vd,
+            speed_acc,  # speed_accuracy
+            sigma,  # horiz_accuracy
+            vert_acc,  # vert_accuracy
+            flags,  # ignore_flags
+            gps_week,  # time_week
+            gps_id,
+            mav2.GPS_FIX_TYPE_3D_FIX,  # fix_type
+            quality.satellites(sigma),  # satellites_visible
+            yaw_cdeg,  # yaw
+        ),
     )
 
 
@@ -224,7 +255,29 @@ def build_vision_position_estimate(
     attitude_yaw_variance_rad2: float = 0.0,
     rule: PosErrRule = PosErrRule.CBRT,
 ) -> mav2.MAVLink_vision_position_estimate_message:
-    """VISION_POSITION_ESTIMATE for ``solution`` in the vehicle's EKF NED frame.
+    """VISION_POSITION_ESTIMATE as a pymavlink message: :func:`pack_vision_position_estimate`."""
+    return pack_vision_position_estimate(
+        solution,
+        frame,
+        unix_valid_s=unix_valid_s,
+        reset_counter=reset_counter,
+        attitude_rad=attitude_rad,
+        attitude_yaw_variance_rad2=attitude_yaw_variance_rad2,
+        rule=rule,
+    ).to_message()
+
+
+def pack_vision_position_estimate(
+    solution: NavSolution,
+    frame: VehicleFrame,
+    *,
+    unix_valid_s: float,
+    reset_counter: int,
+    attitude_rad: tuple[float, float, float] | None = None,
+    attitude_yaw_variance_rad2: float = 0.0,
+    rule: PosErrRule = PosErrRule.CBRT,
+) -> Packed:
+    """VISION_POSITION_ESTIMATE for ``solution`` in the vehicle's EKF NED frame, wire order.
 
     The covariance follows :func:`vision_covariance` for the firmware's ``rule``.
 
@@ -246,16 +299,19 @@ def build_vision_position_estimate(
         yaw, yaw_var = attitude_rad[2], attitude_yaw_variance_rad2
     else:
         yaw, yaw_var = 0.0, YAW_VARIANCE_UNKNOWN_RAD2
-    return mav2.MAVLink_vision_position_estimate_message(
-        usec=unix_us(unix_valid_s),
-        x=x,
-        y=y,
-        z=z,
-        roll=roll,
-        pitch=pitch,
-        yaw=yaw,
-        covariance=vision_covariance(solution, yaw_var, rule),
-        reset_counter=reset_counter % 256,
+    return Packed(
+        VISION_POSITION_ESTIMATE,
+        (
+            unix_us(unix_valid_s),  # usec
+            x,
+            y,
+            z,
+            roll,
+            pitch,
+            yaw,
+            *vision_covariance(solution, yaw_var, rule),  # covariance[21]
+            reset_counter % 256,
+        ),
     )
 
 

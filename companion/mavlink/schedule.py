@@ -48,10 +48,10 @@ from companion.mavlink.latency import LatencyStats, LatencyTracker
 from companion.mavlink.messages import (
     GpsQualityMap,
     NavSolution,
-    build_gps_input,
-    build_vision_position_estimate,
     build_vision_speed_estimate,
     inflate,
+    pack_gps_input,
+    pack_vision_position_estimate,
 )
 from drivers.geodesy import LocalFrame
 
@@ -231,7 +231,7 @@ class OutputScheduler:
             if out is Output.GPS_INPUT:
                 assert frame is not None
                 week, week_ms = gps_week_time(unix_valid)
-                msg: Any = build_gps_input(
+                msg: Any = pack_gps_input(
                     s,
                     frame,
                     unix_valid_s=unix_valid,
@@ -249,7 +249,7 @@ class OutputScheduler:
                     if filled is None:
                         return "no_depth"
                     s = filled
-                msg = build_vision_position_estimate(
+                msg = pack_vision_position_estimate(
                     s,
                     ctx.vehicle_frame,
                     unix_valid_s=unix_valid,

@@ -242,6 +242,9 @@ class Bridge:
         self.latency_s: deque[float] = deque(maxlen=4096)
         #: When each of :attr:`latency_s` was taken (``clock``), for the recent window.
         self.latency_at_s: deque[float] = deque(maxlen=4096)
+        #: Whether the adapter wrote MAVLink bytes during each of :attr:`latency_s`' ticks
+        #: (an output was due): the two kinds of tick are reported apart.
+        self.latency_wrote: deque[bool] = deque(maxlen=4096)
         #: When (``clock``) the engine last used an absolute fix, and its kind (``"start"``:
         #: the first solution, which starts from a fix); the page's "last fix used".
         self.last_fix: tuple[float, str] | None = None
@@ -258,12 +261,15 @@ class Bridge:
         bridge, reported in the status (``latency_ms``).
         """
         before = self.solutions
+        adapter = self.adapter
+        sent0 = 0 if adapter is None else adapter.sent_total
         for item in self.frontend.push(rec):
             self._take(item)
         if self.solutions != before:
             now = self.clock()
             self.latency_s.append(now - rec.t_host_s)
             self.latency_at_s.append(now)
+            self.latency_wrote.append(adapter is not None and adapter.sent_total != sent0)
 
     def finish(self, t_host_s: float) -> None:
         for item in self.frontend.finish(t_host_s):

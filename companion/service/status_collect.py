@@ -82,7 +82,11 @@ def bridge_status(
         ),
         solutions=bridge.solutions,
         latency_ms=LatencyStatus.of(
-            bridge.latency_s, bridge.latency_at_s, bridge.clock(), LATENCY_RECENT_S
+            bridge.latency_s,
+            bridge.latency_at_s,
+            bridge.clock(),
+            LATENCY_RECENT_S,
+            bridge.latency_wrote,
         ),
         mavlink=None if link is None else LinkStatus.of(link),
     )

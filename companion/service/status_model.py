@@ -272,22 +272,61 @@ class LatencyWindow:
 
 
 @dataclass(frozen=True, slots=True)
+class LatencyTicks:
+    """The same latency over one kind of tick (those that wrote MAVLink bytes, or not)."""
+
+    n: int
+    p50_ms: float = field(metadata=meta(key="p50"))
+    p99_ms: float = field(metadata=meta(key="p99"))
+    max_ms: float = field(metadata=meta(key="max"))
+
+    @classmethod
+    def of(cls, samples_s: Sequence[float]) -> LatencyTicks | None:
+        """None without samples."""
+        if not samples_s:
+            return None
+        lat = sorted(samples_s)
+        return cls(
+            len(lat), _quantile_ms(lat, 0.5), _quantile_ms(lat, 0.99), round(1e3 * lat[-1], 3)
+        )
+
+
+@dataclass(frozen=True, slots=True)
 class LatencyStatus:
-    """Per INS tick: reception (``t_host_s``) to the solution handed to MAVLink."""
+    """Per INS tick: reception (``t_host_s``) to the solution handed to MAVLink.
+
+    ``wrote_bytes`` / ``no_bytes``: the same samples split by whether the tick wrote MAVLink
+    bytes (an output was due: compose, pack, send and tlog inside the tick) or not (the
+    target of issue 24 is for the first kind).
+    """
 
     n: int
     p50_ms: float = field(metadata=meta(key="p50"))
     p99_ms: float = field(metadata=meta(key="p99"))
     max_ms: float = field(metadata=meta(key="max"))
     recent: LatencyWindow | None = field(default=None, metadata=OMIT)
+    wrote_bytes: LatencyTicks | None = field(default=None, metadata=OMIT)
+    no_bytes: LatencyTicks | None = field(default=None, metadata=OMIT)
 
     @classmethod
     def of(
-        cls, samples_s: Sequence[float], taken_at_s: Sequence[float], now_s: float, window_s: float
+        cls,
+        samples_s: Sequence[float],
+        taken_at_s: Sequence[float],
+        now_s: float,
+        window_s: float,
+        wrote: Sequence[bool] | None = None,
     ) -> LatencyStatus | None:
-        """None without samples; ``recent``: the samples taken in the last ``window_s``."""
+        """None without samples; ``recent``: the samples taken in the last ``window_s``;
+        ``wrote``: per sample, whether its tick wrote MAVLink bytes (None: no split)."""
         if not samples_s:
             return None
+        split = wrote is not None and len(wrote) == len(samples_s)
+        by_kind: tuple[list[float], list[float]] = ([], [])
+        if split:
+            assert wrote is not None
+            for v, w in zip(samples_s, wrote, strict=True):
+                by_kind[0 if w else 1].append(v)
         lat = sorted(samples_s)
         cut = now_s - window_s
         recent = sorted(v for v, t in zip(samples_s, taken_at_s, strict=True) if t >= cut)
@@ -305,6 +344,8 @@ class LatencyStatus:
                 p99_ms=_quantile_ms(recent, 0.99),
                 max_ms=round(1e3 * recent[-1], 3),
             ),
+            wrote_bytes=LatencyTicks.of(by_kind[0]),
+            no_bytes=LatencyTicks.of(by_kind[1]),
         )
 
 

@@ -286,12 +286,29 @@ class BsmslnnModel(TrainedRateModel):
 
 
 class BsmslnnStepper:
-    """The kernel online: the same code path as :meth:`BsmslnnModel.kernel_predict` on a one-row batch
-    (equal to it up to BLAS rounding, ~1e-16 relative); the model is memoryless."""
+    """The kernel online, one row at a time: the operations of
+    :meth:`BsmslnnModel.kernel_predict` in the same order on one-dimensional arrays, into
+    buffers allocated once per stepper (the batch path's two-dimensional temporaries, reshapes
+    and checks cost more than the arithmetic for one row). Equal to ``kernel_predict`` on a
+    one-row batch to within 1e-12 relative: the matrix-vector products may round their last
+    bit differently from the batch's matrix products (BLAS), every other operation is the same
+    (tested in ``tests/models/test_bsmslnn.py``). The model is memoryless.
+    """
 
     def __init__(self, model: BsmslnnModel) -> None:
         self._model = model
         self._width = len(model.feature_names)
+        k = model.n_experts
+        self._mean = model._x_scaler.mean
+        self._std = model._x_scaler.std
+        self._xs = np.empty(self._width)
+        self._z = np.empty(model._proj.shape[1])
+        self._maha = np.empty(k)
+        self._hid = np.empty(model._w1.shape[1])
+        self._f = np.empty(model._w2.shape[1])
+        self._spread = np.empty((k, N_OUTPUTS))
+        self._ones = np.ones(k)
+        self._y_var_scale = model._y_std**2
 
     def step(self, x: FloatArray) -> tuple[FloatArray, FloatArray | None]:
         """Increment (2,) in m and its variance (2,) in m^2 for one input row ``x`` (D,).
@@ -303,8 +320,43 @@ class BsmslnnStepper:
             raise EstimatorError(
                 f"bsmslnn step needs a ({self._width},) row, got shape {row.shape}"
             )
-        inc, var = self._model._predict_m(row[None, :])
-        return inc[0], var[0]
+        m = self._model
+        xs = self._xs
+        np.subtract(row, self._mean, out=xs)
+        np.divide(xs, self._std, out=xs)
+        if not np.isfinite(xs).all():
+            raise EstimatorError("bsmslnn input has non-finite values")
+        # gates: Student-t log densities, normalised (logsumexp over the experts)
+        z = np.dot(xs, m._proj, out=self._z)
+        z -= m._proj_offset
+        z *= z
+        maha = np.dot(z, m._group, out=self._maha)
+        maha /= m._dof
+        np.log1p(maha, out=maha)
+        maha *= m._dof_power
+        lg = m._gate_const - maha
+        top = lg.max()
+        e = np.exp(lg - top)
+        delta = np.exp(lg - (top + np.log(np.dot(e, self._ones))))
+        # experts: one hidden layer each (block weights), then the mixture's mean and variance
+        hid = np.dot(xs, m._w1, out=self._hid)
+        hid += m._b1
+        if hid.min() < -700.0:  # exp(-a) may overflow: the limit 0, as sigmoid() gives it
+            sigmoid(hid)
+        else:
+            np.negative(hid, out=hid)
+            np.exp(hid, out=hid)
+            hid += 1.0
+            np.reciprocal(hid, out=hid)
+        f = np.dot(hid, m._w2, out=self._f)
+        f += m._b2
+        f2 = f.reshape(m._k, N_OUTPUTS)
+        mean = np.dot(delta, f2)
+        spread = np.subtract(f2, mean, out=self._spread)
+        spread *= spread
+        spread += m._noise_var
+        var = np.dot(delta, spread)
+        return mean * m._y_std + m._y_mean, var * self._y_var_scale
 
 
 def load_parts(meta: dict[str, Any], arrays: dict[str, np.ndarray]) -> BsmslnnModel:

@@ -356,6 +356,42 @@ def test_protocol_and_stepper_matches_predict(
     )
 
 
+def test_single_row_kernel_equals_the_batch_kernel(
+    data: tuple[list[np.ndarray], list[np.ndarray]], mixture: bs.BsmslnnModel
+) -> None:
+    """The stepper's one-row kernel (1-D arrays, its own buffers) against the batch kernel:
+    within 1e-12 relative on rows of both clusters, between them and far outside (where the
+    hidden units saturate and exp(-a) overflows), and the arrays it returns are its caller's."""
+    rng = np.random.default_rng(3)
+    x = np.vstack(
+        [
+            data[0][0][:100],
+            data[0][1][:100],
+            rng.normal(0.0, 3.0, (100, D)),
+            rng.normal(0.0, 1.0, (50, D)) * 1e4,  # saturated hidden units
+        ]
+    )
+    batch = mixture.kernel_predict(x)
+    assert batch.variance_m2 is not None
+    kernel = mixture.kernel_stepper()
+    steps = [kernel.step(row) for row in x]
+    inc = np.array([s[0] for s in steps])
+    var = np.array([s[1] for s in steps])
+    np.testing.assert_allclose(inc, batch.increment_m, rtol=1e-12, atol=1e-300)
+    np.testing.assert_allclose(var, batch.variance_m2, rtol=1e-12, atol=1e-300)
+    assert np.all(np.isfinite(var)) and np.all(var > 0.0)
+    first = kernel.step(x[0])
+    kernel.step(x[-1])  # a later step must not change what an earlier one returned
+    np.testing.assert_array_equal(first[0], steps[0][0])
+    np.testing.assert_array_equal(first[1], steps[0][1])
+    bad = x[0].copy()
+    bad[3] = np.nan
+    with pytest.raises(EstimatorError, match="non-finite"):
+        kernel.step(bad)
+    with pytest.raises(EstimatorError, match="row"):
+        kernel.step(x[:2])
+
+
 def test_save_and_load_round_trip(
     tmp_path: Path, data: tuple[list[np.ndarray], list[np.ndarray]], traced: bs.BsmslnnModel
 ) -> None:

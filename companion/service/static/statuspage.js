@@ -189,6 +189,9 @@
       ["fixes used", counts(e.fixes)],
       ["solutions", s.solutions],
       ["latency", lat ? `p50 ${fmt(lat.p50)} / p99 ${fmt(lat.p99)} ms` : "–"],
+      ["latency, ticks that sent", lat && lat.wrote_bytes
+        ? `p50 ${fmt(lat.wrote_bytes.p50)} / p99 ${fmt(lat.wrote_bytes.p99)} ms (${lat.wrote_bytes.n})`
+        : "–"],
     ]);
     const badge = $("engine-badge");
     badge.textContent = `engine: ${e.state || "?"}`;
