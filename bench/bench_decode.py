@@ -5,8 +5,10 @@ Run:  .venv/bin/python bench/bench_decode.py [--seconds 600]
 Prints, per codec, frames/s and MB/s decoding a realistic stream pushed in serial-sized chunks,
 then the replay speed of a simulated session (20 Hz INS + 20 Hz DVL on CAN + ~1 Hz USBL +
 Ping360 sonar + 20 Hz RTK) through the full frontend (codecs, clock, local frame, sonar fixes)
-as a multiple of real time. Target (issue 2): >= 1000x real time on one core for
-INS + DVL + USBL/sonar. Everything runs in this one process, on one core.
+as a multiple of real time, and its floor: the same records read beforehand and pushed through
+a fresh frontend (replay / floor is what the session path costs; issue 24: >= 0.5); then both
+for the target mix alone (INS + DVL + USBL; target >= 1000x real time on one core) and the
+load average. Everything runs in this one process, on one core.
 """
 
 from __future__ import annotations
@@ -145,19 +147,79 @@ def main() -> None:
         t0 = time.perf_counter()
         write_session(simulate(SimConfig(scenario="s1", duration_s=args.seconds, seed=7)), path)
         t_sim = time.perf_counter() - t0
+        print(
+            f"\nsession replay ({args.seconds:.0f} s simulated, written in {t_sim:.1f} s; "
+            f"load {_load()}):"
+        )
         t0 = time.perf_counter()
         n = 0
         dec = SessionDecoder(path)
         for _ in dec:
             n += 1
         dt = time.perf_counter() - t0
-        print(f"\nsession replay ({args.seconds:.0f} s simulated, written in {t_sim:.1f} s):")
         for name, pipe in dec.frontend.pipelines.items():
             print(f"  {name:<6} {dict(pipe.stats.decoded)}  rejected {dict(pipe.stats.rejected)}")
         print(
             f"  {n} frames+rejections in {dt:.2f} s = {args.seconds / dt:,.0f}x real time "
             f"(target >= 1000x)"
         )
+        _floor("all sources", path, dt, args.seconds)
+        mix = Path(tmp) / "mix"
+        _subset_session(path, mix, TARGET_MIX)
+        t0 = time.perf_counter()
+        n = sum(1 for _ in SessionDecoder(mix))
+        dt = time.perf_counter() - t0
+        print(
+            f"  target mix ({' + '.join(TARGET_MIX)}): {n} frames+rejections in {dt:.2f} s = "
+            f"{args.seconds / dt:,.0f}x real time (target >= 1000x)"
+        )
+        _floor("target mix", mix, dt, args.seconds)
+        print(f"  load after: {_load()}")
+
+
+#: The sources of the issue's target (replay >= 1000x real time): INS + DVL + USBL.
+TARGET_MIX = ("ins", "dvl", "usbl")
+
+
+def _load() -> str:
+    try:
+        return " ".join(Path("/proc/loadavg").read_text().split()[:3])
+    except OSError:
+        return "n/a"
+
+
+def _floor(label: str, path: Path, replay_s: float, seconds: float) -> None:
+    """The floor of a replay: the same records, read beforehand, pushed through a fresh
+    frontend (no files, no acquisition loop). Replay / floor is what the session path costs."""
+    from companion.session.format import SessionReader
+    from companion.session.replay import frontend_for
+
+    reader = SessionReader(path)
+    recs = list(reader.iter_merged())
+    push = frontend_for(reader).push
+    t0 = time.perf_counter()
+    for rec in recs:
+        push(rec)
+    dt = time.perf_counter() - t0
+    print(
+        f"    floor ({label}): the frontend alone on the same {len(recs)} records in "
+        f"{dt:.2f} s = {seconds / dt:,.0f}x real time; replay / floor speed "
+        f"{dt / replay_s:.2f} (target >= 0.5)"
+    )
+
+
+def _subset_session(src: Path, dst: Path, names: tuple[str, ...]) -> None:
+    """A copy of session ``src`` holding only the sources ``names`` (manifest and files)."""
+    import json
+    import shutil
+
+    manifest = json.loads((src / "manifest.json").read_text())
+    manifest["sources"] = {n: s for n, s in manifest["sources"].items() if n in names}
+    dst.mkdir()
+    (dst / "manifest.json").write_text(json.dumps(manifest))
+    for f in src.iterdir():
+        if f.name.split(".", 1)[0] in names and f.name != "manifest.json":
+            shutil.copy(f, dst / f.name)
 
 
 if __name__ == "__main__":

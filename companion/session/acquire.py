@@ -221,17 +221,16 @@ class Acquisition:
         for i, t in enumerate(self.transports):
             if i in self._done:
                 continue
-            wait = timeout_s
-            while len(out) < self._batch:
-                try:
-                    rec = t.read(wait)
-                except TransportClosed:
-                    self._done.add(i)
-                    break
-                if rec is None:
-                    break
-                out.append(rec)
-                wait = 0.0
+            want = self._batch - len(out)
+            if want <= 0:
+                break
+            try:
+                # One call for the whole batch: a recorded session hands it out in one go.
+                got = t.read_batch(timeout_s, want)
+            except TransportClosed:
+                self._done.add(i)
+                continue
+            out += got
         return out
 
     def _deliver_queued(self, on_record: Callable[[Received], None] | None) -> None:

@@ -642,6 +642,8 @@ class SessionWriter:
 #: A data-file line longer than this (characters) is unreadable: a chunk is at most one UDP
 #: datagram (65535 bytes, 131070 hex digits) or one serial read.
 MAX_LINE_CHARS = 1 << 20
+#: Characters read from a data file at a time (lines are split from these blocks).
+_READ_BLOCK_CHARS = 1 << 18
 _ORIGIN_KEYS = ("latitude_deg", "longitude_deg", "altitude_m")
 
 
@@ -770,6 +772,9 @@ class SessionReader:
             _check_codec(mpath, n, parsed)
             self.sources[n] = parsed
         self.torn: list[TornLine] = []
+        #: Per torn line, the index in :meth:`iter_merged`'s stream of the first record read
+        #: after it (the stream's length for one met at the end): where a replay reports it.
+        self.torn_before: list[int] = []
         for n in self.sources:
             self._check_files(n)
 
@@ -845,48 +850,92 @@ class SessionReader:
                 raise SessionError(f"{path}: cannot read: {e.strerror or e}") from None
 
     def _iter_file(self, source: str, kind: str, path: Path) -> Iterator[Record]:
+        # Read in blocks and split them ourselves: one readline per record cost as much as the
+        # decoding of it. Lines are numbered, checked and torn exactly as line by line.
+        torn = self.torn
+        parse_chunk = _CHUNK_LINE.match
+        isfinite = math.isfinite
+        fromhex = bytes.fromhex
+        max_chars = MAX_LINE_CHARS
         with open(path, encoding="ascii", errors="replace", newline="\n") as fh:
             line_no = 0
+            rest = ""  # the start of a line whose end is in a later block
+            skipping = False  # inside an over-long line, already reported: drop up to its end
             while True:
-                line = fh.readline(MAX_LINE_CHARS)
-                if not line:
-                    return
-                line_no += 1
-                if len(line) == MAX_LINE_CHARS and not line.endswith("\n"):
-                    while True:  # the rest of an over-long line
-                        more = fh.readline(MAX_LINE_CHARS)
-                        if not more or more.endswith("\n"):
-                            break
-                    self.torn.append(TornLine(source, path.name, line_no, line[:80]))
-                    continue
-                if line_no == 1 and line.endswith("\r\n"):
-                    raise SessionError(
-                        f"{path}:1: line ends in CR LF; session files end lines with LF only "
-                        "(convert the file with dos2unix)"
-                    )
-                text = line.rstrip("\n")
-                if not line.endswith("\n") or not text:
-                    if text:
-                        self.torn.append(TornLine(source, path.name, line_no, text[:80]))
-                    continue
-                try:
-                    if kind == "bytes":
-                        m = _CHUNK_LINE.match(text)
-                        if m is None:
-                            raise ValueError("not '<t_host_s> <hex>'")
-                        t = float(m["t"])
-                        if not math.isfinite(t):  # a 400-digit time: float() gives inf
-                            raise ValueError("time is not finite")
-                        yield Received(source, t, bytes.fromhex(m["hex"]))
-                    else:
-                        yield parse_can_line(source, text)
-                except ValueError:
-                    self.torn.append(TornLine(source, path.name, line_no, text[:80]))
+                block = fh.read(_READ_BLOCK_CHARS)
+                if not block:
+                    break
+                if skipping:
+                    cut = block.find("\n")
+                    if cut < 0:
+                        continue
+                    block = block[cut + 1 :]
+                    skipping = False
+                lines = (rest + block).split("\n") if rest else block.split("\n")
+                rest = lines.pop()
+                if len(rest) >= max_chars:  # no end in sight: report it, skip the rest
+                    line_no += 1
+                    torn.append(TornLine(source, path.name, line_no, rest[:max_chars][:80]))
+                    rest = ""
+                    skipping = True
+                for text in lines:
+                    line_no += 1
+                    if len(text) >= max_chars:
+                        torn.append(TornLine(source, path.name, line_no, text[:max_chars][:80]))
+                        continue
+                    if line_no == 1 and text.endswith("\r"):
+                        raise SessionError(
+                            f"{path}:1: line ends in CR LF; session files end lines with LF "
+                            "only (convert the file with dos2unix)"
+                        )
+                    if not text:
+                        continue
+                    try:
+                        if kind == "bytes":
+                            m = parse_chunk(text)
+                            if m is None:
+                                raise ValueError("not '<t_host_s> <hex>'")
+                            t_text, hex_text = m.group(1, 2)
+                            t = float(t_text)
+                            if not isfinite(t):  # a 400-digit time: float() gives inf
+                                raise ValueError("time is not finite")
+                            yield Received(source, t, fromhex(hex_text))
+                        else:
+                            yield parse_can_line(source, text)
+                    except ValueError:
+                        torn.append(TornLine(source, path.name, line_no, text[:80]))
+            if rest:  # a last line without its end: torn by a crash
+                torn.append(TornLine(source, path.name, line_no + 1, rest[:80]))
 
     def iter_merged(self) -> Iterator[Record]:
-        """All sources merged by host time; ties keep manifest source order (deterministic)."""
-        order = {n: i for i, n in enumerate(self.sources)}
-        yield from heapq.merge(
-            *(self.iter_source(n) for n in self.sources),
-            key=lambda r: (r.t_host_s, order[r.source]),
-        )
+        """All sources merged by host time; ties keep manifest source order (deterministic).
+
+        Each source's file is already in time order, so this is a heap of one record per
+        source (a tuple heap: no key function per record). A source is read on only after
+        its record was handed out, so a torn line is met just before the first record that
+        follows it in the merged stream: :attr:`torn_before` says which (its index here).
+        """
+        torn = self.torn
+        before = self.torn_before
+        del before[len(torn) :]
+        its = [self.iter_source(n) for n in self.sources]
+        heap: list[tuple[float, int, Record]] = []
+        for i, it in enumerate(its):
+            rec = next(it, None)
+            if rec is not None:
+                heap.append((rec.t_host_s, i, rec))
+        heapq.heapify(heap)
+        count = 0
+        while True:
+            if len(torn) != len(before):
+                before.extend([count] * (len(torn) - len(before)))
+            if not heap:
+                return
+            _, i, rec = heap[0]
+            yield rec
+            count += 1
+            nxt = next(its[i], None)
+            if nxt is None:
+                heapq.heappop(heap)
+            else:
+                heapq.heapreplace(heap, (nxt.t_host_s, i, nxt))

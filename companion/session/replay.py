@@ -14,6 +14,7 @@ import dataclasses
 import json
 import time
 from collections.abc import Callable, Iterator
+from itertools import islice
 from pathlib import Path
 from typing import IO
 
@@ -25,6 +26,10 @@ from drivers.frontend import Frontend
 from drivers.geodesy import GeoPoint
 from drivers.source import SourceSpec
 from drivers.transports.base import Transport
+
+#: Records per poll of a replay: enough that the acquisition loop's own cost per record is
+#: small beside the decoding, few enough that a paced replay is not held up.
+POLL_BATCH = 256
 
 
 class SessionTransport(Transport):
@@ -85,6 +90,26 @@ class SessionTransport(Transport):
         self._next = None
         return rec
 
+    def read_batch(self, timeout_s: float, limit: int) -> list[Received]:
+        """As fast as possible (not ``realtime``): the next ``limit`` records of the merge in
+        one call, counted as :meth:`read` counts them; TransportClosed once none is left.
+        Paced, one record at a time through :meth:`read` (each waits for its due time)."""
+        if self.realtime:
+            return super().read_batch(timeout_s, limit)
+        if self._closed:
+            raise TransportClosed(f"{self.describe()}: closed")
+        if self._it is None:
+            self.open()
+        assert self._it is not None
+        recs = list(islice(self._it, limit))
+        if not recs:
+            self.close()
+            raise TransportClosed(f"{self.describe()}: end of the recording")
+        st = self.stats
+        st.records += len(recs)
+        st.bytes += sum(len(r.data) if r.can is None else len(r.can.data) for r in recs)
+        return recs
+
     def _close(self) -> None:
         self._it = None
 
@@ -133,15 +158,20 @@ class SessionDecoder:
         self.transport = SessionTransport(
             self.reader, realtime=realtime, speed=speed, clock=clock, sleep=sleep
         )
-        # One record per poll: a torn line is reported just before the first record read
-        # after it, exactly where the reader met it.
-        self.acquisition = Acquisition([self.transport], threaded=False, batch=1)
+        self.acquisition = Acquisition([self.transport], threaded=False, batch=POLL_BATCH)
         self.last_t_host_s: float | None = None
         self._torn_seen = 0
+        self._delivered = 0  # records handed to the frontend so far
 
-    def _torn(self, t_host_s: float) -> Iterator[Rejection]:
+    def _torn(self, t_host_s: float, upto: int | None = None) -> Iterator[Rejection]:
+        """The torn lines met before record ``upto`` of the merged stream (all: None)."""
         torn = self.reader.torn
+        before = self.reader.torn_before
         while self._torn_seen < len(torn):
+            if upto is not None and (
+                self._torn_seen >= len(before) or before[self._torn_seen] > upto
+            ):
+                return
             t = torn[self._torn_seen]
             self._torn_seen += 1
             rej = Rejection(
@@ -155,13 +185,22 @@ class SessionDecoder:
             yield rej
 
     def __iter__(self) -> Iterator[Frame | Rejection]:
+        # A torn line is reported just before the first record read after it, exactly where
+        # the reader met it (``SessionReader.torn_before``), however many records a poll holds.
         acq = self.acquisition
         push = self.frontend.push
+        before = self.reader.torn_before
         while not acq.finished:
-            for rec in acq.poll(0.05):
+            recs = acq.poll(0.05)
+            if not recs:
+                continue
+            k = self._delivered
+            for rec in recs:
                 self.last_t_host_s = rec.t_host_s
-                if self._torn_seen < len(self.reader.torn):
-                    yield from self._torn(rec.t_host_s)
+                if self._torn_seen < len(before) and before[self._torn_seen] <= k:
+                    yield from self._torn(rec.t_host_s, k)
+                k += 1
+                self._delivered = k
                 yield from push(rec)
         acq.stop()
         end = self.last_t_host_s if self.last_t_host_s is not None else 0.0

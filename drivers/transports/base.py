@@ -252,6 +252,26 @@ class Transport(abc.ABC):
                     self._in_burst = 0
             return rec
 
+    def read_batch(self, timeout_s: float, limit: int) -> list[Received]:
+        """Up to ``limit`` records: the first within ``timeout_s``, then only those already
+        there (:meth:`read` with no wait). An empty list when the timeout passed with nothing;
+        TransportClosed only when nothing was read (the next call raises it). A backend that
+        can hand out many records at once (a recorded session) overrides this."""
+        out: list[Received] = []
+        wait = timeout_s
+        while len(out) < limit:
+            try:
+                rec = self.read(wait)
+            except TransportClosed:
+                if out:
+                    return out
+                raise
+            if rec is None:
+                break
+            out.append(rec)
+            wait = 0.0
+        return out
+
     @staticmethod
     def _left(deadline: float) -> float:
         return max(0.0, deadline - time.monotonic())
