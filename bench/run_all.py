@@ -47,6 +47,7 @@ BENCHES: tuple[Bench, ...] = (
     Bench("bench_ardusub_output.py", ("--duration", "30")),
     Bench("bench_rates.py", ("--quick",)),
     Bench("smooth_vs_online.py", ()),
+    Bench("bench_smooth.py", ("--duration", "60")),
     Bench("bench_residual_train.py", ("--hours", "0.1", "--duration-s", "60", "--smoke")),
     Bench(
         "bench_reliability.py",

@@ -7,14 +7,18 @@ factors at each fix's time of validity), but over the whole trajectory, so every
 fixes before *and after* it: the best track of the dive and the accuracy bound of the online
 estimators. The solve:
 
+0. every factor but the fixes' is linear, so the states no fix is attached to are eliminated
+   once, exactly (:class:`_Reduced`): the optimiser works on about an eighth of the states,
+   with the same steps (the eliminated part is quadratic), and the whole track is recovered
+   by back-substitution at the end;
 1. Levenberg-Marquardt from dead reckoning (``c = [1, 0]``) with a Huber kernel (convex: the
    start does not matter), then with the configured kernel (``robust_kernel``, ``robust_k``)
    from there;
 2. outlier rejection, repeated until nothing changes (at most ``max_rounds``): every fix whose
    whitened squared residual ``d2 = |x_j - z|^2 / r`` exceeds the 2-dof chi-square quantile of
    ``gate_probability`` is removed (counted ``<kind>_rejected``) and the problem re-solved;
-3. per-epoch covariance: the 2x2 marginal of every ``x_i`` (:class:`gtsam.Marginals`, at the
-   final robust weights).
+3. per-epoch covariance: the 2x2 marginal of every ``x_i`` (:class:`gtsam.Marginals` of the
+   whole problem linearised at the solution, at the final robust weights).
 
 ``d2`` uses the fix's variance only (not the residual's, which the smoothing shrinks), so the
 test is conservative: it removes only fixes the smoothed track cannot explain.
@@ -25,7 +29,7 @@ from __future__ import annotations
 import math
 import time
 from collections import Counter
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -88,7 +92,8 @@ class BatchRun:
     """The smoothed track (row i = after step i): positions (N, 2), covariances (N, 2, 2),
     calibration (N, 2) (DVL scale, heading offset rad); every fix's verdict; counts
     ``"<kind>_<status>"`` (plus ``<kind>_downweighted`` among the used ones); rounds of
-    rejection; wall time (s)."""
+    rejection; wall time (s) and its split (``graph``, ``reduce``, ``solve``, ``expand``,
+    ``marginals``, ``verdicts``)."""
 
     positions_ne_m: FloatArray
     covariance_ne_m2: FloatArray
@@ -97,6 +102,7 @@ class BatchRun:
     counts: dict[str, int]
     rounds: int
     seconds: float
+    stage_seconds: dict[str, float] = field(default_factory=dict)
 
 
 def _solve(graph: gtsam.NonlinearFactorGraph, init: gtsam.Values) -> gtsam.Values:
@@ -107,30 +113,14 @@ def _solve(graph: gtsam.NonlinearFactorGraph, init: gtsam.Values) -> gtsam.Value
     return gtsam.LevenbergMarquardtOptimizer(graph, init, p).optimize()
 
 
-def smooth_batch(
-    traj: Trajectory,
-    params: SmootherParams | None = None,
-    prediction: Prediction | FloatArray | None = None,
-    *,
-    max_rounds: int = 10,
-    covariance: bool = True,
-) -> BatchRun:
-    """Smooth a whole trajectory (see the module docstring).
-
-    ``prediction``: the propagation model's increments (default dead reckoning). Fixes are
-    attached at arrival time minus ``*_latency_s``. ``covariance=False`` skips the marginals
-    (NaN covariances; for tuning). Raises EstimatorError on a shape mismatch, ConfigError if
-    ``max_rounds < 1``.
-    """
-    if max_rounds < 1:
-        raise ConfigError(f"smooth_batch: max_rounds must be >= 1, got {max_rounds}")
-    started = time.perf_counter()
-    prm = params if params is not None else SmootherParams()
+def _chain(
+    traj: Trajectory, prm: SmootherParams, pred: Prediction
+) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values, np.ndarray]:
+    """The linear part of the problem: priors, motion and drift factors, the dead-reckoning
+    start (``c = [1, 0]``) and the calibration epoch of every state ``x_0 .. x_N``."""
     n = traj.n_steps
-    pred = as_prediction(prediction if prediction is not None else default_prediction(traj), n)
     var = pred.variance_m2
     t = np.concatenate([[0.0], traj.t_s])  # time of x_0 .. x_N
-
     base = gtsam.NonlinearFactorGraph()
     init = gtsam.Values()
     p0 = np.asarray(traj.p0_ne, dtype=np.float64)
@@ -164,8 +154,12 @@ def smooth_batch(
         init.insert(X(i), x_new)
         epoch[i] = k
         x = x_new
+    return base, init, epoch
 
-    # Fixes: attach each to the state nearest its time of validity.
+
+def _offered(traj: Trajectory, prm: SmootherParams) -> list[BatchFix]:
+    """Every fix, attached to the state nearest its time of validity (or why not)."""
+    t = np.concatenate([[0.0], traj.t_s])
     offered: list[BatchFix] = []
     times = t.tolist()
     half_first = 0.5 * float(t[1] - t[0])
@@ -183,12 +177,116 @@ def smooth_batch(
             offered.append(
                 BatchFix(kind, i_arr, j, float(ne[0]), float(ne[1]), r, status, 0, math.nan)
             )
+    return offered
+
+
+class _Reduced:
+    """The dive's problem over the states a fix touches, every other state eliminated exactly.
+
+    Every factor but the fixes' is linear, so the states no fix is attached to can be
+    eliminated once (a partial Cholesky elimination of the linearised chain, in time order):
+    what is left is a Gaussian factor over the kept states (:class:`gtsam.HessianFactor`,
+    whose constant term keeps the error equal to the whole problem's) plus a Bayes net that
+    gives the eliminated states from the kept ones. Levenberg-Marquardt then iterates over
+    about an eighth of the states (the fixes' states, the last state of each calibration
+    epoch, which bounds the fill-in to one ``c_k`` per factor, and every ``c_k``) with the
+    same steps as over all of them (the eliminated part is quadratic, so each step's
+    Schur complement is exact), and :meth:`expand` recovers the whole track by
+    back-substitution.
+    """
+
+    def __init__(
+        self,
+        base: gtsam.NonlinearFactorGraph,
+        init: gtsam.Values,
+        epoch: np.ndarray,
+        fix_x: set[int],
+    ) -> None:
+        n = epoch.size - 1
+        last_of_epoch = np.flatnonzero(np.diff(epoch) != 0)  # x_i before the epoch changes
+        kept = fix_x | set(last_of_epoch.tolist())
+        self.linear = base.linearize(init)  # every factor linear: its Jacobian holds anywhere
+        hessian = gtsam.GaussianFactorGraph()
+        for i in range(self.linear.size()):
+            hessian.push_back(gtsam.HessianFactor(self.linear.at(i)))
+        order = gtsam.Ordering()
+        for i in range(n + 1):
+            if i not in kept:
+                order.push_back(X(i))
+        self.conditionals, rest = hessian.eliminatePartialSequential(order)
+        self.graph = gtsam.NonlinearFactorGraph()
+        for i in range(rest.size()):
+            f = rest.at(i)
+            lin = gtsam.Values()
+            keys = f.keys()  # a GTSAM factor: its keys, not a mapping
+            for key in keys:
+                lin.insert(key, init.atPoint2(key))
+            self.graph.add(gtsam.LinearContainerFactor(f, lin))
+        self.init = gtsam.Values()
+        for i in sorted(kept):
+            self.init.insert(X(i), init.atPoint2(X(i)))
+        n_epochs = int(epoch[-1]) + 1
+        for k in range(n_epochs):
+            self.init.insert(C(k), init.atPoint2(C(k)))
+        self._start = init
+        self._kept = sorted(kept)
+        self._n = n
+        self._n_epochs = n_epochs
+
+    def expand(self, values: gtsam.Values) -> tuple[FloatArray, FloatArray]:
+        """Every state ``x_0 .. x_N`` (N + 1, 2) and calibration ``c_k`` (K, 2) given the kept
+        states' solution ``values`` (theirs as solved, the others by back-substitution)."""
+        given = gtsam.VectorValues()
+        keys = [X(i) for i in self._kept] + [C(k) for k in range(self._n_epochs)]
+        for key in keys:
+            given.insert(key, values.atPoint2(key) - self._start.atPoint2(key))
+        delta = self.conditionals.optimize(given)
+        kept = set(self._kept)
+        pos = np.empty((self._n + 1, 2))
+        for i in range(self._n + 1):
+            pos[i] = (
+                values.atPoint2(X(i)) if i in kept else self._start.atPoint2(X(i)) + delta.at(X(i))
+            )
+        cal = np.array([values.atPoint2(C(k)) for k in range(self._n_epochs)])
+        return pos, cal
+
+
+def smooth_batch(
+    traj: Trajectory,
+    params: SmootherParams | None = None,
+    prediction: Prediction | FloatArray | None = None,
+    *,
+    max_rounds: int = 10,
+    covariance: bool = True,
+) -> BatchRun:
+    """Smooth a whole trajectory (see the module docstring).
+
+    ``prediction``: the propagation model's increments (default dead reckoning). Fixes are
+    attached at arrival time minus ``*_latency_s``. ``covariance=False`` skips the marginals
+    (NaN covariances; for tuning). Raises EstimatorError on a shape mismatch, ConfigError if
+    ``max_rounds < 1``.
+    """
+    if max_rounds < 1:
+        raise ConfigError(f"smooth_batch: max_rounds must be >= 1, got {max_rounds}")
+    started = time.perf_counter()
+    prm = params if params is not None else SmootherParams()
+    n = traj.n_steps
+    pred = as_prediction(prediction if prediction is not None else default_prediction(traj), n)
+    marks = [started]
+
+    def mark() -> None:
+        marks.append(time.perf_counter())
+
+    base, init, epoch = _chain(traj, prm, pred)
+    offered = _offered(traj, prm)
     active = [f.status == USED for f in offered]
     rejected_in = [0] * len(offered)
+    mark()
+    reduced = _Reduced(base, init, epoch, {f.valid_step for f in offered if f.status == USED})
+    mark()
 
-    def graph_with(kernel: str) -> gtsam.NonlinearFactorGraph:
+    def fixes_with(kernel: str) -> gtsam.NonlinearFactorGraph:
         g = gtsam.NonlinearFactorGraph()
-        g.push_back(base)
         for f, on in zip(offered, active, strict=True):
             if on:
                 noise = robust(
@@ -199,11 +297,17 @@ def smooth_batch(
                 )
         return g
 
+    def graph_with(kernel: str) -> gtsam.NonlinearFactorGraph:
+        g = gtsam.NonlinearFactorGraph()
+        g.push_back(reduced.graph)
+        g.push_back(fixes_with(kernel))
+        return g
+
     def d2_of(values: gtsam.Values, f: BatchFix) -> float:
         xj = np.asarray(values.atPoint2(X(f.valid_step)))
         return float(np.sum((xj - np.array([f.north_m, f.east_m])) ** 2) / f.var_m2)
 
-    values = _solve(graph_with("huber" if prm.robust_kernel != "none" else "none"), init)
+    values = _solve(graph_with("huber" if prm.robust_kernel != "none" else "none"), reduced.init)
     d2_max = chi2_quantile_2dof(prm.gate_probability)
     rounds = 0
     for rnd in range(1, max_rounds + 1):
@@ -219,21 +323,27 @@ def smooth_batch(
             rejected_in[idx] = rnd
     else:
         values = _solve(graph_with(prm.robust_kernel), values)
+    mark()
 
-    marg = None
+    states, calib = reduced.expand(values)
+    pos = states[1:].copy()
+    cal = np.array([calibration_of(calib[int(k)]) for k in epoch[1:]]).reshape(n, 2)
+    mark()
+    cov = np.full((n, 2, 2), np.nan)
     if covariance:
+        # The whole problem linearised at the solution (the chain's Jacobians hold anywhere;
+        # the fixes' carry their final robust weights), in the same factor order as a
+        # nonlinear graph of the whole dive would give, so the same elimination.
+        whole = gtsam.GaussianFactorGraph()
+        whole.push_back(reduced.linear)
+        whole.push_back(fixes_with(prm.robust_kernel).linearize(values))
         try:
-            marg = gtsam.Marginals(graph_with(prm.robust_kernel), values)
+            marg = gtsam.Marginals(whole, values)
+            for i in range(1, n + 1):
+                cov[i - 1] = marg.marginalCovariance(X(i))
         except RuntimeError as e:
             raise EstimatorError(f"smooth_batch: marginals failed ({e})") from e
-    pos = np.empty((n, 2))
-    cov = np.full((n, 2, 2), np.nan)
-    cal = np.empty((n, 2))
-    for i in range(1, n + 1):
-        pos[i - 1] = values.atPoint2(X(i))
-        if marg is not None:
-            cov[i - 1] = marg.marginalCovariance(X(i))
-        cal[i - 1] = calibration_of(np.asarray(values.atPoint2(C(int(epoch[i])))))
+    mark()
 
     counts: Counter[str] = Counter()
     verdicts = []
@@ -259,9 +369,39 @@ def smooth_batch(
                 d2,
             )
         )
+    mark()
+    stages = ("graph", "reduce", "solve", "expand", "marginals", "verdicts")
+    split = {k: b - a for k, a, b in zip(stages, marks[:-1], marks[1:], strict=True)}
     return BatchRun(
-        pos, cov, cal, tuple(verdicts), dict(counts), rounds, time.perf_counter() - started
+        pos, cov, cal, tuple(verdicts), dict(counts), rounds, marks[-1] - started, split
     )
+
+
+def whole_problem(
+    traj: Trajectory,
+    params: SmootherParams | None = None,
+    prediction: Prediction | FloatArray | None = None,
+) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values]:
+    """The dive as one graph over every state (the chain and every attachable fix under the
+    configured kernel) and its dead-reckoning start: the problem :func:`smooth_batch` reduces
+    before solving it (the benchmark's floor is one optimisation of this graph; the tests
+    compare the two solutions)."""
+    prm = params if params is not None else SmootherParams()
+    pred = as_prediction(
+        prediction if prediction is not None else default_prediction(traj), traj.n_steps
+    )
+    graph, init, _ = _chain(traj, prm, pred)
+    for f in _offered(traj, prm):
+        if f.status == USED:
+            noise = gtsam.noiseModel.Isotropic.Sigma(2, math.sqrt(f.var_m2))
+            graph.add(
+                gtsam.PriorFactorPoint2(
+                    X(f.valid_step),
+                    np.array([f.north_m, f.east_m]),
+                    robust(noise, prm.robust_kernel, prm.robust_k),
+                )
+            )
+    return graph, init
 
 
 def batch_positions(traj: Trajectory, params: SmootherParams, pred: Prediction) -> FloatArray:

@@ -33,6 +33,8 @@ import csv
 import dataclasses
 import json
 import math
+import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -87,19 +89,33 @@ FIX_COLUMNS: tuple[str, ...] = (
 )
 
 
-def _times_and_origin(
-    session: Path, dropped: int, traj: Trajectory
-) -> tuple[FloatArray, GeoPoint | None]:
-    """Host time of validity of every row and the local frame's origin (a second decode:
-    :func:`build_table` keeps only relative times). Row i is INS frame ``dropped + 1 + i``."""
-    from companion.session.replay import SessionDecoder
-    from drivers.frames import InsFrame
+class _InsTimes:
+    """The decoded stream of a session, passed through while the INS frames' times of validity
+    are kept: :func:`build_table` keeps only relative times, and the session is decoded once."""
 
-    dec = SessionDecoder(session)
-    t_ins = np.sort(np.array([f.t_valid_s for f in dec if isinstance(f, InsFrame)]))
-    if t_ins.size < dropped + 1 + traj.n_steps:
-        raise EstimatorError(f"{session}: INS frames changed between two decodes")
-    return t_ins[dropped] + traj.t_s, dec.frontend.origin
+    def __init__(self, session: Path) -> None:
+        from companion.session.replay import SessionDecoder
+
+        self.decoder = SessionDecoder(session)
+        self.t_ins_s: list[float] = []
+
+    def __iter__(self) -> Iterator[Any]:
+        from drivers.frames import InsFrame
+
+        for item in self.decoder:
+            if isinstance(item, InsFrame):
+                self.t_ins_s.append(item.t_valid_s)
+            yield item
+
+    def times_and_origin(
+        self, session: Path, dropped: int, traj: Trajectory
+    ) -> tuple[FloatArray, GeoPoint | None]:
+        """Host time of validity of every row and the local frame's origin. Row i is INS
+        frame ``dropped + 1 + i``."""
+        t_ins = np.sort(np.array(self.t_ins_s))
+        if t_ins.size < dropped + 1 + traj.n_steps:
+            raise EstimatorError(f"{session}: fewer INS frames than the table's rows")
+        return t_ins[dropped] + traj.t_s, self.decoder.frontend.origin
 
 
 def _geodetic(frame: LocalFrame, north_m: float, east_m: float) -> tuple[float, float]:
@@ -310,6 +326,20 @@ def _plot(
     plt.close(fig)
 
 
+class _Stages:
+    """Wall time per stage of :func:`smooth_session` (``summary.json``'s ``stage_seconds``:
+    where an hour of dive goes, for ``bench/bench_smooth.py``)."""
+
+    def __init__(self) -> None:
+        self.seconds: dict[str, float] = {}
+        self._last = time.perf_counter()
+
+    def done(self, stage: str) -> None:
+        now = time.perf_counter()
+        self.seconds[stage] = now - self._last
+        self._last = now
+
+
 def smooth_session(
     session: str | Path,
     out_dir: str | Path,
@@ -347,7 +377,10 @@ def smooth_session(
         model = load_model(model_path)
         model_kind = model.kind
         depth_aware = DEPTH_FEATURE in model.feature_names
-    traj, stats = build_table(sdir, depth_aware=depth_aware)
+    clock = _Stages()
+    stream = _InsTimes(sdir)
+    traj, stats = build_table(sdir, depth_aware=depth_aware, frames=stream)
+    clock.done("table")
     if model is not None:
         if tuple(traj.feature_names) != tuple(model.feature_names):
             raise EstimatorError(
@@ -357,12 +390,15 @@ def smooth_session(
         prediction = model.predict(traj.x, traj.dt_s)
     else:
         prediction = default_prediction(traj)
+    clock.done("prediction")
     run = smooth_batch(traj, params, prediction)
+    clock.done("smoother")
     # What is written is the solve's marginal covariance times the file's output_cov_scale,
     # fitted so that the mean NEES on its training dives is 2 (bench/fit_default_smoother.py).
     run = dataclasses.replace(run, covariance_ne_m2=run.covariance_ne_m2 * params.output_cov_scale)
-    t_valid, origin = _times_and_origin(sdir, stats.dropped_before_dvl, traj)
+    t_valid, origin = stream.times_and_origin(sdir, stats.dropped_before_dvl, traj)
     t_state = np.concatenate([[t_valid[0] - traj.dt_s[0]], t_valid])  # x_0 .. x_N
+    clock.done("times_and_origin")
 
     out.mkdir(parents=True, exist_ok=True)
     files: dict[str, str] = {}
@@ -379,12 +415,14 @@ def smooth_session(
     files["csv"] = str(out / "smoothed.csv")
     _write_csv(out / "fixes.csv", fixes, FIX_COLUMNS)
     files["fixes_csv"] = str(out / "fixes.csv")
+    clock.done("csv")
     if origin is not None:
         from companion.session.format import SessionReader
 
         anchor = SessionReader(sdir).utc_anchor
         _write_geojson(out / "smoothed.geojson", sdir.name, epochs, fixes, fix_ll, anchor)
         files["geojson"] = str(out / "smoothed.geojson")
+    clock.done("geojson")
     if plot:
         _plot(
             out / "smoothed.png",
@@ -395,6 +433,7 @@ def smooth_session(
             5.0,
         )
         files["png"] = str(out / "smoothed.png")
+    clock.done("plot")
 
     ok = np.all(np.isfinite(traj.truth_ne), axis=1)
     has_ref = bool(ok.sum() >= 2)
@@ -411,6 +450,8 @@ def smooth_session(
         "fix_counts": run.counts,
         "rejection_rounds": run.rounds,
         "smoother_seconds": run.seconds,
+        "smoother_stage_seconds": run.stage_seconds,
+        "stage_seconds": clock.seconds,
         "origin": None
         if origin is None
         else {"latitude_deg": origin.latitude_deg, "longitude_deg": origin.longitude_deg},

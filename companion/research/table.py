@@ -31,6 +31,7 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+from collections.abc import Iterable
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -40,7 +41,16 @@ import numpy as np
 from companion import __version__
 from companion.session.replay import SessionDecoder
 from drivers.errors import EstimatorError, SessionError
-from drivers.frames import DepthFrame, DvlFrame, InsFrame, ReferenceFix, SonarFix, UsblFix
+from drivers.frames import (
+    DepthFrame,
+    DvlFrame,
+    Frame,
+    InsFrame,
+    ReferenceFix,
+    Rejection,
+    SonarFix,
+    UsblFix,
+)
 from models.base import FloatArray
 from models.features import fix_variance_m2
 from models.rows import Row, RowBuilder
@@ -102,11 +112,14 @@ def build_table(
     nominal_depth_m: float = math.nan,
     dvl_hold_s: float | None = None,
     ref_gap_s: float | None = None,
+    frames: Iterable[Frame | Rejection] | None = None,
 ) -> tuple[Trajectory, TableStats]:
     """Decode a session and build its aligned table (see the module docstring).
 
     ``dvl_hold_s`` None follows the DVL's measured rate (:class:`models.rows.RowBuilder`, the
-    service's rule); ``ref_gap_s`` None follows the reference's measured rate.
+    service's rule); ``ref_gap_s`` None follows the reference's measured rate. ``frames``: the
+    session's decoded stream when the caller decodes it itself (to see its frames too, so it
+    is decoded once); None decodes ``path``.
     """
     builder = RowBuilder(depth_aware=depth_aware, dvl_hold_s=dvl_hold_s)
     rows: list[Row] = []
@@ -114,7 +127,7 @@ def build_table(
     # Each fix with the number of rows built before it arrived: it is blended at the next row.
     fixes: dict[str, list[tuple[int, UsblFix | SonarFix]]] = {"usbl": [], "sonar": []}
     ins_frames = 0
-    for item in SessionDecoder(path):
+    for item in SessionDecoder(path) if frames is None else frames:
         if isinstance(item, InsFrame):
             ins_frames += 1
             row = builder.push(item)

@@ -18,7 +18,7 @@ from gtsam.symbol_shorthand import C, X
 
 from calib.blend import FixKind, FixReason
 from calib.metrics import consistency, rmse
-from companion.fusion.gtsam_batch import REJECTED, USED, smooth_batch
+from companion.fusion.gtsam_batch import REJECTED, USED, smooth_batch, whole_problem
 from companion.fusion.gtsam_smoother import (
     FixedLagSmoother,
     SmootherParams,
@@ -302,6 +302,43 @@ def test_batch_beats_online_and_rejects_outliers() -> None:
     assert 0.5 < c.mean_nees < 4.0
     with pytest.raises(ConfigError, match="max_rounds"):
         smooth_batch(traj, TRUE, max_rounds=0)
+
+
+def test_batch_reduction_gives_the_whole_graphs_solution() -> None:
+    """The batch smoother optimises over the fixes' states only (every other state eliminated
+    exactly, then recovered): each state, its marginal and the calibration must be the whole
+    graph's, across a lost stretch (NaN increments) too."""
+    prm = dataclasses.replace(TRUE, robust_kernel="none", gate_probability=1 - 1e-15)
+    traj, _ = synth(700, latency_steps=3, seed=5, fix_every=19)
+    pred = default_prediction(traj)
+    inc = pred.increment_m.copy()
+    inc[200:260] = np.nan
+    pred = dataclasses.replace(pred, increment_m=inc)
+    batch = smooth_batch(traj, prm, pred)
+    graph, init = whole_problem(traj, prm, pred)
+    lm = gtsam.LevenbergMarquardtParams()
+    lm.setRelativeErrorTol(1e-14)
+    lm.setAbsoluteErrorTol(0.0)
+    whole = gtsam.LevenbergMarquardtOptimizer(graph, init, lm).optimize()
+    ref = np.array([whole.atPoint2(X(i)) for i in range(1, traj.n_steps + 1)])
+    assert batch.counts == {"usbl_used": 36}
+    assert np.abs(batch.positions_ne_m - ref).max() < 1e-7
+    marg = gtsam.Marginals(graph, whole)
+    for i in (1, 150, 230, 400, traj.n_steps):
+        assert np.allclose(batch.covariance_ne_m2[i - 1], marg.marginalCovariance(X(i)), rtol=1e-6)
+    keys = whole.keys()  # gtsam.Values: its keys, not a mapping
+    k_last = max(gtsam.Symbol(k).index() for k in keys if gtsam.Symbol(k).chr() == ord("c"))
+    c_last = np.asarray(whole.atPoint2(C(k_last)))
+    assert batch.calibration[-1, 0] == pytest.approx(math.hypot(*c_last), abs=1e-9)
+    assert batch.calibration[-1, 1] == pytest.approx(math.atan2(c_last[1], c_last[0]), abs=1e-9)
+    assert set(batch.stage_seconds) == {
+        "graph",
+        "reduce",
+        "solve",
+        "expand",
+        "marginals",
+        "verdicts",
+    }
 
 
 def _eager(traj: Trajectory, prm: SmootherParams) -> tuple[np.ndarray, np.ndarray, dict[str, int]]:
