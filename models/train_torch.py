@@ -171,10 +171,17 @@ def _check_set(
 
 
 def _check_settings(
-    max_epochs: int, patience: int, batch_size: int, lr: float, threads: int | None
+    max_epochs: int,
+    patience: int,
+    batch_size: int,
+    lr: float,
+    threads: int | None,
+    min_improvement: float = 0.0,
 ) -> None:
     if max_epochs < 1 or patience < 1 or batch_size < 1:
         raise EstimatorError("max_epochs, patience and batch_size must be >= 1")
+    if not 0.0 <= min_improvement < 1.0:
+        raise EstimatorError(f"min_improvement must be in [0, 1), got {min_improvement}")
     if not lr > 0:
         raise EstimatorError(f"learning rate must be > 0, got {lr}")
     if threads is not None and threads < 1:
@@ -201,11 +208,17 @@ def _fit(
     lr: float,
     generator: torch.Generator,
     progress: bool,
+    min_improvement: float = 0.0,
 ) -> tuple[list[float], list[float], int, bool]:
     """Adam on MSE with early stopping; loads the best epoch's weights into ``net``.
 
     ``batch_inputs(idx, train)`` returns the network input for rows ``idx`` of the training
-    (``train=True``) or validation set. Returns (train_loss, val_rmse_m, best_epoch, stopped).
+    (``train=True``) or validation set. Training stops ``patience`` epochs after the last
+    epoch that lowered the validation RMSE by more than the fraction ``min_improvement``
+    (0: any improvement counts); the weights kept are the lowest RMSE's whatever its margin.
+    Why: on the paper preset the curve creeps down by < 0.1 % per improvement for tens of
+    epochs after it has flattened, each such step restarting the patience.
+    Returns (train_loss, val_rmse_m, best_epoch, stopped).
     """
     optimiser = torch.optim.Adam(net.parameters(), lr=lr, fused=True)
     loss_fn = nn.MSELoss()
@@ -213,6 +226,7 @@ def _fit(
     train_loss: list[float] = []
     val_rmse: list[float] = []
     best_epoch, best_rmse, stopped = -1, math.inf, False
+    mark_epoch, mark_rmse = -1, math.inf  # the last improvement by more than min_improvement
     best_state: dict[str, torch.Tensor] = {}
     bar = tqdm(range(max_epochs), desc=f"train {name}", unit="epoch", disable=not progress)
     for epoch in bar:
@@ -238,8 +252,10 @@ def _fit(
         if rmse < best_rmse:
             best_epoch, best_rmse = epoch, rmse
             best_state = {k: v.detach().clone() for k, v in net.state_dict().items()}
+        if rmse < mark_rmse * (1.0 - min_improvement):
+            mark_epoch, mark_rmse = epoch, rmse
         bar.set_postfix(loss=f"{train_loss[-1]:.4g}", val_rmse_m=f"{rmse:.4g}", best=best_epoch)
-        if epoch - best_epoch >= patience:
+        if epoch - mark_epoch >= patience:
             stopped = True
             break
     bar.close()
@@ -332,6 +348,7 @@ class _Schedule:
     seed: int
     threads: int | None
     progress: bool
+    min_improvement: float = 0.0
 
 
 def _train(
@@ -360,12 +377,14 @@ def _train(
             lr=sc.lr,
             generator=gen,
             progress=sc.progress,
+            min_improvement=sc.min_improvement,
         )
 
     net, (loss, rmse, best, stopped) = _run(build, fit, sc.seed, sc.threads)
     settings = data.settings() | _settings(
         sc.max_epochs, sc.patience, sc.batch_size, sc.lr, sc.seed, sc.threads
     )
+    settings["min_improvement"] = sc.min_improvement
     settings |= {**extra_settings, "wall_time_s": time.perf_counter() - t0}
     history = TrainingHistory(
         tuple(loss), tuple(rmse), best, stopped, data.baseline_rmse_m, settings
@@ -389,23 +408,28 @@ def train_dnn(
     threads: int | None = None,
     hidden_units: Sequence[int] = PAPER_HIDDEN_UNITS,
     rate_hz: float = LEGACY_RATE_HZ,
+    min_improvement: float = 0.0,
 ) -> DnnModel:
     """Train the paper's DNN on trajectories; return the numpy model with ``history`` set.
 
     ``rate_hz``: the rate of the rows (the targets are increments of one step at that rate).
+    ``min_improvement``: the relative drop in validation RMSE that restarts the patience
+    (see :func:`_fit`; the kept weights are always the best epoch's).
 
     ``threads``: torch intra-op threads during training (None: :data:`DEFAULT_THREADS`); the
     previous setting is restored afterwards. Raises EstimatorError on inconsistent data or
     settings, or if training diverges.
     """
-    _check_settings(max_epochs, patience, batch_size, lr, threads)
+    _check_settings(max_epochs, patience, batch_size, lr, threads, min_improvement)
     data = _Prepared(train_x, train_y, val_x, val_y, len(feature_names))
     t0 = time.perf_counter()
 
     def batch_inputs(idx: torch.Tensor, train: bool) -> torch.Tensor:
         return (data.x_train if train else data.x_val)[idx]
 
-    schedule = _Schedule(max_epochs, patience, batch_size, lr, seed, threads, progress)
+    schedule = _Schedule(
+        max_epochs, patience, batch_size, lr, seed, threads, progress, min_improvement
+    )
     net, history = _train(
         "dnn",
         lambda: DnnNet(len(feature_names), hidden_units),
@@ -435,6 +459,7 @@ def train_lstm(
     window: int = PAPER_WINDOW,
     hidden_units: int = LSTM_HIDDEN_UNITS,
     rate_hz: float = LEGACY_RATE_HZ,
+    min_improvement: float = 0.0,
 ) -> LstmModel:
     """Train the paper's LSTM on windows of ``window`` rows; return the numpy model.
 
@@ -442,7 +467,7 @@ def train_lstm(
     with row 0) and gathered per batch into (B, L, d) for one batched ``nn.LSTM`` call.
     Same settings, ``history``, ``rate_hz`` and errors as :func:`train_dnn`.
     """
-    _check_settings(max_epochs, patience, batch_size, lr, threads)
+    _check_settings(max_epochs, patience, batch_size, lr, threads, min_improvement)
     if window < 1 or hidden_units < 1:
         raise EstimatorError("window and hidden_units must be >= 1")
     data = _Prepared(train_x, train_y, val_x, val_y, len(feature_names))
@@ -455,7 +480,9 @@ def train_lstm(
             return data.x_train[train_windows[idx]]
         return data.x_val[val_windows[idx]]
 
-    schedule = _Schedule(max_epochs, patience, batch_size, lr, seed, threads, progress)
+    schedule = _Schedule(
+        max_epochs, patience, batch_size, lr, seed, threads, progress, min_improvement
+    )
     net, history = _train(
         "lstm",
         lambda: LstmNet(len(feature_names), hidden_units),

@@ -371,7 +371,7 @@ def run_evaluation(
         clock.lap("calibration")
 
         ts = load_test_sets(comp_test, depth_test)
-        scores = scoring_stage(trained, cal.calibrations, ts, predictions, progress)
+        scores = scoring_stage(trained, cal.calibrations, ts, predictions, progress, cache)
         audited(ts.audit())
         clock.lap("test_scoring")
 
@@ -396,7 +396,19 @@ def run_evaluation(
             work,
             executor,
             progress,
+            cache,
         )
+        reuse["scoring_reused"] = scores.reused
+        reuse["estimators_reused"] = est.reused
+        if est.reused or scores.reused:
+            what = " and ".join(
+                w for w, hit in (("test scoring", scores.reused), ("estimator rows", est.reused))
+                if hit
+            )  # fmt: skip
+            (on_note or log_note)(
+                f"evaluate: reused the {what} from {cache.root} "
+                "(same models, calibrations, test data and code)"
+            )
         corrected = dict(scores.corrected)
         for name in ("raw_usbl", "ekf_on_arrival", "gtsam_fixed_lag", "smoother"):
             corrected[name] = {sc: est.table["rows"][name][sc] for sc in (*ts.scenarios, "all")}

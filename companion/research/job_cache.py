@@ -14,6 +14,24 @@ trained instead of training it again. Each entry lives in ``WORK/cache/<key>/`` 
 
 Results are written atomically (a temporary directory renamed into place): a run killed
 mid-write leaves no half entry. Nothing here is global: a :class:`JobCache` is made per run.
+
+Whole stages (the second half of this module): :func:`put_stage`/:func:`get_stage` store one
+stage's outputs as a JSON body (kept in its key order: the report's row order) and named
+arrays. The estimator stage (every estimator row on
+the test cells) is a pure function of what it reads: the trained models (their job cache
+keys, :attr:`~companion.research.stages.TrainedModels.keys`, which cover the training data's
+content, the settings and the code), the tuned EKF, the calibrations, the training and test
+trajectories' arrays, the bound's parameter file and the run's estimator settings. The key is
+a digest of all of them under :class:`JobCache`'s code digest,
+so an edited estimator, data set or setting never serves a stale row.
+
+An entry holds the finished table (JSON), the calibrations the stage fitted beyond the
+calibration stage's, its audit record, the text of the engine parameter files it wrote into
+the work folder (written again on reuse, so ``companion run`` finds them), and the runs the
+figures draw (the best online row and the bound, in the entry's arrays): not every row's run, which on
+the paper preset would be hundreds of MB for nothing. The scoring stage's key is built the
+same way (``what="scoring"``, the four test sets as its cells); its entry holds the tables and
+the fused test positions.
 """
 
 from __future__ import annotations
@@ -25,7 +43,7 @@ import os
 import shutil
 import sys
 import tempfile
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
@@ -33,7 +51,10 @@ from typing import Any
 
 import numpy as np
 
+from calib.calibration import CalibrationResult, calibration_from_dict, calibration_to_dict
 from companion import __version__
+from drivers.errors import ConfigError
+from models.base import FloatArray
 from models.trajectory import Trajectory
 
 #: Bump when the layout of an entry or the meaning of a key changes.
@@ -154,3 +175,164 @@ class JobCache:
             os.replace(tmp, dest)
         except OSError:
             shutil.rmtree(tmp, ignore_errors=True)
+
+
+# ------------------------------------------------------------------------------------------
+# Whole stages: the test scoring and the estimator rows
+# ------------------------------------------------------------------------------------------
+#: The runs of one estimator stage, by ``(row, trajectory)``: positions and covariances.
+Runs = Mapping[tuple[str, str], tuple[FloatArray, FloatArray]]
+#: Calibrations per label and method.
+Added = Mapping[str, Mapping[str, CalibrationResult]]
+
+
+def _digests(trajs: Sequence[Trajectory]) -> list[list[str]]:
+    return [[t.name, trajectory_digest(t)] for t in trajs]
+
+
+def stage_key(
+    cache: JobCache,
+    *,
+    what: str = "estimators",
+    model_keys: Mapping[str, str],
+    ekf_params: Any,
+    calibrations: Mapping[str, Mapping[str, CalibrationResult]],
+    training: Mapping[str, Sequence[Trajectory]],
+    cells: Mapping[str, Sequence[Trajectory]],
+    settings: Mapping[str, Any],
+    smoother_params: str | None,
+) -> str:
+    """The key of one estimator stage (see the module docstring for what it covers)."""
+    return cache.key(
+        {
+            "what": what,
+            "models": dict(sorted(model_keys.items())),
+            "ekf": dataclasses.asdict(ekf_params),
+            "calibrations": {
+                lbl: {m: calibration_to_dict(c) for m, c in sorted(per.items())}
+                for lbl, per in sorted(calibrations.items())
+            },
+            "training": {k: _digests(v) for k, v in sorted(training.items())},
+            "cells": {k: _digests(v) for k, v in cells.items()},
+            "settings": dict(settings),
+            "smoother_params": (
+                None if smoother_params is None else file_digest(Path(smoother_params))
+            ),
+        }
+    )
+
+
+def _plain(o: Any) -> Any:
+    if isinstance(o, np.generic):
+        return o.item()
+    raise TypeError(f"not JSON-able: {type(o).__name__}")
+
+
+def put_stage(
+    cache: JobCache, key: str, body: Mapping[str, Any], arrays: Mapping[str, FloatArray]
+) -> None:
+    """Store a stage's JSON-able ``body`` and ``arrays`` under ``key``; a body JSON cannot
+    hold is not cached (the run goes on)."""
+    try:
+        # One JSON string: the cache sorts a result's keys, and a table's row order is the
+        # report's.
+        text = json.dumps(body, default=_plain, allow_nan=True)
+    except TypeError:
+        return
+    with tempfile.TemporaryDirectory() as tmp:
+        npz = Path(tmp) / "arrays.npz"
+        np.savez(npz, **arrays)  # type: ignore[arg-type]
+        cache.put(key, {"body": text}, npz)
+
+
+def get_stage(cache: JobCache, key: str) -> tuple[Any, dict[str, FloatArray]] | None:
+    """``(body, arrays)`` of a stage stored under ``key``, or None (a miss, disabled, or an
+    unreadable entry)."""
+    hit = cache.get(key)
+    if hit is None or hit[1] is None:
+        return None
+    try:
+        body = json.loads(hit[0]["body"])
+        with np.load(hit[1]) as z:
+            arrays = {k: z[k] for k in z.files}
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+    return body, arrays
+
+
+def _figure_runs(table: Mapping[str, Any], runs: Runs) -> dict[tuple[str, str], Any]:
+    """The runs :func:`companion.research.figures.band_figures` draws."""
+    keep = {table.get("best_online"), "smoother"}
+    return {k: v for k, v in runs.items() if k[0] in keep}
+
+
+def store(
+    cache: JobCache,
+    key: str,
+    work: Path,
+    table: Mapping[str, Any],
+    runs: Runs,
+    added: Added,
+    audit: Mapping[str, Sequence[str]],
+) -> None:
+    """Put one stage's outputs under ``key``; a result JSON cannot hold is not cached."""
+    engine = table.get("engine_files", {})
+    files: dict[str, str] = {}
+    for entry in engine.values():
+        for name, path in entry.items():
+            if name.endswith("_params"):
+                p = Path(path)
+                files[p.name] = p.read_text(encoding="utf-8")
+    kept = _figure_runs(table, runs)
+    arrays: dict[str, FloatArray] = {}
+    for i, (pos, cov) in enumerate(kept.values()):
+        arrays[f"p{i}"] = pos
+        arrays[f"c{i}"] = cov
+    body = {
+        "table": table,
+        "added": {
+            lbl: {m: calibration_to_dict(c) for m, c in per.items()} for lbl, per in added.items()
+        },
+        "audit": {k: list(v) for k, v in audit.items()},
+        "files": files,
+        "runs": [list(k) for k in kept],
+    }
+    put_stage(cache, key, body, arrays)
+
+
+@dataclasses.dataclass(frozen=True)
+class Reused:
+    """One stage's outputs as a cache entry held them (the engine files written again)."""
+
+    table: dict[str, Any]
+    runs: dict[tuple[str, str], tuple[FloatArray, FloatArray]]
+    added: dict[str, dict[str, CalibrationResult]]
+    audit: dict[str, list[str]]
+
+
+def load(cache: JobCache, key: str, work: Path) -> Reused | None:
+    """The stage's outputs under ``key``, or None (a miss, disabled, or an unreadable
+    entry). Writes the entry's engine parameter files into ``work`` and points the table's
+    ``engine_files`` there."""
+    got = get_stage(cache, key)
+    if got is None:
+        return None
+    result, z = got
+    try:
+        runs = {
+            (row, traj): (z[f"p{i}"], z[f"c{i}"]) for i, (row, traj) in enumerate(result["runs"])
+        }
+        added = {
+            lbl: {m: calibration_from_dict(d) for m, d in per.items()}
+            for lbl, per in result["added"].items()
+        }
+        table = result["table"]
+        for name, text in result["files"].items():
+            (work / name).write_text(text, encoding="utf-8")
+        for entry in table.get("engine_files", {}).values():
+            for name, path in entry.items():
+                if name == "model" or name.endswith("_params"):
+                    entry[name] = str(work / Path(path).name)
+    except (OSError, ValueError, KeyError, TypeError, ConfigError):
+        return None
+    return Reused(table, runs, added, result["audit"])

@@ -436,6 +436,7 @@ def train_model(
                 seed=settings.seed,
                 progress=progress,
                 rate_hz=rate,
+                min_improvement=settings.min_improvement,
             )
             h = m.history
             if isinstance(h, TrainingHistory):

@@ -173,7 +173,10 @@ def run_section(r: EvaluationResult) -> Lines:
         u = r.reuse
         w(
             f"- Cache ({u['dir']}): {len(u['jobs_reused'])} of {u['jobs']} training/tuning jobs "
-            f"and {len(u['calibrations_reused'])} of {u['calibrations']} calibrations reused "
+            f"and {len(u['calibrations_reused'])} of {u['calibrations']} calibrations"
+            + (", the test scoring" if u.get("scoring_reused") else "")
+            + (" and the estimator rows" if u.get("estimators_reused") else "")
+            + " reused "
             "from an earlier run with the same data, settings and code"
             + ("" if u["enabled"] else " (--no-cache: computed afresh)")
             + (f": {', '.join(u['jobs_reused'])}" if u["jobs_reused"] else "")

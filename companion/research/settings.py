@@ -34,7 +34,9 @@ class TrainSettings:
 
     ``folds``/``seed``: the K-fold split of the training trajectory names (fold 0 is the
     selection fold, :func:`selection_fold`). DNN/LSTM: Adam ``lr``, ``batch_size``, at most ``max_epochs`` with
-    early stopping after ``patience`` epochs without a better validation RMSE. BSsMSLNN: at
+    early stopping ``patience`` epochs after the last epoch that lowered the validation RMSE
+    by more than the fraction ``min_improvement`` (the best epoch's weights are kept whatever
+    its margin; 0 restores "any improvement restarts the patience"). BSsMSLNN: at
     most ``bsmslnn_max_iter`` iterations, relative ELBO tolerance ``bsmslnn_tol``, weight
     ``lambda_u`` of unlabelled rows. Residual form (models/residual.py): DNN/LSTM early-stop
     after ``residual_patience`` epochs without a better held-out drift; the residual BSsMSLNN
@@ -50,6 +52,9 @@ class TrainSettings:
     patience: int = 20
     batch_size: int = 64
     lr: float = 1e-3
+    #: 0.1 %: on the paper preset the LSTM's validation RMSE flattens by epoch ~15 and then
+    #: creeps down by < 0.1 % a step for tens of epochs (docs/benchmarks.md, evaluate).
+    min_improvement: float = 1e-3
     bsmslnn_max_iter: int = 300
     bsmslnn_tol: float = 1e-6
     lambda_u: float = 0.5
@@ -72,6 +77,8 @@ class TrainSettings:
         ):
             if getattr(self, name) < 1:
                 raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if not 0.0 <= self.min_improvement < 1.0:
+            raise ConfigError(f"min_improvement must be in [0, 1), got {self.min_improvement}")
         if not (self.lr > 0 and self.residual_bsmslnn_lr > 0):
             raise ConfigError(f"lr must be > 0, got {self.lr}")
 

@@ -30,6 +30,7 @@ from calib.calibration import CalibrationResult, calibration_from_dict, calibrat
 from companion.fusion.ekf import EkfParams, run_ekf, save_ekf_params, tune_ekf
 from companion.fusion.fusion_estimator import FusionEstimator
 from companion.fusion.gtsam_smoother import load_params, save_params
+from companion.research import job_cache
 from companion.research.estimators import (
     Estimator,
     classical_estimators,
@@ -624,25 +625,52 @@ def calibration_stage(
         calibrations.setdefault(label, {})[method] = cal
     reused = tuple(f"{lbl}:{m}" for lbl, m in cal_jobs if (lbl, m) not in todo)
     bar.close()
-    gap: dict[str, IncrementGap] = {
-        "dead_reckoning": IncrementGap(
-            None,
-            increment_rmse(trained.models["dead_reckoning"], training.of("dead_reckoning")),
-        )
-    }
+    gap = {"dead_reckoning": _gap(cache, trained, "dead_reckoning", training, None)}
     for label in labels:
         fit = set(trained.info[label].get("fit", []))
-        if not fit:
-            continue
-        everything = training.of(label)
+        if fit:
+            gap[label] = _gap(cache, trained, label, training, fit)
+    jobs = tuple(f"{lbl}:{m}" for lbl, m in cal_jobs)
+    return Calibrated(calibrations, gap, audit.stages, jobs, reused)
+
+
+def _gap(
+    cache: JobCache,
+    trained: TrainedModels,
+    label: str,
+    training: TrainingSets,
+    fit: set[str] | None,
+) -> IncrementGap:
+    """Model ``label``'s increment RMSE on its fitted and held-out training rows (``fit``
+    None: every row, as held out); from ``cache`` when its model and trajectories are there
+    (each is a prediction of every training row: seconds for an LSTM)."""
+    everything = training.of(label)
+    key = cache.key(
+        {
+            "what": "gap",
+            "model": trained.keys.get(label),
+            "label": label,
+            "fit": None if fit is None else sorted(fit),
+            "trajectories": [[t.name, trajectory_digest(t)] for t in everything],
+        }
+    )
+    hit = cache.get(key)
+    if hit is not None:
+        try:
+            return IncrementGap(**hit[0]["gap"])
+        except (KeyError, TypeError):
+            pass
+    model = trained.models[label]
+    if fit is None:
+        gap = IncrementGap(None, increment_rmse(model, everything))
+    else:
         held = [t for t in everything if t.name not in fit]
-        model = trained.models[label]
-        gap[label] = IncrementGap(
+        gap = IncrementGap(
             increment_rmse(model, [t for t in everything if t.name in fit]),
             increment_rmse(model, held) if held else None,
         )
-    jobs = tuple(f"{lbl}:{m}" for lbl, m in cal_jobs)
-    return Calibrated(calibrations, gap, audit.stages, jobs, reused)
+    cache.put(key, {"gap": dataclasses.asdict(gap)})
+    return gap
 
 
 # --------------------------------------------------------------------------------------------
@@ -792,6 +820,8 @@ class Scores:
     improvements: dict[str, dict[str, dict[str, Any]]]
     drift: dict[str, Any]
     positions: Positions
+    #: Whether the stage was taken from the cache.
+    reused: bool = False
 
 
 def scoring_stage(
@@ -800,8 +830,76 @@ def scoring_stage(
     ts: ScoringSets,
     predictions: Predictions,
     progress: Progress,
+    cache: JobCache | None = None,
 ) -> Scores:
-    """Tables 3, 4, 6, 7 and the improvements, on the test trajectories only."""
+    """Tables 3, 4, 6, 7 and the improvements, on the test trajectories only; with ``cache``,
+    taken from an entry with the same models, calibrations, test data and code
+    (:mod:`companion.research.job_cache`)."""
+    key = None
+    if cache is not None:
+        key = job_cache.stage_key(
+            cache,
+            what="scoring",
+            model_keys=trained.keys,
+            ekf_params=trained.ekf.params,
+            calibrations=calibrations,
+            training={},
+            cells={
+                f"{name}:{cell}": group
+                for name, sets in (
+                    ("plain", ts.by_scenario),
+                    ("aware", ts.by_scenario_aware),
+                    ("depth_plain", ts.depth_plain),
+                    ("depth_aware", ts.depth_aware),
+                )
+                for cell, group in sets.items()
+            },
+            settings={"labels": sorted(trained.models), "cells": ts.comparison_cells},
+            smoother_params=None,
+        )
+        got = job_cache.get_stage(cache, key)
+        if got is not None:
+            try:
+                return _scores_from(*got)
+            except (KeyError, TypeError, ValueError):
+                pass  # an entry of another layout: score afresh
+    scores = _score(trained, calibrations, ts, predictions, progress)
+    if cache is not None and key is not None:
+        job_cache.put_stage(cache, key, *_scores_to(scores))
+    return scores
+
+
+def _scores_to(s: Scores) -> tuple[dict[str, Any], dict[str, FloatArray]]:
+    """A :class:`Scores` as a JSON body and arrays (the positions, by index)."""
+    arrays: dict[str, FloatArray] = {}
+    index = []
+    for kind, per in s.positions.items():
+        for sc, by_label in per.items():
+            for label, pos in by_label.items():
+                index.append([kind, sc, label, len(arrays), len(pos)])
+                for p in pos:
+                    arrays[f"x{len(arrays)}"] = p
+    skip = ("positions", "reused")
+    body = {f.name: getattr(s, f.name) for f in dataclasses.fields(s) if f.name not in skip}
+    return body | {"positions": index, "position_kinds": list(s.positions)}, arrays
+
+
+def _scores_from(body: dict[str, Any], arrays: dict[str, FloatArray]) -> Scores:
+    positions: Positions = {kind: {} for kind in body.pop("position_kinds")}
+    for kind, sc, label, first, n in body.pop("positions"):
+        pos = [arrays[f"x{first + i}"] for i in range(n)]
+        positions.setdefault(kind, {}).setdefault(sc, {})[label] = pos
+    return Scores(**body, positions=positions, reused=True)
+
+
+def _score(
+    trained: TrainedModels,
+    calibrations: Calibrations,
+    ts: ScoringSets,
+    predictions: Predictions,
+    progress: Progress,
+) -> Scores:
+    """:func:`scoring_stage`'s work."""
     ekf_params = trained.ekf.params
     scen = ts.scenarios
     n_eval = len(COMPARED) * len(scen) * (1 + len(VARIANTS)) + len(scen)  # bar steps
@@ -1063,6 +1161,8 @@ class EstimatorStudy:
     runs: EstimatorRuns
     calibrations: Calibrations
     audit: AuditStages
+    #: Whether the stage was taken from the cache (its runs then only the figures' rows).
+    reused: bool = False
 
 
 def estimator_stage(
@@ -1076,12 +1176,45 @@ def estimator_stage(
     work: Path,
     executor: Executor,
     progress: Progress,
+    cache: JobCache | None = None,
 ) -> EstimatorStudy:
     """Every estimator beside the bound on the test cells (:mod:`companion.research.estimators`):
-    the scenario cells, ``all`` (both pooled) and the depth cells."""
+    the scenario cells, ``all`` (both pooled) and the depth cells. With ``cache``, a stage
+    whose inputs an entry holds is reused, not run (:mod:`companion.research.job_cache`)."""
     models = trained.models
     audit = Audit()
     added: dict[str, dict[str, CalibrationResult]] = {}
+    cells: dict[str, list[Trajectory]] = dict(ts.by_scenario)
+    cells["all"] = ts.comparison
+    for sc in ts.scenarios:
+        cells[ts.comparison_cells[sc]] = ts.by_scenario[sc]
+    cells.update(ts.depth_plain)
+    key = None
+    if cache is not None:
+        key = job_cache.stage_key(
+            cache,
+            model_keys=trained.keys,
+            ekf_params=trained.ekf.params,
+            calibrations=calibrations,
+            training={
+                "comparison": training.comparison,
+                "multi_depth": training.multi_depth,
+                "multi_depth_aware": training.multi_depth_aware,
+            },
+            cells=cells,
+            settings={
+                "labels": sorted(models),
+                "service_estimator": cfg.service_estimator,
+                "model": cfg.model,
+                "seed": cfg.train.seed,
+                "bridge": bridge is not None,
+                "outages": ts.has_outages,
+            },
+            smoother_params=cfg.smoother_params,
+        )
+        hit = job_cache.load(cache, key, work)
+        if hit is not None:
+            return EstimatorStudy(hit.table, hit.runs, hit.added, hit.audit, reused=True)
 
     def predictor(label: str) -> Callable[[Trajectory], Prediction]:
         return predictions.predictor(label, models[label])
@@ -1163,11 +1296,6 @@ def estimator_stage(
         hybrids += hybrid_estimators(
             label, models[label], ekf_params, predict, held, learned_q=inner == "bsmslnn"
         )
-    cells: dict[str, list[Trajectory]] = dict(ts.by_scenario)
-    cells["all"] = ts.comparison
-    for sc in ts.scenarios:
-        cells[ts.comparison_cells[sc]] = ts.by_scenario[sc]
-    cells.update(ts.depth_plain)
     n_traj = len({t.name for g in cells.values() for t in g})
     ests = [classical[0], *engines, *classical[1:-2], *hybrids, *classical[-2:]]
     twin_name = service_twin(cfg.service_estimator, cfg.model)
@@ -1187,6 +1315,8 @@ def estimator_stage(
     if twin is not None:
         table["service"] = {"estimator": cfg.service_estimator, "twin": twin_name}
     table["engine_files"] = _engine_files(work, training.of("dead_reckoning"), hybrids)
+    if cache is not None and key is not None:
+        job_cache.store(cache, key, work, table, runs, added, audit.stages)
     return EstimatorStudy(table, runs, added, audit.stages)
 
 

@@ -368,6 +368,27 @@ def test_early_stopping_keeps_the_best_epoch(synthetic: tuple[list[np.ndarray], 
     assert _rmse_m(m, vx, noise_y) == pytest.approx(h.best_val_rmse_m_per_step, rel=1e-4)
 
 
+def test_min_improvement_stops_sooner_on_the_same_run_and_keeps_its_best_epoch(
+    synthetic: tuple[list[np.ndarray], ...],
+) -> None:
+    """A margin shortens the run, never changes it: the epochs it ran are the plain run's
+    first epochs (training is deterministic), and the weights kept are the lowest RMSE's."""
+    tx, ty, vx, vy = synthetic
+    plain = train_dnn(tx, ty, vx, vy, FEATURES, max_epochs=40, patience=4, seed=3)
+    short = train_dnn(
+        tx, ty, vx, vy, FEATURES, max_epochs=40, patience=4, seed=3, min_improvement=0.2
+    )
+    hp, hs = plain.history, short.history
+    assert isinstance(hp, TrainingHistory) and isinstance(hs, TrainingHistory)
+    assert hs.epochs_run < hp.epochs_run
+    assert hs.val_rmse_m_per_step == hp.val_rmse_m_per_step[: hs.epochs_run]
+    assert hs.best_epoch == int(np.argmin(hs.val_rmse_m_per_step))
+    assert _rmse_m(short, vx, vy) == pytest.approx(hs.best_val_rmse_m_per_step, rel=1e-4)
+    assert hs.settings["min_improvement"] == 0.2 and hp.settings["min_improvement"] == 0.0
+    with pytest.raises(EstimatorError):
+        train_dnn(tx, ty, vx, vy, FEATURES, max_epochs=1, min_improvement=1.0)
+
+
 def test_training_is_deterministic_for_a_seed(synthetic: tuple[list[np.ndarray], ...]) -> None:
     tx, ty, vx, vy = synthetic
     a, b, c = (train_dnn(tx, ty, vx, vy, FEATURES, max_epochs=2, seed=s) for s in (7, 7, 8))

@@ -505,3 +505,44 @@ def test_smoother_parameter_file_must_name_its_training_trajectories(tmp_path: P
         evaluate.fitted_on(str(bare))
     with pytest.raises(ConfigError, match="cannot read"):
         evaluate.fitted_on(str(tmp_path / "missing.json"))
+
+
+def test_a_second_run_reuses_the_estimator_rows_with_the_same_numbers(
+    data_dir: Path, evaluated: dict[str, Any], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Same data, settings and code (the first run's work folder): nothing is trained, tuned,
+    calibrated or run again, and the estimator table is the first run's."""
+    first = evaluated["result"].to_json()
+
+    def refuse(*_a: Any, **_k: Any) -> Any:
+        raise AssertionError("the estimator rows ran again")
+
+    monkeypatch.setattr(eval_stages, "compare", refuse)
+    monkeypatch.setattr(eval_stages, "fuse", refuse)  # the test scoring's replays
+    monkeypatch.setattr(eval_stages, "increment_rmse", refuse)  # the generalisation gaps
+    notes: list[str] = []
+    again = evaluate.run_evaluation(
+        data_dir,
+        tmp_path / "r2",
+        evaluate.EvalConfig(
+            train=FAST,
+            protocol="kfold",
+            workers=1,
+            ekf_maxiter=2,
+            ekf_popsize=2,
+            timing_steps=100,
+            progress=False,
+        ),
+        work_dir=evaluated["report"] / "models",
+        on_note=notes.append,
+    ).to_json()
+    assert again["reuse"]["estimators_reused"] and again["reuse"]["scoring_reused"]
+    assert any("test scoring and estimator rows" in n for n in notes)
+    assert len(again["reuse"]["jobs_reused"]) == again["reuse"]["jobs"]
+
+    def text(d: Any) -> str:
+        return json.dumps(d, sort_keys=True, allow_nan=True)
+
+    for table in ("estimators", "table3", "table4", "table6", "table7", "improvements", "drift"):
+        assert text(again["tables"][table]) == text(first["tables"][table]), table
+    assert text(again["generalisation"]) == text(first["generalisation"])
