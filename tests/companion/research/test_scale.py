@@ -191,7 +191,7 @@ def small(tmp_path_factory: pytest.TempPathFactory) -> Path:
 _NOT_RESULTS = {
     "wall_time_s", "stages", "machine", "created_utc", "seconds", "job_seconds", "command",
     "config", "table5", "smoother_seconds", "engine_files", "load_average", "fit_seconds",
-    "timing", "orderings",
+    "timing", "orderings", "reuse",
 }  # fmt: skip
 
 
