@@ -188,10 +188,10 @@
       ["steps", `${e.steps} (lost ${e.lost_steps})`],
       ["fixes used", counts(e.fixes)],
       ["solutions", s.solutions],
-      ["latency", lat ? `p50 ${fmt(lat.p50)} / p99 ${fmt(lat.p99)} ms` : "–"],
-      ["latency, ticks that sent", lat && lat.wrote_bytes
-        ? `p50 ${fmt(lat.wrote_bytes.p50)} / p99 ${fmt(lat.wrote_bytes.p99)} ms (${lat.wrote_bytes.n})`
-        : "–"],
+      // The ticks that wrote MAVLink bytes when there are any (what the autopilot waits on).
+      ["latency", !lat ? "–" : lat.wrote_bytes && lat.wrote_bytes.n
+        ? `p50 ${fmt(lat.wrote_bytes.p50)} / p99 ${fmt(lat.wrote_bytes.p99)} ms sending`
+        : `p50 ${fmt(lat.p50)} / p99 ${fmt(lat.p99)} ms`],
     ]);
     const badge = $("engine-badge");
     badge.textContent = `engine: ${e.state || "?"}`;
