@@ -37,12 +37,13 @@ from companion.mavlink import (
 from companion.mavlink.adapter import HEARTBEAT_LOG_PER_S
 from companion.mavlink.geo import ardupilot_ne, ardupilot_offset
 from companion.mavlink.gpstime import gps_week_time
-from companion.mavlink.link import parse_connection
 from companion.mavlink.messages import vision_covariance
 from companion.mavlink.tlog import iter_tlog_records
 from companion.sim.autopilot import BenchAutopilot
 from drivers.errors import ConfigError
 from drivers.geodesy import GeoPoint, LocalFrame
+
+from mavlink_support import MemoryLink
 
 OURS = GeoPoint(45.0, 10.0, 0.0)
 FRAME = LocalFrame(OURS)
@@ -1247,37 +1248,6 @@ def test_signing_key_file_errors(tmp_path: Path) -> None:
 
 
 # ---------------------------------------------------------------- bad input
-
-
-class MemoryLink:
-    """An in-memory datagram link: what the test queues is what the adapter reads."""
-
-    endpoint = parse_connection("udpin:127.0.0.1:0")
-    is_open = True
-    local_address = ("memory", 0)
-    last_source = ("memory", 1)
-    errors = 0
-    opens = 1
-
-    def __init__(self) -> None:
-        self.inbox: list[bytes] = []
-        self.outbox: list[bytes] = []
-
-    def read(self, timeout_s: float) -> bytes:
-        return self.inbox.pop(0) if self.inbox else b""
-
-    def write(self, data: bytes) -> bool:
-        self.outbox.append(data)
-        return True
-
-    def pin_peer(self, address: Any) -> None:
-        pass
-
-    def reconnect(self) -> None:
-        pass
-
-    def close(self) -> None:
-        pass
 
 
 def _autopilot_packets() -> list[bytes]:

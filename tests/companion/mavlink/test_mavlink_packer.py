@@ -15,7 +15,6 @@ from pymavlink.dialects.v20 import ardupilotmega as mav2
 
 from companion.fusion.solution import NavSolution
 from companion.mavlink import MavlinkAdapter, MavlinkConfig, Output, signing_timestamp
-from companion.mavlink.link import parse_connection
 from companion.mavlink.packer import (
     GPS_INPUT,
     VISION_POSITION_ESTIMATE,
@@ -26,6 +25,8 @@ from companion.mavlink.packer import (
     frame_v2,
 )
 from drivers.geodesy import GeoPoint, LocalFrame
+
+from mavlink_support import MemoryLink
 
 FRAME = LocalFrame(GeoPoint(45.0, 10.0, 0.0))
 WALL0 = 1_740_916_800.0  # 2025-03-02 12:00:00 UTC
@@ -133,37 +134,6 @@ def test_packed_reads_fields_like_the_message() -> None:
 # ---------------------------------------------------------------- the adapter on both paths
 
 
-class _MemoryLink:
-    """A datagram link in memory: the adapter reads ``inbox`` and writes ``outbox``."""
-
-    endpoint = parse_connection("udpin:127.0.0.1:0")
-    is_open = True
-    local_address = ("memory", 0)
-    last_source = ("memory", 1)
-    errors = 0
-    opens = 1
-
-    def __init__(self) -> None:
-        self.inbox: list[bytes] = []
-        self.outbox: list[bytes] = []
-
-    def read(self, timeout_s: float) -> bytes:
-        return self.inbox.pop(0) if self.inbox else b""
-
-    def write(self, data: bytes) -> bool:
-        self.outbox.append(data)
-        return True
-
-    def pin_peer(self, address: Any) -> None:
-        pass
-
-    def reconnect(self) -> None:
-        pass
-
-    def close(self) -> None:
-        pass
-
-
 class _Autopilot:
     """Heartbeats and the vehicle's origin, signed with ``key`` when given."""
 
@@ -208,7 +178,7 @@ def _run(tmp: Path, struct_packer: bool, key_file: Path | None) -> tuple[list[by
         request_rates_hz={},
         signing_key_file=str(key_file) if key_file else None,
     )
-    link = _MemoryLink()
+    link = MemoryLink()
     t = [1000.0]
     peer = _Autopilot(key_file.read_bytes() if key_file else None)
     pending: list[bytes] = []
