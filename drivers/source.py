@@ -104,9 +104,14 @@ class SourceSpec:
         from drivers.codecs.registry import codec_info
 
         try:
-            codec_info(codec)
+            info = codec_info(codec)
         except ConfigError as e:
             raise SessionError(f"manifest: source {name!r}: {e}") from None
+        if info.kind != kind:
+            raise SessionError(
+                f"manifest: source {name!r}: kind {kind!r} does not match codec {codec!r}, "
+                f"which reads {info.kind!r} sources"
+            )
         try:
             return cls(
                 kind=kind,

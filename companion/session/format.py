@@ -710,22 +710,6 @@ def _check_origin(mpath: Path, origin: Any) -> dict[str, float] | None:
     return out
 
 
-def _check_codec(mpath: Path, name: str, spec: SourceSpec) -> None:
-    """The codec exists and reads this kind of source (a CAN codec for a 'can' source)."""
-    from drivers.codecs.registry import codec_info
-    from drivers.errors import ConfigError
-
-    try:
-        info = codec_info(spec.codec)
-    except ConfigError as e:
-        raise SessionError(f"{mpath}: source {name!r}: {e}") from None
-    if info.kind != spec.kind:
-        raise SessionError(
-            f"{mpath}: source {name!r}: kind {spec.kind!r} does not match codec "
-            f"{spec.codec!r}, which reads {info.kind!r} sources"
-        )
-
-
 class SessionReader:
     """Reads a session directory written by :class:`SessionWriter` (or by a user's script)."""
 
@@ -769,7 +753,6 @@ class SessionReader:
                 parsed = SourceSpec.from_json(n, spec)
             except SessionError as e:
                 raise SessionError(f"{mpath}: {str(e).removeprefix('manifest: ')}") from None
-            _check_codec(mpath, n, parsed)
             self.sources[n] = parsed
         self.torn: list[TornLine] = []
         #: Per torn line, the index in :meth:`iter_merged`'s stream of the first record read
