@@ -49,7 +49,7 @@ from models.bsmslnn.model import BsmslnnModel
 from models.bsmslnn.settings import TrainingSettings
 from models.dead_reckoning import DeadReckoning, DeadReckoningSettings, HeldInputs
 from models.rates import check_step_dt
-from models.trajectory import Trajectory
+from models.trajectory import Trajectory, normalise_weights, pair_weights, position_variances
 
 KIND = "residual"
 LAYOUT_VERSION = 1
@@ -142,7 +142,8 @@ class ResidualInputs:
     ``phi`` (N, F) features; ``cos``/``sin`` of the held heading; ``dt_s``; ``base_m`` (N, 2)
     dead reckoning's increments (0 where it has none); ``usable`` (N,) where dead reckoning
     has an increment; ``truth`` (N + 1, 2) the reference before step 0 (``p0``) and after each
-    step (NaN where missing).
+    step (NaN where missing); ``truth_var`` (N + 1,) its per-axis variance when the labels come
+    from the smoother (the windows' label weights), None for a reference.
     """
 
     phi: FloatArray
@@ -153,6 +154,7 @@ class ResidualInputs:
     base_var_m2: FloatArray
     usable: np.ndarray
     truth: FloatArray
+    truth_var: FloatArray | None = None
 
 
 def prepare(
@@ -164,6 +166,7 @@ def prepare(
     dr_settings: DeadReckoningSettings | None = None,
     truth_ne: FloatArray | None = None,
     p0_ne: FloatArray | None = None,
+    truth_var: FloatArray | None = None,
 ) -> ResidualInputs:
     """Features, rotation, dead reckoning and (optionally) the reference of one trajectory
     whose row ``i`` ends a step of ``dt_s[i]`` seconds."""
@@ -196,6 +199,7 @@ def prepare(
         base_var_m2=var,
         usable=held.usable,
         truth=truth,
+        truth_var=None if truth_var is None else np.asarray(truth_var, dtype=np.float64),
     )
 
 
@@ -211,6 +215,7 @@ def prepare_trajectory(
         dr_settings=dr_settings,
         truth_ne=traj.truth_ne,
         p0_ne=traj.p0_ne,
+        truth_var=position_variances(traj),
     )
 
 
@@ -260,6 +265,20 @@ def smoothed_targets(inp: ResidualInputs, window_s: float) -> FloatArray:
         return r
     with np.errstate(invalid="ignore", divide="ignore"):
         return _window_mean(r / inp.dt_s[:, None], inp.dt_s, window_s)
+
+
+def target_weights(inp: ResidualInputs, window_s: float) -> FloatArray | None:
+    """Unnormalised label weights (N,) of :func:`smoothed_targets`: row t's target is the
+    difference of the labelled positions at its window's two ends, so its weight is
+    :func:`models.trajectory.pair_weights` of those two (None for reference labels)."""
+    if inp.truth_var is None:
+        return None
+    n = inp.dt_s.shape[0]
+    if n == 0:
+        return np.zeros(0)
+    half = max(1, round(window_s / float(np.median(inp.dt_s)) / 2))
+    idx = np.arange(n)
+    return pair_weights(inp.truth_var, np.clip(idx - half, 0, n), np.clip(idx + half + 1, 0, n))
 
 
 def effect_shift(phi: FloatArray, effect: tuple[float, float]) -> FloatArray:
@@ -509,28 +528,35 @@ def residual_rows(
 ) -> tuple[list[FloatArray], list[FloatArray], list[FloatArray]]:
     """Labelled feature rows with their window-averaged body residual (m/s), per trajectory,
     and the rows without a target (the semi-supervised gates' unlabelled rows)."""
-    xs, ys, unl, _ = _labelled(inputs, window_s)
+    xs, ys, unl, _, _ = _labelled(inputs, window_s)
     return xs, ys, unl
 
 
 def _labelled(
     inputs: Sequence[ResidualInputs], window_s: float
-) -> tuple[list[FloatArray], list[FloatArray], list[FloatArray], list[FloatArray]]:
+) -> tuple[
+    list[FloatArray], list[FloatArray], list[FloatArray], list[FloatArray], list[FloatArray] | None
+]:
     xs: list[FloatArray] = []
     ys: list[FloatArray] = []
     unl: list[FloatArray] = []
     us: list[FloatArray] = []
+    ws: list[FloatArray | None] = []
     for inp in inputs:
         y = smoothed_targets(inp, window_s)
         u = effect_directions(inp, window_s)
+        w = target_weights(inp, window_s)
         ok = np.all(np.isfinite(y), axis=1) & inp.usable & np.all(np.isfinite(u), axis=(1, 2))
+        if w is not None:
+            ok &= np.isfinite(w)
         if ok.sum() >= 2:
             xs.append(inp.phi[ok])
             ys.append(y[ok])
             us.append(u[ok])
+            ws.append(None if w is None else w[ok])
         if (~ok).any():
             unl.append(inp.phi[~ok])
-    return xs, ys, unl, us
+    return xs, ys, unl, us, normalise_weights(ws)
 
 
 def correction_scale_mps(inputs: Sequence[ResidualInputs]) -> float:
@@ -544,10 +570,11 @@ def correction_scale_mps(inputs: Sequence[ResidualInputs]) -> float:
 
 def _window_terms(
     inp: ResidualInputs, c: FloatArray, windows_s: Sequence[float]
-) -> list[tuple[FloatArray, FloatArray, FloatArray, float]]:
+) -> list[tuple[FloatArray, FloatArray, FloatArray | None, float]]:
     """Per window length: the displacement error (M, 2) of dead reckoning + correction ``c`` over
     every window with a reference at both ends, the displacements (M, 2, 2) a unit heading offset
-    and a unit scale error would add there, and the squared window duration."""
+    and a unit scale error would add there, the windows' label weights (M,) (mean 1; None for a
+    reference: all alike) and the squared window duration."""
     dt = inp.dt_s
     use = inp.usable
     rot = np.stack([np.stack([inp.cos, -inp.sin], 1), np.stack([inp.sin, inp.cos], 1)], 1)
@@ -571,12 +598,16 @@ def _window_terms(
         a = np.arange(0, len(dt) + 1 - k)
         b = a + k
         good = ok[a] & ok[b]
+        lw = None if inp.truth_var is None else pair_weights(inp.truth_var, a, b)
+        if lw is not None:
+            good &= np.isfinite(lw)
         if not good.any():
             continue
         a, b = a[good], b[good]
         err = (p[b] - p[a]) - (inp.truth[b] - inp.truth[a])
         eff = np.stack([ph[b] - ph[a], ps[b] - ps[a]], axis=2)
-        out.append((err, eff, eff, (k * step) ** 2))
+        wgt = None if lw is None else lw[good] / float(np.mean(lw[good]))
+        out.append((err, eff, wgt, (k * step) ** 2))
     return out
 
 
@@ -604,13 +635,20 @@ def drift_loss(
         if per_dive_effect:
             gram = np.zeros((2, 2))
             rhs = np.zeros(2)
-            for err, eff, _, scale in parts:
+            for err, eff, lw, scale in parts:
                 wgt = 1.0 / (scale * err.shape[0])
-                gram += wgt * np.einsum("mie,mif->ef", eff, eff)
-                rhs += wgt * np.einsum("mie,mi->e", eff, err)
+                if lw is None:
+                    gram += wgt * np.einsum("mie,mif->ef", eff, eff)
+                    rhs += wgt * np.einsum("mie,mi->e", eff, err)
+                else:
+                    gram += wgt * np.einsum("m,mie,mif->ef", lw, eff, eff)
+                    rhs += wgt * np.einsum("m,mie,mi->e", lw, eff, err)
             b = np.linalg.lstsq(gram, -rhs, rcond=None)[0]
-            parts = [(err + eff @ b, eff, e2, sc) for err, eff, e2, sc in parts]
-        per = [float(np.mean(np.sum(err**2, axis=1))) / scale for err, _, _, scale in parts]
+            parts = [(err + eff @ b, eff, lw, sc) for err, eff, lw, sc in parts]
+        per = [
+            float(np.mean(np.sum(err**2, axis=1) * (1.0 if lw is None else lw))) / scale
+            for err, _, lw, scale in parts
+        ]
         terms.append(float(np.mean(per)))
     if not terms:
         raise EstimatorError("drift_loss: no window with a reference at both ends")
@@ -652,7 +690,7 @@ def train_residual_bsmslnn(
 
     base = (settings if settings is not None else TrainingSettings()).with_overrides(overrides)
     fit_settings = replace(base, zero_start=True, center_targets=False)
-    xs, ys, unl, us = _labelled(train, window_s)
+    xs, ys, unl, us, ws = _labelled(train, window_s)
     if not xs:
         raise EstimatorError("residual BSsMSLNN: no labelled row (the reference is missing)")
     if not val:
@@ -671,6 +709,7 @@ def train_residual_bsmslnn(
         ys,
         feature_names,
         unlabelled_x=unl or None,
+        label_weights=ws,
         effects=us if random_effects else None,
         select=score,
         progress=progress,

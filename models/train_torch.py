@@ -43,6 +43,7 @@ from models.lstm import PAPER_HIDDEN_UNITS as LSTM_HIDDEN_UNITS
 from models.lstm import PAPER_WINDOW, STATEFUL, LstmModel, window_indices
 from models.rates import LEGACY_RATE_HZ
 from models.residual import ResidualInputs
+from models.trajectory import pair_weights
 
 try:
     import torch
@@ -209,8 +210,12 @@ def _fit(
     generator: torch.Generator,
     progress: bool,
     min_improvement: float = 0.0,
+    w_train: torch.Tensor | None = None,
 ) -> tuple[list[float], list[float], int, bool]:
     """Adam on MSE with early stopping; loads the best epoch's weights into ``net``.
+
+    ``w_train`` (N,): per-row label weights (mean 1) multiplying each row's squared error
+    (labels from the smoother, whose variance differs along a dive); None is the plain MSE.
 
     ``batch_inputs(idx, train)`` returns the network input for rows ``idx`` of the training
     (``train=True``) or validation set. Training stops ``patience`` epochs after the last
@@ -236,7 +241,11 @@ def _fit(
         for start in range(0, n_train, batch_size):
             idx = perm[start : start + batch_size]
             optimiser.zero_grad(set_to_none=True)
-            loss = loss_fn(net(batch_inputs(idx, True)), y_train[idx])
+            out = net(batch_inputs(idx, True))
+            if w_train is None:
+                loss = loss_fn(out, y_train[idx])
+            else:
+                loss = torch.mean(w_train[idx, None] * (out - y_train[idx]) ** 2)
             loss.backward()
             optimiser.step()
             total += float(loss.detach()) * idx.shape[0]
@@ -275,8 +284,17 @@ class _Prepared:
         val_x: Sequence[FloatArray],
         val_y: Sequence[FloatArray],
         width: int,
+        train_w: Sequence[FloatArray] | None = None,
     ) -> None:
         tx, ty = _check_set(train_x, train_y, width, "train")
+        self.w_train: torch.Tensor | None = None
+        if train_w is not None:
+            if [len(w) for w in train_w] != [a.shape[0] for a in tx]:
+                raise EstimatorError("train_w: one weight per training row is needed")
+            w = np.concatenate([np.asarray(v, dtype=np.float64) for v in train_w])
+            if not np.all(np.isfinite(w) & (w >= 0)) or not w.sum() > 0:
+                raise EstimatorError("train_w: weights must be finite, >= 0 and not all 0")
+            self.w_train = _f32(w)
         vx, vy = _check_set(val_x, val_y, width, "val")
         x_all, y_all = np.concatenate(tx), np.concatenate(ty)
         if x_all.shape[0] < 2:
@@ -378,6 +396,7 @@ def _train(
             generator=gen,
             progress=sc.progress,
             min_improvement=sc.min_improvement,
+            w_train=data.w_train,
         )
 
     net, (loss, rmse, best, stopped) = _run(build, fit, sc.seed, sc.threads)
@@ -385,6 +404,8 @@ def _train(
         sc.max_epochs, sc.patience, sc.batch_size, sc.lr, sc.seed, sc.threads
     )
     settings["min_improvement"] = sc.min_improvement
+    if data.w_train is not None:
+        settings["label_weights"] = "smoother_variance"
     settings |= {**extra_settings, "wall_time_s": time.perf_counter() - t0}
     history = TrainingHistory(
         tuple(loss), tuple(rmse), best, stopped, data.baseline_rmse_m, settings
@@ -409,19 +430,21 @@ def train_dnn(
     hidden_units: Sequence[int] = PAPER_HIDDEN_UNITS,
     rate_hz: float = LEGACY_RATE_HZ,
     min_improvement: float = 0.0,
+    train_w: list[FloatArray] | None = None,
 ) -> DnnModel:
     """Train the paper's DNN on trajectories; return the numpy model with ``history`` set.
 
     ``rate_hz``: the rate of the rows (the targets are increments of one step at that rate).
     ``min_improvement``: the relative drop in validation RMSE that restarts the patience
-    (see :func:`_fit`; the kept weights are always the best epoch's).
+    (see :func:`_fit`; the kept weights are always the best epoch's). ``train_w``: per-row
+    label weights of the training rows (one array per trajectory run), None for equal ones.
 
     ``threads``: torch intra-op threads during training (None: :data:`DEFAULT_THREADS`); the
     previous setting is restored afterwards. Raises EstimatorError on inconsistent data or
     settings, or if training diverges.
     """
     _check_settings(max_epochs, patience, batch_size, lr, threads, min_improvement)
-    data = _Prepared(train_x, train_y, val_x, val_y, len(feature_names))
+    data = _Prepared(train_x, train_y, val_x, val_y, len(feature_names), train_w)
     t0 = time.perf_counter()
 
     def batch_inputs(idx: torch.Tensor, train: bool) -> torch.Tensor:
@@ -460,6 +483,7 @@ def train_lstm(
     hidden_units: int = LSTM_HIDDEN_UNITS,
     rate_hz: float = LEGACY_RATE_HZ,
     min_improvement: float = 0.0,
+    train_w: list[FloatArray] | None = None,
 ) -> LstmModel:
     """Train the paper's LSTM on windows of ``window`` rows; return the numpy model.
 
@@ -470,7 +494,7 @@ def train_lstm(
     _check_settings(max_epochs, patience, batch_size, lr, threads, min_improvement)
     if window < 1 or hidden_units < 1:
         raise EstimatorError("window and hidden_units must be >= 1")
-    data = _Prepared(train_x, train_y, val_x, val_y, len(feature_names))
+    data = _Prepared(train_x, train_y, val_x, val_y, len(feature_names), train_w)
     train_windows = _global_windows(data.train_lengths, window)
     val_windows = _global_windows(data.val_lengths, window)
     t0 = time.perf_counter()
@@ -549,20 +573,35 @@ class _DriftPiece:
         truth = inp.truth[start : stop + 1] - np.nan_to_num(inp.truth[start])
         ok = np.all(np.isfinite(truth), axis=1)
         self.truth = torch.from_numpy(np.nan_to_num(truth).astype(np.float32))
+        var = None if inp.truth_var is None else inp.truth_var[start : stop + 1]
         dt = float(np.median(inp.dt_s[start:stop])) if n else 1.0
         self.pairs: list[tuple[torch.Tensor, torch.Tensor, float]] = []
+        #: Per pair set, the windows' label weights (None: reference labels, all alike);
+        #: unnormalised until :func:`_drift_pieces` scales them over the whole set.
+        self.weights: list[FloatArray] | None = None if var is None else []
         for steps in windows_steps:
             if steps + burn_in > n:
                 continue
             a = np.arange(burn_in, n + 1 - steps)
             b = a + steps
             good = ok[a] & ok[b]
+            if var is not None:
+                w = pair_weights(var, a, b)
+                good &= np.isfinite(w)
             if good.sum() == 0:
                 continue
             self.pairs.append(
                 (torch.from_numpy(a[good]), torch.from_numpy(b[good]), (steps * dt) ** 2)
             )
+            if self.weights is not None:
+                self.weights.append(w[good])
         self.inputs = phi_std[start:stop]
+        self.w: list[torch.Tensor] | None = None
+
+    def set_weights(self, scale: float) -> None:
+        """Fix the windows' label weights, divided by ``scale`` (their mean over the set)."""
+        if self.weights is not None:
+            self.w = [_f32(w / scale) for w in self.weights]
 
     def loss(self, c_std: torch.Tensor, out_std: float) -> torch.Tensor:
         """Mean over window lengths of the squared displacement error per window duration^2."""
@@ -572,9 +611,12 @@ class _DriftPiece:
         d = self.base + torch.stack([dn, de], dim=1)
         p = torch.cat([torch.zeros(1, 2), torch.cumsum(d, dim=0)])
         total = torch.zeros(())
-        for a, b, scale in self.pairs:
+        for k, (a, b, scale) in enumerate(self.pairs):
             err = (p[b] - p[a]) - (self.truth[b] - self.truth[a])
-            total = total + torch.mean(torch.sum(err**2, dim=1)) / scale
+            sq = torch.sum(err**2, dim=1)
+            if self.w is not None:
+                sq = self.w[k] * sq
+            total = total + torch.mean(sq) / scale
         return total / max(1, len(self.pairs))
 
 
@@ -605,6 +647,16 @@ def _drift_pieces(
             piece = _DriftPiece(inp, sp, phi_std, windows_steps, burn)
             if piece.pairs:
                 out.append(piece)
+    weighted = [p for p in out if p.weights is not None]
+    if weighted and len(weighted) != len(out):
+        raise EstimatorError(
+            "a training set mixes reference and smoother labels; train on one label source"
+        )
+    if weighted:
+        flat = np.concatenate([w for p in weighted for w in (p.weights or [])])
+        scale = float(np.mean(flat)) if flat.size else 1.0
+        for p in weighted:
+            p.set_weights(scale)
     return out
 
 

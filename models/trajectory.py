@@ -18,6 +18,11 @@ from models.base import FloatArray
 
 BoolArray = npt.NDArray[np.bool_]
 
+#: Where a table's ``truth_ne`` comes from (:attr:`Trajectory.labels`).
+LABEL_SOURCES: tuple[str, ...] = ("reference", "smoother")
+#: The smallest label variance a weight is computed from (m^2): a marginal of 0 is round-off.
+MIN_LABEL_VAR_M2 = 1e-6
+
 
 def _frozen_array(a: object, shape: tuple[int | None, ...], what: str) -> FloatArray:
     arr = np.array(a, dtype=np.float64)  # a copy, so the caller's array may change freely
@@ -43,6 +48,12 @@ class Trajectory:
     ``depth_m``: the run's nominal immersion depth (the per-row depth is the ``depth_m`` column
     of ``x`` when present). Arrays are stored as read-only float64 copies.
 
+    ``labels`` says where ``truth_ne`` comes from: ``reference`` (an RTK track, exact enough
+    to weigh every row alike; ``truth_var_m2`` None) or ``smoother`` (the post-mission
+    smoother's track of this run alone, :mod:`companion.research.smoother_labels`, with its
+    per-axis marginal variance ``truth_var_m2`` (N,): the label weight, see
+    :func:`pair_weights`).
+
     Raises EstimatorError if a shape does not match.
     """
 
@@ -59,6 +70,8 @@ class Trajectory:
     depth_m: float = math.nan
     usbl_latency_s: FloatArray | None = None
     sonar_latency_s: FloatArray | None = None
+    truth_var_m2: FloatArray | None = None
+    labels: str = "reference"
 
     def __post_init__(self) -> None:
         x = _frozen_array(self.x, (None, None), "x")
@@ -79,7 +92,11 @@ class Trajectory:
             ("sonar_var_m2", (n,)),
         ):
             object.__setattr__(self, name, _frozen_array(getattr(self, name), shape, name))
-        for name in ("usbl_latency_s", "sonar_latency_s"):
+        if self.labels not in LABEL_SOURCES:
+            raise EstimatorError(
+                f"Trajectory {self.name}: labels must be one of {LABEL_SOURCES}, got {self.labels!r}"
+            )
+        for name in ("usbl_latency_s", "sonar_latency_s", "truth_var_m2"):
             if getattr(self, name) is not None:
                 object.__setattr__(self, name, _frozen_array(getattr(self, name), (n,), name))
         if not np.all(np.isfinite(self.dt_s) & (self.dt_s > 0)):
@@ -109,3 +126,45 @@ def reference_increments(truth_ne: FloatArray, p0_ne: FloatArray) -> FloatArray:
     truth = np.asarray(truth_ne, dtype=np.float64)
     prev = np.vstack([np.asarray(p0_ne, dtype=np.float64)[None, :], truth[:-1]])
     return truth - prev
+
+
+def position_variances(traj: Trajectory) -> FloatArray | None:
+    """(N + 1,) the per-axis label variance of ``[p0, truth_ne...]`` (the positions whose
+    differences are the training targets), or None for a reference (every row weighs alike).
+    ``p0`` takes row 0's variance."""
+    if traj.truth_var_m2 is None:
+        return None
+    v = np.asarray(traj.truth_var_m2, dtype=np.float64)
+    return np.concatenate([v[:1], v]) if v.size else np.zeros(1)
+
+
+def pair_weights(var_m2: FloatArray, a: npt.ArrayLike, b: npt.ArrayLike) -> FloatArray:
+    """Unnormalised weights ``1 / (var[a] + var[b])`` of targets made from the difference of
+    labelled positions ``a`` and ``b``: the inverse variance of that difference when the two
+    ends' errors are independent (the smoother gives marginals only, so this is the weight
+    that can be computed; it errs towards trusting a short difference too little). NaN where
+    either end's variance is."""
+    v = np.maximum(np.asarray(var_m2, dtype=np.float64), MIN_LABEL_VAR_M2)
+    with np.errstate(invalid="ignore"):
+        return np.asarray(1.0 / (v[np.asarray(a)] + v[np.asarray(b)]))
+
+
+def normalise_weights(weights: list[FloatArray | None]) -> list[FloatArray] | None:
+    """The weights of one training set scaled to a mean of 1 over all its rows (the losses and
+    the BSsMSLNN priors keep the meaning they have with unweighted rows), or None when every
+    part is None (reference labels). Raises EstimatorError when only some parts have weights
+    (one training set takes its labels from one source) or a weight is not finite and > 0."""
+    if all(w is None for w in weights):
+        return None
+    if any(w is None for w in weights):
+        raise EstimatorError(
+            "a training set mixes reference and smoother labels; train on one label source"
+        )
+    parts = [np.asarray(w, dtype=np.float64) for w in weights if w is not None]
+    flat = np.concatenate(parts) if parts else np.zeros(0)
+    if flat.size == 0:
+        return [p.copy() for p in parts]
+    if not np.all(np.isfinite(flat) & (flat > 0)):
+        raise EstimatorError("label weights must be finite and > 0")
+    mean = float(np.mean(flat))
+    return [p / mean for p in parts]

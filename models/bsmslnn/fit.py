@@ -114,8 +114,10 @@ def _rows(
     feature_names: tuple[str, ...],
     unlabelled_x: Sequence[np.ndarray] | None,
     s: TrainingSettings,
+    label_weights: Sequence[np.ndarray] | None = None,
 ) -> _Rows:
-    """Check, stack and standardise the rows (scalers from the labelled rows only)."""
+    """Check, stack and standardise the rows (scalers from the labelled rows only).
+    ``label_weights``: per labelled row, a factor on its weight (labels of unequal trust)."""
     names = tuple(feature_names)
     dim = len(names)
     if len(train_x) != len(train_y) or not train_x:
@@ -140,7 +142,14 @@ def _rows(
     x = np.vstack([x_scaler.apply(x_lab_raw), x_scaler.apply(x_unl_raw)])
     y = y_scaler.apply(y_raw)
     n_lab = y.shape[0]
-    weight = np.concatenate([np.ones(n_lab), np.full(x.shape[0] - n_lab, float(s.lambda_u))])
+    lab_w = np.ones(n_lab)
+    if label_weights is not None:
+        if [len(w) for w in label_weights] != [np.shape(a)[0] for a in train_x]:
+            raise EstimatorError("label_weights: one weight per labelled row is needed")
+        lab_w = np.concatenate([np.asarray(w, dtype=np.float64) for w in label_weights])
+        if not np.all(np.isfinite(lab_w) & (lab_w >= 0)) or not lab_w.sum() > 0:
+            raise EstimatorError("label_weights must be finite, >= 0 and not all 0")
+    weight = np.concatenate([lab_w, np.full(x.shape[0] - n_lab, float(s.lambda_u))])
     return _Rows(names, x, y, weight, x_scaler, y_scaler)
 
 
@@ -270,6 +279,7 @@ def train_bsmslnn(
     feature_names: tuple[str, ...],
     *,
     unlabelled_x: Sequence[np.ndarray] | None = None,
+    label_weights: Sequence[np.ndarray] | None = None,
     effects: Sequence[np.ndarray] | None = None,
     select: Selector | None = None,
     progress: bool = False,
@@ -280,7 +290,10 @@ def train_bsmslnn(
 
     ``train_x[i]`` (N_i, D) and ``train_y[i]`` (N_i, 2) are the input rows and the increments
     [d_north_m, d_east_m] of labelled trajectory i; ``unlabelled_x`` holds input rows without a
-    reference (they shape the gates only, with weight ``lambda_u``). ``settings`` (default
+    reference (they shape the gates only, with weight ``lambda_u``); ``label_weights[i]``
+    (N_i,), when given, multiplies each labelled row's weight (every term of its ELBO
+    contribution: a label from the smoother counts as much as its variance says, mean 1 keeps
+    the priors' balance). ``settings`` (default
     :class:`TrainingSettings`), with any of its fields overridden by keyword
     (``max_iter=100``). ``progress`` shows a tqdm bar with the ELBO and the number of experts.
 
@@ -296,7 +309,7 @@ def train_bsmslnn(
     Raises EstimatorError on bad shapes, values or settings.
     """
     s = (settings if settings is not None else TrainingSettings()).with_overrides(overrides)
-    rows = _rows(train_x, train_y, feature_names, unlabelled_x, s)
+    rows = _rows(train_x, train_y, feature_names, unlabelled_x, s, label_weights)
     n_lab = rows.n_labelled
     effects_q = None if effects is None else _random_effects(effects, train_x, rows)
 
