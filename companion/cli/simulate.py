@@ -83,6 +83,12 @@ def add_simulate(sub: Any) -> None:
         metavar="N",
         help="with --preset: parallel processes (default: CPU count, at most 4)",
     )
+    parser.add_argument(
+        "--no-reference",
+        action="store_true",
+        help="a session as a vehicle without RTK records it: no reference source and no "
+        "ground-truth files (what companion train --labels smoother trains on)",
+    )
     parser.add_argument("--quiet", action="store_true", help="no progress display")
     parser.set_defaults(func=run)
 
@@ -105,11 +111,15 @@ def run(args: argparse.Namespace) -> int:
     overrides = _parse_overrides(args.overrides)
     if args.preset is not None:
         given = [f"--{k}" for k in _SINGLE_DEFAULTS if getattr(args, k) is not None]
+        if args.no_reference:
+            given.append("--no-reference")
         if given:
             raise ConfigError(f"simulate: {', '.join(given)} cannot be combined with --preset")
         return _run_preset(args, overrides)
     if args.small:
         raise ConfigError("simulate: --small needs --preset")
+    if args.no_reference and args.plot:
+        raise ConfigError("simulate: --plot draws the true track, which --no-reference leaves out")
     return _run_single(args, overrides)
 
 
@@ -131,14 +141,33 @@ def _run_single(args: argparse.Namespace, overrides: dict[str, Any]) -> int:
         ),
         overrides,
     )
-    path = write_session(simulate(cfg), Path(args.out))
-    details = json.loads((path / "sim.json").read_text(encoding="utf-8"))
+    out = Path(args.out)
+    if args.no_reference:
+        import shutil
+        import tempfile
+
+        from companion.sim.strip import strip_reference
+
+        if out.exists() and (not out.is_dir() or any(out.iterdir())):
+            raise ConfigError(f"simulate: --out {out} exists and is not empty")
+        out.parent.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryDirectory(prefix=".sim-", dir=out.parent) as tmp:
+            full = write_session(simulate(cfg), Path(tmp) / "s")
+            details = json.loads((full / "sim.json").read_text(encoding="utf-8"))
+            if out.exists():
+                shutil.rmtree(out)  # an empty folder the user made for it
+            path = out
+            strip_reference(full, path)
+    else:
+        path = write_session(simulate(cfg), out)
+        details = json.loads((path / "sim.json").read_text(encoding="utf-8"))
     c = details["counts"]
+    rtk = "no reference" if args.no_reference else f"rtk {c['rtk']['samples']}"
     print(
         f"simulated {cfg.scenario} at {cfg.depth_m} m for {cfg.duration_s:g} s (seed {cfg.seed}) "
         f"-> {path}: ins {c['ins']['samples']}, dvl {c['dvl']['samples']}, "
         f"usbl {c['usbl']['fixes_sent']}/{c['usbl']['pings']} fixes, "
-        f"sonar {c['sonar']['pings']} pings, rtk {c['rtk']['samples']}"
+        f"sonar {c['sonar']['pings']} pings, {rtk}"
     )
     if args.plot:
         from companion.sim.plot import plot_session
