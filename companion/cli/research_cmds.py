@@ -13,6 +13,7 @@ from companion.fusion.names import ESTIMATORS
 from companion.research.settings import (
     CALIBRATION_METHODS,
     FORMS,
+    LABEL_SOURCES,
     PROPAGATION_KINDS,
     PROTOCOLS,
     EvalConfig,
@@ -94,6 +95,14 @@ def add_train(sub: Any) -> None:
     )
     sp.add_argument("--out", required=True, metavar="FILE", help="model file (.npz)")
     sp.add_argument(
+        "--labels",
+        choices=LABEL_SOURCES,
+        default="reference",
+        help="reference: each training session's RTK track (default); smoother: each one's own "
+        "post-mission smoother track (companion smooth), weighted by its variance, so sessions "
+        "need no reference (docs/field.md)",
+    )
+    sp.add_argument(
         "--depths", default=None, metavar="M,M", help="train on these depths' training sets"
     )
     sp.add_argument("--folds", type=int, default=d.folds, help=f"K (default {d.folds})")
@@ -130,10 +139,12 @@ def run_train(args: argparse.Namespace) -> int:
         progress=not args.quiet and args.ray is None,
         form=args.form,
         outage=args.outage,
+        labels=args.labels,
     )
     done = _run_where(args.ray, call, f"train {args.model}")
     form = " (residual form)" if args.form == "residual" else ""
     form += " with the outage velocity model" if args.outage else ""
+    form += " on smoother labels" if args.labels == "smoother" else ""
     print(
         f"trained {args.model}{form}{' (depth-aware)' if args.depth_aware else ''} on "
         f"{len(done.trained.fit_names)} trajectories ({done.trained.info['fit_rows']} rows), "
@@ -186,6 +197,14 @@ def add_calibrate(sub: Any) -> None:
     sp.add_argument("--out", required=True, metavar="FILE", help="fusion file (.json)")
     sp.add_argument("--method", choices=CALIBRATION_METHODS, default="algorithm1")
     sp.add_argument("--seed", type=int, default=0)
+    sp.add_argument(
+        "--labels",
+        choices=LABEL_SOURCES,
+        default=None,
+        help="what the folds are scored against: reference (RTK) or smoother (each session's "
+        "own smoother track); default: the model's training record's, else reference",
+    )
+    sp.add_argument("--quiet", action="store_true", help="no progress bar")
     add_ray_option(sp, "the calibration as one Ray task")
     sp.add_argument(
         "--depths",
@@ -211,6 +230,8 @@ def run_calibrate(args: argparse.Namespace) -> int:
         seed=args.seed,
         method=args.method,
         depths=_parse_depths(args.depths),
+        labels=args.labels,
+        progress=not args.quiet and args.ray is None,
     )
     done = _run_where(args.ray, call, f"calibrate {args.model}")
     result = done.result
@@ -222,7 +243,8 @@ def run_calibrate(args: argparse.Namespace) -> int:
         f"sonar_var_scale {result.options.sonar_var_scale:.4g}"
     )
     print(
-        f"{args.method} on {done.trajectories} trajectories, {done.folds} folds: {weights}; "
+        f"{args.method} on {done.trajectories} trajectories ({done.labels} labels), "
+        f"{done.folds} folds: {weights}; "
         f"CV RMSE {result.mean_val_rmse:.3f} m (alpha = 1: {result.propagation_only_val_rmse:.3f} m); "
         f"fold scores {scores} m -> {args.out}"
     )
@@ -315,6 +337,14 @@ def add_evaluate(sub: Any) -> None:
         action="store_true",
         help="skip the plain multi-depth BSsMSLNN (the control of Table 7)",
     )
+    sp.add_argument(
+        "--labels",
+        choices=LABEL_SOURCES,
+        default="reference",
+        help="the training sessions' labels: reference (their RTK track, default) or smoother "
+        "(each one's own post-mission smoother track: no reference is read for training; test "
+        "sessions keep theirs, for scoring only)",
+    )
     sp.add_argument("--no-figures", action="store_true")
     sp.add_argument("--quiet", action="store_true", help="no progress bars")
     sp.set_defaults(func=run_evaluate)
@@ -349,6 +379,7 @@ def eval_config_from_args(args: argparse.Namespace) -> EvalConfig:
         model=args.model,
         ray=args.ray,
         cache=not args.no_cache,
+        labels=args.labels,
     )
 
 

@@ -7,6 +7,8 @@ For a learned model the folds are made of the training trajectories it was *not*
 (read from ``FILE.train.json`` written by ``companion train``), so every score comes from
 increments the model predicts out of sample; dead reckoning uses every training trajectory.
 Test trajectories are never read. The output is the fusion file of ``companion replay``.
+``--labels smoother`` scores the folds against each session's own smoother track (the default
+for a model trained with ``--labels smoother``), so no reference is needed.
 """
 
 from __future__ import annotations
@@ -20,8 +22,9 @@ from companion.research.pipeline import (
     calibrate,
     calibration_trajectories,
     default_training_entries,
-    load_tables,
+    load_labelled,
     read_dataset,
+    with_labels,
 )
 from companion.research.settings import FITTED_KINDS, TrainSettings
 from companion.research.train import read_training_record
@@ -36,6 +39,7 @@ class CalibrateOutcome:
     result: CalibrationResult
     trajectories: int
     folds: int
+    labels: str = "reference"
 
 
 def calibrate_to_file(
@@ -47,8 +51,14 @@ def calibrate_to_file(
     seed: int = 0,
     method: str = "algorithm1",
     depths: list[float] | None = None,
+    labels: str | None = None,
+    progress: bool = False,
 ) -> CalibrateOutcome:
     """``companion calibrate``: fit, write the fusion file (warnings on stderr).
+
+    ``labels``: what the validation folds are scored against, ``reference`` or ``smoother``
+    (each session's own smoother track); None: the model's training record's, else
+    ``reference``. ``progress``: a bar over the sessions' tables (and labels).
 
     Raises ConfigError when the model's training record names trajectories the data set does
     not have, or the chosen trajectories include test ones.
@@ -78,11 +88,14 @@ def calibrate_to_file(
     test = [e.session for e in chosen if e.split != "train"]
     if test:
         raise ConfigError(f"refusing to calibrate on test trajectories {test}")
+    if labels is None:
+        labels = str(record.get("labels", "reference")) if record is not None else "reference"
+    chosen = with_labels(chosen, labels)
     settings = TrainSettings(folds=folds, seed=seed)
-    trajs = load_tables(chosen, depth_aware=depth_aware)
+    trajs, _ = load_labelled(chosen, depth_aware=depth_aware, progress=progress)
     cal_set, k = calibration_trajectories(model.kind, trajs, fit_names, settings, "holdout")
     if k < folds:
         print(f"note: {len(cal_set)} calibration trajectories, so {k} folds", file=sys.stderr)
     result = calibrate(model, cal_set, folds=k, seed=seed, method=method)
     save_calibration(result, out)
-    return CalibrateOutcome(result, len(cal_set), k)
+    return CalibrateOutcome(result, len(cal_set), k, labels)

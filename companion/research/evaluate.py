@@ -56,9 +56,11 @@ from companion.research.pipeline import (
     Audit,
     DatasetEntry,
     default_training_entries,
+    label_infos,
     read_dataset,
     select,
     warm_tables,
+    with_labels,
 )
 from companion.research.report import write_markdown
 from companion.research.report_text import training_depths
@@ -79,6 +81,7 @@ from companion.research.stages import (
     Predictions,
     Progress,
     TrainedModels,
+    TrainingSets,
     calibration_stage,
     estimator_stage,
     fitted_on,
@@ -94,7 +97,7 @@ from companion.research.stages import (
     training_stage,
     variance_stage,
 )
-from drivers.errors import ConfigError, require_extra
+from drivers.errors import ConfigError, EstimatorError, require_extra
 
 #: Names other modules, tests and benches import from here (the stages and the vocabulary
 #: moved to :mod:`~companion.research.stages` and :mod:`~companion.research.labels`).
@@ -277,6 +280,29 @@ def _reuse_summary(
     }
 
 
+def audit_labels(
+    source: str, audit: Audit, training: TrainingSets, train_entries: Sequence[DatasetEntry]
+) -> dict[str, Any]:
+    """Which labels each step used (``report.json``'s ``labels``), read from the trajectories
+    the run loaded; EstimatorError when a training step received labels other than
+    ``source`` (a reference reaching a run asked to train without one)."""
+    of = {t.name: t.labels for t in (*training.comparison, *training.multi_depth)}
+    stages: dict[str, list[str]] = {}
+    for stage, names in audit.as_dict().items():
+        if stage.startswith("test:"):
+            stages[stage] = ["reference"]
+            continue
+        used = sorted({of.get(n, "reference") for n in names})
+        if used and used != [source]:
+            raise EstimatorError(f"labels: {stage} received {used} labels, the run asked {source}")
+        stages[stage] = used
+    return {
+        "source": source,
+        "stages": stages,
+        "sessions": label_infos(train_entries) if source == "smoother" else {},
+    }
+
+
 def run_evaluation(
     data_dir: str | Path,
     report_dir: str | Path,
@@ -310,8 +336,8 @@ def run_evaluation(
     # On a cluster the jobs read the sessions by absolute path (shared storage, not a shared
     # working directory).
     manifest, entries = read_dataset(data_dir if cfg.ray is None else Path(data_dir).resolve())
-    comp_train = default_training_entries(entries, False)
-    multi_train = default_training_entries(entries, True)
+    comp_train = with_labels(default_training_entries(entries, False), cfg.labels)
+    multi_train = with_labels(default_training_entries(entries, True), cfg.labels)
     comp_test = select(entries, split="test", purposes=("model_comparison",))
     depth_test = select(entries, split="test", purposes=("depth_study",))
     test_names = [e.session for e in select(entries, split="test")]
@@ -351,8 +377,12 @@ def run_evaluation(
     executor = make_executor(cfg.ray, cfg.workers)
     try:
         clock = _Clock()
-        bar = progress.bar(len(entries), "tables")
-        warm_tables(entries, executor=executor, on_done=lambda: bar.update(1))
+        # Training sessions with their labels (the smoother's, made here in parallel), test
+        # sessions with their reference.
+        warm = {e.session: e for e in entries}
+        warm |= {e.session: e for e in multi_train}
+        bar = progress.bar(len(warm), "tables" if cfg.labels == "reference" else "tables, labels")
+        warm_tables(list(warm.values()), executor=executor, on_done=lambda: bar.update(1))
         bar.close()
         audited({})
         clock.lap("tables")
@@ -418,6 +448,7 @@ def run_evaluation(
         timing = timing_stage(cfg, trained, cal.calibrations, ts, progress)
         audited({})
         clock.lap("timing")
+        label_audit = audit_labels(cfg.labels, audit, training, multi_train)
 
         tables = Tables(
             propagation=scores.propagation,
@@ -498,6 +529,7 @@ def run_evaluation(
                 smoother_params=cfg.smoother_params,
                 estimator=cfg.service_estimator,
                 depth_control=cfg.depth_control,
+                labels=cfg.labels,
             ),
             audit=audit.as_dict(),
             training=trained.info,
@@ -516,6 +548,7 @@ def run_evaluation(
             stage_seconds=stage_seconds,
             wall_time_s=stage_seconds["total_s"],
             reuse=reuse,
+            labels=label_audit,
         )
         (report / "report.json").write_text(
             json.dumps(result.to_json(), indent=1, sort_keys=True) + "\n", encoding="utf-8"

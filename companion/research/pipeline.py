@@ -49,6 +49,7 @@ from companion.research.settings import (
     CALIBRATION_METHODS,
     FITTED_KINDS,
     FORMS,
+    LABEL_SOURCES,
     LEARNED_KINDS,
     PROPAGATION_KINDS,
     PROTOCOLS,
@@ -61,7 +62,13 @@ from models.dead_reckoning import DeadReckoning
 from models.dnn import DnnModel, DriftTrainingHistory, TrainingHistory
 from models.lstm import LstmModel
 from models.rates import rate_of
-from models.trajectory import Trajectory, reference_increments
+from models.trajectory import (
+    Trajectory,
+    normalise_weights,
+    pair_weights,
+    position_variances,
+    reference_increments,
+)
 
 #: log10 bounds of the sonar variance scale fitted by the adaptive methods. Wider than
 #: calib's default (-2, 2): the simulated sonar fixes report ~0.2 m but are ~1 m off (0.8 s
@@ -74,7 +81,13 @@ SONAR_SCALE_BOUNDS: tuple[float, float] = (-2.0, 4.0)
 # --------------------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class DatasetEntry:
-    """One trajectory of a data set manifest (``path`` is its session directory)."""
+    """One trajectory of a data set manifest (``path`` is its session directory).
+
+    ``labels``: where its training labels come from (``reference``: its RTK track;
+    ``smoother``: :mod:`companion.research.smoother_labels`). ``recorded``: a session of a
+    folder of recorded sessions (no ``dataset.json``), which is never written to (no table
+    cache in it).
+    """
 
     session: str
     path: Path
@@ -82,11 +95,62 @@ class DatasetEntry:
     depth_m: float
     split: str
     purpose: str
+    labels: str = "reference"
+    recorded: bool = False
+
+
+def with_labels(entries: Iterable[DatasetEntry], labels: str) -> list[DatasetEntry]:
+    """Training ``entries`` labelled from ``labels``. Raises ConfigError on an unknown source,
+    and refuses to label a test entry from the smoother (test sessions are never smoothed
+    for training)."""
+    if labels not in LABEL_SOURCES:
+        raise ConfigError(f"--labels must be one of {', '.join(LABEL_SOURCES)}, got {labels!r}")
+    out = []
+    for e in entries:
+        if labels == "smoother" and e.split != "train":
+            raise ConfigError(
+                f"{e.session} is a test trajectory: test sessions are never smoothed for training"
+            )
+        out.append(dataclasses.replace(e, labels=labels))
+    return out
+
+
+def recorded_sessions(root: Path) -> list[DatasetEntry]:
+    """A folder of recorded sessions as training entries (split ``train``, purpose
+    ``model_comparison``, scenario ``field``, depth unknown): ``companion train --data
+    sessions/`` on one's own dives. Each subdirectory with a ``manifest.json`` is a session."""
+    entries = [
+        DatasetEntry(
+            session=d.name,
+            path=d,
+            scenario="field",
+            depth_m=math.nan,
+            split="train",
+            purpose="model_comparison",
+            recorded=True,
+        )
+        for d in sorted(root.iterdir())
+        if d.is_dir() and (d / "manifest.json").is_file()
+    ]
+    return entries
 
 
 def read_dataset(data_dir: str | Path) -> tuple[dict[str, Any], list[DatasetEntry]]:
-    """The manifest and its trajectories; ConfigError on a malformed or incomplete data set."""
+    """The manifest and its trajectories; ConfigError on a malformed or incomplete data set.
+
+    A directory without ``dataset.json`` whose subdirectories are recorded sessions is read
+    as a data set of training sessions (:func:`recorded_sessions`; the manifest returned is
+    ``{"recorded": true}``)."""
     root = Path(data_dir)
+    if root.is_dir() and not (root / "dataset.json").exists():
+        found = recorded_sessions(root)
+        if found:
+            return {"format": "recorded-sessions", "recorded": True}, found
+        if (root / "manifest.json").is_file():
+            raise ConfigError(
+                f"{root} is one recorded session; --data takes the folder that holds the "
+                "sessions (or a data set with dataset.json)"
+            )
     manifest = load_dataset(root)
     base = root if root.is_dir() else root.parent
     raw = manifest.get("trajectories")
@@ -177,10 +241,17 @@ def without_depth(traj: Trajectory) -> Trajectory:
 
 def _load_one(entry: DatasetEntry, depth_aware: bool) -> Trajectory:
     """One table, decoded once: the depth-aware table is cached and the plain one derived from
-    it (a session without depth frames falls back to its own plain table)."""
-    from companion.research.table import cached_table
+    it (a session without depth frames falls back to its own plain table). Labels from the
+    entry's source: its reference, or the smoother's track of it (training entries only)."""
+    from companion.research.table import build_table, cached_table
     from drivers.errors import SessionError
 
+    if entry.labels == "smoother":
+        return _smoother_one(entry, depth_aware)[0]
+    if entry.recorded:
+        return build_table(
+            entry.path, depth_aware=depth_aware, name=entry.session, nominal_depth_m=entry.depth_m
+        )[0]
     try:
         traj, _ = cached_table(
             entry.path, depth_aware=True, name=entry.session, nominal_depth_m=entry.depth_m
@@ -193,6 +264,65 @@ def _load_one(entry: DatasetEntry, depth_aware: bool) -> Trajectory:
         )
         return traj
     return traj if depth_aware else without_depth(traj)
+
+
+def _smoother_one(entry: DatasetEntry, depth_aware: bool) -> tuple[Trajectory, dict[str, Any]]:
+    """The smoother-labelled table of a training entry (the plain one derived from the
+    depth-aware one, as :func:`_load_one` does) and what the smoother made of it."""
+    from companion.research.smoother_labels import cached_label_session
+    from drivers.errors import SessionError
+
+    if entry.split != "train":
+        raise EstimatorError(
+            f"{entry.session} is a test trajectory: test sessions are never smoothed for training"
+        )
+    kw: dict[str, Any] = {
+        "name": entry.session,
+        "nominal_depth_m": entry.depth_m,
+        "cache": not entry.recorded,
+    }
+    try:
+        traj, info = cached_label_session(entry.path, depth_aware=True, **kw)
+    except SessionError:
+        if depth_aware:
+            raise
+        traj, info = cached_label_session(entry.path, depth_aware=False, **kw)
+        return traj, info.as_dict()
+    return (traj if depth_aware else without_depth(traj)), info.as_dict()
+
+
+def load_labelled(
+    entries: Sequence[DatasetEntry], *, depth_aware: bool, progress: bool = False
+) -> tuple[list[Trajectory], dict[str, dict[str, Any]]]:
+    """:func:`load_tables`, with what the smoother made of each smoother-labelled entry
+    (session -> :class:`companion.research.smoother_labels.LabelInfo` as a dict).
+    ``progress``: a bar over the sessions (decoding and smoothing a recorded dive takes
+    seconds per minute of dive)."""
+    from tqdm import tqdm
+
+    trajs: list[Trajectory] = []
+    infos: dict[str, dict[str, Any]] = {}
+    smoothing = any(e.labels == "smoother" for e in entries)
+    bar = tqdm(
+        entries,
+        desc="tables, smoother labels" if smoothing else "tables",
+        unit="session",
+        disable=not progress,
+    )
+    for e in bar:
+        if e.labels == "smoother":
+            t, info = _smoother_one(e, depth_aware)
+            infos[e.session] = info
+        else:
+            t = _load_one(e, depth_aware)
+        trajs.append(t)
+    return trajs, infos
+
+
+def label_infos(entries: Sequence[DatasetEntry]) -> dict[str, dict[str, Any]]:
+    """Per smoother-labelled entry, what the smoother made of it (a data set's from its label
+    cache): the report's audit."""
+    return {e.session: _smoother_one(e, False)[1] for e in entries if e.labels == "smoother"}
 
 
 def _load_job(entry: DatasetEntry) -> str:
@@ -277,35 +407,58 @@ def labelled_runs(
     ``T / dt_s``, so a step that was longer or shorter than ``T`` (jitter, another rate) teaches
     the per-``T`` increment, as :mod:`models.rates` serves it.
     """
+    xs, ys, _, unl = labelled_runs_weighted(traj, period_s)
+    return xs, ys, unl
+
+
+def labelled_runs_weighted(
+    traj: Trajectory, period_s: float | None = None
+) -> tuple[list[FloatArray], list[FloatArray], list[FloatArray] | None, FloatArray]:
+    """:func:`labelled_runs` with each run's unnormalised label weights (None for reference
+    labels): ``1 / (var[i - 1] + var[i])`` of the two labelled positions an increment is the
+    difference of (:func:`models.trajectory.pair_weights`)."""
     period = float(np.median(traj.dt_s)) if period_s is None else float(period_s)
     y = reference_increments(traj.truth_ne, traj.p0_ne) * (period / traj.dt_s)[:, None]
     ok = np.all(np.isfinite(y), axis=1) & np.all(np.isfinite(traj.x), axis=1)
+    var = position_variances(traj)
+    w_all = None
+    if var is not None:
+        idx = np.arange(traj.n_steps)
+        w_all = pair_weights(var, idx, idx + 1)
+        ok &= np.isfinite(w_all)
     xs: list[FloatArray] = []
     ys: list[FloatArray] = []
+    ws: list[FloatArray] = []
     edges = np.flatnonzero(np.diff(np.concatenate([[0], ok.astype(np.int8), [0]])))
     for start, stop in zip(edges[::2], edges[1::2], strict=True):
         if stop - start >= 2:
             xs.append(np.asarray(traj.x[start:stop]))
             ys.append(np.asarray(y[start:stop]))
+            if w_all is not None:
+                ws.append(np.asarray(w_all[start:stop]))
     unl = traj.x[~ok & np.all(np.isfinite(traj.x), axis=1)]
-    return xs, ys, np.asarray(unl)
+    return xs, ys, (ws if w_all is not None else None), np.asarray(unl)
 
 
 def _stack_runs(
     trajectories: Sequence[Trajectory], period_s: float
-) -> tuple[list[FloatArray], list[FloatArray], list[FloatArray]]:
+) -> tuple[list[FloatArray], list[FloatArray], list[FloatArray], list[FloatArray] | None]:
+    """Every trajectory's labelled runs, unlabelled rows and label weights (normalised over
+    the whole set; None with reference labels)."""
     xs: list[FloatArray] = []
     ys: list[FloatArray] = []
     unl: list[FloatArray] = []
+    ws: list[FloatArray | None] = []
     for t in trajectories:
-        a, b, u = labelled_runs(t, period_s)
+        a, b, w, u = labelled_runs_weighted(t, period_s)
         xs.extend(a)
         ys.extend(b)
+        ws.extend(w if w is not None else [None] * len(a))
         if len(u):
             unl.append(u)
     if not xs:
         raise EstimatorError("no labelled training rows (the trajectories have no reference)")
-    return xs, ys, unl
+    return xs, ys, unl, normalise_weights(ws)
 
 
 #: A window model's training trajectories may differ from their pooled rate by this share.
@@ -418,8 +571,8 @@ def train_model(
             _check_features(early_stopping, depth_aware)
             _audit(audit, f"early_stopping:{tag}", early_stopping)
             es_names = tuple(t.name for t in early_stopping)
-            xs, ys, _ = _stack_runs(trajectories, period)
-            vx, vy, _ = _stack_runs(early_stopping, period)
+            xs, ys, _, ws = _stack_runs(trajectories, period)
+            vx, vy, _, _ = _stack_runs(early_stopping, period)
             from models.train_torch import train_dnn, train_lstm
 
             fn = train_dnn if kind == "dnn" else train_lstm
@@ -437,6 +590,7 @@ def train_model(
                 progress=progress,
                 rate_hz=rate,
                 min_improvement=settings.min_improvement,
+                train_w=ws,
             )
             h = m.history
             if isinstance(h, TrainingHistory):
@@ -451,12 +605,13 @@ def train_model(
         else:
             from models.bsmslnn import TrainingSettings, train_bsmslnn
 
-            xs, ys, unl = _stack_runs(trajectories, period)
+            xs, ys, unl, ws = _stack_runs(trajectories, period)
             b = train_bsmslnn(
                 xs,
                 ys,
                 names,
                 unlabelled_x=unl or None,
+                label_weights=ws,
                 progress=progress,
                 settings=TrainingSettings(
                     max_iter=settings.bsmslnn_max_iter,

@@ -232,6 +232,21 @@ def protocol_section(r: EvaluationResult) -> Lines:
         f"(popsize {c.ekf_popsize}, {c.ekf_maxiter} generations, "
         f"{r.ekf.n_evals} evaluations)."
     )
+    if c.labels == "smoother":
+        infos = r.labels.get("sessions", {})
+        sig = sorted(v["median_sigma_m"] for v in infos.values())
+        w(
+            "- Labels: **smoother labels**. No training step read a reference: every training "
+            "session's targets are its own post-mission smoother track (`companion smooth` of "
+            "that session alone, dead reckoning + its USBL/sonar fixes), each step weighted by "
+            f"the inverse of the smoother's variance at its two ends ({len(infos)} sessions, "
+            + (f"median 1-sigma {sig[len(sig) // 2]:.2f} m" if sig else "no sigma")
+            + "). Early stopping, the fusion weights and the EKF's noise are fitted against "
+            "those labels too; test sessions are never smoothed for training and are scored "
+            "against their reference (`labels` in report.json lists each step's labels)."
+        )
+    else:
+        w("- Labels: each training session's reference (RTK) track.")
     w(
         "- Test trajectories enter only the scoring. Audit of what each step received "
         "(`audit` in report.json) is checked: no test name reached a training, early-stopping, "

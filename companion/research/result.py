@@ -83,6 +83,8 @@ class RunConfig:
     smoother_params: str | None
     estimator: str
     depth_control: bool
+    #: Where the training sessions' labels came from (``--labels``).
+    labels: str = "reference"
 
 
 @dataclass(frozen=True, slots=True)
@@ -195,6 +197,10 @@ class EvaluationResult:
     wall_time_s: float
     #: What the run took from the job cache (:mod:`companion.research.job_cache`).
     reuse: Mapping[str, Any] = dataclasses.field(default_factory=dict)
+    #: The labels every step used: ``source`` (``--labels``), ``stages`` (stage -> the label
+    #: sources of the trajectories it received: ``reference`` for every ``test:`` stage, where
+    #: they are scored), ``sessions`` (what the smoother made of each smoother-labelled one).
+    labels: Mapping[str, Any] = dataclasses.field(default_factory=dict)
 
     def to_json(self) -> dict[str, Any]:
         """The content of ``report.json``: plain JSON values, NaN and infinity as None."""
@@ -207,6 +213,7 @@ class EvaluationResult:
             "dataset": dataclasses.asdict(self.dataset),
             "config": dataclasses.asdict(self.config),
             "audit": self.audit,
+            "labels": self.labels,
             "training": self.training,
             "generalisation": {k: dataclasses.asdict(g) for k, g in self.generalisation.items()},
             "ekf": dataclasses.asdict(self.ekf),

@@ -83,6 +83,11 @@ class TrainSettings:
             raise ConfigError(f"lr must be > 0, got {self.lr}")
 
 
+#: Where training labels come from (``--labels``): each session's RTK reference, or its own
+#: post-mission smoother track.
+LABEL_SOURCES: tuple[str, ...] = ("reference", "smoother")
+
+
 @dataclass(frozen=True)
 class EvalConfig:
     """Everything that shapes a run (defaults: the committed report's settings)."""
@@ -118,6 +123,11 @@ class EvalConfig:
     #: settings and code (``WORK/cache``, :mod:`companion.research.job_cache`); False
     #: (``--no-cache``) recomputes everything and refreshes the cache.
     cache: bool = True
+    #: Where the training sessions' labels come from: ``reference`` (their RTK track) or
+    #: ``smoother`` (each one's own post-mission smoother track,
+    #: :mod:`companion.research.smoother_labels`; test sessions keep their reference, for
+    #: scoring only): ``--labels``.
+    labels: str = "reference"
 
     @property
     def service_estimator(self) -> str:
@@ -135,6 +145,10 @@ class EvalConfig:
             raise ConfigError("workers, ekf_maxiter and ekf_popsize must be >= 1")
         if self.timing_steps < 40:
             raise ConfigError("timing_steps must be >= 40")
+        if self.labels not in LABEL_SOURCES:
+            raise ConfigError(
+                f"labels must be one of {', '.join(LABEL_SOURCES)}, got {self.labels!r}"
+            )
         if self.estimator is not None and self.estimator not in ESTIMATORS:
             raise ConfigError(
                 f"estimator must be one of {', '.join(ESTIMATORS)}, got {self.estimator!r}"

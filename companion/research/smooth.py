@@ -43,14 +43,12 @@ import numpy as np
 from calib.metrics import consistency, rmse
 from companion.fusion.gtsam_batch import BatchRun, smooth_batch
 from companion.fusion.gtsam_smoother import SmootherParams, default_prediction, load_params
+from companion.research.smoother_labels import BUNDLED_SMOOTHER
 from drivers.errors import ConfigError, EstimatorError
 from drivers.geodesy import GeoPoint, LocalFrame
 from models.base import DEPTH_FEATURE, FloatArray, Prediction
 from models.rates import rate_of
 from models.trajectory import Trajectory
-
-#: The bundled parameters (tuned on the paper preset's training trajectories, see data/README.md).
-BUNDLED_SMOOTHER = Path(__file__).resolve().parent.parent / "data" / "default_smoother.json"
 
 #: What :func:`smooth_session` may write into its output folder.
 OUTPUT_FILES: tuple[str, ...] = (

@@ -230,7 +230,7 @@ def _job_parts(job: Job, cache: JobCache) -> dict[str, Any]:
         "settings": dataclasses.asdict(job.settings),
         "ekf": [job.ekf_maxiter, job.ekf_popsize] if job.task == "ekf" else None,
         "entries": [
-            [e.session, e.scenario, e.depth_m, e.split, e.purpose, d]
+            [e.session, e.scenario, e.depth_m, e.split, e.purpose, d, e.labels]
             for e, d in zip(job.entries, cache.digest_of(e.path for e in job.entries), strict=True)
         ],
     }

@@ -113,8 +113,13 @@ def build_table(
     dvl_hold_s: float | None = None,
     ref_gap_s: float | None = None,
     frames: Iterable[Frame | Rejection] | None = None,
+    reference: bool = True,
 ) -> tuple[Trajectory, TableStats]:
     """Decode a session and build its aligned table (see the module docstring).
+
+    ``reference`` False builds the table as if the session had no reference source (its
+    frames are not read: the rows start at the first DVL sample, ``truth_ne`` is NaN), the
+    table a reference-free label source starts from.
 
     ``dvl_hold_s`` None follows the DVL's measured rate (:class:`models.rows.RowBuilder`, the
     service's rule); ``ref_gap_s`` None follows the reference's measured rate. ``frames``: the
@@ -139,7 +144,8 @@ def build_table(
             if item.north_m is None or item.east_m is None:
                 continue
             if isinstance(item, ReferenceFix):
-                ref.append(item)
+                if reference:
+                    ref.append(item)
             else:
                 kind = "usbl" if isinstance(item, UsblFix) else "sonar"
                 fixes[kind].append((len(rows), item))
@@ -264,7 +270,7 @@ def cached_table(
         try:
             with np.load(cache, allow_pickle=False) as z:
                 meta = json.loads(str(z["meta"]))
-                arrays = {k: np.asarray(z[k]) for k in _ARRAYS}
+                arrays: dict[str, Any] = {k: np.asarray(z[k]) for k in _ARRAYS}
             traj = Trajectory(
                 feature_names=tuple(meta["feature_names"]),
                 name=name or meta["name"],

@@ -6,7 +6,11 @@ data set's manifest (``companion simulate --preset paper``), takes its training 
 ``--depths`` chooses), holds fold 0 of a K-fold split of their names out of fitting (DNN/LSTM
 early-stop on it; ``companion calibrate`` fits the fusion weights on it), trains, and writes the
 model file ``FILE`` plus ``FILE.train.json`` saying which trajectories were fitted, used for
-early stopping and held out. Test trajectories are never read.
+early stopping and held out. Test trajectories are never read. ``--labels smoother`` takes
+every training session's labels from the post-mission smoother of that session alone
+(:mod:`companion.research.smoother_labels`): sessions without any reference train a model.
+``--data`` may also be a folder of recorded sessions (no ``dataset.json``): every session in
+it is a training session.
 """
 
 from __future__ import annotations
@@ -21,9 +25,10 @@ from typing import Any
 from companion.research.pipeline import (
     TrainedModel,
     default_training_entries,
-    load_tables,
+    load_labelled,
     read_dataset,
     train_final,
+    with_labels,
 )
 from companion.research.settings import TrainSettings
 from drivers.errors import ConfigError, require_extra
@@ -54,8 +59,11 @@ def training_record(
     training_names: list[str],
     settings: TrainSettings,
     depth_aware: bool,
+    labels: str = "reference",
+    label_sessions: dict[str, dict[str, Any]] | None = None,
 ) -> dict[str, Any]:
-    """The ``FILE.train.json`` content."""
+    """The ``FILE.train.json`` content (``labels``: the label source; ``label_sessions``: what
+    the smoother made of each training session, with smoother labels)."""
     fit = set(trained.fit_names)
     return {
         "format": TRAINING_FORMAT,
@@ -70,6 +78,8 @@ def training_record(
         "held_out": [n for n in training_names if n not in fit],
         "settings": dataclasses.asdict(settings),
         "info": trained.info,
+        "labels": labels,
+        "label_sessions": label_sessions or {},
     }
 
 
@@ -113,23 +123,27 @@ def train_to_file(
     progress: bool = False,
     form: str = "paper",
     outage: bool = False,
+    labels: str = "reference",
 ) -> TrainOutcome:
     """``companion train``: fit on the data set's training trajectories, write the model file
     and its training record. Raises ConfigError for a data set that cannot make the folds,
     MissingExtraError for a DNN or LSTM without torch (the ``research`` extra). ``outage``:
     wrap the model with the outage velocity model (:mod:`models.outage`) fitted on the same
-    trajectories' DVL; EstimatorError when they hold too few stretches of valid DVL."""
+    trajectories' DVL; EstimatorError when they hold too few stretches of valid DVL.
+    ``labels`` ``smoother``: each training session is labelled by the post-mission smoother
+    of that session alone (:mod:`companion.research.smoother_labels`), weighted by its
+    variance; the sessions need no reference."""
     if kind in ("dnn", "lstm"):
         require_extra("torch", f"companion train --model {kind}")
     _, entries = read_dataset(data)
-    chosen = default_training_entries(entries, depth_aware, depths)
+    chosen = with_labels(default_training_entries(entries, depth_aware, depths), labels)
     if len(chosen) < settings.folds:
         raise ConfigError(
             f"{len(chosen)} training trajectories cannot make {settings.folds} folds; "
             "use fewer --folds"
         )
     t0 = time.perf_counter()
-    trajs = load_tables(chosen, depth_aware=depth_aware)
+    trajs, label_sessions = load_labelled(chosen, depth_aware=depth_aware, progress=progress)
     trained = train_final(
         kind,
         trajs,
@@ -147,6 +161,14 @@ def train_to_file(
         bridge = OutageBridge(trained.model, fit_outage_velocity(trajs))
         trained = dataclasses.replace(trained, model=bridge)
     trained.model.save(path)
-    record = training_record(data, trained, [e.session for e in chosen], settings, depth_aware)
+    record = training_record(
+        data,
+        trained,
+        [e.session for e in chosen],
+        settings,
+        depth_aware,
+        labels=labels,
+        label_sessions=label_sessions,
+    )
     sidecar_path(path).write_text(json.dumps(record, indent=2, sort_keys=True) + "\n")
     return TrainOutcome(trained, record, time.perf_counter() - t0)
