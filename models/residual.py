@@ -230,20 +230,25 @@ def body_residual_m(inp: ResidualInputs) -> FloatArray:
     return out
 
 
+def _window_bounds(dt_s: FloatArray, window_s: float) -> tuple[np.ndarray, np.ndarray, int]:
+    """Per row, the centred window of about ``window_s`` seconds as step indices [lo, hi)
+    (cut at the ends) and its half width in rows: row t's window spans the positions
+    ``lo[t]`` .. ``hi[t]``."""
+    n = dt_s.shape[0]
+    half = max(1, round(window_s / float(np.median(dt_s)) / 2))
+    idx = np.arange(n)
+    return np.clip(idx - half, 0, n), np.clip(idx + half + 1, 0, n), half
+
+
 def _window_mean(values: FloatArray, dt_s: FloatArray, window_s: float) -> FloatArray:
     """Centred window means (N, k) of per-step ``values * dt`` over ``window_s`` (NaN where the
     window is not full or holds a NaN), divided by the window's duration."""
-    n = values.shape[0]
-    dt = float(np.median(dt_s))
-    half = max(1, round(window_s / dt / 2))
+    lo, hi, half = _window_bounds(dt_s, window_s)
     ok = np.all(np.isfinite(values), axis=1)
     vz = np.where(ok[:, None], values, 0.0) * dt_s[:, None]
     c = np.vstack([np.zeros((1, values.shape[1])), np.cumsum(vz, axis=0)])
     cnt = np.concatenate([[0], np.cumsum(ok)])
     tsum = np.concatenate([[0.0], np.cumsum(dt_s)])
-    idx = np.arange(n)
-    lo = np.clip(idx - half, 0, n)
-    hi = np.clip(idx + half + 1, 0, n)
     width = hi - lo
     full = ((cnt[hi] - cnt[lo]) == width) & (width == 2 * half + 1)
     out = (c[hi] - c[lo]) / (tsum[hi] - tsum[lo])[:, None]
@@ -273,12 +278,10 @@ def target_weights(inp: ResidualInputs, window_s: float) -> FloatArray | None:
     :func:`models.trajectory.pair_weights` of those two (None for reference labels)."""
     if inp.truth_var is None:
         return None
-    n = inp.dt_s.shape[0]
-    if n == 0:
+    if inp.dt_s.shape[0] == 0:
         return np.zeros(0)
-    half = max(1, round(window_s / float(np.median(inp.dt_s)) / 2))
-    idx = np.arange(n)
-    return pair_weights(inp.truth_var, np.clip(idx - half, 0, n), np.clip(idx + half + 1, 0, n))
+    lo, hi, _ = _window_bounds(inp.dt_s, window_s)
+    return pair_weights(inp.truth_var, lo, hi)
 
 
 def effect_shift(phi: FloatArray, effect: tuple[float, float]) -> FloatArray:
@@ -573,8 +576,8 @@ def _window_terms(
 ) -> list[tuple[FloatArray, FloatArray, FloatArray | None, float]]:
     """Per window length: the displacement error (M, 2) of dead reckoning + correction ``c`` over
     every window with a reference at both ends, the displacements (M, 2, 2) a unit heading offset
-    and a unit scale error would add there, the windows' label weights (M,) (mean 1; None for a
-    reference: all alike) and the squared window duration."""
+    and a unit scale error would add there, the windows' unnormalised label weights (M,) (None
+    for a reference: all alike) and the squared window duration."""
     dt = inp.dt_s
     use = inp.usable
     rot = np.stack([np.stack([inp.cos, -inp.sin], 1), np.stack([inp.sin, inp.cos], 1)], 1)
@@ -606,8 +609,7 @@ def _window_terms(
         a, b = a[good], b[good]
         err = (p[b] - p[a]) - (inp.truth[b] - inp.truth[a])
         eff = np.stack([ph[b] - ph[a], ps[b] - ps[a]], axis=2)
-        wgt = None if lw is None else lw[good] / float(np.mean(lw[good]))
-        out.append((err, eff, wgt, (k * step) ** 2))
+        out.append((err, eff, None if lw is None else lw[good], (k * step) ** 2))
     return out
 
 
@@ -623,15 +625,26 @@ def drift_loss(
     Mean over trajectories and window lengths W of the mean over every window of W seconds
     (both ends with a reference) of ``|integrated displacement error|^2 / W^2``, in m^2/s^2:
     the loss the torch models train on (:func:`models.train_torch.train_residual`), here in
-    numpy for model selection. With ``per_dive_effect`` each trajectory first gets the heading
+    numpy for model selection; with labels from the smoother every window is weighted as
+    there (:func:`models.trajectory.pair_weights` of its ends, mean 1 over the set). With
+    ``per_dive_effect`` each trajectory first gets the heading
     offset and DVL scale error that fit it best (least squares over its windows): what is left
     is the drift a correction could have removed without knowing that dive's own biases.
     """
     terms: list[float] = []
-    for inp in inputs:
-        parts = _window_terms(inp, correction(inp.phi), windows_s)
+    every = [_window_terms(inp, correction(inp.phi), windows_s) for inp in inputs]
+    # Label weights scaled to a mean of 1 over every window of the set, as the torch loss does
+    # (a dive the smoother is less sure of counts less as a whole, not only within itself).
+    flat = [lw for parts in every for _, _, lw, _ in parts if lw is not None]
+    if flat and len(flat) != sum(len(parts) for parts in every):
+        raise EstimatorError(
+            "a training set mixes reference and smoother labels; train on one label source"
+        )
+    scale = float(np.mean(np.concatenate(flat))) if flat else 1.0
+    for parts in every:
         if not parts:
             continue
+        parts = [(e, f, None if lw is None else lw / scale, sc) for e, f, lw, sc in parts]
         if per_dive_effect:
             gram = np.zeros((2, 2))
             rhs = np.zeros(2)

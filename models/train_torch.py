@@ -43,7 +43,7 @@ from models.lstm import PAPER_HIDDEN_UNITS as LSTM_HIDDEN_UNITS
 from models.lstm import PAPER_WINDOW, STATEFUL, LstmModel, window_indices
 from models.rates import LEGACY_RATE_HZ
 from models.residual import ResidualInputs
-from models.trajectory import pair_weights
+from models.trajectory import check_row_weights, pair_weights
 
 try:
     import torch
@@ -289,12 +289,7 @@ class _Prepared:
         tx, ty = _check_set(train_x, train_y, width, "train")
         self.w_train: torch.Tensor | None = None
         if train_w is not None:
-            if [len(w) for w in train_w] != [a.shape[0] for a in tx]:
-                raise EstimatorError("train_w: one weight per training row is needed")
-            w = np.concatenate([np.asarray(v, dtype=np.float64) for v in train_w])
-            if not np.all(np.isfinite(w) & (w >= 0)) or not w.sum() > 0:
-                raise EstimatorError("train_w: weights must be finite, >= 0 and not all 0")
-            self.w_train = _f32(w)
+            self.w_train = _f32(check_row_weights(train_w, [a.shape[0] for a in tx], "train_w"))
         vx, vy = _check_set(val_x, val_y, width, "val")
         x_all, y_all = np.concatenate(tx), np.concatenate(ty)
         if x_all.shape[0] < 2:

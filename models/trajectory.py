@@ -8,6 +8,7 @@ recorded session by :mod:`companion.research.table`, consumed by the models' tra
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -15,11 +16,10 @@ import numpy.typing as npt
 
 from drivers.errors import EstimatorError
 from models.base import FloatArray
+from models.label_sources import LABEL_SOURCES
 
 BoolArray = npt.NDArray[np.bool_]
 
-#: Where a table's ``truth_ne`` comes from (:attr:`Trajectory.labels`).
-LABEL_SOURCES: tuple[str, ...] = ("reference", "smoother")
 #: The smallest label variance a weight is computed from (m^2): a marginal of 0 is round-off.
 MIN_LABEL_VAR_M2 = 1e-6
 
@@ -131,11 +131,12 @@ def reference_increments(truth_ne: FloatArray, p0_ne: FloatArray) -> FloatArray:
 def position_variances(traj: Trajectory) -> FloatArray | None:
     """(N + 1,) the per-axis label variance of ``[p0, truth_ne...]`` (the positions whose
     differences are the training targets), or None for a reference (every row weighs alike).
-    ``p0`` takes row 0's variance."""
+    ``p0`` has none (NaN): with labels from a smoother it is a start for propagation, not a
+    label, so no target ends at it."""
     if traj.truth_var_m2 is None:
         return None
     v = np.asarray(traj.truth_var_m2, dtype=np.float64)
-    return np.concatenate([v[:1], v]) if v.size else np.zeros(1)
+    return np.concatenate([[np.nan], v])
 
 
 def pair_weights(var_m2: FloatArray, a: npt.ArrayLike, b: npt.ArrayLike) -> FloatArray:
@@ -168,3 +169,20 @@ def normalise_weights(weights: list[FloatArray | None]) -> list[FloatArray] | No
         raise EstimatorError("label weights must be finite and > 0")
     mean = float(np.mean(flat))
     return [p / mean for p in parts]
+
+
+def check_row_weights(
+    weights: Sequence[npt.ArrayLike], lengths: Sequence[int], what: str
+) -> FloatArray:
+    """The per-row weights of a training set as one array, checked: one per row of each part
+    (``lengths``), finite, >= 0 and not all 0. Raises EstimatorError naming ``what``."""
+    if [len(np.asarray(w)) for w in weights] != list(lengths):
+        raise EstimatorError(f"{what}: one weight per training row is needed")
+    w = (
+        np.concatenate([np.asarray(v, dtype=np.float64) for v in weights])
+        if len(weights)
+        else np.zeros(0)
+    )
+    if not np.all(np.isfinite(w) & (w >= 0)) or not w.sum() > 0:
+        raise EstimatorError(f"{what}: weights must be finite, >= 0 and not all 0")
+    return np.asarray(w)

@@ -145,6 +145,12 @@ def run_train(args: argparse.Namespace) -> int:
     form = " (residual form)" if args.form == "residual" else ""
     form += " with the outage velocity model" if args.outage else ""
     form += " on smoother labels" if args.labels == "smoother" else ""
+    if done.recorded:
+        print(
+            f"note: {args.data} has no dataset.json: its {len(done.record['training'])} "
+            "sessions were all taken as training sessions",
+            file=sys.stderr,
+        )
     print(
         f"trained {args.model}{form}{' (depth-aware)' if args.depth_aware else ''} on "
         f"{len(done.trained.fit_names)} trajectories ({done.trained.info['fit_rows']} rows), "

@@ -75,6 +75,7 @@ from companion.research.result import (
 )
 from companion.research.settings import EvalConfig, TrainSettings
 from companion.research.stages import (
+    PARAMS_FILE_STAGE,
     AuditStages,
     Calibrated,
     Positions,
@@ -292,7 +293,15 @@ def audit_labels(
         if stage.startswith("test:"):
             stages[stage] = ["reference"]
             continue
-        used = sorted({of.get(n, "reference") for n in names})
+        if stage == PARAMS_FILE_STAGE:
+            # --smoother-params: fitted before this run, on what its file names; not trained
+            # here on any label.
+            stages[stage] = ["parameter file"]
+            continue
+        unknown = sorted(n for n in names if n not in of)
+        if unknown:
+            raise EstimatorError(f"labels: {stage} received {unknown}, not training sessions")
+        used = sorted({of[n] for n in names})
         if used and used != [source]:
             raise EstimatorError(f"labels: {stage} received {used} labels, the run asked {source}")
         stages[stage] = used

@@ -217,7 +217,12 @@ def default_training_entries(
         chosen = select(entries, split="train", purposes=("model_comparison",))
     if not chosen:
         train = [e for e in entries if e.split == "train"]
-        have = sorted({f"{e.purpose}@{e.depth_m:.1f}" for e in train})
+        have = sorted(
+            {
+                f"{e.purpose}@{e.depth_m:.1f}" if math.isfinite(e.depth_m) else "recorded sessions"
+                for e in train
+            }
+        )
         want = (
             f"depths {', '.join(f'{d:g}' for d in depths_m)} m"
             if depths_m is not None
@@ -282,12 +287,20 @@ def _smoother_one(entry: DatasetEntry, depth_aware: bool) -> tuple[Trajectory, d
         "cache": not entry.recorded,
     }
     try:
-        traj, info = cached_label_session(entry.path, depth_aware=True, **kw)
-    except SessionError:
-        if depth_aware:
+        try:
+            traj, info = cached_label_session(entry.path, depth_aware=True, **kw)
+        except SessionError:
+            if depth_aware:
+                raise
+            traj, info = cached_label_session(entry.path, depth_aware=False, **kw)
+            return traj, info.as_dict()
+    except (SessionError, EstimatorError) as e:
+        if not entry.recorded:
             raise
-        traj, info = cached_label_session(entry.path, depth_aware=False, **kw)
-        return traj, info.as_dict()
+        raise type(e)(
+            f"{e} (session {entry.session} of the folder cannot be labelled: move it out of "
+            "the folder to train on the others)"
+        ) from e
     return (traj if depth_aware else without_depth(traj)), info.as_dict()
 
 

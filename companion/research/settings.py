@@ -10,6 +10,7 @@ from dataclasses import dataclass, field
 
 from companion.fusion.names import ESTIMATORS
 from drivers.errors import ConfigError
+from models.label_sources import LABEL_SOURCES as LABEL_SOURCES  # where labels come from
 
 #: Learned propagation models (``companion train --model``).
 LEARNED_KINDS: tuple[str, ...] = ("dnn", "lstm", "bsmslnn")
@@ -82,10 +83,6 @@ class TrainSettings:
         if not (self.lr > 0 and self.residual_bsmslnn_lr > 0):
             raise ConfigError(f"lr must be > 0, got {self.lr}")
 
-
-#: Where training labels come from (``--labels``): each session's RTK reference, or its own
-#: post-mission smoother track.
-LABEL_SOURCES: tuple[str, ...] = ("reference", "smoother")
 
 
 @dataclass(frozen=True)

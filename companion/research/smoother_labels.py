@@ -11,22 +11,22 @@ the same table, dead reckoning's increments, the same parameter file and covaria
 * ``truth_ne`` is the smoothed track, ``truth_var_m2`` its per-axis marginal variance (the
   mean of the north and east variances, times the file's ``output_cov_scale``): the label
   weight of every training step (:func:`models.trajectory.pair_weights`);
-* row 0 is not labelled (the smoother's state before it is not kept); ``p0_ne`` is the
-  smoothed row 0 less dead reckoning's first increment.
+* the smoother's state before row 0 is not kept: ``p0_ne`` is the smoothed row 0 less dead
+  reckoning's first increment, a start for propagation that no target ends at (it has no label
+  variance, :func:`models.trajectory.position_variances`).
 
-Test sessions are never smoothed for training: :func:`smoother_table` refuses nothing itself
+Test sessions are never smoothed for training: :func:`label_session` refuses nothing itself
 (it sees a path), :func:`companion.research.pipeline.load_tables` refuses a test entry.
 
 Labelled tables of a data set are cached beside its tables (``.labels-<key>.npz`` in the
-session directory; the key covers the session files, the parameter file's content and the
-software version). A recorded session (a folder of sessions without ``dataset.json``) is
+session directory; the key covers the session files, the table and software versions, the
+parameter file's content, the smoother's code and the gtsam version). A recorded session (a folder of sessions without ``dataset.json``) is
 never written to: its labels are computed each time.
 """
 
 from __future__ import annotations
 
 import hashlib
-import json
 import math
 import time
 from dataclasses import asdict, dataclass
@@ -35,7 +35,7 @@ from typing import Any
 
 import numpy as np
 
-from companion import __version__
+from companion.research.table import read_npz_cache, session_files_key, write_npz_cache
 from drivers.errors import EstimatorError, SessionError
 from models.trajectory import Trajectory
 
@@ -124,10 +124,10 @@ def label_session(
     ok = np.all(np.isfinite(truth), axis=1) & np.isfinite(var) & (var > 0)
     truth[~ok] = np.nan
     var = np.where(ok, var, np.nan)
+    # The state before row 0 is not kept: the start of propagation is row 0 less dead
+    # reckoning's first step, and no target ends at it (it has no label variance).
     first_inc = np.nan_to_num(pred.increment_m[0]) if traj.n_steps else np.zeros(2)
     p0 = truth[0] - first_inc if ok[0] else np.zeros(2)
-    truth[0] = np.nan  # the state before row 0 is not kept: row 0 has no label
-    var[0] = np.nan
     labelled = Trajectory(
         x=traj.x,
         feature_names=traj.feature_names,
@@ -161,31 +161,48 @@ def label_session(
     return labelled, info
 
 
+#: The code the labels come from, beyond the table: its digest is part of the cache key.
+_SMOOTHER_CODE = (
+    "fusion/gtsam_batch.py",
+    "fusion/gtsam_smoother.py",
+    "research/smoother_labels.py",
+)
+
+
 def _cache_key(path: Path, depth_aware: bool, params_file: Path) -> str:
-    h = hashlib.sha256()
-    h.update(f"labels|{LABELS_VERSION}|{__version__}|{depth_aware}".encode())
+    """The session files and table version (:func:`session_files_key`), the parameter file's
+    content, the smoother's code and the gtsam version."""
+    import gtsam
+
+    h = hashlib.sha256(session_files_key(path, f"labels|{LABELS_VERSION}|{depth_aware}").encode())
     h.update(hashlib.sha256(params_file.read_bytes()).digest())
-    for p in sorted(path.iterdir()):
-        if p.name.startswith((".table", ".labels")) or p.suffix == ".npz":
-            continue
-        st = p.stat()
-        h.update(f"{p.name}|{st.st_size}|{st.st_mtime_ns}".encode())
+    root = Path(__file__).resolve().parent.parent
+    for rel in _SMOOTHER_CODE:
+        h.update(hashlib.sha256((root / rel).read_bytes()).digest())
+    h.update(str(getattr(gtsam, "__version__", "")).encode())
     return h.hexdigest()[:16]
 
 
-def _load(cache: Path, name: str | None, nominal_depth_m: float) -> tuple[Trajectory, LabelInfo]:
-    with np.load(cache, allow_pickle=False) as z:
-        meta = json.loads(str(z["meta"]))
-        arrays: dict[str, Any] = {k: np.asarray(z[k]) for k in _ARRAYS}
-    traj = Trajectory(
-        feature_names=tuple(meta["feature_names"]),
-        name=name or meta["name"],
-        depth_m=nominal_depth_m,
-        labels="smoother",
-        **arrays,
-    )
-    info = LabelInfo(**(meta["info"] | {"cached": True}))
-    return traj, info
+def _load(
+    cache: Path, name: str | None, nominal_depth_m: float
+) -> tuple[Trajectory, LabelInfo] | None:
+    hit = read_npz_cache(cache)
+    if hit is None:
+        return None
+    meta, found = hit
+    try:
+        arrays: dict[str, Any] = {k: found[k] for k in _ARRAYS}
+        traj = Trajectory(
+            feature_names=tuple(meta["feature_names"]),
+            name=name or meta["name"],
+            depth_m=nominal_depth_m,
+            labels="smoother",
+            **arrays,
+        )
+        return traj, LabelInfo(**(meta["info"] | {"cached": True}))
+    except (ValueError, KeyError, TypeError, EstimatorError):
+        cache.unlink(missing_ok=True)
+        return None
 
 
 def cached_label_session(
@@ -212,11 +229,9 @@ def cached_label_session(
     if not p.is_dir():
         raise SessionError(f"{p}: not a session directory")
     target = p / f".labels-{_cache_key(p, depth_aware, params_file)}.npz"
-    if target.is_file():
-        try:
-            return _load(target, name, nominal_depth_m)
-        except (OSError, ValueError, KeyError, TypeError, EstimatorError):
-            target.unlink(missing_ok=True)
+    found = _load(target, name, nominal_depth_m)
+    if found is not None:
+        return found
     traj, info = label_session(
         p,
         depth_aware=depth_aware,
@@ -225,12 +240,5 @@ def cached_label_session(
         params_path=params_file,
     )
     meta = {"feature_names": list(traj.feature_names), "name": traj.name, "info": info.as_dict()}
-    payload = {k: getattr(traj, k) for k in _ARRAYS}
-    tmp = target.with_suffix(".tmp.npz")
-    try:
-        with open(tmp, "wb") as fh:
-            np.savez(fh, meta=np.array(json.dumps(meta)), **payload)
-        tmp.replace(target)
-    except OSError:
-        tmp.unlink(missing_ok=True)  # a read-only data set still works, just uncached
+    write_npz_cache(target, meta, {k: getattr(traj, k) for k in _ARRAYS})
     return traj, info

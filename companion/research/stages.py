@@ -40,7 +40,7 @@ from companion.research.estimators import (
     service_estimator,
 )
 from companion.research.executor import Executor
-from companion.research.job_cache import JobCache, key_of, trajectory_digest
+from companion.research.job_cache import JobCache, file_digest, key_of, trajectory_digest
 from companion.research.labels import (
     COMPARED,
     DRIFT_HORIZONS_S,
@@ -68,6 +68,7 @@ from companion.research.pipeline import (
 )
 from companion.research.result import EkfTuning, IncrementGap
 from companion.research.settings import EvalConfig, TrainSettings
+from companion.research.smoother_labels import BUNDLED_SMOOTHER
 from companion.research.variance import coverage, fit_variance_scale
 from drivers.errors import ConfigError, EstimatorError
 from models.base import FloatArray, Prediction, PropagationModel, feature_names
@@ -217,8 +218,12 @@ def _job_path(job: Job) -> Path | None:
 
 
 def _job_parts(job: Job, cache: JobCache) -> dict[str, Any]:
-    """What a job's result depends on (not where it writes, nor whether it shows a bar)."""
+    """What a job's result depends on (not where it writes, nor whether it shows a bar); with
+    smoother labels, the smoother's parameter file too (data, not code: the code digest
+    does not cover it)."""
+    smoothed = any(e.labels == "smoother" for e in job.entries)
     return {
+        "label_params": file_digest(BUNDLED_SMOOTHER) if smoothed else None,
         "what": "job",
         "label": job.label,
         "task": job.task,
@@ -1136,6 +1141,11 @@ def variance_stage(
 # --------------------------------------------------------------------------------------------
 # Every estimator beside the bound
 # --------------------------------------------------------------------------------------------
+#: The audit stage of the bound's parameter file (``--smoother-params``): the training
+#: trajectories its file says it was fitted on, before this run.
+PARAMS_FILE_STAGE = "tune:smoother_params"
+
+
 def fitted_on(path: str) -> list[str]:
     """The trajectories a smoother parameter file says it was fitted on (``info.fitted_on``);
     ConfigError when it does not say (the audit could not check it against the test set)."""
@@ -1238,7 +1248,7 @@ def estimator_stage(
     bound = None
     if cfg.smoother_params is not None:
         bound = load_params(cfg.smoother_params)
-        audit.record("tune:smoother_params", fitted_on(cfg.smoother_params))
+        audit.record(PARAMS_FILE_STAGE, fitted_on(cfg.smoother_params))
     ekf_params = trained.ekf.params
     classical = classical_estimators(
         ekf_params,

@@ -31,6 +31,9 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import os
+import tempfile
+import zipfile
 from collections.abc import Iterable
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -241,15 +244,50 @@ _ARRAYS = (
 )
 
 
-def _cache_key(path: Path, depth_aware: bool) -> str:
+def session_files_key(path: Path, prefix: str) -> str:
+    """A key over ``prefix``, the table and software versions and every session file's name,
+    size and modification time (the derived ``.npz`` caches left out): what a cache of
+    something derived from the session is keyed by."""
     h = hashlib.sha256()
-    h.update(f"{TABLE_VERSION}|{__version__}|{depth_aware}".encode())
+    h.update(f"{prefix}|{TABLE_VERSION}|{__version__}".encode())
     for p in sorted(path.iterdir()):
-        if p.name.startswith(".table") or p.suffix == ".npz":
+        if p.name.startswith((".table", ".labels")) or p.suffix == ".npz":
             continue
         st = p.stat()
         h.update(f"{p.name}|{st.st_size}|{st.st_mtime_ns}".encode())
     return h.hexdigest()[:16]
+
+
+def _cache_key(path: Path, depth_aware: bool) -> str:
+    return session_files_key(path, f"table|{depth_aware}")
+
+
+def read_npz_cache(path: Path) -> tuple[dict[str, Any], dict[str, Any]] | None:
+    """(meta, arrays) of a cache file written by :func:`write_npz_cache`, or None when it is
+    missing or unreadable (a damaged one is removed: it is rebuilt)."""
+    if not path.is_file():
+        return None
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            meta = json.loads(str(z["meta"]))
+            arrays = {k: np.asarray(z[k]) for k in z.files if k != "meta"}
+        return meta, arrays
+    except (OSError, ValueError, KeyError, zipfile.BadZipFile):
+        path.unlink(missing_ok=True)
+        return None
+
+
+def write_npz_cache(path: Path, meta: dict[str, Any], arrays: dict[str, Any]) -> None:
+    """Write a cache file atomically: a temporary file of this process's own, then a rename,
+    so two processes making the same entry never mix their bytes. A read-only directory
+    just leaves it uncached."""
+    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            np.savez(fh, meta=np.array(json.dumps(meta)), **arrays)
+        os.replace(tmp, path)
+    except OSError:
+        Path(tmp).unlink(missing_ok=True)
 
 
 def cached_table(
@@ -266,11 +304,11 @@ def cached_table(
     """
     p = Path(path)
     cache = p / f".table-{_cache_key(p, depth_aware)}.npz"
-    if cache.is_file():
+    hit = read_npz_cache(cache)
+    if hit is not None:
+        meta, found = hit
         try:
-            with np.load(cache, allow_pickle=False) as z:
-                meta = json.loads(str(z["meta"]))
-                arrays: dict[str, Any] = {k: np.asarray(z[k]) for k in _ARRAYS}
+            arrays: dict[str, Any] = {k: found[k] for k in _ARRAYS}
             traj = Trajectory(
                 feature_names=tuple(meta["feature_names"]),
                 name=name or meta["name"],
@@ -278,7 +316,7 @@ def cached_table(
                 **arrays,
             )
             return traj, TableStats(**meta["stats"])
-        except (OSError, ValueError, KeyError, EstimatorError):
+        except (ValueError, KeyError, TypeError, EstimatorError):
             cache.unlink(missing_ok=True)
     traj, stats = build_table(
         p, depth_aware=depth_aware, name=name, nominal_depth_m=nominal_depth_m
@@ -288,12 +326,5 @@ def cached_table(
         "name": traj.name,
         "stats": asdict(stats),
     }
-    payload: dict[str, Any] = {k: getattr(traj, k) for k in _ARRAYS}
-    tmp = cache.with_suffix(".tmp.npz")
-    try:
-        with open(tmp, "wb") as fh:
-            np.savez(fh, meta=np.array(json.dumps(out_meta)), **payload)
-        tmp.replace(cache)
-    except OSError:
-        tmp.unlink(missing_ok=True)  # a read-only data set still works, just uncached
+    write_npz_cache(cache, out_meta, {k: getattr(traj, k) for k in _ARRAYS})
     return traj, stats

@@ -110,6 +110,8 @@ class TrainOutcome:
     trained: TrainedModel
     record: dict[str, Any]
     seconds: float
+    #: ``--data`` was a folder of recorded sessions (every one a training session).
+    recorded: bool = False
 
 
 def train_to_file(
@@ -135,7 +137,7 @@ def train_to_file(
     variance; the sessions need no reference."""
     if kind in ("dnn", "lstm"):
         require_extra("torch", f"companion train --model {kind}")
-    _, entries = read_dataset(data)
+    manifest, entries = read_dataset(data)
     chosen = with_labels(default_training_entries(entries, depth_aware, depths), labels)
     if len(chosen) < settings.folds:
         raise ConfigError(
@@ -171,4 +173,6 @@ def train_to_file(
         label_sessions=label_sessions,
     )
     sidecar_path(path).write_text(json.dumps(record, indent=2, sort_keys=True) + "\n")
-    return TrainOutcome(trained, record, time.perf_counter() - t0)
+    return TrainOutcome(
+        trained, record, time.perf_counter() - t0, bool(manifest.get("recorded", False))
+    )

@@ -2,8 +2,9 @@
 
 Used to check that a reference-free pipeline (``--labels smoother``) never needs one: every
 source marked ``extra.reference_only`` (the RTK track) is removed from the manifest with its
-files, and so are a simulated session's ground-truth files (``truth.csv``, ``usbl_pings.csv``,
-which hold the true positions) and the manifest's pointer to them. Everything else is copied
+files, and so are a simulated session's ground-truth files (``truth.csv`` and
+``usbl_pings.csv``, which hold the true positions; ``sim.json``, what the simulator drew for the
+dive) and the manifest's pointers to them. Everything else is copied
 byte for byte; the source session is only read.
 """
 
@@ -19,8 +20,9 @@ from companion.sim.dataset import MANIFEST as DATASET_MANIFEST
 from companion.sim.dataset import load_dataset
 from drivers.errors import ConfigError, SessionError
 
-#: A simulated session's files that hold the true track.
-TRUTH_FILES: tuple[str, ...] = ("truth.csv", "usbl_pings.csv")
+#: A simulated session's files that hold the truth: the true track, the true ping positions,
+#: and what the simulator drew for the dive (its sensor errors, currents, hard iron).
+TRUTH_FILES: tuple[str, ...] = ("truth.csv", "usbl_pings.csv", "sim.json")
 
 
 def reference_sources(manifest: dict[str, Any]) -> list[str]:
@@ -57,6 +59,7 @@ def strip_reference(src: str | Path, dst: str | Path) -> list[str]:
     sim = manifest.get("extra", {}).get("simulator")
     if isinstance(sim, dict):
         sim.pop("truth", None)
+        sim.pop("details", None)
     left_out: list[str] = []
     d.mkdir(parents=True)
     for p in sorted(s.iterdir()):

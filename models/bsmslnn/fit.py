@@ -24,6 +24,7 @@ from models.base import FloatArray, Standardizer
 from models.bsmslnn.model import ELBO_STEP_NAMES, N_OUTPUTS, BsmslnnModel
 from models.bsmslnn.settings import TrainingSettings
 from models.bsmslnn.state import PARAM_NAMES, RandomEffects, VbState, hidden_layer
+from models.trajectory import check_row_weights
 
 
 def kmeans_labels(x: FloatArray, k: int, rng: np.random.Generator, n_lloyd: int = 10) -> FloatArray:
@@ -144,11 +145,9 @@ def _rows(
     n_lab = y.shape[0]
     lab_w = np.ones(n_lab)
     if label_weights is not None:
-        if [len(w) for w in label_weights] != [np.shape(a)[0] for a in train_x]:
-            raise EstimatorError("label_weights: one weight per labelled row is needed")
-        lab_w = np.concatenate([np.asarray(w, dtype=np.float64) for w in label_weights])
-        if not np.all(np.isfinite(lab_w) & (lab_w >= 0)) or not lab_w.sum() > 0:
-            raise EstimatorError("label_weights must be finite, >= 0 and not all 0")
+        lab_w = check_row_weights(
+            label_weights, [np.shape(a)[0] for a in train_x], "label_weights"
+        )
     weight = np.concatenate([lab_w, np.full(x.shape[0] - n_lab, float(s.lambda_u))])
     return _Rows(names, x, y, weight, x_scaler, y_scaler)
 

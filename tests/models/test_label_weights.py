@@ -92,7 +92,7 @@ def test_bsmslnn_row_weights_keep_the_corrupted_labels_out_of_the_experts() -> N
         return float(np.sqrt(np.mean(np.sum((pred - vy) ** 2, axis=1))))
 
     assert err(weighted) < 0.7 * err(plain)
-    with pytest.raises(EstimatorError, match="one weight per labelled row"):
+    with pytest.raises(EstimatorError, match="label_weights: one weight per training row"):
         bs.train_bsmslnn([x], [noisy], NAMES, label_weights=[w[:10]], **kw)
 
 
@@ -136,7 +136,8 @@ def test_drift_windows_over_an_uncertain_stretch_weigh_little() -> None:
     assert loss(smoothed) < 0.05 * loss(unweighted)
     inp = prepare_trajectory(smoothed, depth_aware=False)
     w = target_weights(inp, 5.0)
-    assert w is not None and w[10] > 1000 * w[-10]
+    assert w is not None and w[200] > 1000 * w[-10]
+    assert np.isnan(w[0])  # a window that ends at p0: no target ends at the start point
     assert (
         position_variances(base) is None
         and target_weights(prepare_trajectory(base, depth_aware=False), 5.0) is None

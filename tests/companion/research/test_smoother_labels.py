@@ -18,6 +18,7 @@ from companion.research.table import build_table
 from companion.research.train import read_training_record
 from companion.sim.strip import reference_sources, strip_dataset, strip_reference
 from drivers.errors import ConfigError, EstimatorError
+from models.trajectory import position_variances
 
 from support import SessionFactory
 
@@ -40,8 +41,10 @@ def test_strip_reference_leaves_out_the_rtk_source_and_the_truth(
     assert reference_sources(json.loads((src / "manifest.json").read_text())) == ["rtk"]
     assert reference_sources(m) == []
     assert "rtk" not in m["sources"] and {"ins", "dvl", "usbl", "sonar"} <= set(m["sources"])
-    assert "truth.csv" in left and any(n.startswith("rtk.") for n in left)
+    assert {"truth.csv", "usbl_pings.csv", "sim.json"} <= set(left)
+    assert any(n.startswith("rtk.") for n in left)
     assert not (tmp_path / "s" / "truth.csv").exists()
+    assert m["extra"]["simulator"].keys().isdisjoint({"truth", "details"})
     traj, stats = build_table(tmp_path / "s")
     assert stats.rows_without_reference == traj.n_steps  # nothing left to label from
     with pytest.raises(ConfigError, match="exists"):
@@ -58,17 +61,19 @@ def test_labels_are_the_smoothers_track_and_never_read_the_reference(
     assert with_ref.labels == "smoother" and with_ref.truth_var_m2 is not None
     for field in ("x", "dt_s", "truth_ne", "truth_var_m2", "p0_ne", "usbl_ne", "sonar_ne"):
         np.testing.assert_array_equal(getattr(with_ref, field), getattr(without, field))
-    assert np.all(np.isnan(with_ref.truth_ne[0]))  # the state before row 0 is not kept
     ok = np.all(np.isfinite(with_ref.truth_ne), axis=1)
-    assert ok[1:].all() and np.all(with_ref.truth_var_m2[1:] > 0)
-    assert info.fixes_used > 10 and info.labelled_rows == with_ref.n_steps - 1
+    assert ok.all() and np.all(with_ref.truth_var_m2 > 0)
+    assert info.fixes_used > 10 and info.labelled_rows == with_ref.n_steps
+    # p0 is a start, not a label: the first target (from p0 to row 0) has no weight.
+    var = position_variances(with_ref)
+    assert var is not None and np.isnan(var[0]) and np.all(var[1:] > 0)
     # The same numbers as `companion smooth` of the session without its reference writes.
     out = smooth_session(stripped, tmp_path / "smooth", plot=False)
     rows = np.genfromtxt(out["files"]["csv"], delimiter=",", names=True)
-    np.testing.assert_allclose(with_ref.truth_ne[1:, 0], rows["north_m"][1:], atol=1e-4)
-    np.testing.assert_allclose(with_ref.truth_ne[1:, 1], rows["east_m"][1:], atol=1e-4)
-    var = 0.5 * (rows["cov_nn_m2"] + rows["cov_ee_m2"])
-    np.testing.assert_allclose(with_ref.truth_var_m2[1:], var[1:], rtol=1e-4)
+    np.testing.assert_allclose(with_ref.truth_ne[:, 0], rows["north_m"], atol=1e-4)
+    np.testing.assert_allclose(with_ref.truth_ne[:, 1], rows["east_m"], atol=1e-4)
+    csv_var = 0.5 * (rows["cov_nn_m2"] + rows["cov_ee_m2"])
+    np.testing.assert_allclose(with_ref.truth_var_m2, csv_var, rtol=1e-4)
     # And close to the RTK track they replace.
     ref, _ = build_table(src)
     off = with_ref.n_steps - ref.n_steps
