@@ -199,7 +199,9 @@ class FixSchedule:
         sv = seg[valid]
         k = self.n_fixes + 1
         self.n_seg = np.bincount(sv, minlength=k).astype(np.float64)
-        sums = np.stack([np.bincount(sv, weights=r[:, j], minlength=k) for j in range(2)], axis=1)
+        sums = np.stack(
+            [np.bincount(sv, weights=r[:, j], minlength=k) for j in range(2)], axis=1
+        ).astype(np.float64)  # an empty bincount is integer, even with float weights
         self.m_seg = np.divide(
             sums, self.n_seg[:, None], out=np.zeros_like(sums), where=self.n_seg[:, None] > 0
         )

@@ -567,7 +567,10 @@ def correction_scale_mps(inputs: Sequence[ResidualInputs]) -> float:
     the correction networks (a floor of 1 mm/s keeps a perfect DVL from dividing by 0)."""
     _, ys, _ = residual_rows(inputs)
     if not ys:
-        raise EstimatorError("residual training: no row with a reference on both sides")
+        raise EstimatorError(
+            "residual training: no row with a reference on both sides (sessions without a "
+            "reference train with --labels smoother)"
+        )
     return max(1e-3, float(np.std(np.concatenate(ys))))
 
 
@@ -705,7 +708,10 @@ def train_residual_bsmslnn(
     fit_settings = replace(base, zero_start=True, center_targets=False)
     xs, ys, unl, us, ws = _labelled(train, window_s)
     if not xs:
-        raise EstimatorError("residual BSsMSLNN: no labelled row (the reference is missing)")
+        raise EstimatorError(
+            "residual BSsMSLNN: no labelled row (the reference is missing; sessions without "
+            "one train with --labels smoother)"
+        )
     if not val:
         raise EstimatorError("residual BSsMSLNN: model selection needs held-out trajectories")
 

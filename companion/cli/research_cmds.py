@@ -12,6 +12,7 @@ from typing import Any, TypeVar
 from companion.fusion.names import ESTIMATORS
 from companion.research.settings import (
     CALIBRATION_METHODS,
+    FITTED_KINDS,
     FORMS,
     LABEL_SOURCES,
     PROPAGATION_KINDS,
@@ -76,7 +77,12 @@ def add_train(sub: Any) -> None:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     d = TrainSettings()
-    sp.add_argument("--data", required=True, metavar="DIR", help="data set (dataset.json)")
+    sp.add_argument(
+        "--data",
+        required=True,
+        metavar="DIR",
+        help="data set (dataset.json), or a folder of recorded sessions (all of them training)",
+    )
     sp.add_argument("--model", required=True, choices=PROPAGATION_KINDS)
     sp.add_argument(
         "--form",
@@ -145,6 +151,13 @@ def run_train(args: argparse.Namespace) -> int:
     form = " (residual form)" if args.form == "residual" else ""
     form += " with the outage velocity model" if args.outage else ""
     form += " on smoother labels" if args.labels == "smoother" else ""
+    held = len(done.record["held_out"])
+    if done.trained.model.kind in FITTED_KINDS and held < 2:
+        print(
+            f"note: {held} trajectory held out of fitting; companion calibrate needs at least 2 "
+            "(more sessions, or fewer --folds)",
+            file=sys.stderr,
+        )
     if done.recorded:
         print(
             f"note: {args.data} has no dataset.json: its {len(done.record['training'])} "
@@ -197,7 +210,12 @@ def add_calibrate(sub: Any) -> None:
         description=CALIBRATE_DESCRIPTION,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    sp.add_argument("--data", required=True, metavar="DIR", help="data set (dataset.json)")
+    sp.add_argument(
+        "--data",
+        required=True,
+        metavar="DIR",
+        help="data set (dataset.json), or the folder of recorded sessions the model was trained on",
+    )
     sp.add_argument("--model", required=True, metavar="FILE", help="model file")
     sp.add_argument("--folds", type=int, default=5, metavar="K", help="folds (default 5)")
     sp.add_argument("--out", required=True, metavar="FILE", help="fusion file (.json)")

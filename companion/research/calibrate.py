@@ -90,6 +90,11 @@ def calibrate_to_file(
         raise ConfigError(f"refusing to calibrate on test trajectories {test}")
     if labels is None:
         labels = str(record.get("labels", "reference")) if record is not None else "reference"
+    if model.kind in FITTED_KINDS and fit_names:
+        # Only the trajectories the model was not fitted on are scored (and, with smoother
+        # labels, smoothed): the others are not even decoded.
+        fitted = set(fit_names)
+        chosen = [e for e in chosen if e.session not in fitted]
     chosen = with_labels(chosen, labels)
     settings = TrainSettings(folds=folds, seed=seed)
     trajs, _ = load_labelled(chosen, depth_aware=depth_aware, progress=progress)

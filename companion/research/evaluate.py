@@ -345,6 +345,12 @@ def run_evaluation(
     # On a cluster the jobs read the sessions by absolute path (shared storage, not a shared
     # working directory).
     manifest, entries = read_dataset(data_dir if cfg.ray is None else Path(data_dir).resolve())
+    if manifest.get("recorded"):
+        raise ConfigError(
+            f"{data_dir}: a folder of recorded sessions has no test split; evaluate needs a data "
+            "set (dataset.json, e.g. companion simulate --preset paper). Train and calibrate on "
+            "the folder with companion train / calibrate --labels smoother (docs/field.md)"
+        )
     comp_train = with_labels(default_training_entries(entries, False), cfg.labels)
     multi_train = with_labels(default_training_entries(entries, True), cfg.labels)
     comp_test = select(entries, split="test", purposes=("model_comparison",))

@@ -151,6 +151,10 @@ def read_dataset(data_dir: str | Path) -> tuple[dict[str, Any], list[DatasetEntr
                 f"{root} is one recorded session; --data takes the folder that holds the "
                 "sessions (or a data set with dataset.json)"
             )
+        raise ConfigError(
+            f"{root}: neither a data set (no dataset.json) nor a folder of recorded sessions "
+            "(no subfolder with a manifest.json)"
+        )
     manifest = load_dataset(root)
     base = root if root.is_dir() else root.parent
     raw = manifest.get("trajectories")
@@ -470,7 +474,10 @@ def _stack_runs(
         if len(u):
             unl.append(u)
     if not xs:
-        raise EstimatorError("no labelled training rows (the trajectories have no reference)")
+        raise EstimatorError(
+            "no labelled training rows (the trajectories have no reference: train with "
+            "--labels smoother to label them from their own smoother track)"
+        )
     return xs, ys, unl, normalise_weights(ws)
 
 
@@ -840,7 +847,7 @@ def calibration_trajectories(
             raise ConfigError(
                 f"{kind}: {len(held)} training trajectory(ies) held out of fitting; the holdout "
                 "protocol needs at least 2 to cross-validate the fusion weights (use more "
-                "training trajectories, fewer --folds, or --protocol kfold)"
+                "training trajectories or fewer --folds; evaluate also takes --protocol kfold)"
             )
         return held, min(settings.folds, len(held))
     return list(training), settings.folds
@@ -884,6 +891,11 @@ def calibrate(
     method or split.
     """
     opts = method_options(method)
+    if not any(np.any(np.all(np.isfinite(t.truth_ne), axis=1)) for t in training):
+        raise ConfigError(
+            f"calibrate: none of the {len(training)} calibration trajectories has a labelled "
+            "row to score the folds against (no reference in them: use --labels smoother)"
+        )
     _audit(audit, f"calibrate:{label or model.kind}:{method}", training)
     preds = (
         list(predictions)

@@ -84,7 +84,6 @@ class TrainSettings:
             raise ConfigError(f"lr must be > 0, got {self.lr}")
 
 
-
 @dataclass(frozen=True)
 class EvalConfig:
     """Everything that shapes a run (defaults: the committed report's settings)."""

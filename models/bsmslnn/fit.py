@@ -145,9 +145,7 @@ def _rows(
     n_lab = y.shape[0]
     lab_w = np.ones(n_lab)
     if label_weights is not None:
-        lab_w = check_row_weights(
-            label_weights, [np.shape(a)[0] for a in train_x], "label_weights"
-        )
+        lab_w = check_row_weights(label_weights, [np.shape(a)[0] for a in train_x], "label_weights")
     weight = np.concatenate([lab_w, np.full(x.shape[0] - n_lab, float(s.lambda_u))])
     return _Rows(names, x, y, weight, x_scaler, y_scaler)
 
