@@ -214,3 +214,50 @@ def test_strip_dataset_keeps_the_test_references(
     assert (tmp_path / "out" / "b" / "truth.csv").exists()
     manifest = json.loads((tmp_path / "out" / "dataset.json").read_text())
     assert manifest["stripped_reference"] == {"split": "train", "sessions": ["a"]}
+
+
+def test_calibrating_reference_free_dives_against_a_reference_says_what_to_do(
+    field_dives: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    model = tmp_path / "dr.npz"
+    assert main(["train", "--data", str(field_dives), "--model", "dead_reckoning", "--folds", "2", "--quiet", "--out", str(model)]) == 0  # fmt: skip
+    capsys.readouterr()
+    rc = main(["calibrate", "--data", str(field_dives), "--model", str(model), "--folds", "2", "--quiet", "--out", str(tmp_path / "f.json")])  # fmt: skip
+    assert rc == 2
+    err = capsys.readouterr().err
+    assert "use --labels smoother" in err and "Traceback" not in err
+    rc = main(["evaluate", "--data", str(field_dives), "--report", str(tmp_path / "r")])
+    assert rc == 2 and "no test split" in capsys.readouterr().err
+    (tmp_path / "nothing").mkdir()
+    rc = main(["train", "--data", str(tmp_path / "nothing"), "--model", "dnn", "--out", str(tmp_path / "x.npz")])  # fmt: skip
+    assert rc == 2 and "nor a folder of recorded sessions" in capsys.readouterr().err
+
+
+def test_a_damaged_label_cache_is_rebuilt(
+    simulated_session: SessionFactory, tmp_path: Path
+) -> None:
+    s = _stripped(simulated_session, tmp_path, duration_s=20.0, seed=3)
+    first, _ = cached_label_session(s)
+    (cache,) = s.glob(".labels-*.npz")
+    cache.write_bytes(cache.read_bytes()[:200])  # a write cut short
+    again, info = cached_label_session(s)
+    assert not info.cached
+    np.testing.assert_array_equal(first.truth_ne, again.truth_ne)
+    assert not list(s.glob("*.tmp"))
+
+
+def test_simulate_no_reference_writes_what_a_vehicle_without_rtk_records(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "dive"
+    rc = main(["simulate", "--no-reference", "--duration", "20", "--seed", "4", "--set", "ins.rate_hz=100", "--set", "ins.baudrate=230400", "--out", str(out)])  # fmt: skip
+    assert rc == 0 and "no reference" in capsys.readouterr().out
+    names = {p.name for p in out.iterdir()}
+    assert "manifest.json" in names and not names & {"truth.csv", "usbl_pings.csv", "sim.json"}
+    assert not any(n.startswith("rtk.") for n in names)
+    assert not list(tmp_path.glob(".sim-*"))  # the full session was a temporary
+    traj, _ = label_session(out)
+    assert traj.n_steps > 1500  # 100 Hz rows
+    assert main(["simulate", "--no-reference", "--plot", "--out", str(tmp_path / "p")]) == 2
+    assert main(["simulate", "--no-reference", "--duration", "5", "--out", str(out)]) == 2
+    assert "not empty" in capsys.readouterr().err
