@@ -26,6 +26,7 @@ never written to: its labels are computed each time.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import math
 import time
@@ -128,22 +129,8 @@ def label_session(
     # reckoning's first step, and no target ends at it (it has no label variance).
     first_inc = np.nan_to_num(pred.increment_m[0]) if traj.n_steps else np.zeros(2)
     p0 = truth[0] - first_inc if ok[0] else np.zeros(2)
-    labelled = Trajectory(
-        x=traj.x,
-        feature_names=traj.feature_names,
-        dt_s=traj.dt_s,
-        truth_ne=truth,
-        p0_ne=p0,
-        usbl_ne=traj.usbl_ne,
-        sonar_ne=traj.sonar_ne,
-        usbl_var_m2=traj.usbl_var_m2,
-        sonar_var_m2=traj.sonar_var_m2,
-        name=traj.name,
-        depth_m=traj.depth_m,
-        usbl_latency_s=traj.usbl_latency_s,
-        sonar_latency_s=traj.sonar_latency_s,
-        truth_var_m2=var,
-        labels="smoother",
+    labelled = dataclasses.replace(
+        traj, truth_ne=truth, p0_ne=p0, truth_var_m2=var, labels="smoother"
     )
     sigma = np.sqrt(var[np.isfinite(var)])
     info = LabelInfo(
