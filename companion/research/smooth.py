@@ -43,7 +43,7 @@ import numpy as np
 from calib.metrics import consistency, rmse
 from companion.fusion.gtsam_batch import BatchRun, smooth_batch
 from companion.fusion.gtsam_smoother import SmootherParams, default_prediction, load_params
-from companion.research.smoother_labels import BUNDLED_SMOOTHER
+from companion.research.smoother_labels import BUNDLED_SMOOTHER, free_start
 from drivers.errors import ConfigError, EstimatorError
 from drivers.geodesy import GeoPoint, LocalFrame
 from models.base import DEPTH_FEATURE, FloatArray, Prediction
@@ -388,6 +388,11 @@ def smooth_session(
         prediction = model.predict(traj.x, traj.dt_s)
     else:
         prediction = default_prediction(traj)
+    start = "reference"
+    if not np.all(np.isfinite(traj.truth_ne[0])):
+        # No reference at the start: the fixes place it (as --labels smoother does).
+        traj, params = free_start(traj, params, prediction)
+        start = "fixes"
     clock.done("prediction")
     run = smooth_batch(traj, params, prediction)
     clock.done("smoother")
@@ -441,6 +446,7 @@ def smooth_session(
         "model_kind": model_kind,
         "params_file": str(params_file),
         "params": params.to_dict(),
+        "start": start,
         "steps": traj.n_steps,
         "duration_s": float(traj.t_s[-1]),
         "usbl_fixes": stats.usbl_fixes,

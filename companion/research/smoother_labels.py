@@ -8,6 +8,9 @@ the same table, dead reckoning's increments, the same parameter file and covaria
 * the table is built as if the session had no reference (``build_table(reference=False)``):
   a reference the session may hold is not read, so the labels of a session with one and of
   the same session with it removed are the same numbers;
+* nothing says where the dive started (the local frame's origin is the session's, not the
+  vehicle's first position): the start is placed by the first minute of fixes, under a wide
+  prior (:func:`free_start`), so the labels do not depend on where the origin is;
 * ``truth_ne`` is the smoothed track, ``truth_var_m2`` its per-axis marginal variance (the
   mean of the north and east variances, times the file's ``output_cov_scale``): the label
   weight of every training step (:func:`models.trajectory.pair_weights`);
@@ -32,13 +35,17 @@ import math
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from companion.research.table import read_npz_cache, session_files_key, write_npz_cache
 from drivers.errors import EstimatorError, SessionError
-from models.trajectory import Trajectory
+from models.base import Prediction
+from models.trajectory import Trajectory, has_fix
+
+if TYPE_CHECKING:
+    from companion.fusion.gtsam_smoother import SmootherParams
 
 #: The bundled smoother parameters (tuned on the paper preset's training trajectories, see
 #: data/README.md): ``companion smooth``'s default, and the labels'.
@@ -86,6 +93,36 @@ def _params_file(params_path: str | Path | None) -> Path:
     return Path(params_path) if params_path is not None else BUNDLED_SMOOTHER
 
 
+#: The start prior (m^2 per axis) of a dive whose start no reference measured: wide, so that
+#: the fixes place the track. The local frame's origin is wherever the session's origin is
+#: (a manifest's, or the first geodetic fix), not where the vehicle was at the first row.
+UNKNOWN_START_VAR_M2 = 1.0e4
+#: Fixes within this many seconds of the start place it (the median of what each implies).
+START_FIXES_S = 60.0
+
+
+def free_start(
+    traj: Trajectory, params: SmootherParams, prediction: Prediction
+) -> tuple[Trajectory, SmootherParams]:
+    """The table and smoother parameters for a dive whose start is not known: ``p0`` where
+    its first minute of fixes puts it (each fix less dead reckoning's way from the start to
+    it; the median over the USBL fixes, else the sonar fixes), with a wide start prior
+    (:data:`UNKNOWN_START_VAR_M2`). Unchanged when the dive has no fix at all."""
+    inc = np.nan_to_num(np.asarray(prediction.increment_m, dtype=np.float64))
+    way = np.cumsum(inc, axis=0)  # dead reckoning's displacement from p0 after each row
+    early = traj.t_s <= traj.t_s[0] + START_FIXES_S if traj.n_steps else np.zeros(0, bool)
+    for ne in (traj.usbl_ne, traj.sonar_ne):
+        rows = np.flatnonzero(has_fix(ne) & early)
+        if rows.size:
+            p0 = np.median(ne[rows] - way[rows], axis=0)
+            wide = max(params.init_position_var_m2, UNKNOWN_START_VAR_M2)
+            return (
+                dataclasses.replace(traj, p0_ne=p0),
+                dataclasses.replace(params, init_position_var_m2=wide),
+            )
+    return traj, params
+
+
 def label_session(
     path: str | Path,
     *,
@@ -111,6 +148,7 @@ def label_session(
     )
     t0 = time.perf_counter()
     pred = default_prediction(traj)
+    traj, params = free_start(traj, params, pred)
     run = smooth_batch(traj, params, pred)
     used = sum(v for k, v in run.counts.items() if k.endswith("_used"))
     if used == 0:

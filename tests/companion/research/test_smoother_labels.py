@@ -261,3 +261,27 @@ def test_simulate_no_reference_writes_what_a_vehicle_without_rtk_records(
     assert main(["simulate", "--no-reference", "--plot", "--out", str(tmp_path / "p")]) == 2
     assert main(["simulate", "--no-reference", "--duration", "5", "--out", str(out)]) == 2
     assert "not empty" in capsys.readouterr().err
+
+
+def test_labels_do_not_depend_on_where_the_local_origin_is(
+    simulated_session: SessionFactory, tmp_path: Path
+) -> None:
+    """A field log's origin is its first geodetic fix (or a configured point), not where the
+    vehicle was at its first row: the fixes place the start. The same dive with its origin 40 m
+    away gives the same track, moved by the origin's offset (USBL fixes only: the sonar's
+    landmark is given in the local frame, so it moves with the origin)."""
+    dives = []
+    for shift in (0.0, 0.0003):
+        s = tmp_path / f"o{shift}"
+        strip_reference(simulated_session(duration_s=40.0, seed=8, overrides=RATE), s)
+        m = json.loads((s / "manifest.json").read_text())
+        del m["sources"]["sonar"]
+        m["origin"]["latitude_deg"] += shift
+        m["origin"]["longitude_deg"] += shift
+        (s / "manifest.json").write_text(json.dumps(m))
+        dives.append(label_session(s))
+    (a, ia), (b, ib) = dives
+    offset = b.truth_ne - a.truth_ne
+    assert np.linalg.norm(np.mean(offset, axis=0)) > 30.0
+    assert float(np.max(np.std(offset, axis=0))) < 0.01
+    assert ia.fixes_used == ib.fixes_used and ia.fixes_rejected == ib.fixes_rejected
