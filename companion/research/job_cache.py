@@ -43,6 +43,7 @@ import os
 import shutil
 import sys
 import tempfile
+import zipfile
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from importlib.metadata import PackageNotFoundError, version
@@ -255,7 +256,7 @@ def get_stage(cache: JobCache, key: str) -> tuple[Any, dict[str, FloatArray]] | 
         body = json.loads(hit[0]["body"])
         with np.load(hit[1]) as z:
             arrays = {k: z[k] for k in z.files}
-    except (OSError, ValueError, KeyError, TypeError):
+    except (OSError, ValueError, KeyError, TypeError, EOFError, zipfile.BadZipFile):
         return None
     return body, arrays
 

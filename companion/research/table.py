@@ -272,8 +272,8 @@ def read_npz_cache(path: Path) -> tuple[dict[str, Any], dict[str, Any]] | None:
             meta = json.loads(str(z["meta"]))
             arrays = {k: np.asarray(z[k]) for k in z.files if k != "meta"}
         return meta, arrays
-    except (OSError, ValueError, KeyError, zipfile.BadZipFile):
-        path.unlink(missing_ok=True)
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile):
+        path.unlink(missing_ok=True)  # an empty file is EOFError, a cut one BadZipFile
         return None
 
 

@@ -239,10 +239,12 @@ def test_a_damaged_label_cache_is_rebuilt(
     s = _stripped(simulated_session, tmp_path, duration_s=20.0, seed=3)
     first, _ = cached_label_session(s)
     (cache,) = s.glob(".labels-*.npz")
-    cache.write_bytes(cache.read_bytes()[:200])  # a write cut short
-    again, info = cached_label_session(s)
-    assert not info.cached
-    np.testing.assert_array_equal(first.truth_ne, again.truth_ne)
+    for damaged in (cache.read_bytes()[:200], b""):  # a write cut short, an empty file
+        (cache,) = s.glob(".labels-*.npz")
+        cache.write_bytes(damaged)
+        again, info = cached_label_session(s)
+        assert not info.cached
+        np.testing.assert_array_equal(first.truth_ne, again.truth_ne)
     assert not list(s.glob("*.tmp"))
 
 
