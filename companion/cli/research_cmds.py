@@ -36,6 +36,11 @@ it; companion calibrate fits the fusion weights on it), trains, and writes the m
 plus FILE.train.json saying which trajectories were fitted, used for early stopping and held
 out. Test trajectories are never read. --outage wraps the model with the learned DVL-outage
 velocity model (fitted on the training trajectories' DVL alone; docs/outages.md).
+
+Without a reference: --labels smoother labels every training session with its own
+post-mission smoother track (what companion smooth makes of it), weighted by the smoother's
+variance, and --data may be a folder of recorded sessions (every one a training session;
+nothing is written into them). docs/field.md, step 7.
 """
 
 CALIBRATE_DESCRIPTION = """\
@@ -48,6 +53,8 @@ For a learned model the folds are made of the training trajectories it was not f
 from FILE.train.json written by companion train), so every score comes from increments the
 model predicts out of sample; dead reckoning uses every training trajectory. Test trajectories
 are never read. The output is the fusion file of companion replay and companion run.
+With --labels smoother (the default for a model trained so) the folds are scored against each
+session's own smoother track: no reference is needed.
 """
 
 EVALUATE_DESCRIPTION = """\
@@ -59,7 +66,9 @@ K-fold cross-validation over training trajectories, scores on the test trajector
 REPORT/report.md, REPORT/report.json (every number) and PNG figures. docs/evaluation.md
 describes the protocol: --protocol holdout (default) fits each learned model on folds 1..K-1
 and its fusion weights on fold 0, which it never saw; --protocol kfold trains one model per
-fold as well (K times the training cost).
+fold as well (K times the training cost). --labels smoother trains, early-stops, calibrates
+and tunes on each training session's own smoother track (no training session needs a
+reference); the test sessions are scored against their reference.
 """
 
 
