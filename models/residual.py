@@ -49,7 +49,13 @@ from models.bsmslnn.model import BsmslnnModel
 from models.bsmslnn.settings import TrainingSettings
 from models.dead_reckoning import DeadReckoning, DeadReckoningSettings, HeldInputs
 from models.rates import check_step_dt
-from models.trajectory import Trajectory, normalise_weights, pair_weights, position_variances
+from models.trajectory import (
+    Trajectory,
+    normalise_weights,
+    pair_weights,
+    position_variances,
+    weight_scale,
+)
 
 KIND = "residual"
 LAYOUT_VERSION = 1
@@ -638,12 +644,7 @@ def drift_loss(
     every = [_window_terms(inp, correction(inp.phi), windows_s) for inp in inputs]
     # Label weights scaled to a mean of 1 over every window of the set, as the torch loss does
     # (a dive the smoother is less sure of counts less as a whole, not only within itself).
-    flat = [lw for parts in every for _, _, lw, _ in parts if lw is not None]
-    if flat and len(flat) != sum(len(parts) for parts in every):
-        raise EstimatorError(
-            "a training set mixes reference and smoother labels; train on one label source"
-        )
-    scale = float(np.mean(np.concatenate(flat))) if flat else 1.0
+    scale = weight_scale([lw for parts in every for _, _, lw, _ in parts]) or 1.0
     for parts in every:
         if not parts:
             continue

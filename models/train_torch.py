@@ -43,7 +43,7 @@ from models.lstm import PAPER_HIDDEN_UNITS as LSTM_HIDDEN_UNITS
 from models.lstm import PAPER_WINDOW, STATEFUL, LstmModel, window_indices
 from models.rates import LEGACY_RATE_HZ
 from models.residual import ResidualInputs
-from models.trajectory import check_row_weights, pair_weights
+from models.trajectory import check_row_weights, pair_weights, weight_scale
 
 try:
     import torch
@@ -642,15 +642,9 @@ def _drift_pieces(
             piece = _DriftPiece(inp, sp, phi_std, windows_steps, burn)
             if piece.pairs:
                 out.append(piece)
-    weighted = [p for p in out if p.weights is not None]
-    if weighted and len(weighted) != len(out):
-        raise EstimatorError(
-            "a training set mixes reference and smoother labels; train on one label source"
-        )
-    if weighted:
-        flat = np.concatenate([w for p in weighted for w in (p.weights or [])])
-        scale = float(np.mean(flat)) if flat.size else 1.0
-        for p in weighted:
+    scale = weight_scale([w for p in out for w in (p.weights if p.weights is not None else [None])])
+    if scale is not None:
+        for p in out:
             p.set_weights(scale)
     return out
 

@@ -150,25 +150,35 @@ def pair_weights(var_m2: FloatArray, a: npt.ArrayLike, b: npt.ArrayLike) -> Floa
         return np.asarray(1.0 / (v[np.asarray(a)] + v[np.asarray(b)]))
 
 
-def normalise_weights(weights: list[FloatArray | None]) -> list[FloatArray] | None:
-    """The weights of one training set scaled to a mean of 1 over all its rows (the losses and
-    the BSsMSLNN priors keep the meaning they have with unweighted rows), or None when every
-    part is None (reference labels). Raises EstimatorError when only some parts have weights
-    (one training set takes its labels from one source) or a weight is not finite and > 0."""
+def weight_scale(weights: Sequence[FloatArray | None]) -> float | None:
+    """The mean label weight over every row of a training set's parts (what scales them to a
+    mean of 1: the losses and the BSsMSLNN priors keep the meaning they have with unweighted
+    rows), or None when every part is None (reference labels). Raises EstimatorError when
+    only some parts have weights (one training set takes its labels from one source) or a
+    weight is not finite and > 0."""
     if all(w is None for w in weights):
         return None
     if any(w is None for w in weights):
         raise EstimatorError(
             "a training set mixes reference and smoother labels; train on one label source"
         )
-    parts = [np.asarray(w, dtype=np.float64) for w in weights if w is not None]
-    flat = np.concatenate(parts) if parts else np.zeros(0)
+    flat = np.concatenate(
+        [np.asarray(w, dtype=np.float64).ravel() for w in weights if w is not None]
+    )
     if flat.size == 0:
-        return [p.copy() for p in parts]
+        return 1.0
     if not np.all(np.isfinite(flat) & (flat > 0)):
         raise EstimatorError("label weights must be finite and > 0")
-    mean = float(np.mean(flat))
-    return [p / mean for p in parts]
+    return float(np.mean(flat))
+
+
+def normalise_weights(weights: list[FloatArray | None]) -> list[FloatArray] | None:
+    """The weights of one training set scaled to a mean of 1 over all its rows
+    (:func:`weight_scale`), or None for reference labels."""
+    scale = weight_scale(weights)
+    if scale is None:
+        return None
+    return [np.asarray(w, dtype=np.float64) / scale for w in weights if w is not None]
 
 
 def check_row_weights(

@@ -56,7 +56,6 @@ from companion.research.pipeline import (
     Audit,
     DatasetEntry,
     default_training_entries,
-    label_infos,
     read_dataset,
     select,
     warm_tables,
@@ -281,9 +280,7 @@ def _reuse_summary(
     }
 
 
-def audit_labels(
-    source: str, audit: Audit, training: TrainingSets, train_entries: Sequence[DatasetEntry]
-) -> dict[str, Any]:
+def audit_labels(source: str, audit: Audit, training: TrainingSets) -> dict[str, Any]:
     """Which labels each step used (``report.json``'s ``labels``), read from the trajectories
     the run loaded; EstimatorError when a training step received labels other than
     ``source`` (a reference reaching a run asked to train without one)."""
@@ -308,7 +305,7 @@ def audit_labels(
     return {
         "source": source,
         "stages": stages,
-        "sessions": label_infos(train_entries) if source == "smoother" else {},
+        "sessions": dict(training.label_infos) if source == "smoother" else {},
     }
 
 
@@ -463,7 +460,7 @@ def run_evaluation(
         timing = timing_stage(cfg, trained, cal.calibrations, ts, progress)
         audited({})
         clock.lap("timing")
-        label_audit = audit_labels(cfg.labels, audit, training, multi_train)
+        label_audit = audit_labels(cfg.labels, audit, training)
 
         tables = Tables(
             propagation=scores.propagation,

@@ -32,7 +32,7 @@ import time
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 from threadpoolctl import threadpool_limits
@@ -74,6 +74,8 @@ from models.trajectory import (
 #: calib's default (-2, 2): the simulated sonar fixes report ~0.2 m but are ~1 m off (0.8 s
 #: latency), and the fit sat at the default upper bound.
 SONAR_SCALE_BOUNDS: tuple[float, float] = (-2.0, 4.0)
+
+T = TypeVar("T")
 
 
 # --------------------------------------------------------------------------------------------
@@ -248,12 +250,28 @@ def without_depth(traj: Trajectory) -> Trajectory:
     return dataclasses.replace(traj, x=traj.x[:, :-1], feature_names=feature_names(False))
 
 
-def _load_one(entry: DatasetEntry, depth_aware: bool) -> Trajectory:
-    """One table, decoded once: the depth-aware table is cached and the plain one derived from
-    it (a session without depth frames falls back to its own plain table). Labels from the
-    entry's source: its reference, or the smoother's track of it (training entries only)."""
-    from companion.research.table import build_table, cached_table
+def _depth_aware_first(
+    load: Callable[[bool], tuple[Trajectory, T]], depth_aware: bool
+) -> tuple[Trajectory, T]:
+    """One table, decoded once: ``load(True)``'s depth-aware table, the plain one derived from
+    it; a session without depth frames (SessionError) falls back to ``load(False)`` unless a
+    depth-aware table was asked for."""
     from drivers.errors import SessionError
+
+    try:
+        traj, extra = load(True)
+    except SessionError:
+        if depth_aware:
+            raise
+        return load(False)
+    return (traj if depth_aware else without_depth(traj)), extra
+
+
+def _load_one(entry: DatasetEntry, depth_aware: bool) -> Trajectory:
+    """One table (:func:`_depth_aware_first`, cached in the session directory). Labels from
+    the entry's source: its reference, or the smoother's track of it (training entries only);
+    a recorded session is decoded each time, never written to."""
+    from companion.research.table import build_table, cached_table
 
     if entry.labels == "smoother":
         return _smoother_one(entry, depth_aware)[0]
@@ -261,23 +279,17 @@ def _load_one(entry: DatasetEntry, depth_aware: bool) -> Trajectory:
         return build_table(
             entry.path, depth_aware=depth_aware, name=entry.session, nominal_depth_m=entry.depth_m
         )[0]
-    try:
-        traj, _ = cached_table(
-            entry.path, depth_aware=True, name=entry.session, nominal_depth_m=entry.depth_m
-        )
-    except SessionError:
-        if depth_aware:
-            raise
-        traj, _ = cached_table(
-            entry.path, depth_aware=False, name=entry.session, nominal_depth_m=entry.depth_m
-        )
-        return traj
-    return traj if depth_aware else without_depth(traj)
+    return _depth_aware_first(
+        lambda d: cached_table(
+            entry.path, depth_aware=d, name=entry.session, nominal_depth_m=entry.depth_m
+        ),
+        depth_aware,
+    )[0]
 
 
 def _smoother_one(entry: DatasetEntry, depth_aware: bool) -> tuple[Trajectory, dict[str, Any]]:
-    """The smoother-labelled table of a training entry (the plain one derived from the
-    depth-aware one, as :func:`_load_one` does) and what the smoother made of it."""
+    """The smoother-labelled table of a training entry (:func:`_depth_aware_first`) and what
+    the smoother made of it."""
     from companion.research.smoother_labels import cached_label_session
     from drivers.errors import SessionError
 
@@ -285,19 +297,17 @@ def _smoother_one(entry: DatasetEntry, depth_aware: bool) -> tuple[Trajectory, d
         raise EstimatorError(
             f"{entry.session} is a test trajectory: test sessions are never smoothed for training"
         )
-    kw: dict[str, Any] = {
-        "name": entry.session,
-        "nominal_depth_m": entry.depth_m,
-        "cache": not entry.recorded,
-    }
     try:
-        try:
-            traj, info = cached_label_session(entry.path, depth_aware=True, **kw)
-        except SessionError:
-            if depth_aware:
-                raise
-            traj, info = cached_label_session(entry.path, depth_aware=False, **kw)
-            return traj, info.as_dict()
+        traj, info = _depth_aware_first(
+            lambda d: cached_label_session(
+                entry.path,
+                depth_aware=d,
+                name=entry.session,
+                nominal_depth_m=entry.depth_m,
+                cache=not entry.recorded,
+            ),
+            depth_aware,
+        )
     except (SessionError, EstimatorError) as e:
         if not entry.recorded:
             raise
@@ -305,7 +315,7 @@ def _smoother_one(entry: DatasetEntry, depth_aware: bool) -> tuple[Trajectory, d
             f"{e} (session {entry.session} of the folder cannot be labelled: move it out of "
             "the folder to train on the others)"
         ) from e
-    return (traj if depth_aware else without_depth(traj)), info.as_dict()
+    return traj, info.as_dict()
 
 
 def load_labelled(
@@ -334,12 +344,6 @@ def load_labelled(
             t = _load_one(e, depth_aware)
         trajs.append(t)
     return trajs, infos
-
-
-def label_infos(entries: Sequence[DatasetEntry]) -> dict[str, dict[str, Any]]:
-    """Per smoother-labelled entry, what the smoother made of it (a data set's from its label
-    cache): the report's audit."""
-    return {e.session: _smoother_one(e, False)[1] for e in entries if e.labels == "smoother"}
 
 
 def _load_job(entry: DatasetEntry) -> str:

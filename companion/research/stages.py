@@ -61,6 +61,7 @@ from companion.research.pipeline import (
     fusion_setup,
     held_out_runs,
     increment_rmse,
+    load_labelled,
     load_tables,
     score,
     train_final,
@@ -332,6 +333,8 @@ class TrainingSets:
     comparison: list[Trajectory]
     multi_depth: list[Trajectory]
     multi_depth_aware: list[Trajectory]
+    #: Session -> what the smoother made of it, for every smoother-labelled session loaded.
+    label_infos: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
 
     def of(self, label: str) -> list[Trajectory]:
         """The training set of model ``label`` (:data:`MODEL_LABELS`)."""
@@ -344,12 +347,16 @@ class TrainingSets:
 def load_training_sets(
     comparison: Sequence[DatasetEntry], multi_depth: Sequence[DatasetEntry], depth_study: bool
 ) -> TrainingSets:
-    """The training tables; the multi-depth ones only with a depth study."""
-    return TrainingSets(
-        load_tables(comparison, depth_aware=False),
-        load_tables(multi_depth, depth_aware=False) if depth_study else [],
-        load_tables(multi_depth, depth_aware=True) if depth_study else [],
-    )
+    """The training tables (with what the smoother made of each smoother-labelled one); the
+    multi-depth ones only with a depth study."""
+    comp, infos = load_labelled(comparison, depth_aware=False)
+    multi: list[Trajectory] = []
+    multi_aware: list[Trajectory] = []
+    if depth_study:
+        multi, more = load_labelled(multi_depth, depth_aware=False)
+        multi_aware, _ = load_labelled(multi_depth, depth_aware=True)
+        infos = infos | more
+    return TrainingSets(comp, multi, multi_aware, infos)
 
 
 @dataclass(frozen=True)
